@@ -1,0 +1,48 @@
+cmake_minimum_required(VERSION 3.25)
+project(hvr VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+# Pinned ISA baseline: never -march=native in what ships.
+set(HVR_ISA "x86-64-v3" CACHE STRING "ISA baseline passed to -march (x86-64-v3 = AVX2+FMA)")
+set(HVR_SANITIZE "" CACHE STRING "Sanitizers, e.g. address,undefined")
+option(HVR_BUILD_TESTS "Build the test suite" ON)
+
+add_compile_options(-march=${HVR_ISA} -Wall -Wextra -Wpedantic -Wno-unused-parameter)
+set(CMAKE_CXX_FLAGS_RELEASE "-O3 -DNDEBUG")
+add_compile_definitions(EIGEN_DONT_PARALLELIZE EIGEN_MPL2_ONLY)
+if(HVR_SANITIZE)
+  add_compile_options(-fsanitize=${HVR_SANITIZE} -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=${HVR_SANITIZE})
+endif()
+
+find_package(Eigen3 3.4 CONFIG REQUIRED)
+find_package(TBB CONFIG REQUIRED)
+find_package(embree 3 CONFIG REQUIRED)
+find_package(OpenEXR CONFIG REQUIRED)
+find_package(Imath CONFIG REQUIRED)
+find_package(OpenImageIO CONFIG REQUIRED)
+find_package(nlohmann_json CONFIG REQUIRED)
+find_package(CLI11 CONFIG REQUIRED)
+find_package(ZLIB REQUIRED)
+# Debian's OpenImageIO config lists /usr/include/opencv4 even when OpenCV headers are absent.
+get_target_property(_oiio_inc OpenImageIO::OpenImageIO INTERFACE_INCLUDE_DIRECTORIES)
+if(_oiio_inc)
+  list(FILTER _oiio_inc EXCLUDE REGEX "opencv4")
+  set_target_properties(OpenImageIO::OpenImageIO PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_oiio_inc}")
+endif()
+
+#add_subdirectory(kernels)
+add_subdirectory(core)
+add_subdirectory(client)
+
+if(HVR_BUILD_TESTS)
+  enable_testing()
+  #add_subdirectory(tests)
+endif()

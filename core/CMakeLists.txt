@@ -1,0 +1,15 @@
+add_library(hvr_core STATIC
+  error.cpp
+  safetensors.cpp
+  hand_model.cpp
+  mano_hd.cpp
+  pose.cpp
+  camera.cpp
+  image_io.cpp
+  mesh_render.cpp
+  gltf_import.cpp
+)
+target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(hvr_core
+  PUBLIC Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
+  PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB)

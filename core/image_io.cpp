@@ -1,0 +1,178 @@
+#include "core/image_io.h"
+
+#include <ImathMatrix.h>
+#include <ImfChannelList.h>
+#include <ImfFrameBuffer.h>
+#include <ImfHeader.h>
+#include <ImfIO.h>
+#include <ImfInputFile.h>
+#include <ImfMatrixAttribute.h>
+#include <ImfOutputFile.h>
+#include <ImfStandardAttributes.h>
+#include <ImfStringAttribute.h>
+#include <half.h>
+
+#include <OpenImageIO/imageio.h>
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "core/error.h"
+
+namespace hvr {
+
+bool parseCompression(const std::string& s, ExrCompression* out) {
+  if (s == "none") *out = ExrCompression::None;
+  else if (s == "zip") *out = ExrCompression::Zip;
+  else if (s == "piz") *out = ExrCompression::Piz;
+  else if (s == "dwaa") *out = ExrCompression::Dwaa;
+  else return false;
+  return true;
+}
+
+Channel& Image::add(const std::string& name, PixelType type) {
+  Channel c;
+  c.name = name;
+  c.type = type;
+  if (type == PixelType::UInt) c.idata.assign(size_t(width) * size_t(height), 0u);
+  else c.data.assign(size_t(width) * size_t(height), 0.f);
+  channels.push_back(std::move(c));
+  return channels.back();
+}
+
+const Channel* Image::find(const std::string& name) const {
+  for (auto& c : channels)
+    if (c.name == name) return &c;
+  return nullptr;
+}
+
+namespace {
+// In-memory output stream for OpenEXR.
+class MemOStream : public Imf::OStream {
+ public:
+  MemOStream() : Imf::OStream("memory") {}
+  void write(const char c[], int n) override {
+    if (pos_ + size_t(n) > buf_.size()) buf_.resize(pos_ + size_t(n));
+    std::memcpy(buf_.data() + pos_, c, size_t(n));
+    pos_ += size_t(n);
+  }
+  uint64_t tellp() override { return pos_; }
+  void seekp(uint64_t pos) override { pos_ = pos; }
+  std::vector<uint8_t> buf_;
+  size_t pos_ = 0;
+};
+Imath::M44f toImath(const Mat4f& m) {
+  // OpenEXR matrices act on row vectors: p' = p M, so store the transpose.
+  Imath::M44f r;
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) r[i][j] = m(j, i);
+  return r;
+}
+}  // namespace
+
+std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c) {
+  if (img.width <= 0 || img.height <= 0) fail("EXR: empty image ", img.width, "x", img.height);
+  Imf::Header h(img.width, img.height);
+  switch (c) {
+    case ExrCompression::None: h.compression() = Imf::NO_COMPRESSION; break;
+    case ExrCompression::Zip: h.compression() = Imf::ZIP_COMPRESSION; break;
+    case ExrCompression::Piz: h.compression() = Imf::PIZ_COMPRESSION; break;
+    case ExrCompression::Dwaa: h.compression() = Imf::DWAA_COMPRESSION; break;
+  }
+  for (auto& [k, v] : img.attributes) h.insert("hvr/" + k, Imf::StringAttribute(v));
+  if (img.hasCamera) {
+    Imf::addWorldToCamera(h, toImath(img.worldToCamera));
+    Imf::addWorldToNDC(h, toImath(img.worldToNDC));
+  }
+  const size_t n = size_t(img.width) * size_t(img.height);
+  std::vector<std::vector<half>> halves;
+  halves.reserve(img.channels.size());
+  Imf::FrameBuffer fb;
+  for (auto& ch : img.channels) {
+    if ((ch.type == PixelType::UInt ? ch.idata.size() : ch.data.size()) != n)
+      fail("EXR: channel '", ch.name, "' has the wrong number of pixels");
+    if (ch.type == PixelType::Half) {
+      h.channels().insert(ch.name, Imf::Channel(Imf::HALF));
+      halves.emplace_back(n);
+      for (size_t i = 0; i < n; ++i) halves.back()[i] = half(ch.data[i]);
+      fb.insert(ch.name, Imf::Slice(Imf::HALF, reinterpret_cast<char*>(halves.back().data()), sizeof(half),
+                                    sizeof(half) * size_t(img.width)));
+    } else if (ch.type == PixelType::Float) {
+      h.channels().insert(ch.name, Imf::Channel(Imf::FLOAT));
+      fb.insert(ch.name, Imf::Slice(Imf::FLOAT, const_cast<char*>(reinterpret_cast<const char*>(ch.data.data())),
+                                    sizeof(float), sizeof(float) * size_t(img.width)));
+    } else {
+      h.channels().insert(ch.name, Imf::Channel(Imf::UINT));
+      fb.insert(ch.name, Imf::Slice(Imf::UINT, const_cast<char*>(reinterpret_cast<const char*>(ch.idata.data())),
+                                    sizeof(uint32_t), sizeof(uint32_t) * size_t(img.width)));
+    }
+  }
+  MemOStream os;
+  {
+    Imf::OutputFile out(os, h, 1);
+    out.setFrameBuffer(fb);
+    out.writePixels(img.height);
+  }
+  return std::move(os.buf_);
+}
+
+void writeExr(const std::string& path, const Image& img, ExrCompression c) {
+  auto bytes = encodeExr(img, c);
+  writeFileAtomic(path, bytes.data(), bytes.size());
+}
+
+void writePng(const std::string& path, const Image& img) {
+  const Channel *r = img.find("R"), *g = img.find("G"), *b = img.find("B"), *a = img.find("A");
+  if (!r || !g || !b || !a) fail("PNG preview needs channels R, G, B, A");
+  const size_t n = size_t(img.width) * size_t(img.height);
+  std::vector<uint8_t> px(n * 4);
+  auto q = [](float v) { return uint8_t(std::lround(std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f) * 255.f)); };
+  for (size_t i = 0; i < n; ++i) {
+    px[4 * i + 0] = q(r->data[i]);
+    px[4 * i + 1] = q(g->data[i]);
+    px[4 * i + 2] = q(b->data[i]);
+    px[4 * i + 3] = q(a->data[i]);
+  }
+  std::string tmp = path + ".tmp.png";
+  auto out = OIIO::ImageOutput::create(tmp);
+  if (!out) fail("PNG: cannot create '", tmp, "': ", OIIO::geterror());
+  OIIO::ImageSpec spec(img.width, img.height, 4, OIIO::TypeDesc::UINT8);
+  if (!out->open(tmp, spec) || !out->write_image(OIIO::TypeDesc::UINT8, px.data()) || !out->close())
+    fail("PNG: cannot write '", tmp, "': ", out->geterror());
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail("PNG: cannot rename '", tmp, "' to '", path, "'");
+}
+
+Image readExr(const std::string& path) {
+  Imf::InputFile in(path.c_str());
+  auto dw = in.header().dataWindow();
+  Image img;
+  img.width = dw.max.x - dw.min.x + 1;
+  img.height = dw.max.y - dw.min.y + 1;
+  Imf::FrameBuffer fb;
+  const size_t n = size_t(img.width) * size_t(img.height);
+  for (auto it = in.header().channels().begin(); it != in.header().channels().end(); ++it) {
+    Channel c;
+    c.name = it.name();
+    c.type = it.channel().type == Imf::UINT ? PixelType::UInt : (it.channel().type == Imf::HALF ? PixelType::Half : PixelType::Float);
+    img.channels.push_back(std::move(c));
+  }
+  for (auto& c : img.channels) {
+    if (c.type == PixelType::UInt) {
+      c.idata.assign(n, 0);
+      fb.insert(c.name, Imf::Slice(Imf::UINT, reinterpret_cast<char*>(c.idata.data()), 4, 4 * size_t(img.width)));
+    } else {
+      c.data.assign(n, 0.f);
+      fb.insert(c.name, Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(c.data.data()), 4, 4 * size_t(img.width)));
+    }
+  }
+  in.setFrameBuffer(fb);
+  in.readPixels(dw.min.y, dw.max.y);
+  for (auto it = in.header().begin(); it != in.header().end(); ++it) {
+    std::string name = it.name();
+    if (name.rfind("hvr/", 0) == 0)
+      if (auto* s = dynamic_cast<const Imf::StringAttribute*>(&it.attribute())) img.attributes[name.substr(4)] = s->value();
+  }
+  return img;
+}
+
+}  // namespace hvr

@@ -1,0 +1,42 @@
+// Frame buffers and their encodings: multi-layer OpenEXR (named channels "layer.C") and 8-bit PNG.
+#pragma once
+#include <cstdint>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "core/hand_model.h"
+
+namespace hvr {
+
+enum class PixelType { Half, Float, UInt };
+enum class ExrCompression { None, Zip, Piz, Dwaa };
+bool parseCompression(const std::string& s, ExrCompression* out);
+
+struct Channel {
+  std::string name;
+  PixelType type = PixelType::Half;
+  std::vector<float> data;       // Half / Float channels
+  std::vector<uint32_t> idata;   // UInt channels
+};
+
+struct Image {
+  int width = 0, height = 0;
+  std::vector<Channel> channels;
+  std::map<std::string, std::string> attributes;  // written as string attributes "hvr/<key>"
+  bool hasCamera = false;
+  Mat4f worldToCamera = Mat4f::Identity();
+  Mat4f worldToNDC = Mat4f::Identity();
+
+  Channel& add(const std::string& name, PixelType type);
+  const Channel* find(const std::string& name) const;
+};
+
+std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompression::Piz);
+void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Piz);  // atomic
+// RGBA preview from channels R,G,B,A (clipped to [0,1], 8 bits), atomic.
+void writePng(const std::string& path, const Image& img);
+// Reads every channel of an EXR file as floats (tests, tools).
+Image readExr(const std::string& path);
+
+}  // namespace hvr

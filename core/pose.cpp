@@ -1,0 +1,108 @@
+#include "core/pose.h"
+
+#include <cmath>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+
+#include "core/error.h"
+
+namespace hvr {
+
+namespace {
+void checkFiniteVec(const std::vector<float>& v, const char* field) {
+  for (size_t i = 0; i < v.size(); ++i)
+    if (!std::isfinite(v[i])) fail("pose: field '", field, "'[", i, "] is ", v[i], ", expected a finite number");
+}
+std::vector<float> readFloats(const nlohmann::json& j, const char* field, const std::string& what) {
+  if (!j.is_array()) fail(what, ": field '", field, "' must be an array of numbers");
+  std::vector<float> out;
+  for (size_t i = 0; i < j.size(); ++i) {
+    if (!j[i].is_number()) fail(what, ": field '", field, "'[", i, "] is ", j[i].dump(), ", expected a number");
+    out.push_back(j[i].get<float>());
+  }
+  return out;
+}
+Vec3f readVec3(const nlohmann::json& j, const char* field, const std::string& what) {
+  auto v = readFloats(j, field, what);
+  if (v.size() != 3) fail(what, ": field '", field, "' has length ", v.size(), ", expected 3");
+  return Vec3f(v[0], v[1], v[2]);
+}
+}  // namespace
+
+void HandPose::validate() const {
+  if (pca.empty() && hand.size() != 45) fail("pose: field 'hand_pose' has length ", hand.size(), ", expected 45");
+  if (!pca.empty() && !hand.empty()) fail("pose: give either 'hand_pose' (45) or 'pca', not both");
+  if (pca.size() > 45) fail("pose: field 'pca' has length ", pca.size(), ", expected at most 45");
+  checkFiniteVec(hand, "hand_pose");
+  checkFiniteVec(pca, "pca");
+  checkFiniteVec(betas, "betas");
+  for (int i = 0; i < 3; ++i) {
+    if (!std::isfinite(global_orient[i])) fail("pose: field 'global_orient'[", i, "] is ", global_orient[i], ", expected a finite number");
+    if (!std::isfinite(transl[i])) fail("pose: field 'transl'[", i, "] is ", transl[i], ", expected a finite number");
+  }
+}
+
+Eigen::Matrix<float, 16, 3, Eigen::RowMajor> HandPose::fullPose(const HandModel& m) const {
+  validate();
+  Eigen::Matrix<float, 45, 1> h;
+  if (!pca.empty()) {
+    h.setZero();
+    for (size_t i = 0; i < pca.size(); ++i) h += pca[i] * m.hands_components.row(Eigen::Index(i)).transpose();
+  } else {
+    for (int i = 0; i < 45; ++i) h[i] = hand[size_t(i)];
+  }
+  if (convention == PoseConvention::MeanRelative) h += m.hands_mean;
+  Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
+  P.row(0) = global_orient.transpose();
+  for (int j = 0; j < 15; ++j) P.row(j + 1) << h[3 * j], h[3 * j + 1], h[3 * j + 2];
+  return P;
+}
+
+Eigen::VectorXf HandPose::betaVector(const HandModel& m) const {
+  if (int(betas.size()) > m.numBetas())
+    fail("pose: field 'betas' has length ", betas.size(), ", the hand model has ", m.numBetas(), " shape components");
+  Eigen::VectorXf b = Eigen::VectorXf::Zero(m.numBetas());
+  for (size_t i = 0; i < betas.size(); ++i) b[Eigen::Index(i)] = betas[i];
+  return b;
+}
+
+HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(text);
+  } catch (const std::exception& e) {
+    fail(what, ": not valid JSON: ", e.what());
+  }
+  if (!j.is_object()) fail(what, ": expected a JSON object");
+  HandPose p;
+  for (auto& [k, v] : j.items()) {
+    if (k == "hand_pose") p.hand = readFloats(v, "hand_pose", what);
+    else if (k == "pca") p.pca = readFloats(v, "pca", what);
+    else if (k == "global_orient") p.global_orient = readVec3(v, "global_orient", what);
+    else if (k == "transl") p.transl = readVec3(v, "transl", what);
+    else if (k == "betas") p.betas = readFloats(v, "betas", what);
+    else if (k == "convention") {
+      std::string c = v.is_string() ? v.get<std::string>() : v.dump();
+      if (c == "flat") p.convention = PoseConvention::FlatRelative;
+      else if (c == "mean") p.convention = PoseConvention::MeanRelative;
+      else fail(what, ": field 'convention' is ", v.dump(), ", expected \"flat\" or \"mean\"");
+    } else if (k == "comment" || k == "name") {
+    } else {
+      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas)");
+    }
+  }
+  if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);
+  p.validate();
+  return p;
+}
+
+HandPose HandPose::load(const std::string& path) {
+  std::ifstream f(path);
+  if (!f) fail("cannot open pose file '", path, "'");
+  std::stringstream ss;
+  ss << f.rdbuf();
+  return fromJson(ss.str(), path);
+}
+
+}  // namespace hvr

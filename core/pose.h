@@ -1,0 +1,31 @@
+// Hand pose and camera parameters as clients send them (JSON documented in docs/formats.md).
+#pragma once
+#include <Eigen/Core>
+#include <string>
+#include <vector>
+
+#include "core/hand_model.h"
+
+namespace hvr {
+
+enum class PoseConvention { FlatRelative, MeanRelative };
+
+struct HandPose {
+  std::vector<float> hand;        // 45 axis-angles of joints 1..15 (empty when PCA is used)
+  std::vector<float> pca;         // optional PCA coefficients (<= 45)
+  PoseConvention convention = PoseConvention::FlatRelative;
+  Vec3f global_orient = Vec3f::Zero();
+  Vec3f transl = Vec3f::Zero();
+  std::vector<float> betas;       // any length <= model betas; missing = 0
+
+  // Checks lengths and finiteness; errors name the field.
+  void validate() const;
+  // Flat-hand relative 16x3 axis-angles (root first) for `m` (applies PCA and hands_mean).
+  Eigen::Matrix<float, 16, 3, Eigen::RowMajor> fullPose(const HandModel& m) const;
+  Eigen::VectorXf betaVector(const HandModel& m) const;
+
+  static HandPose fromJson(const std::string& text, const std::string& what = "pose");
+  static HandPose load(const std::string& path);
+};
+
+}  // namespace hvr

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# hvr set-up: installs missing Debian 12 packages (idempotent), configures and builds.
+#   tools/setup.sh build   install + configure + build (default)
+#   tools/setup.sh demo    ... then render the demo on the embedded default hand -> out/demo.exr, out/demo.png
+#   tools/setup.sh test    ... then run the whole test suite (ctest)
+# Environment: HVR_BUILD_DIR (default build), HVR_JOBS (default nproc), HVR_SANITIZE (e.g. address,undefined).
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$here"
+mode="${1:-build}"
+build="${HVR_BUILD_DIR:-build}"
+jobs="${HVR_JOBS:-$(nproc)}"
+
+# One source of truth for packages (the Dockerfile and CI use this script).
+packages=(
+  build-essential cmake pkg-config zlib1g-dev
+  libembree-dev libtbb-dev libeigen3-dev
+  libopenimageio-dev openimageio-tools libopenexr-dev libimath-dev
+  libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
+  nlohmann-json3-dev libcli11-dev libtinygltf-dev
+  libgtest-dev libgmock-dev libbenchmark-dev
+)
+test_packages=(python3-numpy python3-torch python3-scipy)
+
+need=()
+want=("${packages[@]}")
+[ "$mode" = test ] && want+=("${test_packages[@]}")
+for p in "${want[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
+done
+if [ "${#need[@]}" -gt 0 ]; then
+  echo "hvr setup: installing ${need[*]}"
+  sudo_cmd=""; [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+  $sudo_cmd apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
+fi
+
+cmake_args=(-S . -B "$build" -DCMAKE_BUILD_TYPE=Release)
+[ -n "${HVR_SANITIZE:-}" ] && cmake_args+=("-DHVR_SANITIZE=${HVR_SANITIZE}")
+cmake "${cmake_args[@]}" >/dev/null
+cmake --build "$build" -j "$jobs"
+
+case "$mode" in
+  build) ;;
+  demo)
+    mkdir -p out
+    "$build/client/hvr" render --mode mesh --hand assets/hands/webxr_right.hand.safetensors \
+      --pose assets/poses/demo.pose.json --out out/demo.exr --png out/demo.png
+    ;;
+  test)
+    cd "$build" && ctest --output-on-failure -j "$jobs"
+    ;;
+  *) echo "usage: tools/setup.sh [build|demo|test]" >&2; exit 2 ;;
+esac
