@@ -44,5 +44,5 @@ add_subdirectory(client)
 
 if(HVR_BUILD_TESTS)
   enable_testing()
-  #add_subdirectory(tests)
+  add_subdirectory(tests)
 endif()

@@ -101,7 +101,7 @@ std::string Camera::toJson() const {
   j["fx"] = fx; j["fy"] = fy; j["cx"] = cx; j["cy"] = cy; j["width"] = width; j["height"] = height;
   j["R"] = {{R(0, 0), R(0, 1), R(0, 2)}, {R(1, 0), R(1, 1), R(1, 2)}, {R(2, 0), R(2, 1), R(2, 2)}};
   j["t"] = {t.x(), t.y(), t.z()};
-  return j.dump(1);
+  return j.dump();
 }
 
 Camera Camera::frame(const Camera& base, const MatX3f& points, int size, float scale) {

@@ -182,19 +182,18 @@ HandOutput forwardHand(const HandModel& m, const Eigen::Matrix<float, 16, 3, Eig
     }
   }
   if (feat.cwiseAbs().maxCoeff() != 0.f) vs += m.posedirs * feat;
-  // 5. forward kinematics
+  // 5. forward kinematics, chained on the skinning matrices: A_k = A_parent [R_k | J_k - R_k J_k]
+  // (equal to G_k with the rest joint removed; exactly the identity for a zero pose).
   HandOutput out;
   for (int k = 0; k < kNumJoints; ++k) {
     Mat4f local = Mat4f::Identity();
     local.topLeftCorner<3, 3>() = R[k];
-    int p = m.parents[k];
-    local.topRightCorner<3, 1>() = p < 0 ? Vec3f(J.row(k)) : Vec3f(J.row(k) - J.row(p));
-    out.transforms[k] = p < 0 ? local : Mat4f(out.transforms[p] * local);
-  }
-  for (int k = 0; k < kNumJoints; ++k) {
-    Mat4f A = out.transforms[k];
-    A.topRightCorner<3, 1>() -= A.topLeftCorner<3, 3>() * J.row(k).transpose();
-    out.skinning[k] = A;
+    const Vec3f j = J.row(k).transpose();
+    local.topRightCorner<3, 1>() = j - R[k] * j;
+    const int p = m.parents[k];
+    out.skinning[k] = p < 0 ? local : Mat4f(out.skinning[p] * local);
+    out.transforms[k] = out.skinning[k];
+    out.transforms[k].topRightCorner<3, 1>() = out.skinning[k].topLeftCorner<3, 3>() * j + out.skinning[k].topRightCorner<3, 1>();
   }
   // 6. LBS in delta form: v + sum_k w_k (A_k - I) v, exact for the rest pose.
   out.vertices.resize(V, 3);
