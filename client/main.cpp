@@ -16,6 +16,8 @@
 #include "core/mesh_render.h"
 #include "core/pose.h"
 #include "core/safetensors.h"
+#include "core/torch_checkpoint.h"
+#include "core/zip_reader.h"
 
 namespace {
 
@@ -72,8 +74,49 @@ int runMeshRender(const RenderArgs& a) {
   return 0;
 }
 
+int runTorchInfo(const std::string& path) {
+  using namespace hvr;
+  PyRef root = loadTorchCheckpoint(path);
+  std::printf("%s: PyTorch zip checkpoint, top level %s\n", path.c_str(), root->kindName());
+  auto show = [](const PyRef& d, const std::string& indent) {
+    size_t nt = 0;
+    int64_t elems = 0;
+    for (size_t i = 0; i + 1 < d->items.size(); i += 2) {
+      const PyRef& k = d->items[i];
+      const PyRef& v = d->items[i + 1];
+      std::string key = k->kind == PyObj::Str ? k->s : std::string("<") + k->kindName() + ">";
+      if (v->kind == PyObj::TensorK) {
+        ++nt;
+        elems += v->tensor->numel();
+        std::printf("%s%-60s %-5s %s\n", indent.c_str(), key.c_str(), dtypeName(v->tensor->dtype), shapeStr(v->tensor->shape).c_str());
+      } else if (v->kind == PyObj::Int) {
+        std::printf("%s%-60s int %lld\n", indent.c_str(), key.c_str(), (long long)v->i);
+      } else {
+        std::printf("%s%-60s %s (%zu items)\n", indent.c_str(), key.c_str(), v->kindName(), v->items.size());
+      }
+    }
+    if (nt) std::printf("%s%zu tensors, %lld elements\n", indent.c_str(), nt, (long long)elems);
+  };
+  if (root->kind == PyObj::TensorK) {
+    std::printf("  bare tensor %s %s\n", dtypeName(root->tensor->dtype), shapeStr(root->tensor->shape).c_str());
+    return 0;
+  }
+  if (root->kind != PyObj::Dict) return 0;
+  show(root, "  ");
+  for (const char* sub : {"network", "state_dict"})
+    if (PyRef d = root->get(sub); d && d->kind == PyObj::Dict) {
+      std::printf("  %s:\n", sub);
+      show(d, "    ");
+    }
+  return 0;
+}
+
 int runInfo(const std::string& path) {
   using namespace hvr;
+  {
+    auto head = readFileBytes(path, size_t(16) << 30);
+    if (looksLikeZip(head.data(), head.size()) || (head.size() > 1 && head[0] == 0x80)) return runTorchInfo(path);
+  }
   TensorFile f = readSafetensors(path);
   std::string fmt = f.meta("format", "?");
   std::printf("%s: safetensors, format %s, %zu tensors\n", path.c_str(), fmt.c_str(), f.tensors.size());

@@ -8,6 +8,10 @@ add_library(hvr_core STATIC
   image_io.cpp
   mesh_render.cpp
   gltf_import.cpp
+  zip_reader.cpp
+  pickle.cpp
+  torch_checkpoint.cpp
+  npy.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core
