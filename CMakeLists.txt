@@ -38,7 +38,7 @@ if(_oiio_inc)
   set_target_properties(OpenImageIO::OpenImageIO PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_oiio_inc}")
 endif()
 
-#add_subdirectory(kernels)
+add_subdirectory(kernels)
 add_subdirectory(core)
 add_subdirectory(client)
 

@@ -12,8 +12,10 @@ add_library(hvr_core STATIC
   pickle.cpp
   torch_checkpoint.cpp
   npy.cpp
+  avatar.cpp
+  frame_state.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core
-  PUBLIC Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
+  PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
   PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB)

@@ -164,9 +164,20 @@ HandOutput forwardHand(const HandModel& m, const Eigen::Matrix<float, 16, 3, Eig
                        const Eigen::VectorXf& betas, const Vec3f& transl) {
   const int V = m.numVertices();
   if (betas.size() != m.numBetas()) fail("forward: betas has length ", betas.size(), ", the model has ", m.numBetas());
-  // 1. shape blend shapes (flat 3V vector)
-  Eigen::VectorXf vs = Eigen::Map<const Eigen::VectorXf>(m.v_template.data(), 3 * V);
-  if (m.numBetas() > 0 && betas.cwiseAbs().maxCoeff() != 0.f) vs += m.shapedirs * betas;
+  // 1. shape blend shapes
+  MatX3f vShaped = m.v_template;
+  if (m.numBetas() > 0 && betas.cwiseAbs().maxCoeff() != 0.f) {
+    Eigen::Map<Eigen::VectorXf> flat(vShaped.data(), 3 * V);
+    flat += m.shapedirs * betas;
+  }
+  return forwardShaped(m, vShaped, fullPose, transl);
+}
+
+HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn, const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
+                         const Vec3f& transl) {
+  const int V = m.numVertices();
+  if (vShapedIn.rows() != V) fail("forward: shaped vertices have ", vShapedIn.rows(), " rows, the model has ", V);
+  Eigen::VectorXf vs = Eigen::Map<const Eigen::VectorXf>(vShapedIn.data(), 3 * V);
   Eigen::Map<MatX3f> vShaped(vs.data(), V, 3);
   // 2. joints
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> J = m.J_regressor * vShaped;

@@ -70,6 +70,10 @@ struct HandOutput {
 HandOutput forwardHand(const HandModel& m, const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
                        const Eigen::VectorXf& betas, const Vec3f& transl);
 
+// The same from already shaped rest vertices (V,3) (shape blend shapes or a learned deformation).
+HandOutput forwardShaped(const HandModel& m, const MatX3f& vShaped, const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
+                         const Vec3f& transl);
+
 // The boundary loop of an open mesh from its topology (oriented so that a fan (c[i-1], c[i], centre)
 // closes it consistently). Throws when the boundary is not exactly one simple loop.
 std::vector<int> findBoundaryLoop(const MatX3i& faces, int numVertices);

@@ -8,6 +8,7 @@ add_executable(hvr_tests
   test_mano_hd.cpp
   test_default_hand.cpp
   test_mesh_render.cpp
+  test_conformance.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests PRIVATE

@@ -1,0 +1,62 @@
+// A HandAvatar avatar (*.avatar.safetensors): the reference checkpoint's tensors under the reference
+// state_dict names (weight normalisation folded) plus metadata holding every hyper-parameter of the
+// forward pass. Shapes are read from the file and validated against the architecture.
+#pragma once
+#include <array>
+#include <string>
+#include <vector>
+
+#include "core/hand_model.h"
+#include "core/tensor.h"
+#include "kernels/pairof.h"
+#include "kernels/shading.h"
+
+namespace hvr {
+
+struct AvatarConfig {
+  std::string name = "avatar";
+  Side side = Side::Right;
+  float sigma = 0.05f;          // masked soft-max temperature
+  float softBeta = 0.05f;       // soft occupancy slope
+  float bboxPadding = 2.0f;     // bone box size multiplier
+  float scale = 10.f;           // metres -> network units (dm)
+  float poseOffset = 0.01f;     // added to the 45 hand-pose components
+  int centerJoint = 4;          // posed joint the network frame is centred on
+  int knn = 4;                  // anchor neighbours
+  int nTight = 128, nExtended = 128;  // part surface samples
+  int nRaySamples = 64;         // reference samples per ray
+  float rayBoxOffset = 0.01f;   // loader padding of the ray box (dm)
+  float rayBoxTestPad = 0.01f;  // extra padding of the ray-box test (dm)
+  std::vector<int> sealLoop;    // wrist loop of the HD mesh (from the topology when absent)
+  std::array<int, 5> distal = {333, 444, 672, 555, 744};  // joints 16..20: index, middle, pinky, ring, thumb tips
+};
+
+struct Avatar {
+  AvatarConfig cfg;
+  HandModel hd;          // MANO-HD: v_template, faces, lbs_weights, J_regressor, posedirs, parents
+  Vec3f transl = Vec3f::Zero();
+  kern::RowMat vertDict; // (V x 39) PE of template vertices
+  std::array<kern::Dense, 5> deformer;
+  std::array<std::vector<std::array<int32_t, 3>>, 16> tightFaces, extendedFaces;
+  std::array<std::vector<int32_t>, 16> tightVerts;
+  std::vector<std::array<int32_t, 3>> anchorFaces;
+  std::vector<std::array<float, 3>> anchorBary;
+  kern::PairOFNet pairof;
+  kern::SelfNet self;
+  TensorFile source;     // the tensors as loaded (folded), for writing back
+
+  int numVertices() const { return hd.numVertices(); }
+
+  // From reference-named tensors (weight_g/weight_v pairs are folded) and hvr metadata.
+  static Avatar fromTensorFile(TensorFile f, const std::string& what = "avatar");
+  // *.avatar.safetensors, or a reference `latest.tar` (its `network` state_dict, default metadata).
+  static Avatar load(const std::string& path);
+  void save(const std::string& path) const;
+};
+
+// Folds every `<layer>.weight_g` / `<layer>.weight_v` pair into `<layer>.weight` (W = g V / |V|_row).
+void foldWeightNorm(TensorFile* f);
+// Writes the default metadata (reference test_cap0 configuration) for keys not yet present.
+void fillDefaultAvatarMetadata(TensorFile* f);
+
+}  // namespace hvr

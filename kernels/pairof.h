@@ -1,0 +1,91 @@
+// PairOF (pairwise occupancy field) kernels: the part encoder Q_part, the batched local-pair
+// PointNet + decoder with the exact savings of handavatar-reference.md 8.5 (items 1-6), the masked
+// soft-max fusions, and a scalar per-sample reference without any shared products.
+#pragma once
+#include <array>
+#include <cstdint>
+#include <vector>
+
+#include "kernels/mlp.h"
+
+namespace hvr::kern {
+
+constexpr int kBones = 16;
+constexpr int kPairs = 15;
+
+struct ResBlock {
+  Dense fc0, fc1, shortcut;  // shortcut has no bias
+};
+// ResnetPointnet with blocks block_0, block_1, block_3, block_4 (block_2 absent).
+struct PointNet {
+  Dense fcPos;
+  std::array<ResBlock, 4> blk;
+  Dense fcC;
+};
+
+struct PairOFNet {
+  PointNet part, local;
+  std::array<Dense, 5> dec;                       // lin0..lin4, skip into lin2
+  std::array<std::array<int, 2>, kPairs> pairs{};  // (a, b) bones of each kinematic pair
+  float sigma = 0.05f, softBeta = 0.05f;
+};
+
+struct BoneFrame {
+  Eigen::Matrix3f R;   // accumulated global rotation G_k
+  Eigen::Vector3f J;   // posed joint (frame N)
+  Eigen::Vector3f c;   // box centre (bone frame)
+  Eigen::Vector3f half;// half box size (bone frame), already x bbox_padding
+};
+
+struct PairOFFrame {
+  std::array<BoneFrame, kBones> bones;
+  RowMat z;       // (16 x 64) part codes
+  RowMat latPos;  // (16 x 128) local fc_pos applied to [z_k, 0] plus its bias
+};
+
+// Q_part on one part's points (N x 6: xyz, normal in the bone frame) -> 64-d code.
+RowVec encodePart(const PointNet& net, const RowMat& pts);
+// Fills frame->latPos from frame->z.
+void prepareLocalLatents(const PairOFNet& net, PairOFFrame* frame);
+
+struct PairOFStats {
+  int64_t samples = 0;     // points evaluated
+  int64_t inBox = 0;       // points inside at least one bone box
+  int64_t boneFeatures = 0;// (bone, point) fc_pos + block_0 evaluations
+  int64_t pairEvals = 0;   // (pair, point) evaluations
+  int64_t slotEvals = 0;   // decoder evaluations
+  double macs = 0;
+  void add(const PairOFStats& o);
+};
+
+struct PairOFScratch {
+  std::vector<uint16_t> inside;  // per point: bit k = inside bone k
+  std::vector<float> q;          // per point 16 x 3
+  std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
+  std::vector<int32_t> pairPoint, pairId;
+  RowMat X0, T0, F0, Ha, Hb, P, T, S, U, Y, Z, D0, D1, D2, D3;
+  std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
+};
+
+// Evaluates N points x (frame N, 3 floats each): occ[N] (alpha), soft[N*16] (soft per-bone
+// occupancy after the bone mask) and optionally part[N*16] (hard per-bone occupancy).
+void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft,
+                 float* part, PairOFScratch& s, PairOFStats* stats);
+
+// One point through the plain algorithm: every valid pair's two 67-d points through the full local
+// PointNet, both slots decoded, then the fusions. The test oracle for pairofBatch.
+void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part);
+
+// Masked soft-max over values v[0..n): sum v m e^{v/s} / (sum m e^{v/s} + 1e-5), m = v > 0.
+inline float maskedSoftmax(const float* v, int n, float sigma) {
+  float num = 0, den = 0;
+  for (int i = 0; i < n; ++i)
+    if (v[i] > 0) {
+      const float e = std::exp(v[i] / sigma);
+      num += v[i] * e;
+      den += e;
+    }
+  return num / (den + 1e-5f);
+}
+
+}  // namespace hvr::kern
