@@ -14,6 +14,7 @@ add_library(hvr_core STATIC
   npy.cpp
   avatar.cpp
   frame_state.cpp
+  neural_render.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core

@@ -22,7 +22,7 @@ void foldWeightNorm(TensorFile* f) {
     const Tensor& v = f->get(l + ".weight_v", {g.shape[0], -1}, "avatar");
     const int64_t out = v.shape[0], in = v.shape[1];
     auto gv = g.toFloat(), vv = v.toFloat();
-    std::vector<float> w(size_t(out * in));
+    std::vector<float> w(static_cast<size_t>(out * in));
     for (int64_t o = 0; o < out; ++o) {
       double n = 0;
       for (int64_t i = 0; i < in; ++i) n += double(vv[size_t(o * in + i)]) * vv[size_t(o * in + i)];

@@ -9,6 +9,7 @@
 
 #include "core/avatar.h"
 #include "core/frame_state.h"
+#include "core/neural_render.h"
 #include "core/npy.h"
 
 using namespace hvr;
@@ -110,4 +111,144 @@ TEST(Conformance, FrameStagesMatchReference) {
   auto lat = readNpy(caseDir() + "/part_latents.npy").toFloat();
   EXPECT_LT(relErr(fs.pairof.z.data(), lat), 1e-4) << "Q_part codes from the injected samples";
   std::printf("rel errors: shaped %.2e posed %.2e joints %.2e bone %.2e boxsize %.2e anchors %.2e latents %.2e\n", relErr(fs.shaped.data(), sv), relErr(fs.posed.data(), pv), relErr(fs.joints.data(), jt), relErr(mine, bt), relErr(s2, bs), relErr(fs.anchors.data(), gp), relErr(fs.pairof.z.data(), lat));
+}
+
+TEST(Conformance, PairOFAtFixedPoints) {
+  REQUIRE_CASE();
+  FrameState fs = buildFrame(C->avatar, C->frameInput);
+  auto pts = C->points.get("points", {4096, 3}).toFloat();
+  auto occ = C->points.get("occupancy", {4096}).toFloat();
+  auto part = C->points.get("part_occupancy", {16, 4096}).toFloat();
+  auto soft = C->points.get("soft_part_occupancy", {16, 4096}).toFloat();
+  auto allOut = C->points.get("all_out", {4096}).toInt64();
+  const int N = 4096;
+  std::vector<float> o(N), s(size_t(N) * 16), p(size_t(N) * 16);
+  kern::PairOFScratch scratch;
+  kern::PairOFStats stats;
+  kern::pairofBatch(C->avatar.pairof, fs.pairof, pts.data(), N, o.data(), s.data(), p.data(), scratch, &stats);
+  double eo = 0, ep = 0, es = 0;
+  int outMismatch = 0;
+  for (int i = 0; i < N; ++i) {
+    eo = std::max(eo, double(std::abs(o[size_t(i)] - occ[size_t(i)])));
+    bool out = (scratch.inside[size_t(i)] == 0);
+    outMismatch += out != bool(allOut[size_t(i)]);
+    for (int k = 0; k < 16; ++k) {
+      ep = std::max(ep, double(std::abs(p[size_t(i) * 16 + size_t(k)] - part[size_t(k) * N + size_t(i)])));
+      es = std::max(es, double(std::abs(s[size_t(i) * 16 + size_t(k)] - soft[size_t(k) * N + size_t(i)])));
+    }
+  }
+  std::printf("pairof at 4096 points: max |d occupancy| %.2e, part %.2e, soft part %.2e; all_out mismatches %d; "
+              "%lld in box, %lld pair evals\n", eo, ep, es, outMismatch, (long long)stats.inBox, (long long)stats.pairEvals);
+  EXPECT_EQ(outMismatch, 0);
+  EXPECT_LT(eo, 1e-4);
+  EXPECT_LT(ep, 1e-4);
+  EXPECT_LT(es, 1e-4);
+  // k-NN anchors and IDW distances.
+  auto gd = C->points.get("gdists", {4096, 4}).toFloat();
+  auto gi = C->points.get("gindices", {4096, 4}).toInt64();
+  int idxMismatch = 0;
+  double ed = 0;
+  for (int i = 0; i < N; ++i) {
+    int32_t idx[4];
+    float d2[4];
+    fs.grid.query4(&pts[size_t(3 * i)], idx, d2);
+    for (int k = 0; k < 4; ++k) {
+      idxMismatch += idx[k] != gi[size_t(4 * i + k)];
+      ed = std::max(ed, double(std::abs(std::sqrt(d2[k]) - gd[size_t(4 * i + k)])));
+    }
+  }
+  std::printf("knn: %d index mismatches of %d, max |d dist| %.2e\n", idxMismatch, 4 * N, ed);
+  EXPECT_LE(idxMismatch, 8) << "near-ties may flip under reassociation";
+  EXPECT_LT(ed, 1e-5);
+}
+
+namespace {
+NeuralRenderParams referenceParams(const Case& c) {
+  NeuralRenderParams p;
+  auto K = c.input["K"];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) p.cam.K(i, j) = K[size_t(i)][size_t(j)].get<float>();
+  p.cam.width = c.input["image_width"].get<int>();
+  p.cam.height = c.input["image_height"].get<int>();
+  auto th = c.input["Th"].get<std::vector<float>>();
+  p.Th = Vec3f(th[0], th[1], th[2]);
+  auto bmin = c.input["ray_box_min"].get<std::vector<float>>(), bmax = c.input["ray_box_max"].get<std::vector<float>>();
+  p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
+  p.sampling = Sampling::Reference;
+  return p;
+}
+double psnr(const std::vector<float>& a, const std::vector<float>& b) {
+  double se = 0;
+  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
+  return 10.0 * std::log10(1.0 / std::max(se / double(a.size()), 1e-20));
+}
+double maxAbs(const std::vector<float>& a, const std::vector<float>& b) {
+  double m = 0;
+  for (size_t i = 0; i < a.size(); ++i) m = std::max(m, std::abs(double(a[i]) - b[i]));
+  return m;
+}
+}  // namespace
+
+TEST(Conformance, RayBoxMatchesReference) {
+  REQUIRE_CASE();
+  NeuralRenderParams p = referenceParams(*C);
+  auto mask = C->refs.get("ray_mask", {256, 256}).toInt64();
+  auto nearR = C->refs.get("near", {-1}).toFloat(), farR = C->refs.get("far", {-1}).toFloat();
+  auto dR = C->refs.get("rays_d", {-1, 3}).toFloat();
+  const Mat3f Kinv = p.cam.K.inverse();
+  size_t valid = 0, maskMismatch = 0;
+  double en = 0, ed = 0;
+  for (int v = 0; v < 256; ++v)
+    for (int u = 0; u < 256; ++u) {
+      Vec3f d = (Kinv.cast<double>() * Eigen::Vector3d(u, v, 1)).cast<float>(), o = Vec3f::Zero();
+      float n, f;
+      bool ok = referenceRayBox(p.rayBox->first, p.rayBox->second, 0.01f, o, &d, &n, &f);
+      bool ref = mask[size_t(v * 256 + u)] != 0;
+      maskMismatch += ok != ref;
+      if (ok && ref) {
+        en = std::max({en, double(std::abs(n - nearR[valid])), double(std::abs(f - farR[valid]))});
+        for (int c = 0; c < 3; ++c) ed = std::max(ed, double(std::abs(d[c] - dR[3 * valid + size_t(c)])));
+      }
+      valid += ref;
+    }
+  std::printf("ray box: %zu valid rays, %zu mask mismatches, max |d near/far| %.2e, max |d dir| %.2e\n", valid, maskMismatch, en, ed);
+  EXPECT_EQ(valid, size_t(C->input["n_valid_rays"].get<int>()));
+  EXPECT_EQ(maskMismatch, 0u);
+  EXPECT_LT(en, 1e-5);
+  EXPECT_LT(ed, 1e-6);
+}
+
+// The full frame with the original's part samples injected: hvr's reference mode reproduces the maps.
+TEST(Conformance, ReferenceFrameWithInjectedSamples) {
+  REQUIRE_CASE();
+  FrameState fs = buildFrame(C->avatar, C->frameInput);
+  NeuralRenderParams p = referenceParams(*C);
+  NeuralFrame fr = renderNeural(C->avatar, fs, p);
+  const std::string d = caseDir();
+  auto rgb = readNpy(d + "/rgb.npy").toFloat(), alpha = readNpy(d + "/alpha.npy").toFloat();
+  auto albedo = readNpy(d + "/albedo.npy").toFloat(), shadow = readNpy(d + "/shadow.npy").toFloat();
+  const double pr = psnr(fr.rgb, rgb), pa = psnr(fr.alpha, alpha), pal = psnr(fr.albedo, albedo), ps = psnr(fr.illum, shadow);
+  std::printf("reference mode vs original (injected samples): PSNR rgb %.1f dB, alpha %.1f, albedo %.1f, illum %.1f; "
+              "max |d| rgb %.2e alpha %.2e albedo %.2e illum %.2e; %lld valid rays, %lld pair evals (original %d), wall %.0f ms\n",
+              pr, pa, pal, ps, maxAbs(fr.rgb, rgb), maxAbs(fr.alpha, alpha), maxAbs(fr.albedo, albedo), maxAbs(fr.illum, shadow),
+              (long long)fr.stats.validRays, (long long)fr.stats.pairEvals, C->input["pair_evaluations"]["1"].get<int>(), fr.stats.wallMs);
+  EXPECT_EQ(fr.stats.validRays, C->input["n_valid_rays"].get<int>());
+  // Float reassociation (BLAS vs Eigen, box tests on a boundary, k-NN near-ties) moves a handful of
+  // samples; the written tolerance: pair evaluations within 1e-5 relative, PSNR >= 90 dB on every
+  // map, and at most 0.05% of the values off by more than 1e-3.
+  EXPECT_NEAR(double(fr.stats.pairEvals), C->input["pair_evaluations"]["1"].get<double>(), 25.0);
+  auto over = [](const std::vector<float>& a, const std::vector<float>& b) {
+    size_t n = 0;
+    for (size_t i = 0; i < a.size(); ++i) n += std::abs(a[i] - b[i]) > 1e-3f;
+    return n;
+  };
+  std::printf("values off by > 1e-3: rgb %zu, alpha %zu, albedo %zu, illum %zu\n", over(fr.rgb, rgb), over(fr.alpha, alpha), over(fr.albedo, albedo), over(fr.illum, shadow));
+  EXPECT_GE(pr, 90.0);
+  EXPECT_GE(pa, 90.0);
+  EXPECT_GE(pal, 90.0);
+  EXPECT_GE(ps, 90.0);
+  EXPECT_LE(over(fr.rgb, rgb), rgb.size() / 2000);
+  EXPECT_LE(over(fr.alpha, alpha), alpha.size() / 2000);
+  EXPECT_LE(over(fr.albedo, albedo), albedo.size() / 2000);
+  EXPECT_LE(over(fr.illum, shadow), shadow.size() / 2000);
 }

@@ -1,0 +1,436 @@
+#include "core/neural_render.h"
+
+#include <embree3/rtcore.h>
+#include <tbb/blocked_range.h>
+#include <tbb/enumerable_thread_specific.h>
+#include <tbb/parallel_for.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <memory>
+
+#include "core/error.h"
+#include "core/mesh_render.h"
+
+namespace hvr {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+
+constexpr int kWave = 8;         // samples per ray evaluated together (early termination granularity)
+constexpr int kMaxBatch = 4096;  // points per PairOF batch
+
+struct Shaded {
+  int32_t pixel;
+  float w, t, s;
+  float a[3];
+};
+
+struct RayState {
+  int pixel;
+  Vec3f o, d;
+  float near, far;
+  float T = 1.f, A = 0.f, wt = 0.f;
+  float D[16] = {};
+  bool done = false;
+};
+
+struct ThreadScratch {
+  kern::PairOFScratch pof;
+  kern::SelfScratch self;
+  std::vector<float> x, occ, soft, shadeX, shadeD, alb, ill;
+  std::vector<int> sampleRay, sampleIdx;
+  std::vector<float> sampleT;
+  std::vector<int32_t> shadeRef;
+  NeuralRenderStats st;
+};
+
+inline float linspace01(int i, int n) {
+  // torch.linspace(0, 1, n) in float32: the first half from the start, the second from the end.
+  const float step = 1.f / float(n - 1);
+  return i < n / 2 ? step * float(i) : 1.f - step * float(n - 1 - i);
+}
+
+bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, float* t0, float* t1) {
+  float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+  for (int k = 0; k < 16; ++k) {
+    const auto& b = fs.pairof.bones[size_t(k)];
+    const Vec3f ob = b.R.transpose() * (oN - b.J) - b.c, db = b.R.transpose() * d;
+    float a0 = -std::numeric_limits<float>::infinity(), a1 = -a0;
+    bool ok = true;
+    for (int ax = 0; ax < 3 && ok; ++ax) {
+      if (std::abs(db[ax]) < 1e-12f) {
+        ok = std::abs(ob[ax]) < b.half[ax];
+        continue;
+      }
+      float u0 = (-b.half[ax] - ob[ax]) / db[ax], u1 = (b.half[ax] - ob[ax]) / db[ax];
+      if (u0 > u1) std::swap(u0, u1);
+      a0 = std::max(a0, u0);
+      a1 = std::min(a1, u1);
+      ok = a0 < a1;
+    }
+    if (ok && a1 > 0) {
+      lo = std::min(lo, std::max(a0, 0.f));
+      hi = std::max(hi, a1);
+    }
+  }
+  if (!(lo < hi)) return false;
+  *t0 = lo;
+  *t1 = hi;
+  return true;
+}
+
+}  // namespace
+
+bool referenceRayBox(const Vec3f& bmin, const Vec3f& bmax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far) {
+  const Vec3f lo = bmin - Vec3f::Constant(pad), hi = bmax + Vec3f::Constant(pad);
+  for (int a = 0; a < 3; ++a)
+    if (std::abs((*d)[a]) < 1e-5f) (*d)[a] = 1e-5f;
+  const float eps = 1e-6f;
+  Vec3f pts[6];
+  int n = 0;
+  for (int plane = 0; plane < 6; ++plane) {
+    const int ax = plane % 3;
+    const float bound = plane < 3 ? lo[ax] : hi[ax];
+    const float t = (bound - o[ax]) / (*d)[ax];
+    const Vec3f p = Vec3f(t * d->x(), t * d->y(), t * d->z()) + o;
+    bool in = true;
+    for (int a = 0; a < 3; ++a) in = in && p[a] >= lo[a] - eps && p[a] <= hi[a] + eps;
+    if (in) pts[n < 6 ? n : 5] = p, ++n;
+  }
+  if (n != 2) return false;
+  const float nd = d->norm();
+  const float d0 = (pts[0] - o).norm() / nd, d1 = (pts[1] - o).norm() / nd;
+  *near = std::min(d0, d1);
+  *far = std::max(d0, d1);
+  return true;
+}
+
+void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam, Vec3f* Th) {
+  *Th = Vec3f(0, 0, distance);
+  float x0 = 1e30f, x1 = -1e30f, y0 = 1e30f, y1 = -1e30f;
+  for (Eigen::Index v = 0; v < fs.posed.rows(); ++v) {
+    const Vec3f p = Vec3f(fs.posed.row(v)) + *Th;
+    if (!(p.z() > 1e-3f)) fail("auto framing: the hand reaches behind the camera; give a larger distance");
+    x0 = std::min(x0, p.x() / p.z()); x1 = std::max(x1, p.x() / p.z());
+    y0 = std::min(y0, p.y() / p.z()); y1 = std::max(y1, p.y() / p.z());
+  }
+  const float side = std::max(x1 - x0, y1 - y0), f = float(size) / (1.3f * side);
+  cam->K << f, 0, float(size) / 2 - f * 0.5f * (x0 + x1), 0, f, float(size) / 2 - f * 0.5f * (y0 + y1), 0, 0, 1;
+  cam->R.setIdentity();
+  cam->T.setZero();
+  cam->width = cam->height = size;
+}
+
+NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p) {
+  const auto tStart = Clock::now();
+  const NeuralCamera& cam = p.cam;
+  const int W = cam.width, H = cam.height;
+  if (W < 1 || H < 1 || W > kMaxImageSide || H > kMaxImageSide) fail("render: image size ", W, "x", H, " outside 1..", kMaxImageSide);
+  if (!cam.K.allFinite() || !(cam.K(0, 0) > 0) || !(cam.K(1, 1) > 0)) fail("render: camera K must be finite with fx, fy > 0");
+  if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024)) fail("render: fast samples ", p.fastSamples, " outside 2..1024");
+  if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale)) fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
+  const AvatarConfig& cfg = a.cfg;
+  const int nRef = cfg.nRaySamples;
+  // Ray box (reference mode): given, or the posed avatar mesh's AABB + offset, in the world frame.
+  Vec3f boxMin, boxMax;
+  if (p.rayBox) {
+    boxMin = p.rayBox->first;
+    boxMax = p.rayBox->second;
+  } else {
+    boxMin = fs.posed.colwise().minCoeff().transpose() - Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
+    boxMax = fs.posed.colwise().maxCoeff().transpose() + Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
+  }
+  const Mat3f Kinv = cam.K.inverse();
+  const Vec3f origin = -cam.R.transpose() * cam.T;
+  const int tilesX = (W + p.tile - 1) / p.tile, tilesY = (H + p.tile - 1) / p.tile, nTiles = tilesX * tilesY;
+  std::vector<std::vector<Shaded>> tileShaded(static_cast<size_t>(nTiles));
+  std::vector<float> alphaBuf(size_t(W) * H, 0.f), depthBuf(size_t(W) * H, 0.f);
+  std::vector<uint8_t> mask(size_t(W) * H, 0);
+  std::vector<float> boneOcc(p.perBoneOccupancy ? size_t(W) * H * 16 : 0, 0.f);
+  tbb::enumerable_thread_specific<ThreadScratch> scratch;
+  std::atomic<bool> cancelled{false};
+  const float shadeEps = p.sampling == Sampling::Reference ? p.shadeThreshold : p.shadeThreshold;
+  const float termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
+
+  tbb::parallel_for(tbb::blocked_range<int>(0, nTiles, 1), [&](const tbb::blocked_range<int>& range) {
+    ThreadScratch& S = scratch.local();
+    for (int tile = range.begin(); tile < range.end(); ++tile) {
+      if (cancelled.load(std::memory_order_relaxed)) return;
+      if (p.cancelled && p.cancelled()) {
+        cancelled = true;
+        return;
+      }
+      const int tx = tile % tilesX, ty = tile / tilesX;
+      auto t0 = Clock::now();
+      // Rays and intervals.
+      std::vector<RayState> rays;
+      for (int v = ty * p.tile; v < std::min(H, (ty + 1) * p.tile); ++v)
+        for (int u = tx * p.tile; u < std::min(W, (tx + 1) * p.tile); ++u) {
+          const Eigen::Vector3d dc = Kinv.cast<double>() * Eigen::Vector3d(u, v, 1.0);
+          RayState r;
+          r.pixel = v * W + u;
+          r.o = origin;
+          r.d = (cam.R.cast<double>().transpose() * dc).cast<float>();
+          bool ok;
+          if (p.sampling == Sampling::Reference) {
+            ok = referenceRayBox(boxMin, boxMax, cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
+          } else {
+            ok = boneBoxInterval(fs, r.o - p.Th, r.d, &r.near, &r.far);
+          }
+          if (!ok) continue;
+          mask[size_t(r.pixel)] = 1;
+          rays.push_back(r);
+        }
+      S.st.rays.ms += msSince(t0);
+      S.st.validRays += int64_t(rays.size());
+      const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
+      std::vector<Shaded>& out = tileShaded[size_t(tile)];
+      for (int w0 = 0; w0 < ns; w0 += kWave) {
+        const int w1 = std::min(ns, w0 + kWave);
+        // Gather the wave's samples of the rays still active.
+        t0 = Clock::now();
+        S.x.clear();
+        S.sampleRay.clear();
+        S.sampleIdx.clear();
+        S.sampleT.clear();
+        for (size_t ri = 0; ri < rays.size(); ++ri) {
+          RayState& r = rays[ri];
+          if (r.done) continue;
+          for (int i = w0; i < w1; ++i) {
+            const float s = linspace01(i, ns);
+            const float t = r.near * (1.f - s) + r.far * s;
+            const Vec3f x = r.o + t * r.d - p.Th;
+            S.x.insert(S.x.end(), {x.x(), x.y(), x.z()});
+            S.sampleRay.push_back(int(ri));
+            S.sampleIdx.push_back(i);
+            S.sampleT.push_back(t);
+          }
+        }
+        const int n = int(S.sampleRay.size());
+        if (n == 0) break;
+        S.occ.resize(size_t(n));
+        S.soft.resize(size_t(n) * 16);
+        kern::PairOFStats ps;
+        for (int b = 0; b < n; b += kMaxBatch) {
+          const int m = std::min(kMaxBatch, n - b);
+          kern::pairofBatch(a.pairof, fs.pairof, &S.x[size_t(3 * b)], m, &S.occ[size_t(b)], &S.soft[size_t(16 * b)], nullptr, S.pof, &ps);
+        }
+        S.st.pairof.ms += msSince(t0);
+        S.st.pairof.samples += n;
+        S.st.pairof.macs += ps.macs;
+        S.st.samples += n;
+        S.st.inBox += ps.inBox;
+        S.st.pairEvals += ps.pairEvals;
+        // Directed occupancy, weights, and the samples to shade (in ray order, then sample order).
+        t0 = Clock::now();
+        S.shadeX.clear();
+        S.shadeD.clear();
+        S.shadeRef.clear();
+        for (int j = 0; j < n; ++j) {
+          RayState& r = rays[size_t(S.sampleRay[size_t(j)])];
+          if (r.done) continue;
+          const float* so = &S.soft[size_t(16 * j)];
+          for (int k = 0; k < 16; ++k) r.D[k] = std::max(r.D[k], so[k]);
+          const float alpha = S.occ[size_t(j)];
+          const float w = alpha * r.T;
+          r.T *= (1.f - alpha) + 1e-10f;
+          r.A += w;
+          r.wt += w * S.sampleT[size_t(j)];
+          if (w > shadeEps) {
+            S.shadeX.insert(S.shadeX.end(), &S.x[size_t(3 * j)], &S.x[size_t(3 * j)] + 3);
+            for (int k = 0; k < 16; ++k) S.shadeD.push_back(((p.edit.shadowMask >> k) & 1) ? 0.f : r.D[k]);
+            S.shadeRef.push_back(j);
+            out.push_back({r.pixel, w, S.sampleT[size_t(j)], 0.f, {0, 0, 0}});
+          }
+          if (termEps > 0 && r.T < termEps) r.done = true;
+        }
+        S.st.composite.ms += msSince(t0);
+        // SELF shading.
+        t0 = Clock::now();
+        const int m = int(S.shadeRef.size());
+        if (m > 0) {
+          S.alb.resize(size_t(3 * m));
+          S.ill.resize(size_t(m));
+          double macs = 0;
+          kern::shadeBatch(a.self, fs.self, fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
+          Shaded* dst = out.data() + (out.size() - size_t(m));
+          for (int i = 0; i < m; ++i) {
+            dst[i].s = S.ill[size_t(i)];
+            for (int c = 0; c < 3; ++c) dst[i].a[c] = S.alb[size_t(3 * i + c)];
+          }
+          S.st.shading.macs += macs;
+          S.st.shading.samples += m;
+          S.st.shaded += m;
+        }
+        S.st.shading.ms += msSince(t0);
+      }
+      for (const RayState& r : rays) {
+        alphaBuf[size_t(r.pixel)] = r.A;
+        depthBuf[size_t(r.pixel)] = r.A > 0 ? r.wt / r.A / cfg.scale : 0.f;
+        if (p.perBoneOccupancy)
+          for (int k = 0; k < 16; ++k) boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.D[k];
+      }
+    }
+  });
+
+  NeuralFrame fr;
+  NeuralRenderStats& st = fr.stats;
+  for (auto& s : scratch) {
+    for (auto [dst, src] : {std::pair{&st.rays, &s.st.rays}, {&st.pairof, &s.st.pairof}, {&st.shading, &s.st.shading}, {&st.composite, &s.st.composite}}) {
+      dst->ms += src->ms;
+      dst->samples += src->samples;
+      dst->macs += src->macs;
+    }
+    st.validRays += s.st.validRays;
+    st.samples += s.st.samples;
+    st.inBox += s.st.inBox;
+    st.pairEvals += s.st.pairEvals;
+    st.shaded += s.st.shaded;
+  }
+  if (cancelled || (p.cancelled && p.cancelled())) {
+    st.cancelled = true;
+    return fr;
+  }
+  // Albedo edit: the shift, from the foreground alpha-weighted mean when a target is given.
+  auto t0 = Clock::now();
+  double sumA = 0;
+  for (float v : alphaBuf) sumA += v;
+  auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {
+    Eigen::Vector3d s = Eigen::Vector3d::Zero();
+    for (auto& ts : tileShaded)
+      for (const Shaded& x : ts)
+        for (int c = 0; c < 3; ++c) {
+          float v = x.a[c] + delta[c];
+          if (clamp) v = std::clamp(v, 0.f, 1.f);
+          s[c] += double(x.w) * v;
+        }
+    return sumA > 0 ? Vec3f((s / sumA).cast<float>()) : Vec3f::Zero();
+  };
+  st.albedoMean = meanAlbedo(Vec3f::Zero(), false);
+  Vec3f delta = p.edit.albedoShift ? *p.edit.albedoShift : Vec3f::Zero();
+  if (p.edit.albedoTargetMean) {
+    delta = *p.edit.albedoTargetMean - st.albedoMean;
+    if (p.edit.albedoClamp)  // the clamp makes the mean non-linear in delta: a few fixed-point steps
+      for (int it = 0; it < 20; ++it) delta += *p.edit.albedoTargetMean - meanAlbedo(delta, true);
+  }
+  st.albedoDelta = delta;
+  // Composite.
+  const size_t np = size_t(W) * H;
+  fr.rgb.assign(3 * np, 0.f);
+  fr.albedo.assign(3 * np, 0.f);
+  fr.illum.assign(np, 0.f);
+  fr.alpha = alphaBuf;
+  fr.rayMask = mask;
+  const float lam = p.edit.lightScale;
+  for (auto& ts : tileShaded)
+    for (const Shaded& x : ts) {
+      const size_t px = size_t(x.pixel);
+      const float s = lam * x.s;
+      for (int c = 0; c < 3; ++c) {
+        float av = x.a[c] + delta[c];
+        if (p.edit.albedoClamp) av = std::clamp(av, 0.f, 1.f);
+        fr.rgb[3 * px + size_t(c)] += x.w * (av * s);
+        fr.albedo[3 * px + size_t(c)] += x.w * av;
+      }
+      fr.illum[px] += x.w * s;
+    }
+  for (size_t i = 0; i < np; ++i)
+    for (int c = 0; c < 3; ++c) {
+      fr.rgb[3 * i + size_t(c)] += (1.f - alphaBuf[i]) * p.background[c];
+      fr.albedo[3 * i + size_t(c)] += (1.f - alphaBuf[i]) * p.background[c];
+    }
+  st.composite.ms += msSince(t0);
+  // Normals from the proxy: the sealed posed MANO-HD mesh (Embree), camera space.
+  t0 = Clock::now();
+  std::vector<float> nrm(3 * np, 0.f);
+  {
+    RTCDevice dev = rtcNewDevice("threads=1");
+    RTCScene scene = rtcNewScene(dev);
+    RTCGeometry g = rtcNewGeometry(dev, RTC_GEOMETRY_TYPE_TRIANGLE);
+    const MatX3f& V = fs.posed;
+    const MatX3i& F = fs.sealedFaces;
+    float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, size_t(V.rows())));
+    unsigned* ib = static_cast<unsigned*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, size_t(F.rows())));
+    std::memcpy(vb, V.data(), 12 * size_t(V.rows()));
+    for (Eigen::Index i = 0; i < F.size(); ++i) ib[i] = unsigned(F.data()[i]);
+    rtcCommitGeometry(g);
+    rtcAttachGeometry(scene, g);
+    rtcReleaseGeometry(g);
+    rtcCommitScene(scene);
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
+      RTCIntersectContext ctx;
+      rtcInitIntersectContext(&ctx);
+      for (size_t i = r.begin(); i < r.end(); ++i) {
+        if (alphaBuf[i] <= 0) continue;
+        const int u = int(i % size_t(W)), v = int(i / size_t(W));
+        const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
+        const Vec3f o = origin - p.Th;
+        RTCRayHit rh;
+        rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
+        rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
+        rh.ray.tnear = 0; rh.ray.tfar = std::numeric_limits<float>::infinity();
+        rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
+        rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+        rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+        rtcIntersect1(scene, &ctx, &rh);
+        if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
+        Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
+        n.normalize();
+        if (n.dot(d) > 0) n = -n;
+        const Vec3f nc = cam.R * n;
+        for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = nc[c];
+      }
+    });
+    rtcReleaseScene(scene);
+    rtcReleaseDevice(dev);
+  }
+  st.composite.ms += msSince(t0);
+  // Image layers.
+  Image& img = fr.image;
+  img.width = W;
+  img.height = H;
+  auto layer = [&](const char* name, PixelType type, const std::vector<float>& src, int stride, int off) {
+    Channel& c = img.add(name, type);
+    for (size_t i = 0; i < np; ++i) c.data[i] = src[i * size_t(stride) + size_t(off)];
+  };
+  layer("R", PixelType::Float, fr.rgb, 3, 0);
+  layer("G", PixelType::Float, fr.rgb, 3, 1);
+  layer("B", PixelType::Float, fr.rgb, 3, 2);
+  layer("A", PixelType::Float, fr.alpha, 1, 0);
+  layer("albedo.R", PixelType::Float, fr.albedo, 3, 0);
+  layer("albedo.G", PixelType::Float, fr.albedo, 3, 1);
+  layer("albedo.B", PixelType::Float, fr.albedo, 3, 2);
+  layer("illum.Y", PixelType::Float, fr.illum, 1, 0);
+  layer("Z", PixelType::Float, depthBuf, 1, 0);
+  layer("N.X", PixelType::Half, nrm, 3, 0);
+  layer("N.Y", PixelType::Half, nrm, 3, 1);
+  layer("N.Z", PixelType::Half, nrm, 3, 2);
+  if (p.perBoneOccupancy)
+    for (int k = 0; k < 16; ++k) {
+      char name[16];
+      std::snprintf(name, sizeof name, "occ.b%02d", k);
+      layer(name, PixelType::Half, boneOcc, 16, k);
+    }
+  img.hasCamera = true;
+  Mat4f w2c = Mat4f::Identity();
+  w2c.topLeftCorner<3, 3>() = cam.R;
+  w2c.topRightCorner<3, 1>() = cam.T / cfg.scale;  // metres
+  img.worldToCamera = w2c;
+  Mat4f Kp = Mat4f::Zero();
+  Kp(0, 0) = 2.f * cam.K(0, 0) / float(W);
+  Kp(0, 2) = 2.f * cam.K(0, 2) / float(W) - 1.f;
+  Kp(1, 1) = 2.f * cam.K(1, 1) / float(H);
+  Kp(1, 2) = 2.f * cam.K(1, 2) / float(H) - 1.f;
+  Kp(2, 2) = 1.f;
+  Kp(3, 2) = 1.f;
+  img.worldToNDC = Kp * w2c;
+  st.wallMs = msSince(tStart);
+  return fr;
+}
+
+}  // namespace hvr

@@ -1,0 +1,79 @@
+// The neural frame: rays -> intervals (reference ray box or fast bone-box intervals) -> samples ->
+// PairOF occupancy (batched) -> directed soft occupancy -> compositing weights -> SELF shading of the
+// samples whose weight matters -> front-to-back composite -> EXR layers. Tiles of rays run in
+// tbb::parallel_for with per-thread scratch; everything is deterministic for a given request.
+#pragma once
+#include <functional>
+#include <optional>
+
+#include "core/frame_state.h"
+#include "core/image_io.h"
+
+namespace hvr {
+
+enum class Sampling { Reference, Fast };
+
+struct NeuralCamera {
+  Mat3f K = Mat3f::Identity();  // intrinsics of the image (u = column, v = row)
+  Mat3f R = Mat3f::Identity();  // world -> camera (network units, dm)
+  Vec3f T = Vec3f::Zero();
+  int width = 256, height = 256;
+};
+
+struct RenderEdit {
+  float lightScale = 1.f;                 // illumination x s
+  std::optional<Vec3f> albedoShift;       // RGB delta added to every sample albedo
+  std::optional<Vec3f> albedoTargetMean;  // or: shift so the foreground alpha-weighted mean albedo hits this
+  bool albedoClamp = false;               // clamp edited albedo to [0, 1]
+  uint16_t shadowMask = 0;                // bit k: directed occupancy of bone k set to 0
+  bool active() const { return lightScale != 1.f || albedoShift || albedoTargetMean || shadowMask; }
+};
+
+struct NeuralRenderParams {
+  NeuralCamera cam;
+  Vec3f Th = Vec3f::Zero();               // network frame -> world translation (dm): X_world = X_N + Th
+  std::optional<std::pair<Vec3f, Vec3f>> rayBox;  // world-frame ray box (after +Th, before the test padding)
+  Sampling sampling = Sampling::Reference;
+  int fastSamples = 32;                   // samples per ray in fast mode
+  float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
+  Vec3f background = Vec3f::Zero();       // 0..1
+  RenderEdit edit;
+  bool perBoneOccupancy = false;          // extra layers occ.b00..b15 (max soft occupancy along the ray)
+  float shadeThreshold = 1e-6f;           // reference mode: samples with w <= this are not shaded
+  int tile = 16;
+  std::function<bool()> cancelled;        // polled between tiles
+};
+
+struct StageStats {
+  double ms = 0;        // CPU milliseconds summed over threads
+  int64_t samples = 0;
+  double macs = 0;
+};
+
+struct NeuralRenderStats {
+  StageStats frame, rays, pairof, shading, composite;
+  double wallMs = 0;
+  int64_t validRays = 0, samples = 0, inBox = 0, pairEvals = 0, shaded = 0;
+  Vec3f albedoMean = Vec3f::Zero();  // foreground alpha-weighted mean albedo before edits
+  Vec3f albedoDelta = Vec3f::Zero(); // shift applied
+  bool cancelled = false;
+};
+
+struct NeuralFrame {
+  Image image;
+  NeuralRenderStats stats;
+  std::vector<float> rgb, albedo, alpha, illum;  // plain buffers (H*W*3 / H*W) for tests and metrics
+  std::vector<uint8_t> rayMask;
+};
+
+NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p);
+
+// Reference ray-box test (rays_intersect_3d_bbox of the reference): d's tiny components replaced by
+// +1e-5 in place; valid iff exactly two of the six slab intersections lie in the padded box.
+bool referenceRayBox(const Vec3f& boxMin, const Vec3f& boxMax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far);
+
+// Default framing for the network frame: a camera looking along +z at the posed hand, square crop
+// 1.3x around its projection (as the reference crops), with Th placing the hand `distance` dm away.
+void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam, Vec3f* Th);
+
+}  // namespace hvr
