@@ -5,9 +5,16 @@
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+#include <tbb/task_arena.h>
 
+#include "core/avatar.h"
 #include "core/camera.h"
+#include "core/frame_state.h"
+#include "core/neural_render.h"
 #include "core/error.h"
 #include "core/gltf_import.h"
 #include "core/hand_model.h"
@@ -21,6 +28,8 @@
 
 namespace {
 
+bool parseSamplingOk(const std::string& s) { return s == "reference" || s == "fast"; }
+
 using Clock = std::chrono::steady_clock;
 double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
@@ -28,6 +37,11 @@ struct RenderArgs {
   std::string mode = "mesh", hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "piz";
   int size = 256, threads = 0, hdLevels = 2;
   uint64_t seed = 0;
+  // neural
+  std::string sampling = "reference", referenceInput, albedoShift, albedoTarget, shadowBones;
+  int fastSamples = 32;
+  float lightScale = 1.f, distance = 0.5f;
+  bool albedoClamp = false, boneOccupancy = false;
 };
 
 void ensureParent(const std::string& path) {
@@ -111,6 +125,209 @@ int runTorchInfo(const std::string& path) {
   return 0;
 }
 
+
+hvr::Vec3f parseRgb(const std::string& s, const char* flag) {
+  std::stringstream ss(s);
+  std::string item;
+  std::vector<float> v;
+  while (std::getline(ss, item, ',')) {
+    try {
+      size_t n;
+      v.push_back(std::stof(item, &n));
+      if (n != item.size()) throw 1;
+    } catch (...) {
+      hvr::fail(flag, " is '", s, "', expected three comma-separated numbers");
+    }
+  }
+  if (v.size() != 3 || !std::isfinite(v[0]) || !std::isfinite(v[1]) || !std::isfinite(v[2]))
+    hvr::fail(flag, " is '", s, "', expected three finite comma-separated numbers");
+  return {v[0], v[1], v[2]};
+}
+
+// The request of a neural render, resolved from the CLI flags (reference units: network frame in dm).
+struct NeuralRequest {
+  hvr::FrameInput frame;
+  hvr::NeuralRenderParams params;
+  nlohmann::json describe;
+};
+
+NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
+  using namespace hvr;
+  NeuralRequest r;
+  r.frame.seed = a.seed;
+  NeuralRenderParams& p = r.params;
+  if (!parseSamplingOk(a.sampling)) fail("--sampling is '", a.sampling, "', expected reference or fast");
+  p.sampling = a.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
+  p.fastSamples = a.fastSamples;
+  p.perBoneOccupancy = a.boneOccupancy;
+  p.edit.lightScale = a.lightScale;
+  if (!a.albedoShift.empty()) p.edit.albedoShift = parseRgb(a.albedoShift, "--albedo-shift");
+  if (!a.albedoTarget.empty()) p.edit.albedoTargetMean = parseRgb(a.albedoTarget, "--albedo-target");
+  if (p.edit.albedoShift && p.edit.albedoTargetMean) fail("give either --albedo-shift or --albedo-target, not both");
+  p.edit.albedoClamp = a.albedoClamp;
+  if (!a.shadowBones.empty()) {
+    std::stringstream ss(a.shadowBones);
+    std::string item;
+    while (std::getline(ss, item, ',')) {
+      int b = -1;
+      try { b = std::stoi(item); } catch (...) {}
+      if (b < 0 || b > 15) fail("--shadow-bones entry '", item, "' is not a bone id in 0..15");
+      p.edit.shadowMask = uint16_t(p.edit.shadowMask | (1u << b));
+    }
+  }
+  if (!a.referenceInput.empty()) {
+    std::ifstream f(a.referenceInput);
+    if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
+    nlohmann::json j;
+    try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { fail(a.referenceInput, ": not valid JSON: ", e.what()); }
+    auto vec = [&](const char* k, size_t n) {
+      if (!j.contains(k) || !j[k].is_array() || j[k].size() != n) fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");
+      return j[k].get<std::vector<float>>();
+    };
+    auto pv = vec("dst_posevec_float32", 45);
+    for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pv[size_t(i)];
+    r.frame.poseHasOffset = true;
+    auto root = vec("root_rotation_axis_angle_cam", 3);
+    r.frame.root = Vec3f(root[0], root[1], root[2]);
+    auto th = vec("Th", 3);
+    p.Th = Vec3f(th[0], th[1], th[2]);
+    for (int i = 0; i < 3; ++i)
+      for (int k = 0; k < 3; ++k) p.cam.K(i, k) = j.at("K").at(size_t(i)).at(size_t(k)).get<float>();
+    if (j.contains("R"))
+      for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 3; ++k) p.cam.R(i, k) = j["R"][size_t(i)][size_t(k)].get<float>();
+    if (j.contains("T")) { auto T = vec("T", 3); p.cam.T = Vec3f(T[0], T[1], T[2]); }
+    p.cam.width = j.value("image_width", 256);
+    p.cam.height = j.value("image_height", 256);
+    auto bmin = vec("ray_box_min", 3), bmax = vec("ray_box_max", 3);
+    p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
+    if (j.contains("bgcolor_0_255")) { auto bg = vec("bgcolor_0_255", 3); p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f; }
+    r.describe["reference_input"] = a.referenceInput;
+    return r;
+  }
+  HandPose pose = a.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(a.pose);
+  if (pose.convention == PoseConvention::MeanRelative) fail(a.pose, ": avatars take flat-hand relative poses (\"convention\": \"flat\")");
+  if (!pose.pca.empty()) fail(a.pose, ": avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
+  for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pose.hand[size_t(i)];
+  r.frame.root = pose.global_orient;
+  const float scale = av.cfg.scale;
+  if (!a.camera.empty()) {
+    Camera c = Camera::load(a.camera);
+    p.cam.K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
+    p.cam.R = c.R;
+    p.cam.T = c.t * scale;
+    p.cam.width = c.width;
+    p.cam.height = c.height;
+    p.Th = pose.transl * scale;
+  }
+  r.describe["pose"] = a.pose;
+  r.describe["camera"] = a.camera.empty() ? "auto" : a.camera;
+  return r;
+}
+
+int runNeuralRender(const RenderArgs& a) {
+  using namespace hvr;
+  if (a.avatar.empty()) fail("--mode neural needs --avatar (an *.avatar.safetensors or a reference latest.tar)");
+  auto t0 = Clock::now();
+  Avatar av = Avatar::load(a.avatar);
+  const double tLoad = msSince(t0);
+  NeuralRequest req = resolveNeural(a, av);
+  t0 = Clock::now();
+  FrameState fs = buildFrame(av, req.frame);
+  const double tFrame = msSince(t0);
+  if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
+  NeuralFrame fr = renderNeural(av, fs, req.params);
+  Image& img = fr.image;
+  img.attributes["mode"] = "neural";
+  img.attributes["avatar"] = av.cfg.name;
+  img.attributes["sampling"] = a.sampling;
+  img.attributes["seed"] = std::to_string(a.seed);
+  img.attributes["request"] = req.describe.dump();
+  nlohmann::json edit = {{"light_scale", a.lightScale}, {"albedo_shift", a.albedoShift}, {"albedo_target", a.albedoTarget},
+                         {"albedo_clamp", a.albedoClamp}, {"shadow_bones", a.shadowBones}};
+  img.attributes["edit"] = edit.dump();
+  ExrCompression comp;
+  if (!parseCompression(a.compression, &comp)) fail("--compression is '", a.compression, "', expected none, zip, piz or dwaa");
+  ensureParent(a.out);
+  writeExr(a.out, img, comp);
+  if (!a.png.empty()) {
+    ensureParent(a.png);
+    writePng(a.png, img);
+  }
+  const auto& st = fr.stats;
+  std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall; "
+              "%lld valid rays, %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
+              av.cfg.name.c_str(), req.params.cam.width, req.params.cam.height, a.sampling.c_str(), a.out.c_str(), a.png.empty() ? "" : ", ",
+              a.png.c_str(), tLoad, tFrame, st.wallMs, (long long)st.validRays, (long long)st.samples, (long long)st.inBox,
+              (long long)st.pairEvals, (long long)st.shaded);
+  return 0;
+}
+
+double psnrOf(const std::vector<float>& a, const std::vector<float>& b) {
+  double se = 0;
+  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
+  return 10.0 * std::log10(1.0 / std::max(se / double(std::max<size_t>(a.size(), 1)), 1e-20));
+}
+
+int runBench(RenderArgs a, const std::string& threadList) {
+  using namespace hvr;
+  if (a.avatar.empty()) fail("hvr bench needs --avatar");
+  Avatar av = Avatar::load(a.avatar);
+  std::vector<int> threads;
+  {
+    std::stringstream ss(threadList);
+    std::string item;
+    while (std::getline(ss, item, ',')) {
+      int t = 0;
+      try { t = std::stoi(item); } catch (...) {}
+      if (t < 1 || t > 256) fail("--threads-list entry '", item, "' is not a thread count in 1..256");
+      threads.push_back(t);
+    }
+  }
+  std::printf("hvr bench: avatar %s (%d vertices), %s\n", av.cfg.name.c_str(), av.numVertices(),
+              a.referenceInput.empty() ? "auto-framed pose" : a.referenceInput.c_str());
+  for (int nt : threads) {
+    tbb::task_arena arena(nt);
+    arena.execute([&] {
+      NeuralRequest req = resolveNeural(a, av);
+      auto t0 = Clock::now();
+      FrameState fs = buildFrame(av, req.frame);
+      const double tFrame = msSince(t0);
+      if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
+      const auto& ft = fs.timings;
+      std::printf("\n[%d thread%s] %dx%d\n", nt, nt > 1 ? "s" : "", req.params.cam.width, req.params.cam.height);
+      std::printf("  %-26s %10s %12s %12s %10s\n", "stage", "ms", "samples", "GMAC", "GFLOP/s");
+      auto row = [](const char* name, double ms, long long samples, double macs) {
+        std::printf("  %-26s %10.1f %12lld %12.3f %10.1f\n", name, ms, samples, macs * 1e-9, ms > 0 ? 2.0 * macs / (ms * 1e6) : 0.0);
+      };
+      row("frame: M_shape", ft.deformMs, av.numVertices(), ft.deformMacs);
+      row("frame: LBS + boxes", ft.lbsMs, av.numVertices(), 0);
+      row("frame: Q_part codes", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended), ft.encodeMacs);
+      row("frame: anchors + k-NN", ft.anchorsMs, (long long)fs.anchors.rows(), 0);
+      std::printf("  frame state wall %.1f ms\n", tFrame);
+      std::vector<float> refRgb;
+      for (Sampling mode : {Sampling::Reference, Sampling::Fast}) {
+        NeuralRenderParams p = req.params;
+        p.sampling = mode;
+        NeuralFrame fr = renderNeural(av, fs, p);
+        const auto& st = fr.stats;
+        std::printf("  -- %s sampling: wall %.1f ms, %lld valid rays, %lld samples, %lld in a bone box, %lld pair evals, %lld shaded\n",
+                    mode == Sampling::Reference ? "reference" : "fast", st.wallMs, (long long)st.validRays, (long long)st.samples,
+                    (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
+        row("rays + intervals (cpu)", st.rays.ms, st.validRays, 0);
+        row("PairOF (cpu)", st.pairof.ms, st.pairof.samples, st.pairof.macs);
+        row("SELF shading (cpu)", st.shading.ms, st.shading.samples, st.shading.macs);
+        row("composite + normals (cpu)", st.composite.ms, 0, 0);
+        const double total = st.pairof.macs + st.shading.macs;
+        std::printf("  %-26s %10.1f %12s %12.3f %10.1f\n", "total (wall)", st.wallMs, "", total * 1e-9, 2.0 * total / (st.wallMs * 1e6));
+        if (mode == Sampling::Reference) refRgb = fr.rgb;
+        else std::printf("  fast vs reference: rgb PSNR %.2f dB\n", psnrOf(fr.rgb, refRgb));
+      }
+    });
+  }
+  return 0;
+}
+
 int runInfo(const std::string& path) {
   using namespace hvr;
   {
@@ -138,8 +355,20 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   RenderArgs ra;
   auto* render = app.add_subcommand("render", "render one frame locally");
-  render->add_option("--mode", ra.mode, "mesh (preview of the posed MANO-HD mesh)")->check(CLI::IsMember({"mesh"}));
-  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors)")->required();
+  render->add_option("--mode", ra.mode, "neural (the avatar, default when --avatar is given) or mesh (MANO-HD preview)")
+      ->check(CLI::IsMember({"mesh", "neural"}));
+  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh");
+  render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural");
+  render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (bone-box intervals)");
+  render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
+  render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
+  render->add_option("--albedo-shift", ra.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
+  render->add_option("--albedo-target", ra.albedoTarget, "texture edit: target foreground mean albedo, e.g. 0.6,0.45,0.4");
+  render->add_flag("--albedo-clamp", ra.albedoClamp, "clamp the edited albedo to [0, 1]");
+  render->add_option("--shadow-bones", ra.shadowBones, "texture edit: bones whose directed occupancy is set to 0, e.g. 13,14,15");
+  render->add_flag("--bone-occupancy", ra.boneOccupancy, "add layers occ.b00..b15");
+  render->add_option("--reference-input", ra.referenceInput, "network-level inputs in the conformance input.json format");
+  render->add_option("--distance", ra.distance, "auto framing: hand distance from the camera in metres")->check(CLI::Range(0.05f, 100.f));
   render->add_option("--pose", ra.pose, "pose JSON (docs/formats.md); default: rest pose");
   render->add_option("--camera", ra.camera, "camera JSON; default: automatic square framing");
   render->add_option("--size", ra.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
@@ -147,7 +376,7 @@ int main(int argc, char** argv) {
   render->add_option("--out", ra.out, "output EXR");
   render->add_option("--png", ra.png, "optional 8-bit PNG preview");
   render->add_option("--compression", ra.compression, "EXR compression: none, zip, piz, dwaa");
-  render->add_option("--seed", ra.seed, "seed for ambient-occlusion rays");
+  render->add_option("--seed", ra.seed, "seed of the part surface samples (neural) or ambient-occlusion rays (mesh)");
   render->add_option("--threads", ra.threads, "worker threads (0 = all cores)");
 
   std::string gltfIn, gltfOut, gltfName, gltfLicense;
@@ -159,6 +388,18 @@ int main(int argc, char** argv) {
   impGltf->add_option("--name", gltfName, "model name");
   impGltf->add_option("--license", gltfLicense, "licence notice stored in the metadata");
 
+  RenderArgs ba;
+  std::string threadList = "1,2";
+  auto* bench = app.add_subcommand("bench", "time one neural frame per stage (reference and fast sampling), 1 and 2 threads");
+  bench->add_option("--avatar", ba.avatar, "avatar (*.avatar.safetensors or a reference latest.tar)")->required();
+  bench->add_option("--pose", ba.pose, "pose JSON");
+  bench->add_option("--camera", ba.camera, "camera JSON");
+  bench->add_option("--reference-input", ba.referenceInput, "network-level inputs (conformance input.json format)");
+  bench->add_option("--size", ba.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
+  bench->add_option("--samples", ba.fastSamples, "fast-mode samples per ray")->check(CLI::Range(2, 1024));
+  bench->add_option("--threads-list", threadList, "comma-separated thread counts");
+  bench->add_option("--seed", ba.seed, "part sample seed");
+
   std::string infoPath;
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
@@ -167,7 +408,11 @@ int main(int argc, char** argv) {
   try {
     std::unique_ptr<tbb::global_control> gc;
     if (ra.threads > 0) gc = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(ra.threads));
-    if (*render) return runMeshRender(ra);
+    if (*render) {
+      if (ra.mode == "neural" || (!ra.avatar.empty() && ra.hand.empty())) return runNeuralRender(ra);
+      if (ra.hand.empty()) hvr::fail("--mode mesh needs --hand");
+      return runMeshRender(ra);
+    }
     if (*impGltf) {
       hvr::GltfImportOptions o;
       o.name = gltfName;
@@ -180,6 +425,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (*bench) return runBench(ba, threadList);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hvr: error: %s\n", e.what());
     return 1;

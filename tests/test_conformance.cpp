@@ -252,3 +252,19 @@ TEST(Conformance, ReferenceFrameWithInjectedSamples) {
   EXPECT_LE(over(fr.albedo, albedo), albedo.size() / 2000);
   EXPECT_LE(over(fr.illum, shadow), shadow.size() / 2000);
 }
+
+// With hvr's own seeded part samples the frame must be as close to the original as the original is
+// to itself with another seed (54.2 dB rgb PSNR, full frame, input.json self_variation).
+TEST(Conformance, SeededSamplesAsCloseAsTheOriginalToItself) {
+  REQUIRE_CASE();
+  FrameInput in = C->frameInput;
+  in.partSamples = nullptr;
+  in.seed = 1;
+  FrameState fs = buildFrame(C->avatar, in);
+  NeuralFrame fr = renderNeural(C->avatar, fs, referenceParams(*C));
+  const std::string d = caseDir();
+  auto rgb = readNpy(d + "/rgb.npy").toFloat(), rgb2 = readNpy(d + "/rgb_seed2.npy").toFloat();
+  const double self = psnr(rgb2, rgb), mine = psnr(fr.rgb, rgb);
+  std::printf("seeded samples: hvr vs original %.2f dB; original seed 2 vs seed 1 %.2f dB\n", mine, self);
+  EXPECT_GE(mine, self - 1.0);
+}
