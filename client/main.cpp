@@ -400,6 +400,13 @@ int main(int argc, char** argv) {
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");
 
+  std::string hdIn, hdOut;
+  int hdLevels = 2;
+  auto* hdCmd = app.add_subcommand("hd", "build the MANO-HD version of a hand model (subdivision, smoothing, wrist loop)");
+  hdCmd->add_option("input", hdIn, "*.hand.safetensors")->required()->check(CLI::ExistingFile);
+  hdCmd->add_option("-o,--out", hdOut, "output *.hand.safetensors")->required();
+  hdCmd->add_option("--levels", hdLevels, "subdivision levels")->check(CLI::Range(0, 3));
+
   std::string infoPath;
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
@@ -425,6 +432,14 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (*hdCmd) {
+      hvr::HandModel hd = hvr::buildManoHD(hvr::HandModel::load(hdIn), hdLevels);
+      ensureParent(hdOut);
+      hd.save(hdOut);
+      std::printf("hvr hd: %s -> %s (%d vertices, %d faces, %zu-vertex wrist loop)\n", hdIn.c_str(), hdOut.c_str(), hd.numVertices(),
+                  int(hd.faces.rows()), hd.seal_loop.size());
+      return 0;
+    }
     if (*bench) return runBench(ba, threadList);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hvr: error: %s\n", e.what());

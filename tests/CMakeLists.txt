@@ -16,3 +16,18 @@ target_compile_definitions(hvr_tests PRIVATE
   HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 include(GoogleTest)
 gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60)
+
+# Tests against the PyTorch reference: a fixture generated at test time (Debian python3-torch).
+add_executable(hvr_tests_torch test_torch_reference.cpp)
+target_link_libraries(hvr_tests_torch PRIVATE hvr_core GTest::gtest_main TBB::tbb)
+target_compile_definitions(hvr_tests_torch PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
+set(HVR_FIXTURES ${PROJECT_BINARY_DIR}/fixtures)
+add_test(NAME fixture.hd_hand
+  COMMAND hvr hd ${PROJECT_SOURCE_DIR}/assets/hands/webxr_right.hand.safetensors -o ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
+set_tests_properties(fixture.hd_hand PROPERTIES FIXTURES_SETUP hd_hand)
+add_test(NAME fixture.avatar
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/fixtures/make_avatar_fixture.py
+          ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors ${HVR_FIXTURES}/avatar)
+set_tests_properties(fixture.avatar PROPERTIES FIXTURES_SETUP avatar FIXTURES_REQUIRED hd_hand TIMEOUT 900)
+gtest_discover_tests(hvr_tests_torch WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
+  PROPERTIES FIXTURES_REQUIRED avatar)
