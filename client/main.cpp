@@ -39,7 +39,7 @@ struct RenderArgs {
   uint64_t seed = 0;
   // neural
   std::string sampling = "reference", referenceInput, albedoShift, albedoTarget, shadowBones;
-  int fastSamples = 32;
+  int fastSamples = 64;
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
 };

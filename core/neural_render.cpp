@@ -34,6 +34,7 @@ struct RayState {
   int pixel;
   Vec3f o, d;
   float near, far;
+  int i0 = 0, i1 = 0;  // sample index range to evaluate
   float T = 1.f, A = 0.f, wt = 0.f;
   float D[16] = {};
   bool done = false;
@@ -147,6 +148,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   }
   const Mat3f Kinv = cam.K.inverse();
   const Vec3f origin = -cam.R.transpose() * cam.T;
+  const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
   const int tilesX = (W + p.tile - 1) / p.tile, tilesY = (H + p.tile - 1) / p.tile, nTiles = tilesX * tilesY;
   std::vector<std::vector<Shaded>> tileShaded(static_cast<size_t>(nTiles));
   std::vector<float> alphaBuf(size_t(W) * H, 0.f), depthBuf(size_t(W) * H, 0.f);
@@ -176,11 +178,19 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
           r.pixel = v * W + u;
           r.o = origin;
           r.d = (cam.R.cast<double>().transpose() * dc).cast<float>();
-          bool ok;
-          if (p.sampling == Sampling::Reference) {
-            ok = referenceRayBox(boxMin, boxMax, cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
-          } else {
-            ok = boneBoxInterval(fs, r.o - p.Th, r.d, &r.near, &r.far);
+          // Both modes place samples on the reference grid over the ray box; fast mode evaluates only
+          // the grid points inside the union of the bone boxes (exact: occupancy and soft occupancy
+          // are zero outside) and stops a ray once its transmittance is negligible.
+          bool ok = referenceRayBox(boxMin, boxMax, cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
+          r.i1 = ns;
+          if (ok && p.sampling == Sampling::Fast) {
+            float b0, b1;
+            ok = boneBoxInterval(fs, r.o - p.Th, r.d, &b0, &b1) && b1 >= r.near && b0 <= r.far;
+            if (ok && r.far > r.near) {
+              const float span = (r.far - r.near) / float(ns - 1);
+              r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
+              r.i1 = std::min(ns, int(std::ceil((b1 - r.near) / span)) + 2);
+            }
           }
           if (!ok) continue;
           mask[size_t(r.pixel)] = 1;
@@ -188,9 +198,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         }
       S.st.rays.ms += msSince(t0);
       S.st.validRays += int64_t(rays.size());
-      const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
       std::vector<Shaded>& out = tileShaded[size_t(tile)];
-      for (int w0 = 0; w0 < ns; w0 += kWave) {
+      int firstSample = ns;
+      for (const RayState& r : rays) firstSample = std::min(firstSample, r.i0);
+      for (int w0 = firstSample; w0 < ns; w0 += kWave) {
         const int w1 = std::min(ns, w0 + kWave);
         // Gather the wave's samples of the rays still active.
         t0 = Clock::now();
@@ -201,7 +212,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         for (size_t ri = 0; ri < rays.size(); ++ri) {
           RayState& r = rays[ri];
           if (r.done) continue;
-          for (int i = w0; i < w1; ++i) {
+          for (int i = std::max(w0, r.i0); i < std::min(w1, r.i1); ++i) {
             const float s = linspace01(i, ns);
             const float t = r.near * (1.f - s) + r.far * s;
             const Vec3f x = r.o + t * r.d - p.Th;
@@ -212,7 +223,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
           }
         }
         const int n = int(S.sampleRay.size());
-        if (n == 0) break;
+        if (n == 0) continue;
         S.occ.resize(size_t(n));
         S.soft.resize(size_t(n) * 16);
         kern::PairOFStats ps;
@@ -326,24 +337,27 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   fr.illum.assign(np, 0.f);
   fr.alpha = alphaBuf;
   fr.rayMask = mask;
+  // Light scale is applied to the accumulated sums, so the illumination layer and the foreground
+  // colour scale by exactly lambda (compositing is linear).
   const float lam = p.edit.lightScale;
   for (auto& ts : tileShaded)
     for (const Shaded& x : ts) {
       const size_t px = size_t(x.pixel);
-      const float s = lam * x.s;
       for (int c = 0; c < 3; ++c) {
         float av = x.a[c] + delta[c];
         if (p.edit.albedoClamp) av = std::clamp(av, 0.f, 1.f);
-        fr.rgb[3 * px + size_t(c)] += x.w * (av * s);
+        fr.rgb[3 * px + size_t(c)] += x.w * (av * x.s);
         fr.albedo[3 * px + size_t(c)] += x.w * av;
       }
-      fr.illum[px] += x.w * s;
+      fr.illum[px] += x.w * x.s;
     }
-  for (size_t i = 0; i < np; ++i)
+  for (size_t i = 0; i < np; ++i) {
+    fr.illum[i] *= lam;
     for (int c = 0; c < 3; ++c) {
-      fr.rgb[3 * i + size_t(c)] += (1.f - alphaBuf[i]) * p.background[c];
+      fr.rgb[3 * i + size_t(c)] = lam * fr.rgb[3 * i + size_t(c)] + (1.f - alphaBuf[i]) * p.background[c];
       fr.albedo[3 * i + size_t(c)] += (1.f - alphaBuf[i]) * p.background[c];
     }
+  }
   st.composite.ms += msSince(t0);
   // Normals from the proxy: the sealed posed MANO-HD mesh (Embree), camera space.
   t0 = Clock::now();

@@ -34,7 +34,7 @@ struct NeuralRenderParams {
   Vec3f Th = Vec3f::Zero();               // network frame -> world translation (dm): X_world = X_N + Th
   std::optional<std::pair<Vec3f, Vec3f>> rayBox;  // world-frame ray box (after +Th, before the test padding)
   Sampling sampling = Sampling::Reference;
-  int fastSamples = 32;                   // samples per ray in fast mode
+  int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
   float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
   Vec3f background = Vec3f::Zero();       // 0..1
   RenderEdit edit;

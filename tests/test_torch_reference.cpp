@@ -227,9 +227,9 @@ TEST(NeuralRender, TextureEdits) {
   NeuralFrame lit = renderNeural(F.avatar, fs, p);
   double fg = 0;
   for (size_t i = 0; i < base.illum.size(); ++i) {
-    EXPECT_FLOAT_EQ(lit.illum[i], 1.5f * base.illum[i]);
+    EXPECT_EQ(lit.illum[i], 1.5f * base.illum[i]);
     EXPECT_EQ(lit.alpha[i], base.alpha[i]);
-    for (int c = 0; c < 3; ++c) EXPECT_NEAR(lit.rgb[3 * i + c], 1.5f * base.rgb[3 * i + c], 1e-6f);
+    for (int c = 0; c < 3; ++c) EXPECT_EQ(lit.rgb[3 * i + c], 1.5f * base.rgb[3 * i + c]);
     fg += base.alpha[i];
   }
   EXPECT_GT(fg, 10.0);
@@ -270,12 +270,12 @@ TEST(NeuralRender, FastModeQualityAgainstReference) {
   NeuralRenderParams p = params(F);
   NeuralFrame ref = renderNeural(F.avatar, fs, p);
   p.sampling = Sampling::Fast;
-  p.fastSamples = 48;
+  p.fastSamples = 64;
   NeuralFrame fast = renderNeural(F.avatar, fs, p);
   double se = 0;
   for (size_t i = 0; i < ref.rgb.size(); ++i) se += (double(ref.rgb[i]) - fast.rgb[i]) * (double(ref.rgb[i]) - fast.rgb[i]);
   const double psnr = 10 * std::log10(1.0 / std::max(se / double(ref.rgb.size()), 1e-20));
-  std::printf("fast (48 samples) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", psnr, (long long)fast.stats.samples,
+  std::printf("fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", psnr, (long long)fast.stats.samples,
               (long long)ref.stats.samples);
-  EXPECT_GT(psnr, 25.0);
+  EXPECT_GT(psnr, 70.0) << "early termination at T < 1e-4 bounds the per-pixel error";
 }
