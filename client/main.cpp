@@ -20,7 +20,9 @@
 #include "core/hand_model.h"
 #include "core/image_io.h"
 #include "core/mano_hd.h"
+#include "core/mano_import.h"
 #include "core/mesh_render.h"
+#include "core/official_import.h"
 #include "core/pose.h"
 #include "core/safetensors.h"
 #include "core/torch_checkpoint.h"
@@ -407,6 +409,28 @@ int main(int argc, char** argv) {
   hdCmd->add_option("-o,--out", hdOut, "output *.hand.safetensors")->required();
   hdCmd->add_option("--levels", hdLevels, "subdivision levels")->check(CLI::Range(0, 3));
 
+  std::string offIn, offOut, offPairof, offLbs, offHand, offConfig;
+  std::vector<std::string> offSet;
+  auto* impOff = imp->add_subcommand("official", "checkpoints of the original PyTorch code (latest.tar, pairof.ckpt, lbs_weights.pth)");
+  impOff->add_option("input", offIn, "latest.tar (the trainer's checkpoint)");
+  impOff->add_option("--pairof", offPairof, "pairof.ckpt (PairOF pre-training weights) -> *.pairof.safetensors");
+  impOff->add_option("--lbs-weights", offLbs, "lbs_weights.pth (a bare (V,16) tensor) -> MANO-HD *.hand.safetensors; needs --hand");
+  impOff->add_option("--hand", offHand, "base hand model for --lbs-weights");
+  impOff->add_option("-o,--out", offOut, "output file")->required();
+  impOff->add_option("--set", offSet, "metadata override KEY=VALUE (sigma, soft_beta, bbox_padding, scale, pose_offset, ...)");
+  impOff->add_option("--config", offConfig, "JSON object of metadata overrides");
+
+  std::string manoIn, manoOut, manoName, manoTips;
+  bool manoHd = false;
+  int manoSide = -1;
+  auto* impMano = imp->add_subcommand("mano", "the user's own MANO_RIGHT.pkl / MANO_LEFT.pkl -> *.hand.safetensors");
+  impMano->add_option("input", manoIn, "MANO pickle")->required()->check(CLI::ExistingFile);
+  impMano->add_option("-o,--out", manoOut, "output hand model")->required();
+  impMano->add_flag("--hd", manoHd, "write the MANO-HD (2 subdivisions) model");
+  impMano->add_option("--name", manoName, "model name");
+  impMano->add_option("--tips", manoTips, "fingertip vertex ids thumb,index,middle,ring,pinky (default 744,333,444,555,672)");
+  impMano->add_option("--side", manoSide, "0 right, 1 left (default: from the file name)")->check(CLI::Range(0, 1));
+
   std::string infoPath;
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
@@ -432,6 +456,63 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (*impOff) {
+      ensureParent(offOut);
+      if (!offPairof.empty()) {
+        auto f = hvr::importPairofCheckpoint(offPairof);
+        hvr::writeSafetensors(offOut, f);
+        std::printf("hvr import official: %s -> %s (%zu PairOF tensors)\n", offPairof.c_str(), offOut.c_str(), f.tensors.size());
+        return 0;
+      }
+      if (!offLbs.empty()) {
+        if (offHand.empty()) hvr::fail("--lbs-weights needs --hand BASE.hand.safetensors (the hand the weights were optimised for)");
+        auto hd = hvr::importLbsWeights(offLbs, hvr::HandModel::load(offHand));
+        hd.save(offOut);
+        std::printf("hvr import official: %s + %s -> %s (%d vertices)\n", offLbs.c_str(), offHand.c_str(), offOut.c_str(), hd.numVertices());
+        return 0;
+      }
+      if (offIn.empty()) hvr::fail("hvr import official needs latest.tar, --pairof or --lbs-weights");
+      std::map<std::string, std::string> ov;
+      if (!offConfig.empty()) {
+        std::ifstream f(offConfig);
+        if (!f) hvr::fail("cannot open --config '", offConfig, "'");
+        nlohmann::json j;
+        try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { hvr::fail(offConfig, ": not valid JSON: ", e.what()); }
+        if (!j.is_object()) hvr::fail(offConfig, ": expected a JSON object of settings");
+        for (auto& [k, v] : j.items()) ov[k] = v.is_string() ? v.get<std::string>() : v.dump();
+      }
+      for (auto& kv : offSet) {
+        auto eq = kv.find('=');
+        if (eq == std::string::npos || eq == 0) hvr::fail("--set '", kv, "' is not KEY=VALUE");
+        ov[kv.substr(0, eq)] = kv.substr(eq + 1);
+      }
+      auto f = hvr::importOfficialAvatar(offIn, ov);
+      hvr::writeSafetensors(offOut, f);
+      std::printf("hvr import official: %s -> %s (%zu tensors, name %s)\n", offIn.c_str(), offOut.c_str(), f.tensors.size(), f.meta("name").c_str());
+      return 0;
+    }
+    if (*impMano) {
+      hvr::ManoImportOptions o;
+      o.name = manoName;
+      o.forceSide = manoSide;
+      if (!manoTips.empty()) {
+        std::stringstream ss(manoTips);
+        std::string item;
+        int n = 0;
+        while (std::getline(ss, item, ',')) {
+          if (n >= 5) hvr::fail("--tips needs exactly 5 vertex ids");
+          try { o.tipIds[size_t(n++)] = std::stoi(item); } catch (...) { hvr::fail("--tips entry '", item, "' is not an integer"); }
+        }
+        if (n != 5) hvr::fail("--tips needs exactly 5 vertex ids, got ", n);
+      }
+      hvr::HandModel m = hvr::importManoPickle(manoIn, o);
+      if (manoHd) m = hvr::buildManoHD(m, 2);
+      ensureParent(manoOut);
+      m.save(manoOut);
+      std::printf("hvr import mano: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n", manoIn.c_str(), manoOut.c_str(),
+                  m.numVertices(), int(m.faces.rows()), m.numBetas(), hvr::sideName(m.side));
+      return 0;
+    }
     if (*hdCmd) {
       hvr::HandModel hd = hvr::buildManoHD(hvr::HandModel::load(hdIn), hdLevels);
       ensureParent(hdOut);

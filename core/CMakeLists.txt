@@ -15,6 +15,8 @@ add_library(hvr_core STATIC
   avatar.cpp
   frame_state.cpp
   neural_render.cpp
+  mano_import.cpp
+  official_import.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core

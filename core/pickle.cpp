@@ -327,6 +327,20 @@ class Unpickler {
       v->tensor = t;
       return v;
     }
+    if (g == "_codecs.encode") {  // Python 3 protocol-2 bytes: encode(str, 'latin1')
+      if (a->items.size() != 2 || a->items[0]->kind != PyObj::Str || a->items[1]->kind != PyObj::Str ||
+          (a->items[1]->s != "latin1" && a->items[1]->s != "latin-1"))
+        fail(name_, ": _codecs.encode is only accepted as encode(str, 'latin1')");
+      auto v = make(PyObj::Bytes);
+      const std::string& u = a->items[0]->s;  // UTF-8 of code points 0..255
+      for (size_t i = 0; i < u.size(); ++i) {
+        const unsigned char c = static_cast<unsigned char>(u[i]);
+        if (c < 0x80) v->s.push_back(char(c));
+        else if ((c == 0xc2 || c == 0xc3) && i + 1 < u.size()) v->s.push_back(char(((c & 0x03) << 6) | (static_cast<unsigned char>(u[++i]) & 0x3f)));
+        else fail(name_, ": _codecs.encode argument is not a latin-1 string");
+      }
+      return v;
+    }
     if (g == "builtins.set" || g == "__builtin__.set" || g == "builtins.frozenset") {
       auto v = container(PyObj::Set, {});
       if (!a->items.empty() && (a->items[0]->kind == PyObj::List || a->items[0]->kind == PyObj::Tuple)) v->items = a->items[0]->items;

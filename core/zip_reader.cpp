@@ -65,6 +65,8 @@ ZipReader::ZipReader(std::vector<uint8_t> bytes, std::string name, uint64_t maxM
     if (e.method != 0 && e.method != 8) fail(name_, ": member '", e.name, "' uses compression method ", e.method, " (only stored and deflate are supported)");
     if (e.localOffset > n || e.compressedSize > n) fail(name_, ": member '", e.name, "' lies outside the archive (truncated?)");
     if (e.size > maxMember_) fail(name_, ": member '", e.name, "' declares ", e.size, " bytes, more than the limit of ", maxMember_);
+    if (e.method == 8 && e.size > e.compressedSize * 1032 + 1024)
+      fail(name_, ": member '", e.name, "' declares ", e.size, " bytes from ", e.compressedSize, " compressed (beyond deflate's ratio: corrupt or a zip bomb)");
     if (e.method == 0 && e.size != e.compressedSize) fail(name_, ": stored member '", e.name, "' has size ", e.size, " but ", e.compressedSize, " stored bytes");
     entries_.push_back(std::move(e));
     p += 46 + nameLen + extraLen + commentLen;

@@ -31,3 +31,13 @@ add_test(NAME fixture.avatar
 set_tests_properties(fixture.avatar PROPERTIES FIXTURES_SETUP avatar FIXTURES_REQUIRED hd_hand TIMEOUT 900)
 gtest_discover_tests(hvr_tests_torch WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
   PROPERTIES FIXTURES_REQUIRED avatar)
+
+# Import tests: torch / numpy / scipy fixtures written at test time.
+add_executable(hvr_tests_import test_import.cpp)
+target_link_libraries(hvr_tests_import PRIVATE hvr_core GTest::gtest_main TBB::tbb)
+target_compile_definitions(hvr_tests_import PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
+add_test(NAME fixture.import
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/fixtures/make_import_fixtures.py ${HVR_FIXTURES}/import 18514)
+set_tests_properties(fixture.import PROPERTIES FIXTURES_SETUP import TIMEOUT 300)
+gtest_discover_tests(hvr_tests_import WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
+  PROPERTIES FIXTURES_REQUIRED "import;avatar")
