@@ -342,6 +342,12 @@ int runInfo(const std::string& path) {
   for (auto& [k, v] : f.metadata)
     if (k != "format") std::printf("  meta %-22s %s\n", k.c_str(), v.size() > 120 ? (v.substr(0, 117) + "...").c_str() : v.c_str());
   for (auto& [k, t] : f.tensors) std::printf("  %-56s %-5s %s\n", k.c_str(), dtypeName(t.dtype), shapeStr(t.shape).c_str());
+  if (fmt.rfind("hvr.avatar", 0) == 0) {
+    Avatar a = Avatar::fromTensorFile(f, path);
+    std::printf("  check: avatar valid (%d MANO-HD vertices, %zu anchors, shadow input %d, side %s, sigma %g, soft_beta %g, %d ray samples)\n",
+                a.numVertices(), a.anchorFaces.size(), a.self.shadow[0].in(), sideName(a.cfg.side), a.cfg.sigma, a.cfg.softBeta,
+                a.cfg.nRaySamples);
+  }
   if (fmt.rfind("hvr.hand", 0) == 0) {
     HandModel m = HandModel::fromTensorFile(f, path);
     std::printf("  check: hand model valid (%d vertices, %d faces, %d betas, side %s, %zu-vertex wrist loop)\n",

@@ -14,6 +14,7 @@ add_library(hvr_core STATIC
   npy.cpp
   avatar.cpp
   frame_state.cpp
+  frame_cache.cpp
   neural_render.cpp
   mano_import.cpp
   official_import.cpp

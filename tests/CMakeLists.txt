@@ -41,3 +41,11 @@ add_test(NAME fixture.import
 set_tests_properties(fixture.import PROPERTIES FIXTURES_SETUP import TIMEOUT 300)
 gtest_discover_tests(hvr_tests_import WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
   PROPERTIES FIXTURES_REQUIRED "import;avatar")
+
+# Fuzz smoke test (when clang is present): builds the libFuzzer targets and fuzzes each for a short time.
+find_program(HVR_CLANGXX clang++)
+if(HVR_CLANGXX)
+  add_test(NAME fuzz.smoke COMMAND bash ${PROJECT_SOURCE_DIR}/tools/fuzz.sh 10)
+  set_tests_properties(fuzz.smoke PROPERTIES ENVIRONMENT "HVR_NO_SETUP=1;HVR_FUZZ_BUILD_DIR=${PROJECT_BINARY_DIR}/fuzz"
+                       TIMEOUT 1200 RUN_SERIAL TRUE)
+endif()

@@ -8,6 +8,7 @@
 #include <nlohmann/json.hpp>
 
 #include "core/avatar.h"
+#include "core/frame_cache.h"
 #include "core/frame_state.h"
 #include "core/neural_render.h"
 #include "core/npy.h"
@@ -278,4 +279,26 @@ TEST(NeuralRender, FastModeQualityAgainstReference) {
   std::printf("fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", psnr, (long long)fast.stats.samples,
               (long long)ref.stats.samples);
   EXPECT_GT(psnr, 70.0) << "early termination at T < 1e-4 bounds the per-pixel error";
+}
+
+TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
+  Fixture& F = fixture();
+  FrameCache cache(2);
+  FrameInput in = F.in;
+  in.partSamples = nullptr;
+  in.seed = 1;
+  auto a = cache.get(F.avatar, in);
+  auto b = cache.get(F.avatar, in);
+  EXPECT_EQ(a.get(), b.get());
+  FrameInput in2 = in;
+  in2.seed = 2;
+  auto c = cache.get(F.avatar, in2);
+  EXPECT_NE(c.get(), a.get());
+  EXPECT_NE(c->pairof.z(0, 0), a->pairof.z(0, 0)) << "another seed draws other part samples";
+  FrameInput in3 = in;
+  in3.root.x() += 0.1f;
+  cache.get(F.avatar, in3);  // evicts the least recently used (seed 1)
+  EXPECT_NE(cache.get(F.avatar, in).get(), a.get());
+  EXPECT_EQ(cache.hits(), 1u);
+  EXPECT_EQ(cache.misses(), 4u);
 }
