@@ -40,6 +40,8 @@ endif()
 
 add_subdirectory(kernels)
 add_subdirectory(core)
+add_subdirectory(proto)
+add_subdirectory(server)
 add_subdirectory(client)
 
 if(HVR_BUILD_TESTS)

@@ -11,6 +11,7 @@
 #include <sstream>
 #include <tbb/task_arena.h>
 
+#include "client/remote.h"
 #include "core/avatar.h"
 #include "core/camera.h"
 #include "core/frame_state.h"
@@ -44,7 +45,38 @@ struct RenderArgs {
   int fastSamples = 64;
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
+  // remote
+  std::string server, appearance, encoding = "piz";
+  std::vector<std::string> layers;
+  bool half = false;
+  double deadline = 300;
 };
+
+hvr::client::RemoteRender toRemote(const RenderArgs& a) {
+  hvr::client::RemoteRender r;
+  r.server = a.server;
+  r.avatar = a.avatar;
+  r.pose = a.pose;
+  r.camera = a.camera;
+  r.out = a.out;
+  r.sampling = a.sampling;
+  r.appearance = a.appearance;
+  r.encoding = a.encoding;
+  r.size = a.size;
+  r.samples = a.fastSamples == 64 ? 0 : a.fastSamples;
+  r.distance = a.distance;
+  r.lightScale = a.lightScale;
+  r.seed = a.seed;
+  r.albedoShift = a.albedoShift;
+  r.albedoTarget = a.albedoTarget;
+  r.shadowBones = a.shadowBones;
+  r.albedoClamp = a.albedoClamp;
+  r.boneOccupancy = a.boneOccupancy;
+  r.half = a.half;
+  r.layers = a.layers;
+  r.deadline = a.deadline;
+  return r;
+}
 
 void ensureParent(const std::string& path) {
   auto p = std::filesystem::path(path).parent_path();
@@ -376,6 +408,12 @@ int main(int argc, char** argv) {
   render->add_option("--shadow-bones", ra.shadowBones, "texture edit: bones whose directed occupancy is set to 0, e.g. 13,14,15");
   render->add_flag("--bone-occupancy", ra.boneOccupancy, "add layers occ.b00..b15");
   render->add_option("--reference-input", ra.referenceInput, "network-level inputs in the conformance input.json format");
+  render->add_option("--server", ra.server, "render on hvr-server HOST:PORT (--avatar is then the server's avatar name)");
+  render->add_option("--appearance", ra.appearance, "server appearance id (instead of inline edit flags)");
+  render->add_option("--encoding", ra.encoding, "remote output: piz, zip, none, dwaa or png");
+  render->add_option("--layers", ra.layers, "remote output layers: rgba albedo illum depth normal occupancy");
+  render->add_flag("--half", ra.half, "remote output: half-float layers");
+  render->add_option("--deadline", ra.deadline, "remote: seconds before the call is abandoned")->check(CLI::Range(0.1, 86400.0));
   render->add_option("--distance", ra.distance, "auto framing: hand distance from the camera in metres")->check(CLI::Range(0.05f, 100.f));
   render->add_option("--pose", ra.pose, "pose JSON (docs/formats.md); default: rest pose");
   render->add_option("--camera", ra.camera, "camera JSON; default: automatic square framing");
@@ -437,6 +475,52 @@ int main(int argc, char** argv) {
   impMano->add_option("--tips", manoTips, "fingertip vertex ids thumb,index,middle,ring,pinky (default 744,333,444,555,672)");
   impMano->add_option("--side", manoSide, "0 right, 1 left (default: from the file name)")->check(CLI::Range(0, 1));
 
+  RenderArgs sa;
+  std::string seqPoses, seqOut = "out/sequence";
+  auto* seq = app.add_subcommand("sequence", "render a list of poses on hvr-server (RenderSequence)");
+  seq->add_option("--server", sa.server, "HOST:PORT")->required();
+  seq->add_option("--avatar", sa.avatar, "server avatar name")->required();
+  seq->add_option("--poses", seqPoses, "JSON array of pose objects, or JSON lines")->required()->check(CLI::ExistingFile);
+  seq->add_option("--camera", sa.camera, "camera JSON for every frame (default: automatic framing)");
+  seq->add_option("--out-dir", seqOut, "output folder (frame_NNNNNN.exr)");
+  seq->add_option("--sampling", sa.sampling, "reference or fast");
+  seq->add_option("--size", sa.size, "automatic framing side");
+  seq->add_option("--seed", sa.seed, "part sample seed");
+  seq->add_option("--encoding", sa.encoding, "piz, zip, none, dwaa or png");
+  seq->add_option("--deadline", sa.deadline, "seconds");
+
+  RenderArgs la;
+  std::string liveOut = "out/live";
+  auto* live = app.add_subcommand("live", "stream poses (JSON lines on stdin) to hvr-server (RenderLive); newest pose wins");
+  live->add_option("--server", la.server, "HOST:PORT")->required();
+  live->add_option("--avatar", la.avatar, "server avatar name")->required();
+  live->add_option("--camera", la.camera, "camera JSON");
+  live->add_option("--out-dir", liveOut, "output folder (pose_NNNNNN.exr)");
+  live->add_option("--sampling", la.sampling, "reference or fast");
+  live->add_option("--size", la.size, "automatic framing side");
+  live->add_option("--deadline", la.deadline, "seconds for the whole stream");
+
+  RenderArgs aa;
+  std::string appVerb, appId;
+  auto* appc = app.add_subcommand("appearance", "texture edits stored on hvr-server: create | list | get | delete");
+  appc->add_option("verb", appVerb, "create, list, get or delete")->required()->check(CLI::IsMember({"create", "list", "get", "delete"}));
+  appc->add_option("id", appId, "appearance id (get, delete)");
+  appc->add_option("--server", aa.server, "HOST:PORT")->required();
+  appc->add_option("--avatar", aa.avatar, "avatar name (create; list filter)");
+  appc->add_option("--light-scale", aa.lightScale, "illumination x s");
+  appc->add_option("--albedo-shift", aa.albedoShift, "RGB delta r,g,b");
+  appc->add_option("--albedo-target", aa.albedoTarget, "target mean albedo r,g,b");
+  appc->add_flag("--albedo-clamp", aa.albedoClamp, "clamp the edited albedo");
+  appc->add_option("--shadow-bones", aa.shadowBones, "bones whose directed occupancy is zeroed, e.g. 13,14,15");
+
+  hvr::client::BatchOptions bo;
+  std::string shardSpec;
+  auto* batch = app.add_subcommand("batch", "render a job (poses x cameras x appearances) locally or on servers; resumable, shardable");
+  batch->add_option("job", bo.job, "JOB.json (docs/batch.md)")->required()->check(CLI::ExistingFile);
+  batch->add_option("--shard", shardSpec, "i/n: render frames with index % n == i (default JOB_COMPLETION_INDEX/COUNT, else 0/1)");
+  batch->add_flag("--quiet", bo.quiet, "no progress bar");
+  batch->add_option("--max-frames", bo.maxFrames, "stop after N frames (a job cut short resumes on the next run)");
+
   std::string infoPath;
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
@@ -445,6 +529,30 @@ int main(int argc, char** argv) {
   try {
     std::unique_ptr<tbb::global_control> gc;
     if (ra.threads > 0) gc = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(ra.threads));
+    if (*render && !ra.server.empty()) {
+      if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
+      return hvr::client::remoteRender(toRemote(ra));
+    }
+    if (*seq) return hvr::client::remoteSequence(toRemote(sa), seqPoses, seqOut);
+    if (*live) return hvr::client::remoteLive(toRemote(la), liveOut);
+    if (*appc) {
+      if ((appVerb == "get" || appVerb == "delete") && appId.empty()) hvr::fail("appearance ", appVerb, " needs an id");
+      if (appVerb == "create" && aa.avatar.empty()) hvr::fail("appearance create needs --avatar");
+      return hvr::client::appearanceCommand(aa.server, appVerb, aa.avatar, appId, toRemote(aa));
+    }
+    if (*batch) {
+      if (!shardSpec.empty()) {
+        auto slash = shardSpec.find('/');
+        try {
+          if (slash == std::string::npos) throw 1;
+          bo.shard = std::stoi(shardSpec.substr(0, slash));
+          bo.shards = std::stoi(shardSpec.substr(slash + 1));
+        } catch (...) {
+          hvr::fail("--shard is '", shardSpec, "', expected i/n");
+        }
+      }
+      return hvr::client::runBatch(bo);
+    }
     if (*render) {
       if (ra.mode == "neural" || (!ra.avatar.empty() && ra.hand.empty())) return runNeuralRender(ra);
       if (ra.hand.empty()) hvr::fail("--mode mesh needs --hand");

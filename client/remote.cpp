@@ -1,0 +1,520 @@
+#include "client/remote.h"
+
+#include <grpcpp/grpcpp.h>
+#include <zlib.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <mutex>
+#include <set>
+#include <sstream>
+#include <thread>
+
+#include "core/avatar.h"
+#include "core/camera.h"
+#include "core/error.h"
+#include "core/frame_cache.h"
+#include "core/neural_render.h"
+#include "core/pose.h"
+#include "hvr/v1/hvr.grpc.pb.h"
+
+namespace hvr::client {
+
+namespace pb = hvr::v1;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+std::vector<float> parseList(const std::string& s, const char* flag, size_t n) {
+  if (s.empty()) return {};
+  std::vector<float> v;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, ',')) {
+    try {
+      size_t k;
+      v.push_back(std::stof(item, &k));
+      if (k != item.size()) throw 1;
+    } catch (...) {
+      fail(flag, " is '", s, "', expected ", n, " comma-separated numbers");
+    }
+  }
+  if (v.size() != n) fail(flag, " is '", s, "', expected ", n, " comma-separated numbers");
+  return v;
+}
+
+void fillEdit(const nlohmann::json& j, pb::Edit* e) {
+  if (!j.is_object()) fail("edit must be a JSON object");
+  for (auto& [k, v] : j.items()) {
+    if (k == "light_scale") e->set_light_scale(v.get<float>());
+    else if (k == "albedo_shift") for (float x : v.get<std::vector<float>>()) e->add_albedo_shift(x);
+    else if (k == "albedo_target") for (float x : v.get<std::vector<float>>()) e->add_albedo_target_mean(x);
+    else if (k == "albedo_clamp") e->set_albedo_clamp(v.get<bool>());
+    else if (k == "shadow_bones") for (int b : v.get<std::vector<int>>()) e->add_shadow_bones(uint32_t(b));
+    else if (k == "name" || k == "comment") {}
+    else fail("edit: unknown field '", k, "' (expected light_scale, albedo_shift, albedo_target, albedo_clamp, shadow_bones)");
+  }
+}
+
+void fillPose(const HandPose& p, pb::Pose* out) {
+  if (p.convention == PoseConvention::MeanRelative) fail("pose: avatars take flat-hand relative poses (\"convention\": \"flat\")");
+  if (!p.pca.empty()) fail("pose: avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
+  for (float v : p.hand) out->add_hand_pose(v);
+  for (int i = 0; i < 3; ++i) out->add_global_orient(p.global_orient[i]);
+  for (int i = 0; i < 3; ++i) out->add_transl(p.transl[i]);
+}
+
+void fillCamera(const Camera& c, pb::Camera* out) {
+  out->set_fx(c.fx);
+  out->set_fy(c.fy);
+  out->set_cx(c.cx);
+  out->set_cy(c.cy);
+  out->set_width(uint32_t(c.width));
+  out->set_height(uint32_t(c.height));
+  for (int i = 0; i < 9; ++i) out->add_rotation(c.R(i / 3, i % 3));
+  for (int i = 0; i < 3; ++i) out->add_translation(c.t[i]);
+}
+
+pb::Encoding encodingOf(const std::string& s) {
+  if (s == "piz") return pb::ENCODING_EXR_PIZ;
+  if (s == "zip") return pb::ENCODING_EXR_ZIP;
+  if (s == "none") return pb::ENCODING_EXR_NONE;
+  if (s == "dwaa") return pb::ENCODING_EXR_DWAA;
+  if (s == "png") return pb::ENCODING_PNG;
+  fail("--encoding is '", s, "', expected piz, zip, none, dwaa or png");
+}
+
+pb::RenderOptions makeOptions(const RemoteRender& r) {
+  pb::RenderOptions o;
+  if (r.sampling != "reference" && r.sampling != "fast") fail("--sampling is '", r.sampling, "', expected reference or fast");
+  o.set_sampling(r.sampling == "fast" ? pb::SAMPLING_FAST : pb::SAMPLING_REFERENCE);
+  o.set_samples(uint32_t(r.samples));
+  o.set_seed(r.seed);
+  if (!r.appearance.empty()) o.set_appearance_id(r.appearance);
+  else fillEdit(editJsonFromFlags(r), o.mutable_edit());
+  o.mutable_output()->set_encoding(encodingOf(r.encoding));
+  o.mutable_output()->set_half(r.half);
+  for (auto& l : r.layers) o.mutable_output()->add_layers(l);
+  o.set_bone_occupancy(r.boneOccupancy);
+  return o;
+}
+
+pb::Frame makeFrame(const HandPose& pose, const std::string& cameraPath, int size, float distance) {
+  pb::Frame f;
+  fillPose(pose, f.mutable_pose());
+  if (!cameraPath.empty()) fillCamera(Camera::load(cameraPath), f.mutable_camera());
+  f.set_size(uint32_t(size));
+  f.set_distance(distance);
+  return f;
+}
+
+std::unique_ptr<pb::HandRenderer::Stub> stubFor(const std::string& server) {
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(8 << 20);
+  return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(server, grpc::InsecureChannelCredentials(), args));
+}
+
+void setDeadline(grpc::ClientContext* ctx, double s) {
+  ctx->set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(s * 1000)));
+}
+
+struct Received {
+  pb::FrameHeader header;
+  std::vector<uint8_t> bytes;
+};
+
+// Reassembles streamed chunks into frames (by index), checking offsets and the declared sizes.
+template <typename Reader>
+std::vector<Received> receive(Reader* rd, std::function<void(Received&)> onFrame = nullptr) {
+  std::vector<Received> frames;
+  std::map<uint32_t, Received> open;
+  pb::FrameChunk c;
+  while (rd->Read(&c)) {
+    Received& f = open[c.index()];
+    if (c.has_header()) f.header = c.header();
+    if (c.offset() != f.bytes.size()) fail("server stream: chunk of frame ", c.index(), " at offset ", c.offset(), ", expected ", f.bytes.size());
+    f.bytes.insert(f.bytes.end(), c.data().begin(), c.data().end());
+    if (c.last()) {
+      if (f.bytes.size() != f.header.encoded_bytes())
+        fail("server stream: frame ", c.index(), " has ", f.bytes.size(), " bytes, the header announced ", f.header.encoded_bytes());
+      if (onFrame) onFrame(f);
+      frames.push_back(std::move(f));
+      open.erase(c.index());
+    }
+  }
+  return frames;
+}
+
+const char* codeName(grpc::StatusCode c) {
+  static const char* n[] = {"OK", "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND", "ALREADY_EXISTS",
+                            "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED", "OUT_OF_RANGE",
+                            "UNIMPLEMENTED", "INTERNAL", "UNAVAILABLE", "DATA_LOSS", "UNAUTHENTICATED"};
+  return int(c) >= 0 && int(c) <= 16 ? n[int(c)] : "?";
+}
+
+void check(const grpc::Status& s, const std::string& what) {
+  if (!s.ok()) fail(what, " failed: ", codeName(s.error_code()), ": ", s.error_message());
+}
+
+void ensureParent(const std::string& path) {
+  auto p = std::filesystem::path(path).parent_path();
+  if (!p.empty()) std::filesystem::create_directories(p);
+}
+
+std::vector<HandPose> readPoses(const std::string& file) {
+  std::ifstream f(file);
+  if (!f) fail("cannot open poses file '", file, "'");
+  std::stringstream ss;
+  ss << f.rdbuf();
+  std::string text = ss.str();
+  std::vector<HandPose> out;
+  size_t first = text.find_first_not_of(" \t\r\n");
+  if (first != std::string::npos && text[first] == '[') {
+    nlohmann::json j;
+    try { j = nlohmann::json::parse(text); } catch (const std::exception& e) { fail(file, ": not valid JSON: ", e.what()); }
+    for (size_t i = 0; i < j.size(); ++i) out.push_back(HandPose::fromJson(j[i].dump(), file + "[" + std::to_string(i) + "]"));
+  } else {
+    std::stringstream ls(text);
+    std::string line;
+    int n = 0;
+    while (std::getline(ls, line)) {
+      ++n;
+      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      out.push_back(HandPose::fromJson(line, file + ":" + std::to_string(n)));
+    }
+  }
+  return out;
+}
+
+}  // namespace
+
+nlohmann::json editJsonFromFlags(const RemoteRender& r) {
+  nlohmann::json e = nlohmann::json::object();
+  if (r.lightScale != 1.f) e["light_scale"] = r.lightScale;
+  if (!r.albedoShift.empty()) e["albedo_shift"] = parseList(r.albedoShift, "--albedo-shift", 3);
+  if (!r.albedoTarget.empty()) e["albedo_target"] = parseList(r.albedoTarget, "--albedo-target", 3);
+  if (r.albedoClamp) e["albedo_clamp"] = true;
+  if (!r.shadowBones.empty()) {
+    std::vector<int> b;
+    for (float x : parseList(r.shadowBones, "--shadow-bones", size_t(std::count(r.shadowBones.begin(), r.shadowBones.end(), ',') + 1))) b.push_back(int(x));
+    e["shadow_bones"] = b;
+  }
+  return e;
+}
+
+int remoteRender(const RemoteRender& r) {
+  auto stub = stubFor(r.server);
+  pb::RenderRequest q;
+  q.set_avatar(r.avatar);
+  HandPose pose = r.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(r.pose);
+  *q.mutable_frame() = makeFrame(pose, r.camera, r.size, r.distance);
+  *q.mutable_options() = makeOptions(r);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, r.deadline);
+  auto t0 = Clock::now();
+  auto rd = stub->Render(&ctx, q);
+  auto frames = receive(rd.get());
+  check(rd->Finish(), "Render");
+  if (frames.size() != 1) fail("Render returned ", frames.size(), " frames");
+  ensureParent(r.out);
+  writeFileAtomic(r.out, frames[0].bytes.data(), frames[0].bytes.size());
+  const auto& h = frames[0].header;
+  std::printf("hvr render: %s on %s %ux%u -> %s (%zu bytes, %s); server frame state %.0f ms, render %.0f ms, %lld samples; round trip %.0f ms\n",
+              r.avatar.c_str(), r.server.c_str(), h.width(), h.height(), r.out.c_str(), frames[0].bytes.size(), h.encoding().c_str(),
+              h.frame_state_ms(), h.render_ms(), (long long)h.samples(),
+              std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+  return 0;
+}
+
+int remoteSequence(const RemoteRender& r, const std::string& posesFile, const std::string& outDir) {
+  auto stub = stubFor(r.server);
+  pb::RenderSequenceRequest q;
+  q.set_avatar(r.avatar);
+  for (auto& p : readPoses(posesFile)) *q.add_frames() = makeFrame(p, r.camera, r.size, r.distance);
+  *q.mutable_options() = makeOptions(r);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, r.deadline);
+  std::filesystem::create_directories(outDir);
+  const std::string ext = r.encoding == "png" ? ".png" : ".exr";
+  auto rd = stub->RenderSequence(&ctx, q);
+  size_t n = 0;
+  receive(rd.get(), [&](Received& f) {
+    char name[64];
+    std::snprintf(name, sizeof name, "frame_%06u%s", f.header.index(), ext.c_str());
+    writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
+    ++n;
+    std::fprintf(stderr, "\rhvr sequence: %zu/%d frames", n, q.frames_size());
+  });
+  std::fprintf(stderr, "\n");
+  check(rd->Finish(), "RenderSequence");
+  std::printf("hvr sequence: %zu frames -> %s\n", n, outDir.c_str());
+  return 0;
+}
+
+int remoteLive(const RemoteRender& r, const std::string& outDir) {
+  auto stub = stubFor(r.server);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, r.deadline);
+  auto rw = stub->RenderLive(&ctx);
+  std::filesystem::create_directories(outDir);
+  const pb::RenderOptions opts = makeOptions(r);
+  std::thread writer([&] {
+    std::string line;
+    uint64_t id = 0;
+    while (std::getline(std::cin, line)) {
+      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      pb::LiveRequest q;
+      q.set_pose_id(id);
+      try {
+        *q.mutable_render()->mutable_frame() = makeFrame(HandPose::fromJson(line, "stdin pose " + std::to_string(id)), r.camera, r.size, r.distance);
+      } catch (const std::exception& e) {
+        std::fprintf(stderr, "hvr live: skipping pose %llu: %s\n", (unsigned long long)id, e.what());
+        ++id;
+        continue;
+      }
+      if (id == 0) {
+        q.mutable_render()->set_avatar(r.avatar);
+        *q.mutable_render()->mutable_options() = opts;
+      }
+      ++id;
+      if (!rw->Write(q)) break;
+    }
+    rw->WritesDone();
+  });
+  size_t n = 0, skipped = 0;
+  receive(rw.get(), [&](Received& f) {
+    char name[64];
+    std::snprintf(name, sizeof name, "pose_%06llu.exr", (unsigned long long)f.header.pose_id());
+    writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
+    ++n;
+    skipped += size_t(f.header.skipped_pose_ids_size());
+    std::printf("hvr live: pose %llu -> %s/%s (%.0f ms, %d skipped before it)\n", (unsigned long long)f.header.pose_id(), outDir.c_str(), name,
+                f.header.render_ms(), f.header.skipped_pose_ids_size());
+    std::fflush(stdout);
+  });
+  writer.join();
+  check(rw->Finish(), "RenderLive");
+  std::printf("hvr live: %zu frames, %zu poses skipped (newest pose wins)\n", n, skipped);
+  return 0;
+}
+
+int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
+                      const RemoteRender& r) {
+  auto stub = stubFor(server);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, 30);
+  auto show = [](const pb::Appearance& a) { std::printf("%s avatar=%s edit=%s\n", a.id().c_str(), a.avatar().c_str(), a.edit().ShortDebugString().c_str()); };
+  if (verb == "create") {
+    pb::CreateAppearanceRequest q;
+    q.set_avatar(avatar);
+    fillEdit(editJsonFromFlags(r), q.mutable_edit());
+    pb::Appearance a;
+    check(stub->CreateAppearance(&ctx, q, &a), "CreateAppearance");
+    show(a);
+  } else if (verb == "list") {
+    pb::ListAppearancesRequest q;
+    q.set_avatar(avatar);
+    pb::ListAppearancesResponse resp;
+    check(stub->ListAppearances(&ctx, q, &resp), "ListAppearances");
+    for (auto& a : resp.appearances()) show(a);
+  } else if (verb == "get") {
+    pb::GetAppearanceRequest q;
+    q.set_id(id);
+    pb::Appearance a;
+    check(stub->GetAppearance(&ctx, q, &a), "GetAppearance");
+    show(a);
+  } else if (verb == "delete") {
+    pb::DeleteAppearanceRequest q;
+    q.set_id(id);
+    pb::DeleteAppearanceResponse resp;
+    check(stub->DeleteAppearance(&ctx, q, &resp), "DeleteAppearance");
+    std::printf("deleted %s\n", id.c_str());
+  } else {
+    fail("appearance verb '", verb, "', expected create, list, get or delete");
+  }
+  return 0;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Batch jobs.
+namespace {
+
+struct JobFrame {
+  size_t index, pose, camera, appearance;
+};
+
+uint32_t crcOf(const std::vector<uint8_t>& b) { return uint32_t(crc32(0, b.data(), uInt(b.size()))); }
+
+}  // namespace
+
+int runBatch(const BatchOptions& o) {
+  std::ifstream jf(o.job);
+  if (!jf) fail("cannot open job file '", o.job, "'");
+  nlohmann::json job;
+  try { job = nlohmann::json::parse(jf); } catch (const std::exception& e) { fail(o.job, ": not valid JSON: ", e.what()); }
+  auto base = std::filesystem::path(o.job).parent_path();
+  auto rel = [&](const std::string& p) { return std::filesystem::path(p).is_absolute() || base.empty() ? p : (base / p).string(); };
+  if (!job.contains("avatar")) fail(o.job, ": missing field 'avatar' (a server avatar name, or a file path for local rendering)");
+  const std::string avatar = job["avatar"].get<std::string>();
+  std::vector<std::string> servers = job.value("servers", std::vector<std::string>{});
+  std::vector<HandPose> poses;
+  if (job.contains("poses_file")) poses = readPoses(rel(job["poses_file"].get<std::string>()));
+  if (job.contains("poses"))
+    for (size_t i = 0; i < job["poses"].size(); ++i) poses.push_back(HandPose::fromJson(job["poses"][i].dump(), o.job + ": poses[" + std::to_string(i) + "]"));
+  if (poses.empty()) fail(o.job, ": no poses ('poses' or 'poses_file')");
+  std::vector<std::optional<Camera>> cameras;
+  if (job.contains("cameras"))
+    for (size_t i = 0; i < job["cameras"].size(); ++i) cameras.push_back(Camera::fromJson(job["cameras"][i].dump(), o.job + ": cameras[" + std::to_string(i) + "]"));
+  if (cameras.empty()) cameras.push_back(std::nullopt);
+  std::vector<nlohmann::json> apps = job.value("appearances", std::vector<nlohmann::json>{});
+  if (apps.empty()) apps.push_back(nlohmann::json::object());
+  const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
+  const std::string sampling = job.value("sampling", std::string("reference"));
+  const int size = job.value("size", 256), samples = job.value("samples", 0);
+  const uint64_t seed = job.value("seed", uint64_t(0));
+  // Shard.
+  int shard = o.shard, shards = o.shards;
+  if (shards <= 0) {
+    const char* ci = std::getenv("JOB_COMPLETION_INDEX");
+    const char* cc = std::getenv("JOB_COMPLETION_COUNT");
+    shard = ci ? std::atoi(ci) : 0;
+    shards = cc ? std::atoi(cc) : 1;
+    if (ci && !cc) fail("JOB_COMPLETION_INDEX is set but JOB_COMPLETION_COUNT is not");
+  }
+  if (shards < 1 || shard < 0 || shard >= shards) fail("shard ", shard, "/", shards, " is invalid (expected 0 <= i < n)");
+  std::vector<JobFrame> all, mine;
+  for (size_t p = 0; p < poses.size(); ++p)
+    for (size_t c = 0; c < cameras.size(); ++c)
+      for (size_t a = 0; a < apps.size(); ++a) all.push_back({all.size(), p, c, a});
+  for (auto& f : all)
+    if (int(f.index % size_t(shards)) == shard) mine.push_back(f);
+  std::filesystem::create_directories(outDir);
+  // Resume: frames whose file exists and matches a manifest line (size + crc32) are complete.
+  std::map<std::string, std::pair<uint64_t, uint32_t>> done;
+  for (auto& e : std::filesystem::directory_iterator(outDir)) {
+    const std::string n = e.path().filename().string();
+    if (n.rfind("manifest", 0) != 0 || e.path().extension() != ".jsonl") continue;
+    std::ifstream mf(e.path());
+    std::string line;
+    while (std::getline(mf, line)) {
+      try {
+        auto j = nlohmann::json::parse(line);
+        done[j["file"].get<std::string>()] = {j["bytes"].get<uint64_t>(), j["crc32"].get<uint32_t>()};
+      } catch (...) {  // a line cut by a kill: that frame is redone
+      }
+    }
+  }
+  auto complete = [&](const std::string& file) {
+    auto it = done.find(file);
+    if (it == done.end()) return false;
+    std::error_code ec;
+    const std::string path = outDir + "/" + file;
+    if (std::filesystem::file_size(path, ec) != it->second.first || ec) return false;
+    return crcOf(readFileBytes(path)) == it->second.second;
+  };
+  std::vector<JobFrame> todo;
+  for (auto& f : mine) {
+    char name[64];
+    std::snprintf(name, sizeof name, "frame_%06zu.exr", f.index);
+    if (!complete(name)) todo.push_back(f);
+  }
+  const std::string manifest = outDir + "/manifest-" + std::to_string(shard) + "-of-" + std::to_string(shards) + ".jsonl";
+  std::ofstream mout(manifest, std::ios::app);
+  if (!o.quiet)
+    std::fprintf(stderr, "hvr batch: %zu frames in the job, shard %d/%d has %zu, %zu already complete, %zu to render (%s)\n", all.size(), shard, shards,
+                 mine.size(), mine.size() - todo.size(), todo.size(), servers.empty() ? "local" : ("servers: " + std::to_string(servers.size())).c_str());
+  // Renderers.
+  std::unique_ptr<Avatar> local;
+  std::unique_ptr<FrameCache> cache;
+  std::vector<std::unique_ptr<pb::HandRenderer::Stub>> stubs;
+  if (servers.empty()) {
+    local = std::make_unique<Avatar>(Avatar::load(rel(avatar)));
+    cache = std::make_unique<FrameCache>(4);
+  } else {
+    for (auto& s : servers) stubs.push_back(stubFor(s));
+  }
+  const auto t0 = Clock::now();
+  size_t rendered = 0;
+  for (size_t k = 0; k < todo.size(); ++k) {
+    if (o.maxFrames >= 0 && int(rendered) >= o.maxFrames) break;
+    const JobFrame& f = todo[k];
+    RemoteRender rr;
+    rr.sampling = sampling;
+    rr.samples = samples;
+    rr.seed = seed;
+    rr.size = size;
+    pb::RenderRequest q;
+    q.set_avatar(avatar);
+    pb::Frame* fr = q.mutable_frame();
+    fillPose(poses[f.pose], fr->mutable_pose());
+    if (cameras[f.camera]) fillCamera(*cameras[f.camera], fr->mutable_camera());
+    fr->set_size(uint32_t(size));
+    *q.mutable_options() = makeOptions(rr);
+    fillEdit(apps[f.appearance], q.mutable_options()->mutable_edit());
+    std::vector<uint8_t> bytes;
+    if (!stubs.empty()) {
+      auto& stub = stubs[k % stubs.size()];  // client-side round-robin
+      grpc::ClientContext ctx;
+      setDeadline(&ctx, job.value("deadline", 600.0));
+      auto rd = stub->Render(&ctx, q);
+      auto frames = receive(rd.get());
+      check(rd->Finish(), "Render of frame " + std::to_string(f.index) + " on " + servers[k % stubs.size()]);
+      bytes = std::move(frames.at(0).bytes);
+    } else {
+      FrameInput in;
+      const HandPose& p = poses[f.pose];
+      for (int i = 0; i < 45; ++i) in.pose45[i] = p.hand[size_t(i)];
+      in.root = p.global_orient;
+      in.seed = seed;
+      auto fs = cache->get(*local, in);
+      NeuralRenderParams np;
+      np.sampling = sampling == "fast" ? Sampling::Fast : Sampling::Reference;
+      if (samples) np.fastSamples = samples;
+      if (cameras[f.camera]) {
+        const Camera& c = *cameras[f.camera];
+        np.cam.K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
+        np.cam.R = c.R;
+        np.cam.T = c.t * local->cfg.scale;
+        np.cam.width = c.width;
+        np.cam.height = c.height;
+        np.Th = p.transl * local->cfg.scale;
+      } else {
+        autoFrame(*fs, size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
+      }
+      pb::Edit e;
+      fillEdit(apps[f.appearance], &e);
+      np.edit.lightScale = e.light_scale() == 0 ? 1.f : e.light_scale();
+      if (e.albedo_shift_size() == 3) np.edit.albedoShift = Vec3f(e.albedo_shift(0), e.albedo_shift(1), e.albedo_shift(2));
+      if (e.albedo_target_mean_size() == 3) np.edit.albedoTargetMean = Vec3f(e.albedo_target_mean(0), e.albedo_target_mean(1), e.albedo_target_mean(2));
+      np.edit.albedoClamp = e.albedo_clamp();
+      for (uint32_t b : e.shadow_bones()) np.edit.shadowMask = uint16_t(np.edit.shadowMask | (1u << b));
+      NeuralFrame out = renderNeural(*local, *fs, np);
+      out.image.attributes["avatar"] = local->cfg.name;
+      bytes = encodeExr(out.image, ExrCompression::Piz);
+    }
+    char name[64];
+    std::snprintf(name, sizeof name, "frame_%06zu.exr", f.index);
+    writeFileAtomic(outDir + "/" + name, bytes.data(), bytes.size());
+    nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)},
+                           {"pose", f.pose}, {"camera", f.camera}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
+    mout << line.dump() << "\n";
+    mout.flush();
+    ++rendered;
+    if (!o.quiet) {
+      const double s = std::chrono::duration<double>(Clock::now() - t0).count();
+      const double fps = double(rendered) / std::max(s, 1e-9);
+      const size_t total = todo.size(), bar = 30, fill = total ? bar * (k + 1) / total : bar;
+      std::fprintf(stderr, "\r[%s%s] %zu/%zu frames  %.2f fps  ETA %.0f s ", std::string(fill, '#').c_str(), std::string(bar - fill, '.').c_str(), k + 1,
+                   total, fps, double(total - k - 1) / std::max(fps, 1e-9));
+    }
+  }
+  if (!o.quiet) std::fprintf(stderr, "\nhvr batch: rendered %zu frames -> %s (manifest %s)\n", rendered, outDir.c_str(), manifest.c_str());
+  return 0;
+}
+
+}  // namespace hvr::client

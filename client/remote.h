@@ -1,0 +1,43 @@
+// The hvr client's remote side: requests to hvr-server (render, sequence, live, appearances) and
+// batch jobs (local or against servers), with atomic outputs, a manifest, resume and sharding.
+#pragma once
+#include <map>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+namespace hvr::client {
+
+struct RemoteRender {
+  std::string server, avatar, pose, camera, out, sampling = "reference", appearance, encoding = "piz";
+  int size = 256, samples = 0;
+  float distance = 0.5f, lightScale = 1.f;
+  uint64_t seed = 0;
+  std::string albedoShift, albedoTarget, shadowBones;
+  bool albedoClamp = false, boneOccupancy = false, half = false;
+  std::vector<std::string> layers;
+  double deadline = 300;
+};
+
+int remoteRender(const RemoteRender& r);
+// poses: a JSON array of pose objects, or JSON lines.
+int remoteSequence(const RemoteRender& r, const std::string& posesFile, const std::string& outDir);
+// Pose JSON lines on stdin -> frames in outDir (frame_<pose id>.exr); prints skipped poses.
+int remoteLive(const RemoteRender& r, const std::string& outDir);
+int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
+                      const RemoteRender& edit);
+
+struct BatchOptions {
+  std::string job;
+  int shard = -1, shards = 0;  // from --shard i/n; else JOB_COMPLETION_INDEX / JOB_COMPLETION_COUNT; else 0/1
+  bool quiet = false;
+  int maxFrames = -1;           // stop after rendering this many (tests: simulate a kill)
+};
+int runBatch(const BatchOptions& o);
+
+// Edit JSON {"light_scale", "albedo_shift", "albedo_target", "albedo_clamp", "shadow_bones"} -> the
+// flags' comma strings (shared by CLI and jobs).
+nlohmann::json editJsonFromFlags(const RemoteRender& r);
+
+}  // namespace hvr::client
