@@ -174,7 +174,7 @@ Status HandRendererService::admit(std::unique_ptr<Admission>* a) {
     return Status(StatusCode::RESOURCE_EXHAUSTED, "server busy: " + std::to_string(opt_.maxConcurrent) +
                                                       " renders in flight (max concurrent renders); retry later");
   }
-  *a = std::make_unique<Admission>(Admission{&inflight_});
+  a->reset(new Admission{&inflight_});  // constructed in place: its destructor releases the slot once
   return Status::OK;
 }
 

@@ -49,3 +49,9 @@ if(HVR_CLANGXX)
   set_tests_properties(fuzz.smoke PROPERTIES ENVIRONMENT "HVR_NO_SETUP=1;HVR_FUZZ_BUILD_DIR=${PROJECT_BINARY_DIR}/fuzz"
                        TIMEOUT 1200 RUN_SERIAL TRUE)
 endif()
+
+# Service tests (in process, loopback) on the fixture avatar.
+add_executable(hvr_tests_service test_service.cpp)
+target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib GTest::gtest_main Imath::Imath)
+target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
+gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar)
