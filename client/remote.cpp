@@ -458,13 +458,24 @@ int runBatch(const BatchOptions& o) {
     fillEdit(apps[f.appearance], q.mutable_options()->mutable_edit());
     std::vector<uint8_t> bytes;
     if (!stubs.empty()) {
-      auto& stub = stubs[k % stubs.size()];  // client-side round-robin
-      grpc::ClientContext ctx;
-      setDeadline(&ctx, job.value("deadline", 600.0));
-      auto rd = stub->Render(&ctx, q);
-      auto frames = receive(rd.get());
-      check(rd->Finish(), "Render of frame " + std::to_string(f.index) + " on " + servers[k % stubs.size()]);
-      bytes = std::move(frames.at(0).bytes);
+      // Client-side round-robin (offset by the shard); a busy or draining server is retried on the
+      // next one with exponential backoff.
+      grpc::Status st;
+      for (int attempt = 0;; ++attempt) {
+        const size_t si = (k + size_t(shard) + size_t(attempt)) % stubs.size();
+        grpc::ClientContext ctx;
+        setDeadline(&ctx, job.value("deadline", 600.0));
+        auto rd = stubs[si]->Render(&ctx, q);
+        auto frames = receive(rd.get());
+        st = rd->Finish();
+        if (st.ok()) {
+          bytes = std::move(frames.at(0).bytes);
+          break;
+        }
+        const bool retry = st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED || st.error_code() == grpc::StatusCode::UNAVAILABLE;
+        if (!retry || attempt >= 60) check(st, "Render of frame " + std::to_string(f.index) + " on " + servers[si]);
+        std::this_thread::sleep_for(std::chrono::milliseconds(std::min(2000, 20 << std::min(attempt, 7))));
+      }
     } else {
       FrameInput in;
       const HandPose& p = poses[f.pose];

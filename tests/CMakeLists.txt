@@ -55,3 +55,9 @@ add_executable(hvr_tests_service test_service.cpp)
 target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar)
+add_test(NAME service.python_client
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_client.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/avatar/avatar.safetensors)
+add_test(NAME service.batch_two_servers_three_shards
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_batch.py ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
+set_tests_properties(service.python_client service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)

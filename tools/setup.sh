@@ -20,7 +20,7 @@ packages=(
   nlohmann-json3-dev libcli11-dev libtinygltf-dev
   libgtest-dev libgmock-dev libbenchmark-dev
 )
-test_packages=(python3-numpy python3-torch python3-scipy libopenblas0-pthread)
+test_packages=(python3-numpy python3-torch python3-scipy libopenblas0-pthread python3-grpcio python3-protobuf clang)
 
 need=()
 want=("${packages[@]}")

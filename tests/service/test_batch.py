@@ -1,0 +1,103 @@
+#!/usr/bin/python3
+"""Batch jobs against two hvr-server processes on loopback: a job split across them and across 3
+shards is complete with no duplicates; a job killed half-way resumes without re-rendering finished
+frames; JOB_COMPLETION_INDEX/COUNT select shards for local rendering. Usage: test_batch.py BIN_DIR FIXTURE_AVATAR"""
+import glob
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import start_server, stop  # noqa: E402
+
+bin_dir, avatar = sys.argv[1], sys.argv[2]
+hvr = os.path.join(bin_dir, "client", "hvr")
+work = tempfile.mkdtemp(prefix="hvr-batch-")
+avatars = os.path.join(work, "avatars")
+os.makedirs(avatars)
+shutil.copy(avatar, os.path.join(avatars, "synth.avatar.safetensors"))
+servers = [start_server(bin_dir, avatars, ["--quiet"]) for _ in range(2)]
+failures = []
+
+
+def check(cond, msg):
+    print(("ok   " if cond else "FAIL ") + msg)
+    if not cond:
+        failures.append(msg)
+
+
+def manifest_lines(out):
+    lines = []
+    for f in glob.glob(os.path.join(out, "manifest-*.jsonl")):
+        for line in open(f):
+            try:
+                lines.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return lines
+
+
+try:
+    poses = [{"hand_pose": [0.1 * ((i + k) % 4) for k in range(45)], "global_orient": [0.1, 1.5, 0.1]} for i in range(4)]
+    job = {"avatar": "synth", "servers": [s[1] for s in servers], "poses": poses,
+           "appearances": [{}, {"light_scale": 1.5}], "size": 20, "sampling": "fast", "output_dir": "out1"}
+    jpath = os.path.join(work, "job.json")
+    json.dump(job, open(jpath, "w"))
+    procs = [subprocess.Popen([hvr, "batch", jpath, "--shard", f"{i}/3", "--quiet"]) for i in range(3)]
+    codes = [p.wait() for p in procs]
+    check(codes == [0, 0, 0], f"3 shards exit 0 ({codes})")
+    out1 = os.path.join(work, "out1")
+    files = sorted(os.path.basename(f) for f in glob.glob(os.path.join(out1, "frame_*.exr")))
+    check(files == [f"frame_{i:06d}.exr" for i in range(8)], f"all 8 frames present ({len(files)})")
+    lines = manifest_lines(out1)
+    frames = [l["frame"] for l in lines]
+    check(sorted(frames) == list(range(8)), f"each frame rendered exactly once across shards ({sorted(frames)})")
+    check({l["shard"] for l in lines} == {0, 1, 2}, "every shard contributed")
+    # Kill half-way, then resume.
+    job["output_dir"] = "out2"
+    json.dump(job, open(jpath, "w"))
+    out2 = os.path.join(work, "out2")
+    p = subprocess.Popen([hvr, "batch", jpath, "--quiet"])
+    while len(manifest_lines(out2)) < 3 and p.poll() is None:
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    before = {os.path.basename(f): os.stat(f).st_mtime_ns for f in glob.glob(os.path.join(out2, "frame_*.exr"))}
+    done_before = len(manifest_lines(out2))
+    check(0 < done_before < 8, f"the killed run completed {done_before} of 8 frames")
+    r = subprocess.run([hvr, "batch", jpath], capture_output=True, text=True)
+    check(r.returncode == 0, "the rerun exits 0")
+    check(f"{done_before} already complete" in r.stderr or f"{len(before)} already complete" in r.stderr, "the rerun reports the finished frames: " + r.stderr.splitlines()[0])
+    after = {os.path.basename(f): os.stat(f).st_mtime_ns for f in glob.glob(os.path.join(out2, "frame_*.exr"))}
+    check(len(after) == 8, "the resumed job is complete")
+    lines = manifest_lines(out2)
+    check(sorted(l["frame"] for l in lines) == list(range(8)), "no frame rendered twice (manifest)")
+    completed = {l["file"] for l in lines[:done_before]}
+    check(all(after[f] == before[f] for f in completed if f in before), "finished frames were not re-rendered")
+    # Local rendering, shards from the Kubernetes Indexed Job variables.
+    local = {"avatar": os.path.join(avatars, "synth.avatar.safetensors"), "poses": poses[:3], "size": 16, "sampling": "fast", "output_dir": "out3"}
+    lpath = os.path.join(work, "local.json")
+    json.dump(local, open(lpath, "w"))
+    for i in range(2):
+        env = dict(os.environ, JOB_COMPLETION_INDEX=str(i), JOB_COMPLETION_COUNT="2")
+        subprocess.run([hvr, "batch", lpath, "--quiet"], env=env, check=True)
+    lines = manifest_lines(os.path.join(work, "out3"))
+    check(sorted(l["frame"] for l in lines) == [0, 1, 2], "JOB_COMPLETION_INDEX/COUNT shards cover the job once")
+    # The same frame rendered locally and on a server decodes to the same pixels.
+    remote = os.path.join(out1, "frame_000002.exr")
+    job2 = dict(local, poses=[poses[1]], size=20, output_dir="out4")
+    json.dump(job2, open(lpath, "w"))
+    subprocess.run([hvr, "batch", lpath, "--quiet"], check=True)
+    d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", remote, os.path.join(work, "out4", "frame_000000.exr")], capture_output=True, text=True)
+    check(d.returncode == 0, "remote and local renders of frame 2 are identical (idiff): " + d.stdout.strip().splitlines()[-1])
+finally:
+    for p, _, _ in servers:
+        stop(p)
+    shutil.rmtree(work, ignore_errors=True)
+print(f"{len(failures)} failure(s)")
+sys.exit(1 if failures else 0)
