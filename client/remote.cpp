@@ -19,6 +19,7 @@
 #include "core/camera.h"
 #include "core/error.h"
 #include "core/frame_cache.h"
+#include "core/interhand.h"
 #include "core/neural_render.h"
 #include "core/pose.h"
 #include "hvr/v1/hvr.grpc.pb.h"
@@ -345,7 +346,18 @@ int appearanceCommand(const std::string& server, const std::string& verb, const 
 namespace {
 
 struct JobFrame {
-  size_t index, pose, camera, appearance;
+  size_t index, pose, camera, appearance;  // pose = item index
+};
+
+struct Item {
+  Eigen::Matrix<float, 45, 1> pose45 = Eigen::Matrix<float, 45, 1>::Zero();
+  Vec3f root = Vec3f::Zero(), transl = Vec3f::Zero(), t = Vec3f::Zero();  // metres
+  bool camera = false;
+  Mat3f K = Mat3f::Identity(), R = Mat3f::Identity();
+  int width = 256, height = 256;
+  std::optional<std::pair<Vec3f, Vec3f>> box;  // world metres
+  size_t pose = 0, cam = 0;
+  std::string source;
 };
 
 uint32_t crcOf(const std::vector<uint8_t>& b) { return uint32_t(crc32(0, b.data(), uInt(b.size()))); }
@@ -362,15 +374,67 @@ int runBatch(const BatchOptions& o) {
   if (!job.contains("avatar")) fail(o.job, ": missing field 'avatar' (a server avatar name, or a file path for local rendering)");
   const std::string avatar = job["avatar"].get<std::string>();
   std::vector<std::string> servers = job.value("servers", std::vector<std::string>{});
-  std::vector<HandPose> poses;
-  if (job.contains("poses_file")) poses = readPoses(rel(job["poses_file"].get<std::string>()));
-  if (job.contains("poses"))
-    for (size_t i = 0; i < job["poses"].size(); ++i) poses.push_back(HandPose::fromJson(job["poses"][i].dump(), o.job + ": poses[" + std::to_string(i) + "]"));
-  if (poses.empty()) fail(o.job, ": no poses ('poses' or 'poses_file')");
-  std::vector<std::optional<Camera>> cameras;
-  if (job.contains("cameras"))
-    for (size_t i = 0; i < job["cameras"].size(); ++i) cameras.push_back(Camera::fromJson(job["cameras"][i].dump(), o.job + ": cameras[" + std::to_string(i) + "]"));
-  if (cameras.empty()) cameras.push_back(std::nullopt);
+  // Items: poses x cameras, or the frames of an InterHand2.6M capture.
+  const float scale = job.value("scale", 10.f);
+  std::vector<Item> items;
+  if (job.contains("interhand")) {
+    const auto& ih = job["interhand"];
+    InterHandOptions io;
+    io.annotations = rel(ih.at("annotations").get<std::string>());
+    io.split = ih.value("split", std::string("test"));
+    io.subject = ih.value("subject", std::string());
+    io.camera = ih.value("camera", std::string());
+    io.every = ih.value("every", 1);
+    io.size = job.value("size", 256);
+    io.scale = scale;
+    if (!ih.contains("mano")) fail(o.job, ": interhand needs 'mano' (your MANO_RIGHT imported with hvr import mano) for hands_mean, Th and the ray box");
+    HandModel mano = HandModel::load(rel(ih["mano"].get<std::string>()));
+    for (auto& f : loadInterHand(io, mano)) {
+      Item it;
+      it.pose45 = f.input.pose45;
+      it.root = f.input.root;
+      it.camera = true;
+      it.K = f.params.cam.K;
+      it.width = f.params.cam.width;
+      it.height = f.params.cam.height;
+      it.transl = f.params.Th / scale;
+      it.box = std::make_pair(Vec3f(f.params.rayBox->first / scale), Vec3f(f.params.rayBox->second / scale));
+      it.source = f.fileName;
+      it.pose = items.size();
+      items.push_back(it);
+    }
+    if (items.empty()) fail(o.job, ": no InterHand frames matched (right hand with MANO parameters)");
+  } else {
+    std::vector<HandPose> poses;
+    if (job.contains("poses_file")) poses = readPoses(rel(job["poses_file"].get<std::string>()));
+    if (job.contains("poses"))
+      for (size_t i = 0; i < job["poses"].size(); ++i) poses.push_back(HandPose::fromJson(job["poses"][i].dump(), o.job + ": poses[" + std::to_string(i) + "]"));
+    if (poses.empty()) fail(o.job, ": no poses ('poses', 'poses_file' or 'interhand')");
+    std::vector<std::optional<Camera>> cameras;
+    if (job.contains("cameras"))
+      for (size_t i = 0; i < job["cameras"].size(); ++i) cameras.push_back(Camera::fromJson(job["cameras"][i].dump(), o.job + ": cameras[" + std::to_string(i) + "]"));
+    if (cameras.empty()) cameras.push_back(std::nullopt);
+    for (size_t p = 0; p < poses.size(); ++p)
+      for (size_t c = 0; c < cameras.size(); ++c) {
+        Item it;
+        if (poses[p].hand.size() != 45) fail(o.job, ": poses[", p, "] needs 45 'hand_pose' values");
+        for (int i = 0; i < 45; ++i) it.pose45[i] = poses[p].hand[size_t(i)];
+        it.root = poses[p].global_orient;
+        it.transl = poses[p].transl;
+        if (cameras[c]) {
+          const Camera& cm = *cameras[c];
+          it.camera = true;
+          it.K << cm.fx, 0, cm.cx, 0, cm.fy, cm.cy, 0, 0, 1;
+          it.R = cm.R;
+          it.t = cm.t;
+          it.width = cm.width;
+          it.height = cm.height;
+        }
+        it.pose = p;
+        it.cam = c;
+        items.push_back(it);
+      }
+  }
   std::vector<nlohmann::json> apps = job.value("appearances", std::vector<nlohmann::json>{});
   if (apps.empty()) apps.push_back(nlohmann::json::object());
   const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
@@ -388,9 +452,8 @@ int runBatch(const BatchOptions& o) {
   }
   if (shards < 1 || shard < 0 || shard >= shards) fail("shard ", shard, "/", shards, " is invalid (expected 0 <= i < n)");
   std::vector<JobFrame> all, mine;
-  for (size_t p = 0; p < poses.size(); ++p)
-    for (size_t c = 0; c < cameras.size(); ++c)
-      for (size_t a = 0; a < apps.size(); ++a) all.push_back({all.size(), p, c, a});
+  for (size_t i = 0; i < items.size(); ++i)
+    for (size_t ap = 0; ap < apps.size(); ++ap) all.push_back({all.size(), i, 0, ap});
   for (auto& f : all)
     if (int(f.index % size_t(shards)) == shard) mine.push_back(f);
   std::filesystem::create_directories(outDir);
@@ -448,11 +511,24 @@ int runBatch(const BatchOptions& o) {
     rr.samples = samples;
     rr.seed = seed;
     rr.size = size;
+    const Item& it = items[f.pose];
     pb::RenderRequest q;
     q.set_avatar(avatar);
     pb::Frame* fr = q.mutable_frame();
-    fillPose(poses[f.pose], fr->mutable_pose());
-    if (cameras[f.camera]) fillCamera(*cameras[f.camera], fr->mutable_camera());
+    for (int i = 0; i < 45; ++i) fr->mutable_pose()->add_hand_pose(it.pose45[i]);
+    for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_global_orient(it.root[i]);
+    for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_transl(it.transl[i]);
+    if (it.camera) {
+      auto* c = fr->mutable_camera();
+      c->set_fx(it.K(0, 0)); c->set_fy(it.K(1, 1)); c->set_cx(it.K(0, 2)); c->set_cy(it.K(1, 2));
+      c->set_width(uint32_t(it.width)); c->set_height(uint32_t(it.height));
+      for (int i = 0; i < 9; ++i) c->add_rotation(it.R(i / 3, i % 3));
+      for (int i = 0; i < 3; ++i) c->add_translation(it.t[i]);
+    }
+    if (it.box) {
+      for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->first[i]);
+      for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->second[i]);
+    }
     fr->set_size(uint32_t(size));
     *q.mutable_options() = makeOptions(rr);
     fillEdit(apps[f.appearance], q.mutable_options()->mutable_edit());
@@ -478,25 +554,24 @@ int runBatch(const BatchOptions& o) {
       }
     } else {
       FrameInput in;
-      const HandPose& p = poses[f.pose];
-      for (int i = 0; i < 45; ++i) in.pose45[i] = p.hand[size_t(i)];
-      in.root = p.global_orient;
+      in.pose45 = it.pose45;
+      in.root = it.root;
       in.seed = seed;
       auto fs = cache->get(*local, in);
       NeuralRenderParams np;
       np.sampling = sampling == "fast" ? Sampling::Fast : Sampling::Reference;
       if (samples) np.fastSamples = samples;
-      if (cameras[f.camera]) {
-        const Camera& c = *cameras[f.camera];
-        np.cam.K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
-        np.cam.R = c.R;
-        np.cam.T = c.t * local->cfg.scale;
-        np.cam.width = c.width;
-        np.cam.height = c.height;
-        np.Th = p.transl * local->cfg.scale;
+      if (it.camera) {
+        np.cam.K = it.K;
+        np.cam.R = it.R;
+        np.cam.T = it.t * local->cfg.scale;
+        np.cam.width = it.width;
+        np.cam.height = it.height;
+        np.Th = it.transl * local->cfg.scale;
       } else {
         autoFrame(*fs, size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
       }
+      if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
       pb::Edit e;
       fillEdit(apps[f.appearance], &e);
       np.edit.lightScale = e.light_scale() == 0 ? 1.f : e.light_scale();
@@ -511,8 +586,9 @@ int runBatch(const BatchOptions& o) {
     char name[64];
     std::snprintf(name, sizeof name, "frame_%06zu.exr", f.index);
     writeFileAtomic(outDir + "/" + name, bytes.data(), bytes.size());
-    nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)},
-                           {"pose", f.pose}, {"camera", f.camera}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
+    nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)}, {"pose", it.pose},
+                           {"camera", it.cam}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
+    if (!it.source.empty()) line["source"] = it.source;
     mout << line.dump() << "\n";
     mout.flush();
     ++rendered;

@@ -18,6 +18,7 @@ add_library(hvr_core STATIC
   neural_render.cpp
   mano_import.cpp
   official_import.cpp
+  interhand.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core

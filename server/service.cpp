@@ -251,6 +251,13 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
     if (c.translation_size() == 3) np.cam.T = Vec3f(c.translation(0), c.translation(1), c.translation(2)) * av.cfg.scale;
     if (p.transl_size() == 3) np.Th = Vec3f(p.transl(0), p.transl(1), p.transl(2)) * av.cfg.scale;
     rf->autoFrame = false;
+    if (f.ray_box_size() != 0) {
+      if (f.ray_box_size() != 6 || !finiteAll(f.ray_box()))
+        return Status(StatusCode::INVALID_ARGUMENT, field + ".ray_box has " + std::to_string(f.ray_box_size()) + " values, expected 6 finite (min xyz, max xyz)");
+      const Vec3f lo(f.ray_box(0), f.ray_box(1), f.ray_box(2)), hi(f.ray_box(3), f.ray_box(4), f.ray_box(5));
+      if (!(lo.array() < hi.array()).all()) return Status(StatusCode::INVALID_ARGUMENT, field + ".ray_box min must be below max on every axis");
+      np.rayBox = std::make_pair(Vec3f(lo * av.cfg.scale), Vec3f(hi * av.cfg.scale));
+    }
   } else {
     rf->size = f.size() ? int(f.size()) : 256;
     if (rf->size > opt_.maxImageSide)

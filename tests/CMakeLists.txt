@@ -9,6 +9,7 @@ add_executable(hvr_tests
   test_default_hand.cpp
   test_mesh_render.cpp
   test_conformance.cpp
+  test_interhand.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests PRIVATE
@@ -59,5 +60,7 @@ add_test(NAME service.python_client
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_client.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
 add_test(NAME service.batch_two_servers_three_shards
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_batch.py ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
-set_tests_properties(service.python_client service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_batch.py ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors
+          ${HVR_FIXTURES}/import/MANO_RIGHT.pkl)
+set_tests_properties(service.python_client PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED "avatar;import" TIMEOUT 600)

@@ -95,6 +95,33 @@ try:
     subprocess.run([hvr, "batch", lpath, "--quiet"], check=True)
     d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", remote, os.path.join(work, "out4", "frame_000000.exr")], capture_output=True, text=True)
     check(d.returncode == 0, "remote and local renders of frame 2 are identical (idiff): " + d.stdout.strip().splitlines()[-1])
+    # InterHand2.6M input (synthetic JSON in that schema, the synthetic MANO-shaped pickle imported).
+    mano_pkl = sys.argv[3] if len(sys.argv) > 3 else ""
+    if mano_pkl:
+        mano = os.path.join(work, "mano_right.hand.safetensors")
+        subprocess.run([hvr, "import", "mano", mano_pkl, "-o", mano], check=True, capture_output=True)
+        ann = os.path.join(work, "annotations")
+        os.makedirs(ann)
+        images, annots, j3d, mp = [], [], {"0": {}}, {"0": {}}
+        for i in range(3):
+            images.append({"id": i, "file_name": f"Capture0/ROM03_RT_No_Occlusion/cam400262/image{1000 + i}.jpg", "width": 334, "height": 512,
+                           "capture": 0, "camera": "400262", "frame_idx": 1000 + i})
+            annots.append({"image_id": i, "bbox": [120, 180, 100, 110], "hand_type": "right", "joint_valid": [1] * 42})
+            wc = [[0, 0, 0]] * 42
+            wc[20] = [5.0 * i, 0.0, 0.0]
+            j3d["0"][str(1000 + i)] = {"world_coord": wc}
+            mp["0"][str(1000 + i)] = {"right": {"pose": [0.05 * ((k + i) % 7) for k in range(48)], "shape": [0.0] * 10, "trans": [0, 0, 0]}, "left": None}
+        cams = {"0": {"campos": {"400262": [0, 0, -600]}, "camrot": {"400262": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
+                      "focal": {"400262": [1000, 1000]}, "princpt": {"400262": [167, 256]}}}
+        for name, obj in (("data", {"images": images, "annotations": annots}), ("camera", cams), ("joint_3d", j3d), ("MANO_NeuralAnnot", mp)):
+            json.dump(obj, open(os.path.join(ann, f"InterHand2.6M_test_{name}.json"), "w"))
+        ihjob = {"avatar": "synth", "servers": [servers[0][1]], "interhand": {"annotations": "annotations", "mano": mano, "subject": "Capture0/ROM03"},
+                 "size": 24, "output_dir": "out5"}
+        json.dump(ihjob, open(lpath, "w"))
+        r = subprocess.run([hvr, "batch", lpath, "--quiet"], capture_output=True, text=True)
+        check(r.returncode == 0, "InterHand batch job exits 0 " + r.stderr[-300:])
+        lines = manifest_lines(os.path.join(work, "out5"))
+        check(sorted(l.get("source", "") for l in lines) == [im["file_name"] for im in images], "one frame per InterHand annotation, named in the manifest")
 finally:
     for p, _, _ in servers:
         stop(p)

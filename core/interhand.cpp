@@ -1,0 +1,103 @@
+#include "core/interhand.h"
+
+#include <Eigen/Geometry>
+#include <fstream>
+#include <map>
+#include <nlohmann/json.hpp>
+
+#include "core/error.h"
+
+namespace hvr {
+
+namespace {
+nlohmann::json readJson(const std::string& path) {
+  std::ifstream f(path);
+  if (!f) fail("InterHand: cannot open '", path, "'");
+  try {
+    return nlohmann::json::parse(f);
+  } catch (const std::exception& e) {
+    fail(path, ": not valid JSON: ", e.what());
+  }
+}
+Vec3f aaOf(const Mat3f& R) {
+  Eigen::AngleAxisf aa(R);
+  return aa.axis() * aa.angle();
+}
+}  // namespace
+
+std::vector<InterHandFrame> loadInterHand(const InterHandOptions& o, const HandModel& mano) {
+  const std::string pre = o.annotations + "/InterHand2.6M_" + o.split + "_";
+  const nlohmann::json data = readJson(pre + "data.json"), cams = readJson(pre + "camera.json"), j3d = readJson(pre + "joint_3d.json"),
+                       mano_j = readJson(pre + "MANO_NeuralAnnot.json");
+  std::map<int64_t, nlohmann::json> images;
+  for (auto& im : data.at("images")) images[im.at("id").get<int64_t>()] = im;
+  std::vector<InterHandFrame> out;
+  int kept = 0;
+  for (auto& an : data.at("annotations")) {
+    const int64_t iid = an.at("image_id").get<int64_t>();
+    if (!images.count(iid)) fail(pre, "data.json: annotation for unknown image id ", iid);
+    const auto& im = images[iid];
+    const std::string file = im.at("file_name").get<std::string>();
+    if (!o.subject.empty() && file.find(o.subject) == std::string::npos) continue;
+    if (an.value("hand_type", std::string()) != "right") continue;
+    const std::string cap = std::to_string(im.at("capture").get<int64_t>()), cam = im.at("camera").get<std::string>();
+    const std::string fidx = std::to_string(im.at("frame_idx").get<int64_t>());
+    if (!o.camera.empty() && cam != o.camera) continue;
+    if (!mano_j.contains(cap) || !mano_j[cap].contains(fidx) || mano_j[cap][fidx].at("right").is_null()) continue;
+    if (kept++ % std::max(1, o.every)) continue;
+    const auto& mp = mano_j[cap][fidx]["right"];
+    auto pose = mp.at("pose").get<std::vector<float>>();
+    auto shape = mp.at("shape").get<std::vector<float>>();
+    if (pose.size() != 48) fail(file, ": MANO pose has ", pose.size(), " values, expected 48");
+    const auto& c = cams.at(cap);
+    Mat3f camrot;
+    auto cr = c.at("camrot").at(cam);
+    for (int i = 0; i < 3; ++i)
+      for (int k = 0; k < 3; ++k) camrot(i, k) = cr.at(size_t(i)).at(size_t(k)).get<float>();
+    auto cp = c.at("campos").at(cam).get<std::vector<float>>();
+    auto focal = c.at("focal").at(cam).get<std::vector<float>>();
+    auto pp = c.at("princpt").at(cam).get<std::vector<float>>();
+    const Vec3f campos(cp.at(0), cp.at(1), cp.at(2));
+    // Pose conventions: flat-relative = mean-relative + hands_mean; root into the camera.
+    InterHandFrame f;
+    f.fileName = file;
+    f.imageId = iid;
+    for (int i = 0; i < 45; ++i) f.input.pose45[i] = pose[size_t(3 + i)] + mano.hands_mean[i];
+    const Mat3f Rw = rodrigues(Vec3f(pose[0], pose[1], pose[2]), 0.f);
+    f.input.root = aaOf(camrot * Rw);
+    // Original MANO with betas and the un-offset pose, centred on joint 4, x scale (frame N).
+    Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
+    P.row(0) = f.input.root.transpose();
+    for (int j = 0; j < 15; ++j) P.row(j + 1) << f.input.pose45[3 * j], f.input.pose45[3 * j + 1], f.input.pose45[3 * j + 2];
+    Eigen::VectorXf b = Eigen::VectorXf::Zero(mano.numBetas());
+    for (int i = 0; i < std::min<int>(int(shape.size()), mano.numBetas()); ++i) b[i] = shape[size_t(i)];
+    HandOutput ho = forwardHand(mano, P, b, Vec3f::Zero());
+    const Vec3f c4 = ho.joints.row(4).transpose();
+    MatX3f V = ho.vertices;
+    MatX3i F = mano.faces;
+    sealMesh(mano.seal_loop, &V, &F);
+    V = ((V.rowwise() - c4.transpose()) * o.scale).eval();
+    const Vec3f wristN = (Vec3f(ho.joints.row(0)) - c4) * o.scale;
+    // Th from InterHand's right wrist (row 20 of the 42 joints), mm -> camera -> network units.
+    auto wc = j3d.at(cap).at(fidx).at("world_coord").at(20).get<std::vector<float>>();
+    const Vec3f wristCam = camrot * (Vec3f(wc.at(0), wc.at(1), wc.at(2)) - campos) * (o.scale / 1000.f);
+    f.params.Th = wristCam - wristN;
+    f.params.rayBox = std::make_pair(Vec3f(V.colwise().minCoeff().transpose()) - Vec3f::Constant(0.01f) + f.params.Th,
+                                     Vec3f(V.colwise().maxCoeff().transpose()) + Vec3f::Constant(0.01f) + f.params.Th);
+    // Crop: sanitised bbox, squared about its centre, x1.3 -> size x size.
+    const float W = im.at("width").get<float>(), H = im.at("height").get<float>();
+    auto bb = an.at("bbox").get<std::vector<float>>();
+    float x1 = std::max(0.f, bb.at(0)), y1 = std::max(0.f, bb.at(1));
+    float x2 = std::min(W - 1, x1 + std::max(0.f, bb.at(2) - 1)), y2 = std::min(H - 1, y1 + std::max(0.f, bb.at(3) - 1));
+    if (!(x2 > x1 && y2 > y1)) continue;  // the reference drops degenerate boxes
+    const float bw = x2 - x1, bh = y2 - y1, cx = x1 + 0.5f * bw, cy = y1 + 0.5f * bh, side = std::max(bw, bh);
+    const float s = float(o.size) / (1.3f * side);
+    f.params.cam.K << s * focal.at(0), 0, s * (pp.at(0) - cx) + 0.5f * float(o.size), 0, s * focal.at(1), s * (pp.at(1) - cy) + 0.5f * float(o.size), 0, 0, 1;
+    f.params.cam.width = f.params.cam.height = o.size;
+    f.params.sampling = Sampling::Reference;
+    out.push_back(f);
+  }
+  return out;
+}
+
+}  // namespace hvr

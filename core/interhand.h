@@ -1,0 +1,34 @@
+// InterHand2.6M input for batch jobs: the four annotation JSONs -> per-frame network inputs with the
+// reference conventions (handavatar-reference.md section 10): hands_mean added (from the user's own
+// MANO model), the root rotated into the camera, Th from the wrist joint, the square bbox x1.3 crop to
+// 256x256 with matching intrinsics, and the ray box from the posed original MANO.
+#pragma once
+#include <string>
+#include <vector>
+
+#include "core/frame_state.h"
+#include "core/hand_model.h"
+#include "core/neural_render.h"
+
+namespace hvr {
+
+struct InterHandOptions {
+  std::string annotations;  // folder with InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json
+  std::string split = "test";
+  std::string subject;      // substring of file_name, e.g. "Capture0/ROM03_RT_No_Occlusion/" (empty = all)
+  std::string camera;       // only this camera id (empty = all)
+  int every = 1;            // keep every n-th frame of the filtered list
+  int size = 256;
+  float scale = 10.f;       // network units per metre (the avatar's scale)
+};
+
+struct InterHandFrame {
+  std::string fileName;
+  int64_t imageId = 0;
+  FrameInput input;            // pose45 flat-relative (without the +0.01), camera-relative root
+  NeuralRenderParams params;   // K (cropped), Th, ray box; reference sampling
+};
+
+std::vector<InterHandFrame> loadInterHand(const InterHandOptions& opt, const HandModel& mano);
+
+}  // namespace hvr

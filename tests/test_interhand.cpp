@@ -1,0 +1,89 @@
+// InterHand2.6M input on a small synthetic fixture in that schema (written here; random numbers).
+#include <gtest/gtest.h>
+
+#include <Eigen/Geometry>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+#include "core/interhand.h"
+#include "tests/synthetic.h"
+
+using namespace hvr;
+
+TEST(InterHand, ReferenceConventions) {
+  const auto dir = std::filesystem::temp_directory_path() / ("hvr-ih-" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  HandModel mano = test::makeSyntheticHand(4);
+  Mat3f camrot = Eigen::AngleAxisf(0.4f, Vec3f(0.2f, 1.f, -0.3f).normalized()).toRotationMatrix();
+  const Vec3f campos(120.f, -40.f, -900.f);  // mm
+  nlohmann::json data = {{"images", nlohmann::json::array()}, {"annotations", nlohmann::json::array()}};
+  nlohmann::json cams, j3d, annot;
+  std::vector<std::vector<float>> poses;
+  for (int i = 0; i < 4; ++i) {
+    nlohmann::json im = {{"id", 10 + i}, {"file_name", "Capture0/ROM03_RT_No_Occlusion/cam400262/image" + std::to_string(1000 + i) + ".jpg"},
+                         {"width", 334}, {"height", 512}, {"capture", 0}, {"camera", "400262"}, {"frame_idx", 1000 + i}};
+    data["images"].push_back(im);
+    data["annotations"].push_back({{"image_id", 10 + i}, {"bbox", {100.0 + i, 150.0, 120.0, 90.0 + 5 * i}},
+                                   {"hand_type", i == 2 ? "left" : "right"}, {"joint_valid", std::vector<int>(42, 1)}});
+    std::vector<float> pose(48);
+    for (int k = 0; k < 48; ++k) pose[size_t(k)] = 0.1f * std::sin(float(k * 7 + i));
+    poses.push_back(pose);
+    std::vector<std::vector<float>> wc(42, std::vector<float>{0, 0, 0});
+    wc[20] = {10.f + i, -20.f, 30.f};  // right wrist, mm (world)
+    j3d["0"][std::to_string(1000 + i)] = {{"world_coord", wc}, {"joint_valid", std::vector<int>(42, 1)}};
+    annot["0"][std::to_string(1000 + i)] =
+        i == 3 ? nlohmann::json{{"right", nullptr}, {"left", nullptr}}
+               : nlohmann::json{{"right", {{"pose", pose}, {"shape", std::vector<float>{0.5f, -0.2f, 0, 0, 0, 0, 0, 0, 0, 0}}, {"trans", {0, 0, 0}}}},
+                                {"left", nullptr}};
+  }
+  std::vector<std::vector<float>> cr(3, std::vector<float>(3));
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) cr[size_t(r)][size_t(c)] = camrot(r, c);
+  cams["0"] = {{"campos", {{"400262", {campos.x(), campos.y(), campos.z()}}}}, {"camrot", {{"400262", cr}}},
+               {"focal", {{"400262", {1200.f, 1190.f}}}}, {"princpt", {{"400262", {167.f, 256.f}}}}};
+  auto write = [&](const char* n, const nlohmann::json& j) { std::ofstream((dir / (std::string("InterHand2.6M_test_") + n)).string()) << j.dump(); };
+  write("data.json", data);
+  write("camera.json", cams);
+  write("joint_3d.json", j3d);
+  write("MANO_NeuralAnnot.json", annot);
+
+  InterHandOptions o;
+  o.annotations = dir.string();
+  o.subject = "Capture0/ROM03_RT_No_Occlusion/";
+  auto frames = loadInterHand(o, mano);
+  ASSERT_EQ(frames.size(), 2u) << "the left hand and the frame without MANO parameters are skipped";
+  for (size_t n = 0; n < frames.size(); ++n) {
+    const InterHandFrame& f = frames[n];
+    const int i = n == 0 ? 0 : 1;
+    const auto& pose = poses[size_t(i)];
+    for (int k = 0; k < 45; ++k) EXPECT_EQ(f.input.pose45[k], pose[size_t(3 + k)] + mano.hands_mean[k]) << "hands_mean added";
+    Mat3f want = camrot * rodrigues(Vec3f(pose[0], pose[1], pose[2]), 0.f);
+    EXPECT_LT((rodrigues(f.input.root, 0.f) - want).cwiseAbs().maxCoeff(), 1e-5f) << "root rotated into the camera";
+    // Th maps the network-frame wrist onto InterHand's wrist in the camera (dm).
+    Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
+    P.row(0) = f.input.root.transpose();
+    for (int j = 0; j < 15; ++j) P.row(j + 1) << f.input.pose45[3 * j], f.input.pose45[3 * j + 1], f.input.pose45[3 * j + 2];
+    Eigen::VectorXf b = Eigen::VectorXf::Zero(10);
+    b[0] = 0.5f;
+    b[1] = -0.2f;
+    HandOutput ho = forwardHand(mano, P, b, Vec3f::Zero());
+    const Vec3f wristN = (Vec3f(ho.joints.row(0)) - Vec3f(ho.joints.row(4))) * 10.f;
+    const Vec3f wristCam = camrot * (Vec3f(10.f + float(i), -20.f, 30.f) - campos) * 0.01f;
+    EXPECT_LT((wristN + f.params.Th - wristCam).norm(), 1e-4f);
+    // Crop: the wrist projects where the full-image camera puts it, mapped by the square 1.3x crop.
+    const float u = 1200.f * wristCam.x() / wristCam.z() + 167.f, v = 1190.f * wristCam.y() / wristCam.z() + 256.f;
+    const float x1 = 100.f + float(i), y1 = 150.f, x2 = x1 + 119.f, y2 = y1 + 89.f + 5.f * float(i);
+    const float side = std::max(x2 - x1, y2 - y1), s = 256.f / (1.3f * side);
+    const Vec3f pc = f.params.cam.K * wristCam;
+    EXPECT_NEAR(pc.x() / pc.z(), s * (u - 0.5f * (x1 + x2)) + 128.f, 2e-3f);
+    EXPECT_NEAR(pc.y() / pc.z(), s * (v - 0.5f * (y1 + y2)) + 128.f, 2e-3f);
+    EXPECT_EQ(f.params.cam.width, 256);
+    // The ray box holds the posed original hand (+Th) with the 0.01 offset.
+    for (Eigen::Index k = 0; k < ho.vertices.rows(); ++k) {
+      const Vec3f p = (Vec3f(ho.vertices.row(k)) - Vec3f(ho.joints.row(4))) * 10.f + f.params.Th;
+      ASSERT_TRUE((p.array() >= f.params.rayBox->first.array() + 0.0099f).all() && (p.array() <= f.params.rayBox->second.array() - 0.0099f).all());
+    }
+  }
+  std::filesystem::remove_all(dir);
+}
