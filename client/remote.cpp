@@ -117,6 +117,8 @@ pb::Frame makeFrame(const HandPose& pose, const std::string& cameraPath, int siz
 std::unique_ptr<pb::HandRenderer::Stub> stubFor(const std::string& server) {
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(8 << 20);
+  // Per-call balancing over every address a name resolves to (a headless Service's pods).
+  args.SetServiceConfigJSON(R"({"loadBalancingConfig": [{"round_robin": {}}]})");
   return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(server, grpc::InsecureChannelCredentials(), args));
 }
 

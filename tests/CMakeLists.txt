@@ -64,3 +64,12 @@ add_test(NAME service.batch_two_servers_three_shards
           ${HVR_FIXTURES}/import/MANO_RIGHT.pkl)
 set_tests_properties(service.python_client PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
 set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED "avatar;import" TIMEOUT 600)
+
+# Deployment: kustomize overlays validated against the Kubernetes schemas, and a local simulation of
+# the Indexed batch Job against servers on loopback.
+add_test(NAME deploy.manifests COMMAND bash ${PROJECT_SOURCE_DIR}/tests/deploy/run_checks.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}/npm)
+set_tests_properties(deploy.manifests PROPERTIES TIMEOUT 600)
+add_test(NAME deploy.simulate_indexed_job
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/deploy/simulate_job.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/avatar/avatar.safetensors)
+set_tests_properties(deploy.simulate_indexed_job PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)

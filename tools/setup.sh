@@ -3,7 +3,8 @@
 #   tools/setup.sh build   install + configure + build (default)
 #   tools/setup.sh demo    ... then render the demo on the embedded default hand -> out/demo.exr, out/demo.png
 #   tools/setup.sh test    ... then run the whole test suite (ctest)
-# Environment: HVR_BUILD_DIR (default build), HVR_JOBS (default nproc), HVR_SANITIZE (e.g. address,undefined).
+# Environment: HVR_BUILD_DIR (default build), HVR_JOBS (default nproc), HVR_SANITIZE (e.g. address,undefined),
+#   HVR_ISA (pinned ISA baseline, default x86-64-v3), HVR_NO_TESTS=1 (build without the test suite).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
@@ -20,7 +21,7 @@ packages=(
   nlohmann-json3-dev libcli11-dev libtinygltf-dev
   libgtest-dev libgmock-dev libbenchmark-dev
 )
-test_packages=(python3-numpy python3-torch python3-scipy libopenblas0-pthread python3-grpcio python3-protobuf clang)
+test_packages=(python3-numpy python3-torch python3-scipy libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml clang)
 
 need=()
 want=("${packages[@]}")
@@ -35,8 +36,9 @@ if [ "${#need[@]}" -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
 fi
 
-cmake_args=(-S . -B "$build" -DCMAKE_BUILD_TYPE=Release)
+cmake_args=(-S . -B "$build" -DCMAKE_BUILD_TYPE=Release -DHVR_ISA="${HVR_ISA:-x86-64-v3}")
 [ -n "${HVR_SANITIZE:-}" ] && cmake_args+=("-DHVR_SANITIZE=${HVR_SANITIZE}")
+[ -n "${HVR_NO_TESTS:-}" ] && cmake_args+=("-DHVR_BUILD_TESTS=OFF")
 cmake "${cmake_args[@]}" >/dev/null
 cmake --build "$build" -j "$jobs"
 
