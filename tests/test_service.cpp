@@ -276,6 +276,28 @@ TEST(Service, DeadlineCancellationAndAdmission) {
   EXPECT_LT(frames, 6);
 }
 
+TEST(Service, SequenceStreamsFramesInOrderWithAttributes) {
+  Server s({});
+  pb::RenderSequenceRequest sq;
+  sq.set_avatar("synth");
+  for (int i = 0; i < 3; ++i) {
+    *sq.add_frames() = request(16).frame();
+    sq.mutable_frames(i)->mutable_pose()->set_hand_pose(0, 0.2f * float(i));
+  }
+  sq.mutable_options()->mutable_edit()->set_light_scale(1.25f);
+  grpc::ClientContext ctx;
+  auto rd = s.stub->RenderSequence(&ctx, sq);
+  Got g = drain(rd);
+  ASSERT_TRUE(g.status.ok()) << g.status.error_message();
+  ASSERT_EQ(g.frames.size(), 3u);
+  for (uint32_t i = 0; i < 3; ++i) EXPECT_EQ(g.headers[i].index(), i);
+  EXPECT_NE(g.frames[0], g.frames[1]);
+  Image img = decode(g.frames[2]);
+  EXPECT_NE(img.attributes.at("pose").find("hand_pose"), std::string::npos);
+  EXPECT_NE(img.attributes.at("edit").find("\"light_scale\":1.25"), std::string::npos) << img.attributes.at("edit");
+  EXPECT_EQ(img.attributes.at("avatar"), "synth");
+}
+
 TEST(Service, LargeFrameStreamsInChunks) {
   Server s({});
   auto q = request();
