@@ -83,6 +83,18 @@ void ensureParent(const std::string& path) {
   if (!p.empty()) std::filesystem::create_directories(p);
 }
 
+// The EXR (atomic) and the optional PNG preview of a local render.
+void writeOutputs(const RenderArgs& a, const hvr::Image& img) {
+  hvr::ExrCompression comp;
+  if (!hvr::parseCompression(a.compression, &comp)) hvr::fail("--compression is '", a.compression, "', expected none, zip, piz or dwaa");
+  ensureParent(a.out);
+  hvr::writeExr(a.out, img, comp);
+  if (!a.png.empty()) {
+    ensureParent(a.png);
+    hvr::writePng(a.png, img);
+  }
+}
+
 int runMeshRender(const RenderArgs& a) {
   using namespace hvr;
   auto t0 = Clock::now();
@@ -106,14 +118,7 @@ int runMeshRender(const RenderArgs& a) {
   img.attributes["hand"] = hd.name;
   img.attributes["camera"] = cam.toJson();
   double tRender = msSince(t1);
-  ExrCompression comp;
-  if (!parseCompression(a.compression, &comp)) fail("--compression is '", a.compression, "', expected none, zip, piz or dwaa");
-  ensureParent(a.out);
-  writeExr(a.out, img, comp);
-  if (!a.png.empty()) {
-    ensureParent(a.png);
-    writePng(a.png, img);
-  }
+  writeOutputs(a, img);
   size_t covered = 0;
   for (float v : img.find("A")->data) covered += v > 0;
   std::printf("hvr render: mesh %s (%d vertices, %d faces) %dx%d -> %s%s%s; %zu hand pixels; pose %.1f ms, trace+shade %.1f ms\n",
@@ -161,20 +166,7 @@ int runTorchInfo(const std::string& path) {
 
 
 hvr::Vec3f parseRgb(const std::string& s, const char* flag) {
-  std::stringstream ss(s);
-  std::string item;
-  std::vector<float> v;
-  while (std::getline(ss, item, ',')) {
-    try {
-      size_t n;
-      v.push_back(std::stof(item, &n));
-      if (n != item.size()) throw 1;
-    } catch (...) {
-      hvr::fail(flag, " is '", s, "', expected three comma-separated numbers");
-    }
-  }
-  if (v.size() != 3 || !std::isfinite(v[0]) || !std::isfinite(v[1]) || !std::isfinite(v[2]))
-    hvr::fail(flag, " is '", s, "', expected three finite comma-separated numbers");
+  auto v = hvr::client::parseFloatList(s, flag, 3);
   return {v[0], v[1], v[2]};
 }
 
@@ -280,14 +272,7 @@ int runNeuralRender(const RenderArgs& a) {
   nlohmann::json edit = {{"light_scale", a.lightScale}, {"albedo_shift", a.albedoShift}, {"albedo_target", a.albedoTarget},
                          {"albedo_clamp", a.albedoClamp}, {"shadow_bones", a.shadowBones}};
   img.attributes["edit"] = edit.dump();
-  ExrCompression comp;
-  if (!parseCompression(a.compression, &comp)) fail("--compression is '", a.compression, "', expected none, zip, piz or dwaa");
-  ensureParent(a.out);
-  writeExr(a.out, img, comp);
-  if (!a.png.empty()) {
-    ensureParent(a.png);
-    writePng(a.png, img);
-  }
+  writeOutputs(a, img);
   const auto& st = fr.stats;
   std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall; "
               "%lld valid rays, %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",

@@ -29,9 +29,7 @@ namespace hvr::client {
 namespace pb = hvr::v1;
 using Clock = std::chrono::steady_clock;
 
-namespace {
-
-std::vector<float> parseList(const std::string& s, const char* flag, size_t n) {
+std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t n) {
   if (s.empty()) return {};
   std::vector<float> v;
   std::stringstream ss(s);
@@ -46,8 +44,12 @@ std::vector<float> parseList(const std::string& s, const char* flag, size_t n) {
     }
   }
   if (v.size() != n) fail(flag, " is '", s, "', expected ", n, " comma-separated numbers");
+  for (float x : v)
+    if (!std::isfinite(x)) fail(flag, " is '", s, "', expected finite numbers");
   return v;
 }
+
+namespace {
 
 void fillEdit(const nlohmann::json& j, pb::Edit* e) {
   if (!j.is_object()) fail("edit must be a JSON object");
@@ -199,12 +201,12 @@ std::vector<HandPose> readPoses(const std::string& file) {
 nlohmann::json editJsonFromFlags(const RemoteRender& r) {
   nlohmann::json e = nlohmann::json::object();
   if (r.lightScale != 1.f) e["light_scale"] = r.lightScale;
-  if (!r.albedoShift.empty()) e["albedo_shift"] = parseList(r.albedoShift, "--albedo-shift", 3);
-  if (!r.albedoTarget.empty()) e["albedo_target"] = parseList(r.albedoTarget, "--albedo-target", 3);
+  if (!r.albedoShift.empty()) e["albedo_shift"] = parseFloatList(r.albedoShift, "--albedo-shift", 3);
+  if (!r.albedoTarget.empty()) e["albedo_target"] = parseFloatList(r.albedoTarget, "--albedo-target", 3);
   if (r.albedoClamp) e["albedo_clamp"] = true;
   if (!r.shadowBones.empty()) {
     std::vector<int> b;
-    for (float x : parseList(r.shadowBones, "--shadow-bones", size_t(std::count(r.shadowBones.begin(), r.shadowBones.end(), ',') + 1))) b.push_back(int(x));
+    for (float x : parseFloatList(r.shadowBones, "--shadow-bones", size_t(std::count(r.shadowBones.begin(), r.shadowBones.end(), ',') + 1))) b.push_back(int(x));
     e["shadow_bones"] = b;
   }
   return e;

@@ -36,6 +36,9 @@ struct BatchOptions {
 };
 int runBatch(const BatchOptions& o);
 
+// "a,b,c" -> n finite floats; errors name the flag.
+std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t n);
+
 // Edit JSON {"light_scale", "albedo_shift", "albedo_target", "albedo_clamp", "shadow_bones"} -> the
 // flags' comma strings (shared by CLI and jobs).
 nlohmann::json editJsonFromFlags(const RemoteRender& r);

@@ -40,7 +40,11 @@ cmake_args=(-S . -B "$build" -DCMAKE_BUILD_TYPE=Release -DHVR_ISA="${HVR_ISA:-x8
 [ -n "${HVR_SANITIZE:-}" ] && cmake_args+=("-DHVR_SANITIZE=${HVR_SANITIZE}")
 [ -n "${HVR_NO_TESTS:-}" ] && cmake_args+=("-DHVR_BUILD_TESTS=OFF")
 cmake "${cmake_args[@]}" >/dev/null
-cmake --build "$build" -j "$jobs"
+if [ "$mode" = demo ]; then
+  cmake --build "$build" -j "$jobs" --target hvr   # the demo needs only the CLI
+else
+  cmake --build "$build" -j "$jobs"
+fi
 
 case "$mode" in
   build) ;;

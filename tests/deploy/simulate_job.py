@@ -15,7 +15,7 @@ import yaml
 
 repo, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(repo, "tests", "service"))
-from common import start_server, stop  # noqa: E402
+from common import Checks, start_server, stop  # noqa: E402
 
 docs = [d for d in yaml.safe_load_all(subprocess.run(["kubectl", "kustomize", os.path.join(repo, "deploy/k8s/overlays/small")],
                                                      check=True, capture_output=True, text=True).stdout) if d]
@@ -29,13 +29,7 @@ avatars = os.path.join(work, "avatars")
 os.makedirs(avatars)
 shutil.copy(avatar, os.path.join(avatars, "default.avatar.safetensors"))
 servers = [start_server(bin_dir, avatars, ["--quiet"]) for _ in range(2)]
-failures = []
-
-
-def check(ok, msg):
-    print(("ok   " if ok else "FAIL ") + msg)
-    if not ok:
-        failures.append(msg)
+check = Checks()
 
 
 try:
@@ -65,5 +59,4 @@ finally:
     for p, _, _ in servers:
         stop(p)
     shutil.rmtree(work, ignore_errors=True)
-print(f"{len(failures)} failure(s)")
-sys.exit(1 if failures else 0)
+check.exit()

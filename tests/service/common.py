@@ -27,3 +27,19 @@ def stop(p):
         p.wait(timeout=30)
     except subprocess.TimeoutExpired:
         p.kill()
+
+
+class Checks:
+    """ok/FAIL lines and a failure count for the script-style tests."""
+
+    def __init__(self):
+        self.failures = []
+
+    def __call__(self, cond, msg):
+        print(("ok   " if cond else "FAIL ") + msg)
+        if not cond:
+            self.failures.append(msg)
+
+    def exit(self):
+        print(f"{len(self.failures)} failure(s)")
+        raise SystemExit(1 if self.failures else 0)

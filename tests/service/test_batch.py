@@ -13,7 +13,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import start_server, stop  # noqa: E402
+from common import Checks, start_server, stop  # noqa: E402
 
 bin_dir, avatar = sys.argv[1], sys.argv[2]
 hvr = os.path.join(bin_dir, "client", "hvr")
@@ -22,13 +22,7 @@ avatars = os.path.join(work, "avatars")
 os.makedirs(avatars)
 shutil.copy(avatar, os.path.join(avatars, "synth.avatar.safetensors"))
 servers = [start_server(bin_dir, avatars, ["--quiet"]) for _ in range(2)]
-failures = []
-
-
-def check(cond, msg):
-    print(("ok   " if cond else "FAIL ") + msg)
-    if not cond:
-        failures.append(msg)
+check = Checks()
 
 
 def manifest_lines(out):
@@ -126,5 +120,4 @@ finally:
     for p, _, _ in servers:
         stop(p)
     shutil.rmtree(work, ignore_errors=True)
-print(f"{len(failures)} failure(s)")
-sys.exit(1 if failures else 0)
+check.exit()

@@ -11,7 +11,7 @@ import tempfile
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import start_server, stop  # noqa: E402
+from common import Checks, start_server, stop  # noqa: E402
 
 work = tempfile.mkdtemp(prefix="hvr-py-")
 gen = os.path.join(work, "gen")
@@ -29,13 +29,7 @@ avatars = os.path.join(work, "avatars")
 os.makedirs(avatars)
 shutil.copy(avatar, os.path.join(avatars, "synth.avatar.safetensors"))
 proc, addr, log = start_server(bin_dir, avatars)
-failures = []
-
-
-def check(cond, msg):
-    print(("ok   " if cond else "FAIL ") + msg)
-    if not cond:
-        failures.append(msg)
+check = Checks()
 
 
 try:
@@ -99,5 +93,4 @@ try:
 finally:
     stop(proc)
     shutil.rmtree(work, ignore_errors=True)
-print(f"{len(failures)} failure(s)")
-sys.exit(1 if failures else 0)
+check.exit()
