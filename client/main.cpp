@@ -23,6 +23,7 @@
 #include "core/mano_hd.h"
 #include "core/mano_import.h"
 #include "core/mesh_render.h"
+#include "core/metrics.h"
 #include "core/official_import.h"
 #include "core/pose.h"
 #include "core/safetensors.h"
@@ -506,6 +507,11 @@ int main(int argc, char** argv) {
   batch->add_flag("--quiet", bo.quiet, "no progress bar");
   batch->add_option("--max-frames", bo.maxFrames, "stop after N frames (a job cut short resumes on the next run)");
 
+  std::string evalPred, evalGt;
+  auto* evalCmd = app.add_subcommand("eval", "PSNR and SSIM (reference evaluation: 8-bit, full frame) of renders against ground truth");
+  evalCmd->add_option("--pred", evalPred, "folder of rendered frames (*.exr, *.png)")->required()->check(CLI::ExistingDirectory);
+  evalCmd->add_option("--gt", evalGt, "folder of ground-truth images with the same stems (*.png, *.jpg, *.exr)")->required()->check(CLI::ExistingDirectory);
+
   std::string infoPath;
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
@@ -555,6 +561,29 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (*evalCmd) {
+      std::vector<std::filesystem::path> preds;
+      for (auto& e : std::filesystem::directory_iterator(evalPred))
+        if (e.path().extension() == ".exr" || e.path().extension() == ".png") preds.push_back(e.path());
+      std::sort(preds.begin(), preds.end());
+      double sp = 0, ss = 0;
+      int n = 0;
+      for (auto& p : preds) {
+        std::string gt;
+        for (const char* ext : {".png", ".jpg", ".exr"}) {
+          auto c = std::filesystem::path(evalGt) / (p.stem().string() + ext);
+          if (std::filesystem::exists(c)) { gt = c.string(); break; }
+        }
+        if (gt.empty()) { std::fprintf(stderr, "hvr eval: no ground truth for %s\n", p.filename().c_str()); continue; }
+        hvr::RgbImage a = hvr::quantize8(hvr::readRgb(p.string())), b = hvr::quantize8(hvr::readRgb(gt));
+        const double ps = hvr::psnr(a, b), si = hvr::ssim(a, b);
+        std::printf("%-32s PSNR %7.3f dB  SSIM %.4f\n", p.filename().c_str(), ps, si);
+        sp += ps; ss += si; ++n;
+      }
+      if (n == 0) hvr::fail("hvr eval: no frame pairs found");
+      std::printf("mean over %d frames: PSNR %.3f dB, SSIM %.4f (LPIPS needs VGG weights: not computed)\n", n, sp / n, ss / n);
+      return 0;
+    }
     if (*impOff) {
       ensureParent(offOut);
       if (!offPairof.empty()) {

@@ -19,6 +19,7 @@ add_library(hvr_core STATIC
   mano_import.cpp
   official_import.cpp
   interhand.cpp
+  metrics.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core
