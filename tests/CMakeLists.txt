@@ -74,3 +74,9 @@ add_test(NAME deploy.simulate_indexed_job
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/deploy/simulate_job.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
 set_tests_properties(deploy.simulate_indexed_job PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+
+# Training: skinning-weight optimisation smoke run (python3-torch).
+add_test(NAME train.skinning_smoke
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_skinning.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
+set_tests_properties(train.skinning_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 600)
