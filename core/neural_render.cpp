@@ -156,7 +156,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   std::vector<float> boneOcc(p.perBoneOccupancy ? size_t(W) * H * 16 : 0, 0.f);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
-  const float shadeEps = p.sampling == Sampling::Reference ? p.shadeThreshold : p.shadeThreshold;
+  const float shadeEps = p.shadeThreshold;
   const float termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
 
   tbb::parallel_for(tbb::blocked_range<int>(0, nTiles, 1), [&](const tbb::blocked_range<int>& range) {

@@ -78,7 +78,6 @@ void AnchorGrid::query4(const float* x, int32_t* idx, float* d2) const {
   int c[3];
   for (int a = 0; a < 3; ++a) c[a] = std::clamp(int(std::floor((x[a] - lo_[a]) * inv_[a])), 0, res_[a] - 1);
   const int maxR = std::max({res_[0], res_[1], res_[2]});
-  const float minCell = std::min({cell_[0], cell_[1], cell_[2]});
   for (int r = 0; r <= maxR; ++r) {
     // Visit the shell of cells at Chebyshev distance r from c.
     for (int z = c[2] - r; z <= c[2] + r; ++z) {
@@ -104,7 +103,6 @@ void AnchorGrid::query4(const float* x, int32_t* idx, float* d2) const {
       if (c[a] - r > 0) bound = std::min(bound, x[a] - lo);
       if (c[a] + r + 1 < res_[a]) bound = std::min(bound, hi - x[a]);
     }
-    (void)minCell;
     if (bound == std::numeric_limits<float>::infinity()) break;  // the whole grid was visited
     if (bound > 0 && d2[3] <= bound * bound) break;
   }

@@ -220,10 +220,8 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     stats->slotEvals += K;
     const double h = double(H), c = double(C);
     double macs = double(R) * (3 * h + h * c + c * c + h * c);
-    for (int b = 1; b < 4; ++b) {
-      const double hin = b == 1 ? c : c;
-      macs += double(M) * (2 * hin * c) + 2.0 * M * (hin * c + c * c + hin * c);
-    }
+    // Blocks 1, 3, 4: the pooled halves of fc_0 and the shortcut once per pair, then both points.
+    macs += 3.0 * (double(M) * (2 * c * c) + 2.0 * M * (3 * c * c));
     const auto& d = net.dec;
     macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
                                         d[3].in() * d[3].out() + d[4].in() * d[4].out()));
