@@ -151,13 +151,7 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
   {
     auto v = L.floats("smpl_body.v_template", {V, 3});
     h.v_template = Eigen::Map<MatX3f>(v.data(), V, 3);
-    const Tensor& ft = L.get("smpl_body.faces_tensor", {-1, 3});
-    auto fi = ft.toInt64();
-    h.faces.resize(ft.shape[0], 3);
-    for (size_t i = 0; i < fi.size(); ++i) {
-      if (fi[i] < 0 || fi[i] >= V) fail(what, ": tensor 'smpl_body.faces_tensor' entry ", i, " is ", fi[i], ", expected a vertex id in [0, ", V, ")");
-      h.faces.data()[i] = int32_t(fi[i]);
-    }
+    h.faces = tensorToFaces(L.get("smpl_body.faces_tensor", {-1, 3}), V, what + ": tensor 'smpl_body.faces_tensor'");
     auto w = L.floats("smpl_body.lbs_weights", {V, 16});
     h.weights = Eigen::Map<MatXf>(w.data(), V, 16);
     auto jr = L.floats("smpl_body.J_regressor", {16, V});

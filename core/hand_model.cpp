@@ -95,6 +95,23 @@ TensorFile HandModel::toTensorFile() const {
   return f;
 }
 
+MatXf tensorToMatrix(const Tensor& t, int64_t rows, int64_t cols) {
+  auto v = t.toFloat();
+  if (int64_t(v.size()) != rows * cols) fail("tensor of shape ", shapeStr(t.shape), " is not a ", rows, " x ", cols, " matrix");
+  return MatXf(Eigen::Map<MatXf>(v.data(), rows, cols));
+}
+
+MatX3i tensorToFaces(const Tensor& t, int64_t V, const std::string& what) {
+  auto idx = t.toInt64();
+  if (idx.size() % 3) fail(what, " has ", idx.size(), " entries, not a multiple of 3");
+  MatX3i f(Eigen::Index(idx.size() / 3), 3);
+  for (size_t i = 0; i < idx.size(); ++i) {
+    if (idx[i] < 0 || idx[i] >= V) fail(what, " entry ", i, " is ", idx[i], ", expected a vertex id in [0, ", V, ")");
+    f.data()[i] = int32_t(idx[i]);
+  }
+  return f;
+}
+
 HandModel HandModel::fromTensorFile(const TensorFile& f, const std::string& what) {
   HandModel m;
   const auto& vt = f.get("v_template", {-1, 3}, what);
@@ -102,22 +119,9 @@ HandModel HandModel::fromTensorFile(const TensorFile& f, const std::string& what
   const auto& fc = f.get("faces", {-1, 3}, what);
   const auto& sd = f.get("shapedirs", {V, 3, -1}, what);
   const int64_t B = sd.shape[2];
-  auto toMat = [](const Tensor& t, int64_t r, int64_t c) {
-    auto v = t.toFloat();
-    return MatXf(Eigen::Map<MatXf>(v.data(), r, c));
-  };
-  {
-    auto v = vt.toFloat();
-    m.v_template = Eigen::Map<MatX3f>(v.data(), V, 3);
-  }
-  {
-    auto idx = fc.toInt64();
-    m.faces.resize(fc.shape[0], 3);
-    for (size_t i = 0; i < idx.size(); ++i) {
-      if (idx[i] < 0 || idx[i] >= V) fail(what, ": 'faces' entry ", i, " is ", idx[i], ", expected a vertex id in [0, ", V, ")");
-      m.faces.data()[i] = int32_t(idx[i]);
-    }
-  }
+  auto toMat = tensorToMatrix;
+  m.v_template = tensorToMatrix(vt, V, 3);
+  m.faces = tensorToFaces(fc, V, what + ": 'faces'");
   m.weights = toMat(f.get("weights", {V, kNumJoints}, what), V, kNumJoints);
   m.J_regressor = toMat(f.get("J_regressor", {kNumJoints, V}, what), kNumJoints, V);
   m.shapedirs = toMat(sd, 3 * V, B);

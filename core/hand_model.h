@@ -53,6 +53,11 @@ struct HandModel {
   void save(const std::string& path) const;
 };
 
+// Row-major (r x c) float matrix of a tensor (any dtype) and (F,3) face ids checked against V; the
+// loaders of hand models, MANO pickles and avatars share them. Errors name `what`.
+MatXf tensorToMatrix(const Tensor& t, int64_t rows, int64_t cols);
+MatX3i tensorToFaces(const Tensor& t, int64_t numVertices, const std::string& what);
+
 // Axis-angle -> rotation. `eps` is added to every component before taking the norm, as the reference
 // does (1e-8); with eps = 0 a zero vector gives the identity.
 Mat3f rodrigues(const Vec3f& r, float eps = 1e-8f);

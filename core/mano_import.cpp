@@ -168,20 +168,9 @@ HandModel importManoPickleBytes(const std::vector<uint8_t>& bytes, const std::st
   Tensor jr = arr("J_regressor", {16, V}), sd = arr("shapedirs", {V, 3, -1}), pd = arr("posedirs", {V, 3, 135});
   Tensor hc = arr("hands_components", {-1, 45}), hm = arr("hands_mean", {45});
   HandModel m;
-  auto toMat = [](const Tensor& t, int64_t r, int64_t c) {
-    auto v = t.toFloat();
-    return MatXf(Eigen::Map<MatXf>(v.data(), r, c));
-  };
-  {
-    auto v = vt.toFloat();
-    m.v_template = Eigen::Map<MatX3f>(v.data(), V, 3);
-  }
-  auto fi = f.toInt64();
-  m.faces.resize(f.shape[0], 3);
-  for (size_t i = 0; i < fi.size(); ++i) {
-    if (fi[i] < 0 || fi[i] >= V) fail(name, ": MANO key 'f' entry ", i, " is ", fi[i], ", expected a vertex id in [0, ", V, ")");
-    m.faces.data()[i] = int32_t(fi[i]);
-  }
+  auto toMat = tensorToMatrix;
+  m.v_template = tensorToMatrix(vt, V, 3);
+  m.faces = tensorToFaces(f, V, name + ": MANO key 'f'");
   m.weights = toMat(w, V, 16);
   m.J_regressor = toMat(jr, 16, V);
   const int64_t B = sd.shape[2];
