@@ -257,6 +257,11 @@ class HandAvatar(nn.Module):
     # -- per sample ------------------------------------------------------------------------------
     @torch.no_grad()
     def pairof(self, fr, x):
+        return self.pairof_grad(fr, x)
+
+    def pairof_grad(self, fr, x, z=None):
+        """PairOF at points x (N,3) of frame `fr`; differentiable in the networks (and in z when given)."""
+        z = fr["z"] if z is None else z
         coap = self.smpl_body.coap
         N = x.shape[0]
         q = torch.einsum("nkj,kji->nki", x[:, None, :] - fr["J"][None], fr["R"])  # R^T (x - J)
@@ -268,8 +273,8 @@ class HandAvatar(nn.Module):
             if len(idx) == 0:
                 continue
             n = len(idx)
-            ua = torch.cat([fr["z"][a][None].expand(n, 64), q[idx, a]], -1)
-            ub = torch.cat([fr["z"][b][None].expand(n, 64), q[idx, b]], -1)
+            ua = torch.cat([z[a][None].expand(n, 64), q[idx, a]], -1)
+            ub = torch.cat([z[b][None].expand(n, 64), q[idx, b]], -1)
             feat = coap.local_encoder(torch.stack([ua, ub], 1))
             f = coap.decoder(feat)[..., 0]
             val[idx, c, a] = torch.sigmoid(-f[:, 0])
