@@ -227,7 +227,16 @@ TEST(Service, AppearancesCreateGetListRenderDelete) {
   *inl.mutable_options()->mutable_edit() = cq.edit();
   Got r1 = render(s, byId), r2 = render(s, inl);
   ASSERT_TRUE(r1.status.ok()) << r1.status.error_message();
-  EXPECT_EQ(r1.frames.at(0), r2.frames.at(0)) << "an appearance id renders like the same inline edit";
+  {
+    // Same pixels (the headers differ: the appearance id is recorded in hvr/edit).
+    Image a1 = decode(r1.frames.at(0)), a2 = decode(r2.frames.at(0));
+    ASSERT_EQ(a1.channels.size(), a2.channels.size());
+    for (auto& c : a1.channels) {
+      ASSERT_NE(a2.find(c.name), nullptr) << c.name;
+      EXPECT_EQ(c.data, a2.find(c.name)->data) << "an appearance id renders like the same inline edit: " << c.name;
+    }
+    EXPECT_NE(a1.attributes.at("edit").find(a.id()), std::string::npos);
+  }
   {
     grpc::ClientContext ctx;
     pb::DeleteAppearanceRequest d;
