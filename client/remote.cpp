@@ -23,6 +23,7 @@
 #include "core/neural_render.h"
 #include "core/pose.h"
 #include "hvr/v1/hvr.grpc.pb.h"
+#include "proto/edit.h"
 
 namespace hvr::client {
 
@@ -578,11 +579,8 @@ int runBatch(const BatchOptions& o) {
       if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
       pb::Edit e;
       fillEdit(apps[f.appearance], &e);
-      np.edit.lightScale = e.light_scale() == 0 ? 1.f : e.light_scale();
-      if (e.albedo_shift_size() == 3) np.edit.albedoShift = Vec3f(e.albedo_shift(0), e.albedo_shift(1), e.albedo_shift(2));
-      if (e.albedo_target_mean_size() == 3) np.edit.albedoTargetMean = Vec3f(e.albedo_target_mean(0), e.albedo_target_mean(1), e.albedo_target_mean(2));
-      np.edit.albedoClamp = e.albedo_clamp();
-      for (uint32_t b : e.shadow_bones()) np.edit.shadowMask = uint16_t(np.edit.shadowMask | (1u << b));
+      if (std::string err = api::validateEdit(e, o.job + ": appearances[" + std::to_string(f.appearance) + "]"); !err.empty()) fail(err);
+      np.edit = api::toRenderEdit(e);
       NeuralFrame out = renderNeural(*local, *fs, np);
       out.image.attributes["avatar"] = local->cfg.name;
       bytes = encodeExr(out.image, ExrCompression::Piz);

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <memory>
 
+#include "core/embree_mesh.h"
 #include "core/error.h"
 
 namespace hvr {
@@ -39,8 +40,6 @@ void setCameraAttributes(const Camera& cam, Image* img) {
 }
 
 namespace {
-struct DeviceDeleter { void operator()(RTCDeviceTy* d) const { rtcReleaseDevice(d); } };
-struct SceneDeleter { void operator()(RTCSceneTy* s) const { rtcReleaseScene(s); } };
 
 inline uint64_t mix64(uint64_t x) {
   x += 0x9e3779b97f4a7c15ull;
@@ -55,20 +54,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
                  const MeshRenderOptions& opt) {
   cam.validate();
   if (vertexBone.size() < size_t(V.rows())) fail("mesh render: vertex bone table shorter than the vertex count");
-  std::unique_ptr<RTCDeviceTy, DeviceDeleter> device(rtcNewDevice("threads=0"));
-  if (!device) fail("Embree: cannot create a device (error ", int(rtcGetDeviceError(nullptr)), ")");
-  std::unique_ptr<RTCSceneTy, SceneDeleter> scene(rtcNewScene(device.get()));
-  RTCGeometry geom = rtcNewGeometry(device.get(), RTC_GEOMETRY_TYPE_TRIANGLE);
-  float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3,
-                                                          3 * sizeof(float), size_t(V.rows())));
-  unsigned* ib = static_cast<unsigned*>(rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3,
-                                                                3 * sizeof(unsigned), size_t(F.rows())));
-  std::memcpy(vb, V.data(), sizeof(float) * 3 * size_t(V.rows()));
-  for (Eigen::Index i = 0; i < F.size(); ++i) ib[i] = unsigned(F.data()[i]);
-  rtcCommitGeometry(geom);
-  rtcAttachGeometry(scene.get(), geom);
-  rtcReleaseGeometry(geom);
-  rtcCommitScene(scene.get());
+  const EmbreeMesh mesh(V, F);
 
   // Smooth vertex normals (area weighted).
   MatX3f N = MatX3f::Zero(V.rows(), 3);
@@ -122,7 +108,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
           rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
         }
-        rtcIntersect8(valid, scene.get(), &ctx, &rh);
+        rtcIntersect8(valid, mesh.scene(), &ctx, &rh);
         for (int i = 0; i < 8 && x0 + i < W; ++i) {
           const size_t p = size_t(y) * size_t(W) + size_t(x0 + i);
           if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
@@ -152,7 +138,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
             ray.org_x = o.x(); ray.org_y = o.y(); ray.org_z = o.z();
             ray.dir_x = d.x(); ray.dir_y = d.y(); ray.dir_z = d.z();
             ray.tnear = 0.f; ray.tfar = opt.aoDistance; ray.mask = 0xffffffffu; ray.time = 0.f; ray.id = 0; ray.flags = 0;
-            rtcOccluded1(scene.get(), &ctx, &ray);
+            rtcOccluded1(mesh.scene(), &ctx, &ray);
             if (ray.tfar >= 0.f) ++unoccluded;
           }
           const float ao = opt.aoSamples > 0 ? float(unoccluded) / float(opt.aoSamples) : 1.f;

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <memory>
 
+#include "core/embree_mesh.h"
 #include "core/error.h"
 #include "core/mesh_render.h"
 
@@ -363,19 +364,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   t0 = Clock::now();
   std::vector<float> nrm(3 * np, 0.f);
   {
-    RTCDevice dev = rtcNewDevice("threads=1");
-    RTCScene scene = rtcNewScene(dev);
-    RTCGeometry g = rtcNewGeometry(dev, RTC_GEOMETRY_TYPE_TRIANGLE);
-    const MatX3f& V = fs.posed;
-    const MatX3i& F = fs.sealedFaces;
-    float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, size_t(V.rows())));
-    unsigned* ib = static_cast<unsigned*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, size_t(F.rows())));
-    std::memcpy(vb, V.data(), 12 * size_t(V.rows()));
-    for (Eigen::Index i = 0; i < F.size(); ++i) ib[i] = unsigned(F.data()[i]);
-    rtcCommitGeometry(g);
-    rtcAttachGeometry(scene, g);
-    rtcReleaseGeometry(g);
-    rtcCommitScene(scene);
+    const EmbreeMesh mesh(fs.posed, fs.sealedFaces, "threads=1");
+    const RTCScene scene = mesh.scene();
     tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
       RTCIntersectContext ctx;
       rtcInitIntersectContext(&ctx);
@@ -400,8 +390,6 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = nc[c];
       }
     });
-    rtcReleaseScene(scene);
-    rtcReleaseDevice(dev);
   }
   st.composite.ms += msSince(t0);
   // Image layers.
@@ -430,19 +418,18 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       std::snprintf(name, sizeof name, "occ.b%02d", k);
       layer(name, PixelType::Half, boneOcc, 16, k);
     }
-  img.hasCamera = true;
-  Mat4f w2c = Mat4f::Identity();
-  w2c.topLeftCorner<3, 3>() = cam.R;
-  w2c.topRightCorner<3, 1>() = cam.T / cfg.scale;  // metres
-  img.worldToCamera = w2c;
-  Mat4f Kp = Mat4f::Zero();
-  Kp(0, 0) = 2.f * cam.K(0, 0) / float(W);
-  Kp(0, 2) = 2.f * cam.K(0, 2) / float(W) - 1.f;
-  Kp(1, 1) = 2.f * cam.K(1, 1) / float(H);
-  Kp(1, 2) = 2.f * cam.K(1, 2) / float(H) - 1.f;
-  Kp(2, 2) = 1.f;
-  Kp(3, 2) = 1.f;
-  img.worldToNDC = Kp * w2c;
+  {
+    Camera c;  // the same worldToCamera / worldToNDC attributes as the mesh preview, in metres
+    c.fx = cam.K(0, 0);
+    c.fy = cam.K(1, 1);
+    c.cx = cam.K(0, 2);
+    c.cy = cam.K(1, 2);
+    c.width = W;
+    c.height = H;
+    c.R = cam.R;
+    c.t = cam.T / cfg.scale;
+    setCameraAttributes(c, &img);
+  }
   st.wallMs = msSince(tStart);
   return fr;
 }

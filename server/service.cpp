@@ -14,6 +14,7 @@
 
 #include "core/error.h"
 #include "core/frame_state.h"
+#include "proto/edit.h"
 
 namespace hvr::server {
 
@@ -92,30 +93,6 @@ std::vector<std::string> AvatarRegistry::names() const {
 }
 
 // ---------------------------------------------------------------------------------------------
-std::string validateEdit(const pb::Edit& e, const std::string& f) {
-  if (!std::isfinite(e.light_scale()) || e.light_scale() < 0 || e.light_scale() > 100)
-    return fmtRange((f + ".light_scale").c_str(), e.light_scale(), 0, 100);
-  if (e.albedo_shift_size() != 0 && e.albedo_shift_size() != 3)
-    return f + ".albedo_shift has " + std::to_string(e.albedo_shift_size()) + " values, expected 3 (or none)";
-  if (e.albedo_target_mean_size() != 0 && e.albedo_target_mean_size() != 3)
-    return f + ".albedo_target_mean has " + std::to_string(e.albedo_target_mean_size()) + " values, expected 3 (or none)";
-  if (e.albedo_shift_size() && e.albedo_target_mean_size()) return f + ": give albedo_shift or albedo_target_mean, not both";
-  if (!finiteAll(e.albedo_shift()) || !finiteAll(e.albedo_target_mean())) return f + ": albedo values must be finite";
-  for (uint32_t b : e.shadow_bones())
-    if (b > 15) return f + ".shadow_bones has " + std::to_string(b) + ", allowed 0 .. 15";
-  return "";
-}
-
-RenderEdit toRenderEdit(const pb::Edit& e) {
-  RenderEdit r;
-  r.lightScale = e.light_scale() == 0 ? 1.f : e.light_scale();
-  if (e.albedo_shift_size() == 3) r.albedoShift = Vec3f(e.albedo_shift(0), e.albedo_shift(1), e.albedo_shift(2));
-  if (e.albedo_target_mean_size() == 3) r.albedoTargetMean = Vec3f(e.albedo_target_mean(0), e.albedo_target_mean(1), e.albedo_target_mean(2));
-  r.albedoClamp = e.albedo_clamp();
-  for (uint32_t b : e.shadow_bones()) r.shadowMask = uint16_t(r.shadowMask | (1u << b));
-  return r;
-}
-
 std::vector<uint8_t> encodeOutput(const Image& src, const pb::Output& out, std::vector<std::string>* channels) {
   Image img;
   img.width = src.width;
@@ -213,16 +190,16 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   if (o.samples()) np.fastSamples = int(o.samples());
   np.perBoneOccupancy = o.bone_occupancy();
   if (o.has_edit()) {
-    std::string e = validateEdit(o.edit(), "options.edit");
+    std::string e = api::validateEdit(o.edit(), "options.edit");
     if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
-    np.edit = toRenderEdit(o.edit());
+    np.edit = api::toRenderEdit(o.edit());
   } else if (!o.appearance_id().empty()) {
     std::lock_guard<std::mutex> lock(appMu_);
     auto it = apps_.find(o.appearance_id());
     if (it == apps_.end()) return Status(StatusCode::NOT_FOUND, "appearance '" + o.appearance_id() + "' not found");
     if (it->second.avatar() != avatarName)
       return Status(StatusCode::INVALID_ARGUMENT, "options.appearance_id '" + o.appearance_id() + "' belongs to avatar '" + it->second.avatar() + "'");
-    np.edit = toRenderEdit(it->second.edit());
+    np.edit = api::toRenderEdit(it->second.edit());
   }
   if (o.output().chunk_bytes() > (3u << 20))
     return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.output.chunk_bytes", o.output().chunk_bytes(), 0, 3 << 20));
@@ -380,10 +357,10 @@ Status HandRendererService::GetAvatar(grpc::ServerContext*, const pb::GetAvatarR
   info->set_source(a->source.meta("source"));
   for (const char* o : {"rgba", "albedo", "illum", "depth", "normal", "occupancy"}) info->add_outputs(o);
   try {
-    FrameState fs = buildFrame(*a, FrameInput{});
+    auto fs = cache_.get(*a, FrameInput{});  // the rest pose, built once per avatar
     NeuralCamera cam;
     Vec3f th;
-    autoFrame(fs, 256, 0.5f * a->cfg.scale, &cam, &th);
+    autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
     auto* c = info->mutable_default_camera();
     c->set_fx(cam.K(0, 0));
     c->set_fy(cam.K(1, 1));
@@ -513,7 +490,7 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
 
 Status HandRendererService::CreateAppearance(grpc::ServerContext*, const pb::CreateAppearanceRequest* q, pb::Appearance* a) {
   if (!reg_->get(q->avatar())) return Status(StatusCode::NOT_FOUND, "avatar '" + q->avatar() + "' not found");
-  std::string e = validateEdit(q->edit(), "edit");
+  std::string e = api::validateEdit(q->edit(), "edit");
   if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
   std::lock_guard<std::mutex> lock(appMu_);
   char id[32];

@@ -103,8 +103,4 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
 // Encodes a rendered image for the wire: layer subset, half conversion, EXR compression or PNG.
 std::vector<uint8_t> encodeOutput(const Image& img, const hvr::v1::Output& out, std::vector<std::string>* channels);
 
-// Validates an edit message; empty string when valid, else the error naming the field.
-std::string validateEdit(const hvr::v1::Edit& e, const std::string& field);
-RenderEdit toRenderEdit(const hvr::v1::Edit& e);
-
 }  // namespace hvr::server

@@ -80,6 +80,10 @@ try:
     for i in range(2):
         env = dict(os.environ, JOB_COMPLETION_INDEX=str(i), JOB_COMPLETION_COUNT="2")
         subprocess.run([hvr, "batch", lpath, "--quiet"], env=env, check=True)
+    bad = dict(local, appearances=[{"shadow_bones": [40]}], output_dir="out_bad")
+    json.dump(bad, open(os.path.join(work, "bad.json"), "w"))
+    r = subprocess.run([hvr, "batch", os.path.join(work, "bad.json"), "--quiet"], capture_output=True, text=True)
+    check(r.returncode != 0 and "shadow_bones has 40, allowed 0 .. 15" in r.stderr, "a local job validates edits like the server: " + r.stderr.strip()[-120:])
     lines = manifest_lines(os.path.join(work, "out3"))
     check(sorted(l["frame"] for l in lines) == [0, 1, 2], "JOB_COMPLETION_INDEX/COUNT shards cover the job once")
     # The same frame rendered locally and on a server decodes to the same pixels.

@@ -1,0 +1,42 @@
+// A committed Embree triangle scene over (V,3) vertices and (F,3) faces, released on destruction.
+// Shared by the mesh preview and the neural renderer's proxy normals.
+#pragma once
+#include <embree3/rtcore.h>
+
+#include <cstring>
+
+#include "core/error.h"
+#include "core/hand_model.h"
+
+namespace hvr {
+
+class EmbreeMesh {
+ public:
+  EmbreeMesh(const MatX3f& V, const MatX3i& F, const char* config = "threads=0") {
+    device_ = rtcNewDevice(config);
+    if (!device_) fail("Embree: cannot create a device (error ", int(rtcGetDeviceError(nullptr)), ")");
+    scene_ = rtcNewScene(device_);
+    RTCGeometry g = rtcNewGeometry(device_, RTC_GEOMETRY_TYPE_TRIANGLE);
+    float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), size_t(V.rows())));
+    unsigned* ib = static_cast<unsigned*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), size_t(F.rows())));
+    std::memcpy(vb, V.data(), sizeof(float) * 3 * size_t(V.rows()));
+    for (Eigen::Index i = 0; i < F.size(); ++i) ib[i] = unsigned(F.data()[i]);
+    rtcCommitGeometry(g);
+    rtcAttachGeometry(scene_, g);
+    rtcReleaseGeometry(g);
+    rtcCommitScene(scene_);
+  }
+  ~EmbreeMesh() {
+    rtcReleaseScene(scene_);
+    rtcReleaseDevice(device_);
+  }
+  EmbreeMesh(const EmbreeMesh&) = delete;
+  EmbreeMesh& operator=(const EmbreeMesh&) = delete;
+  RTCScene scene() const { return scene_; }
+
+ private:
+  RTCDevice device_ = nullptr;
+  RTCScene scene_ = nullptr;
+};
+
+}  // namespace hvr

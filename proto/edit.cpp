@@ -1,0 +1,47 @@
+#include "proto/edit.h"
+
+#include <cmath>
+#include <sstream>
+
+namespace hvr::api {
+
+namespace pb = hvr::v1;
+
+namespace {
+std::string fmtRange(const char* field, double v, double lo, double hi) {
+  std::ostringstream os;
+  os << field << " is " << v << ", allowed " << lo << " .. " << hi;
+  return os.str();
+}
+bool finiteAll(const google::protobuf::RepeatedField<float>& r) {
+  for (float v : r)
+    if (!std::isfinite(v)) return false;
+  return true;
+}
+}  // namespace
+
+std::string validateEdit(const pb::Edit& e, const std::string& f) {
+  if (!std::isfinite(e.light_scale()) || e.light_scale() < 0 || e.light_scale() > 100)
+    return fmtRange((f + ".light_scale").c_str(), e.light_scale(), 0, 100);
+  if (e.albedo_shift_size() != 0 && e.albedo_shift_size() != 3)
+    return f + ".albedo_shift has " + std::to_string(e.albedo_shift_size()) + " values, expected 3 (or none)";
+  if (e.albedo_target_mean_size() != 0 && e.albedo_target_mean_size() != 3)
+    return f + ".albedo_target_mean has " + std::to_string(e.albedo_target_mean_size()) + " values, expected 3 (or none)";
+  if (e.albedo_shift_size() && e.albedo_target_mean_size()) return f + ": give albedo_shift or albedo_target_mean, not both";
+  if (!finiteAll(e.albedo_shift()) || !finiteAll(e.albedo_target_mean())) return f + ": albedo values must be finite";
+  for (uint32_t b : e.shadow_bones())
+    if (b > 15) return f + ".shadow_bones has " + std::to_string(b) + ", allowed 0 .. 15";
+  return "";
+}
+
+RenderEdit toRenderEdit(const pb::Edit& e) {
+  RenderEdit r;
+  r.lightScale = e.light_scale() == 0 ? 1.f : e.light_scale();
+  if (e.albedo_shift_size() == 3) r.albedoShift = Vec3f(e.albedo_shift(0), e.albedo_shift(1), e.albedo_shift(2));
+  if (e.albedo_target_mean_size() == 3) r.albedoTargetMean = Vec3f(e.albedo_target_mean(0), e.albedo_target_mean(1), e.albedo_target_mean(2));
+  r.albedoClamp = e.albedo_clamp();
+  for (uint32_t b : e.shadow_bones()) r.shadowMask = uint16_t(r.shadowMask | (1u << b));
+  return r;
+}
+
+}  // namespace hvr::api

@@ -1,0 +1,15 @@
+// hvr.v1.Edit <-> core::RenderEdit, and its validation: shared by hvr-server and the client's local
+// batch path, so both accept exactly the same edits.
+#pragma once
+#include <string>
+
+#include "core/neural_render.h"
+#include "hvr/v1/hvr.pb.h"
+
+namespace hvr::api {
+
+// Empty when valid, else the error naming the field and the allowed range.
+std::string validateEdit(const hvr::v1::Edit& e, const std::string& field);
+RenderEdit toRenderEdit(const hvr::v1::Edit& e);
+
+}  // namespace hvr::api
