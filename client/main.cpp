@@ -12,6 +12,7 @@
 #include <tbb/task_arena.h>
 
 #include "client/remote.h"
+#include "client/train_data.h"
 #include "core/avatar.h"
 #include "core/camera.h"
 #include "core/frame_state.h"
@@ -513,6 +514,8 @@ int main(int argc, char** argv) {
   evalCmd->add_option("--gt", evalGt, "folder of ground-truth images with the same stems (*.png, *.jpg, *.exr)")->required()->check(CLI::ExistingDirectory);
 
   std::string infoPath;
+  hvr::client::TrainDataCommands trainData;
+  trainData.add(app);
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
 
@@ -561,6 +564,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (int rc = 0; trainData.run(&rc)) return rc;
     if (*evalCmd) {
       std::vector<std::filesystem::path> preds;
       for (auto& e : std::filesystem::directory_iterator(evalPred))

@@ -7,6 +7,7 @@ add_library(hvr_core STATIC
   camera.cpp
   image_io.cpp
   mesh_render.cpp
+  synth.cpp
   gltf_import.cpp
   zip_reader.cpp
   pickle.cpp

@@ -156,8 +156,12 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     h.weights = Eigen::Map<MatXf>(w.data(), V, 16);
     auto jr = L.floats("smpl_body.J_regressor", {16, V});
     h.J_regressor = Eigen::Map<MatXf>(jr.data(), 16, V);
-    auto pd = L.floats("smpl_body.posedirs", {135, 3 * V});
-    h.posedirs = Eigen::Map<MatXf>(pd.data(), 135, 3 * V).transpose();
+    if (f.has("smpl_body.posedirs")) {
+      auto pd = L.floats("smpl_body.posedirs", {135, 3 * V});
+      h.posedirs = Eigen::Map<MatXf>(pd.data(), 135, 3 * V).transpose();
+    } else {
+      h.posedirs = MatXf::Zero(3 * V, 135);  // absent = no pose blend shapes (compact avatars, docs/formats.md)
+    }
     auto par = L.ints("smpl_body.parents", {16});
     for (int k = 0; k < 16; ++k) h.parents[size_t(k)] = int(par[size_t(k)]);
     h.shapedirs = MatXf::Zero(3 * V, 0);
@@ -185,10 +189,25 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
   }
   // Deformer M_shape.
   {
-    const Tensor& vd = L.get("deformer.vert_dict", {1, V, -1});
-    const int64_t pe = vd.shape[2];
-    auto v = L.floats("deformer.vert_dict", {1, V, pe});
-    a.vertDict = Eigen::Map<RowMat>(v.data(), V, pe);
+    if (f.has("deformer.vert_dict")) {
+      const Tensor& vd = L.get("deformer.vert_dict", {1, V, -1});
+      const int64_t pe = vd.shape[2];
+      auto v = L.floats("deformer.vert_dict", {1, V, pe});
+      a.vertDict = Eigen::Map<RowMat>(v.data(), V, pe);
+    } else {  // absent = NeRF PE with 6 frequencies of the template (what the reference stores), computed here
+      a.vertDict.resize(V, 39);
+      for (int64_t v = 0; v < V; ++v)
+        for (int c = 0; c < 3; ++c) {
+          const float x = h.v_template(v, c);
+          a.vertDict(v, c) = x;
+          for (int l = 0; l < 6; ++l) {
+            const float fx = float(1 << l) * x;
+            a.vertDict(v, 3 + 6 * l + c) = std::sin(fx);
+            a.vertDict(v, 3 + 6 * l + 3 + c) = std::cos(fx);
+          }
+        }
+    }
+    const int64_t pe = a.vertDict.cols();
     a.deformer[0] = L.linear("deformer.lin0", -1, pe + 45);
     for (int l = 1; l < 4; ++l) a.deformer[size_t(l)] = L.linear("deformer.lin" + std::to_string(l), -1, a.deformer[size_t(l - 1)].out());
     a.deformer[4] = L.linear("deformer.lin4", 3, a.deformer[3].out());

@@ -133,13 +133,34 @@ void writePng(const std::string& path, const Image& img) {
     px[4 * i + 2] = q(b->data[i]);
     px[4 * i + 3] = q(a->data[i]);
   }
-  std::string tmp = path + ".tmp.png";
+  writeImage8(path, img.width, img.height, 4, px.data());
+}
+
+void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px) {
+  const size_t dot = path.rfind('.');
+  std::string tmp = path + ".tmp" + (dot == std::string::npos ? std::string(".png") : path.substr(dot));
   auto out = OIIO::ImageOutput::create(tmp);
-  if (!out) fail("PNG: cannot create '", tmp, "': ", OIIO::geterror());
-  OIIO::ImageSpec spec(img.width, img.height, 4, OIIO::TypeDesc::UINT8);
-  if (!out->open(tmp, spec) || !out->write_image(OIIO::TypeDesc::UINT8, px.data()) || !out->close())
-    fail("PNG: cannot write '", tmp, "': ", out->geterror());
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail("PNG: cannot rename '", tmp, "' to '", path, "'");
+  if (!out) fail("image: cannot create '", tmp, "': ", OIIO::geterror());
+  OIIO::ImageSpec spec(width, height, channels, OIIO::TypeDesc::UINT8);
+  if (!out->open(tmp, spec) || !out->write_image(OIIO::TypeDesc::UINT8, px) || !out->close())
+    fail("image: cannot write '", tmp, "': ", out->geterror());
+  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail("image: cannot rename '", tmp, "' to '", path, "'");
+}
+
+Image8 readImage8(const std::string& path, int maxSide) {
+  auto in = OIIO::ImageInput::open(path);
+  if (!in) fail("image: cannot open '", path, "': ", OIIO::geterror());
+  const OIIO::ImageSpec& spec = in->spec();
+  if (spec.width < 1 || spec.height < 1 || spec.width > maxSide || spec.height > maxSide || spec.nchannels < 1 || spec.nchannels > 4)
+    fail("image '", path, "': ", spec.width, "x", spec.height, "x", spec.nchannels, " outside 1..", maxSide, " pixels per side and 1..4 channels");
+  Image8 im;
+  im.width = spec.width;
+  im.height = spec.height;
+  im.channels = spec.nchannels;
+  im.px.resize(size_t(im.width) * size_t(im.height) * size_t(im.channels));
+  if (!in->read_image(0, 0, 0, im.channels, OIIO::TypeDesc::UINT8, im.px.data())) fail("image '", path, "': ", in->geterror());
+  in->close();
+  return im;
 }
 
 Image readExr(const std::string& path) {

@@ -36,6 +36,15 @@ std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompressi
 void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Piz);  // atomic
 // RGBA preview from channels R,G,B,A (clipped to [0,1], 8 bits), atomic.
 void writePng(const std::string& path, const Image& img);
+// 8-bit image in any format OpenImageIO writes (by extension; PNG, JPEG, ...), interleaved, atomic.
+void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px);
+struct Image8 {
+  int width = 0, height = 0, channels = 0;
+  std::vector<uint8_t> px;  // interleaved rows
+  uint8_t at(int x, int y, int c) const { return px[(size_t(y) * size_t(width) + size_t(x)) * size_t(channels) + size_t(c < channels ? c : channels - 1)]; }
+};
+// Reads an 8-bit (or converted to 8-bit) image; refuses sides above maxSide and more than 4 channels.
+Image8 readImage8(const std::string& path, int maxSide = 8192);
 // Reads every channel of an EXR file as floats (tests, tools).
 Image readExr(const std::string& path);
 

@@ -94,6 +94,11 @@ std::vector<InterHandFrame> loadInterHand(const InterHandOptions& o, const HandM
     const float s = float(o.size) / (1.3f * side);
     f.params.cam.K << s * focal.at(0), 0, s * (pp.at(0) - cx) + 0.5f * float(o.size), 0, s * focal.at(1), s * (pp.at(1) - cy) + 0.5f * float(o.size), 0, 0, 1;
     f.params.cam.width = f.params.cam.height = o.size;
+    f.imageK << focal.at(0), 0, pp.at(0), 0, focal.at(1), pp.at(1), 0, 0, 1;
+    f.imageWidth = int(W);
+    f.imageHeight = int(H);
+    f.cropScale = s;
+    f.cropCenter = Eigen::Vector2f(cx, cy);
     f.params.sampling = Sampling::Reference;
     out.push_back(f);
   }

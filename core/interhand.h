@@ -27,6 +27,11 @@ struct InterHandFrame {
   int64_t imageId = 0;
   FrameInput input;            // pose45 flat-relative (without the +0.01), camera-relative root
   NeuralRenderParams params;   // K (cropped), Th, ray box; reference sampling
+  // The full image and its crop: u_crop = cropScale * (u_image - cropCenter.x) + size / 2 (same for v).
+  Mat3f imageK = Mat3f::Identity();  // intrinsics of the full image (camera = network frame + Th)
+  int imageWidth = 0, imageHeight = 0;
+  float cropScale = 1.f;
+  Eigen::Vector2f cropCenter = Eigen::Vector2f::Zero();
 };
 
 std::vector<InterHandFrame> loadInterHand(const InterHandOptions& opt, const HandModel& mano);

@@ -50,13 +50,7 @@ inline uint64_t mix64(uint64_t x) {
 inline float u01(uint64_t h) { return float(h >> 40) * (1.f / 16777216.f); }
 }  // namespace
 
-Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& vertexBone, const Camera& cam,
-                 const MeshRenderOptions& opt) {
-  cam.validate();
-  if (vertexBone.size() < size_t(V.rows())) fail("mesh render: vertex bone table shorter than the vertex count");
-  const EmbreeMesh mesh(V, F);
-
-  // Smooth vertex normals (area weighted).
+MatX3f vertexNormals(const MatX3f& V, const MatX3i& F) {
   MatX3f N = MatX3f::Zero(V.rows(), 3);
   for (Eigen::Index f = 0; f < F.rows(); ++f) {
     Vec3f a = V.row(F(f, 0)), b = V.row(F(f, 1)), c = V.row(F(f, 2));
@@ -67,6 +61,95 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
     float l = N.row(v).norm();
     if (l > 0) N.row(v) /= l;
   }
+  return N;
+}
+
+namespace {
+// Cosine-weighted direction about n from two uniform numbers.
+Vec3f cosineDirection(const Vec3f& n, float r1, float r2) {
+  Vec3f tx = std::abs(n.x()) < 0.9f ? Vec3f::UnitX().cross(n).normalized() : Vec3f::UnitY().cross(n).normalized();
+  Vec3f ty = n.cross(tx);
+  float rr = std::sqrt(r1), phi = 6.2831853f * r2;
+  return (rr * std::cos(phi)) * tx + (rr * std::sin(phi)) * ty + std::sqrt(std::max(0.f, 1.f - r1)) * n;
+}
+bool occluded(RTCScene scene, RTCIntersectContext* ctx, const Vec3f& o, const Vec3f& d, float tfar) {
+  RTCRay ray;
+  ray.org_x = o.x(); ray.org_y = o.y(); ray.org_z = o.z();
+  ray.dir_x = d.x(); ray.dir_y = d.y(); ray.dir_z = d.z();
+  ray.tnear = 0.f; ray.tfar = tfar; ray.mask = 0xffffffffu; ray.time = 0.f; ray.id = 0; ray.flags = 0;
+  rtcOccluded1(scene, ctx, &ray);
+  return ray.tfar < 0.f;
+}
+}  // namespace
+
+std::vector<uint8_t> insideMesh(const MatX3f& V, const MatX3i& F, const float* pts, size_t n) {
+  const EmbreeMesh mesh(V, F);
+  const Vec3f dirs[3] = {Vec3f(0.5773f, 0.5774f, 0.5774f).normalized(), Vec3f(-0.3012f, 0.8112f, -0.5011f).normalized(),
+                         Vec3f(0.7071f, -0.3001f, -0.6402f).normalized()};
+  std::vector<uint8_t> out(n, 0);
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 512), [&](const tbb::blocked_range<size_t>& r) {
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    for (size_t i = r.begin(); i < r.end(); ++i) {
+      const Vec3f o(pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]);
+      int votes = 0;
+      for (const Vec3f& d : dirs) {
+        int hits = 0;
+        float tnear = 0.f;
+        for (int guard = 0; guard < 4096; ++guard) {
+          RTCRayHit rh;
+          rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
+          rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
+          rh.ray.tnear = tnear; rh.ray.tfar = std::numeric_limits<float>::infinity();
+          rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
+          rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+          rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+          rtcIntersect1(mesh.scene(), &ctx, &rh);
+          if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) break;
+          ++hits;
+          tnear = rh.ray.tfar * (1.f + 1e-6f) + 1e-7f;
+        }
+        votes += hits & 1;
+      }
+      out[i] = votes >= 2;
+    }
+  });
+  return out;
+}
+
+std::vector<float> vertexAmbientOcclusion(const MatX3f& V, const MatX3i& F, int samples, float distance, uint64_t seed) {
+  if (samples < 1) fail("ambient occlusion: samples must be >= 1, got ", samples);
+  const EmbreeMesh mesh(V, F);
+  const MatX3f N = vertexNormals(V, F);
+  std::vector<float> ao(size_t(V.rows()), 1.f);
+  tbb::parallel_for(tbb::blocked_range<Eigen::Index>(0, V.rows(), 256), [&](const tbb::blocked_range<Eigen::Index>& r) {
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    for (Eigen::Index v = r.begin(); v < r.end(); ++v) {
+      const Vec3f n = N.row(v).transpose();
+      if (n.squaredNorm() == 0) continue;
+      const Vec3f o = Vec3f(V.row(v).transpose()) + 1e-5f * n;
+      int open = 0;
+      for (int s = 0; s < samples; ++s) {
+        uint64_t h = mix64(seed ^ mix64(uint64_t(v) * 131u + unsigned(s)));
+        if (!occluded(mesh.scene(), &ctx, o, cosineDirection(n, u01(h), u01(mix64(h))), distance)) ++open;
+      }
+      ao[size_t(v)] = float(open) / float(samples);
+    }
+  });
+  return ao;
+}
+
+Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& vertexBone, const Camera& cam,
+                 const MeshRenderOptions& opt) {
+  cam.validate();
+  if (vertexBone.size() < size_t(V.rows())) fail("mesh render: vertex bone table shorter than the vertex count");
+  const EmbreeMesh mesh(V, F);
+
+  const MatX3f N = vertexNormals(V, F);
+  const bool synth = opt.vertexAlbedo != nullptr;
+  if (synth && opt.vertexAlbedo->rows() != V.rows()) fail("mesh render: vertex albedo has ", opt.vertexAlbedo->rows(), " rows, expected ", V.rows());
+  if (opt.vertexAO && opt.vertexAO->size() != size_t(V.rows())) fail("mesh render: vertex AO has ", opt.vertexAO->size(), " values, expected ", V.rows());
 
   const int W = cam.width, H = cam.height;
   Image img;
@@ -76,6 +159,14 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
   img.add("Z", PixelType::Float);
   for (const char* c : {"N.X", "N.Y", "N.Z"}) img.add(c, PixelType::Half);
   img.add("bone", PixelType::UInt);
+  float *AR = nullptr, *AG = nullptr, *AB = nullptr, *SY = nullptr;
+  if (synth) {
+    for (const char* c : {"albedo.R", "albedo.G", "albedo.B", "shading.Y"}) img.add(c, PixelType::Float);
+    AR = img.channels[9].data.data();
+    AG = img.channels[10].data.data();
+    AB = img.channels[11].data.data();
+    SY = img.channels[12].data.data();
+  }
   float* R = img.channels[0].data.data();
   float* G = img.channels[1].data.data();
   float* B = img.channels[2].data.data();
@@ -114,6 +205,9 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
             R[p] = opt.background.x(); G[p] = opt.background.y(); B[p] = opt.background.z();
             A[p] = 0.f; Z[p] = 0.f; BONE[p] = kNoBone;
+            if (synth) {
+              AR[p] = opt.background.x(); AG[p] = opt.background.y(); AB[p] = opt.background.z(); SY[p] = 0.f;
+            }
             continue;
           }
           const unsigned f = rh.hit.primID[i];
@@ -124,27 +218,27 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           if (n.dot(dn) > 0) n = -n;
           const float t = rh.ray.tfar[i];
           const Vec3f hit = Vec3f(rh.ray.org_x[i], rh.ray.org_y[i], rh.ray.org_z[i]) + t * dirs[i];
-          // Ambient occlusion: cosine-weighted hemisphere, seeded by (seed, pixel).
-          Vec3f tx = std::abs(n.x()) < 0.9f ? Vec3f::UnitX().cross(n).normalized() : Vec3f::UnitY().cross(n).normalized();
-          Vec3f ty = n.cross(tx);
-          int unoccluded = 0;
-          for (int s = 0; s < opt.aoSamples; ++s) {
-            uint64_t h = mix64(opt.seed ^ mix64(p * 131u + unsigned(s)));
-            float r1 = u01(h), r2 = u01(mix64(h));
-            float rr = std::sqrt(r1), phi = 6.2831853f * r2;
-            Vec3f d = (rr * std::cos(phi)) * tx + (rr * std::sin(phi)) * ty + std::sqrt(std::max(0.f, 1.f - r1)) * n;
-            RTCRay ray;
-            Vec3f o = hit + 1e-5f * n;
-            ray.org_x = o.x(); ray.org_y = o.y(); ray.org_z = o.z();
-            ray.dir_x = d.x(); ray.dir_y = d.y(); ray.dir_z = d.z();
-            ray.tnear = 0.f; ray.tfar = opt.aoDistance; ray.mask = 0xffffffffu; ray.time = 0.f; ray.id = 0; ray.flags = 0;
-            rtcOccluded1(mesh.scene(), &ctx, &ray);
-            if (ray.tfar >= 0.f) ++unoccluded;
-          }
-          const float ao = opt.aoSamples > 0 ? float(unoccluded) / float(opt.aoSamples) : 1.f;
           const float lambert = std::max(0.f, -n.dot(dn));
-          const float shade = (0.15f + 0.85f * lambert) * (0.35f + 0.65f * ao);
-          R[p] = opt.albedo.x() * shade; G[p] = opt.albedo.y() * shade; B[p] = opt.albedo.z() * shade;
+          const Vec3f alb = synth ? Vec3f((w0 * opt.vertexAlbedo->row(i0) + u * opt.vertexAlbedo->row(i1) + v * opt.vertexAlbedo->row(i2)).transpose())
+                                  : opt.albedo;
+          float shade;
+          if (opt.vertexAO) {
+            const auto& ao = *opt.vertexAO;
+            shade = (w0 * ao[size_t(i0)] + u * ao[size_t(i1)] + v * ao[size_t(i2)]) * (opt.ambient + (1.f - opt.ambient) * lambert);
+          } else {
+            // Ambient occlusion: cosine-weighted hemisphere, seeded by (seed, pixel).
+            int unoccluded = 0;
+            for (int s = 0; s < opt.aoSamples; ++s) {
+              uint64_t h = mix64(opt.seed ^ mix64(p * 131u + unsigned(s)));
+              if (!occluded(mesh.scene(), &ctx, hit + 1e-5f * n, cosineDirection(n, u01(h), u01(mix64(h))), opt.aoDistance)) ++unoccluded;
+            }
+            const float ao = opt.aoSamples > 0 ? float(unoccluded) / float(opt.aoSamples) : 1.f;
+            shade = (0.15f + 0.85f * lambert) * (0.35f + 0.65f * ao);
+          }
+          R[p] = alb.x() * shade; G[p] = alb.y() * shade; B[p] = alb.z() * shade;
+          if (synth) {
+            AR[p] = alb.x(); AG[p] = alb.y(); AB[p] = alb.z(); SY[p] = shade;
+          }
           A[p] = 1.f;
           Z[p] = (cam.R * (hit) + cam.t).z();
           const Vec3f nc = cam.R * n;

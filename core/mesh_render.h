@@ -13,7 +13,22 @@ struct MeshRenderOptions {
   Vec3f albedo = Vec3f(0.80f, 0.62f, 0.52f);
   Vec3f background = Vec3f::Zero();
   uint64_t seed = 0;
+  // Synthetic-data mode (hvr synth): per-vertex albedo and ambient occlusion, interpolated at the hit.
+  // Shading = AO x (ambient + (1 - ambient) x Lambert of a light at the camera); adds the layers
+  // albedo.R/G/B and shading.Y, and R,G,B = albedo x shading.
+  const MatX3f* vertexAlbedo = nullptr;
+  const std::vector<float>* vertexAO = nullptr;
+  float ambient = 0.2f;
 };
+
+// Area-weighted vertex normals of a triangle mesh.
+MatX3f vertexNormals(const MatX3f& vertices, const MatX3i& faces);
+// Inside/outside of a closed mesh at n points (xyz interleaved): ray parity along three fixed oblique
+// directions, majority vote (robust to rays grazing an edge). 1 = inside.
+std::vector<uint8_t> insideMesh(const MatX3f& vertices, const MatX3i& faces, const float* points, size_t n);
+// Ambient occlusion per vertex: the unoccluded fraction of `samples` cosine-weighted rays of length
+// `distance` (metres), seeded by (seed, vertex); deterministic.
+std::vector<float> vertexAmbientOcclusion(const MatX3f& vertices, const MatX3i& faces, int samples, float distance, uint64_t seed);
 
 constexpr uint32_t kNoBone = 255;
 

@@ -152,6 +152,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
   const int tilesX = (W + p.tile - 1) / p.tile, tilesY = (H + p.tile - 1) / p.tile, nTiles = tilesX * tilesY;
   std::vector<std::vector<Shaded>> tileShaded(static_cast<size_t>(nTiles));
+  std::vector<std::vector<SampleRecord>> tileRecords(p.samples ? static_cast<size_t>(nTiles) : 0);
   std::vector<float> alphaBuf(size_t(W) * H, 0.f), depthBuf(size_t(W) * H, 0.f);
   std::vector<uint8_t> mask(size_t(W) * H, 0);
   std::vector<float> boneOcc(p.perBoneOccupancy ? size_t(W) * H * 16 : 0, 0.f);
@@ -275,6 +276,23 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
             dst[i].s = S.ill[size_t(i)];
             for (int c = 0; c < 3; ++c) dst[i].a[c] = S.alb[size_t(3 * i + c)];
           }
+          if (p.samples) {
+            auto& rec = tileRecords[size_t(tile)];
+            for (int i = 0; i < m; ++i) {
+              SampleRecord r{};
+              r.pixel = dst[i].pixel;
+              r.w = dst[i].w;
+              r.t = dst[i].t;
+              std::memcpy(r.x, &S.shadeX[size_t(3 * i)], sizeof r.x);
+              std::memcpy(r.D, &S.shadeD[size_t(16 * i)], sizeof r.D);
+              float d2[4];
+              fs.grid.query4(r.x, r.knn, d2);
+              float sum = 0;
+              for (int k = 0; k < 4; ++k) sum += (r.idw[k] = 1.f / std::max(std::sqrt(d2[k]), 1e-4f));
+              for (float& v : r.idw) v /= sum;
+              rec.push_back(r);
+            }
+          }
           S.st.shading.macs += macs;
           S.st.shading.samples += m;
           S.st.shaded += m;
@@ -307,6 +325,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   if (cancelled || (p.cancelled && p.cancelled())) {
     st.cancelled = true;
     return fr;
+  }
+  if (p.samples) {
+    p.samples->clear();
+    for (auto& tr : tileRecords) p.samples->insert(p.samples->end(), tr.begin(), tr.end());
   }
   // Albedo edit: the shift, from the foreground alpha-weighted mean when a target is given.
   auto t0 = Clock::now();

@@ -29,6 +29,16 @@ struct RenderEdit {
   bool active() const { return lightScale != 1.f || albedoShift || albedoTargetMean || shadowMask; }
 };
 
+// One shaded sample, for trainers (hvr prepare): everything SELF needs with the geometry fixed.
+struct SampleRecord {
+  int32_t pixel;
+  float w, t;
+  float x[3];       // network frame (dm)
+  float D[16];      // directed soft occupancy (after the shadow edit)
+  int32_t knn[4];   // 4 nearest posed anchors
+  float idw[4];     // their inverse-distance weights (distances clamped to >= 1e-4)
+};
+
 struct NeuralRenderParams {
   NeuralCamera cam;
   Vec3f Th = Vec3f::Zero();               // network frame -> world translation (dm): X_world = X_N + Th
@@ -42,6 +52,7 @@ struct NeuralRenderParams {
   float shadeThreshold = 1e-6f;           // reference mode: samples with w <= this are not shaded
   int tile = 16;
   std::function<bool()> cancelled;        // polled between tiles
+  std::vector<SampleRecord>* samples = nullptr;  // when set: every shaded sample, in tile, ray, sample order
 };
 
 struct StageStats {

@@ -11,6 +11,7 @@ add_executable(hvr_tests
   test_conformance.cpp
   test_interhand.cpp
   test_metrics.cpp
+  test_train_data.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests PRIVATE

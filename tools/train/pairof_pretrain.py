@@ -1,18 +1,28 @@
 #!/usr/bin/python3
-"""PairOF pre-training on posed meshes (reference section 9.2, a reconstruction of the COAP recipe):
-for poses from the pose prior, pose the MANO-HD mesh (no learned deformation), encode the parts, sample
-points per bone (half uniform in its padded box, half near its surface with 0.01 dm noise), label them
-inside/outside the sealed posed mesh (generalised winding number), and fit the fused occupancy by MSE
-over points inside at least one bone box. All three PairOF networks train (Adam 5e-4 x exp decay).
+"""PairOF pre-training on posed meshes (reference section 9.2, a reconstruction of the COAP recipe).
 
-  pairof_pretrain.py HD.hand.safetensors OUT_pairof.ckpt [--steps 200] [--points 64]
+For each training pose: pose the MANO-HD mesh (no learned deformation), sample points per bone (half
+uniform in its padded box, half on its tight faces plus 1 mm Gaussian noise), label them inside/outside
+the sealed posed mesh by the generalised winding number, once (the labelled pool is cached in memory;
+labelling dominates the cost, so it is not redone per step). Each step takes one pose, fresh random part
+samples for Q_part and a random subset of its points, and minimises the MSE between the fused occupancy
+and the label over points inside at least one bone box. All three PairOF networks train (Adam, lr 5e-4
+with exponential decay to 0.1x). Reports occupancy IoU (level 0.5) on held-out poses.
 
-Reports occupancy IoU (level 0.5) on held-out poses and writes {'state_dict': part_encoder.*,
-local_encoder.*, decoder.*} - the layout `hvr import official --pairof` reads.
+  pairof_pretrain.py HD.hand.safetensors OUT.avatar.safetensors [--steps 2000] [--poses ROOT/annotations/train]
+      [--val-poses ROOT/annotations/val] [--init IN.avatar.safetensors] [--ckpt OUT_pairof.ckpt]
+
+Writes an avatar (random SELF, zero M_shape offsets, trained PairOF) in the reference layout, and with
+--ckpt a `pairof.ckpt` ({'state_dict': part_encoder.*, local_encoder.*, decoder.*}) that `hvr import
+official --pairof` reads.
 """
 import argparse
+import json
+import math
 import os
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -25,9 +35,8 @@ from tools.handavatar.model import HandAvatar  # noqa: E402
 from tools.train.pose_prior import sample  # noqa: E402
 
 
-def winding(points, V, F, chunk=128):
-    """Generalised winding number of a closed mesh at points (N,3): ~1 inside, ~0 outside."""
-    tri = V[F]  # F,3,3
+def winding(points, tri, chunk=96):
+    """Generalised winding number of a closed mesh (tri: F,3,3) at points (N,3): ~1 inside, ~0 outside."""
     out = []
     for s in range(0, points.shape[0], chunk):
         p = points[s:s + chunk]
@@ -35,97 +44,221 @@ def winding(points, V, F, chunk=128):
         la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
         det = (a * torch.cross(b, c, dim=-1)).sum(-1)
         den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
-        out.append(torch.atan2(det, den).sum(1) / (2 * np.pi))
+        out.append(torch.atan2(det, den).sum(1) / (2 * math.pi))
     return torch.cat(out)
 
 
-def points_for(fr, posed, per_bone, rng):
-    pts = []
-    for k in range(16):
-        R, J, c, s = fr["R"][k], fr["J"][k], fr["box_c"][k], fr["box_s"][k]
-        q = c + (torch.rand(per_bone, 3) - 0.5) * (s - 1e-3)
-        pts.append(q @ R.T + J)
-        surf = fr["part_samples"][k][:, :3]
-        idx = torch.randint(0, surf.shape[0], (per_bone,))
-        near = surf[idx] + 0.01 * torch.randn(per_bone, 3)
-        pts.append(near @ R.T + J)
-    return torch.cat(pts)
-
-
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("hd")
-    ap.add_argument("out")
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--points", type=int, default=64, help="points per bone and kind per step")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    t, _ = st.read(args.hd)
+def load_hd(path):
+    t, meta = st.read(path)
     V = t["v_template"].shape[0]
     hd = {"v_template": t["v_template"].astype(np.float32), "faces": t["faces"].astype(np.int32), "weights": t["weights"].astype(np.float32),
           "J_regressor": t["J_regressor"].astype(np.float32), "posedirs": np.zeros((135, 3 * V), np.float32),
           "seal_loop": [int(i) for i in t["seal_loop"]] if "seal_loop" in t else []}
+    return hd, meta
+
+
+def geometric_init(net, d_in, bias=0.6):
+    """IGR geometric initialisation of an ImplicitNet (reference 9.1): hidden N(0, 2/out), last layer
+    sqrt(pi)/sqrt(in), bias -bias. Inputs beyond the first 3 of layer 0 (the latent) start at zero."""
+    with torch.no_grad():
+        layers = [m for n, m in sorted(net.named_children()) if n.startswith("lin")]
+        for i, lin in enumerate(layers):
+            out_dim, in_dim = lin.weight.shape
+            if i == len(layers) - 1:
+                lin.weight.normal_(math.sqrt(math.pi) / math.sqrt(in_dim), 1e-4)
+                lin.bias.fill_(-bias)
+            else:
+                lin.weight.normal_(0.0, math.sqrt(2) / math.sqrt(out_dim))
+                lin.bias.zero_()
+
+
+def new_model(hd, seed):
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
     model = HandAvatar(hd, partition(hd), anchors(hd, 4096, rng))
     with torch.no_grad():
-        model.deformer.lin4.weight.zero_()
+        model.deformer.lin4.weight.zero_()  # offsets exactly 0 until M_shape is trained
         model.deformer.lin4.bias.zero_()
+        for blk in ("block_0", "block_1", "block_3", "block_4"):  # ResnetBlock fc_1 zero-init (reference 9.1)
+            for enc in (model.smpl_body.coap.part_encoder, model.smpl_body.coap.local_encoder):
+                getattr(enc, blk).fc_1.weight.zero_()
+        geometric_init(model.shadow_network, 85, bias=1.0)
+    return model
+
+
+def sealed_faces(hd):
+    faces = torch.tensor(hd["faces"]).long()
+    V = hd["v_template"].shape[0]
+    loop = hd["seal_loop"]
+    if loop:
+        faces = torch.cat([faces, torch.tensor([[loop[i - 1], loop[i], V] for i in range(len(loop))])])
+    return faces
+
+
+def poses_from_annotations(folder):
+    """Flat-relative hand poses (n,45) of the right hands of InterHand2.6M_<split>_MANO_NeuralAnnot.json
+    (hands_mean of the default hand is 0; for a MANO hand pass --hands-mean)."""
+    name = [f for f in os.listdir(folder) if f.endswith("_MANO_NeuralAnnot.json")]
+    if not name:
+        sys.exit(f"pairof_pretrain.py: no *_MANO_NeuralAnnot.json in {folder}")
+    with open(os.path.join(folder, name[0])) as f:
+        m = json.load(f)
+    out = []
+    for cap in sorted(m, key=str):
+        for fr in sorted(m[cap], key=int):
+            r = m[cap][fr].get("right")
+            if r:
+                out.append(np.asarray(r["pose"][3:], np.float32))
+    return np.stack(out)
+
+
+def points_for(fr, per_bone, gen):
+    """Per bone: per_bone uniform in the padded box (bone frame -> posed) + per_bone near its tight surface."""
+    pts = []
+    for k in range(16):
+        R, J, c, s = fr["R"][k], fr["J"][k], fr["box_c"][k], fr["box_s"][k]
+        q = c + (torch.rand(per_bone, 3, generator=gen) - 0.5) * (s - 1e-3)
+        pts.append(q @ R.T + J)
+        surf = fr["part_samples"][k][:128, :3]
+        idx = torch.randint(0, surf.shape[0], (per_bone,), generator=gen)
+        near = surf[idx] + 0.01 * torch.randn(per_bone, 3, generator=gen)
+        pts.append(near @ R.T + J)
+    return torch.cat(pts)
+
+
+def hvr_binary():
+    for c in (os.environ.get("HVR_BIN", ""), os.path.join(os.path.dirname(__file__), "..", "..", "build", "client", "hvr")):
+        if c and os.path.exists(c):
+            return c
+    return "hvr"
+
+
+def make_pool(model, poses, per_bone, faces, seed, inside="hvr"):
+    """Labelled points per pose: list of (pose45, points, labels). inside='hvr' labels with `hvr inside`
+    (Embree ray parity, fast); 'winding' with the generalised winding number in torch (slow, no binary needed)."""
+    gen = torch.Generator().manual_seed(seed)
+    items = []
+    for pose in poses:
+        fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
+        items.append((np.asarray(pose, np.float32), points_for(fr, per_bone, gen), fr["posed"]))
+    if inside == "winding":
+        return [(p, x, (winding(x, v[faces]) > 0.5).float()) for p, x, v in items]
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = os.path.join(tmp, "in.safetensors"), os.path.join(tmp, "out.safetensors")
+        t = {"faces": faces.numpy().astype(np.int32)}
+        for i, (_, x, v) in enumerate(items):
+            t[f"v_{i}"], t[f"p_{i}"] = v.numpy().astype(np.float32), x.numpy().astype(np.float32)
+        st.write(src, t)
+        subprocess.run([hvr_binary(), "inside", src, "-o", dst], check=True, stdout=subprocess.DEVNULL)
+        lab, _ = st.read(dst)
+    return [(p, x, torch.tensor(lab[f"inside_{i}"].astype(np.float32))) for i, (p, x, _) in enumerate(items)]
+
+
+def occupancy_iou(model, pool, seed=99):
+    gen = torch.Generator().manual_seed(seed)
+    inter = union = 0.0
+    for pose, x, gt in pool:
+        fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
+        with torch.no_grad():
+            occ, _, _, inside = model.pairof_grad(fr, x)
+        m = inside.any(1)
+        pred, g = (occ > 0.5) & m, (gt > 0.5) & m
+        inter += float((pred & g).sum())
+        union += float((pred | g).sum())
+    return inter / max(union, 1.0)
+
+
+def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, val_pool=None, ckpt=None):
     coap = model.smpl_body.coap
     params = list(coap.part_encoder.parameters()) + list(coap.local_encoder.parameters()) + list(coap.decoder.parameters())
-    opt = torch.optim.Adam(params, lr=5e-4)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.1 ** (1.0 / max(args.steps, 1)))
-    faces = torch.tensor(hd["faces"]).long()
-    if hd["seal_loop"]:
-        loop = hd["seal_loop"]
-        faces = torch.cat([faces, torch.tensor([[loop[i - 1], loop[i], V] for i in range(len(loop))])])
-    gen = torch.Generator().manual_seed(args.seed)
-
-    def batch(pose):
-        fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
-        x = points_for(fr, fr["posed"], args.points, rng)
-        with torch.no_grad():
-            gt = (winding(x, fr["posed"], faces) > 0.5).float()
-        return fr, x, gt
-
-    def iou(n=4):
-        inter = union = 0.0
-        for pose in sample(np.random.default_rng(999), n):
-            fr, x, gt = batch(pose)
-            with torch.no_grad():
-                occ, _, _, inside = model.pairof_grad(fr, x)
-            m = inside.any(1)
-            pred = (occ > 0.5) & m
-            g = (gt > 0.5) & m
-            inter += float((pred & g).sum())
-            union += float((pred | g).sum())
-        return inter / max(union, 1.0)
-
-    iou0 = iou()
-    print(f"held-out occupancy IoU before: {iou0:.3f}")
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.1 ** (1.0 / max(steps, 1)))
+    start = 0
+    if ckpt and os.path.exists(ckpt):
+        s = torch.load(ckpt)
+        model.load_state_dict(s["model"])
+        opt.load_state_dict(s["opt"])
+        sched.load_state_dict(s["sched"])
+        start = s["step"]
+        print(f"  resumed PairOF pre-training at step {start} from {ckpt}")
+    gen = torch.Generator().manual_seed(seed + start)
     t0 = time.time()
-    first = last = None
-    for step in range(args.steps):
-        fr, x, gt = batch(sample(rng, 1)[0])
+    hist = []
+    for step in range(start, steps):
+        pose, x, gt = pool[int(torch.randint(len(pool), (1,), generator=gen))]
+        sel = torch.randperm(x.shape[0], generator=gen)[:batch]
+        fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
         z = coap.part_encoder(fr["part_samples"])
-        occ, _, _, inside = model.pairof_grad(fr, x, z)
+        occ, _, _, inside = model.pairof_grad(fr, x[sel], z)
         m = inside.any(1)
-        loss = ((occ[m] - gt[m]) ** 2).mean()
+        loss = ((occ[m] - gt[sel][m]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
-        first = float(loss) if first is None else first
-        last = float(loss)
-        if step % max(1, args.steps // 10) == 0 or step == args.steps - 1:
-            print(f"  step {step:5d}  mse {float(loss):.4f}  inside {float(gt[m].mean()):.2f}  ({time.time() - t0:.1f} s)", flush=True)
-    iou1 = iou()
-    print(f"held-out occupancy IoU after {args.steps} steps: {iou1:.3f} (before {iou0:.3f}); mse {first:.4f} -> {last:.4f}; {time.time() - t0:.1f} s")
-    sd = {f"{name}.{k}": v for name, mod in (("part_encoder", coap.part_encoder), ("local_encoder", coap.local_encoder), ("decoder", coap.decoder))
-          for k, v in mod.state_dict().items()}
-    torch.save({"state_dict": sd, "global_step": args.steps}, args.out)
+        hist.append(float(loss))
+        done = step + 1
+        if done % log_every == 0 or done == steps:
+            el = time.time() - t0
+            eta = el / (done - start) * (steps - done)
+            print(f"  pairof step {done}/{steps}  mse {np.mean(hist[-log_every:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  "
+                  f"{el:.0f} s, ETA {eta:.0f} s", flush=True)
+            if ckpt:
+                torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": done}, ckpt + ".tmp")
+                os.replace(ckpt + ".tmp", ckpt)
+    return hist
+
+
+def save_avatar(model, path, meta):
+    sd = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    st.write(path + ".tmp", sd, meta)
+    os.replace(path + ".tmp", path)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("hd")
+    ap.add_argument("out")
+    ap.add_argument("--poses", help="annotation folder whose MANO poses are the training poses (default: the pose prior)")
+    ap.add_argument("--val-poses", help="annotation folder of held-out poses (default: the pose prior, another seed)")
+    ap.add_argument("--prior-poses", type=int, default=64, help="training poses drawn from the pose prior when --poses is absent")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch", type=int, default=1024, help="points per step")
+    ap.add_argument("--pool", type=int, default=128, help="labelled points per bone and kind per pose")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--ckpt", help="also write pairof.ckpt (reference layout) here")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    hd, meta = load_hd(args.hd)
+    model = new_model(hd, args.seed)
+    faces = sealed_faces(hd)
+    train_poses = poses_from_annotations(args.poses) if args.poses else sample(np.random.default_rng(args.seed), args.prior_poses)
+    val_poses = poses_from_annotations(args.val_poses)[::3] if args.val_poses else sample(np.random.default_rng(args.seed + 999), 8)
+    t0 = time.time()
+    pool = make_pool(model, train_poses, args.pool, faces, args.seed)
+    val = make_pool(model, val_poses, args.pool, faces, args.seed + 1)
+    t_label = time.time() - t0
+    iou0 = occupancy_iou(model, val)
+    print(f"labelled {len(pool)} training + {len(val)} held-out poses in {t_label:.0f} s; held-out IoU before: {iou0:.3f}")
+    t1 = time.time()
+    hist = train(model, pool, args.steps, args.batch, seed=args.seed, val_pool=val, ckpt=args.out + ".resume.pt")
+    t_train = time.time() - t1
+    iou1, iou_tr = occupancy_iou(model, val), occupancy_iou(model, pool[::8])
+    print(f"PairOF: {args.steps} steps in {t_train:.0f} s ({t_train / max(args.steps, 1):.2f} s/step); mse {np.mean(hist[:20]):.4f} -> "
+          f"{np.mean(hist[-50:]):.4f}; occupancy IoU (level 0.5) held-out {iou0:.3f} -> {iou1:.3f}, training poses {iou_tr:.3f}")
+    save_avatar(model, args.out, {"format": "hvr.avatar/1", "name": os.path.basename(args.out).split(".")[0], "side": meta.get("side", "right"),
+                                  "distal_ids": json.dumps([int(i) for i in np.asarray(st.read(args.hd)[0]["tip_ids"])[[1, 2, 4, 3, 0]]]),
+                                  "source": f"tools/train/pairof_pretrain.py ({args.steps} steps, held-out IoU {iou1:.3f})",
+                                  "pairof_iou_heldout": f"{iou1:.4f}"})
+    if args.ckpt:
+        coap = model.smpl_body.coap
+        sd = {f"{name}.{k}": v for name, mod in (("part_encoder", coap.part_encoder), ("local_encoder", coap.local_encoder), ("decoder", coap.decoder))
+              for k, v in mod.state_dict().items()}
+        torch.save({"state_dict": sd, "global_step": args.steps}, args.ckpt)
     print(f"wrote {args.out}")
-    return iou0, iou1, first, last
+    return {"iou_before": iou0, "iou_after": iou1, "iou_train": iou_tr, "mse_first": float(np.mean(hist[:20])), "mse_last": float(np.mean(hist[-50:]))}
 
 
 if __name__ == "__main__":

@@ -1,0 +1,239 @@
+#include "client/train_data.h"
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <sstream>
+
+#include "core/avatar.h"
+#include "core/error.h"
+#include "core/frame_state.h"
+#include "core/image_io.h"
+#include "core/interhand.h"
+#include "core/mesh_render.h"
+#include "core/neural_render.h"
+#include "core/safetensors.h"
+#include "core/synth.h"
+
+namespace hvr::client {
+
+namespace {
+
+namespace fs = std::filesystem;
+using Clock = std::chrono::steady_clock;
+double secondsSince(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
+
+std::vector<std::string> splitList(const std::string& s) {
+  std::vector<std::string> out;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, ','))
+    if (!item.empty()) out.push_back(item);
+  if (out.empty()) fail("--splits is empty");
+  return out;
+}
+
+std::vector<InterHandFrame> framesOf(const std::string& root, const std::string& split, const HandModel& base, int size, int every) {
+  InterHandOptions o;
+  o.annotations = root + "/annotations/" + split;
+  o.split = split;
+  o.size = size;
+  o.every = every;
+  auto frames = loadInterHand(o, base);
+  if (frames.empty()) fail(o.annotations, ": no right-hand frames with MANO parameters");
+  return frames;
+}
+
+void progress(const char* what, const std::string& split, size_t done, size_t total, Clock::time_point t0) {
+  const double el = secondsSince(t0), eta = done ? el / double(done) * double(total - done) : 0;
+  std::fprintf(stderr, "\r%s %s: %zu/%zu frames, %.0f s elapsed, ETA %.0f s   ", what, split.c_str(), done, total, el, eta);
+  if (done == total) std::fprintf(stderr, "\n");
+}
+
+void ensureDir(const std::string& file) {
+  const fs::path p = fs::path(file).parent_path();
+  if (!p.empty()) fs::create_directories(p);
+}
+
+// Box-filters a layer of the supersampled image into 8-bit RGB (grey layers repeat).
+std::vector<uint8_t> downsample(const Image& img, const std::array<const char*, 3>& names, int ss) {
+  const int W = img.width / ss, H = img.height / ss;
+  std::vector<uint8_t> out(size_t(W) * size_t(H) * 3);
+  for (int c = 0; c < 3; ++c) {
+    const Channel* ch = img.find(names[size_t(c)]);
+    if (!ch) fail("synth: missing layer ", names[size_t(c)]);
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        float acc = 0;
+        for (int dy = 0; dy < ss; ++dy)
+          for (int dx = 0; dx < ss; ++dx) acc += ch->data[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
+        out[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = uint8_t(std::lround(std::clamp(acc / float(ss * ss), 0.f, 1.f) * 255.f));
+      }
+  }
+  return out;
+}
+
+}  // namespace
+
+void TrainDataCommands::add(CLI::App& app) {
+  synth_ = app.add_subcommand("synth", "render ground truth (image, mask, albedo, shading) for InterHand-layout annotations of a hand model");
+  synth_->add_option("root", root_, "dataset root (annotations/<split>/InterHand2.6M_<split>_*.json; see tools/train/make_synthetic.py)")->required();
+  synth_->add_option("--hand", hand_, "MANO-HD hand model rendered (*.hand.safetensors, from hvr hd)")->required();
+  synth_->add_option("--base", base_, "the base hand the annotations refer to (hands_mean, Th, ray box)")->required();
+  synth_->add_option("--splits", splits_, "comma-separated splits");
+  synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")->check(CLI::Range(1, 4));
+  inside_ = app.add_subcommand("inside", "label points inside/outside closed meshes (PairOF pre-training ground truth)");
+  inside_->add_option("input", root_, "safetensors: faces (F,3) int32 and, per item i, v_<i> (V,3) and p_<i> (N,3)")->required();
+  inside_->add_option("-o,--out", out_, "safetensors with inside_<i> (N) uint8")->required();
+  prepare_ = app.add_subcommand("prepare", "crop an InterHand-layout dataset and record an avatar's shaded samples (fixed geometry) for the trainer");
+  prepare_->add_option("root", root_, "dataset root (InterHand layout: annotations/, images/, masks_removeblack/)")->required();
+  prepare_->add_option("--avatar", avatar_, "avatar whose geometry (M_shape, PairOF) is used")->required();
+  prepare_->add_option("--base", base_, "the base (non-HD) hand model of the annotations: hands_mean, Th, ray box")->required();
+  prepare_->add_option("-o,--out", out_, "cache folder (<split>/frame_<n>.safetensors)")->required();
+  prepare_->add_option("--splits", splits_, "comma-separated splits");
+  prepare_->add_option("--size", size_, "crop size")->check(CLI::Range(16, 1024));
+  prepare_->add_option("--every", every_, "keep every n-th frame")->check(CLI::Range(1, 1000000));
+  prepare_->add_option("--shade-threshold", shadeThreshold_, "record samples whose compositing weight exceeds this")->check(CLI::Range(0.0, 0.1));
+}
+
+bool TrainDataCommands::run(int* rc) {
+  if (inside_ && *inside_) {
+    const TensorFile in = readSafetensors(root_);
+    const Tensor& ft = in.get("faces", {-1, 3}, root_);
+    MatX3i F(ft.shape[0], 3);
+    {
+      auto fi = ft.toInt64();
+      for (size_t k = 0; k < fi.size(); ++k) F.data()[k] = int(fi[k]);
+    }
+    TensorFile out;
+    size_t total = 0;
+    for (int i = 0;; ++i) {
+      const std::string vk = "v_" + std::to_string(i), pk = "p_" + std::to_string(i);
+      if (!in.has(vk)) break;
+      const Tensor& vt = in.get(vk, {-1, 3}, root_);
+      auto vv = vt.toFloat();
+      const MatX3f V = Eigen::Map<MatX3f>(vv.data(), vt.shape[0], 3);
+      if (F.minCoeff() < 0 || F.maxCoeff() >= V.rows()) fail(root_, ": faces index ", F.maxCoeff(), " outside the ", V.rows(), " vertices of '", vk, "'");
+      const Tensor& pt = in.get(pk, {-1, 3}, root_);
+      auto pv = pt.toFloat();
+      const auto lab = insideMesh(V, F, pv.data(), size_t(pt.shape[0]));
+      Tensor t;
+      t.dtype = DType::U8;
+      t.shape = {pt.shape[0]};
+      t.data = lab;
+      out.tensors["inside_" + std::to_string(i)] = t;
+      total += lab.size();
+    }
+    if (out.tensors.empty()) fail(root_, ": no items (expected v_0, p_0, ...)");
+    writeSafetensors(out_, out);
+    std::printf("hvr inside: %zu meshes, %zu points -> %s\n", out.tensors.size(), total, out_.c_str());
+    *rc = 0;
+    return true;
+  }
+  if (synth_ && *synth_) {
+    const HandModel hd = HandModel::load(hand_), base = HandModel::load(base_);
+    const MatX3f albedo = proceduralAlbedo(hd);
+    for (const std::string& split : splitList(splits_)) {
+      auto frames = framesOf(root_, split, base, 256, 1);
+      const auto t0 = Clock::now();
+      for (size_t i = 0; i < frames.size(); ++i) {
+        InterHandFrame f = frames[i];
+        const int ss = supersample_;
+        f.imageK(0, 0) *= float(ss);
+        f.imageK(1, 1) *= float(ss);
+        f.imageK(0, 2) = f.imageK(0, 2) * float(ss) + 0.5f * float(ss - 1);
+        f.imageK(1, 2) = f.imageK(1, 2) * float(ss) + 0.5f * float(ss - 1);
+        f.imageWidth *= ss;
+        f.imageHeight *= ss;
+        const Image img = renderSynthFrame(hd, albedo, f, SynthOptions{});
+        const int W = frames[i].imageWidth, H = frames[i].imageHeight;
+        auto rgb = downsample(img, {"R", "G", "B"}, ss), alb = downsample(img, {"albedo.R", "albedo.G", "albedo.B"}, ss),
+             shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss), cov = downsample(img, {"A", "A", "A"}, ss);
+        for (auto& v : cov) v = v >= 128 ? 255 : 0;
+        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}}) {
+          const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
+          ensureDir(path);
+          writeImage8(path, W, H, 3, px->data());
+        }
+        progress("hvr synth", split, i + 1, frames.size(), t0);
+      }
+    }
+    *rc = 0;
+    return true;
+  }
+  if (prepare_ && *prepare_) {
+    const Avatar avatar = Avatar::load(avatar_);
+    const HandModel base = HandModel::load(base_);
+    for (const std::string& split : splitList(splits_)) {
+      auto frames = framesOf(root_, split, base, size_, every_);
+      const auto t0 = Clock::now();
+      size_t nSamples = 0;
+      for (size_t i = 0; i < frames.size(); ++i) {
+        const InterHandFrame& f = frames[i];
+        const std::string rel = split + "/" + f.fileName;
+        const Image8 rgb = readImage8(root_ + "/images/" + rel), mask = readImage8(root_ + "/masks_removeblack/" + rel);
+        if (rgb.width != f.imageWidth || rgb.height != f.imageHeight)
+          fail(root_, "/images/", rel, ": ", rgb.width, "x", rgb.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
+        const int S = size_;
+        TensorFile out;
+        out.tensors["rgb"] = Tensor::fromFloat({S, S, 3}, cropImage(rgb, f, S, 3).data());
+        std::vector<float> m = cropImage(mask, f, S, 1);
+        for (float& v : m) v = v * 255.f > 150.f ? 1.f : 0.f;  // reference: bilinear, then > 150
+        out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
+        for (const char* extra : {"albedo", "shading"}) {
+          const std::string path = root_ + "/" + extra + "/" + rel;
+          if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, cropImage(readImage8(path), f, S, 3).data());
+        }
+        FrameInput in = f.input;
+        in.seed = uint64_t(f.imageId);
+        const FrameState st = buildFrame(avatar, in);
+        NeuralRenderParams p = f.params;
+        std::vector<SampleRecord> rec;
+        p.samples = &rec;
+        p.shadeThreshold = shadeThreshold_;
+        // The reference grid with the bone-box skip and early termination: exact for every sample whose
+        // weight can exceed the threshold (hvr's fast mode; docs/rendering.md).
+        p.sampling = Sampling::Fast;
+        p.fastSamples = avatar.cfg.nRaySamples;
+        const NeuralFrame nf = renderNeural(avatar, st, p);
+        const int64_t M = int64_t(rec.size());
+        std::vector<int32_t> pix(rec.size()), knn(4 * rec.size());
+        std::vector<float> w(rec.size()), D(16 * rec.size()), idw(4 * rec.size());
+        for (size_t j = 0; j < rec.size(); ++j) {
+          pix[j] = rec[j].pixel;
+          w[j] = rec[j].w;
+          std::copy(rec[j].D, rec[j].D + 16, &D[16 * j]);
+          std::copy(rec[j].knn, rec[j].knn + 4, &knn[4 * j]);
+          std::copy(rec[j].idw, rec[j].idw + 4, &idw[4 * j]);
+        }
+        out.tensors["pixel"] = Tensor::fromInt32({M}, pix.data());
+        out.tensors["w"] = Tensor::fromFloat({M}, w.data());
+        out.tensors["D"] = Tensor::fromFloat({M, 16}, D.data());
+        out.tensors["knn"] = Tensor::fromInt32({M, 4}, knn.data());
+        out.tensors["idw"] = Tensor::fromFloat({M, 4}, idw.data());
+        out.tensors["alpha"] = Tensor::fromFloat({S, S}, nf.alpha.data());
+        std::vector<float> rm(nf.rayMask.begin(), nf.rayMask.end());
+        out.tensors["ray_mask"] = Tensor::fromFloat({S, S}, rm.data());
+        out.tensors["full_pose"] = Tensor::fromFloat({48}, st.fullPose.data());
+        out.tensors["render_rgb"] = Tensor::fromFloat({S, S, 3}, nf.rgb.data());
+        out.metadata["file_name"] = f.fileName;
+        out.metadata["image_id"] = std::to_string(f.imageId);
+        out.metadata["avatar"] = avatar_;
+        char name[64];
+        std::snprintf(name, sizeof name, "/frame_%05zu.safetensors", i);
+        const std::string path = out_ + "/" + split + name;
+        ensureDir(path);
+        writeSafetensors(path, out);
+        nSamples += rec.size();
+        progress("hvr prepare", split, i + 1, frames.size(), t0);
+      }
+      std::printf("hvr prepare: %s: %zu frames, %zu shaded samples (%.1f per frame) -> %s/%s\n", split.c_str(), frames.size(), nSamples,
+                  double(nSamples) / double(frames.size()), out_.c_str(), split.c_str());
+    }
+    *rc = 0;
+    return true;
+  }
+  return false;
+}
+
+}  // namespace hvr::client

@@ -1,0 +1,22 @@
+// Training-data commands of the hvr CLI: `hvr inside` (mesh inside tests for PairOF labels), `hvr synth` (ground-truth frames for InterHand-layout
+// annotations) and `hvr prepare` (crops + the shaded samples of an avatar with fixed geometry, the
+// input of tools/train/fit_avatar.py).
+#pragma once
+#include <CLI/CLI.hpp>
+
+namespace hvr::client {
+
+class TrainDataCommands {
+ public:
+  void add(CLI::App& app);
+  // Runs the parsed command; false when none of these commands was given.
+  bool run(int* rc);
+
+ private:
+  CLI::App *synth_ = nullptr, *prepare_ = nullptr, *inside_ = nullptr;
+  std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val";
+  int size_ = 256, supersample_ = 2, every_ = 1;
+  float shadeThreshold_ = 1e-4f;
+};
+
+}  // namespace hvr::client

@@ -1,0 +1,121 @@
+// Training-data building blocks: mesh inside test, vertex ambient occlusion, the reference crop,
+// the procedural albedo.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "core/mano_hd.h"
+#include "core/mesh_render.h"
+#include "core/synth.h"
+
+using namespace hvr;
+
+namespace {
+// Axis-aligned box [-h, h]^3 + c, outward-facing triangles.
+void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F, int base = 0) {
+  const int v0 = int(V->rows());
+  V->conservativeResize(v0 + 8, 3);
+  for (int i = 0; i < 8; ++i) V->row(v0 + i) = (c + h * Vec3f(i & 1 ? 1.f : -1.f, i & 2 ? 1.f : -1.f, i & 4 ? 1.f : -1.f)).transpose();
+  const int q[6][4] = {{0, 2, 3, 1}, {4, 5, 7, 6}, {0, 1, 5, 4}, {2, 6, 7, 3}, {0, 4, 6, 2}, {1, 3, 7, 5}};
+  const int f0 = int(F->rows());
+  F->conservativeResize(f0 + 12, 3);
+  for (int s = 0; s < 6; ++s) {
+    F->row(f0 + 2 * s) << v0 + q[s][0], v0 + q[s][1], v0 + q[s][2];
+    F->row(f0 + 2 * s + 1) << v0 + q[s][0], v0 + q[s][2], v0 + q[s][3];
+  }
+  (void)base;
+}
+}  // namespace
+
+TEST(TrainData, InsideMeshMatchesAnalyticBoxes) {
+  MatX3f V(0, 3);
+  MatX3i F(0, 3);
+  box(Vec3f(0, 0, 0), 1.f, &V, &F);
+  box(Vec3f(3, 0.5f, 0), 0.5f, &V, &F);  // a second, disjoint component
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<float> u(-2.f, 4.f);
+  std::vector<float> pts;
+  std::vector<uint8_t> expect;
+  while (expect.size() < 20000) {
+    const Vec3f p(u(rng), u(rng) * 0.5f, u(rng) * 0.5f);
+    const Vec3f a = p.cwiseAbs(), b = (p - Vec3f(3, 0.5f, 0)).cwiseAbs();
+    const float da = a.maxCoeff() - 1.f, db = b.maxCoeff() - 0.5f;
+    if (std::abs(da) < 1e-3f || std::abs(db) < 1e-3f) continue;  // too close to call
+    pts.insert(pts.end(), {p.x(), p.y(), p.z()});
+    expect.push_back(da < 0 || db < 0);
+  }
+  const auto got = insideMesh(V, F, pts.data(), expect.size());
+  int wrong = 0, inside = 0;
+  for (size_t i = 0; i < expect.size(); ++i) {
+    wrong += got[i] != expect[i];
+    inside += expect[i];
+  }
+  EXPECT_EQ(wrong, 0) << "of " << expect.size();
+  EXPECT_GT(inside, 1000);
+}
+
+TEST(TrainData, AmbientOcclusionIsOneOnAConvexMeshAndLowerInACrevice) {
+  MatX3f V(0, 3);
+  MatX3i F(0, 3);
+  box(Vec3f(0, 0, 0), 0.01f, &V, &F);
+  auto ao = vertexAmbientOcclusion(V, F, 64, 0.03f, 1);
+  for (float a : ao) EXPECT_EQ(a, 1.f);
+  // A second box 2 mm beside the first: the facing corners see it.
+  box(Vec3f(0.022f, 0, 0), 0.01f, &V, &F);
+  ao = vertexAmbientOcclusion(V, F, 256, 0.03f, 1);
+  EXPECT_EQ(ao, vertexAmbientOcclusion(V, F, 256, 0.03f, 1)) << "deterministic";
+  // Corner normals are the box diagonals, so only part of each corner's hemisphere sees the neighbour.
+  float facing = 0;
+  for (int i = 0; i < 8; ++i) {
+    if (i & 1) facing += ao[size_t(i)] / 4;  // +x corners of the first box
+    else EXPECT_EQ(ao[size_t(i)], 1.f) << i;
+    EXPECT_LE(ao[size_t(i)], 1.f);
+  }
+  EXPECT_LT(facing, 0.99f);
+}
+
+TEST(TrainData, CropResamplesALinearRampExactly) {
+  Image8 im;
+  im.width = 200;
+  im.height = 120;
+  im.channels = 1;
+  im.px.resize(size_t(im.width * im.height));
+  for (int y = 0; y < im.height; ++y)
+    for (int x = 0; x < im.width; ++x) im.px[size_t(y * im.width + x)] = uint8_t(x + y);  // <= 255 inside
+  InterHandFrame f;
+  f.cropScale = 1.6f;
+  f.cropCenter = Eigen::Vector2f(90.f, 60.f);
+  const int S = 64;
+  const auto out = cropImage(im, f, S, 3);
+  for (int y = 0; y < S; ++y)
+    for (int x = 0; x < S; ++x) {
+      const float sx = (float(x) - 32.f) / 1.6f + 90.f, sy = (float(y) - 32.f) / 1.6f + 60.f;
+      for (int c = 0; c < 3; ++c) EXPECT_NEAR(out[size_t((y * S + x) * 3 + c)] * 255.f, sx + sy, 2e-3f) << x << "," << y;
+    }
+  // Outside the image: zero (the reference border), fading over the last pixel.
+  f.cropCenter = Eigen::Vector2f(-100.f, -100.f);
+  for (float v : cropImage(im, f, 8, 1)) EXPECT_EQ(v, 0.f);
+}
+
+TEST(TrainData, ProceduralAlbedoSeparatesPalmAndBackAndIsDeterministic) {
+  const HandModel hd = buildManoHD(HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors"), 1);
+  const MatX3f A = proceduralAlbedo(hd), B = proceduralAlbedo(hd);
+  EXPECT_EQ((A - B).cwiseAbs().maxCoeff(), 0.f);
+  const MatX3f N = vertexNormals(hd.v_template, hd.faces), J = hd.J_regressor * hd.v_template;
+  const Vec3f palm = (Vec3f(J.row(1) - J.row(0))).cross(Vec3f(J.row(7) - J.row(0))).normalized();
+  double front = 0, back = 0;
+  int nf = 0, nb = 0, nails = 0;
+  for (Eigen::Index v = 0; v < A.rows(); ++v) {
+    const float s = N.row(v).dot(palm), lum = A.row(v).mean();
+    EXPECT_GE(A.row(v).minCoeff(), 0.f);
+    EXPECT_LE(A.row(v).maxCoeff(), 1.f);
+    if (s > 0.6f) front += lum, ++nf;
+    if (s < -0.6f) back += lum, ++nb;
+    nails += lum > 0.82f && s < -0.3f;
+  }
+  ASSERT_GT(nf, 100);
+  ASSERT_GT(nb, 100);
+  EXPECT_GT(front / nf - back / nb, 0.08) << "palm side lighter than the back";
+  EXPECT_GT(nails, 10) << "light nail vertices on the back of the finger tips";
+}

@@ -1,0 +1,99 @@
+#!/usr/bin/python3
+"""Create an avatar from a monocular video in InterHand2.6M layout, in one command (docs/training.md).
+
+  tools/train/fit.py ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 3000] [--steps 3000]
+
+ROOT holds annotations/<split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json,
+images/<split>/<file_name> and masks_removeblack/<split>/<file_name> (optionally albedo/ and shading/
+ground truth, as tools/train/make_synthetic.py + hvr synth write). BASE is the hand model the MANO
+parameters refer to (your MANO imported with `hvr import mano`, or hvr's default hand).
+Stages (each skipped when its output exists, and the two training stages resume from checkpoints):
+  1. OUTDIR/hd.hand.safetensors        hvr hd BASE (MANO-HD: subdivision, smoothing, wrist loop)
+  2. OUTDIR/geometry.avatar.safetensors PairOF pre-trained on the training poses' posed meshes
+  3. OUTDIR/cache/                      hvr prepare: 256x256 crops + shaded samples of that geometry
+  4. OUTDIR/avatar.safetensors          SELF (albedo x illumination) fitted to the training frames
+and the held-out split is evaluated at the end (PSNR, albedo PSNR and illumination correlation when
+ground truth exists). The result renders with `hvr render --avatar OUTDIR/avatar.safetensors`.
+"""
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", ".."))
+from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+
+
+def run(cmd):
+    print("+ " + " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root")
+    ap.add_argument("--base", required=True)
+    ap.add_argument("-o", "--out", required=True)
+    ap.add_argument("--train-split", default="train")
+    ap.add_argument("--val-split", default="val")
+    ap.add_argument("--pairof-steps", type=int, default=3000)
+    ap.add_argument("--pairof-pool", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--patch", type=int, default=32)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--every", type=int, default=1, help="use every n-th annotated frame")
+    ap.add_argument("--threads", type=int, default=0)
+    args = ap.parse_args()
+    hvr = hvr_binary()
+    os.makedirs(args.out, exist_ok=True)
+    hd = os.path.join(args.out, "hd.hand.safetensors")
+    geo = os.path.join(args.out, "geometry.avatar.safetensors")
+    cache = os.path.join(args.out, "cache")
+    final = os.path.join(args.out, "avatar.safetensors")
+    ann = lambda s: os.path.join(args.root, "annotations", s)  # noqa: E731
+    has_val = os.path.isdir(ann(args.val_split))
+    py = sys.executable
+    times = {}
+    t = time.time()
+    if not os.path.exists(hd):
+        run([hvr, "hd", args.base, "-o", hd])
+    times["hd"] = time.time() - t
+    t = time.time()
+    if not os.path.exists(geo):
+        cmd = [py, os.path.join(HERE, "pairof_pretrain.py"), hd, geo, "--poses", ann(args.train_split), "--steps", str(args.pairof_steps),
+               "--pool", str(args.pairof_pool)]
+        if has_val:
+            cmd += ["--val-poses", ann(args.val_split)]
+        if args.threads:
+            cmd += ["--threads", str(args.threads)]
+        run(cmd)
+    times["pairof"] = time.time() - t
+    t = time.time()
+    splits = [args.train_split] + ([args.val_split] if has_val else [])
+    done_marker = os.path.join(cache, ".complete")
+    if not os.path.exists(done_marker):
+        run([hvr, "prepare", args.root, "--avatar", geo, "--base", args.base, "-o", cache, "--splits", ",".join(splits),
+             "--size", str(args.size), "--every", str(args.every)])
+        if args.train_split != "train" or (has_val and args.val_split != "val"):
+            for s, alias in ((args.train_split, "train"), (args.val_split, "val")):
+                if os.path.isdir(os.path.join(cache, s)) and not os.path.exists(os.path.join(cache, alias)):
+                    os.symlink(s, os.path.join(cache, alias))
+        open(done_marker, "w").close()
+    times["prepare"] = time.time() - t
+    t = time.time()
+    if not os.path.exists(final):
+        cmd = [py, os.path.join(HERE, "fit_avatar.py"), cache, "--init", geo, "-o", final, "--steps", str(args.steps),
+               "--frames", str(args.frames), "--patch", str(args.patch)]
+        if args.threads:
+            cmd += ["--threads", str(args.threads)]
+        run(cmd)
+    times["fit"] = time.time() - t
+    print("stage wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    print(f"avatar: {final}")
+
+
+if __name__ == "__main__":
+    main()

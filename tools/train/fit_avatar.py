@@ -1,0 +1,268 @@
+#!/usr/bin/python3
+"""Fit an avatar's appearance (SELF: color_dict, M_albedo, M_illum) to a monocular video with the
+geometry fixed: the CPU recipe of hvr (docs/training.md).
+
+Input: a cache written by `hvr prepare` (per frame: the 256x256 crop of the image and mask, and every
+shaded sample of the avatar's fixed geometry with its compositing weight, directed occupancy, 4 nearest
+anchors and IDW weights). Per step: `--frames` random frames, two patches each (reference 9.1: 32x32,
+centre on the mask with probability 0.8, else inside the ray box off the mask, clamped to the image),
+a random background colour per frame; loss = L1 (+ LPIPS-VGG when --lpips-weights is given) between the
+composited patch and the ground truth composited on the same colour. Adam (0.9, 0.999) at 5e-4 for the
+three groups, lr x 0.1^(step / steps). Checkpoints every --ckpt-every steps (resume with the same command).
+
+  fit_avatar.py CACHE --init INIT.avatar.safetensors -o OUT.avatar.safetensors [--steps 3000] [--frames 4]
+
+The output keeps every other tensor of INIT (geometry, PairOF, M_shape) and its metadata.
+"""
+import argparse
+import glob
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
+from tools.handavatar import st  # noqa: E402
+from tools.handavatar.model import ColorNetwork, ImplicitNet  # noqa: E402
+
+
+class Frame:
+    """One cached frame, samples sorted by pixel with CSR offsets."""
+
+    def __init__(self, path):
+        t, meta = st.read(path)
+        self.name = meta.get("file_name", os.path.basename(path))
+        self.S = t["mask"].shape[0]
+        order = np.argsort(t["pixel"], kind="stable")
+        self.pixel = t["pixel"][order].astype(np.int64)
+        self.w = torch.tensor(t["w"][order])
+        self.D = torch.tensor(t["D"][order])
+        self.knn = torch.tensor(t["knn"][order].astype(np.int64))
+        self.idw = torch.tensor(t["idw"][order])
+        counts = np.bincount(self.pixel, minlength=self.S * self.S)
+        self.start = np.concatenate([[0], np.cumsum(counts)])
+        self.rgb = torch.tensor(t["rgb"]).view(-1, 3)
+        self.mask = torch.tensor(t["mask"]).view(-1)
+        self.alpha = torch.tensor(t["alpha"]).view(-1)
+        self.ray = torch.tensor(t["ray_mask"]).view(-1) > 0
+        self.pose = torch.tensor(t["full_pose"])
+        self.gt_albedo = torch.tensor(t["gt_albedo"]).view(-1, 3) if "gt_albedo" in t else None
+        self.gt_shading = torch.tensor(t["gt_shading"]).view(-1, 3)[:, 0] if "gt_shading" in t else None
+        self.on = np.nonzero(t["mask"].reshape(-1) > 0)[0]
+        self.off = np.nonzero((t["mask"].reshape(-1) == 0) & (t["ray_mask"].reshape(-1) > 0))[0]
+
+    def samples_of(self, pixels):
+        """Sample indices of `pixels` (array) and, per sample, the position of its pixel in `pixels`."""
+        s, e = self.start[pixels], self.start[pixels + 1]
+        n = e - s
+        owner = np.repeat(np.arange(len(pixels)), n)
+        idx = np.repeat(s - np.concatenate([[0], np.cumsum(n)[:-1]]), n) + np.arange(n.sum())
+        return torch.tensor(idx), torch.tensor(owner)
+
+
+def patch(frame, size, rng, ratio=0.8):
+    S = frame.S
+    pool = frame.on if (rng.random() < ratio or len(frame.off) == 0) and len(frame.on) else frame.off
+    c = int(pool[rng.integers(len(pool))]) if len(pool) else rng.integers(S * S)
+    cy, cx = divmod(c, S)
+    y0 = min(max(cy - size // 2, 0), S - size)
+    x0 = min(max(cx - size // 2, 0), S - size)
+    yy, xx = np.meshgrid(np.arange(y0, y0 + size), np.arange(x0, x0 + size), indexing="ij")
+    return (yy * S + xx).reshape(-1)
+
+
+class Self(torch.nn.Module):
+    """The trainable appearance of an avatar, initialised from its tensors (reference key names)."""
+
+    def __init__(self, t):
+        super().__init__()
+        self.color_dict = torch.nn.Parameter(torch.tensor(t["color_dict"].astype(np.float32)))
+        self.register_buffer("anchor_embed", torch.tensor(t["anchor_embed"].astype(np.float32)))
+        self.color_network = ColorNetwork(t["color_dict"].shape[1], t["color_network.lin0.weight_v"].shape[0] if "color_network.lin0.weight_v" in t
+                                          else t["color_network.lin0.weight"].shape[0])
+        d_in = t["shadow_network.lin0.weight"].shape[1]
+        self.shadow_network = ImplicitNet(d_in, [t["shadow_network.lin0.weight"].shape[0]] * 4, 1)
+        own = self.state_dict()
+        for k in own:
+            if k in t:
+                own[k].copy_(torch.tensor(t[k].astype(np.float32)))
+            elif k.endswith(".weight_g") or k.endswith(".weight_v"):
+                base = k.rsplit(".", 1)[0]
+                W = torch.tensor(t[base + ".weight"].astype(np.float32))
+                own[k].copy_(W.norm(dim=1, keepdim=True) if k.endswith("_g") else W)
+            else:
+                raise KeyError(f"init avatar has no tensor '{k}'")
+
+    def forward(self, D, knn, idw, pose):
+        feat = (idw[..., None] * self.color_dict[knn]).sum(1)
+        albedo = self.color_network(feat)
+        pe = (idw[..., None] * self.anchor_embed[knn]).sum(1)
+        u = torch.cat([D, pe, pose], -1)
+        s = torch.sigmoid(self.shadow_network(u))[:, 0]
+        return albedo, s
+
+
+def composite(model, frame, pixels, bg):
+    """Composited rgb (P,3), albedo (P,3) and illumination (P) of `pixels` of `frame` on background bg."""
+    idx, owner = frame.samples_of(pixels)
+    P = len(pixels)
+    alb, s = model(frame.D[idx], frame.knn[idx], frame.idw[idx], frame.pose[None].expand(len(idx), 48))
+    w = frame.w[idx]
+    rgb = torch.zeros(P, 3).index_add(0, owner, w[:, None] * alb * s[:, None])
+    albedo = torch.zeros(P, 3).index_add(0, owner, w[:, None] * alb)
+    illum = torch.zeros(P).index_add(0, owner, w * s)
+    A = frame.alpha[pixels]
+    ray = frame.ray[pixels].float()[:, None]
+    rgb = (rgb + (1 - A)[:, None] * bg) * ray + bg * (1 - ray)
+    return rgb, albedo, illum
+
+
+def ground_truth(frame, pixels, bg):
+    m = (frame.mask[pixels] * frame.ray[pixels].float())[:, None]
+    return frame.rgb[pixels] * m + bg * (1 - m)
+
+
+def compact(t):
+    """Smaller files, same renders: drop all-zero pose blend shapes and a vert_dict equal to PE6 of the
+    template (the loader recomputes both), int16 face/vertex indices, float16 texture codes and joint
+    regressor (joints move by micrometres)."""
+    from tools.handavatar.model import nerf_pe
+    t = dict(t)
+    if "smpl_body.posedirs" in t and not np.any(t["smpl_body.posedirs"]):
+        del t["smpl_body.posedirs"]
+    if "deformer.vert_dict" in t:
+        pe = nerf_pe(torch.tensor(t["smpl_body.v_template"], dtype=torch.float32), 6)[None].numpy()
+        if pe.shape == t["deformer.vert_dict"].shape and np.abs(pe - t["deformer.vert_dict"]).max() < 1e-6:
+            del t["deformer.vert_dict"]
+    for k in ("smpl_body.faces_tensor", "smpl_body.coap.partitioner.tight_face_tensor", "smpl_body.coap.partitioner.extended_face_tensor",
+              "smpl_body.coap.partitioner.tight_vert_selector"):
+        if k in t and t[k].size and t[k].max() < 32768:
+            t[k] = t[k].astype(np.int16)
+    t["color_dict"] = t["color_dict"].astype(np.float16)
+    t["smpl_body.J_regressor"] = t["smpl_body.J_regressor"].astype(np.float16)
+    return t
+
+
+def save(model, init_t, meta, path, extra_meta):
+    out = dict(init_t)
+    sd = {k: v.detach() for k, v in model.state_dict().items()}
+    for k, v in sd.items():
+        if k.endswith(".weight_v"):
+            base = k[:-len(".weight_v")]
+            g = sd[base + ".weight_g"]
+            out[base + ".weight"] = (g * v / v.norm(dim=1, keepdim=True)).numpy()
+            out.pop(base + ".weight_g", None)
+            out.pop(base + ".weight_v", None)
+        elif not k.endswith(".weight_g"):
+            out[k] = v.numpy()
+    m = dict(meta)
+    m.update(extra_meta)
+    st.write(path + ".tmp", compact(out), m)
+    os.replace(path + ".tmp", path)
+
+
+def evaluate(model, frames):
+    """Full-crop PSNR on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the GT mask,
+    correlation of the illumination layer with the shading ground truth inside the mask."""
+    ps, pa, cs = [], [], []
+    with torch.no_grad():
+        for fr in frames:
+            pix = np.arange(fr.S * fr.S)
+            bg = torch.zeros(3)
+            rgb, albedo, illum = composite(model, fr, pix, bg)
+            q = lambda x: torch.round(x.clamp(0, 1) * 255) / 255  # noqa: E731
+            ps.append(-10 * math.log10(float(((q(rgb) - q(ground_truth(fr, pix, bg))) ** 2).mean()) + 1e-12))
+            m = (fr.mask > 0) & fr.ray
+            if fr.gt_albedo is not None and m.any():
+                pa.append(-10 * math.log10(float(((albedo[m] - fr.gt_albedo[m]) ** 2).mean()) + 1e-12))
+            if fr.gt_shading is not None and m.any():
+                a, b = illum[m] - illum[m].mean(), fr.gt_shading[m] - fr.gt_shading[m].mean()
+                cs.append(float((a * b).sum() / (a.norm() * b.norm() + 1e-12)))
+    f = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+    return {"psnr": f(ps), "albedo_psnr": f(pa), "illum_corr": f(cs)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("cache", help="hvr prepare output (train/ and optionally val/ with frame_*.safetensors)")
+    ap.add_argument("--init", required=True)
+    ap.add_argument("-o", "--out", required=True)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=4, help="frames per optimiser step (two patches each)")
+    ap.add_argument("--patch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--ckpt-every", type=int, default=200)
+    ap.add_argument("--eval-every", type=int, default=0, help="held-out evaluation every n steps (0: at the end)")
+    ap.add_argument("--lpips-weights", help="LPIPS-VGG weights (not shipped; see docs/training.md)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.lpips_weights:
+        sys.exit("fit_avatar.py: LPIPS needs torchvision's VGG-16 and the v0.1 linear heads; this build has no LPIPS module yet")
+    train = [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "train", "frame_*.safetensors")))]
+    val = [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "val", "frame_*.safetensors")))]
+    if not train:
+        sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
+    init_t, meta = st.read(args.init)
+    model = Self(init_t)
+    opt = torch.optim.Adam([{"params": [model.color_dict]}, {"params": model.color_network.parameters()},
+                            {"params": model.shadow_network.parameters()}], lr=args.lr, betas=(0.9, 0.999))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 ** (s / max(args.steps, 1)))
+    ckpt = args.out + ".resume.pt"
+    start, hist = 0, []
+    if os.path.exists(ckpt):
+        s = torch.load(ckpt)
+        model.load_state_dict(s["model"])
+        opt.load_state_dict(s["opt"])
+        sched.load_state_dict(s["sched"])
+        start, hist = s["step"], s["hist"]
+        print(f"resumed at step {start} from {ckpt}")
+    nsamp = sum(len(f.pixel) for f in train)
+    print(f"{len(train)} training frames ({nsamp / len(train):.0f} shaded samples per frame), {len(val)} held-out frames; steps {start}..{args.steps}")
+    t0 = time.time()
+    for step in range(start, args.steps):
+        rng = np.random.default_rng([args.seed, step])
+        preds, gts = [], []
+        for _ in range(args.frames):
+            fr = train[rng.integers(len(train))]
+            bg = torch.tensor(rng.random(3), dtype=torch.float32)
+            for _ in range(2):
+                pix = patch(fr, args.patch, rng)
+                preds.append(composite(model, fr, pix, bg)[0])
+                gts.append(ground_truth(fr, pix, bg))
+        loss = (torch.cat(preds) - torch.cat(gts)).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        hist.append(float(loss))
+        done = step + 1
+        if done % 25 == 0 or done == args.steps:
+            el = time.time() - t0
+            eta = el / (done - start) * (args.steps - done)
+            print(f"step {done}/{args.steps}  l1 {np.mean(hist[-25:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  {el:.0f} s, ETA {eta:.0f} s", flush=True)
+        if done % args.ckpt_every == 0 or done == args.steps:
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": done, "hist": hist}, ckpt + ".tmp")
+            os.replace(ckpt + ".tmp", ckpt)
+        if val and args.eval_every and done % args.eval_every == 0:
+            print(f"  held-out: {evaluate(model, val)}", flush=True)
+    res = evaluate(model, val) if val else {}
+    if res:
+        print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, albedo PSNR {res['albedo_psnr']:.2f} dB, "
+              f"illumination/shading correlation {res['illum_corr']:.3f}")
+    l1_first = float(np.mean(hist[:25])) if hist else float("nan")
+    l1_last = float(np.mean(hist[-25:])) if hist else float("nan")
+    save(model, init_t, meta, args.out, {"source": f"tools/train/fit_avatar.py ({args.steps} steps on {len(train)} frames)",
+                                         "fit_l1": f"{l1_last:.5f}", **{f"heldout_{k}": f"{v:.4f}" for k, v in res.items()}})
+    print(f"wrote {args.out} (l1 {l1_first:.4f} -> {l1_last:.4f}, {time.time() - t0:.0f} s)")
+    return {"l1_first": l1_first, "l1_last": l1_last, **res}
+
+
+if __name__ == "__main__":
+    main()
