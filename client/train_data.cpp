@@ -150,7 +150,18 @@ bool TrainDataCommands::run(int* rc) {
         auto rgb = downsample(img, {"R", "G", "B"}, ss), alb = downsample(img, {"albedo.R", "albedo.G", "albedo.B"}, ss),
              shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss), cov = downsample(img, {"A", "A", "A"}, ss);
         for (auto& v : cov) v = v >= 128 ? 255 : 0;
-        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}}) {
+        // Palm pixels (hit bone 0), for measuring edits on the palm.
+        std::vector<uint8_t> palm(size_t(W) * size_t(H) * 3, 0);
+        if (const Channel* b = img.find("bone"))
+          for (int y = 0; y < H; ++y)
+            for (int x = 0; x < W; ++x) {
+              int n = 0;
+              for (int dy = 0; dy < ss; ++dy)
+                for (int dx = 0; dx < ss; ++dx) n += b->idata[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)] == 0;
+              const uint8_t v = 2 * n >= ss * ss ? 255 : 0;
+              for (int c = 0; c < 3; ++c) palm[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = v;
+            }
+        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}, {"palm", &palm}}) {
           const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
           ensureDir(path);
           writeImage8(path, W, H, 3, px->data());
@@ -180,7 +191,7 @@ bool TrainDataCommands::run(int* rc) {
         std::vector<float> m = cropImage(mask, f, S, 1);
         for (float& v : m) v = v * 255.f > 150.f ? 1.f : 0.f;  // reference: bilinear, then > 150
         out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
-        for (const char* extra : {"albedo", "shading"}) {
+        for (const char* extra : {"albedo", "shading", "palm"}) {
           const std::string path = root_ + "/" + extra + "/" + rel;
           if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, cropImage(readImage8(path), f, S, 3).data());
         }

@@ -81,3 +81,8 @@ add_test(NAME train.skinning_smoke
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_skinning.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
 set_tests_properties(train.skinning_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 600)
+# Avatar creation smoke run: synthetic video, PairOF on one pose, hvr prepare, SELF fit, export, render.
+add_test(NAME train.fit_smoke
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_fit_smoke.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
+set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 900)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # hvr set-up: installs missing Debian 12 packages (idempotent), configures and builds.
 #   tools/setup.sh build   install + configure + build (default)
-#   tools/setup.sh demo    ... then render the demo on the embedded default hand -> out/demo.exr, out/demo.png
+#   tools/setup.sh demo    ... then render the embedded default avatar -> out/demo.exr, out/demo.png (+ mesh preview)
 #   tools/setup.sh test    ... then run the whole test suite (ctest)
 # Environment: HVR_BUILD_DIR (default build), HVR_JOBS (default nproc), HVR_SANITIZE (e.g. address,undefined),
 #   HVR_ISA (pinned ISA baseline, default x86-64-v3), HVR_NO_TESTS=1 (build without the test suite).
@@ -50,8 +50,12 @@ case "$mode" in
   build) ;;
   demo)
     mkdir -p out
+    # The embedded default avatar (trained by tools/train/fit.py on a synthetic video of the default
+    # hand, docs/training.md) through the full neural pipeline; the mesh preview beside it.
+    "$build/client/hvr" render --avatar assets/avatars/default_right.avatar.safetensors \
+      --pose assets/poses/demo.pose.json --sampling fast --out out/demo.exr --png out/demo.png
     "$build/client/hvr" render --mode mesh --hand assets/hands/webxr_right.hand.safetensors \
-      --pose assets/poses/demo.pose.json --out out/demo.exr --png out/demo.png
+      --pose assets/poses/demo.pose.json --out out/demo_mesh.exr --png out/demo_mesh.png
     ;;
   test)
     cd "$build" && ctest --output-on-failure -j "$jobs"

@@ -16,6 +16,7 @@ The output keeps every other tensor of INIT (geometry, PairOF, M_shape) and its 
 """
 import argparse
 import glob
+import json
 import math
 import os
 import sys
@@ -33,11 +34,12 @@ from tools.handavatar.model import ColorNetwork, ImplicitNet  # noqa: E402
 class Frame:
     """One cached frame, samples sorted by pixel with CSR offsets."""
 
-    def __init__(self, path):
+    def __init__(self, path, min_weight=0.0):
         t, meta = st.read(path)
         self.name = meta.get("file_name", os.path.basename(path))
         self.S = t["mask"].shape[0]
-        order = np.argsort(t["pixel"], kind="stable")
+        keep = np.nonzero(t["w"] > min_weight)[0]
+        order = keep[np.argsort(t["pixel"][keep], kind="stable")]
         self.pixel = t["pixel"][order].astype(np.int64)
         self.w = torch.tensor(t["w"][order])
         self.D = torch.tensor(t["D"][order])
@@ -52,6 +54,7 @@ class Frame:
         self.pose = torch.tensor(t["full_pose"])
         self.gt_albedo = torch.tensor(t["gt_albedo"]).view(-1, 3) if "gt_albedo" in t else None
         self.gt_shading = torch.tensor(t["gt_shading"]).view(-1, 3)[:, 0] if "gt_shading" in t else None
+        self.gt_palm = torch.tensor(t["gt_palm"]).view(-1, 3)[:, 0] if "gt_palm" in t else None
         self.on = np.nonzero(t["mask"].reshape(-1) > 0)[0]
         self.off = np.nonzero((t["mask"].reshape(-1) == 0) & (t["ray_mask"].reshape(-1) > 0))[0]
 
@@ -165,25 +168,70 @@ def save(model, init_t, meta, path, extra_meta):
     os.replace(path + ".tmp", path)
 
 
-def evaluate(model, frames):
-    """Full-crop PSNR on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the GT mask,
-    correlation of the illumination layer with the shading ground truth inside the mask."""
-    ps, pa, cs = [], [], []
+def ssim(a, b):
+    """Reference 10.4: 11x11 Gaussian window (sigma 1.5) per channel, valid convolution, C1 = 0.01^2,
+    C2 = 0.03^2, mean of the map. a, b: (H, W, 3) in [0, 1]."""
+    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5 ** 2))
+    g = (g / g.sum())
+    win = (g[:, None] * g[None, :])[None, None].expand(3, 1, 11, 11)
+    x, y = (t.double().permute(2, 0, 1)[None] for t in (a, b))
+    f = lambda t: F.conv2d(t, win, groups=3)  # noqa: E731
+    mx, my = f(x), f(y)
+    sxx, syy, sxy = f(x * x) - mx ** 2, f(y * y) - my ** 2, f(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
+    return float(m.mean())
+
+
+def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
+    """Held-out metrics from the recorded samples (the C++ renderer's geometry, SELF in PyTorch):
+    full-crop PSNR and SSIM on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the
+    GT mask, correlation of the illumination layer with the shading ground truth inside the mask, and the
+    shadow edit (directed occupancy of `shadow_bones` set to 0, as hvr's --shadow-bones) on the palm."""
+    ps, ss, pa, cs, edit_palm, edit_rest = [], [], [], [], [], []
+    rows = []
+    q = lambda x: torch.round(x.clamp(0, 1) * 255) / 255  # noqa: E731
     with torch.no_grad():
-        for fr in frames:
-            pix = np.arange(fr.S * fr.S)
+        for i, fr in enumerate(frames):
+            S = fr.S
+            pix = np.arange(S * S)
             bg = torch.zeros(3)
             rgb, albedo, illum = composite(model, fr, pix, bg)
-            q = lambda x: torch.round(x.clamp(0, 1) * 255) / 255  # noqa: E731
-            ps.append(-10 * math.log10(float(((q(rgb) - q(ground_truth(fr, pix, bg))) ** 2).mean()) + 1e-12))
+            gt = ground_truth(fr, pix, bg)
+            ps.append(-10 * math.log10(float(((q(rgb) - q(gt)) ** 2).mean()) + 1e-12))
+            ss.append(ssim(q(rgb).view(S, S, 3), q(gt).view(S, S, 3)))
             m = (fr.mask > 0) & fr.ray
             if fr.gt_albedo is not None and m.any():
                 pa.append(-10 * math.log10(float(((albedo[m] - fr.gt_albedo[m]) ** 2).mean()) + 1e-12))
             if fr.gt_shading is not None and m.any():
                 a, b = illum[m] - illum[m].mean(), fr.gt_shading[m] - fr.gt_shading[m].mean()
                 cs.append(float((a * b).sum() / (a.norm() * b.norm() + 1e-12)))
+            D = fr.D.clone()
+            D[:, list(shadow_bones)] = 0
+            saved = fr.D
+            fr.D = D
+            _, _, illum_edit = composite(model, fr, pix, bg)
+            fr.D = saved
+            if fr.gt_palm is not None:
+                palm = (fr.gt_palm > 0.5) & m
+                rest = m & ~palm
+                if palm.any():
+                    edit_palm.append(float((illum_edit[palm] - illum[palm]).mean()))
+                if rest.any():
+                    edit_rest.append(float((illum_edit[rest] - illum[rest]).mean()))
+            if pictures is not None and i < 4:
+                rows.append(torch.cat([gt.view(S, S, 3), rgb.view(S, S, 3), albedo.view(S, S, 3), illum.view(S, S, 1).expand(S, S, 3),
+                                       illum_edit.view(S, S, 1).expand(S, S, 3),
+                                       (fr.gt_albedo if fr.gt_albedo is not None else torch.zeros(S * S, 3)).view(S, S, 3),
+                                       (fr.gt_shading if fr.gt_shading is not None else torch.zeros(S * S)).view(S, S, 1).expand(S, S, 3) *
+                                       m.view(S, S, 1)], 1))
+    if rows:
+        from PIL import Image
+        img = (torch.cat(rows, 0).clamp(0, 1) * 255).round().byte().numpy()
+        Image.fromarray(img).save(pictures)
     f = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
-    return {"psnr": f(ps), "albedo_psnr": f(pa), "illum_corr": f(cs)}
+    return {"psnr": f(ps), "ssim": f(ss), "albedo_psnr": f(pa), "illum_corr": f(cs), "shadow_edit_palm": f(edit_palm),
+            "shadow_edit_rest": f(edit_rest)}
 
 
 def main():
@@ -199,13 +247,17 @@ def main():
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--ckpt-every", type=int, default=200)
     ap.add_argument("--eval-every", type=int, default=0, help="held-out evaluation every n steps (0: at the end)")
+    ap.add_argument("--pictures", help="PNG of up to 4 held-out frames: GT, render, albedo, illumination, illumination with the\n"
+                    "thumb shadow edit, GT albedo, GT shading")
+    ap.add_argument("--min-weight", type=float, default=1e-3,
+                    help="train on recorded samples above this compositing weight (1e-3 keeps ~99.8%% of the weight, ~70%% of the samples)")
     ap.add_argument("--lpips-weights", help="LPIPS-VGG weights (not shipped; see docs/training.md)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.lpips_weights:
         sys.exit("fit_avatar.py: LPIPS needs torchvision's VGG-16 and the v0.1 linear heads; this build has no LPIPS module yet")
-    train = [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "train", "frame_*.safetensors")))]
+    train = [Frame(p, args.min_weight) for p in sorted(glob.glob(os.path.join(args.cache, "train", "frame_*.safetensors")))]
     val = [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "val", "frame_*.safetensors")))]
     if not train:
         sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
@@ -252,10 +304,13 @@ def main():
             os.replace(ckpt + ".tmp", ckpt)
         if val and args.eval_every and done % args.eval_every == 0:
             print(f"  held-out: {evaluate(model, val)}", flush=True)
-    res = evaluate(model, val) if val else {}
+    res = evaluate(model, val, pictures=args.pictures) if val else {}
     if res:
-        print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, albedo PSNR {res['albedo_psnr']:.2f} dB, "
-              f"illumination/shading correlation {res['illum_corr']:.3f}")
+        print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}, albedo PSNR {res['albedo_psnr']:.2f} dB, "
+              f"illumination/shading correlation {res['illum_corr']:.3f}; shadow edit (bones 13-15 masked): mean illumination change "
+              f"palm {res['shadow_edit_palm']:+.4f}, elsewhere {res['shadow_edit_rest']:+.4f}")
+        with open(args.out + ".eval.json", "w") as f:
+            json.dump({"frames": len(val), **res}, f, indent=1)
     l1_first = float(np.mean(hist[:25])) if hist else float("nan")
     l1_last = float(np.mean(hist[-25:])) if hist else float("nan")
     save(model, init_t, meta, args.out, {"source": f"tools/train/fit_avatar.py ({args.steps} steps on {len(train)} frames)",

@@ -13,7 +13,7 @@ Camera: one camera per frame (InterHand ids cam0000..), on a slow orbit about th
 Layout under ROOT:
   annotations/<split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json
   images/<split>/Capture0/synth_<split>/cam<id>/image<frame>.png   (by hvr synth; also masks_removeblack/,
-  albedo/, shading/ with the same relative paths)
+  albedo/, shading/ and palm/ (pixels of bone 0) with the same relative paths)
 Units and conventions are InterHand's: millimetres, camrot world->camera, campos the camera centre,
 MANO pose = world root axis-angle + 45 hand components relative to hands_mean, trans in metres.
 """

@@ -72,7 +72,11 @@ def geometric_init(net, d_in, bias=0.6):
                 lin.bias.zero_()
 
 
-def new_model(hd, seed):
+def new_model(hd, seed, coord_init=1.0):
+    """A HandAvatar with the reference initialisation. coord_init scales the local encoder's fc_pos
+    columns of the 3 bone-frame coordinates (the other 64 take the part latent): the coordinates are
+    ~0.1 dm, so at 1 (PyTorch's default init) they barely reach the decoder at first; 20 trains a single
+    pose about twice as fast (measured in docs/training.md). An initialisation choice, not an architecture change."""
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     model = HandAvatar(hd, partition(hd), anchors(hd, 4096, rng))
@@ -83,6 +87,7 @@ def new_model(hd, seed):
             for enc in (model.smpl_body.coap.part_encoder, model.smpl_body.coap.local_encoder):
                 getattr(enc, blk).fc_1.weight.zero_()
         geometric_init(model.shadow_network, 85, bias=1.0)
+        model.smpl_body.coap.local_encoder.fc_pos.weight[:, 64:] *= coord_init
     return model
 
 
@@ -226,13 +231,15 @@ def main():
     ap.add_argument("--batch", type=int, default=1024, help="points per step")
     ap.add_argument("--pool", type=int, default=128, help="labelled points per bone and kind per pose")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--coord-init", type=float, default=1.0, help="init scale of the coordinate inputs (see new_model)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--ckpt", help="also write pairof.ckpt (reference layout) here")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     hd, meta = load_hd(args.hd)
-    model = new_model(hd, args.seed)
+    model = new_model(hd, args.seed, args.coord_init)
     faces = sealed_faces(hd)
     train_poses = poses_from_annotations(args.poses) if args.poses else sample(np.random.default_rng(args.seed), args.prior_poses)
     val_poses = poses_from_annotations(args.val_poses)[::3] if args.val_poses else sample(np.random.default_rng(args.seed + 999), 8)
@@ -243,7 +250,7 @@ def main():
     iou0 = occupancy_iou(model, val)
     print(f"labelled {len(pool)} training + {len(val)} held-out poses in {t_label:.0f} s; held-out IoU before: {iou0:.3f}")
     t1 = time.time()
-    hist = train(model, pool, args.steps, args.batch, seed=args.seed, val_pool=val, ckpt=args.out + ".resume.pt")
+    hist = train(model, pool, args.steps, args.batch, lr=args.lr, seed=args.seed, val_pool=val, ckpt=args.out + ".resume.pt")
     t_train = time.time() - t1
     iou1, iou_tr = occupancy_iou(model, val), occupancy_iou(model, pool[::8])
     print(f"PairOF: {args.steps} steps in {t_train:.0f} s ({t_train / max(args.steps, 1):.2f} s/step); mse {np.mean(hist[:20]):.4f} -> "

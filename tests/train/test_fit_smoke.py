@@ -1,0 +1,96 @@
+#!/usr/bin/python3
+"""Smoke test of avatar creation on a tiny synthetic video (4 + 2 frames, 32x32 crops):
+  1. PairOF pre-training on one pose reaches occupancy IoU >= 0.45 on fresh points of that pose
+     (from ~0.32 at initialisation; 150 steps, lr 3e-3, coord-init 20);
+  2. hvr synth + hvr prepare write the cache; the trainer's compositing of the recorded samples with the
+     initial SELF reproduces hvr's own render of the frame, made from the same records (max |d rgb| <= 1e-5);
+  3. fit_avatar.py lowers its L1 loss over 60 steps; the exported (compact) avatar is read by hvr info and
+     renders a frame with foreground and finite values.
+Usage: test_fit_smoke.py SRC BIN HD_HAND"""
+import os
+import re
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import torch
+
+src, bin_dir, hd_path = sys.argv[1:4]
+sys.path.insert(0, src)
+from tools.handavatar import st  # noqa: E402
+from tools.train import fit_avatar, pairof_pretrain as pp  # noqa: E402
+
+hvr = os.path.join(bin_dir, "client", "hvr")
+os.environ["HVR_BIN"] = hvr
+base = os.path.join(src, "assets/hands/webxr_right.hand.safetensors")
+tmp = tempfile.mkdtemp(prefix="hvr_fit_smoke_")
+torch.set_num_threads(2)
+ok = True
+
+
+def check(cond, msg):
+    global ok
+    ok &= bool(cond)
+    print(("ok   " if cond else "FAIL ") + msg, flush=True)
+
+
+def sh(*cmd):
+    r = subprocess.run(list(cmd), capture_output=True, text=True)
+    if r.returncode != 0:
+        print(r.stdout, r.stderr)
+        raise SystemExit(f"FAIL {' '.join(cmd)} -> rc {r.returncode}")
+    return r.stdout
+
+
+root = os.path.join(tmp, "data")
+sh("/usr/bin/python3", os.path.join(src, "tools/train/make_synthetic.py"), base, root, "--train", "4", "--val", "2", "--size", "192",
+   "--focal", "360")
+sh(hvr, "synth", root, "--hand", hd_path, "--base", base, "--supersample", "1")
+
+# 1. PairOF on one pose.
+hd, _ = pp.load_hd(hd_path)
+model = pp.new_model(hd, 0, coord_init=20.0)
+faces = pp.sealed_faces(hd)
+pose = pp.poses_from_annotations(os.path.join(root, "annotations", "train"))[:1]
+pool = pp.make_pool(model, pose, 64, faces, 0)
+fresh = pp.make_pool(model, pose, 64, faces, 5)
+iou0 = pp.occupancy_iou(model, fresh)
+hist = pp.train(model, pool, 150, 1024, lr=3e-3, log_every=150)
+iou1 = pp.occupancy_iou(model, fresh)
+check(iou1 >= 0.45 and iou1 > iou0, f"PairOF one-pose occupancy IoU {iou0:.3f} -> {iou1:.3f} (>= 0.45), mse {np.mean(hist[:10]):.4f} -> {np.mean(hist[-10:]):.4f}")
+geo = os.path.join(tmp, "geometry.avatar.safetensors")
+pp.save_avatar(model, geo, {"format": "hvr.avatar/1", "name": "smoke", "side": "right",
+                            "distal_ids": str([int(i) for i in np.asarray(st.read(hd_path)[0]["tip_ids"])[[1, 2, 4, 3, 0]]])})
+
+# 2. Cache and the trainer's compositing against hvr's render.
+cache = os.path.join(tmp, "cache")
+out = sh(hvr, "prepare", root, "--avatar", geo, "--base", base, "-o", cache, "--size", "32")
+print(out.strip())
+fr = fit_avatar.Frame(os.path.join(cache, "train", "frame_00000.safetensors"))
+init_t, _ = st.read(geo)
+self_net = fit_avatar.Self(init_t)
+with torch.no_grad():
+    rgb, _, _ = fit_avatar.composite(self_net, fr, np.arange(32 * 32), torch.zeros(3))
+ref = torch.tensor(st.read(os.path.join(cache, "train", "frame_00000.safetensors"))[0]["render_rgb"]).view(-1, 3)
+d = float((rgb - ref).abs().max())
+check(d <= 1e-5 and float(fr.alpha.max()) > 0.5, f"trainer compositing vs hvr render: max |d rgb| {d:.2e} (<= 1e-5), max alpha {float(fr.alpha.max()):.3f}")
+
+# 3. Fit, export, render.
+final = os.path.join(tmp, "avatar.safetensors")
+out = sh("/usr/bin/python3", os.path.join(src, "tools/train/fit_avatar.py"), cache, "--init", geo, "-o", final, "--steps", "60", "--frames", "2",
+         "--patch", "16", "--lr", "5e-3")
+m = re.search(r"l1 ([0-9.]+) -> ([0-9.]+)", out)
+check(m and float(m.group(2)) < float(m.group(1)), f"fit L1 {m.group(1)} -> {m.group(2)}" if m else "fit printed no loss")
+info = sh(hvr, "info", final)
+check("hvr.avatar/1" in info, "hvr info reads the exported avatar")
+exr = os.path.join(tmp, "render.exr")
+r = subprocess.run([hvr, "render", "--avatar", final, "--size", "32", "--sampling", "fast", "--out", exr], capture_output=True, text=True)
+shaded = re.search(r"(\d+) shaded", r.stdout + r.stderr)
+stats = sh("iinfo", "--stats", exr)
+counts = [ln.split(":")[1].split() for ln in stats.splitlines() if "NanCount" in ln or "InfCount" in ln]
+finite = bool(counts) and all(v == "0" for c in counts for v in c)
+check(r.returncode == 0 and shaded and int(shaded.group(1)) > 0 and finite,
+      f"the exported avatar renders: rc {r.returncode}, {shaded.group(1) if shaded else '?'} shaded samples, no NaN/Inf in any layer")
+print("PASS" if ok else "FAILED")
+sys.exit(0 if ok else 1)
