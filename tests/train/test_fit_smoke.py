@@ -92,5 +92,13 @@ counts = [ln.split(":")[1].split() for ln in stats.splitlines() if "NanCount" in
 finite = bool(counts) and all(v == "0" for c in counts for v in c)
 check(r.returncode == 0 and shaded and int(shaded.group(1)) > 0 and finite,
       f"the exported avatar renders: rc {r.returncode}, {shaded.group(1) if shaded else '?'} shaded samples, no NaN/Inf in any layer")
+# 4. The one documented command on the same folder (tiny settings), stages and resume markers included.
+outdir = os.path.join(tmp, "fit")
+cmd = ["/usr/bin/python3", os.path.join(src, "tools/train/fit.py"), root, "--base", base, "-o", outdir, "--pairof-steps", "20",
+       "--pairof-pool", "16", "--steps", "10", "--frames", "1", "--patch", "16", "--size", "32"]
+out1 = sh(*cmd)
+out2 = sh(*cmd)  # everything exists: no stage runs again
+check(os.path.exists(os.path.join(outdir, "avatar.safetensors")) and "stage wall times" in out1 and "+ " not in out2,
+      "tools/train/fit.py runs all stages once and skips finished stages on a rerun")
 print("PASS" if ok else "FAILED")
 sys.exit(0 if ok else 1)

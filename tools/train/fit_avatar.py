@@ -258,7 +258,8 @@ def main():
     if args.lpips_weights:
         sys.exit("fit_avatar.py: LPIPS needs torchvision's VGG-16 and the v0.1 linear heads; this build has no LPIPS module yet")
     train = [Frame(p, args.min_weight) for p in sorted(glob.glob(os.path.join(args.cache, "train", "frame_*.safetensors")))]
-    val = [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "val", "frame_*.safetensors")))]
+    load_val = lambda: [Frame(p) for p in sorted(glob.glob(os.path.join(args.cache, "val", "frame_*.safetensors")))]  # noqa: E731
+    val = load_val() if args.eval_every else []
     if not train:
         sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
     init_t, meta = st.read(args.init)
@@ -276,7 +277,7 @@ def main():
         start, hist = s["step"], s["hist"]
         print(f"resumed at step {start} from {ckpt}")
     nsamp = sum(len(f.pixel) for f in train)
-    print(f"{len(train)} training frames ({nsamp / len(train):.0f} shaded samples per frame), {len(val)} held-out frames; steps {start}..{args.steps}")
+    print(f"{len(train)} training frames ({nsamp / len(train):.0f} shaded samples per frame); steps {start}..{args.steps}")
     t0 = time.time()
     for step in range(start, args.steps):
         rng = np.random.default_rng([args.seed, step])
@@ -304,6 +305,7 @@ def main():
             os.replace(ckpt + ".tmp", ckpt)
         if val and args.eval_every and done % args.eval_every == 0:
             print(f"  held-out: {evaluate(model, val)}", flush=True)
+    val = load_val()  # read at the end: the held-out split may still be being prepared while training runs
     res = evaluate(model, val, pictures=args.pictures) if val else {}
     if res:
         print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}, albedo PSNR {res['albedo_psnr']:.2f} dB, "

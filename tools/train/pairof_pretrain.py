@@ -6,10 +6,10 @@ uniform in its padded box, half on its tight faces plus 1 mm Gaussian noise), la
 the sealed posed mesh by the generalised winding number, once (the labelled pool is cached in memory;
 labelling dominates the cost, so it is not redone per step). Each step takes one pose, fresh random part
 samples for Q_part and a random subset of its points, and minimises the MSE between the fused occupancy
-and the label over points inside at least one bone box. All three PairOF networks train (Adam, lr 5e-4
-with exponential decay to 0.1x). Reports occupancy IoU (level 0.5) on held-out poses.
+and the label over points inside at least one bone box. All three PairOF networks train (Adam, lr 2e-3
+with exponential decay to 0.1x; the paper's 5e-4 is for 270K GPU steps). Reports occupancy IoU (level 0.5) on held-out poses.
 
-  pairof_pretrain.py HD.hand.safetensors OUT.avatar.safetensors [--steps 2000] [--poses ROOT/annotations/train]
+  pairof_pretrain.py HD.hand.safetensors OUT.avatar.safetensors [--steps 4000] [--poses ROOT/annotations/train]
       [--val-poses ROOT/annotations/val] [--init IN.avatar.safetensors] [--ckpt OUT_pairof.ckpt]
 
 Writes an avatar (random SELF, zero M_shape offsets, trained PairOF) in the reference layout, and with
@@ -227,12 +227,12 @@ def main():
     ap.add_argument("--poses", help="annotation folder whose MANO poses are the training poses (default: the pose prior)")
     ap.add_argument("--val-poses", help="annotation folder of held-out poses (default: the pose prior, another seed)")
     ap.add_argument("--prior-poses", type=int, default=64, help="training poses drawn from the pose prior when --poses is absent")
-    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--batch", type=int, default=1024, help="points per step")
     ap.add_argument("--pool", type=int, default=128, help="labelled points per bone and kind per pose")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lr", type=float, default=5e-4)
-    ap.add_argument("--coord-init", type=float, default=1.0, help="init scale of the coordinate inputs (see new_model)")
+    ap.add_argument("--lr", type=float, default=2e-3, help="initial learning rate (the paper: 5e-4 for 270K GPU steps)")
+    ap.add_argument("--coord-init", type=float, default=20.0, help="init scale of the coordinate inputs (see new_model)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--ckpt", help="also write pairof.ckpt (reference layout) here")
     args = ap.parse_args()

@@ -1,0 +1,60 @@
+#!/usr/bin/python3
+"""Held-out evaluation through hvr's own renderer (reference 10.4): renders the held-out frames of an
+InterHand-layout folder with `hvr batch` (the reference loader's crops, cameras and ray boxes), writes
+the ground truth of the same crops (from `hvr prepare`'s cache: image x mask on black inside the ray
+mask) as PNG, and runs `hvr eval` (8-bit PSNR and SSIM over the full frame).
+
+  evaluate.py ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
+      [--split val] [--every 2]
+"""
+import argparse
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from PIL import Image
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
+from tools.handavatar import st  # noqa: E402
+from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root")
+    ap.add_argument("--avatar", required=True)
+    ap.add_argument("--base", required=True)
+    ap.add_argument("--cache", required=True, help="hvr prepare output of the split (frame_*.safetensors)")
+    ap.add_argument("-o", "--out", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--every", type=int, default=1, help="the --every given to hvr prepare")
+    ap.add_argument("--sampling", default="fast")
+    args = ap.parse_args()
+    hvr = hvr_binary()
+    gt_dir, pred_dir = os.path.join(args.out, "gt"), os.path.join(args.out, "render")
+    os.makedirs(gt_dir, exist_ok=True)
+    frames = sorted(glob.glob(os.path.join(args.cache, "frame_*.safetensors")))
+    if not frames:
+        sys.exit(f"evaluate.py: no frames in {args.cache}")
+    for i, p in enumerate(frames):
+        t, _ = st.read(p)
+        m = (t["mask"] * t["ray_mask"])[..., None]
+        Image.fromarray(np.round(np.clip(t["rgb"] * m, 0, 1) * 255).astype(np.uint8)).save(os.path.join(gt_dir, f"frame_{i:06d}.png"))
+    job = {"avatar": os.path.abspath(args.avatar), "sampling": args.sampling, "size": int(t["mask"].shape[0]), "seed": 0,
+           "interhand": {"annotations": os.path.abspath(os.path.join(args.root, "annotations", args.split)), "split": args.split,
+                         "every": args.every, "mano": os.path.abspath(args.base)},
+           "output_dir": os.path.abspath(pred_dir)}
+    with open(os.path.join(args.out, "job.json"), "w") as f:
+        json.dump(job, f, indent=1)
+    subprocess.run([hvr, "batch", os.path.join(args.out, "job.json"), "--quiet"], check=True)
+    r = subprocess.run([hvr, "eval", "--pred", pred_dir, "--gt", gt_dir], check=True, capture_output=True, text=True)
+    print(r.stdout.strip().splitlines()[-1])
+    with open(os.path.join(args.out, "eval.txt"), "w") as f:
+        f.write(r.stdout)
+
+
+if __name__ == "__main__":
+    main()
