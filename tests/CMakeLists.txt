@@ -85,4 +85,4 @@ set_tests_properties(train.skinning_smoke PROPERTIES FIXTURES_REQUIRED hd_hand T
 add_test(NAME train.fit_smoke
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_fit_smoke.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
-set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 900)
+set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 1800)

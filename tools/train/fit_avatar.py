@@ -249,6 +249,8 @@ def main():
     ap.add_argument("--eval-every", type=int, default=0, help="held-out evaluation every n steps (0: at the end)")
     ap.add_argument("--pictures", help="PNG of up to 4 held-out frames: GT, render, albedo, illumination, illumination with the\n"
                     "thumb shadow edit, GT albedo, GT shading")
+    ap.add_argument("--illum-bias", type=lambda v: None if v == "none" else float(v), default=1.0,
+                    help="restart M_illum's output layer at sigmoid(b) (~0.73 for 1); 'none' keeps the init avatar's")
     ap.add_argument("--min-weight", type=float, default=1e-3,
                     help="train on recorded samples above this compositing weight (1e-3 keeps ~99.8%% of the weight, ~70%% of the samples)")
     ap.add_argument("--lpips-weights", help="LPIPS-VGG weights (not shipped; see docs/training.md)")
@@ -264,6 +266,13 @@ def main():
         sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
     init_t, meta = st.read(args.init)
     model = Self(init_t)
+    if args.illum_bias is not None:
+        # M_illum's output layer restarted near sigmoid(illum_bias): the IGR geometric init (bias -1,
+        # weights sqrt(pi)/sqrt(in)) drives the sigmoid into saturation at s ~ 1, where it has no gradient and
+        # everything ends up in the albedo (measured: illumination layer ~1, correlation with shading 0.28).
+        with torch.no_grad():
+            model.shadow_network.lin4.weight.normal_(0.0, 1e-4)
+            model.shadow_network.lin4.bias.fill_(args.illum_bias)
     opt = torch.optim.Adam([{"params": [model.color_dict]}, {"params": model.color_network.parameters()},
                             {"params": model.shadow_network.parameters()}], lr=args.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 ** (s / max(args.steps, 1)))
