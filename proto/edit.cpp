@@ -7,18 +7,17 @@ namespace hvr::api {
 
 namespace pb = hvr::v1;
 
-namespace {
 std::string fmtRange(const char* field, double v, double lo, double hi) {
   std::ostringstream os;
   os << field << " is " << v << ", allowed " << lo << " .. " << hi;
   return os.str();
 }
+
 bool finiteAll(const google::protobuf::RepeatedField<float>& r) {
   for (float v : r)
     if (!std::isfinite(v)) return false;
   return true;
 }
-}  // namespace
 
 std::string validateEdit(const pb::Edit& e, const std::string& f) {
   if (!std::isfinite(e.light_scale()) || e.light_scale() < 0 || e.light_scale() > 100)

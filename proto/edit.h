@@ -8,6 +8,11 @@
 
 namespace hvr::api {
 
+// "<field> is <v>, allowed <lo> .. <hi>": the wording of every range error of the API.
+std::string fmtRange(const char* field, double v, double lo, double hi);
+// True when every value of a repeated float field is finite.
+bool finiteAll(const google::protobuf::RepeatedField<float>& r);
+
 // Empty when valid, else the error naming the field and the allowed range.
 std::string validateEdit(const hvr::v1::Edit& e, const std::string& field);
 RenderEdit toRenderEdit(const hvr::v1::Edit& e);

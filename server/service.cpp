@@ -7,7 +7,6 @@
 #include <condition_variable>
 #include <cstdio>
 #include <filesystem>
-#include <sstream>
 #include <thread>
 
 #include <nlohmann/json.hpp>
@@ -26,17 +25,8 @@ using Clock = std::chrono::steady_clock;
 namespace {
 double msSince(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
 const std::string kSuffix = ".avatar.safetensors";
-
-std::string fmtRange(const char* field, double v, double lo, double hi) {
-  std::ostringstream os;
-  os << field << " is " << v << ", allowed " << lo << " .. " << hi;
-  return os.str();
-}
-bool finiteAll(const google::protobuf::RepeatedField<float>& r) {
-  for (float v : r)
-    if (!std::isfinite(v)) return false;
-  return true;
-}
+using api::finiteAll;
+using api::fmtRange;
 }  // namespace
 
 // ---------------------------------------------------------------------------------------------
