@@ -13,7 +13,7 @@ using namespace hvr;
 
 namespace {
 // Axis-aligned box [-h, h]^3 + c, outward-facing triangles.
-void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F, int base = 0) {
+void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F) {
   const int v0 = int(V->rows());
   V->conservativeResize(v0 + 8, 3);
   for (int i = 0; i < 8; ++i) V->row(v0 + i) = (c + h * Vec3f(i & 1 ? 1.f : -1.f, i & 2 ? 1.f : -1.f, i & 4 ? 1.f : -1.f)).transpose();
@@ -24,7 +24,6 @@ void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F, int base = 0) {
     F->row(f0 + 2 * s) << v0 + q[s][0], v0 + q[s][1], v0 + q[s][2];
     F->row(f0 + 2 * s + 1) << v0 + q[s][0], v0 + q[s][2], v0 + q[s][3];
   }
-  (void)base;
 }
 }  // namespace
 

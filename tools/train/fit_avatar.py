@@ -6,8 +6,8 @@ Input: a cache written by `hvr prepare` (per frame: the 256x256 crop of the imag
 shaded sample of the avatar's fixed geometry with its compositing weight, directed occupancy, 4 nearest
 anchors and IDW weights). Per step: `--frames` random frames, two patches each (reference 9.1: 32x32,
 centre on the mask with probability 0.8, else inside the ray box off the mask, clamped to the image),
-a random background colour per frame; loss = L1 (+ LPIPS-VGG when --lpips-weights is given) between the
-composited patch and the ground truth composited on the same colour. Adam (0.9, 0.999) at 5e-4 for the
+a random background colour per frame; loss = L1 between the composited patch and the ground truth
+composited on the same colour (LPIPS-VGG would need weights that are not shipped: --lpips-weights is refused). Adam (0.9, 0.999) at 5e-4 for the
 three groups, lr x 0.1^(step / steps). Checkpoints every --ckpt-every steps (resume with the same command).
 
   fit_avatar.py CACHE --init INIT.avatar.safetensors -o OUT.avatar.safetensors [--steps 3000] [--frames 4]
@@ -29,6 +29,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 from tools.handavatar import st  # noqa: E402
 from tools.handavatar.model import ColorNetwork, ImplicitNet  # noqa: E402
+from tools.train import loop  # noqa: E402
 
 
 class Frame:
@@ -109,11 +110,15 @@ class Self(torch.nn.Module):
         return albedo, s
 
 
-def composite(model, frame, pixels, bg):
-    """Composited rgb (P,3), albedo (P,3) and illumination (P) of `pixels` of `frame` on background bg."""
+def composite(model, frame, pixels, bg, shadow_bones=()):
+    """Composited rgb (P,3), albedo (P,3) and illumination (P) of `pixels` of `frame` on background bg;
+    `shadow_bones`: the shadow edit (their directed occupancy set to 0, as hvr's --shadow-bones)."""
     idx, owner = frame.samples_of(pixels)
     P = len(pixels)
-    alb, s = model(frame.D[idx], frame.knn[idx], frame.idw[idx], frame.pose[None].expand(len(idx), 48))
+    D = frame.D[idx]
+    if shadow_bones:
+        D[:, list(shadow_bones)] = 0
+    alb, s = model(D, frame.knn[idx], frame.idw[idx], frame.pose[None].expand(len(idx), 48))
     w = frame.w[idx]
     rgb = torch.zeros(P, 3).index_add(0, owner, w[:, None] * alb * s[:, None])
     albedo = torch.zeros(P, 3).index_add(0, owner, w[:, None] * alb)
@@ -206,12 +211,7 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
             if fr.gt_shading is not None and m.any():
                 a, b = illum[m] - illum[m].mean(), fr.gt_shading[m] - fr.gt_shading[m].mean()
                 cs.append(float((a * b).sum() / (a.norm() * b.norm() + 1e-12)))
-            D = fr.D.clone()
-            D[:, list(shadow_bones)] = 0
-            saved = fr.D
-            fr.D = D
-            _, _, illum_edit = composite(model, fr, pix, bg)
-            fr.D = saved
+            _, _, illum_edit = composite(model, fr, pix, bg, shadow_bones)
             if fr.gt_palm is not None:
                 palm = (fr.gt_palm > 0.5) & m
                 rest = m & ~palm
@@ -277,14 +277,8 @@ def main():
                             {"params": model.shadow_network.parameters()}], lr=args.lr, betas=(0.9, 0.999))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.1 ** (s / max(args.steps, 1)))
     ckpt = args.out + ".resume.pt"
-    start, hist = 0, []
-    if os.path.exists(ckpt):
-        s = torch.load(ckpt)
-        model.load_state_dict(s["model"])
-        opt.load_state_dict(s["opt"])
-        sched.load_state_dict(s["sched"])
-        start, hist = s["step"], s["hist"]
-        print(f"resumed at step {start} from {ckpt}")
+    s = loop.resume(ckpt, model, opt, sched, "the SELF fit")
+    start, hist = s["step"], s.get("hist", [])
     nsamp = sum(len(f.pixel) for f in train)
     print(f"{len(train)} training frames ({nsamp / len(train):.0f} shaded samples per frame); steps {start}..{args.steps}")
     t0 = time.time()
@@ -298,20 +292,13 @@ def main():
                 pix = patch(fr, args.patch, rng)
                 preds.append(composite(model, fr, pix, bg)[0])
                 gts.append(ground_truth(fr, pix, bg))
-        loss = (torch.cat(preds) - torch.cat(gts)).abs().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        hist.append(float(loss))
+        hist.append(loop.step(opt, sched, (torch.cat(preds) - torch.cat(gts)).abs().mean()))
         done = step + 1
         if done % 25 == 0 or done == args.steps:
-            el = time.time() - t0
-            eta = el / (done - start) * (args.steps - done)
-            print(f"step {done}/{args.steps}  l1 {np.mean(hist[-25:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  {el:.0f} s, ETA {eta:.0f} s", flush=True)
+            print(f"step {done}/{args.steps}  l1 {np.mean(hist[-25:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  {loop.eta(t0, done, start, args.steps)}",
+                  flush=True)
         if done % args.ckpt_every == 0 or done == args.steps:
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": done, "hist": hist}, ckpt + ".tmp")
-            os.replace(ckpt + ".tmp", ckpt)
+            loop.save_checkpoint(ckpt, done, model, opt, sched, hist=hist)
         if val and args.eval_every and done % args.eval_every == 0:
             print(f"  held-out: {evaluate(model, val)}", flush=True)
     val = load_val()  # read at the end: the held-out split may still be being prepared while training runs

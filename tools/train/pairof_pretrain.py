@@ -32,6 +32,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 from tools.handavatar import st  # noqa: E402
 from tools.handavatar.build import anchors, partition  # noqa: E402
 from tools.handavatar.model import HandAvatar  # noqa: E402
+from tools.train import loop  # noqa: E402
 from tools.train.pose_prior import sample  # noqa: E402
 
 
@@ -173,44 +174,29 @@ def occupancy_iou(model, pool, seed=99):
     return inter / max(union, 1.0)
 
 
-def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, val_pool=None, ckpt=None):
+def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, ckpt=None):
     coap = model.smpl_body.coap
     params = list(coap.part_encoder.parameters()) + list(coap.local_encoder.parameters()) + list(coap.decoder.parameters())
     opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.1 ** (1.0 / max(steps, 1)))
-    start = 0
-    if ckpt and os.path.exists(ckpt):
-        s = torch.load(ckpt)
-        model.load_state_dict(s["model"])
-        opt.load_state_dict(s["opt"])
-        sched.load_state_dict(s["sched"])
-        start = s["step"]
-        print(f"  resumed PairOF pre-training at step {start} from {ckpt}")
+    start = loop.resume(ckpt, model, opt, sched, "PairOF pre-training")["step"]
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.time()
     hist = []
-    for step in range(start, steps):
+    for i in range(start, steps):
         pose, x, gt = pool[int(torch.randint(len(pool), (1,), generator=gen))]
         sel = torch.randperm(x.shape[0], generator=gen)[:batch]
         fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
         z = coap.part_encoder(fr["part_samples"])
         occ, _, _, inside = model.pairof_grad(fr, x[sel], z)
         m = inside.any(1)
-        loss = ((occ[m] - gt[sel][m]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        hist.append(float(loss))
-        done = step + 1
+        hist.append(loop.step(opt, sched, ((occ[m] - gt[sel][m]) ** 2).mean()))
+        done = i + 1
         if done % log_every == 0 or done == steps:
-            el = time.time() - t0
-            eta = el / (done - start) * (steps - done)
             print(f"  pairof step {done}/{steps}  mse {np.mean(hist[-log_every:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  "
-                  f"{el:.0f} s, ETA {eta:.0f} s", flush=True)
+                  f"{loop.eta(t0, done, start, steps)}", flush=True)
             if ckpt:
-                torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": done}, ckpt + ".tmp")
-                os.replace(ckpt + ".tmp", ckpt)
+                loop.save_checkpoint(ckpt, done, model, opt, sched)
     return hist
 
 
@@ -250,7 +236,7 @@ def main():
     iou0 = occupancy_iou(model, val)
     print(f"labelled {len(pool)} training + {len(val)} held-out poses in {t_label:.0f} s; held-out IoU before: {iou0:.3f}")
     t1 = time.time()
-    hist = train(model, pool, args.steps, args.batch, lr=args.lr, seed=args.seed, val_pool=val, ckpt=args.out + ".resume.pt")
+    hist = train(model, pool, args.steps, args.batch, lr=args.lr, seed=args.seed, ckpt=args.out + ".resume.pt")
     t_train = time.time() - t1
     iou1, iou_tr = occupancy_iou(model, val), occupancy_iou(model, pool[::8])
     print(f"PairOF: {args.steps} steps in {t_train:.0f} s ({t_train / max(args.steps, 1):.2f} s/step); mse {np.mean(hist[:20]):.4f} -> "
