@@ -27,6 +27,7 @@
 #include "core/metrics.h"
 #include "core/official_import.h"
 #include "core/pose.h"
+#include "core/proxy_shell.h"
 #include "core/safetensors.h"
 #include "core/torch_checkpoint.h"
 #include "core/zip_reader.h"
@@ -326,7 +327,7 @@ int runBench(RenderArgs a, const std::string& threadList) {
       row("frame: Q_part codes", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended), ft.encodeMacs);
       row("frame: anchors + k-NN", ft.anchorsMs, (long long)fs.anchors.rows(), 0);
       std::printf("  frame state wall %.1f ms\n", tFrame);
-      std::vector<float> refRgb;
+      std::vector<float> refRgb, refAlpha;
       for (Sampling mode : {Sampling::Reference, Sampling::Fast}) {
         NeuralRenderParams p = req.params;
         p.sampling = mode;
@@ -341,11 +342,46 @@ int runBench(RenderArgs a, const std::string& threadList) {
         row("composite + normals (cpu)", st.composite.ms, 0, 0);
         const double total = st.pairof.macs + st.shading.macs;
         std::printf("  %-26s %10.1f %12s %12.3f %10.1f\n", "total (wall)", st.wallMs, "", total * 1e-9, 2.0 * total / (st.wallMs * 1e6));
-        if (mode == Sampling::Reference) refRgb = fr.rgb;
-        else std::printf("  fast vs reference: rgb PSNR %.2f dB\n", psnrOf(fr.rgb, refRgb));
+        if (mode == Sampling::Reference) refRgb = fr.rgb, refAlpha = fr.alpha;
+        else std::printf("  fast vs reference: rgb PSNR %.2f dB, alpha PSNR %.2f dB\n", psnrOf(fr.rgb, refRgb), psnrOf(fr.alpha, refAlpha));
       }
     });
   }
+  return 0;
+}
+
+struct CalibrateArgs {
+  std::string avatar, out;
+  int poses = 9, probes = 3000;
+  uint64_t seed = 1;
+};
+
+int runCalibrate(const CalibrateArgs& c) {
+  using namespace hvr;
+  const bool isSafetensors = c.avatar.size() > 12 && c.avatar.substr(c.avatar.size() - 12) == ".safetensors";
+  const std::string out = c.out.empty() ? c.avatar : c.out;
+  if (!isSafetensors && c.out.empty())
+    fail("hvr calibrate: ", c.avatar, " is not an *.avatar.safetensors; give -o NAME.avatar.safetensors for the calibrated copy");
+  auto t0 = Clock::now();
+  Avatar av = Avatar::load(c.avatar);
+  CalibrateOptions opt;
+  opt.poses = c.poses;
+  opt.probesPerPose = c.probes;
+  opt.seed = c.seed;
+  opt.progress = [&](int done, int total) {
+    std::fprintf(stderr, "\rhvr calibrate: pose %d/%d  %.1f s", done, total, msSince(t0) / 1000);
+    if (done == total) std::fprintf(stderr, "\n");
+  };
+  ShellMargins m = calibrateShell(av, opt);
+  av.setShell(m);
+  ensureParent(out);
+  av.save(out);
+  static const char* names[17] = {"wrist/palm", "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2",
+                                  "pinky3",     "ring1",  "ring2",  "ring3",  "thumb1",  "thumb2",  "thumb3",  "wrist cap"};
+  std::printf("hvr calibrate: %s -> %s (%.1f s)\n  shell outside the proxy, largest per region (mm):", c.avatar.c_str(), out.c_str(), msSince(t0) / 1000);
+  for (int r = 0; r < 17; ++r) std::printf("%s %s %.1f", r ? "," : "", names[r], 100.f * m.outside[size_t(r)]);
+  std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  %s\n", 100.f * m.inside,
+              100.f * m.opaqueFraction, m.how.c_str());
   return 0;
 }
 
@@ -366,6 +402,14 @@ int runInfo(const std::string& path) {
     std::printf("  check: avatar valid (%d MANO-HD vertices, %zu anchors, shadow input %d, side %s, sigma %g, soft_beta %g, %d ray samples)\n",
                 a.numVertices(), a.anchorFaces.size(), a.self.shadow[0].in(), sideName(a.cfg.side), a.cfg.sigma, a.cfg.softBeta,
                 a.cfg.nRaySamples);
+    if (a.cfg.shell.valid) {
+      float lo = 1e9f, hi = 0;
+      for (float v : a.cfg.shell.outside) lo = std::min(lo, v), hi = std::max(hi, v);
+      std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm\n", 100 * lo,
+                  100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside);
+    } else {
+      std::printf("  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box intervals\n");
+    }
   }
   if (fmt.rfind("hvr.hand", 0) == 0) {
     HandModel m = HandModel::fromTensorFile(f, path);
@@ -516,6 +560,13 @@ int main(int argc, char** argv) {
   std::string infoPath;
   hvr::client::TrainDataCommands trainData;
   trainData.add(app);
+  CalibrateArgs cal;
+  auto* calCmd = app.add_subcommand("calibrate", "measure an avatar's fast-sampling shell margins from its occupancy field and store them");
+  calCmd->add_option("avatar", cal.avatar, "avatar (*.avatar.safetensors, updated in place unless -o; or a latest.tar with -o)")->required()->check(CLI::ExistingFile);
+  calCmd->add_option("-o,--out", cal.out, "write the calibrated avatar here");
+  calCmd->add_option("--poses", cal.poses, "calibration poses (rest + pose-prior key poses)")->check(CLI::Range(1, 9));
+  calCmd->add_option("--probes", cal.probes, "probed vertices per pose")->check(CLI::Range(1, 1000000));
+  calCmd->add_option("--seed", cal.seed, "seed of the probe selection and part samples");
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
 
@@ -564,6 +615,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (*info) return runInfo(infoPath);
+    if (*calCmd) return runCalibrate(cal);
     if (int rc = 0; trainData.run(&rc)) return rc;
     if (*evalCmd) {
       std::vector<std::filesystem::path> preds;

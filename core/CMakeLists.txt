@@ -17,6 +17,7 @@ add_library(hvr_core STATIC
   frame_state.cpp
   frame_cache.cpp
   neural_render.cpp
+  proxy_shell.cpp
   mano_import.cpp
   official_import.cpp
   interhand.cpp

@@ -177,6 +177,35 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     c.sealLoop = metaIntList(f, "seal_loop", what);
     if (c.sealLoop.empty()) c.sealLoop = findBoundaryLoop(h.faces, int(V));
     h.seal_loop = c.sealLoop;
+    a.shellRegion.assign(size_t(V + 1), 16);
+    for (int64_t v = 0; v < V; ++v) {
+      Eigen::Index k;
+      h.weights.row(v).maxCoeff(&k);
+      a.shellRegion[size_t(v)] = uint8_t(k);
+    }
+    for (int v : c.sealLoop)
+      if (v >= 0 && v < V) a.shellRegion[size_t(v)] = 16;
+    if (f.metadata.count("shell_margins")) {
+      ShellMargins& m = c.shell;
+      nlohmann::json j;
+      try {
+        j = nlohmann::json::parse(f.meta("shell_margins"));
+      } catch (const std::exception& e) {
+        fail(what, ": metadata 'shell_margins' is not valid JSON: ", e.what());
+      }
+      m.perVertex = L.floats("hvr.shell_outside_dm", {V + 1});
+      for (size_t v = 0; v < m.perVertex.size(); ++v)
+        if (!(m.perVertex[v] >= 0 && m.perVertex[v] <= 10))
+          fail(what, ": tensor 'hvr.shell_outside_dm' [", v, "] is ", m.perVertex[v], ", expected a distance in [0, 10] dm");
+      m.outside.fill(0);
+      for (size_t v = 0; v < m.perVertex.size(); ++v) m.outside[a.shellRegion[v]] = std::max(m.outside[a.shellRegion[v]], m.perVertex[v]);
+      if (j.is_object()) {
+        if (j.contains("inside_dm") && j["inside_dm"].is_number()) m.inside = j["inside_dm"].get<float>();
+        if (j.contains("opaque_fraction") && j["opaque_fraction"].is_number()) m.opaqueFraction = j["opaque_fraction"].get<float>();
+        if (j.contains("how") && j["how"].is_string()) m.how = j["how"].get<std::string>();
+      }
+      m.valid = true;
+    }
     try {
       h.validate();
     } catch (const Error& e) {
@@ -310,6 +339,18 @@ Avatar Avatar::load(const std::string& path) {
     return fromTensorFile(std::move(f), path);
   }
   return fromTensorFile(parseSafetensors(bytes.data(), bytes.size(), path), path);
+}
+
+void Avatar::setShell(const ShellMargins& m) {
+  if (m.perVertex.size() != size_t(numVertices() + 1)) fail("shell margins: ", m.perVertex.size(), " values for ", numVertices() + 1, " proxy vertices");
+  cfg.shell = m;
+  nlohmann::json j;
+  j["outside_dm_by_region"] = std::vector<float>(m.outside.begin(), m.outside.end());
+  j["inside_dm"] = m.inside;
+  j["opaque_fraction"] = m.opaqueFraction;
+  j["how"] = m.how;
+  source.metadata["shell_margins"] = j.dump();
+  source.tensors["hvr.shell_outside_dm"] = Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
 }
 
 void Avatar::save(const std::string& path) const {

@@ -13,6 +13,18 @@
 
 namespace hvr {
 
+// Calibrated shell around the posed MANO-HD proxy (written by hvr calibrate: tensor
+// "hvr.shell_outside_dm" and metadata "shell_margins"): fast sampling evaluates only grid samples inside
+// the sealed proxy inflated per vertex by perVertex[v] along the vertex normal. Absent = bone-box intervals.
+struct ShellMargins {
+  bool valid = false;
+  std::vector<float> perVertex;     // (V+1) dm, sealed-proxy vertices (seal vertex last)
+  std::array<float, 17> outside{};  // dm: per region (dominant bone 0..15, 16 = wrist cap) the largest perVertex
+  float inside = 0;                 // dm: depth inside where transmittance fell below 1e-4 (1 mm steps)
+  float opaqueFraction = 0;         // fraction of probed vertices where it did before leaving the proxy
+  std::string how;                  // how they were found (poses, points, thresholds)
+};
+
 struct AvatarConfig {
   std::string name = "avatar";
   Side side = Side::Right;
@@ -29,6 +41,7 @@ struct AvatarConfig {
   float rayBoxTestPad = 0.01f;  // extra padding of the ray-box test (dm)
   std::vector<int> sealLoop;    // wrist loop of the HD mesh (from the topology when absent)
   std::array<int, 5> distal = {333, 444, 672, 555, 744};  // joints 16..20: index, middle, pinky, ring, thumb tips
+  ShellMargins shell;           // fast-sampling shell (hvr calibrate); invalid = bone-box intervals
 };
 
 struct Avatar {
@@ -45,7 +58,11 @@ struct Avatar {
   kern::SelfNet self;
   TensorFile source;     // the tensors as loaded (folded), for writing back
 
+  std::vector<uint8_t> shellRegion;  // per sealed-proxy vertex (V+1): dominant bone, 16 = wrist cap
+
   int numVertices() const { return hd.numVertices(); }
+  // Stores calibrated shell margins in the config and the metadata written by save().
+  void setShell(const ShellMargins& m);
 
   // From reference-named tensors (weight_g/weight_v pairs are folded) and hvr metadata.
   static Avatar fromTensorFile(TensorFile f, const std::string& what = "avatar");

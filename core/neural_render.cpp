@@ -5,6 +5,8 @@
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 
+#include <malloc.h>
+
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -14,15 +16,25 @@
 #include "core/embree_mesh.h"
 #include "core/error.h"
 #include "core/mesh_render.h"
+#include "core/proxy_shell.h"
 
 namespace hvr {
 
 namespace {
 
+// The per-batch scratch matrices change size every batch: keep glibc from returning them to the kernel
+// (mmap/munmap + page faults were a fifth of a fast frame).
+const bool kMallocTuned = [] {
+  mallopt(M_MMAP_THRESHOLD, 256 << 20);
+  mallopt(M_TRIM_THRESHOLD, 512 << 20);
+  return true;
+}();
+
 using Clock = std::chrono::steady_clock;
 double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 constexpr int kWave = 8;         // samples per ray evaluated together (early termination granularity)
+constexpr int kWaveFast = 4;     // the same in fast mode, where rays end a few samples into the surface
 constexpr int kMaxBatch = 4096;  // points per PairOF batch
 
 struct Shaded {
@@ -36,6 +48,15 @@ struct RayState {
   Vec3f o, d;
   float near, far;
   int i0 = 0, i1 = 0;  // sample index range to evaluate
+  int cur = 0;         // next sample index to consider
+  int nIv = -1;        // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
+  float iv0[ProxyShell::kMaxIntervals], iv1[ProxyShell::kMaxIntervals];
+  bool wants(float t) const {
+    if (nIv < 0) return true;
+    for (int k = 0; k < nIv; ++k)
+      if (t >= iv0[k] && t <= iv1[k]) return true;
+    return false;
+  }
   float T = 1.f, A = 0.f, wt = 0.f;
   float D[16] = {};
   bool done = false;
@@ -160,6 +181,9 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   std::atomic<bool> cancelled{false};
   const float shadeEps = p.shadeThreshold;
   const float termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
+  // Fast mode with calibrated margins: the proxy inflated by them bounds every ray's samples.
+  std::unique_ptr<ProxyShell> shell;
+  if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = std::make_unique<ProxyShell>(fs, cfg.shell);
 
   tbb::parallel_for(tbb::blocked_range<int>(0, nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
@@ -188,6 +212,12 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
           if (ok && p.sampling == Sampling::Fast) {
             float b0, b1;
             ok = boneBoxInterval(fs, r.o - p.Th, r.d, &b0, &b1) && b1 >= r.near && b0 <= r.far;
+            if (ok && shell) {
+              r.nIv = shell->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far), r.iv0, r.iv1);
+              ok = r.nIv > 0;
+              if (ok) b0 = r.iv0[0], b1 = r.iv1[r.nIv - 1];
+              if (!ok) mask[size_t(r.pixel)] = 1;  // inside the ray box, outside the shell: background, no work
+            }
             if (ok && r.far > r.near) {
               const float span = (r.far - r.near) / float(ns - 1);
               r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
@@ -201,11 +231,11 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       S.st.rays.ms += msSince(t0);
       S.st.validRays += int64_t(rays.size());
       std::vector<Shaded>& out = tileShaded[size_t(tile)];
-      int firstSample = ns;
-      for (const RayState& r : rays) firstSample = std::min(firstSample, r.i0);
-      for (int w0 = firstSample; w0 < ns; w0 += kWave) {
-        const int w1 = std::min(ns, w0 + kWave);
-        // Gather the wave's samples of the rays still active.
+      for (RayState& r : rays) r.cur = r.i0;
+      // Each round takes the next `wave` wanted samples of every active ray (ascending along each ray,
+      // so compositing and the directed occupancy's running maximum stay sequential per ray).
+      const int wave = p.sampling == Sampling::Fast ? kWaveFast : kWave;
+      for (;;) {
         t0 = Clock::now();
         S.x.clear();
         S.sampleRay.clear();
@@ -214,18 +244,21 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         for (size_t ri = 0; ri < rays.size(); ++ri) {
           RayState& r = rays[ri];
           if (r.done) continue;
-          for (int i = std::max(w0, r.i0); i < std::min(w1, r.i1); ++i) {
+          for (int taken = 0; r.cur < r.i1 && taken < wave;) {
+            const int i = r.cur++;
             const float s = linspace01(i, ns);
             const float t = r.near * (1.f - s) + r.far * s;
+            if (!r.wants(t)) continue;
             const Vec3f x = r.o + t * r.d - p.Th;
             S.x.insert(S.x.end(), {x.x(), x.y(), x.z()});
             S.sampleRay.push_back(int(ri));
             S.sampleIdx.push_back(i);
             S.sampleT.push_back(t);
+            ++taken;
           }
         }
         const int n = int(S.sampleRay.size());
-        if (n == 0) continue;
+        if (n == 0) break;
         S.occ.resize(size_t(n));
         S.soft.resize(size_t(n) * 16);
         kern::PairOFStats ps;
@@ -386,7 +419,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   t0 = Clock::now();
   std::vector<float> nrm(3 * np, 0.f);
   {
-    const EmbreeMesh mesh(fs.posed, fs.sealedFaces, "threads=1");
+    const EmbreeMesh mesh(fs.posed, fs.sealedFaces, "");  // "threads=N" would cap the whole process's TBB
     const RTCScene scene = mesh.scene();
     tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
       RTCIntersectContext ctx;

@@ -46,11 +46,12 @@ struct NeuralRenderParams {
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
   float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
+  bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
   RenderEdit edit;
   bool perBoneOccupancy = false;          // extra layers occ.b00..b15 (max soft occupancy along the ray)
   float shadeThreshold = 1e-6f;           // reference mode: samples with w <= this are not shaded
-  int tile = 16;
+  int tile = 32;
   std::function<bool()> cancelled;        // polled between tiles
   std::vector<SampleRecord>* samples = nullptr;  // when set: every shaded sample, in tile, ray, sample order
 };

@@ -1,5 +1,7 @@
 #include "kernels/mlp.h"
 
+#include "kernels/gemm.h"
+
 namespace hvr::kern {
 
 Dense Dense::fromTorch(const float* W, int out, int in, const float* bias) {
@@ -11,17 +13,19 @@ Dense Dense::fromTorch(const float* W, int out, int in, const float* bias) {
 
 void dense(const Dense& L, const Eigen::Ref<const RowMat>& X, RowMat& Y) {
   Y.resize(X.rows(), L.out());
-  Y.noalias() = X * L.Wt;
-  if (L.b.size()) Y.rowwise() += L.b;
+  gemm(X.data(), X.rows(), X.cols(), X.outerStride(), L, 0, Y.data(), Y.cols(), false, L.b.size() ? L.b.data() : nullptr);
 }
 
-void denseAccum(const Dense& L, const Eigen::Ref<const RowMat>& X, RowMat& Y) { Y.noalias() += X * L.Wt; }
+void denseAccum(const Dense& L, const Eigen::Ref<const RowMat>& X, RowMat& Y) {
+  gemm(X.data(), X.rows(), X.cols(), X.outerStride(), L, 0, Y.data(), Y.cols(), true, nullptr);
+}
 
 void reluInPlace(RowMat& X) { X = X.cwiseMax(0.f); }
-void softplus100InPlace(RowMat& X) {
+void softplus100InPlace(RowMat& X) { softplus100InPlace(X.data(), X.size()); }
+void softplus100InPlace(float* x, int64_t n) {
   // Stable form max(bx, 0) + log(1 + exp(-|bx|)) with Eigen's packet exp/log (AVX2); x itself when
   // bx > 20, as PyTorch's threshold. Differs from log1p(exp(bx))/beta by < 1e-9 absolute.
-  Eigen::Map<Eigen::ArrayXf> a(X.data(), X.size());
+  Eigen::Map<Eigen::ArrayXf> a(x, n);
   thread_local Eigen::ArrayXf t;
   t = (-100.f * a.abs()).exp();
   t = (t + 1.f).log();

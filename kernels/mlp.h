@@ -3,6 +3,8 @@
 #pragma once
 #include <Eigen/Core>
 #include <cmath>
+#include <cstdint>
+#include <vector>
 
 namespace hvr::kern {
 
@@ -13,6 +15,7 @@ using RowVec = Eigen::Matrix<float, 1, Eigen::Dynamic>;
 struct Dense {
   RowMat Wt;
   RowVec b;  // empty = no bias
+  mutable std::vector<uint16_t> WtBf16;  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
   int in() const { return int(Wt.rows()); }
   int out() const { return int(Wt.cols()); }
   // From a PyTorch (out x in) row-major weight.
@@ -33,6 +36,7 @@ inline float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 
 void reluInPlace(RowMat& X);
 void softplus100InPlace(RowMat& X);
+void softplus100InPlace(float* x, int64_t n);
 void sigmoidInPlace(RowMat& X);
 
 }  // namespace hvr::kern

@@ -2,6 +2,8 @@
 
 #include <algorithm>
 
+#include "kernels/gemm.h"
+
 namespace hvr::kern {
 
 namespace {
@@ -10,29 +12,24 @@ constexpr float kInvSqrt2 = 0.70710678118654752f;
 
 // y = fc1(relu(fc0(relu(x)))) + shortcut(x)
 void resBlock(const ResBlock& b, const RowMat& x, RowMat& t, RowMat& y) {
-  t.noalias() = x.cwiseMax(0.f) * b.fc0.Wt;
-  t.rowwise() += b.fc0.b;
-  t = t.cwiseMax(0.f);
-  y.noalias() = t * b.fc1.Wt;
-  y.rowwise() += b.fc1.b;
-  y.noalias() += x * b.shortcut.Wt;
+  thread_local RowMat rx;
+  rx = x.cwiseMax(0.f);
+  matmul(rx, b.fc0, t, Act::Relu);
+  matmul(t, b.fc1, y);
+  matmulRows(x, b.shortcut, 0, y, true, nullptr);
 }
 
 // The decoder on rows of 64-d features -> raw f per row.
 void decode(const std::array<Dense, 5>& dec, const RowMat& feat, RowMat& d0, RowMat& d1, RowMat& d2, RowMat& d3,
             std::vector<float>& f) {
-  dense(dec[0], feat, d0);
-  softplus100InPlace(d0);
-  dense(dec[1], d0, d1);
-  softplus100InPlace(d1);
+  matmul(feat, dec[0], d0, Act::Softplus100);
+  matmul(d0, dec[1], d1, Act::Softplus100);
   const Eigen::Index h1 = d1.cols();
   d2.resize(feat.rows(), h1 + feat.cols());
   d2.leftCols(h1) = d1 * kInvSqrt2;
   d2.rightCols(feat.cols()) = feat * kInvSqrt2;
-  dense(dec[2], d2, d3);
-  softplus100InPlace(d3);
-  dense(dec[3], d3, d2);
-  softplus100InPlace(d2);
+  matmul(d2, dec[2], d3, Act::Softplus100);
+  matmul(d3, dec[3], d2, Act::Softplus100);
   f.resize(size_t(feat.rows()));
   Eigen::Map<Eigen::VectorXf>(f.data(), feat.rows()) = (d2 * dec[4].Wt).col(0).array() + dec[4].b[0];
 }
@@ -162,17 +159,16 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     const ResBlock& blk = net.local.blk[size_t(b)];
     const Eigen::Index hin = s.Ha.cols();
     s.P = s.Ha.cwiseMax(s.Hb);
-    s.T.noalias() = s.P.cwiseMax(0.f) * blk.fc0.Wt.bottomRows(hin);
-    s.T.rowwise() += blk.fc0.b;
-    s.S.noalias() = s.P * blk.shortcut.Wt.bottomRows(hin);
+    s.R = s.P.cwiseMax(0.f);
+    matmulRows(s.R, blk.fc0, blk.fc0.in() - hin, s.T, false, blk.fc0.b.data());
+    matmulRows(s.P, blk.shortcut, blk.shortcut.in() - hin, s.S, false, nullptr);
     for (RowMat* h : {&s.Ha, &s.Hb}) {
-      s.U.noalias() = h->cwiseMax(0.f) * blk.fc0.Wt.topRows(hin);
-      s.U += s.T;
-      s.U = s.U.cwiseMax(0.f);
-      s.Y.noalias() = s.U * blk.fc1.Wt;
-      s.Y.rowwise() += blk.fc1.b;
-      s.Y += s.S;
-      s.Y.noalias() += (*h) * blk.shortcut.Wt.topRows(hin);
+      s.R = h->cwiseMax(0.f);
+      s.U = s.T;
+      matmulRows(s.R, blk.fc0, 0, s.U, true, nullptr, Act::Relu);
+      s.Y = s.S;
+      matmulRows(s.U, blk.fc1, 0, s.Y, true, blk.fc1.b.data());
+      matmulRows(*h, blk.shortcut, 0, s.Y, true, nullptr);
       h->swap(s.Y);
     }
   }

@@ -63,7 +63,7 @@ struct PairOFScratch {
   std::vector<float> q;          // per point 16 x 3
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
-  RowMat X0, T0, F0, Ha, Hb, P, T, S, U, Y, Z, D0, D1, D2, D3;
+  RowMat X0, T0, F0, Ha, Hb, P, R, T, S, U, Y, Z, D0, D1, D2, D3;
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
 };
 

@@ -2,6 +2,8 @@
 
 #include <cmath>
 
+#include "kernels/gemm.h"
+
 namespace hvr::kern {
 
 namespace {
@@ -48,11 +50,9 @@ void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid,
                   w[3] * net.anchorEmbed.row(id[3]);
   }
   // M_albedo
-  dense(net.color[0], s.feat, s.h0);
-  reluInPlace(s.h0);
+  matmul(s.feat, net.color[0], s.h0, Act::Relu);
   for (int l = 1; l < 4; ++l) {
-    dense(net.color[size_t(l)], s.h0, s.h1);
-    reluInPlace(s.h1);
+    matmul(s.h0, net.color[size_t(l)], s.h1, Act::Relu);
     s.h0.swap(s.h1);
   }
   dense(net.color[4], s.h0, s.h1);
@@ -64,22 +64,16 @@ void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid,
   s.u.resize(N, Din);
   s.u.leftCols(net.occDim) = Eigen::Map<const RowMat>(D, N, net.occDim);
   s.u.rightCols(P) = s.pe;
-  s.h0.noalias() = s.u * net.shadow[0].Wt.topRows(Din);
-  s.h0.rowwise() += fr.shadowBias0;
-  softplus100InPlace(s.h0);
-  dense(net.shadow[1], s.h0, s.h1);
-  softplus100InPlace(s.h1);
+  matmulRows(s.u, net.shadow[0], 0, s.h0, false, fr.shadowBias0.data(), Act::Softplus100);
+  matmul(s.h0, net.shadow[1], s.h1, Act::Softplus100);
   // Skip: [h1, u_full]/sqrt(2) with u_full = [D, pe, pose].
   const Eigen::Index h1 = s.h1.cols();
   s.cat.resize(N, h1 + Din);
   s.cat.leftCols(h1) = s.h1 * kInvSqrt2;
   s.cat.middleCols(h1, Din) = s.u * kInvSqrt2;
   // The pose block of the skip input is identical for every row: folded into shadowBias2.
-  s.h2.noalias() = s.cat.leftCols(h1 + Din) * net.shadow[2].Wt.topRows(h1 + Din);
-  s.h2.rowwise() += fr.shadowBias2;
-  softplus100InPlace(s.h2);
-  dense(net.shadow[3], s.h2, s.h3);
-  softplus100InPlace(s.h3);
+  matmulRows(s.cat, net.shadow[2], 0, s.h2, false, fr.shadowBias2.data(), Act::Softplus100);
+  matmul(s.h2, net.shadow[3], s.h3, Act::Softplus100);
   for (int i = 0; i < N; ++i) illum[i] = sigmoid(s.h3.row(i).dot(net.shadow[4].Wt.col(0)) + net.shadow[4].b[0]);
   if (macs) {
     double m = double(N) * (2.0 * kKnn * double(F + P));

@@ -1,0 +1,281 @@
+#include "core/proxy_shell.h"
+
+#include <embree3/rtcore.h>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <sstream>
+
+#include "core/embree_mesh.h"
+#include "core/error.h"
+#include "kernels/knn.h"
+
+namespace hvr {
+
+namespace {
+using Clock = std::chrono::steady_clock;
+double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+}  // namespace
+
+MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F) {
+  MatX3f N = MatX3f::Zero(V.rows(), 3);
+  double vol = 0;
+  for (Eigen::Index f = 0; f < F.rows(); ++f) {
+    const Vec3f a = V.row(F(f, 0)), b = V.row(F(f, 1)), c = V.row(F(f, 2));
+    const Vec3f n = (b - a).cross(c - a);  // |n| = 2 x area: area weighting
+    for (int k = 0; k < 3; ++k) N.row(F(f, k)) += n.transpose();
+    vol += double(a.dot(b.cross(c)));
+  }
+  const float s = vol < 0 ? -1.f : 1.f;
+  for (Eigen::Index v = 0; v < N.rows(); ++v) {
+    const float l = N.row(v).norm();
+    if (l > 0) N.row(v) *= s / l;
+  }
+  return N;
+}
+
+ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
+  const auto t0 = Clock::now();
+  const MatX3f& V = fs.posed;
+  const MatX3i& F = fs.sealedFaces;
+  if (m.perVertex.size() != size_t(V.rows())) fail("proxy shell: ", m.perVertex.size(), " margins for ", V.rows(), " proxy vertices");
+  const MatX3f N = outwardVertexNormals(V, F);
+  MatX3f Vi(V.rows(), 3);
+  for (Eigen::Index v = 0; v < V.rows(); ++v) Vi.row(v) = V.row(v) + m.perVertex[size_t(v)] * N.row(v);
+  double vol = 0;
+  faceN_.resize(F.rows(), 3);
+  for (Eigen::Index f = 0; f < F.rows(); ++f) {
+    const Vec3f a = V.row(F(f, 0)), b = V.row(F(f, 1)), c = V.row(F(f, 2));
+    vol += double(a.dot(b.cross(c)));
+    const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
+    faceN_.row(f) = (bi - ai).cross(ci - ai).transpose();
+  }
+  if (vol < 0) faceN_ = -faceN_;
+  mesh_ = std::make_unique<EmbreeMesh>(Vi, F, "");  // "threads=N" would cap the whole process's TBB
+  buildMs_ = msSince(t0);
+}
+
+ProxyShell::~ProxyShell() = default;
+
+int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const {
+  // Every crossing of the inflated shell along the ray (the camera is outside it), with its sign from
+  // the inflated face's orientation: the winding number. Where inflation folds the shell, the winding
+  // can go negative or above one; any non-zero winding counts as inside.
+  constexpr int kMaxHits = 32;
+  float ht[kMaxHits];
+  int hs[kMaxHits];
+  int n = 0;
+  RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  float tn = 0.f;
+  bool overflow = false;
+  for (;;) {
+    RTCRayHit rh;
+    rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
+    rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
+    rh.ray.tnear = tn; rh.ray.tfar = std::numeric_limits<float>::infinity();
+    rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    rtcIntersect1(mesh_->scene(), &ctx, &rh);
+    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) break;
+    if (n == kMaxHits) {
+      overflow = true;
+      break;
+    }
+    ht[n] = rh.ray.tfar;
+    hs[n] = faceN_.row(rh.hit.primID).dot(d.transpose()) < 0 ? +1 : -1;  // entering : leaving
+    ++n;
+    tn = std::nextafter(rh.ray.tfar, std::numeric_limits<float>::infinity());
+  }
+  if (n == 0) return 0;
+  int k = 0, depth = 0;
+  float open = 0.f;
+  for (int i = 0; i < n; ++i) {
+    const int before = depth;
+    depth += hs[i];
+    if (before == 0 && depth != 0) open = ht[i];
+    if (before != 0 && depth == 0) {
+      if (k == kMaxIntervals) {
+        t1[k - 1] = ht[i];  // merge into the last interval
+      } else {
+        t0[k] = open;
+        t1[k] = ht[i];
+        ++k;
+      }
+    }
+  }
+  if (overflow || depth != 0 || k == 0) {  // unpaired crossings (grazing hits): from the first hit on
+    k = 1;
+    t0[0] = ht[0];
+    t1[0] = overflow || depth != 0 ? std::numeric_limits<float>::infinity() : ht[n - 1];
+  }
+  int m = 0;
+  for (int i = 0; i < k; ++i) {
+    const float a = std::max(t0[i], tmin), b = std::min(t1[i], tmax);
+    if (a <= b) {
+      t0[m] = a;
+      t1[m] = b;
+      ++m;
+    }
+  }
+  return m;
+}
+
+std::vector<std::array<float, 45>> priorKeyPoses() {
+  // tools/train/pose_prior.py key_poses(): curls of index, middle, pinky, ring, thumb.
+  const float curls[8][5] = {{0, 0, 0, 0, 0},           {0.15f, 0.2f, 0.3f, 0.25f, 0.1f}, {0.95f, 0.95f, 0.95f, 0.95f, 0.7f},
+                             {0, 0.9f, 0.9f, 0.9f, 0.6f}, {0.45f, 0.1f, 0.2f, 0.15f, 0.5f}, {0.55f, 0.05f, 0.05f, 0.05f, 0.55f},
+                             {0.95f, 0.95f, 0.95f, 0.95f, 0}, {0, 0, 0.9f, 0.9f, 0.6f}};
+  const Vec3f flex(0, 0, 1), thumb = Vec3f(0, -0.5f, 0.85f).normalized();
+  const float limit[3] = {1.6f, 1.9f, 1.4f};
+  std::vector<std::array<float, 45>> out;
+  for (const auto& c : curls) {
+    std::array<float, 45> p{};
+    for (int f = 0; f < 5; ++f) {
+      const bool isThumb = f == 4;
+      for (int j = 0; j < 3; ++j) {
+        const Vec3f aa = (isThumb ? thumb : flex) * (c[f] * limit[j] * (isThumb ? 0.6f : 1.f));
+        for (int x = 0; x < 3; ++x) p[size_t(9 * f + 3 * j + x)] = aa[x];
+      }
+    }
+    out.push_back(p);
+  }
+  // A mid blend of fist and open with spread fingers (index/pinky abduction) as a ninth pose.
+  std::array<float, 45> b{};
+  for (int i = 0; i < 45; ++i) b[size_t(i)] = 0.5f * out[2][size_t(i)];
+  b[1] += 0.15f;
+  b[19] -= 0.15f;
+  out.push_back(b);
+  return out;
+}
+
+ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
+  static const float kOut[] = {0.005f, 0.01f, 0.015f, 0.02f, 0.03f, 0.04f, 0.05f, 0.06f, 0.08f,
+                               0.1f,   0.12f, 0.15f,  0.2f,  0.25f, 0.3f,  0.4f,  0.5f};
+  constexpr int nOut = int(sizeof kOut / sizeof kOut[0]);
+  constexpr int nIn = 12;  // 1 mm .. 12 mm inside
+  constexpr float kOccEps = 1e-3f, kTransEps = 1e-4f, kSafety = 1.25f;
+  const auto poses = priorKeyPoses();
+  const int nPoses = std::clamp(opt.poses, 1, int(poses.size()) + 1);
+  const int NV = a.numVertices() + 1;
+  std::vector<float> need(size_t(NV), -1.f);  // per vertex: -1 never the nearest of a probe, else the margin it needs
+  bool saturated = false;
+  int64_t opaque = 0, probedIn = 0, probes = 0;
+  float inside = 0;
+  MatX3i faces;
+  for (int pi = 0; pi < nPoses; ++pi) {
+    FrameInput in;
+    in.seed = opt.seed + uint64_t(pi);
+    if (pi > 0)
+      for (int i = 0; i < 45; ++i) in.pose45[i] = poses[size_t(pi - 1)][size_t(i)];
+    const FrameState fs = buildFrame(a, in);
+    faces = fs.sealedFaces;
+    const MatX3f& V = fs.posed;
+    const MatX3f N = outwardVertexNormals(V, fs.sealedFaces);
+    kern::AnchorGrid grid;
+    grid.build(V.data(), int(V.rows()));
+    std::vector<int> probe;
+    for (int i = 0; i < std::min(opt.probesPerPose, NV); ++i)
+      probe.push_back(std::min(NV - 1, int(hashUniform(opt.seed, 977 + uint64_t(pi), uint64_t(i)) * NV)));
+    const int P = int(probe.size()), per = nOut + nIn;
+    std::vector<float> x(size_t(P) * per * 3), occ(size_t(P) * per), soft(size_t(P) * per * 16);
+    std::vector<uint8_t> use(size_t(P) * per, 0);
+    std::vector<int32_t> nearest(size_t(P) * per);
+    std::vector<float> offset(size_t(P) * per);
+    for (int i = 0; i < P; ++i) {
+      const int v = probe[size_t(i)];
+      const Vec3f p = V.row(v), n = N.row(v);
+      for (int j = 0; j < per; ++j) {
+        const float dist = j < nOut ? kOut[j] : -0.01f * float(j - nOut + 1);
+        const Vec3f q = p + dist * n;
+        for (int c = 0; c < 3; ++c) x[(size_t(i) * per + size_t(j)) * 3 + size_t(c)] = q[c];
+        int32_t idx[4];
+        float d2[4];
+        grid.query4(q.data(), idx, d2);
+        const float off = (q - Vec3f(V.row(idx[0]))).dot(Vec3f(N.row(idx[0])));
+        nearest[size_t(i) * per + size_t(j)] = idx[0];
+        offset[size_t(i) * per + size_t(j)] = off;
+        // Outward probes count for their nearest proxy vertex (which may lie on another part of the
+        // hand: the field between fingers belongs to whichever surface is closest); inward probes
+        // while they are still on the inner side.
+        use[size_t(i) * per + size_t(j)] = j < nOut ? off > 0 : off <= 0;
+      }
+    }
+    const int total = P * per;
+    tbb::parallel_for(tbb::blocked_range<int>(0, total, 2048), [&](const tbb::blocked_range<int>& r) {
+      kern::PairOFScratch s;
+      kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * r.begin())], int(r.size()), &occ[size_t(r.begin())],
+                        &soft[size_t(16 * r.begin())], nullptr, s, nullptr);
+    });
+    for (int i = 0; i < P; ++i) {
+      const int v = probe[size_t(i)];
+      need[size_t(v)] = std::max(need[size_t(v)], 0.f);
+      for (int j = 0; j < nOut; ++j) {
+        const size_t o = size_t(i) * per + size_t(j);
+        if (!use[o]) continue;
+        const int nv = nearest[o];
+        need[size_t(nv)] = std::max(need[size_t(nv)], 0.f);
+        if (occ[o] > kOccEps) {
+          // The threshold is crossed somewhere before the next probe: ask for that one's offset.
+          if (j == nOut - 1) saturated = true;
+          const float step = j + 1 < nOut ? kOut[j + 1] - kOut[j] : 0.f;
+          need[size_t(nv)] = std::max(need[size_t(nv)], offset[o] + step);
+        }
+      }
+      ++probes;
+      float T = 1.f;
+      bool reached = false;
+      for (int j = nOut; j < per && use[size_t(i) * per + size_t(j)]; ++j) {
+        T *= 1.f - occ[size_t(i) * per + size_t(j)];
+        if (T < kTransEps) {
+          inside = std::max(inside, 0.01f * float(j - nOut + 1));
+          reached = true;
+          break;
+        }
+      }
+      if (use[size_t(i) * per + size_t(nOut)]) {
+        ++probedIn;
+        opaque += reached;
+      }
+    }
+    if (opt.progress) opt.progress(pi + 1, nPoses);
+  }
+  ShellMargins m;
+  m.valid = true;
+  std::vector<float> mv(size_t(NV), -1.f);
+  int64_t reachedV = 0;
+  for (int v = 0; v < NV; ++v)
+    if (need[size_t(v)] >= 0) {
+      ++reachedV;
+      mv[size_t(v)] = std::max(need[size_t(v)], kOut[0]);
+    }
+  for (int ring = 0; ring < 2; ++ring) {  // dilate (max) over mesh neighbours
+    std::vector<float> next = mv;
+    for (Eigen::Index f = 0; f < faces.rows(); ++f) {
+      float fm = -1.f;
+      for (int k = 0; k < 3; ++k) fm = std::max(fm, mv[size_t(faces(f, k))]);
+      for (int k = 0; k < 3; ++k) next[size_t(faces(f, k))] = std::max(next[size_t(faces(f, k))], fm);
+    }
+    mv.swap(next);
+  }
+  m.outside.fill(0);
+  for (int v = 0; v < NV; ++v) m.outside[a.shellRegion[size_t(v)]] = std::max(m.outside[a.shellRegion[size_t(v)]], mv[size_t(v)]);
+  m.perVertex.resize(size_t(NV));
+  for (int v = 0; v < NV; ++v) m.perVertex[size_t(v)] = kSafety * (mv[size_t(v)] >= 0 ? mv[size_t(v)] : m.outside[a.shellRegion[size_t(v)]]);
+  for (float& o : m.outside) o *= kSafety;
+  m.inside = inside;
+  m.opaqueFraction = probedIn ? float(double(opaque) / double(probedIn)) : 0.f;
+  std::ostringstream how;
+  how << "hvr calibrate: " << nPoses << " poses (rest + pose-prior key poses), " << probes << " vertex probes ("
+      << reachedV << " of " << NV << " vertices), outward at 0.5-50 mm, occupancy > " << kOccEps
+      << " -> the nearest proxy vertex needs the next probe's offset, dilated 2 rings, x " << kSafety << "; inside at 1 mm steps, transmittance < " << kTransEps
+      << (saturated ? "; WARNING: the field exceeds the threshold at 5 cm somewhere (margin saturated)" : "");
+  m.how = how.str();
+  return m;
+}
+
+}  // namespace hvr

@@ -1,0 +1,221 @@
+#include "kernels/gemm.h"
+
+#include <atomic>
+#include <cstdlib>
+#include <cstring>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <tuple>
+#include <unordered_map>
+#include <vector>
+
+#ifdef HVR_HAVE_DNNL
+#include <oneapi/dnnl/dnnl.hpp>
+extern "C" void omp_set_num_threads(int);
+#endif
+
+namespace hvr::kern {
+
+namespace {
+thread_local GemmConfig tlConfig{
+#ifdef HVR_HAVE_DNNL
+    GemmBackend::Dnnl,
+#else
+    GemmBackend::Eigen,
+#endif
+    Precision::F32};
+
+void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
+               Act act) {
+  using Stride = Eigen::OuterStride<>;
+  const int64_t N = L.out();
+  Eigen::Map<const RowMat, 0, Stride> x(X, M, K, Stride(ldx));
+  Eigen::Map<RowMat, 0, Stride> y(Y, M, N, Stride(ldy));
+  const auto w = L.Wt.middleRows(r0, K);
+  if (acc) y.noalias() += x * w;
+  else y.noalias() = x * w;
+  if (bias) y.rowwise() += Eigen::Map<const RowVec>(bias, N);
+  if (act == Act::Relu) y = y.cwiseMax(0.f);
+  if (act == Act::Softplus100)
+    for (int64_t i = 0; i < M; ++i) softplus100InPlace(Y + i * ldy, N);
+}
+
+}  // namespace
+
+uint16_t toBf16(float x) {
+  uint32_t u;
+  std::memcpy(&u, &x, 4);
+  if ((u & 0x7fffffffu) > 0x7f800000u) return uint16_t((u >> 16) | 0x40);
+  u += 0x7fffu + ((u >> 16) & 1u);
+  return uint16_t(u >> 16);
+}
+float fromBf16(uint16_t h) {
+  const uint32_t u = uint32_t(h) << 16;
+  float x;
+  std::memcpy(&x, &u, 4);
+  return x;
+}
+
+GemmConfig gemmConfig() { return tlConfig; }
+GemmScope::GemmScope(GemmConfig c) : prev_(tlConfig) {
+  if (c.backend == GemmBackend::Dnnl && !dnnlAvailable()) c.backend = GemmBackend::Eigen;
+  tlConfig = c;
+}
+GemmScope::~GemmScope() { tlConfig = prev_; }
+
+#ifdef HVR_HAVE_DNNL
+namespace {
+
+struct DnnlState {
+  dnnl::engine eng{dnnl::engine::kind::cpu, 0};
+  std::string isa;
+  bool bf16 = false;
+};
+
+DnnlState& state() {
+  static DnnlState* s = [] {
+    if (const char* cap = std::getenv("HVR_ISA_MAX")) {
+      const std::string v = cap;
+      dnnl_cpu_isa_t isa = dnnl_cpu_isa_all;
+      if (v == "avx2") isa = dnnl_cpu_isa_avx2;
+      else if (v == "avx512") isa = dnnl_cpu_isa_avx512_core;
+      else if (v == "avx512_bf16") isa = dnnl_cpu_isa_avx512_core_bf16;
+      else if (v == "amx") isa = dnnl_cpu_isa_avx512_core_amx;
+      dnnl_set_max_cpu_isa(isa);
+    }
+    auto* st = new DnnlState;
+    const dnnl_cpu_isa_t e = dnnl_get_effective_cpu_isa();
+    switch (e) {
+      case dnnl_cpu_isa_avx2: st->isa = "avx2"; break;
+      case dnnl_cpu_isa_avx2_vnni: st->isa = "avx2_vnni"; break;
+      case dnnl_cpu_isa_avx512_core: st->isa = "avx512_core"; break;
+      case dnnl_cpu_isa_avx512_core_vnni: st->isa = "avx512_core_vnni"; break;
+      case dnnl_cpu_isa_avx512_core_bf16: st->isa = "avx512_core_bf16"; break;
+      case dnnl_cpu_isa_avx512_core_amx: st->isa = "avx512_core_amx"; break;
+      default: st->isa = "isa-" + std::to_string(int(e)); break;
+    }
+    st->bf16 = (int(e) & int(dnnl_cpu_isa_avx512_core_bf16)) == int(dnnl_cpu_isa_avx512_core_bf16);
+    return st;
+  }();
+  return *s;
+}
+
+// Per thread: primitives by (dtype, K, N, ldx, ldw, ldy, accumulate, bias), a stream, bf16 scratch.
+struct Key {
+  int dt;
+  int64_t K, N, ldx, ldw, ldy;
+  bool acc, bias;
+  int act;
+  bool operator<(const Key& o) const {
+    return std::tie(dt, K, N, ldx, ldw, ldy, acc, bias, act) < std::tie(o.dt, o.K, o.N, o.ldx, o.ldw, o.ldy, o.acc, o.bias, o.act);
+  }
+};
+struct ThreadDnnl {
+  std::unique_ptr<dnnl::stream> strm;
+  std::map<Key, dnnl::matmul> prims;
+  std::vector<uint16_t> xb;
+  std::vector<float> bias;
+};
+thread_local ThreadDnnl tl;
+
+std::mutex gBf16Mutex;
+
+const uint16_t* bf16Weights(const Dense& L) {
+  std::lock_guard<std::mutex> g(gBf16Mutex);
+  if (L.WtBf16.size() != size_t(L.Wt.size())) {
+    L.WtBf16.resize(size_t(L.Wt.size()));
+    for (Eigen::Index i = 0; i < L.Wt.size(); ++i) L.WtBf16[size_t(i)] = toBf16(L.Wt.data()[i]);
+  }
+  return L.WtBf16.data();
+}
+
+void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* biasPtr,
+              Act act, Precision prec) {
+  using namespace dnnl;
+  DnnlState& st = state();
+  if (!tl.strm) {
+    omp_set_num_threads(1);  // one oneDNN thread per TBB worker: the tiles are the parallelism
+    tl.strm = std::make_unique<stream>(st.eng);
+  }
+  const bool bf = prec == Precision::BF16 && st.bf16;
+  const int64_t N = L.out(), ldw = N;
+  const bool bias = biasPtr != nullptr;
+  const Key key{bf ? 1 : 0, K, N, ldx, ldw, ldy, acc, bias, act == Act::Relu ? 1 : 0};
+  auto it = tl.prims.find(key);
+  if (it == tl.prims.end()) {
+    const auto xdt = bf ? memory::data_type::bf16 : memory::data_type::f32;
+    const int64_t xld = bf ? K : ldx;
+    memory::desc xmd({DNNL_RUNTIME_DIM_VAL, K}, xdt, memory::dims{xld, 1});
+    memory::desc wmd({K, N}, xdt, memory::dims{ldw, 1});
+    memory::desc ymd({DNNL_RUNTIME_DIM_VAL, N}, memory::data_type::f32, memory::dims{ldy, 1});
+    primitive_attr attr;
+    post_ops po;
+    if (acc) po.append_sum(1.f);
+    if (act == Act::Relu) po.append_eltwise(1.f, algorithm::eltwise_relu, 0.f, 0.f);
+    // Softplus(beta=100) is not fused: oneDNN 2.6's soft_relu has no beta, and neither a chain of
+    // linear/soft_relu post-ops nor an output scale reproduced it (tested); it runs after the GEMM.
+    attr.set_post_ops(po);
+    dnnl::matmul::desc d = bias ? dnnl::matmul::desc(xmd, wmd, memory::desc({1, N}, memory::data_type::f32, memory::format_tag::ab), ymd)
+                                : dnnl::matmul::desc(xmd, wmd, ymd);
+    it = tl.prims.emplace(key, dnnl::matmul(dnnl::matmul::primitive_desc(d, attr, st.eng))).first;
+  }
+  const auto xdt = bf ? memory::data_type::bf16 : memory::data_type::f32;
+  const void* xp = X;
+  int64_t xld = ldx;
+  if (bf) {
+    tl.xb.resize(size_t(M * K));
+    for (int64_t i = 0; i < M; ++i)
+      for (int64_t k = 0; k < K; ++k) tl.xb[size_t(i * K + k)] = toBf16(X[i * ldx + k]);
+    xp = tl.xb.data();
+    xld = K;
+  }
+  const void* wp = bf ? static_cast<const void*>(bf16Weights(L) + r0 * ldw) : static_cast<const void*>(L.Wt.data() + r0 * ldw);
+  memory xm({{M, K}, xdt, memory::dims{xld, 1}}, st.eng, const_cast<void*>(xp));
+  memory wm({{K, N}, xdt, memory::dims{ldw, 1}}, st.eng, const_cast<void*>(wp));
+  memory ym({{M, N}, memory::data_type::f32, memory::dims{ldy, 1}}, st.eng, Y);
+  std::unordered_map<int, memory> args{{DNNL_ARG_SRC, xm}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DST, ym}};
+  if (bias) args.emplace(DNNL_ARG_BIAS, memory({{1, N}, memory::data_type::f32, memory::format_tag::ab}, st.eng, const_cast<float*>(biasPtr)));
+  it->second.execute(*tl.strm, args);
+  tl.strm->wait();
+  if (act == Act::Softplus100)
+    for (int64_t i = 0; i < M; ++i) softplus100InPlace(Y + i * ldy, N);
+}
+
+}  // namespace
+
+bool dnnlAvailable() { return true; }
+std::string gemmIsa() { return state().isa; }
+bool nativeBf16() { return state().bf16; }
+#else
+bool dnnlAvailable() { return false; }
+std::string gemmIsa() { return "eigen"; }
+bool nativeBf16() { return false; }
+#endif
+
+std::string describe(GemmConfig c) {
+  if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
+  const bool bf = c.precision == Precision::BF16 && nativeBf16();
+  return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
+}
+
+void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
+          Act act) {
+  if (M <= 0) return;
+#ifdef HVR_HAVE_DNNL
+  if (tlConfig.backend == GemmBackend::Dnnl) return dnnlGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act, tlConfig.precision);
+#endif
+  eigenGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
+}
+
+void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act) {
+  Y.resize(X.rows(), L.out());
+  gemm(X.data(), X.rows(), X.cols(), X.cols(), L, 0, Y.data(), Y.cols(), false, L.b.size() ? L.b.data() : nullptr, act);
+}
+
+void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate, const float* bias, Act act) {
+  if (!accumulate) Y.resize(X.rows(), L.out());
+  gemm(X.data(), X.rows(), X.cols(), X.cols(), L, r0, Y.data(), Y.cols(), accumulate, bias, act);
+}
+
+}  // namespace hvr::kern

@@ -1,0 +1,62 @@
+// The GEMM behind every batched layer: Y (M x N) (+)= X (M x K) W[r0 : r0 + K, :] (+ b), W a Dense's
+// (in x out) weight. Backends: oneDNN matmul primitives (JIT-compiled for the CPU at run time: AVX2,
+// AVX-512, AVX512-BF16, AMX; one primitive per layer shape and thread, reused), or Eigen (the compiled
+// x86-64-v3 baseline; the scalar oracle's backend). Precision bf16 rounds X and W to bfloat16 and
+// accumulates and writes in f32. The backend and precision are per thread (GemmScope), so a render
+// chooses them for its own tiles. No I/O, no logging.
+#pragma once
+#include <cstdint>
+#include <string>
+
+#include "kernels/mlp.h"
+
+namespace hvr::kern {
+
+enum class Precision : uint8_t { F32, BF16 };
+enum class GemmBackend : uint8_t { Eigen, Dnnl };
+// Activation applied to the output (ReLU fused into the oneDNN primitive as a post-op; softplus with
+// beta = 100 applied after it by kernels/mlp's vectorised softplus100InPlace).
+enum class Act : uint8_t { None, Relu, Softplus100 };
+
+struct GemmConfig {
+  GemmBackend backend = GemmBackend::Dnnl;
+  Precision precision = Precision::F32;
+};
+
+// The calling thread's configuration (default: oneDNN when built with it, f32).
+GemmConfig gemmConfig();
+// Sets the calling thread's configuration for its lifetime and restores the previous one.
+class GemmScope {
+ public:
+  explicit GemmScope(GemmConfig c);
+  ~GemmScope();
+  GemmScope(const GemmScope&) = delete;
+  GemmScope& operator=(const GemmScope&) = delete;
+
+ private:
+  GemmConfig prev_;
+};
+
+// Whether oneDNN is built in; the ISA it dispatches to ("avx512_core_bf16", ... or "eigen-avx2");
+// whether it has native bf16 (AVX512-BF16 or AMX). HVR_ISA_MAX (avx2, avx512, avx512_bf16, amx) caps
+// the ISA; it is read once, before the first GEMM.
+bool dnnlAvailable();
+std::string gemmIsa();
+bool nativeBf16();
+// Short description of a configuration, e.g. "onednn f32 avx512_core".
+std::string describe(GemmConfig c);
+
+// Y (M x N, row stride ldy) = act(X (M x K, row stride ldx) * L.Wt[r0 : r0 + K, :] (+ bias[N]) (+ Y when
+// accumulate)). bias may be null.
+void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool accumulate,
+          const float* bias, Act act = Act::None);
+
+// Eigen-matrix conveniences: Y = act(X W + L.b) (Y resized), and Y (=|+=) act(X W[r0 : r0 + X.cols(), :] + bias).
+void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act = Act::None);
+void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate, const float* bias, Act act = Act::None);
+
+// Round-to-nearest-even f32 -> bf16 and back (NaN kept quiet).
+uint16_t toBf16(float x);
+float fromBf16(uint16_t h);
+
+}  // namespace hvr::kern
