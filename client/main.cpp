@@ -44,6 +44,7 @@ struct RenderArgs {
   int size = 256, threads = 0, hdLevels = 2;
   uint64_t seed = 0;
   // neural
+  std::string precision = "auto";
   std::string sampling = "reference", referenceInput, albedoShift, albedoTarget, shadowBones;
   int fastSamples = 64;
   float lightScale = 1.f, distance = 0.5f;
@@ -188,6 +189,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   if (!parseSamplingOk(a.sampling)) fail("--sampling is '", a.sampling, "', expected reference or fast");
   p.sampling = a.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
   p.fastSamples = a.fastSamples;
+  if (!parsePrecision(a.precision, &p.precision)) fail("--precision is '", a.precision, "', expected f32, bf16 or auto");
   p.perBoneOccupancy = a.boneOccupancy;
   p.edit.lightScale = a.lightScale;
   if (!a.albedoShift.empty()) p.edit.albedoShift = parseRgb(a.albedoShift, "--albedo-shift");
@@ -277,11 +279,12 @@ int runNeuralRender(const RenderArgs& a) {
   img.attributes["edit"] = edit.dump();
   writeOutputs(a, img);
   const auto& st = fr.stats;
-  std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall; "
+  std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall (%s%s); "
               "%lld valid rays, %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
               av.cfg.name.c_str(), req.params.cam.width, req.params.cam.height, a.sampling.c_str(), a.out.c_str(), a.png.empty() ? "" : ", ",
-              a.png.c_str(), tLoad, tFrame, st.wallMs, (long long)st.validRays, (long long)st.samples, (long long)st.inBox,
-              (long long)st.pairEvals, (long long)st.shaded);
+              a.png.c_str(), tLoad, tFrame, st.wallMs, st.gemm.c_str(),
+              req.params.sampling == Sampling::Fast ? (av.cfg.shell.valid ? ", calibrated shell" : ", bone-box intervals: run hvr calibrate") : "",
+              (long long)st.validRays, (long long)st.samples, (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
   return 0;
 }
 
@@ -432,6 +435,7 @@ int main(int argc, char** argv) {
   render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural");
   render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (bone-box intervals)");
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
+  render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
   render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
   render->add_option("--albedo-shift", ra.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
   render->add_option("--albedo-target", ra.albedoTarget, "texture edit: target foreground mean albedo, e.g. 0.6,0.45,0.4");
@@ -474,6 +478,7 @@ int main(int argc, char** argv) {
   bench->add_option("--reference-input", ba.referenceInput, "network-level inputs (conformance input.json format)");
   bench->add_option("--size", ba.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
   bench->add_option("--samples", ba.fastSamples, "fast-mode samples per ray")->check(CLI::Range(2, 1024));
+  bench->add_option("--precision", ba.precision, "fast-mode GEMM precision: f32, bf16 or auto");
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");
 

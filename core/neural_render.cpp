@@ -109,6 +109,23 @@ bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, floa
 
 }  // namespace
 
+bool parsePrecision(const std::string& s, PrecisionRequest* out) {
+  if (s == "f32") *out = PrecisionRequest::F32;
+  else if (s == "bf16") *out = PrecisionRequest::BF16;
+  else if (s == "auto") *out = PrecisionRequest::Auto;
+  else return false;
+  return true;
+}
+
+kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req) {
+  kern::GemmConfig c;
+  c.backend = kern::dnnlAvailable() ? kern::GemmBackend::Dnnl : kern::GemmBackend::Eigen;
+  const bool bf = sampling == Sampling::Fast && kern::nativeBf16() &&
+                  (req == PrecisionRequest::BF16 || req == PrecisionRequest::Auto);
+  c.precision = bf ? kern::Precision::BF16 : kern::Precision::F32;
+  return c;
+}
+
 bool referenceRayBox(const Vec3f& bmin, const Vec3f& bmax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far) {
   const Vec3f lo = bmin - Vec3f::Constant(pad), hi = bmax + Vec3f::Constant(pad);
   for (int a = 0; a < 3; ++a)
@@ -185,8 +202,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   std::unique_ptr<ProxyShell> shell;
   if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = std::make_unique<ProxyShell>(fs, cfg.shell);
 
+  const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
   tbb::parallel_for(tbb::blocked_range<int>(0, nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
+    const kern::GemmScope gemmScope(gemmCfg);
     for (int tile = range.begin(); tile < range.end(); ++tile) {
       if (cancelled.load(std::memory_order_relaxed)) return;
       if (p.cancelled && p.cancelled()) {
@@ -343,6 +362,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
 
   NeuralFrame fr;
   NeuralRenderStats& st = fr.stats;
+  st.gemm = kern::describe(gemmCfg);
   for (auto& s : scratch) {
     for (auto [dst, src] : {std::pair{&st.rays, &s.st.rays}, {&st.pairof, &s.st.pairof}, {&st.shading, &s.st.shading}, {&st.composite, &s.st.composite}}) {
       dst->ms += src->ms;
@@ -485,6 +505,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     c.t = cam.T / cfg.scale;
     setCameraAttributes(c, &img);
   }
+  img.attributes["hvr/gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
+  img.attributes["hvr/sampling"] = p.sampling == Sampling::Fast ? (shell ? "fast (calibrated proxy shell)" : "fast (bone-box intervals)") : "reference";
   st.wallMs = msSince(tStart);
   return fr;
 }

@@ -8,10 +8,17 @@
 
 #include "core/frame_state.h"
 #include "core/image_io.h"
+#include "kernels/gemm.h"
 
 namespace hvr {
 
 enum class Sampling { Reference, Fast };
+// GEMM precision of a request: auto = bf16 (f32 accumulation) in fast mode where the CPU has native
+// bf16 (AVX512-BF16 or AMX), f32 otherwise. Reference sampling always runs f32.
+enum class PrecisionRequest { F32, BF16, Auto };
+bool parsePrecision(const std::string& s, PrecisionRequest* out);
+// What actually runs for (sampling, request) on this machine.
+kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req);
 
 struct NeuralCamera {
   Mat3f K = Mat3f::Identity();  // intrinsics of the image (u = column, v = row)
@@ -46,6 +53,7 @@ struct NeuralRenderParams {
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
   float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
+  PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
   RenderEdit edit;
@@ -69,6 +77,7 @@ struct NeuralRenderStats {
   Vec3f albedoMean = Vec3f::Zero();  // foreground alpha-weighted mean albedo before edits
   Vec3f albedoDelta = Vec3f::Zero(); // shift applied
   bool cancelled = false;
+  std::string gemm;  // what ran, e.g. "onednn bf16 avx512_core_bf16"
 };
 
 struct NeuralFrame {

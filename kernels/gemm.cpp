@@ -165,8 +165,15 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
   int64_t xld = ldx;
   if (bf) {
     tl.xb.resize(size_t(M * K));
-    for (int64_t i = 0; i < M; ++i)
-      for (int64_t k = 0; k < K; ++k) tl.xb[size_t(i * K + k)] = toBf16(X[i * ldx + k]);
+    for (int64_t i = 0; i < M; ++i) {
+      const float* src = X + i * ldx;
+      uint16_t* dst = tl.xb.data() + i * K;
+      for (int64_t k = 0; k < K; ++k) {  // round to nearest even (activations are finite); vectorises
+        uint32_t u;
+        std::memcpy(&u, src + k, 4);
+        dst[k] = uint16_t((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
+      }
+    }
     xp = tl.xb.data();
     xld = K;
   }
