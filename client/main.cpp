@@ -355,7 +355,7 @@ int runBench(RenderArgs a, const std::string& threadList) {
 
 struct CalibrateArgs {
   std::string avatar, out;
-  int poses = 9, probes = 3000;
+  int poses = 24, probes = 3000;
   uint64_t seed = 1;
 };
 
@@ -569,7 +569,7 @@ int main(int argc, char** argv) {
   auto* calCmd = app.add_subcommand("calibrate", "measure an avatar's fast-sampling shell margins from its occupancy field and store them");
   calCmd->add_option("avatar", cal.avatar, "avatar (*.avatar.safetensors, updated in place unless -o; or a latest.tar with -o)")->required()->check(CLI::ExistingFile);
   calCmd->add_option("-o,--out", cal.out, "write the calibrated avatar here");
-  calCmd->add_option("--poses", cal.poses, "calibration poses (rest + pose-prior key poses)")->check(CLI::Range(1, 9));
+  calCmd->add_option("--poses", cal.poses, "calibration poses (rest, 8 pose-prior key poses, then prior samples)")->check(CLI::Range(1, 1000));
   calCmd->add_option("--probes", cal.probes, "probed vertices per pose")->check(CLI::Range(1, 1000000));
   calCmd->add_option("--seed", cal.seed, "seed of the probe selection and part samples");
   auto* info = app.add_subcommand("info", "summarise an asset file");

@@ -108,6 +108,15 @@ int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax
       }
     }
   }
+  // Gaps between winding intervals are only trusted when the shell did not fold (every crossing
+  // alternates in and out); a folded shell can show winding 0 inside the inflated region.
+  bool alternating = true;
+  for (int i = 0; i < n; ++i) alternating = alternating && hs[i] == (i % 2 == 0 ? +1 : -1);
+  if (!alternating && !overflow && depth == 0) {
+    k = 1;
+    t0[0] = ht[0];
+    t1[0] = ht[n - 1];
+  }
   if (overflow || depth != 0 || k == 0) {  // unpaired crossings (grazing hits): from the first hit on
     k = 1;
     t0[0] = ht[0];
@@ -159,7 +168,30 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
   constexpr int nOut = int(sizeof kOut / sizeof kOut[0]);
   constexpr int nIn = 12;  // 1 mm .. 12 mm inside
   constexpr float kOccEps = 1e-3f, kTransEps = 1e-4f, kSafety = 1.25f;
-  const auto poses = priorKeyPoses();
+  // Rest, the key poses, then pose-prior samples (finger-level composition of two key-pose draws,
+  // blended, clipped to the joint limits, as tools/train/pose_prior.py sample()).
+  auto poses = priorKeyPoses();
+  poses.resize(8);
+  const auto keys = poses;
+  const float limit[3] = {1.6f, 1.9f, 1.4f};
+  for (int n = 0; int(poses.size()) + 1 < opt.poses; ++n) {
+    std::array<float, 45> comp[2];
+    for (auto& c : comp)
+      for (int f = 0; f < 5; ++f) {
+        const auto& kp = keys[std::min<size_t>(7, size_t(hashUniform(opt.seed, 5000 + uint64_t(n), uint64_t(f + (&c - comp) * 5)) * 8))];
+        for (int j = 0; j < 9; ++j) c[size_t(9 * f + j)] = kp[size_t(9 * f + j)];
+      }
+    const float al = float(hashUniform(opt.seed, 6000, uint64_t(n)));
+    std::array<float, 45> p{};
+    for (int j = 0; j < 15; ++j) {
+      Vec3f v;
+      for (int x = 0; x < 3; ++x) v[x] = (1 - al) * comp[0][size_t(3 * j + x)] + al * comp[1][size_t(3 * j + x)];
+      const float lim = limit[j % 3], ang = v.norm();
+      if (ang > lim) v *= lim / ang;
+      for (int x = 0; x < 3; ++x) p[size_t(3 * j + x)] = v[x];
+    }
+    poses.push_back(p);
+  }
   const int nPoses = std::clamp(opt.poses, 1, int(poses.size()) + 1);
   const int NV = a.numVertices() + 1;
   std::vector<float> need(size_t(NV), -1.f);  // per vertex: -1 never the nearest of a probe, else the margin it needs
@@ -270,7 +302,7 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
   m.inside = inside;
   m.opaqueFraction = probedIn ? float(double(opaque) / double(probedIn)) : 0.f;
   std::ostringstream how;
-  how << "hvr calibrate: " << nPoses << " poses (rest + pose-prior key poses), " << probes << " vertex probes ("
+  how << "hvr calibrate: " << nPoses << " poses (rest, the pose prior's 8 key poses, then its compositions), " << probes << " vertex probes ("
       << reachedV << " of " << NV << " vertices), outward at 0.5-50 mm, occupancy > " << kOccEps
       << " -> the nearest proxy vertex needs the next probe's offset, dilated 2 rings, x " << kSafety << "; inside at 1 mm steps, transmittance < " << kTransEps
       << (saturated ? "; WARNING: the field exceeds the threshold at 5 cm somewhere (margin saturated)" : "");

@@ -37,7 +37,7 @@ class ProxyShell {
 };
 
 struct CalibrateOptions {
-  int poses = 9;              // rest pose + the pose prior's key poses
+  int poses = 24;             // rest pose, the pose prior's 8 key poses, then samples of the prior
   int probesPerPose = 3000;  // probed vertices per pose (hashed; a different subset per pose)
   uint64_t seed = 1;
   std::function<void(int done, int total)> progress;

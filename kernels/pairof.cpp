@@ -226,6 +226,7 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
 }
 
 void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part) {
+  const GemmScope oracle({GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
   float q[48];
   const uint16_t in = boxTests(fr, x, q);
   float val[30] = {}, sval[30] = {};

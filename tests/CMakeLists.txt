@@ -12,6 +12,7 @@ add_executable(hvr_tests
   test_interhand.cpp
   test_metrics.cpp
   test_train_data.cpp
+  test_fast_paths.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests PRIVATE
@@ -19,6 +20,9 @@ target_compile_definitions(hvr_tests PRIVATE
   HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 include(GoogleTest)
 gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60)
+# The dispatched kernels again with the ISA capped at AVX2 (oneDNN's AVX2 kernels, no native bf16).
+add_test(NAME Gemm.paths_capped_at_avx2 COMMAND hvr_tests --gtest_filter=Gemm.*:FastSampling.*)
+set_tests_properties(Gemm.paths_capped_at_avx2 PROPERTIES ENVIRONMENT "HVR_ISA_MAX=avx2")
 
 # Tests against the PyTorch reference: a fixture generated at test time (Debian python3-torch).
 add_executable(hvr_tests_torch test_torch_reference.cpp)

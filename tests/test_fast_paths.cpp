@@ -1,0 +1,181 @@
+// Dispatched GEMM paths against the Eigen oracle (f32 and bf16 bounds derived below), the batched
+// PairOF on them against the scalar oracle, and mesh-bounded fast sampling against reference sampling
+// on the committed (trained) default avatar; the ISA cap HVR_ISA_MAX is exercised by a second ctest run
+// of this binary (tests/CMakeLists.txt).
+#include <gtest/gtest.h>
+#include <tbb/task_arena.h>
+
+#include <cmath>
+#include <random>
+
+#include "core/avatar.h"
+#include "core/frame_state.h"
+#include "core/image_io.h"
+#include "core/neural_render.h"
+#include "core/proxy_shell.h"
+#include "kernels/gemm.h"
+
+using namespace hvr;
+
+namespace {
+
+const Avatar& defaultAvatar() {
+  static const Avatar a = Avatar::load(std::string(HVR_SOURCE_DIR) + "/assets/avatars/default_right.avatar.safetensors");
+  return a;
+}
+
+double psnr(const std::vector<float>& a, const std::vector<float>& b) {
+  double se = 0;
+  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
+  return 10 * std::log10(1.0 / std::max(se / double(a.size()), 1e-20));
+}
+
+}  // namespace
+
+TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
+  std::printf("GEMM backend: %s; native bf16: %s\n", kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str(),
+              kern::nativeBf16() ? "yes" : "no");
+  std::mt19937 g(7);
+  std::normal_distribution<float> n(0.f, 0.5f);
+  for (auto [K, N] : {std::pair{64, 128}, {128, 128}, {256, 256}, {67, 64}, {85, 256}}) {
+    for (int M : {1, 17, 300}) {
+      kern::RowMat W(N, K), X(M, K);
+      kern::RowVec b(N);
+      for (int i = 0; i < W.size(); ++i) W.data()[i] = n(g) / std::sqrt(float(K));
+      for (int i = 0; i < X.size(); ++i) X.data()[i] = n(g);
+      for (int i = 0; i < N; ++i) b[i] = n(g);
+      const kern::Dense L = kern::Dense::fromTorch(W.data(), N, K, b.data());
+      // Sum |x||w| per output: the scale of every rounding bound.
+      const kern::RowMat absXW = X.cwiseAbs() * L.Wt.cwiseAbs();
+      for (kern::Act act : {kern::Act::None, kern::Act::Relu, kern::Act::Softplus100})
+        for (bool acc : {false, true}) {
+          kern::RowMat ye = kern::RowMat::Constant(M, N, 0.25f), yd = ye, yb = ye;
+          {
+            kern::GemmScope s({kern::GemmBackend::Eigen, kern::Precision::F32});
+            kern::matmulRows(X, L, 0, ye, acc, L.b.data(), act);
+          }
+          {
+            kern::GemmScope s({kern::GemmBackend::Dnnl, kern::Precision::F32});
+            kern::matmulRows(X, L, 0, yd, acc, L.b.data(), act);
+          }
+          {
+            kern::GemmScope s({kern::GemmBackend::Dnnl, kern::Precision::BF16});
+            kern::matmulRows(X, L, 0, yb, acc, L.b.data(), act);
+          }
+          // f32: two summation orders of K products each within K u |x||w| of the exact sum (u = 2^-24),
+          // plus the bias/accumulator additions; the activations are 1-Lipschitz.
+          // bf16: x and w rounded to 8 significant bits (u = 2^-8): |x~w~ - xw| <= (2u + u^2)|x||w|,
+          // plus the f32 terms. Without native bf16 the bf16 request runs f32 (checked against f32).
+          const double uf = std::ldexp(1.0, -24), ub = std::ldexp(1.0, -8);
+          const bool bf = kern::nativeBf16();
+          for (int i = 0; i < M; ++i)
+            for (int j = 0; j < N; ++j) {
+              const double s = absXW(i, j) + std::abs(b[j]) + 0.25;
+              const double f32Bound = 2.0 * (K + 2) * uf * s + 1e-30;
+              const double bfBound = (2 * ub + ub * ub) * absXW(i, j) + f32Bound;
+              ASSERT_LE(std::abs(double(yd(i, j)) - ye(i, j)), f32Bound) << "f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+              ASSERT_LE(std::abs(double(yb(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
+                  << "bf16 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+            }
+        }
+    }
+  }
+}
+
+TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
+  const Avatar& a = defaultAvatar();
+  FrameInput in;
+  in.seed = 3;
+  const FrameState fs = buildFrame(a, in);
+  // Points around the surface: every 37th proxy vertex pushed 0..6 mm along its normal either way.
+  const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
+  std::vector<float> x;
+  for (Eigen::Index v = 0; v < fs.posed.rows(); v += 37)
+    for (float d : {-0.06f, -0.02f, 0.f, 0.02f, 0.06f})
+      for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
+  const int N = int(x.size() / 3);
+  for (kern::Precision prec : {kern::Precision::F32, kern::Precision::BF16}) {
+    std::vector<float> occ(static_cast<size_t>(N)), soft(static_cast<size_t>(N) * 16);
+    {
+      kern::GemmScope s({kern::GemmBackend::Dnnl, prec});
+      kern::PairOFScratch scratch;
+      for (int b = 0; b < N; b += 1024)
+        kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], std::min(1024, N - b), &occ[size_t(b)], &soft[size_t(16 * b)], nullptr, scratch, nullptr);
+    }
+    double eo = 0, es = 0, mean = 0;
+    for (int i = 0; i < N; ++i) {
+      float o, so[16];
+      kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, nullptr);
+      eo = std::max(eo, double(std::abs(o - occ[size_t(i)])));
+      mean += std::abs(o - occ[size_t(i)]) / N;
+      for (int k = 0; k < 16; ++k) es = std::max(es, double(std::abs(so[k] - soft[size_t(16 * i + k)])));
+    }
+    const bool bf = prec == kern::Precision::BF16 && kern::nativeBf16();
+    std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n", bf ? "bf16" : "f32", N, eo, mean, es);
+    if (!bf) {
+      EXPECT_LT(eo, 2e-5);
+      EXPECT_LT(es, 2e-5);
+    } else {
+      // Not a derived bound: ~15 layers of bf16-rounded inputs compound through softplus(beta=100),
+      // whose slope at the surface amplifies them; measured 0.03 worst in the silhouette band
+      // (docs/architecture prior); the image-level gate is the PSNR test below.
+      EXPECT_LT(eo, 0.1);
+      EXPECT_LT(mean, 2e-3);
+    }
+  }
+}
+
+TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
+  const Avatar& a = defaultAvatar();
+  ASSERT_TRUE(a.cfg.shell.valid) << "the committed default avatar carries hvr calibrate's margins";
+  // Held-out poses: blends of the prior's key poses that are not the calibration poses themselves.
+  const auto keys = priorKeyPoses();
+  double worstRgb = 1e9, worstAlpha = 1e9;
+  int64_t fastSamples = 0, refSamples = 0;
+  for (int k = 0; k < 4; ++k) {
+    FrameInput in;
+    in.seed = uint64_t(11 + k);
+    const float w = 0.3f + 0.15f * float(k);
+    for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
+    in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
+    const FrameState fs = buildFrame(a, in);
+    NeuralRenderParams p;
+    autoFrame(fs, 64, 5.f, &p.cam, &p.Th);
+    const NeuralFrame ref = renderNeural(a, fs, p);
+    for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
+      p.sampling = Sampling::Fast;
+      p.precision = pr;
+      const NeuralFrame fast = renderNeural(a, fs, p);
+      const double pr_ = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
+      std::printf("pose %d (%s): fast vs reference rgb %.2f dB, alpha %.2f dB; samples %lld vs %lld\n", k, fast.stats.gemm.c_str(), pr_, pa,
+                  (long long)fast.stats.samples, (long long)ref.stats.samples);
+      worstRgb = std::min(worstRgb, pr_);
+      worstAlpha = std::min(worstAlpha, pa);
+      fastSamples += fast.stats.samples;
+      refSamples += ref.stats.samples;
+      EXPECT_GE(pr_, 40.0) << "pose " << k;
+      EXPECT_GE(pa, 40.0) << "pose " << k;
+      // Same request, same precision and ISA: same bytes.
+      const NeuralFrame again = renderNeural(a, fs, p);
+      EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip), encodeExr(fast.image, ExrCompression::Zip));
+    }
+  }
+  std::printf("worst frame: rgb %.2f dB, alpha %.2f dB; fast evaluates %.1f %% of the reference samples\n", worstRgb, worstAlpha,
+              100.0 * double(fastSamples) / double(refSamples));
+  EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
+}
+
+TEST(FastSampling, WithoutMarginsFallsBackToBoneBoxes) {
+  Avatar a = defaultAvatar();
+  a.cfg.shell = ShellMargins{};
+  FrameInput in;
+  const FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p;
+  autoFrame(fs, 32, 5.f, &p.cam, &p.Th);
+  const NeuralFrame ref = renderNeural(a, fs, p);
+  p.sampling = Sampling::Fast;
+  p.precision = PrecisionRequest::F32;
+  const NeuralFrame fast = renderNeural(a, fs, p);
+  EXPECT_EQ(fast.image.attributes.at("hvr/sampling"), "fast (bone-box intervals)");
+  EXPECT_GE(psnr(fast.rgb, ref.rgb), 70.0) << "bone boxes are exact; only early termination differs";
+}
