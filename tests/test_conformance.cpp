@@ -11,6 +11,7 @@
 #include "core/frame_state.h"
 #include "core/neural_render.h"
 #include "core/npy.h"
+#include "core/proxy_shell.h"
 
 using namespace hvr;
 
@@ -267,4 +268,31 @@ TEST(Conformance, SeededSamplesAsCloseAsTheOriginalToItself) {
   const double self = psnr(rgb2, rgb), mine = psnr(fr.rgb, rgb);
   std::printf("seeded samples: hvr vs original %.2f dB; original seed 2 vs seed 1 %.2f dB\n", mine, self);
   EXPECT_GE(mine, self - 1.0);
+}
+
+// Mesh-bounded fast sampling on the official checkpoint (a briefly fitted, loose field): calibrate its
+// shell, then fast (f32 and auto precision) against reference on the same frame and seed.
+TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
+  REQUIRE_CASE();
+  Avatar a = C->avatar;
+  CalibrateOptions opt;
+  opt.poses = 12;
+  opt.probesPerPose = 2000;
+  a.setShell(calibrateShell(a, opt));
+  FrameInput in = C->frameInput;
+  in.partSamples = nullptr;
+  in.seed = 1;
+  FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p = referenceParams(*C);
+  NeuralFrame ref = renderNeural(a, fs, p);
+  for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
+    p.sampling = Sampling::Fast;
+    p.precision = pr;
+    NeuralFrame fast = renderNeural(a, fs, p);
+    const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
+    std::printf("official-case-1 fast (%s) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld samples\n", fast.stats.gemm.c_str(), prgb, pa,
+                (long long)fast.stats.samples, (long long)ref.stats.samples);
+    EXPECT_GE(prgb, 40.0);
+    EXPECT_GE(pa, 40.0);
+  }
 }
