@@ -197,8 +197,7 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       for (size_t v = 0; v < m.perVertex.size(); ++v)
         if (!(m.perVertex[v] >= 0 && m.perVertex[v] <= 10))
           fail(what, ": tensor 'hvr.shell_outside_dm' [", v, "] is ", m.perVertex[v], ", expected a distance in [0, 10] dm");
-      m.outside.fill(0);
-      for (size_t v = 0; v < m.perVertex.size(); ++v) m.outside[a.shellRegion[v]] = std::max(m.outside[a.shellRegion[v]], m.perVertex[v]);
+      m.outside = shellRegionMaxima(m.perVertex, a.shellRegion);
       if (j.is_object()) {
         if (j.contains("inside_dm") && j["inside_dm"].is_number()) m.inside = j["inside_dm"].get<float>();
         if (j.contains("opaque_fraction") && j["opaque_fraction"].is_number()) m.opaqueFraction = j["opaque_fraction"].get<float>();
@@ -339,6 +338,12 @@ Avatar Avatar::load(const std::string& path) {
     return fromTensorFile(std::move(f), path);
   }
   return fromTensorFile(parseSafetensors(bytes.data(), bytes.size(), path), path);
+}
+
+std::array<float, 17> shellRegionMaxima(const std::vector<float>& perVertex, const std::vector<uint8_t>& region) {
+  std::array<float, 17> out{};
+  for (size_t v = 0; v < perVertex.size() && v < region.size(); ++v) out[region[v]] = std::max(out[region[v]], perVertex[v]);
+  return out;
 }
 
 void Avatar::setShell(const ShellMargins& m) {

@@ -25,6 +25,9 @@ struct ShellMargins {
   std::string how;                  // how they were found (poses, points, thresholds)
 };
 
+// Largest value per region (0..15 dominant bone, 16 wrist cap) of a per-vertex array.
+std::array<float, 17> shellRegionMaxima(const std::vector<float>& perVertex, const std::vector<uint8_t>& region);
+
 struct AvatarConfig {
   std::string name = "avatar";
   Side side = Side::Right;

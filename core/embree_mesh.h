@@ -4,11 +4,24 @@
 #include <embree3/rtcore.h>
 
 #include <cstring>
+#include <limits>
 
 #include "core/error.h"
 #include "core/hand_model.h"
 
 namespace hvr {
+
+// A single ray o + t d, t in [tnear, tfar], with no hit recorded yet (the input of rtcIntersect1).
+inline RTCRayHit makeRayHit(const Vec3f& o, const Vec3f& d, float tnear, float tfar = std::numeric_limits<float>::infinity()) {
+  RTCRayHit rh;
+  rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
+  rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
+  rh.ray.tnear = tnear; rh.ray.tfar = tfar;
+  rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
+  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+  rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+  return rh;
+}
 
 class EmbreeMesh {
  public:

@@ -97,13 +97,7 @@ std::vector<uint8_t> insideMesh(const MatX3f& V, const MatX3i& F, const float* p
         int hits = 0;
         float tnear = 0.f;
         for (int guard = 0; guard < 4096; ++guard) {
-          RTCRayHit rh;
-          rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
-          rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
-          rh.ray.tnear = tnear; rh.ray.tfar = std::numeric_limits<float>::infinity();
-          rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
-          rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-          rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+          RTCRayHit rh = makeRayHit(o, d, tnear);
           rtcIntersect1(mesh.scene(), &ctx, &rh);
           if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) break;
           ++hits;

@@ -449,13 +449,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         const int u = int(i % size_t(W)), v = int(i / size_t(W));
         const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
         const Vec3f o = origin - p.Th;
-        RTCRayHit rh;
-        rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
-        rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
-        rh.ray.tnear = 0; rh.ray.tfar = std::numeric_limits<float>::infinity();
-        rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
-        rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-        rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+        RTCRayHit rh = makeRayHit(o, d, 0.f);
         rtcIntersect1(scene, &ctx, &rh);
         if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
         Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);

@@ -5,7 +5,6 @@
 #include <tbb/parallel_for.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cmath>
 #include <sstream>
 
@@ -16,11 +15,11 @@
 namespace hvr {
 
 namespace {
-using Clock = std::chrono::steady_clock;
-double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+// tools/train/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal), radians.
+constexpr float kJointLimit[3] = {1.6f, 1.9f, 1.4f};
 }  // namespace
 
-MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F) {
+MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F, float* orientation) {
   MatX3f N = MatX3f::Zero(V.rows(), 3);
   double vol = 0;
   for (Eigen::Index f = 0; f < F.rows(); ++f) {
@@ -30,6 +29,7 @@ MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F) {
     vol += double(a.dot(b.cross(c)));
   }
   const float s = vol < 0 ? -1.f : 1.f;
+  if (orientation) *orientation = s;
   for (Eigen::Index v = 0; v < N.rows(); ++v) {
     const float l = N.row(v).norm();
     if (l > 0) N.row(v) *= s / l;
@@ -38,48 +38,36 @@ MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F) {
 }
 
 ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
-  const auto t0 = Clock::now();
   const MatX3f& V = fs.posed;
   const MatX3i& F = fs.sealedFaces;
   if (m.perVertex.size() != size_t(V.rows())) fail("proxy shell: ", m.perVertex.size(), " margins for ", V.rows(), " proxy vertices");
-  const MatX3f N = outwardVertexNormals(V, F);
+  float orientation = 1.f;
+  const MatX3f N = outwardVertexNormals(V, F, &orientation);
   MatX3f Vi(V.rows(), 3);
   for (Eigen::Index v = 0; v < V.rows(); ++v) Vi.row(v) = V.row(v) + m.perVertex[size_t(v)] * N.row(v);
-  double vol = 0;
   faceN_.resize(F.rows(), 3);
   for (Eigen::Index f = 0; f < F.rows(); ++f) {
-    const Vec3f a = V.row(F(f, 0)), b = V.row(F(f, 1)), c = V.row(F(f, 2));
-    vol += double(a.dot(b.cross(c)));
     const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
-    faceN_.row(f) = (bi - ai).cross(ci - ai).transpose();
+    faceN_.row(f) = orientation * (bi - ai).cross(ci - ai).transpose();
   }
-  if (vol < 0) faceN_ = -faceN_;
   mesh_ = std::make_unique<EmbreeMesh>(Vi, F, "");  // "threads=N" would cap the whole process's TBB
-  buildMs_ = msSince(t0);
 }
 
 ProxyShell::~ProxyShell() = default;
 
 int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const {
-  // Every crossing of the inflated shell along the ray (the camera is outside it), with its sign from
-  // the inflated face's orientation: the winding number. Where inflation folds the shell, the winding
-  // can go negative or above one; any non-zero winding counts as inside.
+  // Every crossing of the inflated shell along the ray (the camera is outside it), entering or leaving
+  // by the inflated face's orientation.
   constexpr int kMaxHits = 32;
   float ht[kMaxHits];
   int hs[kMaxHits];
-  int n = 0;
+  int n = 0, sum = 0;
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
   float tn = 0.f;
   bool overflow = false;
   for (;;) {
-    RTCRayHit rh;
-    rh.ray.org_x = o.x(); rh.ray.org_y = o.y(); rh.ray.org_z = o.z();
-    rh.ray.dir_x = d.x(); rh.ray.dir_y = d.y(); rh.ray.dir_z = d.z();
-    rh.ray.tnear = tn; rh.ray.tfar = std::numeric_limits<float>::infinity();
-    rh.ray.mask = ~0u; rh.ray.flags = 0; rh.ray.time = 0;
-    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    RTCRayHit rh = makeRayHit(o, d, tn);
     rtcIntersect1(mesh_->scene(), &ctx, &rh);
     if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) break;
     if (n == kMaxHits) {
@@ -88,39 +76,33 @@ int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax
     }
     ht[n] = rh.ray.tfar;
     hs[n] = faceN_.row(rh.hit.primID).dot(d.transpose()) < 0 ? +1 : -1;  // entering : leaving
+    sum += hs[n];
     ++n;
     tn = std::nextafter(rh.ray.tfar, std::numeric_limits<float>::infinity());
   }
   if (n == 0) return 0;
-  int k = 0, depth = 0;
-  float open = 0.f;
-  for (int i = 0; i < n; ++i) {
-    const int before = depth;
-    depth += hs[i];
-    if (before == 0 && depth != 0) open = ht[i];
-    if (before != 0 && depth == 0) {
-      if (k == kMaxIntervals) {
-        t1[k - 1] = ht[i];  // merge into the last interval
-      } else {
-        t0[k] = open;
-        t1[k] = ht[i];
-        ++k;
-      }
-    }
-  }
-  // Gaps between winding intervals are only trusted when the shell did not fold (every crossing
-  // alternates in and out); a folded shell can show winding 0 inside the inflated region.
+  // Crossings that alternate in, out, in, out... bound the intervals inside and the gaps between them
+  // can be skipped. A folded shell (inflation in concave regions) can cross in, in, out, out, where the
+  // gaps are not trustworthy: one interval from the first crossing to the last. Unpaired crossings
+  // (grazing hits, too many crossings): from the first crossing on.
   bool alternating = true;
   for (int i = 0; i < n; ++i) alternating = alternating && hs[i] == (i % 2 == 0 ? +1 : -1);
-  if (!alternating && !overflow && depth == 0) {
-    k = 1;
-    t0[0] = ht[0];
-    t1[0] = ht[n - 1];
-  }
-  if (overflow || depth != 0 || k == 0) {  // unpaired crossings (grazing hits): from the first hit on
-    k = 1;
-    t0[0] = ht[0];
-    t1[0] = overflow || depth != 0 ? std::numeric_limits<float>::infinity() : ht[n - 1];
+  int k = 0;
+  if (overflow || sum != 0) {
+    t0[k] = ht[0];
+    t1[k++] = std::numeric_limits<float>::infinity();
+  } else if (!alternating) {
+    t0[k] = ht[0];
+    t1[k++] = ht[n - 1];
+  } else {
+    for (int i = 0; i < n; i += 2) {
+      if (k == kMaxIntervals) {
+        t1[k - 1] = ht[i + 1];  // merge into the last interval
+      } else {
+        t0[k] = ht[i];
+        t1[k++] = ht[i + 1];
+      }
+    }
   }
   int m = 0;
   for (int i = 0; i < k; ++i) {
@@ -140,25 +122,18 @@ std::vector<std::array<float, 45>> priorKeyPoses() {
                              {0, 0.9f, 0.9f, 0.9f, 0.6f}, {0.45f, 0.1f, 0.2f, 0.15f, 0.5f}, {0.55f, 0.05f, 0.05f, 0.05f, 0.55f},
                              {0.95f, 0.95f, 0.95f, 0.95f, 0}, {0, 0, 0.9f, 0.9f, 0.6f}};
   const Vec3f flex(0, 0, 1), thumb = Vec3f(0, -0.5f, 0.85f).normalized();
-  const float limit[3] = {1.6f, 1.9f, 1.4f};
   std::vector<std::array<float, 45>> out;
   for (const auto& c : curls) {
     std::array<float, 45> p{};
     for (int f = 0; f < 5; ++f) {
       const bool isThumb = f == 4;
       for (int j = 0; j < 3; ++j) {
-        const Vec3f aa = (isThumb ? thumb : flex) * (c[f] * limit[j] * (isThumb ? 0.6f : 1.f));
+        const Vec3f aa = (isThumb ? thumb : flex) * (c[f] * kJointLimit[j] * (isThumb ? 0.6f : 1.f));
         for (int x = 0; x < 3; ++x) p[size_t(9 * f + 3 * j + x)] = aa[x];
       }
     }
     out.push_back(p);
   }
-  // A mid blend of fist and open with spread fingers (index/pinky abduction) as a ninth pose.
-  std::array<float, 45> b{};
-  for (int i = 0; i < 45; ++i) b[size_t(i)] = 0.5f * out[2][size_t(i)];
-  b[1] += 0.15f;
-  b[19] -= 0.15f;
-  out.push_back(b);
   return out;
 }
 
@@ -171,9 +146,7 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
   // Rest, the key poses, then pose-prior samples (finger-level composition of two key-pose draws,
   // blended, clipped to the joint limits, as tools/train/pose_prior.py sample()).
   auto poses = priorKeyPoses();
-  poses.resize(8);
   const auto keys = poses;
-  const float limit[3] = {1.6f, 1.9f, 1.4f};
   for (int n = 0; int(poses.size()) + 1 < opt.poses; ++n) {
     std::array<float, 45> comp[2];
     for (auto& c : comp)
@@ -186,7 +159,7 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
     for (int j = 0; j < 15; ++j) {
       Vec3f v;
       for (int x = 0; x < 3; ++x) v[x] = (1 - al) * comp[0][size_t(3 * j + x)] + al * comp[1][size_t(3 * j + x)];
-      const float lim = limit[j % 3], ang = v.norm();
+      const float lim = kJointLimit[j % 3], ang = v.norm();
       if (ang > lim) v *= lim / ang;
       for (int x = 0; x < 3; ++x) p[size_t(3 * j + x)] = v[x];
     }
@@ -294,11 +267,10 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
     }
     mv.swap(next);
   }
-  m.outside.fill(0);
-  for (int v = 0; v < NV; ++v) m.outside[a.shellRegion[size_t(v)]] = std::max(m.outside[a.shellRegion[size_t(v)]], mv[size_t(v)]);
+  const std::array<float, 17> reached = shellRegionMaxima(mv, a.shellRegion);
   m.perVertex.resize(size_t(NV));
-  for (int v = 0; v < NV; ++v) m.perVertex[size_t(v)] = kSafety * (mv[size_t(v)] >= 0 ? mv[size_t(v)] : m.outside[a.shellRegion[size_t(v)]]);
-  for (float& o : m.outside) o *= kSafety;
+  for (int v = 0; v < NV; ++v) m.perVertex[size_t(v)] = kSafety * (mv[size_t(v)] >= 0 ? mv[size_t(v)] : reached[a.shellRegion[size_t(v)]]);
+  m.outside = shellRegionMaxima(m.perVertex, a.shellRegion);
   m.inside = inside;
   m.opaqueFraction = probedIn ? float(double(opaque) / double(probedIn)) : 0.f;
   std::ostringstream how;

@@ -13,8 +13,9 @@ namespace hvr {
 
 class EmbreeMesh;
 
-// Area-weighted vertex normals of a closed triangle mesh, oriented outward (signed volume > 0).
-MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F);
+// Area-weighted vertex normals of a closed triangle mesh, oriented outward (signed volume > 0);
+// *orientation = -1 when the faces wind inward, else +1.
+MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F, float* orientation = nullptr);
 
 class ProxyShell {
  public:
@@ -28,12 +29,10 @@ class ProxyShell {
   // clipped to [tmin, tmax]. Returns their count (0 = the ray misses the shell). When the hits do not
   // pair up (grazing or self-intersecting shell), one interval from the first to the last hit.
   int intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const;
-  double buildMs() const { return buildMs_; }
 
  private:
   std::unique_ptr<EmbreeMesh> mesh_;
   MatX3f faceN_;  // outward normals of the inflated faces (unnormalised)
-  double buildMs_ = 0;
 };
 
 struct CalibrateOptions {
@@ -51,7 +50,7 @@ struct CalibrateOptions {
 // vertices never reached take their region's maximum, and everything is x 1.25.
 ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt);
 
-// The calibration poses (flat-hand relative, 45): rest + the key poses of tools/train/pose_prior.py.
+// The 8 key poses of tools/train/pose_prior.py (flat-hand relative, 45 each).
 std::vector<std::array<float, 45>> priorKeyPoses();
 
 }  // namespace hvr

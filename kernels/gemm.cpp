@@ -1,6 +1,5 @@
 #include "kernels/gemm.h"
 
-#include <atomic>
 #include <cstdlib>
 #include <cstring>
 #include <map>
@@ -50,14 +49,7 @@ uint16_t toBf16(float x) {
   u += 0x7fffu + ((u >> 16) & 1u);
   return uint16_t(u >> 16);
 }
-float fromBf16(uint16_t h) {
-  const uint32_t u = uint32_t(h) << 16;
-  float x;
-  std::memcpy(&x, &u, 4);
-  return x;
-}
 
-GemmConfig gemmConfig() { return tlConfig; }
 GemmScope::GemmScope(GemmConfig c) : prev_(tlConfig) {
   if (c.backend == GemmBackend::Dnnl && !dnnlAvailable()) c.backend = GemmBackend::Eigen;
   tlConfig = c;
@@ -101,21 +93,20 @@ DnnlState& state() {
   return *s;
 }
 
-// Per thread: primitives by (dtype, K, N, ldx, ldw, ldy, accumulate, bias), a stream, bf16 scratch.
+// Per thread: primitives by (dtype, K, N, ldx, ldy, accumulate, bias, ReLU), a stream, bf16 scratch.
+// Weights are row-major (K x N) slices of a Dense's Wt, so their row stride is N.
 struct Key {
   int dt;
-  int64_t K, N, ldx, ldw, ldy;
-  bool acc, bias;
-  int act;
+  int64_t K, N, ldx, ldy;
+  bool acc, bias, relu;
   bool operator<(const Key& o) const {
-    return std::tie(dt, K, N, ldx, ldw, ldy, acc, bias, act) < std::tie(o.dt, o.K, o.N, o.ldx, o.ldw, o.ldy, o.acc, o.bias, o.act);
+    return std::tie(dt, K, N, ldx, ldy, acc, bias, relu) < std::tie(o.dt, o.K, o.N, o.ldx, o.ldy, o.acc, o.bias, o.relu);
   }
 };
 struct ThreadDnnl {
   std::unique_ptr<dnnl::stream> strm;
   std::map<Key, dnnl::matmul> prims;
   std::vector<uint16_t> xb;
-  std::vector<float> bias;
 };
 thread_local ThreadDnnl tl;
 
@@ -141,7 +132,7 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
   const bool bf = prec == Precision::BF16 && st.bf16;
   const int64_t N = L.out(), ldw = N;
   const bool bias = biasPtr != nullptr;
-  const Key key{bf ? 1 : 0, K, N, ldx, ldw, ldy, acc, bias, act == Act::Relu ? 1 : 0};
+  const Key key{bf ? 1 : 0, K, N, ldx, ldy, acc, bias, act == Act::Relu};
   auto it = tl.prims.find(key);
   if (it == tl.prims.end()) {
     const auto xdt = bf ? memory::data_type::bf16 : memory::data_type::f32;

@@ -23,8 +23,7 @@ struct GemmConfig {
   Precision precision = Precision::F32;
 };
 
-// The calling thread's configuration (default: oneDNN when built with it, f32).
-GemmConfig gemmConfig();
+// The calling thread's configuration defaults to oneDNN when built with it, f32.
 // Sets the calling thread's configuration for its lifetime and restores the previous one.
 class GemmScope {
  public:
@@ -55,8 +54,7 @@ void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act = Act::None);
 void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate, const float* bias, Act act = Act::None);
 
-// Round-to-nearest-even f32 -> bf16 and back (NaN kept quiet).
+// Round-to-nearest-even f32 -> bf16 (NaN kept quiet).
 uint16_t toBf16(float x);
-float fromBf16(uint16_t h);
 
 }  // namespace hvr::kern
