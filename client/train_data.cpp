@@ -203,9 +203,12 @@ bool TrainDataCommands::run(int* rc) {
         p.samples = &rec;
         p.shadeThreshold = shadeThreshold_;
         // The reference grid with the bone-box skip and early termination: exact for every sample whose
-        // weight can exceed the threshold (hvr's fast mode; docs/rendering.md).
+        // weight can exceed the threshold (hvr's fast mode without the calibrated shell, in f32: the
+        // trainer recomputes SELF on these records in f32 and must reproduce this render).
         p.sampling = Sampling::Fast;
         p.fastSamples = avatar.cfg.nRaySamples;
+        p.useShell = false;
+        p.precision = PrecisionRequest::F32;
         const NeuralFrame nf = renderNeural(avatar, st, p);
         const int64_t M = int64_t(rec.size());
         std::vector<int32_t> pix(rec.size()), knn(4 * rec.size());
