@@ -9,6 +9,9 @@
 #include <iostream>
 #include <nlohmann/json.hpp>
 #include <sstream>
+#include <sys/resource.h>
+#include <tbb/parallel_for.h>
+#include <tbb/partitioner.h>
 #include <tbb/task_arena.h>
 
 #include "client/remote.h"
@@ -294,9 +297,27 @@ double psnrOf(const std::vector<float>& a, const std::vector<float>& b) {
   return 10.0 * std::log10(1.0 / std::max(se / double(std::max<size_t>(a.size(), 1)), 1e-20));
 }
 
-int runBench(RenderArgs a, const std::string& threadList) {
+std::string cpuModel() {
+  std::ifstream f("/proc/cpuinfo");
+  std::string line;
+  while (std::getline(f, line))
+    if (line.rfind("model name", 0) == 0) {
+      const auto c = line.find(':');
+      if (c != std::string::npos) return line.substr(c + 2);
+    }
+  return "unknown CPU";
+}
+
+double peakRssMb() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return double(u.ru_maxrss) / 1024.0;  // Linux: kilobytes
+}
+
+int runBench(RenderArgs a, const std::string& threadList, bool json) {
   using namespace hvr;
-  if (a.avatar.empty()) fail("hvr bench needs --avatar");
+  if (a.avatar.empty()) a.avatar = HVR_DEFAULT_AVATAR;
+  if (a.pose.empty() && a.referenceInput.empty()) a.pose = HVR_DEFAULT_POSE;
   Avatar av = Avatar::load(a.avatar);
   std::vector<int> threads;
   {
@@ -309,47 +330,111 @@ int runBench(RenderArgs a, const std::string& threadList) {
       threads.push_back(t);
     }
   }
-  std::printf("hvr bench: avatar %s (%d vertices), %s\n", av.cfg.name.c_str(), av.numVertices(),
-              a.referenceInput.empty() ? "auto-framed pose" : a.referenceInput.c_str());
+  // What the GEMMs can do here: the best of the network's layer shapes (batch 512), per precision, with
+  // every thread of the arena running its own GEMM as the renderer does.
+  auto peak = [&](kern::Precision prec, int nt) {
+    std::vector<double> rate(size_t(nt), 0.0);
+    double best = 0;
+    for (auto [K, N] : {std::pair{128, 128}, {256, 256}}) {
+      tbb::parallel_for(0, nt, [&](int i) { rate[size_t(i)] = kern::measureGemmGflops({kern::GemmBackend::Dnnl, prec}, 512, K, N); }, tbb::static_partitioner());
+      double sum = 0;
+      for (double r : rate) sum += r;
+      best = std::max(best, sum);
+    }
+    return best;
+  };
+  nlohmann::json out;
+  out["cpu"] = cpuModel();
+  out["gemm_isa"] = kern::gemmIsa();
+  out["native_bf16"] = kern::nativeBf16();
+  out["avatar"] = av.cfg.name;
+  out["input"] = a.referenceInput.empty() ? a.pose : a.referenceInput;
+  if (!json)
+    std::printf("hvr bench: avatar %s (%d vertices), %s\n  CPU %s; GEMMs: %s\n", av.cfg.name.c_str(), av.numVertices(),
+                a.referenceInput.empty() ? a.pose.c_str() : a.referenceInput.c_str(), out["cpu"].get<std::string>().c_str(),
+                kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str());
   for (int nt : threads) {
     tbb::task_arena arena(nt);
     arena.execute([&] {
+      nlohmann::json run;
+      run["threads"] = nt;
+      const double pf32 = peak(kern::Precision::F32, nt), pbf16 = kern::nativeBf16() ? peak(kern::Precision::BF16, nt) : 0.0;
+      run["gemm_peak_gflops"] = {{"f32", pf32}, {"bf16", pbf16}};
       NeuralRequest req = resolveNeural(a, av);
       auto t0 = Clock::now();
       FrameState fs = buildFrame(av, req.frame);
       const double tFrame = msSince(t0);
       if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
       const auto& ft = fs.timings;
-      std::printf("\n[%d thread%s] %dx%d\n", nt, nt > 1 ? "s" : "", req.params.cam.width, req.params.cam.height);
-      std::printf("  %-26s %10s %12s %12s %10s\n", "stage", "ms", "samples", "GMAC", "GFLOP/s");
-      auto row = [](const char* name, double ms, long long samples, double macs) {
-        std::printf("  %-26s %10.1f %12lld %12.3f %10.1f\n", name, ms, samples, macs * 1e-9, ms > 0 ? 2.0 * macs / (ms * 1e6) : 0.0);
+      run["width"] = req.params.cam.width;
+      run["height"] = req.params.cam.height;
+      run["frame_state_ms"] = tFrame;
+      if (!json) {
+        std::printf("\n[%d thread%s] %dx%d; measured GEMM peak (batch 512, one GEMM per thread): f32 %.0f GFLOP/s, bf16 %s\n", nt,
+                    nt > 1 ? "s" : "", req.params.cam.width, req.params.cam.height, pf32,
+                    pbf16 > 0 ? (std::to_string(int(pbf16 + 0.5)) + " GFLOP/s").c_str() : "n/a (no native bf16)");
+        std::printf("  %-26s %10s %10s %9s %10s %9s %7s\n", "stage", "ms", "samples", "per ray", "GMAC", "GFLOP/s", "% peak");
+      }
+      double peakNow = pf32;
+      int64_t raysNow = 0;
+      nlohmann::json* stages = nullptr;
+      auto row = [&](const char* name, double ms, long long samples, double macs, bool wall = false) {
+        const double gf = ms > 0 ? 2.0 * macs / (ms * 1e6) : 0.0;
+        // CPU milliseconds are summed over threads: per-thread rate against the per-thread peak.
+        const double frac = macs > 0 && peakNow > 0 ? gf / (wall ? peakNow : peakNow / nt) : 0.0;
+        const double perRay = raysNow > 0 && samples > 0 ? double(samples) / double(raysNow) : 0.0;
+        if (!json) {
+          std::printf("  %-26s %10.1f %10lld %9s %10.3f %9.1f %7s\n", name, ms, samples, perRay > 0 ? std::to_string(perRay).substr(0, 5).c_str() : "",
+                      macs * 1e-9, gf, frac > 0 ? (std::to_string(int(100 * frac + 0.5)) + " %").c_str() : "");
+        }
+        if (stages) (*stages)[name] = {{"ms", ms}, {"samples", samples}, {"samples_per_ray", perRay}, {"gmac", macs * 1e-9}, {"gflops", gf}, {"peak_fraction", frac}};
       };
+      nlohmann::json frameStages;
+      stages = &frameStages;
       row("frame: M_shape", ft.deformMs, av.numVertices(), ft.deformMacs);
       row("frame: LBS + boxes", ft.lbsMs, av.numVertices(), 0);
       row("frame: Q_part codes", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended), ft.encodeMacs);
       row("frame: anchors + k-NN", ft.anchorsMs, (long long)fs.anchors.rows(), 0);
-      std::printf("  frame state wall %.1f ms\n", tFrame);
+      run["frame_stages"] = frameStages;
+      if (!json) std::printf("  frame state wall %.1f ms\n", tFrame);
       std::vector<float> refRgb, refAlpha;
       for (Sampling mode : {Sampling::Reference, Sampling::Fast}) {
         NeuralRenderParams p = req.params;
         p.sampling = mode;
         NeuralFrame fr = renderNeural(av, fs, p);
         const auto& st = fr.stats;
-        std::printf("  -- %s sampling: wall %.1f ms, %lld valid rays, %lld samples, %lld in a bone box, %lld pair evals, %lld shaded\n",
-                    mode == Sampling::Reference ? "reference" : "fast", st.wallMs, (long long)st.validRays, (long long)st.samples,
-                    (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
+        const bool bf = st.gemm.find("bf16") != std::string::npos;
+        peakNow = bf ? pbf16 : pf32;
+        raysNow = st.validRays;
+        const char* mname = mode == Sampling::Reference ? "reference" : "fast";
+        if (!json)
+          std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays, %lld samples, %lld pair evals, %lld shaded\n", mname, st.gemm.c_str(), st.wallMs,
+                      (long long)st.validRays, (long long)st.samples, (long long)st.pairEvals, (long long)st.shaded);
+        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"valid_rays", st.validRays}, {"samples", st.samples},
+                         {"pair_evals", st.pairEvals}, {"shaded", st.shaded}};
+        nlohmann::json ms;
+        stages = &ms;
         row("rays + intervals (cpu)", st.rays.ms, st.validRays, 0);
         row("PairOF (cpu)", st.pairof.ms, st.pairof.samples, st.pairof.macs);
         row("SELF shading (cpu)", st.shading.ms, st.shading.samples, st.shading.macs);
         row("composite + normals (cpu)", st.composite.ms, 0, 0);
-        const double total = st.pairof.macs + st.shading.macs;
-        std::printf("  %-26s %10.1f %12s %12.3f %10.1f\n", "total (wall)", st.wallMs, "", total * 1e-9, 2.0 * total / (st.wallMs * 1e6));
+        row("PairOF + SELF (cpu)", st.pairof.ms + st.shading.ms, 0, st.pairof.macs + st.shading.macs);
+        row("total (wall)", st.wallMs, 0, st.pairof.macs + st.shading.macs, true);
+        m["stages"] = ms;
         if (mode == Sampling::Reference) refRgb = fr.rgb, refAlpha = fr.alpha;
-        else std::printf("  fast vs reference: rgb PSNR %.2f dB, alpha PSNR %.2f dB\n", psnrOf(fr.rgb, refRgb), psnrOf(fr.alpha, refAlpha));
+        else {
+          const double pr = psnrOf(fr.rgb, refRgb), pa = psnrOf(fr.alpha, refAlpha);
+          m["psnr_vs_reference"] = {{"rgb", pr}, {"alpha", pa}};
+          if (!json) std::printf("  fast vs reference: rgb PSNR %.2f dB, alpha PSNR %.2f dB\n", pr, pa);
+        }
+        run[mname] = m;
       }
+      out["runs"].push_back(run);
     });
   }
+  out["peak_rss_mb"] = peakRssMb();
+  if (json) std::printf("%s\n", out.dump(2).c_str());
+  else std::printf("\npeak RSS %.0f MB\n", peakRssMb());
   return 0;
 }
 
@@ -471,9 +556,12 @@ int main(int argc, char** argv) {
 
   RenderArgs ba;
   std::string threadList = "1,2";
+  bool benchJson = false;
   auto* bench = app.add_subcommand("bench", "time one neural frame per stage (reference and fast sampling), 1 and 2 threads");
-  bench->add_option("--avatar", ba.avatar, "avatar (*.avatar.safetensors or a reference latest.tar)")->required();
-  bench->add_option("--pose", ba.pose, "pose JSON");
+  bench->add_option("--avatar", ba.avatar, "avatar (*.avatar.safetensors or a reference latest.tar); default: the committed default avatar")
+      ->default_str(HVR_DEFAULT_AVATAR);
+  bench->add_option("--pose", ba.pose, "pose JSON; default: the README demo pose")->default_str(HVR_DEFAULT_POSE);
+  bench->add_flag("--json", benchJson, "print one JSON document (for scripts) instead of the table");
   bench->add_option("--camera", ba.camera, "camera JSON");
   bench->add_option("--reference-input", ba.referenceInput, "network-level inputs (conformance input.json format)");
   bench->add_option("--size", ba.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
@@ -710,7 +798,7 @@ int main(int argc, char** argv) {
                   int(hd.faces.rows()), hd.seal_loop.size());
       return 0;
     }
-    if (*bench) return runBench(ba, threadList);
+    if (*bench) return runBench(ba, threadList, benchJson);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hvr: error: %s\n", e.what());
     return 1;

@@ -17,6 +17,7 @@
 #include "core/error.h"
 #include "core/mesh_render.h"
 #include "core/proxy_shell.h"
+#include "kernels/composite.h"
 
 namespace hvr {
 
@@ -34,7 +35,8 @@ using Clock = std::chrono::steady_clock;
 double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 constexpr int kWave = 8;         // samples per ray evaluated together (early termination granularity)
-constexpr int kWaveFast = 4;     // the same in fast mode, where rays end a few samples into the surface
+constexpr int kWaveFast = 1;     // fast mode: rays end a sample or two into the surface, and a coarse
+                                 // sample that triggers the refinement discards the ones after it
 constexpr int kMaxBatch = 4096;  // points per PairOF batch
 
 struct Shaded {
@@ -57,9 +59,18 @@ struct RayState {
       if (t >= iv0[k] && t <= iv1[k]) return true;
     return false;
   }
-  float T = 1.f, A = 0.f, wt = 0.f;
-  float D[16] = {};
+  kern::RayAccum acc;
   bool done = false;
+  // Coarse-then-refine (fast mode): every stride-th wanted sample until one exceeds the trigger alpha;
+  // then the skipped samples since the last coarse one (the back-fill), the trigger sample itself
+  // (stashed, composited after the back-fill) and every sample from there on.
+  bool coarse = false;
+  int wantedSeen = 0;     // wanted samples passed during the coarse phase
+  int lastCoarse = -1;    // index of the last composited coarse sample
+  int backFrom = 0, backTo = 0;  // back-fill range still to take
+  bool stash = false, triggered = false;  // triggered: this round's later samples of the ray are discarded
+  int stashIdx = 0;
+  float stashAlpha = 0, stashT = 0, stashX[3] = {}, stashSoft[16] = {};
 };
 
 struct ThreadScratch {
@@ -68,7 +79,6 @@ struct ThreadScratch {
   std::vector<float> x, occ, soft, shadeX, shadeD, alb, ill;
   std::vector<int> sampleRay, sampleIdx;
   std::vector<float> sampleT;
-  std::vector<int32_t> shadeRef;
   NeuralRenderStats st;
 };
 
@@ -250,34 +260,68 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       S.st.rays.ms += msSince(t0);
       S.st.validRays += int64_t(rays.size());
       std::vector<Shaded>& out = tileShaded[size_t(tile)];
-      for (RayState& r : rays) r.cur = r.i0;
+      const bool coarseFirst = p.sampling == Sampling::Fast && p.coarseStride > 1;
+      for (RayState& r : rays) {
+        r.cur = r.i0;
+        r.coarse = coarseFirst;
+      }
       // Each round takes the next `wave` wanted samples of every active ray (ascending along each ray,
       // so compositing and the directed occupancy's running maximum stay sequential per ray).
       const int wave = p.sampling == Sampling::Fast ? kWaveFast : kWave;
+      const int stride = std::max(1, p.coarseStride);
+      auto sampleT = [&](const RayState& r, int i) {
+        const float s = linspace01(i, ns);
+        return r.near * (1.f - s) + r.far * s;
+      };
+      auto take = [&](int ri, int i, float t) {
+        const RayState& r = rays[size_t(ri)];
+        const Vec3f x = r.o + t * r.d - p.Th;
+        S.x.insert(S.x.end(), {x.x(), x.y(), x.z()});
+        S.sampleRay.push_back(ri);
+        S.sampleIdx.push_back(i);
+        S.sampleT.push_back(t);
+      };
+      // One sample into its ray: weights, the samples to shade (ray order, then sample order), termination.
+      auto compose = [&](RayState& r, float alpha, const float* soft, const float* x, float t) {
+        const float w = kern::compositeSample(r.acc, alpha, soft, t);
+        if (w > shadeEps) {
+          S.shadeX.insert(S.shadeX.end(), x, x + 3);
+          for (int k = 0; k < 16; ++k) S.shadeD.push_back(((p.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
+          out.push_back({r.pixel, w, t, 0.f, {0, 0, 0}});
+        }
+        if (termEps > 0 && r.acc.T < termEps) r.done = true;
+      };
+      auto flush = [&](RayState& r) {
+        r.stash = false;
+        if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT);
+      };
       for (;;) {
         t0 = Clock::now();
         S.x.clear();
         S.sampleRay.clear();
         S.sampleIdx.clear();
         S.sampleT.clear();
+        bool pending = false;
         for (size_t ri = 0; ri < rays.size(); ++ri) {
           RayState& r = rays[ri];
           if (r.done) continue;
+          pending |= r.stash;
+          for (int i = r.backFrom; i < r.backTo; ++i) {
+            const float t = sampleT(r, i);
+            if (r.wants(t)) take(int(ri), i, t);
+          }
+          r.backFrom = r.backTo;
           for (int taken = 0; r.cur < r.i1 && taken < wave;) {
             const int i = r.cur++;
-            const float s = linspace01(i, ns);
-            const float t = r.near * (1.f - s) + r.far * s;
+            const float t = sampleT(r, i);
             if (!r.wants(t)) continue;
-            const Vec3f x = r.o + t * r.d - p.Th;
-            S.x.insert(S.x.end(), {x.x(), x.y(), x.z()});
-            S.sampleRay.push_back(int(ri));
-            S.sampleIdx.push_back(i);
-            S.sampleT.push_back(t);
+            if (r.coarse && (r.wantedSeen++ % stride) != 0) continue;
+            take(int(ri), i, t);
             ++taken;
           }
         }
         const int n = int(S.sampleRay.size());
-        if (n == 0) break;
+        if (n == 0 && !pending) break;
         S.occ.resize(size_t(n));
         S.soft.resize(size_t(n) * 16);
         kern::PairOFStats ps;
@@ -291,33 +335,45 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         S.st.samples += n;
         S.st.inBox += ps.inBox;
         S.st.pairEvals += ps.pairEvals;
-        // Directed occupancy, weights, and the samples to shade (in ray order, then sample order).
+        // Compositing in ray order, then sample order.
         t0 = Clock::now();
         S.shadeX.clear();
         S.shadeD.clear();
-        S.shadeRef.clear();
         for (int j = 0; j < n; ++j) {
           RayState& r = rays[size_t(S.sampleRay[size_t(j)])];
+          if (r.done || r.triggered) continue;
+          const int idx = S.sampleIdx[size_t(j)];
+          if (r.stash && idx > r.stashIdx) flush(r);  // the back-fill is in: the trigger sample, then the rest
           if (r.done) continue;
-          const float* so = &S.soft[size_t(16 * j)];
-          for (int k = 0; k < 16; ++k) r.D[k] = std::max(r.D[k], so[k]);
           const float alpha = S.occ[size_t(j)];
-          const float w = alpha * r.T;
-          r.T *= (1.f - alpha) + 1e-10f;
-          r.A += w;
-          r.wt += w * S.sampleT[size_t(j)];
-          if (w > shadeEps) {
-            S.shadeX.insert(S.shadeX.end(), &S.x[size_t(3 * j)], &S.x[size_t(3 * j)] + 3);
-            for (int k = 0; k < 16; ++k) S.shadeD.push_back(((p.edit.shadowMask >> k) & 1) ? 0.f : r.D[k]);
-            S.shadeRef.push_back(j);
-            out.push_back({r.pixel, w, S.sampleT[size_t(j)], 0.f, {0, 0, 0}});
+          const float* so = &S.soft[size_t(16 * j)];
+          const float* xj = &S.x[size_t(3 * j)];
+          if (r.coarse) {
+            if (alpha > p.coarseTrigger) {
+              r.coarse = false;
+              r.triggered = r.stash = true;
+              r.stashIdx = idx;
+              r.stashAlpha = alpha;
+              r.stashT = S.sampleT[size_t(j)];
+              std::copy(xj, xj + 3, r.stashX);
+              std::copy(so, so + 16, r.stashSoft);
+              r.backFrom = r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0;
+              r.backTo = idx;
+              r.cur = idx + 1;  // the coarse samples taken beyond it this round are discarded
+              continue;
+            }
+            r.lastCoarse = idx;
           }
-          if (termEps > 0 && r.T < termEps) r.done = true;
+          compose(r, alpha, so, xj, S.sampleT[size_t(j)]);
+        }
+        for (RayState& r : rays) {
+          if (r.stash && !r.triggered) flush(r);  // nothing after the back-fill this round
+          r.triggered = false;
         }
         S.st.composite.ms += msSince(t0);
         // SELF shading.
         t0 = Clock::now();
-        const int m = int(S.shadeRef.size());
+        const int m = int(S.shadeX.size() / 3);
         if (m > 0) {
           S.alb.resize(size_t(3 * m));
           S.ill.resize(size_t(m));
@@ -352,10 +408,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         S.st.shading.ms += msSince(t0);
       }
       for (const RayState& r : rays) {
-        alphaBuf[size_t(r.pixel)] = r.A;
-        depthBuf[size_t(r.pixel)] = r.A > 0 ? r.wt / r.A / cfg.scale : 0.f;
+        alphaBuf[size_t(r.pixel)] = r.acc.A;
+        depthBuf[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / cfg.scale : 0.f;
         if (p.perBoneOccupancy)
-          for (int k = 0; k < 16; ++k) boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.D[k];
+          for (int k = 0; k < 16; ++k) boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
       }
     }
   });

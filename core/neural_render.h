@@ -53,6 +53,11 @@ struct NeuralRenderParams {
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
   float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
+  // Fast mode, coarse-then-refine: every coarseStride-th wanted grid sample until one's alpha exceeds
+  // coarseTrigger, then the skipped ones before it and every one after (1 = off). Stride 4 missed grazing
+  // finger chords of a trained avatar entirely (36 dB alpha on a held-out pose); 2 and 3 held 58.9 dB.
+  int coarseStride = 2;
+  float coarseTrigger = 1e-6f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1

@@ -1,5 +1,6 @@
 #include "kernels/gemm.h"
 
+#include <chrono>
 #include <cstdlib>
 #include <cstring>
 #include <map>
@@ -195,6 +196,27 @@ std::string describe(GemmConfig c) {
   if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
   const bool bf = c.precision == Precision::BF16 && nativeBf16();
   return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
+}
+
+double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs) {
+  const GemmScope scope(c);
+  Dense L;
+  L.Wt.resize(K, N);
+  L.b = RowVec::Zero(N);
+  RowMat X(M, K), Y(M, N);
+  for (Eigen::Index i = 0; i < L.Wt.size(); ++i) L.Wt.data()[i] = float((i * 7919) % 1000) * 1e-3f - 0.5f;
+  for (Eigen::Index i = 0; i < X.size(); ++i) X.data()[i] = float((i * 104729) % 1000) * 1e-3f - 0.5f;
+  gemm(X.data(), M, K, K, L, 0, Y.data(), N, false, L.b.data());  // warm-up: primitive creation, bf16 weights
+  using Clock = std::chrono::steady_clock;
+  const auto t0 = Clock::now();
+  int64_t reps = 0;
+  double ms = 0;
+  do {
+    for (int r = 0; r < 8; ++r) gemm(X.data(), M, K, K, L, 0, Y.data(), N, false, L.b.data());
+    reps += 8;
+    ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+  } while (ms < minMs);
+  return 2.0 * double(M) * K * N * double(reps) / (ms * 1e6);
 }
 
 void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,

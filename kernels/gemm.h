@@ -54,6 +54,11 @@ void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act = Act::None);
 void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate, const float* bias, Act act = Act::None);
 
+// The calling thread's sustained GEMM rate in GFLOP/s for Y (M x N) = X (M x K) W with the given
+// configuration: repeated products for at least minMs (after one warm-up), the figure the benchmarks
+// state efficiency against.
+double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs = 150);
+
 // Round-to-nearest-even f32 -> bf16 (NaN kept quiet).
 uint16_t toBf16(float x);
 

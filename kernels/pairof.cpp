@@ -105,9 +105,13 @@ void prepareLocalLatents(const PairOFNet& net, PairOFFrame* fr) {
   fr->latPos.rowwise() += net.local.fcPos.b;
 }
 
-void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
+namespace {
+
+// pairofBatch on at most kChunkPoints points: every intermediate matrix stays a few hundred rows, so the
+// layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes.
+void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
                  PairOFScratch& s, PairOFStats* stats) {
-  s.inside.resize(size_t(N));
+  s.in.resize(size_t(N));
   s.q.resize(size_t(N) * 48);
   s.featRow.assign(size_t(N) * kBones, -1);
   s.pairPoint.clear();
@@ -115,7 +119,7 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   int R = 0, inBox = 0;
   for (int i = 0; i < N; ++i) {
     const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48]);
-    s.inside[size_t(i)] = in;
+    s.in[size_t(i)] = in;
     if (!in) continue;  // item 1: outside every bone box, alpha = soft = 0 exactly
     ++inBox;
     uint32_t need = 0;
@@ -173,10 +177,10 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     }
   }
   // Item 6: fc_c + decoder only for slots whose bone is inside its own box.
-  std::vector<int32_t> slotRow;
-  slotRow.reserve(size_t(2 * M));
+  std::vector<int32_t>& slotRow = s.slotRow;
+  slotRow.clear();
   for (int m = 0; m < M; ++m) {
-    const uint16_t in = s.inside[size_t(s.pairPoint[size_t(m)])];
+    const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];
     const int c = s.pairId[size_t(m)];
     if ((in >> net.pairs[size_t(c)][0]) & 1) slotRow.push_back(2 * m);
     if ((in >> net.pairs[size_t(c)][1]) & 1) slotRow.push_back(2 * m + 1);
@@ -188,7 +192,7 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     s.Z.row(r) = (slotRow[size_t(r)] & 1 ? s.Hb.row(m) : s.Ha.row(m)).cwiseMax(0.f);
   }
   dense(net.local.fcC, s.Z, s.Y);
-  std::vector<float> f;
+  std::vector<float>& f = s.f;
   decode(net.dec, s.Y, s.D0, s.D1, s.D2, s.D3, f);
   s.val.assign(size_t(N) * 30, 0.f);
   s.sval.assign(size_t(N) * 30, 0.f);
@@ -199,13 +203,13 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     s.sval[o] = sigmoid(-net.softBeta * f[size_t(r)]);
   }
   for (int i = 0; i < N; ++i) {
-    if (!s.inside[size_t(i)]) {
+    if (!s.in[size_t(i)]) {
       occ[i] = 0.f;
       std::fill(soft + size_t(i) * kBones, soft + size_t(i + 1) * kBones, 0.f);
       if (part) std::fill(part + size_t(i) * kBones, part + size_t(i + 1) * kBones, 0.f);
       continue;
     }
-    fuse(net, &s.val[size_t(i) * 30], &s.sval[size_t(i) * 30], s.inside[size_t(i)], occ + i, soft + size_t(i) * kBones,
+    fuse(net, &s.val[size_t(i) * 30], &s.sval[size_t(i) * 30], s.in[size_t(i)], occ + i, soft + size_t(i) * kBones,
          part ? part + size_t(i) * kBones : nullptr);
   }
   if (stats) {
@@ -222,6 +226,18 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
                                         d[3].in() * d[3].out() + d[4].in() * d[4].out()));
     stats->macs += macs;
+  }
+}
+
+}  // namespace
+
+void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
+                 PairOFScratch& s, PairOFStats* stats) {
+  s.inside.resize(size_t(N));
+  for (int b = 0; b < N; b += kChunkPoints) {
+    pairofChunk(net, fr, x + 3 * size_t(b), std::min(kChunkPoints, N - b), occ + b, soft + size_t(kBones) * size_t(b),
+                part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats);
+    std::copy(s.in.begin(), s.in.end(), s.inside.begin() + b);
   }
 }
 

@@ -59,13 +59,20 @@ struct PairOFStats {
 };
 
 struct PairOFScratch {
-  std::vector<uint16_t> inside;  // per point: bit k = inside bone k
+  std::vector<uint16_t> inside;  // per point of the last batch: bit k = inside bone k
+  std::vector<uint16_t> in;      // the same for the chunk being evaluated
   std::vector<float> q;          // per point 16 x 3
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
   RowMat X0, T0, F0, Ha, Hb, P, R, T, S, U, Y, Z, D0, D1, D2, D3;
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
+  std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
+  std::vector<float> f;          // decoder output per slot
 };
+
+// pairofBatch works through its points in chunks of this many (about 6 pair rows each on a hand): the
+// batch's intermediates then fit in L2. Results do not depend on N beyond this fixed chunking.
+constexpr int kChunkPoints = 96;
 
 // Evaluates N points x (frame N, 3 floats each): occ[N] (alpha), soft[N*16] (soft per-bone
 // occupancy after the bone mask) and optionally part[N*16] (hard per-bone occupancy).

@@ -13,6 +13,7 @@
 #include "core/image_io.h"
 #include "core/neural_render.h"
 #include "core/proxy_shell.h"
+#include "kernels/composite.h"
 #include "kernels/gemm.h"
 
 using namespace hvr;
@@ -31,6 +32,52 @@ double psnr(const std::vector<float>& a, const std::vector<float>& b) {
 }
 
 }  // namespace
+
+// The vectorised softplus(beta = 100) against log1p(exp(100 x)) / 100 in double (PyTorch's threshold:
+// x itself when 100 x > 20). Bound: the log term to 3e-9 absolute (its polynomial errors are < 2e-9), the
+// result to 2 f32 ulp of max(|x|, 0.01) beyond that. Odd lengths exercise the tail.
+TEST(Kernels, Softplus100MatchesDoubleReference) {
+  std::vector<float> xs;
+  for (int i = -40000; i <= 40000; ++i) xs.push_back(float(i) * 1e-5f);  // [-0.4, 0.4], the active range
+  for (float v : {-90.f, -1.f, -0.8731f, 0.19999f, 0.2f, 0.20001f, 5.f, 1e-30f, -1e-30f, 0.f}) xs.push_back(v);
+  for (size_t len : {xs.size(), size_t(7), size_t(13)}) {
+    std::vector<float> y(xs.begin(), xs.begin() + std::ptrdiff_t(len));
+    kern::softplus100InPlace(y.data(), int64_t(len));
+    for (size_t i = 0; i < len; ++i) {
+      const double x = xs[i], bx = 100.0 * x;
+      const double ref = bx > 20 ? x : std::log1p(std::exp(bx)) / 100.0;
+      const double tol = 3e-11 + 2.0 * std::ldexp(1.0, -23) * std::max(std::abs(x), 0.01);
+      ASSERT_NEAR(y[i], ref, tol) << "x = " << x;
+    }
+  }
+}
+
+// Compositing against the closed form: constant alpha a over n samples at t_i = i gives
+// w_i = a (1 - a + 1e-10)^i, A = 1 - (1 - a + 1e-10)^n (up to the 1e-10 term), expected depth
+// sum i w_i / A, and the directed occupancy is the running maximum of the soft occupancies.
+TEST(Kernels, CompositingMatchesClosedForm) {
+  for (double a : {0.0, 0.05, 0.3, 1.0}) {
+    kern::RayAccum r;
+    const int n = 40;
+    double sumW = 0, sumWt = 0;
+    for (int i = 0; i < n; ++i) {
+      float soft[16];
+      for (int k = 0; k < 16; ++k) soft[k] = float(0.01 * k + (i == 7 ? 0.5 : 0.0) + 1e-3 * i);
+      const float w = kern::compositeSample(r, float(a), soft, float(i));
+      const double wRef = a * std::pow(1.0 - a + 1e-10, i);
+      ASSERT_NEAR(w, wRef, 1e-6) << "a " << a << " sample " << i;
+      sumW += wRef;
+      sumWt += wRef * i;
+      for (int k = 0; k < 16; ++k) ASSERT_FLOAT_EQ(r.D[k], float(0.01 * k + (i >= 7 ? 0.5 + 7e-3 : 0.0) + (i >= 7 ? 0.0 : 1e-3 * i))) << k;
+    }
+    EXPECT_NEAR(r.A, 1.0 - std::pow(1.0 - a + 1e-10, n), 1e-5);
+    EXPECT_NEAR(r.A, sumW, 1e-5);
+    EXPECT_NEAR(r.T, std::pow(1.0 - a + 1e-10, n), 1e-6);
+    if (a > 0) {
+      EXPECT_NEAR(r.wt / r.A, sumWt / sumW, 1e-4);
+    }
+  }
+}
 
 TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
   std::printf("GEMM backend: %s; native bf16: %s\n", kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str(),
