@@ -355,7 +355,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
                 kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str());
   for (int nt : threads) {
     tbb::task_arena arena(nt);
-    arena.execute([&] {
+    auto body = [&] {
       nlohmann::json run;
       run["threads"] = nt;
       const double pf32 = peak(kern::Precision::F32, nt), pbf16 = kern::nativeBf16() ? peak(kern::Precision::BF16, nt) : 0.0;
@@ -422,7 +422,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
         row("total (wall)", st.wallMs, 0, st.pairof.macs + st.shading.macs, true);
         m["stages"] = ms;
         if (mode == Sampling::Reference) refRgb = fr.rgb, refAlpha = fr.alpha;
-        else {
+        else if (refRgb.size() == fr.rgb.size()) {
           const double pr = psnrOf(fr.rgb, refRgb), pa = psnrOf(fr.alpha, refAlpha);
           m["psnr_vs_reference"] = {{"rgb", pr}, {"alpha", pa}};
           if (!json) std::printf("  fast vs reference: rgb PSNR %.2f dB, alpha PSNR %.2f dB\n", pr, pa);
@@ -430,7 +430,8 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
         run[mname] = m;
       }
       out["runs"].push_back(run);
-    });
+    };
+    arena.execute(body);
   }
   out["peak_rss_mb"] = peakRssMb();
   if (json) std::printf("%s\n", out.dump(2).c_str());

@@ -2,6 +2,7 @@
 // Shared by the mesh preview and the neural renderer's proxy normals.
 #pragma once
 #include <embree3/rtcore.h>
+#include <tbb/task_arena.h>
 
 #include <cstring>
 #include <limits>
@@ -37,7 +38,10 @@ class EmbreeMesh {
     rtcCommitGeometry(g);
     rtcAttachGeometry(scene_, g);
     rtcReleaseGeometry(g);
-    rtcCommitScene(scene_);
+    // Built on one thread: Embree's parallel builders gave BVHs whose hit order at shared edges depended
+    // on the calling TBB arena, and the proxy shell's crossings (and so fast-mode images) with them.
+    tbb::task_arena serial(1);
+    serial.execute([&] { rtcCommitScene(scene_); });
   }
   ~EmbreeMesh() {
     rtcReleaseScene(scene_);

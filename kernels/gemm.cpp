@@ -11,6 +11,7 @@
 #include <vector>
 
 #ifdef HVR_HAVE_DNNL
+#include <immintrin.h>
 #include <oneapi/dnnl/dnnl.hpp>
 extern "C" void omp_set_num_threads(int);
 #endif
@@ -42,6 +43,27 @@ void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L
 }
 
 }  // namespace
+
+namespace {
+int isaCapLevel() {  // 0 avx2, 1 avx512, 2 avx512_bf16 and above (HVR_ISA_MAX), 3 uncapped
+  static const int level = [] {
+    const char* cap = std::getenv("HVR_ISA_MAX");
+    if (!cap) return 3;
+    const std::string v = cap;
+    return v == "avx2" ? 0 : v == "avx512" ? 1 : 2;
+  }();
+  return level;
+}
+}  // namespace
+
+bool isaAtLeastAvx512() {
+  static const bool ok = isaCapLevel() >= 1 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl");
+  return ok;
+}
+bool isaHasAvx512Bf16() {
+  static const bool ok = isaCapLevel() >= 2 && isaAtLeastAvx512() && __builtin_cpu_supports("avx512bf16");
+  return ok;
+}
 
 uint16_t toBf16(float x) {
   uint32_t u;
@@ -113,6 +135,20 @@ thread_local ThreadDnnl tl;
 
 std::mutex gBf16Mutex;
 
+// Round to nearest even with AVX512-BF16 (the same result as the integer rounding below for normal
+// numbers; denormals become zero).
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void toBf16Avx512(const float* src, uint16_t* dst, int64_t n) {
+  int64_t k = 0;
+  for (; k + 16 <= n; k += 16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst + k), (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + k)));
+  if (k < n) {
+    const __mmask16 m = __mmask16((1u << (n - k)) - 1);
+    _mm256_mask_storeu_epi16(dst + k, m, (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + k)));
+  }
+}
+#pragma GCC diagnostic pop
+
 const uint16_t* bf16Weights(const Dense& L) {
   std::lock_guard<std::mutex> g(gBf16Mutex);
   if (L.WtBf16.size() != size_t(L.Wt.size())) {
@@ -157,9 +193,14 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
   int64_t xld = ldx;
   if (bf) {
     tl.xb.resize(size_t(M * K));
+    static const bool cvt = isaHasAvx512Bf16();
     for (int64_t i = 0; i < M; ++i) {
       const float* src = X + i * ldx;
       uint16_t* dst = tl.xb.data() + i * K;
+      if (cvt) {
+        toBf16Avx512(src, dst, K);
+        continue;
+      }
       for (int64_t k = 0; k < K; ++k) {  // round to nearest even (activations are finite); vectorises
         uint32_t u;
         std::memcpy(&u, src + k, 4);

@@ -40,6 +40,10 @@ class GemmScope {
 // whether it has native bf16 (AVX512-BF16 or AMX). HVR_ISA_MAX (avx2, avx512, avx512_bf16, amx) caps
 // the ISA; it is read once, before the first GEMM.
 bool dnnlAvailable();
+// hvr's own vector kernels (softplus, bf16 rounding): whether they may use AVX-512F / AVX512-BF16 here,
+// i.e. the CPU has it and HVR_ISA_MAX does not cap below it.
+bool isaAtLeastAvx512();
+bool isaHasAvx512Bf16();
 std::string gemmIsa();
 bool nativeBf16();
 // Short description of a configuration, e.g. "onednn f32 avx512_core".

@@ -60,6 +60,42 @@ inline __m256 softplus100x8(__m256 x) {
   const __m256 soft = _mm256_fmadd_ps(l, _mm256_set1_ps(0.01f), _mm256_max_ps(x, _mm256_setzero_ps()));
   return _mm256_blendv_ps(soft, x, _mm256_cmp_ps(x, _mm256_set1_ps(0.2f), _CMP_GT_OQ));
 }
+#define HVR_SOFTPLUS_AVX512 1
+// The same arithmetic 16 lanes wide (bit-identical per lane: the same FMA sequence and roundings).
+// (GCC 12 warns about the intrinsics' own _mm512_undefined_* placeholders at -O3: a known false positive.)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+__attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
+    const __m512 one = _mm512_set1_ps(1.f);
+    const __m512 bx = _mm512_mul_ps(_mm512_set1_ps(100.f), v);
+    __m512 y = _mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_abs_ps(bx)), _mm512_set1_ps(-87.3f));
+    const __m512 nn = _mm512_roundscale_ps(_mm512_fmadd_ps(y, _mm512_set1_ps(1.44269504088896341f), _mm512_set1_ps(0.5f)),
+                                           _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_fnmadd_ps(nn, _mm512_set1_ps(0.693359375f), y);
+    r = _mm512_fnmadd_ps(nn, _mm512_set1_ps(-2.12194440e-4f), r);
+    __m512 p = _mm512_set1_ps(kExpC[0]);
+    for (int k = 1; k < 6; ++k) p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(kExpC[k]));
+    p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, one));
+    const __m512i e2n = _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvtps_epi32(nn), _mm512_set1_epi32(127)), 23);
+    const __m512 e = _mm512_mul_ps(p, _mm512_castsi512_ps(e2n));
+    const __m512 sv = _mm512_div_ps(e, _mm512_add_ps(e, _mm512_set1_ps(2.f)));
+    const __m512 s2 = _mm512_mul_ps(sv, sv);
+    __m512 q = _mm512_set1_ps(kAtanhC[0]);
+    for (int k = 1; k < 8; ++k) q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(kAtanhC[k]));
+    q = _mm512_fmadd_ps(q, s2, one);
+    const __m512 l = _mm512_mul_ps(_mm512_add_ps(sv, sv), q);
+    const __m512 soft = _mm512_fmadd_ps(l, _mm512_set1_ps(0.01f), _mm512_max_ps(v, _mm512_setzero_ps()));
+    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(v, _mm512_set1_ps(0.2f), _CMP_GT_OQ), soft, v);
+}
+__attribute__((target("avx512f"))) void softplus100Avx512(float* x, int64_t n) {
+  int64_t i = 0;
+  for (; i + 16 <= n; i += 16) _mm512_storeu_ps(x + i, softplus100x16(_mm512_loadu_ps(x + i)));
+  if (i < n) {
+    const __mmask16 m = __mmask16((1u << (n - i)) - 1);
+    _mm512_mask_storeu_ps(x + i, m, softplus100x16(_mm512_maskz_loadu_ps(m, x + i)));
+  }
+}
+#pragma GCC diagnostic pop
 #else
 inline float softplus100x1(float x) {
   const float y = std::max(-std::abs(100.f * x), -87.3f);
@@ -80,6 +116,10 @@ inline float softplus100x1(float x) {
 }  // namespace
 
 void softplus100InPlace(float* x, int64_t n) {
+#if defined(HVR_SOFTPLUS_AVX512)
+  static const bool wide = isaAtLeastAvx512();
+  if (wide) return softplus100Avx512(x, n);
+#endif
 #if defined(__AVX2__) && defined(__FMA__)
   int64_t i = 0;
   for (; i + 8 <= n; i += 8) _mm256_storeu_ps(x + i, softplus100x8(_mm256_loadu_ps(x + i)));

@@ -12,6 +12,7 @@
 #include "core/frame_state.h"
 #include "core/image_io.h"
 #include "core/neural_render.h"
+#include "core/pose.h"
 #include "core/proxy_shell.h"
 #include "kernels/composite.h"
 #include "kernels/gemm.h"
@@ -205,11 +206,34 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
       // Same request, same precision and ISA: same bytes.
       const NeuralFrame again = renderNeural(a, fs, p);
       EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip), encodeExr(fast.image, ExrCompression::Zip));
+
     }
   }
   std::printf("worst frame: rgb %.2f dB, alpha %.2f dB; fast evaluates %.1f %% of the reference samples\n", worstRgb, worstAlpha,
               100.0 * double(fastSamples) / double(refSamples));
   EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
+}
+
+// Same bytes in any TBB arena (the server and hvr bench render inside arenas): Embree's parallel BVH
+// builds once made the shell's crossings at shared edges, and so this frame, depend on the arena.
+TEST(FastSampling, SameBytesInAnyArena) {
+  const Avatar& a = defaultAvatar();
+  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
+  FrameInput in;
+  for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
+  in.root = pose.global_orient;
+  const FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p;
+  autoFrame(fs, 256, 0.5f * a.cfg.scale, &p.cam, &p.Th);
+  p.sampling = Sampling::Fast;
+  const NeuralFrame base = renderNeural(a, fs, p);
+  for (int threads : {1, 2}) {
+    tbb::task_arena arena(threads);
+    NeuralFrame f;
+    arena.execute([&] { f = renderNeural(a, fs, p); });
+    EXPECT_EQ(f.stats.samples, base.stats.samples) << threads << " threads";
+    EXPECT_EQ(encodeExr(f.image, ExrCompression::Zip), encodeExr(base.image, ExrCompression::Zip)) << threads << " threads";
+  }
 }
 
 TEST(FastSampling, WithoutMarginsFallsBackToBoneBoxes) {
