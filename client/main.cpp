@@ -391,10 +391,10 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
       };
       nlohmann::json frameStages;
       stages = &frameStages;
-      row("frame: M_shape", ft.deformMs, av.numVertices(), ft.deformMacs);
-      row("frame: LBS + boxes", ft.lbsMs, av.numVertices(), 0);
-      row("frame: Q_part codes", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended), ft.encodeMacs);
-      row("frame: anchors + k-NN", ft.anchorsMs, (long long)fs.anchors.rows(), 0);
+      row("frame: M_shape (wall)", ft.deformMs, av.numVertices(), ft.deformMacs, true);
+      row("frame: LBS + boxes (wall)", ft.lbsMs, av.numVertices(), 0, true);
+      row("frame: Q_part codes (wall)", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended), ft.encodeMacs, true);
+      row("frame: anchors + k-NN (wall)", ft.anchorsMs, (long long)fs.anchors.rows(), 0, true);
       run["frame_stages"] = frameStages;
       if (!json) std::printf("  frame state wall %.1f ms\n", tFrame);
       std::vector<float> refRgb, refAlpha;

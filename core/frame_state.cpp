@@ -1,10 +1,14 @@
 #include "core/frame_state.h"
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 
 #include "core/error.h"
+#include "kernels/gemm.h"
 
 namespace hvr {
 
@@ -74,16 +78,25 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     const Eigen::Index pe = a.vertDict.cols();
     kern::RowVec b0 = l0.b;
     for (int i = 0; i < 45; ++i) b0 += th[i] * l0.Wt.row(pe + i);
-    RowMat x, y;
-    x.noalias() = a.vertDict * l0.Wt.topRows(pe);
-    x.rowwise() += b0;
-    kern::reluInPlace(x);
-    for (int l = 1; l < 4; ++l) {
-      kern::dense(a.deformer[size_t(l)], x, y);
-      kern::reluInPlace(y);
-      x.swap(y);
-    }
-    kern::dense(a.deformer[4], x, y);
+    // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU fused.
+    constexpr int kBlock = 1024;
+    RowMat off(V, 3);
+    tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1), [&](const tbb::blocked_range<int>& r) {
+      RowMat x, y;
+      for (int blk = r.begin(); blk < r.end(); ++blk) {
+        const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
+        x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
+        x.rowwise() += b0;
+        kern::reluInPlace(x);
+        for (int l = 1; l < 4; ++l) {
+          kern::matmul(x, a.deformer[size_t(l)], y, kern::Act::Relu);
+          x.swap(y);
+        }
+        kern::dense(a.deformer[4], x, y);
+        off.middleRows(v0, n) = y;
+      }
+    });
+    const RowMat& y = off;
     fs.shaped = h.v_template + MatX3f(y);
     double macs = double(V) * double(pe) * l0.out();
     for (int l = 1; l < 5; ++l) macs += double(V) * a.deformer[size_t(l)].in() * a.deformer[size_t(l)].out();

@@ -108,7 +108,18 @@ void prepareLocalLatents(const PairOFNet& net, PairOFFrame* fr) {
 namespace {
 
 // pairofBatch on at most kChunkPoints points: every intermediate matrix stays a few hundred rows, so the
-// layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes.
+// layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes. Buffers are
+// plain vectors that only grow (Eigen matrices reallocate on every size change), and the two points of
+// each pair are stacked (rows [0, M) the a-points, [M, 2M) the b-points) so each layer is one GEMM.
+float* grow(std::vector<float>& v, size_t n) {
+  if (v.size() < n) v.resize(n);
+  return v.data();
+}
+
+void reluCopy(const float* x, float* y, size_t n) {
+  for (size_t i = 0; i < n; ++i) y[i] = std::max(x[i], 0.f);
+}
+
 void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
                  PairOFScratch& s, PairOFStats* stats) {
   s.in.resize(size_t(N));
@@ -135,9 +146,9 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       if ((need >> k) & 1) s.featRow[size_t(i) * kBones + size_t(k)] = R++;
   }
   const int M = int(s.pairPoint.size());
-  const Eigen::Index H = net.local.fcPos.out();
+  const int H = net.local.fcPos.out(), C = net.local.blk[0].fc1.out();
   // Items 3 + 4: fc_pos (latent part precomputed per bone) and block_0 once per (bone, point).
-  s.X0.resize(R, H);
+  float* X0 = grow(s.bX0, size_t(R) * H);
   {
     const auto Wxyz = net.local.fcPos.Wt.bottomRows(3);
     for (int i = 0; i < N; ++i)
@@ -145,59 +156,83 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
         const int r = s.featRow[size_t(i) * kBones + size_t(k)];
         if (r < 0) continue;
         const float* q = &s.q[size_t(i) * 48 + size_t(3 * k)];
-        s.X0.row(r) = fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
+        Eigen::Map<RowVec>(X0 + size_t(r) * H, H) = fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
       }
   }
-  resBlock(net.local.blk[0], s.X0, s.T0, s.F0);
-  const Eigen::Index C = s.F0.cols();
-  // Pair rows.
-  s.Ha.resize(M, C);
-  s.Hb.resize(M, C);
+  const ResBlock& b0 = net.local.blk[0];
+  float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
+  float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
+  float* F0 = grow(s.bF0, size_t(R) * C);
+  reluCopy(X0, RX, size_t(R) * H);
+  gemm(RX, R, H, H, b0.fc0, 0, T0, C, false, b0.fc0.b.data(), Act::Relu);
+  gemm(T0, R, C, C, b0.fc1, 0, F0, C, false, b0.fc1.b.data());
+  gemm(X0, R, H, H, b0.shortcut, 0, F0, C, true, nullptr);
+  // Pair rows, both points stacked.
+  float* Hs = grow(s.bH, size_t(2 * M) * C);
   for (int m = 0; m < M; ++m) {
     const int i = s.pairPoint[size_t(m)], c = s.pairId[size_t(m)];
-    s.Ha.row(m) = s.F0.row(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])]);
-    s.Hb.row(m) = s.F0.row(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])]);
+    const float* fa = F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])]) * C;
+    const float* fb = F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])]) * C;
+    std::copy(fa, fa + C, Hs + size_t(m) * C);
+    std::copy(fb, fb + C, Hs + size_t(M + m) * C);
   }
   // Item 5: blocks 1, 3, 4 on [h, max(h_a, h_b)]; the pooled halves of fc_0 and the shortcut once per pair.
+  float* P = grow(s.bP, size_t(M) * C);
+  float* T = grow(s.bT2, size_t(M) * C);
+  float* S = grow(s.bS, size_t(M) * C);
+  float* U = grow(s.bU, size_t(2 * M) * C);
+  float* Y = grow(s.bY, size_t(2 * M) * C);
   for (int b = 1; b < 4; ++b) {
     const ResBlock& blk = net.local.blk[size_t(b)];
-    const Eigen::Index hin = s.Ha.cols();
-    s.P = s.Ha.cwiseMax(s.Hb);
-    s.R = s.P.cwiseMax(0.f);
-    matmulRows(s.R, blk.fc0, blk.fc0.in() - hin, s.T, false, blk.fc0.b.data());
-    matmulRows(s.P, blk.shortcut, blk.shortcut.in() - hin, s.S, false, nullptr);
-    for (RowMat* h : {&s.Ha, &s.Hb}) {
-      s.R = h->cwiseMax(0.f);
-      s.U = s.T;
-      matmulRows(s.R, blk.fc0, 0, s.U, true, nullptr, Act::Relu);
-      s.Y = s.S;
-      matmulRows(s.U, blk.fc1, 0, s.Y, true, blk.fc1.b.data());
-      matmulRows(*h, blk.shortcut, 0, s.Y, true, nullptr);
-      h->swap(s.Y);
-    }
+    const size_t mc = size_t(M) * C;
+    for (size_t e = 0; e < mc; ++e) P[e] = std::max(Hs[e], Hs[mc + e]);
+    reluCopy(P, RX, mc);
+    gemm(RX, M, C, C, blk.fc0, blk.fc0.in() - C, T, C, false, blk.fc0.b.data());
+    gemm(P, M, C, C, blk.shortcut, blk.shortcut.in() - C, S, C, false, nullptr);
+    std::copy(T, T + mc, U);
+    std::copy(T, T + mc, U + mc);
+    reluCopy(Hs, RX, 2 * mc);
+    gemm(RX, 2 * M, C, C, blk.fc0, 0, U, C, true, nullptr, Act::Relu);
+    std::copy(S, S + mc, Y);
+    std::copy(S, S + mc, Y + mc);
+    gemm(U, 2 * M, C, C, blk.fc1, 0, Y, C, true, blk.fc1.b.data());
+    gemm(Hs, 2 * M, C, C, blk.shortcut, 0, Y, C, true, nullptr);
+    std::swap(s.bH, s.bY);
+    std::swap(Hs, Y);
   }
   // Item 6: fc_c + decoder only for slots whose bone is inside its own box.
-  std::vector<int32_t>& slotRow = s.slotRow;
+  std::vector<int32_t>& slotRow = s.slotRow;  // stacked row of the slot's point; pair row m = row % M
   slotRow.clear();
   for (int m = 0; m < M; ++m) {
     const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];
     const int c = s.pairId[size_t(m)];
-    if ((in >> net.pairs[size_t(c)][0]) & 1) slotRow.push_back(2 * m);
-    if ((in >> net.pairs[size_t(c)][1]) & 1) slotRow.push_back(2 * m + 1);
+    if ((in >> net.pairs[size_t(c)][0]) & 1) slotRow.push_back(m);
+    if ((in >> net.pairs[size_t(c)][1]) & 1) slotRow.push_back(M + m);
   }
   const int K = int(slotRow.size());
-  s.Z.resize(K, s.Ha.cols());
-  for (int r = 0; r < K; ++r) {
-    const int m = slotRow[size_t(r)] >> 1;
-    s.Z.row(r) = (slotRow[size_t(r)] & 1 ? s.Hb.row(m) : s.Ha.row(m)).cwiseMax(0.f);
-  }
-  dense(net.local.fcC, s.Z, s.Y);
+  const auto& d = net.dec;
+  const int D0 = d[0].out(), D1 = d[1].out(), D2 = d[2].out(), D3 = d[3].out(), Cc = net.local.fcC.out();
+  float* Z = grow(s.bZ, size_t(K) * C);
+  for (int r = 0; r < K; ++r) reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
+  // feat (K x Cc) is written straight into the right half of the skip layer's input.
+  const int W2in = D1 + Cc;
+  float* Dcat = grow(s.bD2, size_t(K) * W2in);
+  float* Da = grow(s.bD0, size_t(K) * std::max(D0, D3));
+  float* Db = grow(s.bD1, size_t(K) * std::max(D1, D2));
+  gemm(Z, K, C, C, net.local.fcC, 0, Dcat + D1, W2in, false, net.local.fcC.b.data());
+  gemm(Dcat + D1, K, Cc, W2in, d[0], 0, Da, D0, false, d[0].b.data(), Act::Softplus100);
+  gemm(Da, K, D0, D0, d[1], 0, Dcat, W2in, false, d[1].b.data(), Act::Softplus100);
+  for (size_t e = 0; e < size_t(K) * W2in; ++e) Dcat[e] *= kInvSqrt2;
+  gemm(Dcat, K, W2in, W2in, d[2], 0, Db, D2, false, d[2].b.data(), Act::Softplus100);
+  gemm(Db, K, D2, D2, d[3], 0, Da, D3, false, d[3].b.data(), Act::Softplus100);
   std::vector<float>& f = s.f;
-  decode(net.dec, s.Y, s.D0, s.D1, s.D2, s.D3, f);
+  f.resize(size_t(K));
+  Eigen::Map<Eigen::VectorXf>(f.data(), K) =
+      (Eigen::Map<const RowMat>(Da, K, D3) * d[4].Wt).col(0).array() + d[4].b[0];
   s.val.assign(size_t(N) * 30, 0.f);
   s.sval.assign(size_t(N) * 30, 0.f);
   for (int r = 0; r < K; ++r) {
-    const int m = slotRow[size_t(r)] >> 1, slot = slotRow[size_t(r)] & 1;
+    const int row = slotRow[size_t(r)], m = row % M, slot = row >= M ? 1 : 0;
     const size_t o = size_t(s.pairPoint[size_t(m)]) * 30 + size_t(2 * s.pairId[size_t(m)] + slot);
     s.val[o] = sigmoid(-f[size_t(r)]);
     s.sval[o] = sigmoid(-net.softBeta * f[size_t(r)]);
@@ -222,7 +257,6 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     double macs = double(R) * (3 * h + h * c + c * c + h * c);
     // Blocks 1, 3, 4: the pooled halves of fc_0 and the shortcut once per pair, then both points.
     macs += 3.0 * (double(M) * (2 * c * c) + 2.0 * M * (3 * c * c));
-    const auto& d = net.dec;
     macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
                                         d[3].in() * d[3].out() + d[4].in() * d[4].out()));
     stats->macs += macs;

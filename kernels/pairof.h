@@ -64,7 +64,7 @@ struct PairOFScratch {
   std::vector<float> q;          // per point 16 x 3
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
-  RowMat X0, T0, F0, Ha, Hb, P, R, T, S, U, Y, Z, D0, D1, D2, D3;
+  std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;  // layer buffers (only grow)
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
   std::vector<float> f;          // decoder output per slot
