@@ -67,6 +67,7 @@ hvr::client::RemoteRender toRemote(const RenderArgs& a) {
   r.camera = a.camera;
   r.out = a.out;
   r.sampling = a.sampling;
+  r.precision = a.precision;
   r.appearance = a.appearance;
   r.encoding = a.encoding;
   r.size = a.size;
@@ -403,7 +404,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
         p.sampling = mode;
         NeuralFrame fr = renderNeural(av, fs, p);
         const auto& st = fr.stats;
-        const bool bf = st.gemm.find("bf16") != std::string::npos;
+        const bool bf = st.gemm.find(" bf16 ") != std::string::npos;  // "onednn bf16 <isa>"
         peakNow = bf ? pbf16 : pf32;
         raysNow = st.validRays;
         const char* mname = mode == Sampling::Reference ? "reference" : "fast";
@@ -519,7 +520,7 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"mesh", "neural"}));
   render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh");
   render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural");
-  render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (bone-box intervals)");
+  render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (calibrated proxy shell, coarse-then-refine)");
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
   render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
   render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
@@ -609,6 +610,7 @@ int main(int argc, char** argv) {
   seq->add_option("--camera", sa.camera, "camera JSON for every frame (default: automatic framing)");
   seq->add_option("--out-dir", seqOut, "output folder (frame_NNNNNN.exr)");
   seq->add_option("--sampling", sa.sampling, "reference or fast");
+  seq->add_option("--precision", sa.precision, "GEMM precision: f32, bf16 or auto");
   seq->add_option("--size", sa.size, "automatic framing side");
   seq->add_option("--seed", sa.seed, "part sample seed");
   seq->add_option("--encoding", sa.encoding, "piz, zip, none, dwaa or png");
@@ -622,6 +624,7 @@ int main(int argc, char** argv) {
   live->add_option("--camera", la.camera, "camera JSON");
   live->add_option("--out-dir", liveOut, "output folder (pose_NNNNNN.exr)");
   live->add_option("--sampling", la.sampling, "reference or fast");
+  live->add_option("--precision", la.precision, "GEMM precision: f32, bf16 or auto");
   live->add_option("--size", la.size, "automatic framing side");
   live->add_option("--deadline", la.deadline, "seconds for the whole stream");
 

@@ -97,6 +97,11 @@ pb::RenderOptions makeOptions(const RemoteRender& r) {
   pb::RenderOptions o;
   if (r.sampling != "reference" && r.sampling != "fast") fail("--sampling is '", r.sampling, "', expected reference or fast");
   o.set_sampling(r.sampling == "fast" ? pb::SAMPLING_FAST : pb::SAMPLING_REFERENCE);
+  if (r.precision == "auto") o.set_precision(pb::PRECISION_AUTO);
+  else if (r.precision == "f32") o.set_precision(pb::PRECISION_F32);
+  else if (r.precision == "bf16") o.set_precision(pb::PRECISION_BF16);
+  else fail("--precision is '", r.precision, "', expected f32, bf16 or auto");
+  if (r.sampling == "reference" && r.precision == "bf16") fail("--precision bf16 needs --sampling fast (reference sampling always runs f32)");
   o.set_samples(uint32_t(r.samples));
   o.set_seed(r.seed);
   if (!r.appearance.empty()) o.set_appearance_id(r.appearance);
@@ -444,6 +449,10 @@ int runBatch(const BatchOptions& o) {
   if (apps.empty()) apps.push_back(nlohmann::json::object());
   const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
   const std::string sampling = job.value("sampling", std::string("reference"));
+  const std::string precision = job.value("precision", std::string("auto"));
+  PrecisionRequest precisionReq{};
+  if (!parsePrecision(precision, &precisionReq)) fail(o.job, ": \"precision\" is '", precision, "', expected f32, bf16 or auto");
+  if (sampling != "fast" && precisionReq == PrecisionRequest::BF16) fail(o.job, ": \"precision\": \"bf16\" needs \"sampling\": \"fast\"");
   const int size = job.value("size", 256), samples = job.value("samples", 0);
   const uint64_t seed = job.value("seed", uint64_t(0));
   // Shard.
@@ -513,6 +522,7 @@ int runBatch(const BatchOptions& o) {
     const JobFrame& f = todo[k];
     RemoteRender rr;
     rr.sampling = sampling;
+    rr.precision = precision;
     rr.samples = samples;
     rr.seed = seed;
     rr.size = size;
@@ -565,6 +575,7 @@ int runBatch(const BatchOptions& o) {
       auto fs = cache->get(*local, in);
       NeuralRenderParams np;
       np.sampling = sampling == "fast" ? Sampling::Fast : Sampling::Reference;
+      np.precision = precisionReq;
       if (samples) np.fastSamples = samples;
       if (it.camera) {
         np.cam.K = it.K;

@@ -10,7 +10,7 @@
 namespace hvr::client {
 
 struct RemoteRender {
-  std::string server, avatar, pose, camera, out, sampling = "reference", appearance, encoding = "piz";
+  std::string server, avatar, pose, camera, out, sampling = "reference", appearance, encoding = "piz", precision = "auto";
   int size = 256, samples = 0;
   float distance = 0.5f, lightScale = 1.f;
   uint64_t seed = 0;

@@ -178,6 +178,16 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   if (o.samples() != 0 && (o.samples() < 2 || o.samples() > 1024))
     return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.samples", o.samples(), 2, 1024));
   if (o.samples()) np.fastSamples = int(o.samples());
+  switch (o.precision()) {
+    case pb::PRECISION_AUTO: np.precision = PrecisionRequest::Auto; break;
+    case pb::PRECISION_F32: np.precision = PrecisionRequest::F32; break;
+    case pb::PRECISION_BF16: np.precision = PrecisionRequest::BF16; break;
+    default:
+      return Status(StatusCode::INVALID_ARGUMENT, "options.precision is " + std::to_string(int(o.precision())) +
+                                                      ", expected PRECISION_AUTO (0), PRECISION_F32 (1) or PRECISION_BF16 (2)");
+  }
+  if (np.sampling == Sampling::Reference && np.precision == PrecisionRequest::BF16)
+    return Status(StatusCode::INVALID_ARGUMENT, "options.precision is PRECISION_BF16 but reference sampling always runs f32; use SAMPLING_FAST or PRECISION_AUTO");
   np.perBoneOccupancy = o.bone_occupancy();
   if (o.has_edit()) {
     std::string e = api::validateEdit(o.edit(), "options.edit");

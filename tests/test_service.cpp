@@ -1,6 +1,8 @@
 // In-process tests of hvr-server's service: every RPC and error code, deadline, cancellation,
 // admission, a > 4 MiB frame in chunks, reload of a broken avatar file.
 #include <gtest/gtest.h>
+
+#include "kernels/gemm.h"
 #include <grpcpp/grpcpp.h>
 
 #include <filesystem>
@@ -155,6 +157,23 @@ TEST(Service, ListGetAndRenderMatchesInProcess) {
   EXPECT_EQ(render(s, q).frames.at(0), r.frames[0]);
 }
 
+// options.precision reaches the renderer and the EXR header says what ran; f32 fast frames are the bytes
+// of the in-process renderer at f32.
+TEST(Service, PrecisionOptionSelectsTheGemms) {
+  Server s({});
+  for (pb::Precision pr : {pb::PRECISION_F32, pb::PRECISION_BF16, pb::PRECISION_AUTO}) {
+    auto q = request(24);
+    q.mutable_options()->set_sampling(pb::SAMPLING_FAST);
+    q.mutable_options()->set_precision(pr);
+    Got g = render(s, q);
+    ASSERT_TRUE(g.status.ok()) << g.status.error_message();
+    ASSERT_EQ(g.frames.size(), 1u);
+    const std::string gemm = decode(g.frames[0]).attributes.at("hvr/gemm");
+    const bool bf = kern::nativeBf16() && pr != pb::PRECISION_F32;
+    EXPECT_EQ(gemm.find(" bf16 ") != std::string::npos, bf) << gemm << " precision " << int(pr);  // "onednn bf16 <isa>"
+  }
+}
+
 TEST(Service, InvalidArgumentsNameTheField) {
   server::ServerOptions o;
   o.maxImageSide = 512;
@@ -181,6 +200,12 @@ TEST(Service, InvalidArgumentsNameTheField) {
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.camera.width/height are 0x10");
   cam->set_width(4000); cam->set_height(4000);
   expectCode(render(s, q).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "larger than the server's max image side 512");
+  q = request();
+  q.mutable_options()->set_precision(pb::Precision(99));
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.precision is 99");
+  q = request();
+  q.mutable_options()->set_precision(pb::PRECISION_BF16);  // reference sampling
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "reference sampling always runs f32");
   q = request();
   q.set_avatar("ghost");
   expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "avatar 'ghost' not found");
