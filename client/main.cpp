@@ -618,6 +618,8 @@ int main(int argc, char** argv) {
 
   RenderArgs la;
   std::string liveOut = "out/live";
+  double liveRate = 0;
+  int livePreview = 0;
   auto* live = app.add_subcommand("live", "stream poses (JSON lines on stdin) to hvr-server (RenderLive); newest pose wins");
   live->add_option("--server", la.server, "HOST:PORT")->required();
   live->add_option("--avatar", la.avatar, "server avatar name")->required();
@@ -625,6 +627,9 @@ int main(int argc, char** argv) {
   live->add_option("--out-dir", liveOut, "output folder (pose_NNNNNN.exr)");
   live->add_option("--sampling", la.sampling, "reference or fast");
   live->add_option("--precision", la.precision, "GEMM precision: f32, bf16 or auto");
+  live->add_option("--rate", liveRate, "send the stdin poses at this many per second (0 = as they come)")->check(CLI::Range(0.0, 1000.0));
+  live->add_option("--preview", livePreview, "progressive: each new pose first at 1/N of the resolution, then full unless a newer pose came (0 = off)")
+      ->check(CLI::Range(0, 8));
   live->add_option("--size", la.size, "automatic framing side");
   live->add_option("--deadline", la.deadline, "seconds for the whole stream");
 
@@ -676,7 +681,12 @@ int main(int argc, char** argv) {
       return hvr::client::remoteRender(toRemote(ra));
     }
     if (*seq) return hvr::client::remoteSequence(toRemote(sa), seqPoses, seqOut);
-    if (*live) return hvr::client::remoteLive(toRemote(la), liveOut);
+    if (*live) {
+      auto r = toRemote(la);
+      r.rate = liveRate;
+      r.preview = livePreview;
+      return hvr::client::remoteLive(r, liveOut);
+    }
     if (*appc) {
       if ((appVerb == "get" || appVerb == "delete") && appId.empty()) hvr::fail("appearance ", appVerb, " needs an id");
       if (appVerb == "create" && aa.avatar.empty()) hvr::fail("appearance create needs --avatar");

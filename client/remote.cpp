@@ -274,11 +274,14 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
   auto rw = stub->RenderLive(&ctx);
   std::filesystem::create_directories(outDir);
   const pb::RenderOptions opts = makeOptions(r);
+  const auto tStart = Clock::now();
   std::thread writer([&] {
     std::string line;
     uint64_t id = 0;
     while (std::getline(std::cin, line)) {
       if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      if (r.rate > 0)  // pace the poses as a tracker would deliver them
+        std::this_thread::sleep_until(tStart + std::chrono::microseconds(int64_t(1e6 * double(id) / r.rate)));
       pb::LiveRequest q;
       q.set_pose_id(id);
       try {
@@ -291,26 +294,46 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
       if (id == 0) {
         q.mutable_render()->set_avatar(r.avatar);
         *q.mutable_render()->mutable_options() = opts;
+        q.set_preview_scale(uint32_t(r.preview));
       }
       ++id;
       if (!rw->Write(q)) break;
     }
     rw->WritesDone();
   });
-  size_t n = 0, skipped = 0;
+  size_t n = 0, skipped = 0, previews = 0, firsts = 0;
+  double renderSum = 0;
+  uint64_t lastPose = ~uint64_t(0);
+  auto tFirst = tStart, tLast = tStart, tLastFirst = tStart;
   receive(rw.get(), [&](Received& f) {
+    const auto now = Clock::now();
+    if (n == 0) tFirst = now;
+    tLast = now;
+    renderSum += f.header.render_ms() + f.header.frame_state_ms();
+    if (f.header.pose_id() != lastPose) {  // the first frame of a new pose (its preview, or the full frame)
+      ++firsts;
+      tLastFirst = now;
+      lastPose = f.header.pose_id();
+    }
     char name[64];
-    std::snprintf(name, sizeof name, "pose_%06llu.exr", (unsigned long long)f.header.pose_id());
+    std::snprintf(name, sizeof name, f.header.preview() ? "pose_%06llu.preview.exr" : "pose_%06llu.exr", (unsigned long long)f.header.pose_id());
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
     ++n;
+    previews += f.header.preview();
     skipped += size_t(f.header.skipped_pose_ids_size());
-    std::printf("hvr live: pose %llu -> %s/%s (%.0f ms, %d skipped before it)\n", (unsigned long long)f.header.pose_id(), outDir.c_str(), name,
-                f.header.render_ms(), f.header.skipped_pose_ids_size());
+    std::printf("hvr live: pose %llu%s -> %s/%s (%ux%u, %.0f ms, %d skipped before it)\n", (unsigned long long)f.header.pose_id(),
+                f.header.preview() ? " preview" : "", outDir.c_str(), name, f.header.width(), f.header.height(), f.header.render_ms(),
+                f.header.skipped_pose_ids_size());
     std::fflush(stdout);
   });
   writer.join();
   check(rw->Finish(), "RenderLive");
-  std::printf("hvr live: %zu frames, %zu poses skipped (newest pose wins)\n", n, skipped);
+  const double span = std::chrono::duration<double>(tLast - tFirst).count();
+  const double spanFirst = std::chrono::duration<double>(tLastFirst - tFirst).count();
+  std::printf("hvr live: %zu frames (%zu previews), %zu poses skipped (newest pose wins); %.2f frames/s and %.2f new poses shown/s "
+              "between the first and the last frame; %.1f ms server time per frame\n",
+              n, previews, skipped, n > 1 && span > 0 ? double(n - 1) / span : 0.0, firsts > 1 && spanFirst > 0 ? double(firsts - 1) / spanFirst : 0.0,
+              n ? renderSum / double(n) : 0.0);
   return 0;
 }
 

@@ -18,6 +18,8 @@ struct RemoteRender {
   bool albedoClamp = false, boneOccupancy = false, half = false;
   std::vector<std::string> layers;
   double deadline = 300;
+  double rate = 0;  // hvr live: poses per second read from stdin (0 = as they come)
+  int preview = 0;  // hvr live: progressive frames, the first at 1/preview of the resolution (0 = off)
 };
 
 int remoteRender(const RemoteRender& r);

@@ -24,12 +24,24 @@ inline RTCRayHit makeRayHit(const Vec3f& o, const Vec3f& d, float tnear, float t
   return rh;
 }
 
+// One Embree device for the process (creating one costs ~10 ms: CPU detection, allocator, threads), with
+// the default configuration: "threads=N" would cap the whole process's TBB.
+inline RTCDevice sharedEmbreeDevice() {
+  static RTCDevice d = [] {
+    RTCDevice dev = rtcNewDevice("");
+    if (!dev) fail("Embree: cannot create a device (error ", int(rtcGetDeviceError(nullptr)), ")");
+    return dev;
+  }();
+  return d;
+}
+
 class EmbreeMesh {
  public:
-  EmbreeMesh(const MatX3f& V, const MatX3i& F, const char* config = "threads=0") {
-    device_ = rtcNewDevice(config);
-    if (!device_) fail("Embree: cannot create a device (error ", int(rtcGetDeviceError(nullptr)), ")");
+  EmbreeMesh(const MatX3f& V, const MatX3i& F) {
+    device_ = sharedEmbreeDevice();
+    rtcRetainDevice(device_);
     scene_ = rtcNewScene(device_);
+    rtcSetSceneBuildQuality(scene_, RTC_BUILD_QUALITY_LOW);  // Morton build: a per-frame scene traced by a few thousand rays
     RTCGeometry g = rtcNewGeometry(device_, RTC_GEOMETRY_TYPE_TRIANGLE);
     float* vb = static_cast<float*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), size_t(V.rows())));
     unsigned* ib = static_cast<unsigned*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), size_t(F.rows())));

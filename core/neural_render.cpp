@@ -198,7 +198,11 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   const Mat3f Kinv = cam.K.inverse();
   const Vec3f origin = -cam.R.transpose() * cam.T;
   const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
-  const int tilesX = (W + p.tile - 1) / p.tile, tilesY = (H + p.tile - 1) / p.tile, nTiles = tilesX * tilesY;
+  // Small frames (live previews) get smaller tiles so that threads have work: at least 16 tiles, of 8..p.tile
+  // pixels. The tiling depends on the image size only (never on the thread count: same request, same bytes).
+  int tileSide = std::max(1, p.tile);
+  while (tileSide > 8 && ((W + tileSide - 1) / tileSide) * ((H + tileSide - 1) / tileSide) < 16) tileSide /= 2;
+  const int tilesX = (W + tileSide - 1) / tileSide, tilesY = (H + tileSide - 1) / tileSide, nTiles = tilesX * tilesY;
   std::vector<std::vector<Shaded>> tileShaded(static_cast<size_t>(nTiles));
   std::vector<std::vector<SampleRecord>> tileRecords(p.samples ? static_cast<size_t>(nTiles) : 0);
   std::vector<float> alphaBuf(size_t(W) * H, 0.f), depthBuf(size_t(W) * H, 0.f);
@@ -226,8 +230,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       auto t0 = Clock::now();
       // Rays and intervals.
       std::vector<RayState> rays;
-      for (int v = ty * p.tile; v < std::min(H, (ty + 1) * p.tile); ++v)
-        for (int u = tx * p.tile; u < std::min(W, (tx + 1) * p.tile); ++u) {
+      for (int v = ty * tileSide; v < std::min(H, (ty + 1) * tileSide); ++v)
+        for (int u = tx * tileSide; u < std::min(W, (tx + 1) * tileSide); ++u) {
           const Eigen::Vector3d dc = Kinv.cast<double>() * Eigen::Vector3d(u, v, 1.0);
           RayState r;
           r.pixel = v * W + u;
@@ -495,7 +499,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   t0 = Clock::now();
   std::vector<float> nrm(3 * np, 0.f);
   {
-    const EmbreeMesh mesh(fs.posed, fs.sealedFaces, "");  // "threads=N" would cap the whole process's TBB
+    const EmbreeMesh mesh(fs.posed, fs.sealedFaces);
     const RTCScene scene = mesh.scene();
     tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
       RTCIntersectContext ctx;

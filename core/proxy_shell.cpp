@@ -50,7 +50,7 @@ ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
     const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
     faceN_.row(f) = orientation * (bi - ai).cross(ci - ai).transpose();
   }
-  mesh_ = std::make_unique<EmbreeMesh>(Vi, F, "");  // "threads=N" would cap the whole process's TBB
+  mesh_ = std::make_unique<EmbreeMesh>(Vi, F);
 }
 
 ProxyShell::~ProxyShell() = default;

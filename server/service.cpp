@@ -434,6 +434,9 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
   const pb::RenderRequest base = first.render();
   auto av = reg_->get(base.avatar());
   if (!av) return Status(StatusCode::NOT_FOUND, "avatar '" + base.avatar() + "' not found");
+  const uint32_t previewScale = first.preview_scale();
+  if (previewScale > 8)
+    return Status(StatusCode::INVALID_ARGUMENT, fmtRange("preview_scale", previewScale, 0, 8));
   std::unique_ptr<Admission> adm;
   if (Status s = admit(&adm); !s.ok()) return s;
   // Reader: keeps only the newest pose; the ids it overwrote are reported as skipped.
@@ -475,6 +478,37 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
     if (!s.ok()) { result = s; break; }
     pb::FrameHeader h;
     std::vector<uint8_t> bytes;
+    if (previewScale > 1) {
+      // The cheap frame first (the pose's frame state is cached for the full one).
+      ResolvedFrame pv = rf;
+      const int ps = int(previewScale);
+      if (pv.autoFrame) pv.size = std::max(8, (pv.size + ps - 1) / ps);
+      else {
+        NeuralCamera& c = pv.params.cam;
+        c.K(0, 0) /= float(ps);
+        c.K(1, 1) /= float(ps);
+        c.K(0, 2) = (c.K(0, 2) + 0.5f) / float(ps) - 0.5f;  // pixel centres stay on the same rays
+        c.K(1, 2) = (c.K(1, 2) + 0.5f) / float(ps) - 0.5f;
+        c.width = std::max(1, (c.width + ps - 1) / ps);
+        c.height = std::max(1, (c.height + ps - 1) / ps);
+      }
+      s = renderFrame(ctx, *av, pv, base.options(), index++, &h, &bytes);
+      if (!s.ok()) { result = s; break; }
+      h.set_pose_id(cur.pose_id());
+      h.set_preview(true);
+      for (uint64_t id : sk) h.add_skipped_pose_ids(id);
+      samples += h.samples();
+      if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) { result = Status(StatusCode::CANCELLED, "client went away"); break; }
+      sk.clear();
+      bool newer = false;
+      {
+        std::lock_guard<std::mutex> lock(mu);
+        newer = have;
+      }
+      if (newer) continue;  // the newest pose's preview comes before this one's full frame
+      h.Clear();
+      bytes.clear();
+    }
     s = renderFrame(ctx, *av, rf, base.options(), index++, &h, &bytes);
     if (!s.ok()) { result = s; break; }
     h.set_pose_id(cur.pose_id());

@@ -390,3 +390,42 @@ TEST(Service, LiveNewestPoseWins) {
   EXPECT_EQ(g.headers.back().pose_id(), uint64_t(100 + n - 1)) << "the newest pose is always rendered";
   EXPECT_LT(g.headers.size(), size_t(n)) << "the client outran the server, so some poses were skipped";
 }
+
+// Progressive live frames: a pose's preview comes first, at 1/preview_scale of the size with the camera
+// scaled to it (explicit cameras keep their pixel centres), then its full frame once no newer pose
+// is waiting; the full frame is the bytes of a plain Render. preview_scale above 8 is refused.
+TEST(Service, LivePreviewThenFullFrame) {
+  Server s({});
+  auto q0 = request(32);
+  auto* cam = q0.mutable_frame()->mutable_camera();
+  cam->set_fx(60); cam->set_fy(60); cam->set_cx(15.5f); cam->set_cy(15.5f); cam->set_width(32); cam->set_height(32);
+  for (float v : {0.f, 0.f, 0.5f}) cam->add_translation(v);
+  grpc::ClientContext ctx;
+  auto rw = s.stub->RenderLive(&ctx);
+  pb::LiveRequest q;
+  q.set_pose_id(7);
+  q.set_preview_scale(4);
+  *q.mutable_render() = q0;
+  ASSERT_TRUE(rw->Write(q));
+  rw->WritesDone();
+  Got g = drain(rw);
+  ASSERT_TRUE(g.status.ok()) << g.status.error_message();
+  ASSERT_EQ(g.headers.size(), 2u);
+  EXPECT_TRUE(g.headers[0].preview());
+  EXPECT_EQ(g.headers[0].width(), 8u);
+  EXPECT_EQ(g.headers[0].height(), 8u);
+  EXPECT_FALSE(g.headers[1].preview());
+  EXPECT_EQ(g.headers[1].width(), 32u);
+  EXPECT_EQ(g.headers[1].pose_id(), 7u);
+  Got plain = render(s, q0);
+  ASSERT_TRUE(plain.status.ok());
+  EXPECT_EQ(decode(g.frames[1]).channels.size(), decode(plain.frames[0]).channels.size());
+  const Image a = decode(g.frames[1]), b = decode(plain.frames[0]);
+  for (size_t c = 0; c < a.channels.size(); ++c) EXPECT_EQ(a.channels[c].data, b.channels[c].data) << a.channels[c].name;
+  grpc::ClientContext ctx2;
+  auto rw2 = s.stub->RenderLive(&ctx2);
+  q.set_preview_scale(9);
+  ASSERT_TRUE(rw2->Write(q));
+  rw2->WritesDone();
+  expectCode(drain(rw2).status, grpc::StatusCode::INVALID_ARGUMENT, "preview_scale is 9");
+}
