@@ -580,6 +580,7 @@ int main(int argc, char** argv) {
   hdCmd->add_option("--levels", hdLevels, "subdivision levels")->check(CLI::Range(0, 3));
 
   std::string offIn, offOut, offPairof, offLbs, offHand, offConfig;
+  bool offCalibrate = false;
   std::vector<std::string> offSet;
   auto* impOff = imp->add_subcommand("official", "checkpoints of the original PyTorch code (latest.tar, pairof.ckpt, lbs_weights.pth)");
   impOff->add_option("input", offIn, "latest.tar (the trainer's checkpoint)");
@@ -589,6 +590,7 @@ int main(int argc, char** argv) {
   impOff->add_option("-o,--out", offOut, "output file")->required();
   impOff->add_option("--set", offSet, "metadata override KEY=VALUE (sigma, soft_beta, bbox_padding, scale, pose_offset, ...)");
   impOff->add_option("--config", offConfig, "JSON object of metadata overrides");
+  impOff->add_flag("--calibrate", offCalibrate, "then run hvr calibrate on the imported avatar (fast sampling's shell margins)");
 
   std::string manoIn, manoOut, manoName, manoTips;
   bool manoHd = false;
@@ -780,6 +782,12 @@ int main(int argc, char** argv) {
       auto f = hvr::importOfficialAvatar(offIn, ov);
       hvr::writeSafetensors(offOut, f);
       std::printf("hvr import official: %s -> %s (%zu tensors, name %s)\n", offIn.c_str(), offOut.c_str(), f.tensors.size(), f.meta("name").c_str());
+      if (offCalibrate) {
+        CalibrateArgs c;
+        c.avatar = offOut;
+        return runCalibrate(c);
+      }
+      std::printf("  fast sampling needs its shell margins: hvr calibrate %s (or import with --calibrate)\n", offOut.c_str());
       return 0;
     }
     if (*impMano) {

@@ -95,10 +95,13 @@ check(r.returncode == 0 and shaded and int(shaded.group(1)) > 0 and finite,
 # 4. The one documented command on the same folder (tiny settings), stages and resume markers included.
 outdir = os.path.join(tmp, "fit")
 cmd = ["/usr/bin/python3", os.path.join(src, "tools/train/fit.py"), root, "--base", base, "-o", outdir, "--pairof-steps", "20",
-       "--pairof-pool", "16", "--steps", "10", "--frames", "1", "--patch", "16", "--size", "32"]
+       "--pairof-pool", "16", "--steps", "10", "--frames", "1", "--patch", "16", "--size", "32",
+       "--calibrate-poses", "2", "--calibrate-probes", "300"]
 out1 = sh(*cmd)
 out2 = sh(*cmd)  # everything exists: no stage runs again
 check(os.path.exists(os.path.join(outdir, "avatar.safetensors")) and "stage wall times" in out1 and "+ " not in out2,
       "tools/train/fit.py runs all stages once and skips finished stages on a rerun")
+info = sh(hvr, "info", os.path.join(outdir, "avatar.safetensors"))
+check("fast sampling: calibrated proxy shell" in info, "the trained avatar leaves fit.py calibrated for fast sampling (hvr info)")
 print("PASS" if ok else "FAILED")
 sys.exit(0 if ok else 1)

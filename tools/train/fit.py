@@ -12,6 +12,7 @@ Stages (each skipped when its output exists, and the two training stages resume 
   2. OUTDIR/geometry.avatar.safetensors PairOF pre-trained on the training poses' posed meshes
   3. OUTDIR/cache/                      hvr prepare: 256x256 crops + shaded samples of that geometry
   4. OUTDIR/avatar.safetensors          SELF (albedo x illumination) fitted to the training frames
+  5. (same file)                        hvr calibrate: the fast-sampling shell margins (OUTDIR/calibrated marks it)
 and the held-out split is evaluated at the end (PSNR, albedo PSNR and illumination correlation when
 ground truth exists). The result renders with `hvr render --avatar OUTDIR/avatar.safetensors`.
 """
@@ -50,6 +51,8 @@ def main():
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--every", type=int, default=1, help="use every n-th annotated frame")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--calibrate-poses", type=int, default=24, help="hvr calibrate --poses")
+    ap.add_argument("--calibrate-probes", type=int, default=3000, help="hvr calibrate --probes (vertices per pose)")
     args = ap.parse_args()
     hvr = hvr_binary()
     os.makedirs(args.out, exist_ok=True)
@@ -96,6 +99,12 @@ def main():
             cmd += ["--threads", str(args.threads)]
         run(cmd)
     times["fit"] = time.time() - t
+    t = time.time()
+    calibrated = os.path.join(args.out, "calibrated")
+    if not os.path.exists(calibrated):
+        run([hvr, "calibrate", final, "--poses", str(args.calibrate_poses), "--probes", str(args.calibrate_probes)])
+        open(calibrated, "w").close()
+    times["calibrate"] = time.time() - t
     print("stage wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
     print(f"avatar: {final}")
 
