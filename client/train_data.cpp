@@ -208,6 +208,8 @@ bool TrainDataCommands::run(int* rc) {
         p.sampling = Sampling::Fast;
         p.fastSamples = avatar.cfg.nRaySamples;
         p.useShell = false;
+        p.coarseStride = 1;                    // every grid sample (coarse-then-refine is an approximation)
+        p.fastShadeThreshold = shadeThreshold_;
         p.precision = PrecisionRequest::F32;
         const NeuralFrame nf = renderNeural(avatar, st, p);
         const int64_t M = int64_t(rec.size());

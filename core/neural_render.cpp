@@ -210,7 +210,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   std::vector<float> boneOcc(p.perBoneOccupancy ? size_t(W) * H * 16 : 0, 0.f);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
-  const float shadeEps = p.shadeThreshold;
+  const float shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
   const float termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
   // Fast mode with calibrated margins: the proxy inflated by them bounds every ray's samples.
   std::unique_ptr<ProxyShell> shell;

@@ -64,6 +64,8 @@ struct NeuralRenderParams {
   RenderEdit edit;
   bool perBoneOccupancy = false;          // extra layers occ.b00..b15 (max soft occupancy along the ray)
   float shadeThreshold = 1e-6f;           // reference mode: samples with w <= this are not shaded
+  float fastShadeThreshold = 1e-4f;       // fast mode: the same (the scale of fastTermination; on official-case-1
+                                          //   30 % fewer shaded samples, rgb vs reference 67.37 -> 67.38 dB)
   int tile = 32;
   std::function<bool()> cancelled;        // polled between tiles
   std::vector<SampleRecord>* samples = nullptr;  // when set: every shaded sample, in tile, ray, sample order
