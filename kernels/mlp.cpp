@@ -61,7 +61,9 @@ inline __m256 softplus100x8(__m256 x) {
   return _mm256_blendv_ps(soft, x, _mm256_cmp_ps(x, _mm256_set1_ps(0.2f), _CMP_GT_OQ));
 }
 #define HVR_SOFTPLUS_AVX512 1
-// The same arithmetic 16 lanes wide (bit-identical per lane: the same FMA sequence and roundings).
+// The same arithmetic 16 lanes wide, except the quotient e / (e + 2): a reciprocal estimate refined by
+// one Newton step instead of a division (within an ulp; results can differ from the AVX2 lanes in the
+// last bits, the same request on the same ISA path still gives the same bytes).
 // (GCC 12 warns about the intrinsics' own _mm512_undefined_* placeholders at -O3: a known false positive.)
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
@@ -78,7 +80,12 @@ __attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
     p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, one));
     const __m512i e2n = _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvtps_epi32(nn), _mm512_set1_epi32(127)), 23);
     const __m512 e = _mm512_mul_ps(p, _mm512_castsi512_ps(e2n));
-    const __m512 sv = _mm512_div_ps(e, _mm512_add_ps(e, _mm512_set1_ps(2.f)));
+    // e / (e + 2) by a reciprocal estimate and one Newton step (vdivps is the slowest instruction here):
+    // 14-bit estimate -> ~27 bits, within an ulp of the quotient.
+    const __m512 den = _mm512_add_ps(e, _mm512_set1_ps(2.f));
+    __m512 rc = _mm512_rcp14_ps(den);
+    rc = _mm512_mul_ps(rc, _mm512_fnmadd_ps(den, rc, _mm512_set1_ps(2.f)));
+    const __m512 sv = _mm512_mul_ps(e, rc);
     const __m512 s2 = _mm512_mul_ps(sv, sv);
     __m512 q = _mm512_set1_ps(kAtanhC[0]);
     for (int k = 1; k < 8; ++k) q = _mm512_fmadd_ps(q, s2, _mm512_set1_ps(kAtanhC[k]));
@@ -89,6 +96,11 @@ __attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
 }
 __attribute__((target("avx512f"))) void softplus100Avx512(float* x, int64_t n) {
   int64_t i = 0;
+  for (; i + 32 <= n; i += 32) {  // two independent vectors per step: the polynomial chains overlap
+    const __m512 a = softplus100x16(_mm512_loadu_ps(x + i)), b = softplus100x16(_mm512_loadu_ps(x + i + 16));
+    _mm512_storeu_ps(x + i, a);
+    _mm512_storeu_ps(x + i + 16, b);
+  }
   for (; i + 16 <= n; i += 16) _mm512_storeu_ps(x + i, softplus100x16(_mm512_loadu_ps(x + i)));
   if (i < n) {
     const __mmask16 m = __mmask16((1u << (n - i)) - 1);
