@@ -117,6 +117,79 @@ bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, floa
   return true;
 }
 
+// Camera-space normals of the sealed posed proxy (Embree, one ray per pixel with alpha > 0; 0 elsewhere).
+std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, const Vec3f& Th, const std::vector<float>& alpha) {
+  const int W = cam.width;
+  const size_t np = alpha.size();
+  const Mat3f Kinv = cam.K.inverse();
+  const Vec3f origin = -cam.R.transpose() * cam.T;
+  std::vector<float> nrm(3 * np, 0.f);
+  const EmbreeMesh mesh(fs.posed, fs.sealedFaces);
+  const RTCScene scene = mesh.scene();
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    for (size_t i = r.begin(); i < r.end(); ++i) {
+      if (alpha[i] <= 0) continue;
+      const int u = int(i % size_t(W)), v = int(i / size_t(W));
+      const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
+      const Vec3f o = origin - Th;
+      RTCRayHit rh = makeRayHit(o, d, 0.f);
+      rtcIntersect1(scene, &ctx, &rh);
+      if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
+      Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
+      n.normalize();
+      if (n.dot(d) > 0) n = -n;
+      const Vec3f nc = cam.R * n;
+      for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = nc[c];
+    }
+  });
+  return nrm;
+}
+
+// The film: per-pixel buffers -> EXR layers (RGBA, albedo, illumination, depth, normals, optional
+// per-bone occupancy) and the camera attributes (metres, as the mesh preview writes them).
+void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vector<float>& nrm, const std::vector<float>* boneOcc,
+               const NeuralCamera& cam, float scale) {
+  const int W = cam.width, H = cam.height;
+  const size_t np = size_t(W) * size_t(H);
+  Image& img = fr.image;
+  img.width = W;
+  img.height = H;
+  auto layer = [&](const char* name, PixelType type, const std::vector<float>& src, int stride, int off) {
+    Channel& c = img.add(name, type);
+    for (size_t i = 0; i < np; ++i) c.data[i] = src[i * size_t(stride) + size_t(off)];
+  };
+  layer("R", PixelType::Float, fr.rgb, 3, 0);
+  layer("G", PixelType::Float, fr.rgb, 3, 1);
+  layer("B", PixelType::Float, fr.rgb, 3, 2);
+  layer("A", PixelType::Float, fr.alpha, 1, 0);
+  layer("albedo.R", PixelType::Float, fr.albedo, 3, 0);
+  layer("albedo.G", PixelType::Float, fr.albedo, 3, 1);
+  layer("albedo.B", PixelType::Float, fr.albedo, 3, 2);
+  layer("illum.Y", PixelType::Float, fr.illum, 1, 0);
+  layer("Z", PixelType::Float, depth, 1, 0);
+  layer("N.X", PixelType::Half, nrm, 3, 0);
+  layer("N.Y", PixelType::Half, nrm, 3, 1);
+  layer("N.Z", PixelType::Half, nrm, 3, 2);
+  if (boneOcc)
+    for (int k = 0; k < 16; ++k) {
+      char name[16];
+      std::snprintf(name, sizeof name, "occ.b%02d", k);
+      layer(name, PixelType::Half, *boneOcc, 16, k);
+    }
+  Camera c;  // the same worldToCamera / worldToNDC attributes as the mesh preview, in metres
+  c.fx = cam.K(0, 0);
+  c.fy = cam.K(1, 1);
+  c.cx = cam.K(0, 2);
+  c.cy = cam.K(1, 2);
+  c.width = W;
+  c.height = H;
+  c.R = cam.R;
+  c.t = cam.T / scale;
+  setCameraAttributes(c, &img);
+}
+
 }  // namespace
 
 bool parsePrecision(const std::string& s, PrecisionRequest* out) {
@@ -495,70 +568,12 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     }
   }
   st.composite.ms += msSince(t0);
-  // Normals from the proxy: the sealed posed MANO-HD mesh (Embree), camera space.
+  // Normals from the proxy (the sealed posed MANO-HD mesh), then the film.
   t0 = Clock::now();
-  std::vector<float> nrm(3 * np, 0.f);
-  {
-    const EmbreeMesh mesh(fs.posed, fs.sealedFaces);
-    const RTCScene scene = mesh.scene();
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
-      RTCIntersectContext ctx;
-      rtcInitIntersectContext(&ctx);
-      for (size_t i = r.begin(); i < r.end(); ++i) {
-        if (alphaBuf[i] <= 0) continue;
-        const int u = int(i % size_t(W)), v = int(i / size_t(W));
-        const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
-        const Vec3f o = origin - p.Th;
-        RTCRayHit rh = makeRayHit(o, d, 0.f);
-        rtcIntersect1(scene, &ctx, &rh);
-        if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
-        Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
-        n.normalize();
-        if (n.dot(d) > 0) n = -n;
-        const Vec3f nc = cam.R * n;
-        for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = nc[c];
-      }
-    });
-  }
+  const std::vector<float> nrm = proxyNormals(fs, cam, p.Th, alphaBuf);
   st.composite.ms += msSince(t0);
-  // Image layers.
+  writeFilm(fr, depthBuf, nrm, p.perBoneOccupancy ? &boneOcc : nullptr, cam, cfg.scale);
   Image& img = fr.image;
-  img.width = W;
-  img.height = H;
-  auto layer = [&](const char* name, PixelType type, const std::vector<float>& src, int stride, int off) {
-    Channel& c = img.add(name, type);
-    for (size_t i = 0; i < np; ++i) c.data[i] = src[i * size_t(stride) + size_t(off)];
-  };
-  layer("R", PixelType::Float, fr.rgb, 3, 0);
-  layer("G", PixelType::Float, fr.rgb, 3, 1);
-  layer("B", PixelType::Float, fr.rgb, 3, 2);
-  layer("A", PixelType::Float, fr.alpha, 1, 0);
-  layer("albedo.R", PixelType::Float, fr.albedo, 3, 0);
-  layer("albedo.G", PixelType::Float, fr.albedo, 3, 1);
-  layer("albedo.B", PixelType::Float, fr.albedo, 3, 2);
-  layer("illum.Y", PixelType::Float, fr.illum, 1, 0);
-  layer("Z", PixelType::Float, depthBuf, 1, 0);
-  layer("N.X", PixelType::Half, nrm, 3, 0);
-  layer("N.Y", PixelType::Half, nrm, 3, 1);
-  layer("N.Z", PixelType::Half, nrm, 3, 2);
-  if (p.perBoneOccupancy)
-    for (int k = 0; k < 16; ++k) {
-      char name[16];
-      std::snprintf(name, sizeof name, "occ.b%02d", k);
-      layer(name, PixelType::Half, boneOcc, 16, k);
-    }
-  {
-    Camera c;  // the same worldToCamera / worldToNDC attributes as the mesh preview, in metres
-    c.fx = cam.K(0, 0);
-    c.fy = cam.K(1, 1);
-    c.cx = cam.K(0, 2);
-    c.cy = cam.K(1, 2);
-    c.width = W;
-    c.height = H;
-    c.R = cam.R;
-    c.t = cam.T / cfg.scale;
-    setCameraAttributes(c, &img);
-  }
   img.attributes["hvr/gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
   img.attributes["hvr/sampling"] = p.sampling == Sampling::Fast ? (shell ? "fast (calibrated proxy shell)" : "fast (bone-box intervals)") : "reference";
   st.wallMs = msSince(tStart);
