@@ -71,7 +71,7 @@ struct PairOFScratch {
 };
 
 // pairofBatch works through its points in chunks of this many (about 6 pair rows each on a hand): the
-// batch's intermediates then fit in L2. Results do not depend on N beyond this fixed chunking.
+// batch's intermediates then fit in L2. The chunking is fixed, so the same batch gives the same bytes.
 constexpr int kChunkPoints = 96;
 
 // Evaluates N points x (frame N, 3 floats each): occ[N] (alpha), soft[N*16] (soft per-bone
