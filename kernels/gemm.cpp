@@ -42,18 +42,17 @@ void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L
     for (int64_t i = 0; i < M; ++i) softplus100InPlace(Y + i * ldy, N);
 }
 
-}  // namespace
-
-namespace {
-int isaCapLevel() {  // 0 avx2, 1 avx512, 2 avx512_bf16 and above (HVR_ISA_MAX), 3 uncapped
+// HVR_ISA_MAX, read once for oneDNN and hvr's own kernels alike: 0 avx2, 1 avx512, 2 avx512_bf16,
+// 3 amx, 4 unset (or a value not among these: no cap).
+int isaCapLevel() {
   static const int level = [] {
     const char* cap = std::getenv("HVR_ISA_MAX");
-    if (!cap) return 3;
-    const std::string v = cap;
-    return v == "avx2" ? 0 : v == "avx512" ? 1 : 2;
+    const std::string v = cap ? cap : "";
+    return v == "avx2" ? 0 : v == "avx512" ? 1 : v == "avx512_bf16" ? 2 : v == "amx" ? 3 : 4;
   }();
   return level;
 }
+
 }  // namespace
 
 bool isaAtLeastAvx512() {
@@ -90,15 +89,9 @@ struct DnnlState {
 
 DnnlState& state() {
   static DnnlState* s = [] {
-    if (const char* cap = std::getenv("HVR_ISA_MAX")) {
-      const std::string v = cap;
-      dnnl_cpu_isa_t isa = dnnl_cpu_isa_all;
-      if (v == "avx2") isa = dnnl_cpu_isa_avx2;
-      else if (v == "avx512") isa = dnnl_cpu_isa_avx512_core;
-      else if (v == "avx512_bf16") isa = dnnl_cpu_isa_avx512_core_bf16;
-      else if (v == "amx") isa = dnnl_cpu_isa_avx512_core_amx;
-      dnnl_set_max_cpu_isa(isa);
-    }
+    static const dnnl_cpu_isa_t kCap[] = {dnnl_cpu_isa_avx2, dnnl_cpu_isa_avx512_core, dnnl_cpu_isa_avx512_core_bf16,
+                                          dnnl_cpu_isa_avx512_core_amx};
+    if (isaCapLevel() < 4) dnnl_set_max_cpu_isa(kCap[isaCapLevel()]);
     auto* st = new DnnlState;
     const dnnl_cpu_isa_t e = dnnl_get_effective_cpu_isa();
     switch (e) {

@@ -476,8 +476,18 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
     ResolvedFrame rf;
     Status s = resolve(fr, base.options(), base.avatar(), *av, "render.frame", &rf);
     if (!s.ok()) { result = s; break; }
-    pb::FrameHeader h;
-    std::vector<uint8_t> bytes;
+    // Renders one frame of this pose and streams it with the pose id and the poses skipped before it.
+    auto send = [&](const ResolvedFrame& f, bool preview) -> Status {
+      pb::FrameHeader h;
+      std::vector<uint8_t> bytes;
+      if (Status e = renderFrame(ctx, *av, f, base.options(), index++, &h, &bytes); !e.ok()) return e;
+      h.set_pose_id(cur.pose_id());
+      h.set_preview(preview);
+      for (uint64_t id : sk) h.add_skipped_pose_ids(id);
+      samples += h.samples();
+      if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) return Status(StatusCode::CANCELLED, "client went away");
+      return Status::OK;
+    };
     if (previewScale > 1) {
       // The cheap frame first (the pose's frame state is cached for the full one).
       ResolvedFrame pv = rf;
@@ -492,29 +502,16 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
         c.width = std::max(1, (c.width + ps - 1) / ps);
         c.height = std::max(1, (c.height + ps - 1) / ps);
       }
-      s = renderFrame(ctx, *av, pv, base.options(), index++, &h, &bytes);
-      if (!s.ok()) { result = s; break; }
-      h.set_pose_id(cur.pose_id());
-      h.set_preview(true);
-      for (uint64_t id : sk) h.add_skipped_pose_ids(id);
-      samples += h.samples();
-      if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) { result = Status(StatusCode::CANCELLED, "client went away"); break; }
-      sk.clear();
+      if (Status e = send(pv, true); !e.ok()) { result = e; break; }
+      sk.clear();  // reported with the preview
       bool newer = false;
       {
         std::lock_guard<std::mutex> lock(mu);
         newer = have;
       }
       if (newer) continue;  // the newest pose's preview comes before this one's full frame
-      h.Clear();
-      bytes.clear();
     }
-    s = renderFrame(ctx, *av, rf, base.options(), index++, &h, &bytes);
-    if (!s.ok()) { result = s; break; }
-    h.set_pose_id(cur.pose_id());
-    for (uint64_t id : sk) h.add_skipped_pose_ids(id);
-    samples += h.samples();
-    if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) { result = Status(StatusCode::CANCELLED, "client went away"); break; }
+    if (Status e = send(rf, false); !e.ok()) { result = e; break; }
   }
   if (!result.ok()) ctx->TryCancel();
   reader.join();
