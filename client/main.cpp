@@ -484,6 +484,9 @@ int runInfo(const std::string& path) {
   TensorFile f = readSafetensors(path);
   std::string fmt = f.meta("format", "?");
   std::printf("%s: safetensors, format %s, %zu tensors\n", path.c_str(), fmt.c_str(), f.tensors.size());
+  if (f.digestVerified) std::printf("  integrity: %s verified\n", f.meta(kDigestKey).c_str());
+  else std::printf("  integrity: WARNING: no %s digest (written by another tool or an older hvr), so corruption cannot be detected; "
+                   "writing it again with hvr adds one\n", kDigestKey);
   for (auto& [k, v] : f.metadata)
     if (k != "format") std::printf("  meta %-22s %s\n", k.c_str(), v.size() > 120 ? (v.substr(0, 117) + "...").c_str() : v.c_str());
   for (auto& [k, t] : f.tensors) std::printf("  %-56s %-5s %s\n", k.c_str(), dtypeName(t.dtype), shapeStr(t.shape).c_str());
@@ -661,6 +664,15 @@ int main(int argc, char** argv) {
   evalCmd->add_option("--pred", evalPred, "folder of rendered frames (*.exr, *.png)")->required()->check(CLI::ExistingDirectory);
   evalCmd->add_option("--gt", evalGt, "folder of ground-truth images with the same stems (*.png, *.jpg, *.exr)")->required()->check(CLI::ExistingDirectory);
 
+  // Transport security of every command that talks to hvr-server.
+  hvr::client::ClientSecurity sec;
+  for (CLI::App* sub : {render, seq, live, appc, batch}) {
+    sub->add_option("--tls-ca", sec.tlsCa, "PEM CA bundle: connect with TLS and verify the server")->envname("HVR_TLS_CA")->check(CLI::ExistingFile);
+    sub->add_option("--tls-cert", sec.tlsCert, "PEM client certificate (mTLS; implies TLS)")->envname("HVR_TLS_CERT")->check(CLI::ExistingFile);
+    sub->add_option("--tls-key", sec.tlsKey, "PEM private key of --tls-cert")->envname("HVR_TLS_KEY")->check(CLI::ExistingFile);
+    sub->add_option("--token-file", sec.tokenFile, "file whose first line is the bearer token")->envname("HVR_TOKEN_FILE")->check(CLI::ExistingFile);
+  }
+
   std::string infoPath;
   hvr::client::TrainDataCommands trainData;
   trainData.add(app);
@@ -673,9 +685,13 @@ int main(int argc, char** argv) {
   calCmd->add_option("--seed", cal.seed, "seed of the probe selection and part samples");
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
+  bool infoWriteDigest = false;
+  info->add_flag("--write-digest", infoWriteDigest,
+                 "safetensors written by another tool: check that it loads, then rewrite it (atomically) with hvr's integrity digest");
 
   CLI11_PARSE(app, argc, argv);
   try {
+    hvr::client::setClientSecurity(sec);
     std::unique_ptr<tbb::global_control> gc;
     if (ra.threads > 0) gc = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(ra.threads));
     if (*render && !ra.server.empty()) {
@@ -723,7 +739,17 @@ int main(int argc, char** argv) {
                   m.numVertices(), int(m.faces.rows()), m.numBetas(), hvr::sideName(m.side));
       return 0;
     }
-    if (*info) return runInfo(infoPath);
+    if (*info) {
+      if (infoWriteDigest) {
+        hvr::TensorFile f = hvr::readSafetensors(infoPath);  // a digest it has is checked here
+        const std::string fmt = f.meta("format");
+        if (fmt.rfind("hvr.avatar", 0) == 0) hvr::Avatar::fromTensorFile(f, infoPath);
+        if (fmt.rfind("hvr.hand", 0) == 0) hvr::HandModel::fromTensorFile(f, infoPath);
+        hvr::writeSafetensors(infoPath, f);
+        std::printf("%s: wrote %s\n", infoPath.c_str(), hvr::tensorFileDigest(f).c_str());
+      }
+      return runInfo(infoPath);
+    }
     if (*calCmd) return runCalibrate(cal);
     if (int rc = 0; trainData.run(&rc)) return rc;
     if (*evalCmd) {

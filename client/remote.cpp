@@ -122,15 +122,37 @@ pb::Frame makeFrame(const HandPose& pose, const std::string& cameraPath, int siz
   return f;
 }
 
+struct Security {
+  bool tls = false;
+  grpc::SslCredentialsOptions ssl;
+  std::string token;
+};
+Security& security() {
+  static Security s;
+  return s;
+}
+
+std::string readPem(const std::string& path, const char* flag) {
+  try {
+    auto b = readFileBytes(path, 1 << 20);
+    return std::string(b.begin(), b.end());
+  } catch (const std::exception& e) {
+    fail(flag, ": ", e.what());
+  }
+}
+
 std::unique_ptr<pb::HandRenderer::Stub> stubFor(const std::string& server) {
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(8 << 20);
   // Per-call balancing over every address a name resolves to (a headless Service's pods).
   args.SetServiceConfigJSON(R"({"loadBalancingConfig": [{"round_robin": {}}]})");
-  return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(server, grpc::InsecureChannelCredentials(), args));
+  auto creds = security().tls ? grpc::SslCredentials(security().ssl) : grpc::InsecureChannelCredentials();
+  return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(server, creds, args));
 }
 
+// Every call: its deadline and, when a token is configured, the authorization metadata.
 void setDeadline(grpc::ClientContext* ctx, double s) {
+  if (!security().token.empty()) ctx->AddMetadata("authorization", "Bearer " + security().token);
   ctx->set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(s * 1000)));
 }
 
@@ -216,6 +238,25 @@ nlohmann::json editJsonFromFlags(const RemoteRender& r) {
     e["shadow_bones"] = b;
   }
   return e;
+}
+
+void setClientSecurity(const ClientSecurity& c) {
+  Security& s = security();
+  s = Security{};
+  if (c.tlsCert.empty() != c.tlsKey.empty()) fail("--tls-cert and --tls-key go together (client certificate for mTLS)");
+  if (!c.tlsCa.empty()) s.ssl.pem_root_certs = readPem(c.tlsCa, "--tls-ca");
+  if (!c.tlsCert.empty()) {
+    s.ssl.pem_cert_chain = readPem(c.tlsCert, "--tls-cert");
+    s.ssl.pem_private_key = readPem(c.tlsKey, "--tls-key");
+  }
+  s.tls = !c.tlsCa.empty() || !c.tlsCert.empty();
+  if (!c.tokenFile.empty()) {
+    std::string t = readPem(c.tokenFile, "--token-file");
+    t = t.substr(0, t.find_first_of("\r\n"));
+    while (!t.empty() && (t.back() == ' ' || t.back() == '\t')) t.pop_back();
+    if (t.empty()) fail("--token-file '", c.tokenFile, "': the first line is empty, expected the token");
+    s.token = t;
+  }
 }
 
 int remoteRender(const RemoteRender& r) {
@@ -305,7 +346,15 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
   double renderSum = 0;
   uint64_t lastPose = ~uint64_t(0);
   auto tFirst = tStart, tLast = tStart, tLastFirst = tStart;
+  size_t errors = 0;
+  std::string lastError;
   receive(rw.get(), [&](Received& f) {
+    if (f.header.error_code() != 0) {  // this pose could not be rendered, or the server is closing the stream
+      ++errors;
+      lastError = std::string(codeName(grpc::StatusCode(f.header.error_code()))) + ": " + f.header.error_message();
+      std::fprintf(stderr, "hvr live: pose %llu: %s\n", (unsigned long long)f.header.pose_id(), lastError.c_str());
+      return;
+    }
     const auto now = Clock::now();
     if (n == 0) tFirst = now;
     tLast = now;
@@ -327,14 +376,17 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
     std::fflush(stdout);
   });
   writer.join();
-  check(rw->Finish(), "RenderLive");
+  const grpc::Status st = rw->Finish();
+  if (!st.ok() && !lastError.empty()) fail("RenderLive ended: ", lastError);  // the server said why before it closed
+  check(st, "RenderLive");
   const double span = std::chrono::duration<double>(tLast - tFirst).count();
   const double spanFirst = std::chrono::duration<double>(tLastFirst - tFirst).count();
   std::printf("hvr live: %zu frames (%zu previews), %zu poses skipped (newest pose wins); %.2f frames/s and %.2f new poses shown/s "
               "between the first and the last frame; %.1f ms server time per frame\n",
               n, previews, skipped, n > 1 && span > 0 ? double(n - 1) / span : 0.0, firsts > 1 && spanFirst > 0 ? double(firsts - 1) / spanFirst : 0.0,
               n ? renderSum / double(n) : 0.0);
-  return 0;
+  if (errors) std::fprintf(stderr, "hvr live: %zu pose(s) could not be rendered (see above)\n", errors);
+  return errors ? 1 : 0;
 }
 
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,

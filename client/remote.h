@@ -9,6 +9,16 @@
 
 namespace hvr::client {
 
+// Transport security for every connection to hvr-server (flags --tls-ca, --tls-cert, --tls-key,
+// --token-file, or the environment variables HVR_TLS_CA, HVR_TLS_CERT, HVR_TLS_KEY, HVR_TOKEN_FILE).
+struct ClientSecurity {
+  std::string tlsCa;               // PEM CA bundle: connect with TLS, verifying the server against it
+  std::string tlsCert, tlsKey;     // client certificate for mTLS (implies TLS)
+  std::string tokenFile;           // bearer token (first line) sent as `authorization: Bearer TOKEN`
+};
+// Checks the files and keeps them for every later connection; errors name the flag.
+void setClientSecurity(const ClientSecurity& s);
+
 struct RemoteRender {
   std::string server, avatar, pose, camera, out, sampling = "reference", appearance, encoding = "piz", precision = "auto";
   int size = 256, samples = 0;

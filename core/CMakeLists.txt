@@ -26,4 +26,4 @@ add_library(hvr_core STATIC
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core
   PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
-  PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB)
+  PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB OpenSSL::Crypto)

@@ -19,6 +19,8 @@ void Camera::validate() const {
   if (width < 1 || width > kMaxImageSide) fail("camera: field 'width' is ", width, ", expected 1..", kMaxImageSide);
   if (height < 1 || height > kMaxImageSide) fail("camera: field 'height' is ", height, ", expected 1..", kMaxImageSide);
   if (!R.allFinite() || !t.allFinite()) fail("camera: fields 'R' and 't' must be finite");
+  for (int i = 0; i < 3; ++i)
+    if (std::abs(t[i]) > kMaxTranslationM) fail("camera: field 't'[", i, "] is ", t[i], " m, expected |t| <= ", kMaxTranslationM, " m");
   float orth = (R * R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff();
   if (orth > 1e-3f) fail("camera: field 'R' is not a rotation (|R R^T - I| = ", orth, ", expected < 1e-3)");
   if (R.determinant() < 0) fail("camera: field 'R' has determinant ", R.determinant(), ", expected +1");

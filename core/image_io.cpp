@@ -12,11 +12,13 @@
 #include <ImfStringAttribute.h>
 #include <half.h>
 
+#include <OpenImageIO/filesystem.h>
 #include <OpenImageIO/imageio.h>
 #include <algorithm>
 #include <cmath>
 #include <cstring>
 
+#include "core/camera.h"
 #include "core/error.h"
 
 namespace hvr {
@@ -121,9 +123,10 @@ void writeExr(const std::string& path, const Image& img, ExrCompression c) {
   writeFileAtomic(path, bytes.data(), bytes.size());
 }
 
-void writePng(const std::string& path, const Image& img) {
+std::vector<uint8_t> encodePng(const Image& img) {
   const Channel *r = img.find("R"), *g = img.find("G"), *b = img.find("B"), *a = img.find("A");
   if (!r || !g || !b || !a) fail("PNG preview needs channels R, G, B, A");
+  if (img.width < 1 || img.height < 1) fail("PNG: empty image ", img.width, "x", img.height);
   const size_t n = size_t(img.width) * size_t(img.height);
   std::vector<uint8_t> px(n * 4);
   auto q = [](float v) { return uint8_t(std::lround(std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f) * 255.f)); };
@@ -133,7 +136,20 @@ void writePng(const std::string& path, const Image& img) {
     px[4 * i + 2] = q(b->data[i]);
     px[4 * i + 3] = q(a->data[i]);
   }
-  writeImage8(path, img.width, img.height, 4, px.data());
+  // In memory through an I/O proxy: no temporary file, so an unwritable TMPDIR cannot fail a render.
+  std::vector<unsigned char> buf;
+  OIIO::Filesystem::IOVecOutput proxy(buf);
+  auto out = OIIO::ImageOutput::create("png", &proxy);
+  if (!out) fail("PNG: no encoder: ", OIIO::geterror());
+  OIIO::ImageSpec spec(img.width, img.height, 4, OIIO::TypeDesc::UINT8);
+  if (!out->open("preview.png", spec) || !out->write_image(OIIO::TypeDesc::UINT8, px.data()) || !out->close())
+    fail("PNG: cannot encode: ", out->geterror());
+  return std::vector<uint8_t>(buf.begin(), buf.end());
+}
+
+void writePng(const std::string& path, const Image& img) {
+  const auto bytes = encodePng(img);
+  writeFileAtomic(path, bytes.data(), bytes.size());
 }
 
 void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px) {
@@ -163,12 +179,51 @@ Image8 readImage8(const std::string& path, int maxSide) {
   return im;
 }
 
+// OpenEXR 3.1 allocates an attribute's declared size before reading it (a 60-byte file can ask for
+// gigabytes); hvr walks the header first and refuses sizes beyond the file.
+static void checkExrHeader(const std::string& path) {
+  const std::vector<uint8_t> b = readFileBytes(path, size_t(4) << 30);
+  if (b.size() < 8 || b[0] != 0x76 || b[1] != 0x2f || b[2] != 0x31 || b[3] != 0x01) fail("EXR '", path, "': not an OpenEXR file");
+  const bool multipart = (b[5] & 0x10) != 0;
+  size_t p = 8;
+  auto cstr = [&](const char* what) {
+    const size_t start = p;
+    while (p < b.size() && b[p] != 0 && p - start < 256) ++p;
+    if (p >= b.size() || b[p] != 0) fail("EXR '", path, "': header ", what, " at byte ", start, " is not a terminated name of at most 255 bytes");
+    ++p;
+    return p - start - 1;
+  };
+  for (int part = 0; part < 4096; ++part) {
+    for (int attr = 0;; ++attr) {
+      if (attr > 10000) fail("EXR '", path, "': more than 10000 header attributes");
+      if (cstr("attribute name") == 0) break;  // end of this header
+      cstr("attribute type");
+      if (p + 4 > b.size()) fail("EXR '", path, "': header truncated");
+      int32_t n;
+      std::memcpy(&n, b.data() + p, 4);
+      p += 4;
+      if (n < 0 || size_t(n) > b.size() - p)
+        fail("EXR '", path, "': header attribute at byte ", p - 4, " declares ", n, " bytes, only ", b.size() - p, " remain");
+      p += size_t(n);
+    }
+    if (!multipart || (p < b.size() && b[p] == 0)) return;
+  }
+  fail("EXR '", path, "': more than 4096 parts");
+}
+
 Image readExr(const std::string& path) {
+  checkExrHeader(path);
   Imf::InputFile in(path.c_str());
   auto dw = in.header().dataWindow();
   Image img;
-  img.width = dw.max.x - dw.min.x + 1;
-  img.height = dw.max.y - dw.min.y + 1;
+  const int64_t w = int64_t(dw.max.x) - dw.min.x + 1, h = int64_t(dw.max.y) - dw.min.y + 1;
+  if (w < 1 || h < 1 || w > kMaxImageSide || h > kMaxImageSide)
+    fail("EXR '", path, "': data window ", w, "x", h, " outside 1..", kMaxImageSide, " pixels per side");
+  int nch = 0;
+  for (auto it = in.header().channels().begin(); it != in.header().channels().end(); ++it) ++nch;
+  if (nch > 256) fail("EXR '", path, "': ", nch, " channels, more than 256");
+  img.width = int(w);
+  img.height = int(h);
   Imf::FrameBuffer fb;
   const size_t n = size_t(img.width) * size_t(img.height);
   for (auto it = in.header().channels().begin(); it != in.header().channels().end(); ++it) {

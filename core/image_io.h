@@ -35,6 +35,8 @@ struct Image {
 std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompression::Piz);
 void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Piz);  // atomic
 // RGBA preview from channels R,G,B,A (clipped to [0,1], 8 bits), atomic.
+// 8-bit RGBA PNG of R, G, B, A (clamped to [0, 1]), encoded in memory; writePng writes it atomically.
+std::vector<uint8_t> encodePng(const Image& img);
 void writePng(const std::string& path, const Image& img);
 // 8-bit image in any format OpenImageIO writes (by extension; PNG, JPEG, ...), interleaved, atomic.
 void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px);

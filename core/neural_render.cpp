@@ -255,6 +255,20 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   const int W = cam.width, H = cam.height;
   if (W < 1 || H < 1 || W > kMaxImageSide || H > kMaxImageSide) fail("render: image size ", W, "x", H, " outside 1..", kMaxImageSide);
   if (!cam.K.allFinite() || !(cam.K(0, 0) > 0) || !(cam.K(1, 1) > 0)) fail("render: camera K must be finite with fx, fy > 0");
+  // Every caller's camera and translation pass here, after their unit conversion (metres -> network
+  // units), so a value finite in a request but unusable after scaling is refused by name.
+  const float maxT = kMaxTranslationM * a.cfg.scale;
+  if (!cam.R.allFinite() || (cam.R * cam.R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff() > 1e-3f || cam.R.determinant() < 0)
+    fail("render: camera R is not a finite rotation matrix");
+  for (int i = 0; i < 3; ++i) {
+    if (!std::isfinite(cam.T[i]) || std::abs(cam.T[i]) > maxT)
+      fail("render: camera translation[", i, "] is ", cam.T[i] / a.cfg.scale, " m, expected finite with |t| <= ", kMaxTranslationM, " m");
+    if (!std::isfinite(p.Th[i]) || std::abs(p.Th[i]) > maxT)
+      fail("render: hand translation[", i, "] is ", p.Th[i] / a.cfg.scale, " m, expected finite with |transl| <= ", kMaxTranslationM, " m");
+    if (p.rayBox && (!std::isfinite(p.rayBox->first[i]) || !std::isfinite(p.rayBox->second[i]) || std::abs(p.rayBox->first[i]) > maxT ||
+                     std::abs(p.rayBox->second[i]) > maxT))
+      fail("render: ray_box[", i, "] must be finite within ", kMaxTranslationM, " m");
+  }
   if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024)) fail("render: fast samples ", p.fastSamples, " outside 2..1024");
   if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale)) fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
   const AvatarConfig& cfg = a.cfg;

@@ -34,8 +34,18 @@ Tensor parseNpy(const uint8_t* p, size_t n, const std::string& name) {
     size_t e = pos;
     while (e < sh.size() && isdigit(static_cast<unsigned char>(sh[e]))) ++e;
     if (e == pos) fail(name, ": bad .npy shape");
-    t.shape.push_back(std::stoll(sh.substr(pos, e - pos)));
+    if (e - pos > 12) fail(name, ": .npy shape entry '", sh.substr(pos, 20), "' is too large (at most 2^40)");
+    const int64_t extent = std::stoll(sh.substr(pos, e - pos));  // at most 12 digits: cannot overflow
+    if (extent > (int64_t(1) << 40)) fail(name, ": .npy shape entry ", extent, " is too large (at most 2^40)");
+    t.shape.push_back(extent);
+    if (t.shape.size() > 8) fail(name, ": .npy has more than 8 dimensions");
     pos = e;
+  }
+  {
+    uint64_t numel = 1;
+    for (int64_t e : t.shape)
+      if (e && numel > (uint64_t(1) << 40) / uint64_t(e)) fail(name, ": .npy shape ", shapeStr(t.shape), " has more than 2^40 elements");
+      else numel *= uint64_t(e);
   }
   struct D { const char* s; DType d; };
   const D table[] = {{"<f4", DType::F32}, {"<f8", DType::F64}, {"<f2", DType::F16}, {"<i8", DType::I64}, {"<i4", DType::I32},

@@ -5,6 +5,7 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
+#include "core/camera.h"
 #include "core/error.h"
 
 namespace hvr {
@@ -40,6 +41,7 @@ void HandPose::validate() const {
   for (int i = 0; i < 3; ++i) {
     if (!std::isfinite(global_orient[i])) fail("pose: field 'global_orient'[", i, "] is ", global_orient[i], ", expected a finite number");
     if (!std::isfinite(transl[i])) fail("pose: field 'transl'[", i, "] is ", transl[i], ", expected a finite number");
+    if (std::abs(transl[i]) > kMaxTranslationM) fail("pose: field 'transl'[", i, "] is ", transl[i], " m, expected |transl| <= ", kMaxTranslationM, " m");
   }
 }
 

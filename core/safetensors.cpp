@@ -1,5 +1,7 @@
 #include "core/safetensors.h"
 
+#include <openssl/evp.h>
+
 #include <bit>
 #include <cstring>
 #include <limits>
@@ -209,6 +211,48 @@ TensorFile parseSafetensors(const uint8_t* bytes, size_t size, const std::string
   std::sort(ranges.begin(), ranges.end());
   for (size_t i = 1; i < ranges.size(); ++i)
     if (ranges[i].first < ranges[i - 1].second) fail(name, ": safetensors tensors overlap in the data section");
+  if (auto it = out.metadata.find(kDigestKey); it != out.metadata.end()) {
+    const std::string got = tensorFileDigest(out);
+    if (got != it->second)
+      fail(name, ": integrity check failed: the file's ", kDigestKey, " is ", it->second.substr(0, 80), " but its contents hash to ", got,
+           " (the file is corrupted or was edited; restore it or write it again with hvr)");
+    out.digestVerified = true;
+  }
+  return out;
+}
+
+std::string tensorFileDigest(const TensorFile& file) {
+  EVP_MD_CTX* ctx = EVP_MD_CTX_new();
+  if (!ctx || EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr) != 1) fail("digest: cannot start SHA-256");
+  auto add = [&](const void* p, size_t n) { EVP_DigestUpdate(ctx, p, n); };
+  auto addStr = [&](const std::string& s) { add(s.data(), s.size() + 1); };  // with its terminating NUL
+  auto addU64 = [&](uint64_t v) { add(&v, 8); };
+  addStr("hvr-digest-v1");
+  for (auto& [k, v] : file.metadata)
+    if (k != kDigestKey) {
+      addStr(k);
+      addU64(v.size());
+      add(v.data(), v.size());
+    }
+  addStr("tensors");
+  for (auto& [k, t] : file.tensors) {
+    addStr(k);
+    addStr(dtypeName(t.dtype));
+    addU64(t.shape.size());
+    for (int64_t e : t.shape) addU64(uint64_t(e));
+    addU64(t.data.size());
+    if (!t.data.empty()) add(t.data.data(), t.data.size());
+  }
+  unsigned char md[EVP_MAX_MD_SIZE];
+  unsigned int len = 0;
+  EVP_DigestFinal_ex(ctx, md, &len);
+  EVP_MD_CTX_free(ctx);
+  static const char* hex = "0123456789abcdef";
+  std::string out = "sha256:";
+  for (unsigned int i = 0; i < len; ++i) {
+    out.push_back(hex[md[i] >> 4]);
+    out.push_back(hex[md[i] & 15]);
+  }
   return out;
 }
 
@@ -219,9 +263,10 @@ TensorFile readSafetensors(const std::string& path) {
 
 std::vector<uint8_t> serializeSafetensors(const TensorFile& file) {
   nlohmann::json header = nlohmann::json::object();
-  if (!file.metadata.empty()) {
+  {
     nlohmann::json m = nlohmann::json::object();
     for (auto& [k, v] : file.metadata) m[k] = v;
+    m[kDigestKey] = tensorFileDigest(file);  // always current: over exactly what is written
     header["__metadata__"] = m;
   }
   uint64_t off = 0;

@@ -35,6 +35,9 @@ float bf16ToFloat(uint16_t h);
 struct TensorFile {
   std::map<std::string, Tensor> tensors;
   std::map<std::string, std::string> metadata;
+  // Set by the safetensors reader: the file carried a digest (metadata "hvr.digest") and it matched.
+  // Files without one (older hvr, other tools) load with digestVerified false; a mismatch is an error.
+  bool digestVerified = false;
 
   bool has(const std::string& key) const { return tensors.count(key) != 0; }
   // Looks up `key` and checks its shape (-1 = any extent); errors name the file kind, key, expected, actual.

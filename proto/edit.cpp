@@ -1,5 +1,6 @@
 #include "proto/edit.h"
 
+#include <algorithm>
 #include <cmath>
 #include <sstream>
 
@@ -11,6 +12,30 @@ std::string fmtRange(const char* field, double v, double lo, double hi) {
   std::ostringstream os;
   os << field << " is " << v << ", allowed " << lo << " .. " << hi;
   return os.str();
+}
+
+std::string echo(std::string_view s, size_t maxChars) {
+  std::string o;
+  o.reserve(std::min(s.size(), maxChars) + 2);
+  o.push_back('"');
+  static const char* hex = "0123456789abcdef";
+  size_t i = 0;
+  for (; i < s.size() && i < maxChars; ++i) {
+    const unsigned char c = static_cast<unsigned char>(s[i]);
+    if (c == '"' || c == '\\') {
+      o.push_back('\\');
+      o.push_back(char(c));
+    } else if (c < 0x20 || c >= 0x7f) {  // control bytes and non-ASCII: no forged lines, no terminal escapes
+      o += "\\x";
+      o.push_back(hex[c >> 4]);
+      o.push_back(hex[c & 15]);
+    } else {
+      o.push_back(char(c));
+    }
+  }
+  o.push_back('"');
+  if (i < s.size()) o += "... (" + std::to_string(s.size()) + " bytes)";
+  return o;
 }
 
 bool finiteAll(const google::protobuf::RepeatedField<float>& r) {
@@ -28,8 +53,14 @@ std::string validateEdit(const pb::Edit& e, const std::string& f) {
     return f + ".albedo_target_mean has " + std::to_string(e.albedo_target_mean_size()) + " values, expected 3 (or none)";
   if (e.albedo_shift_size() && e.albedo_target_mean_size()) return f + ": give albedo_shift or albedo_target_mean, not both";
   if (!finiteAll(e.albedo_shift()) || !finiteAll(e.albedo_target_mean())) return f + ": albedo values must be finite";
-  for (uint32_t b : e.shadow_bones())
+  if (e.shadow_bones_size() > 16)
+    return f + ".shadow_bones has " + std::to_string(e.shadow_bones_size()) + " entries, allowed at most 16 (bones 0 .. 15, each once)";
+  uint32_t seen = 0;
+  for (uint32_t b : e.shadow_bones()) {
     if (b > 15) return f + ".shadow_bones has " + std::to_string(b) + ", allowed 0 .. 15";
+    if (seen & (1u << b)) return f + ".shadow_bones has bone " + std::to_string(b) + " twice, expected each bone at most once";
+    seen |= 1u << b;
+  }
   return "";
 }
 

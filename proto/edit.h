@@ -2,6 +2,7 @@
 // batch path, so both accept exactly the same edits.
 #pragma once
 #include <string>
+#include <string_view>
 
 #include "core/neural_render.h"
 #include "hvr/v1/hvr.pb.h"
@@ -10,6 +11,9 @@ namespace hvr::api {
 
 // "<field> is <v>, allowed <lo> .. <hi>": the wording of every range error of the API.
 std::string fmtRange(const char* field, double v, double lo, double hi);
+// A client-supplied string as it may appear in a log line or an error message: quoted, with quotes,
+// backslashes, control and non-ASCII bytes escaped (\xNN), cut after `maxChars` with the full length noted.
+std::string echo(std::string_view s, size_t maxChars = 200);
 // True when every value of a repeated float field is finite.
 bool finiteAll(const google::protobuf::RepeatedField<float>& r);
 

@@ -1,5 +1,5 @@
 find_package(gRPC CONFIG REQUIRED)
-add_library(hvr_server_lib STATIC service.cpp)
+add_library(hvr_server_lib STATIC service.cpp admission.cpp auth.cpp)
 target_include_directories(hvr_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_server_lib PUBLIC hvr_core hvr_api gRPC::grpc++ TBB::tbb)
 add_executable(hvr-server main.cpp)

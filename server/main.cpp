@@ -3,6 +3,7 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
 #include <signal.h>
 
 #include <chrono>
@@ -10,21 +11,47 @@
 #include <thread>
 
 #include "core/camera.h"
+#include "core/error.h"
 #include "server/service.h"
 
 int main(int argc, char** argv) {
   CLI::App app{"hvr-server: gRPC service rendering HandAvatar-style neural hand avatars"};
-  std::string listen = "0.0.0.0:50051";
+  app.option_defaults()->always_capture_default();
+  std::string listen = "127.0.0.1:50051";
   hvr::server::ServerOptions opt;
-  double grace = 30;
-  app.add_option("--listen", listen, "address:port to listen on");
+  double grace = 30, drainDelay = 5, connectionIdle = 300;
+  int maxThreads = 64, streamsPerConnection = 32;
+  bool reflection = false;
+  std::string tlsCert, tlsKey, tlsClientCa, tokensFile, healthListen;
+  app.add_option("--listen", listen, "address:port to listen on (loopback by default; 0.0.0.0:PORT for every interface)");
   app.add_option("--avatars", opt.avatarsDir, "folder of *.avatar.safetensors (reloaded on SIGHUP)")->required();
-  app.add_option("--max-concurrent", opt.maxConcurrent, "renders in flight; more are RESOURCE_EXHAUSTED")->check(CLI::Range(1, 1024));
+  app.add_option("--max-concurrent", opt.maxConcurrent, "frames rendered at once (a slot per frame, not per stream)")->check(CLI::Range(1, 1024));
+  app.add_option("--max-queued", opt.maxQueued, "frames waiting for a slot, served round-robin across clients; more are RESOURCE_EXHAUSTED")
+      ->check(CLI::Range(0, 100000));
+  app.add_option("--queue-timeout", opt.queueTimeoutS, "seconds a frame may wait for a slot")->check(CLI::Range(0.0, 3600.0));
   app.add_option("--threads-per-render", opt.threadsPerRender, "worker threads per render (0 = all cores)")->check(CLI::Range(0, 1024));
   app.add_option("--max-image-side", opt.maxImageSide, "largest width or height accepted")->check(CLI::Range(8, hvr::kMaxImageSide));
   app.add_option("--max-frames", opt.maxFrames, "largest RenderSequence")->check(CLI::Range(1, 1000000));
-  app.add_option("--default-deadline", opt.defaultDeadlineS, "seconds a render may take when the client sets no deadline")->check(CLI::Range(0.1, 86400.0));
+  app.add_option("--default-deadline", opt.defaultDeadlineS, "seconds a Render or a whole RenderSequence may take when the client sets no deadline")
+      ->check(CLI::Range(0.1, 86400.0));
+  app.add_option("--max-streams", opt.maxStreams, "RenderSequence and RenderLive calls open at once")->check(CLI::Range(1, 100000));
+  app.add_option("--stream-idle-timeout", opt.streamIdleS, "seconds RenderLive waits for the first or the next pose")->check(CLI::Range(0.1, 86400.0));
+  app.add_option("--max-call", opt.maxCallS, "seconds any call may last, whatever deadline the client set")->check(CLI::Range(1.0, 7 * 86400.0));
+  app.add_option("--max-appearances", opt.maxAppearances, "appearances stored")->check(CLI::Range(0, 10000000));
+  app.add_option("--max-threads", maxThreads, "gRPC server threads (every open call holds one)")->check(CLI::Range(4, 100000));
+  app.add_option("--max-streams-per-connection", streamsPerConnection, "HTTP/2 streams a client connection may open at once")->check(CLI::Range(1, 100000));
+  app.add_option("--max-connection-idle", connectionIdle, "seconds before a connection without calls is closed")->check(CLI::Range(1.0, 86400.0));
   app.add_option("--grace", grace, "seconds in-flight renders may finish after SIGTERM")->check(CLI::Range(0.0, 3600.0));
+  app.add_option("--drain-delay", drainDelay, "seconds health reports NOT_SERVING (and calls in flight go on) before the listener closes")
+      ->check(CLI::Range(0.0, 3600.0));
+  app.add_option("--tls-cert", tlsCert, "PEM certificate chain: serve TLS (with --tls-key)")->check(CLI::ExistingFile);
+  app.add_option("--tls-key", tlsKey, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
+  app.add_option("--tls-client-ca", tlsClientCa, "PEM CA bundle: require and verify client certificates (mTLS)")->check(CLI::ExistingFile);
+  app.add_option("--tokens", tokensFile, "bearer-token file (NAME TOKEN [max_concurrent=N] [max_appearances=N] per line; reloaded on SIGHUP)")
+      ->check(CLI::ExistingFile);
+  app.add_option("--health-listen", healthListen,
+                 "also serve grpc.health.v1 alone, in plaintext, on this address (for probes that cannot speak TLS, e.g. Kubernetes)");
+  app.add_flag("--reflection", reflection, "serve gRPC server reflection (for grpcurl and similar tools)");
   app.add_flag("--quiet", opt.quiet, "no per-request log lines");
   CLI11_PARSE(app, argc, argv);
 
@@ -38,23 +65,91 @@ int main(int argc, char** argv) {
 
   auto reg = std::make_shared<hvr::server::AvatarRegistry>();
   auto rep = reg->reload(opt.avatarsDir);
+  auto warnUnverified = [](const hvr::server::AvatarRegistry::Report& r) {
+    for (auto& f : r.unverified)
+      std::fprintf(stderr, "hvr-server: warning: %s has no integrity digest (corruption cannot be detected; write it again with hvr)\n", f.c_str());
+  };
   for (auto& r : rep.refused) std::fprintf(stderr, "hvr-server: refused %s\n", r.c_str());
+  warnUnverified(rep);
   std::fprintf(stderr, "hvr-server: %zu avatar(s) from %s\n", rep.loaded.size(), opt.avatarsDir.c_str());
-  hvr::server::HandRendererService service(opt, reg);
+  auto tokens = std::make_shared<hvr::server::TokenStore>();
+  if (!tokensFile.empty()) {
+    try {
+      tokens->load(tokensFile);
+    } catch (const std::exception& e) {
+      std::fprintf(stderr, "hvr-server: %s\n", e.what());
+      return 1;
+    }
+    std::fprintf(stderr, "hvr-server: %zu token(s) from %s: every call needs 'authorization: Bearer TOKEN'\n", tokens->size(), tokensFile.c_str());
+  }
+  std::shared_ptr<grpc::ServerCredentials> creds = grpc::InsecureServerCredentials();
+  if (!tlsCert.empty() || !tlsKey.empty() || !tlsClientCa.empty()) {
+    if (tlsCert.empty() || tlsKey.empty()) {
+      std::fprintf(stderr, "hvr-server: --tls-cert and --tls-key go together (and --tls-client-ca needs both)\n");
+      return 1;
+    }
+    auto read = [](const std::string& p) { auto b = hvr::readFileBytes(p, 1 << 20); return std::string(b.begin(), b.end()); };
+    grpc::SslServerCredentialsOptions so(tlsClientCa.empty() ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
+                                                             : GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+    try {
+      if (!tlsClientCa.empty()) so.pem_root_certs = read(tlsClientCa);
+      so.pem_key_cert_pairs.push_back({read(tlsKey), read(tlsCert)});
+    } catch (const std::exception& e) {
+      std::fprintf(stderr, "hvr-server: %s\n", e.what());
+      return 1;
+    }
+    creds = grpc::SslServerCredentials(so);
+  } else if (listen.rfind("127.", 0) != 0 && listen.rfind("localhost:", 0) != 0 && listen.rfind("[::1]", 0) != 0) {
+    std::fprintf(stderr, "hvr-server: warning: plaintext on %s (no --tls-cert/--tls-key): only for a trusted network\n", listen.c_str());
+  }
+  hvr::server::HandRendererService service(opt, reg, tokens);
   grpc::EnableDefaultHealthCheckService(true);
-  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  if (reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder b;
   int port = 0;
-  b.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  b.AddListeningPort(listen, creds, &port);
   b.RegisterService(&service);
   b.SetMaxReceiveMessageSize(16 << 20);
+  // Resources a client controls are bounded: threads (each open call holds one), streams per connection,
+  // idle connections, and how often a client may ping.
+  grpc::ResourceQuota quota("hvr-server");
+  quota.SetMaxThreads(maxThreads);
+  b.SetResourceQuota(quota);
+  b.AddChannelArgument(GRPC_ARG_MAX_CONCURRENT_STREAMS, streamsPerConnection);
+  b.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_IDLE_MS, int(connectionIdle * 1000));
+  b.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 60000);
+  b.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 20000);
+  b.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
+  b.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PING_STRIKES, 2);
   std::unique_ptr<grpc::Server> server = b.BuildAndStart();
   if (!server || port == 0) {
     std::fprintf(stderr, "hvr-server: cannot listen on %s\n", listen.c_str());
     return 1;
   }
+  // Plaintext health-only port: a second server with nothing but the health service; it follows the
+  // main server's status (NOT_SERVING during the drain).
+  std::unique_ptr<grpc::Server> healthServer;
+  int healthPort = 0;
+  if (!healthListen.empty()) {
+    grpc::ServerBuilder hb;
+    int hport = 0;
+    hb.AddListeningPort(healthListen, grpc::InsecureServerCredentials(), &hport);
+    grpc::ResourceQuota healthQuota("hvr-health");
+    healthQuota.SetMaxThreads(8);
+    hb.SetResourceQuota(healthQuota);
+    healthServer = hb.BuildAndStart();
+    if (!healthServer || hport == 0) {
+      std::fprintf(stderr, "hvr-server: cannot listen on %s (--health-listen)\n", healthListen.c_str());
+      return 1;
+    }
+    healthServer->GetHealthCheckService()->SetServingStatus(true);
+    healthPort = hport;
+  }
   server->GetHealthCheckService()->SetServingStatus(true);
-  std::fprintf(stderr, "hvr-server: listening on %s (port %d), max %d concurrent renders\n", listen.c_str(), port, opt.maxConcurrent);
+  std::fprintf(stderr, "hvr-server: listening on %s (port %d%s), %d concurrent renders, %d queued, %d streams, %d threads%s\n", listen.c_str(), port,
+               tlsCert.empty() ? "" : tlsClientCa.empty() ? ", TLS" : ", mTLS", opt.maxConcurrent, opt.maxQueued, opt.maxStreams, maxThreads,
+               reflection ? ", reflection on" : "");
+  if (healthServer) std::fprintf(stderr, "hvr-server: health only, plaintext, on %s (health port %d)\n", healthListen.c_str(), healthPort);
   std::fflush(stderr);
   while (true) {
     int sig = 0;
@@ -62,16 +157,39 @@ int main(int argc, char** argv) {
     if (sig == SIGHUP) {
       auto r = reg->reload(opt.avatarsDir);
       for (auto& x : r.refused) std::fprintf(stderr, "hvr-server: reload refused %s (the old avatar keeps serving)\n", x.c_str());
+      warnUnverified(r);
       std::fprintf(stderr, "hvr-server: reloaded %zu avatar(s)\n", r.loaded.size());
+      if (!tokensFile.empty()) {
+        try {
+          tokens->load(tokensFile);
+          std::fprintf(stderr, "hvr-server: reloaded %zu token(s)\n", tokens->size());
+        } catch (const std::exception& e) {
+          std::fprintf(stderr, "hvr-server: reload refused the tokens (the old ones stay in force): %s\n", e.what());
+        }
+      }
       continue;
     }
-    std::fprintf(stderr, "hvr-server: signal %d: draining (grace %.0f s)\n", sig, grace);
+    // Drain: health turns NOT_SERVING first while the listener stays open (readiness probes and load
+    // balancers see it; in-flight calls go on), new renders get UNAVAILABLE; the listener closes after
+    // the drain delay once nothing is in flight, or when the grace period ends.
+    const auto t0 = std::chrono::steady_clock::now();
+    const auto end = t0 + std::chrono::milliseconds(int64_t(grace * 1000));
+    std::fprintf(stderr, "hvr-server: signal %d: draining (health NOT_SERVING, grace %.0f s)\n", sig, grace);
+    std::fflush(stderr);
     server->GetHealthCheckService()->SetServingStatus(false);
+    if (healthServer) healthServer->GetHealthCheckService()->SetServingStatus(false);
     service.drain();
-    server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(grace * 1000)));
+    while (std::chrono::steady_clock::now() < end) {
+      const bool idle = service.inFlight() == 0 && service.queued() == 0 && service.openStreams() == 0;
+      if (idle && std::chrono::steady_clock::now() - t0 >= std::chrono::milliseconds(int64_t(drainDelay * 1000))) break;
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
+    const auto left = std::max(end - std::chrono::steady_clock::now(), std::chrono::steady_clock::duration(std::chrono::milliseconds(100)));
+    server->Shutdown(std::chrono::system_clock::now() + std::chrono::duration_cast<std::chrono::milliseconds>(left));
     break;
   }
   server->Wait();
+  if (healthServer) healthServer->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
   std::fprintf(stderr, "hvr-server: stopped\n");
   return 0;
 }

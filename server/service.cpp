@@ -7,10 +7,12 @@
 #include <condition_variable>
 #include <cstdio>
 #include <filesystem>
+#include <random>
 #include <thread>
 
 #include <nlohmann/json.hpp>
 
+#include "core/camera.h"
 #include "core/error.h"
 #include "core/frame_state.h"
 #include "proto/edit.h"
@@ -50,6 +52,7 @@ AvatarRegistry::Report AvatarRegistry::reload(const std::string& dir) {
         a->cfg.name = name;
         next[name] = a;
         rep.loaded.push_back(name);
+        if (!a->source.digestVerified) rep.unverified.push_back(file);
       } catch (const std::exception& ex) {
         rep.refused.push_back(file + ": " + ex.what());  // the previous avatar of that name keeps serving
       }
@@ -84,6 +87,10 @@ std::vector<std::string> AvatarRegistry::names() const {
 
 // ---------------------------------------------------------------------------------------------
 std::vector<uint8_t> encodeOutput(const Image& src, const pb::Output& out, std::vector<std::string>* channels) {
+  if (out.encoding() == pb::ENCODING_PNG) {
+    channels->assign({"R", "G", "B", "A"});
+    return encodePng(src);  // in memory
+  }
   Image img;
   img.width = src.width;
   img.height = src.height;
@@ -109,16 +116,6 @@ std::vector<uint8_t> encodeOutput(const Image& src, const pb::Output& out, std::
       if (out.half() && img.channels.back().type == PixelType::Float && c.name != "Z") img.channels.back().type = PixelType::Half;
       channels->push_back(c.name);
     }
-  if (out.encoding() == pb::ENCODING_PNG) {
-    std::string tmp = (std::filesystem::temp_directory_path() / ("hvr-png-" + std::to_string(std::hash<std::thread::id>{}(std::this_thread::get_id())) +
-                                                                  "-" + std::to_string(Clock::now().time_since_epoch().count()) + ".png"))
-                          .string();
-    writePng(tmp, src);
-    auto b = readFileBytes(tmp);
-    std::filesystem::remove(tmp);
-    channels->assign({"R", "G", "B", "A"});
-    return b;
-  }
   ExrCompression c = ExrCompression::Piz;
   if (out.encoding() == pb::ENCODING_EXR_ZIP) c = ExrCompression::Zip;
   if (out.encoding() == pb::ENCODING_EXR_NONE) c = ExrCompression::None;
@@ -127,36 +124,131 @@ std::vector<uint8_t> encodeOutput(const Image& src, const pb::Output& out, std::
 }
 
 // ---------------------------------------------------------------------------------------------
-struct HandRendererService::Admission {
-  std::atomic<int>* n;
-  ~Admission() { --*n; }
+// One call's log record: one structured line at the end (key=value, client values escaped and cut).
+struct HandRendererService::Call {
+  Call(uint64_t i, std::string r, std::string p, std::string a) : id(i), rpc(std::move(r)), peer(std::move(p)), avatar(std::move(a)) {}
+  uint64_t id = 0;
+  std::string rpc, peer, avatar;
+  std::vector<std::pair<std::string, std::string>> fields;  // extra key=value (values already safe)
+  Clock::time_point t0 = Clock::now();
+  int64_t samples = 0;
+  double queueMs = 0;
 };
 
-HandRendererService::HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg)
-    : opt_(std::move(opt)), reg_(std::move(reg)), cache_(opt_.frameCache) {}
-
-Status HandRendererService::admit(std::unique_ptr<Admission>* a) {
-  if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
-  int cur = ++inflight_;
-  if (cur > opt_.maxConcurrent) {
-    --inflight_;
-    return Status(StatusCode::RESOURCE_EXHAUSTED, "server busy: " + std::to_string(opt_.maxConcurrent) +
-                                                      " renders in flight (max concurrent renders); retry later");
+namespace {
+// Counts open streaming calls; `ok` is false when the cap was reached (the count is then not taken).
+struct StreamSlot {
+  std::atomic<int>* n;
+  bool ok;
+  StreamSlot(std::atomic<int>* c, int max) : n(c) {
+    ok = ++*n <= max;
+    if (!ok) --*n;
   }
-  a->reset(new Admission{&inflight_});  // constructed in place: its destructor releases the slot once
+  ~StreamSlot() {
+    if (ok) --*n;
+  }
+};
+
+Status streamsExhausted(int max) {
+  return Status(StatusCode::RESOURCE_EXHAUSTED,
+                "server busy: " + std::to_string(max) + " streaming calls open (max streams); retry later");
+}
+
+// The client's key for fair queueing: its connection (address and port).
+std::string clientKey(grpc::ServerContext* ctx) { return ctx->peer(); }
+
+// Runs a handler body; nothing escapes: out of memory is RESOURCE_EXHAUSTED, any other exception INTERNAL.
+template <typename F>
+Status guarded(F&& f) {
+  try {
+    return f();
+  } catch (const std::bad_alloc&) {
+    return Status(StatusCode::RESOURCE_EXHAUSTED, "out of memory on the server; retry with a smaller request");
+  } catch (const std::exception& e) {
+    return Status(StatusCode::INTERNAL, "internal error: " + api::echo(e.what()));
+  } catch (...) {
+    return Status(StatusCode::INTERNAL, "internal error (unknown exception)");
+  }
+}
+
+// hvr::Error is the input's fault (a message naming the field); anything else is the server's.
+Status fromException(const char* stage) {
+  try {
+    throw;
+  } catch (const hvr::Error& e) {
+    return Status(StatusCode::INVALID_ARGUMENT, std::string(stage) + ": " + e.what());
+  } catch (const std::bad_alloc&) {
+    return Status(StatusCode::RESOURCE_EXHAUSTED, std::string(stage) + ": out of memory on the server; retry with a smaller request");
+  } catch (const std::exception& e) {
+    return Status(StatusCode::INTERNAL, std::string(stage) + ": internal error: " + api::echo(e.what()));
+  }
+}
+
+std::string randomId() {
+  static std::mutex mu;
+  static std::random_device rd;
+  std::lock_guard<std::mutex> lock(mu);
+  char buf[40];
+  std::snprintf(buf, sizeof buf, "app-%08x%08x%08x%08x", rd(), rd(), rd(), rd());
+  return buf;
+}
+}  // namespace
+
+HandRendererService::HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg, std::shared_ptr<const TokenStore> tokens)
+    : opt_(std::move(opt)),
+      reg_(std::move(reg)),
+      cache_(opt_.frameCache),
+      queue_(AdmissionQueue::Options{opt_.maxConcurrent, opt_.maxQueued, opt_.queueTimeoutS}),
+      tokens_(tokens ? std::move(tokens) : std::make_shared<const TokenStore>()) {}
+
+Status HandRendererService::authenticate(grpc::ServerContext* ctx, Tenant* t, Call* call) const {
+  Status s = tokens_->authenticate(ctx, t);
+  if (call && s.ok() && !t->name.empty()) call->fields.push_back({"tenant", t->name});
+  return s;
+}
+
+Status HandRendererService::findAppearance(const std::string& id, const Tenant& t, const pb::Appearance** out) const {
+  auto it = apps_.find(id);
+  if (it == apps_.end()) return Status(StatusCode::NOT_FOUND, "appearance " + api::echo(id) + " not found");
+  if (it->second.owner != t.name) return Status(StatusCode::PERMISSION_DENIED, "appearance " + api::echo(id) + " belongs to another tenant");
+  *out = &it->second.a;
   return Status::OK;
 }
 
-void HandRendererService::log(const std::string& rpc, const std::string& avatar, const std::string& detail, double ms, int64_t samples,
-                              const Status& s) {
+void HandRendererService::log(const Call& c, const Status& s) {
   if (opt_.quiet) return;
-  std::fprintf(stderr, "hvr-server: id=%llu rpc=%s avatar=%s %s ms=%.1f samples=%lld status=%d%s%s\n",
-               (unsigned long long)++requestId_, rpc.c_str(), avatar.c_str(), detail.c_str(), ms, (long long)samples,
-               int(s.error_code()), s.ok() ? "" : " error=", s.ok() ? "" : s.error_message().c_str());
+  std::string line = "hvr-server: id=" + std::to_string(c.id) + " rpc=" + c.rpc + " peer=" + api::echo(c.peer) +
+                     " avatar=" + api::echo(c.avatar);
+  for (auto& [k, v] : c.fields) line += " " + k + "=" + v;
+  char tail[160];
+  std::snprintf(tail, sizeof tail, " ms=%.1f queue_ms=%.1f samples=%lld code=%s", std::chrono::duration<double, std::milli>(Clock::now() - c.t0).count(),
+                c.queueMs, (long long)c.samples, s.ok() ? "OK" : std::to_string(int(s.error_code())).c_str());
+  line += tail;
+  if (!s.ok()) line += " error=" + api::echo(s.error_message(), 300);
+  line += "\n";
+  std::fputs(line.c_str(), stderr);  // one write per line: lines of concurrent calls do not interleave
+}
+
+Status HandRendererService::notFound(const std::string& avatar) const {
+  std::string served;
+  for (auto& n : reg_->names()) served += (served.empty() ? "" : ", ") + api::echo(n, 64);
+  return Status(StatusCode::NOT_FOUND, "avatar " + api::echo(avatar) + " not found; served: " + (served.empty() ? "none" : served));
+}
+
+Clock::time_point HandRendererService::callDeadline(grpc::ServerContext* ctx, double defaultS) const {
+  const auto now = Clock::now();
+  const auto cap = now + std::chrono::milliseconds(int64_t(opt_.maxCallS * 1000));
+  auto end = now + std::chrono::milliseconds(int64_t(defaultS * 1000));
+  const auto d = ctx->deadline();
+  if (d != std::chrono::system_clock::time_point::max()) {
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(d - std::chrono::system_clock::now());
+    end = now + std::max(left, std::chrono::milliseconds(0));
+  }
+  return std::min(end, cap);
 }
 
 Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions& o, const std::string& avatarName, const Avatar& av,
-                                    const std::string& field, ResolvedFrame* rf) {
+                                    const Tenant& tenant, const std::string& field, ResolvedFrame* rf) {
   const pb::Pose& p = f.pose();
   if (p.hand_pose_size() != 45)
     return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.hand_pose has " + std::to_string(p.hand_pose_size()) + " values, expected 45");
@@ -170,10 +262,19 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
                                                       ", expected a finite angle in radians (|x| <= 100)");
   if (!finiteAll(p.global_orient()) || !finiteAll(p.transl()))
     return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.global_orient and .transl must be finite");
+  for (int i = 0; i < p.transl_size(); ++i)
+    if (std::abs(p.transl(i)) > kMaxTranslationM)
+      return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".pose.transl[" + std::to_string(i) + "]").c_str(), p.transl(i), -kMaxTranslationM, kMaxTranslationM));
   for (int i = 0; i < 45; ++i) rf->input.pose45[i] = p.hand_pose(i);
   if (p.global_orient_size() == 3) rf->input.root = Vec3f(p.global_orient(0), p.global_orient(1), p.global_orient(2));
   rf->input.seed = o.seed();
   NeuralRenderParams& np = rf->params;
+  if (!pb::Sampling_IsValid(o.sampling()))
+    return Status(StatusCode::INVALID_ARGUMENT, "options.sampling is " + std::to_string(int(o.sampling())) +
+                                                    ", expected SAMPLING_REFERENCE (0) or SAMPLING_FAST (1)");
+  if (!pb::Encoding_IsValid(o.output().encoding()))
+    return Status(StatusCode::INVALID_ARGUMENT, "options.output.encoding is " + std::to_string(int(o.output().encoding())) +
+                                                    ", expected ENCODING_EXR_PIZ (0), _ZIP (1), _NONE (2), _DWAA (3) or ENCODING_PNG (4)");
   np.sampling = o.sampling() == pb::SAMPLING_FAST ? Sampling::Fast : Sampling::Reference;
   if (o.samples() != 0 && (o.samples() < 2 || o.samples() > 1024))
     return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.samples", o.samples(), 2, 1024));
@@ -195,17 +296,17 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
     np.edit = api::toRenderEdit(o.edit());
   } else if (!o.appearance_id().empty()) {
     std::lock_guard<std::mutex> lock(appMu_);
-    auto it = apps_.find(o.appearance_id());
-    if (it == apps_.end()) return Status(StatusCode::NOT_FOUND, "appearance '" + o.appearance_id() + "' not found");
-    if (it->second.avatar() != avatarName)
-      return Status(StatusCode::INVALID_ARGUMENT, "options.appearance_id '" + o.appearance_id() + "' belongs to avatar '" + it->second.avatar() + "'");
-    np.edit = api::toRenderEdit(it->second.edit());
+    const pb::Appearance* app = nullptr;
+    if (Status e = findAppearance(o.appearance_id(), tenant, &app); !e.ok()) return e;
+    if (app->avatar() != avatarName)
+      return Status(StatusCode::INVALID_ARGUMENT, "options.appearance_id " + api::echo(o.appearance_id()) + " belongs to avatar " + api::echo(app->avatar()));
+    np.edit = api::toRenderEdit(app->edit());
   }
   if (o.output().chunk_bytes() > (3u << 20))
     return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.output.chunk_bytes", o.output().chunk_bytes(), 0, 3 << 20));
   for (const std::string& l : o.output().layers())
     if (l != "rgba" && l != "albedo" && l != "illum" && l != "depth" && l != "normal" && l != "occupancy")
-      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers has '" + l + "', allowed rgba, albedo, illum, depth, normal, occupancy");
+      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers has " + api::echo(l, 40) + ", allowed rgba, albedo, illum, depth, normal, occupancy");
   if (f.has_camera()) {
     const pb::Camera& c = f.camera();
     if (c.width() == 0 || c.height() == 0)
@@ -219,6 +320,10 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
     if ((c.rotation_size() != 0 && c.rotation_size() != 9) || (c.translation_size() != 0 && c.translation_size() != 3))
       return Status(StatusCode::INVALID_ARGUMENT, field + ".camera.rotation needs 9 values and .translation 3 (or none)");
     if (!finiteAll(c.rotation()) || !finiteAll(c.translation())) return Status(StatusCode::INVALID_ARGUMENT, field + ".camera values must be finite");
+    for (int i = 0; i < c.translation_size(); ++i)
+      if (std::abs(c.translation(i)) > kMaxTranslationM)
+        return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".camera.translation[" + std::to_string(i) + "]").c_str(), c.translation(i),
+                                                             -kMaxTranslationM, kMaxTranslationM));
     np.cam.K << c.fx(), 0, c.cx(), 0, c.fy(), c.cy(), 0, 0, 1;
     np.cam.width = int(c.width());
     np.cam.height = int(c.height());
@@ -239,8 +344,8 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
     }
   } else {
     rf->size = f.size() ? int(f.size()) : 256;
-    if (rf->size > opt_.maxImageSide)
-      return Status(StatusCode::RESOURCE_EXHAUSTED, field + ".size is " + std::to_string(rf->size) + ", larger than the server's max image side " +
+    if (int64_t(f.size()) > opt_.maxImageSide)
+      return Status(StatusCode::RESOURCE_EXHAUSTED, field + ".size is " + std::to_string(f.size()) + ", larger than the server's max image side " +
                                                         std::to_string(opt_.maxImageSide));
     if (rf->size < 8) return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".size").c_str(), rf->size, 8, opt_.maxImageSide));
     rf->distance = f.distance() == 0 ? 0.5f : f.distance();
@@ -249,38 +354,60 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   return Status::OK;
 }
 
-Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Avatar& av, const ResolvedFrame& rfIn, const pb::RenderOptions& o,
-                                        uint32_t index, pb::FrameHeader* h, std::vector<uint8_t>* bytes) {
+Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rfIn,
+                                        const pb::RenderOptions& o, uint32_t index, Clock::time_point callEnd, pb::FrameHeader* h,
+                                        std::vector<uint8_t>* bytes) {
+  // The tenant's own quota of frames queued or rendering.
+  struct TenantFrames {
+    std::mutex* mu;
+    std::map<std::string, int>* m;
+    std::string name;
+    ~TenantFrames() {
+      if (!mu) return;
+      std::lock_guard<std::mutex> lock(*mu);
+      if (--(*m)[name] == 0) m->erase(name);
+    }
+  } quota{nullptr, &tenantFrames_, tenant.name};
+  if (tenant.maxConcurrent > 0) {
+    std::lock_guard<std::mutex> lock(tenantMu_);
+    int& n = tenantFrames_[tenant.name];
+    if (n >= tenant.maxConcurrent) {
+      if (n == 0) tenantFrames_.erase(tenant.name);
+      return Status(StatusCode::RESOURCE_EXHAUSTED, "tenant " + api::echo(tenant.name) + " has " + std::to_string(n) +
+                                                        " frames queued or rendering, its max_concurrent; retry later");
+    }
+    ++n;
+    quota.mu = &tenantMu_;
+  }
+  // A slot for this frame only, in the tenant's (or, without authentication, the connection's) turn.
+  std::unique_ptr<AdmissionQueue::Ticket> ticket;
+  const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
+  if (Status s = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !s.ok()) return s;
+  h->set_queue_ms(ticket->queueMs());
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
   std::shared_ptr<const FrameState> fs;
   try {
     fs = cache_.get(av, rf.input);
-  } catch (const std::exception& e) {
-    return Status(StatusCode::INVALID_ARGUMENT, std::string("pose: ") + e.what());
+  } catch (...) {
+    return fromException("pose");
   }
   const double frameMs = msSince(t0);
   if (rf.autoFrame) {
     try {
       autoFrame(*fs, rf.size, rf.distance * av.cfg.scale, &rf.params.cam, &rf.params.Th);
-    } catch (const std::exception& e) {
-      return Status(StatusCode::INVALID_ARGUMENT, std::string("frame: ") + e.what());
+    } catch (...) {
+      return fromException("frame");
     }
   }
-  const auto deadline = ctx->deadline();
-  const bool hasDeadline = deadline != std::chrono::system_clock::time_point::max();
-  const auto softDeadline = std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(opt_.defaultDeadlineS * 1000));
-  rf.params.cancelled = [ctx, deadline, hasDeadline, softDeadline] {
-    const auto now = std::chrono::system_clock::now();
-    return ctx->IsCancelled() || (hasDeadline && now > deadline) || now > softDeadline;
-  };
+  rf.params.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
   NeuralFrame fr;
   t0 = Clock::now();
   try {
     tbb::task_arena arena(opt_.threadsPerRender > 0 ? opt_.threadsPerRender : tbb::task_arena::automatic);
     arena.execute([&] { fr = renderNeural(av, *fs, rf.params); });
-  } catch (const std::exception& e) {
-    return Status(StatusCode::INVALID_ARGUMENT, std::string("render: ") + e.what());
+  } catch (...) {
+    return fromException("render");
   }
   if (fr.stats.cancelled) {
     if (ctx->IsCancelled()) return Status(StatusCode::CANCELLED, "render cancelled by the client");
@@ -302,8 +429,13 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Avatar& 
     if (!o.appearance_id().empty()) edit["appearance_id"] = o.appearance_id();
     fr.image.attributes["edit"] = edit.dump();
   }
+  ticket.reset();  // encoding needs no slot
   std::vector<std::string> chans;
-  *bytes = encodeOutput(fr.image, o.output(), &chans);
+  try {
+    *bytes = encodeOutput(fr.image, o.output(), &chans);
+  } catch (...) {
+    return fromException("encode");
+  }
   h->set_index(index);
   h->set_width(uint32_t(fr.image.width));
   h->set_height(uint32_t(fr.image.height));
@@ -339,219 +471,335 @@ bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vect
 }
 
 Status HandRendererService::ListAvatars(grpc::ServerContext* ctx, const pb::ListAvatarsRequest*, pb::ListAvatarsResponse* r) {
-  for (auto& n : reg_->names()) {
-    pb::GetAvatarRequest q;
-    q.set_name(n);
-    GetAvatar(ctx, &q, r->add_avatars());
-  }
-  return Status::OK;
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    for (auto& n : reg_->names()) {
+      pb::GetAvatarRequest q;
+      q.set_name(n);
+      GetAvatar(ctx, &q, r->add_avatars());
+    }
+    return Status::OK;
+  });
 }
 
-Status HandRendererService::GetAvatar(grpc::ServerContext*, const pb::GetAvatarRequest* q, pb::AvatarInfo* info) {
-  auto a = reg_->get(q->name());
-  if (!a) return Status(StatusCode::NOT_FOUND, "avatar '" + q->name() + "' not found");
-  info->set_name(q->name());
-  info->set_side(sideName(a->cfg.side));
-  info->set_vertices(uint32_t(a->numVertices()));
-  info->set_joints(21);
-  info->set_source(a->source.meta("source"));
-  for (const char* o : {"rgba", "albedo", "illum", "depth", "normal", "occupancy"}) info->add_outputs(o);
-  try {
-    auto fs = cache_.get(*a, FrameInput{});  // the rest pose, built once per avatar
-    NeuralCamera cam;
-    Vec3f th;
-    autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
-    auto* c = info->mutable_default_camera();
-    c->set_fx(cam.K(0, 0));
-    c->set_fy(cam.K(1, 1));
-    c->set_cx(cam.K(0, 2));
-    c->set_cy(cam.K(1, 2));
-    c->set_width(256);
-    c->set_height(256);
-  } catch (const std::exception&) {
-  }
-  return Status::OK;
+Status HandRendererService::GetAvatar(grpc::ServerContext* ctx, const pb::GetAvatarRequest* q, pb::AvatarInfo* info) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    auto a = reg_->get(q->name());
+    if (!a) return notFound(q->name());
+    info->set_name(q->name());
+    info->set_side(sideName(a->cfg.side));
+    info->set_vertices(uint32_t(a->numVertices()));
+    info->set_joints(21);
+    info->set_source(a->source.meta("source"));
+    for (const char* o : {"rgba", "albedo", "illum", "depth", "normal", "occupancy"}) info->add_outputs(o);
+    try {
+      auto fs = cache_.get(*a, FrameInput{});  // the rest pose, built once per avatar
+      NeuralCamera cam;
+      Vec3f th;
+      autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
+      auto* c = info->mutable_default_camera();
+      c->set_fx(cam.K(0, 0));
+      c->set_fy(cam.K(1, 1));
+      c->set_cx(cam.K(0, 2));
+      c->set_cy(cam.K(1, 2));
+      c->set_width(256);
+      c->set_height(256);
+    } catch (const hvr::Error&) {  // an avatar whose rest pose cannot be framed has no default camera
+    }
+    return Status::OK;
+  });
 }
 
 Status HandRendererService::Render(grpc::ServerContext* ctx, const pb::RenderRequest* q, grpc::ServerWriter<pb::FrameChunk>* w) {
-  auto t0 = Clock::now();
-  auto finish = [&](const Status& s, int64_t samples, const std::string& detail) {
-    log("Render", q->avatar(), detail, msSince(t0), samples, s);
-    return s;
-  };
-  auto av = reg_->get(q->avatar());
-  if (!av) return finish(Status(StatusCode::NOT_FOUND, "avatar '" + q->avatar() + "' not found"), 0, "");
-  ResolvedFrame rf;
-  Status s = resolve(q->frame(), q->options(), q->avatar(), *av, "frame", &rf);
-  if (!s.ok()) return finish(s, 0, "");
-  std::unique_ptr<Admission> adm;
-  if (s = admit(&adm); !s.ok()) return finish(s, 0, "");
-  pb::FrameHeader h;
-  std::vector<uint8_t> bytes;
-  s = renderFrame(ctx, *av, rf, q->options(), 0, &h, &bytes);
-  const std::string detail = "size=" + std::to_string(h.width()) + "x" + std::to_string(h.height()) +
-                             " sampling=" + (rf.params.sampling == Sampling::Fast ? "fast" : "reference");
-  if (!s.ok()) return finish(s, 0, detail);
-  if (!stream(w, h, bytes, q->options().output().chunk_bytes())) return finish(Status(StatusCode::CANCELLED, "client went away"), h.samples(), detail);
-  return finish(Status::OK, h.samples(), detail);
+  Call call{++requestId_, "Render", ctx->peer(), q->avatar()};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
+    auto av = reg_->get(q->avatar());
+    if (!av) return notFound(q->avatar());
+    ResolvedFrame rf;
+    if (Status e = resolve(q->frame(), q->options(), q->avatar(), *av, tenant, "frame", &rf); !e.ok()) return e;
+    call.fields.push_back({"sampling", rf.params.sampling == Sampling::Fast ? "fast" : "reference"});
+    pb::FrameHeader h;
+    std::vector<uint8_t> bytes;
+    Status e = renderFrame(ctx, tenant, *av, rf, q->options(), 0, callEnd, &h, &bytes);
+    call.queueMs = h.queue_ms();
+    if (!e.ok()) return e;
+    call.fields.push_back({"size", std::to_string(h.width()) + "x" + std::to_string(h.height())});
+    call.samples = h.samples();
+    if (!stream(w, h, bytes, q->options().output().chunk_bytes())) return Status(StatusCode::CANCELLED, "client went away");
+    return Status::OK;
+  });
+  log(call, s);
+  return s;
 }
 
 Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::RenderSequenceRequest* q, grpc::ServerWriter<pb::FrameChunk>* w) {
-  auto t0 = Clock::now();
-  int64_t samples = 0;
-  auto finish = [&](const Status& s) {
-    log("RenderSequence", q->avatar(), "frames=" + std::to_string(q->frames_size()), msSince(t0), samples, s);
-    return s;
-  };
-  auto av = reg_->get(q->avatar());
-  if (!av) return finish(Status(StatusCode::NOT_FOUND, "avatar '" + q->avatar() + "' not found"));
-  if (q->frames_size() == 0) return finish(Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames"));
-  if (q->frames_size() > opt_.maxFrames)
-    return finish(Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(q->frames_size()) + " entries, more than the server's max frames per sequence " +
-                                                            std::to_string(opt_.maxFrames)));
-  std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
-  for (int i = 0; i < q->frames_size(); ++i) {
-    Status s = resolve(q->frames(i), q->options(), q->avatar(), *av, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]);
-    if (!s.ok()) return finish(s);
-  }
-  std::unique_ptr<Admission> adm;
-  if (Status s = admit(&adm); !s.ok()) return finish(s);
-  for (int i = 0; i < q->frames_size(); ++i) {
-    pb::FrameHeader h;
-    std::vector<uint8_t> bytes;
-    Status s = renderFrame(ctx, *av, rfs[size_t(i)], q->options(), uint32_t(i), &h, &bytes);
-    if (!s.ok()) return finish(s);
-    samples += h.samples();
-    if (!stream(w, h, bytes, q->options().output().chunk_bytes())) return finish(Status(StatusCode::CANCELLED, "client went away"));
-  }
-  return finish(Status::OK);
-}
-
-Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerReaderWriter<pb::FrameChunk, pb::LiveRequest>* rw) {
-  auto t0 = Clock::now();
-  pb::LiveRequest first;
-  if (!rw->Read(&first)) return Status(StatusCode::INVALID_ARGUMENT, "RenderLive: the stream ended before the first pose");
-  const pb::RenderRequest base = first.render();
-  auto av = reg_->get(base.avatar());
-  if (!av) return Status(StatusCode::NOT_FOUND, "avatar '" + base.avatar() + "' not found");
-  const uint32_t previewScale = first.preview_scale();
-  if (previewScale > 8)
-    return Status(StatusCode::INVALID_ARGUMENT, fmtRange("preview_scale", previewScale, 0, 8));
-  std::unique_ptr<Admission> adm;
-  if (Status s = admit(&adm); !s.ok()) return s;
-  // Reader: keeps only the newest pose; the ids it overwrote are reported as skipped.
-  std::mutex mu;
-  std::condition_variable cv;
-  bool have = true, done = false;
-  pb::LiveRequest latest = first;
-  std::vector<uint64_t> skipped;
-  std::thread reader([&] {
-    pb::LiveRequest r;
-    while (rw->Read(&r)) {
-      std::lock_guard<std::mutex> lock(mu);
-      if (have) skipped.push_back(latest.pose_id());
-      latest = r;
-      have = true;
-      cv.notify_one();
-    }
-    std::lock_guard<std::mutex> lock(mu);
-    done = true;
-    cv.notify_one();
-  });
-  Status result = Status::OK;
-  uint32_t index = 0;
-  int64_t samples = 0;
-  while (true) {
-    pb::LiveRequest cur;
-    std::vector<uint64_t> sk;
-    {
-      std::unique_lock<std::mutex> lock(mu);
-      cv.wait(lock, [&] { return have || done || ctx->IsCancelled(); });
-      if (!have) break;
-      cur = latest;
-      have = false;
-      sk.swap(skipped);
-    }
-    const pb::Frame& fr = cur.render().has_frame() ? cur.render().frame() : base.frame();
-    ResolvedFrame rf;
-    Status s = resolve(fr, base.options(), base.avatar(), *av, "render.frame", &rf);
-    if (!s.ok()) { result = s; break; }
-    // Renders one frame of this pose and streams it with the pose id and the poses skipped before it.
-    auto send = [&](const ResolvedFrame& f, bool preview) -> Status {
+  Call call{++requestId_, "RenderSequence", ctx->peer(), q->avatar()};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  call.fields.push_back({"frames", std::to_string(q->frames_size())});
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    StreamSlot slot(&streams_, opt_.maxStreams);
+    if (!slot.ok) return streamsExhausted(opt_.maxStreams);
+    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);  // the whole sequence, not each frame
+    auto av = reg_->get(q->avatar());
+    if (!av) return notFound(q->avatar());
+    if (q->frames_size() == 0) return Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames");
+    if (q->frames_size() > opt_.maxFrames)
+      return Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(q->frames_size()) +
+                                                        " entries, more than the server's max frames per sequence " + std::to_string(opt_.maxFrames));
+    std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
+    for (int i = 0; i < q->frames_size(); ++i)
+      if (Status e = resolve(q->frames(i), q->options(), q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
+    for (int i = 0; i < q->frames_size(); ++i) {
       pb::FrameHeader h;
       std::vector<uint8_t> bytes;
-      if (Status e = renderFrame(ctx, *av, f, base.options(), index++, &h, &bytes); !e.ok()) return e;
-      h.set_pose_id(cur.pose_id());
-      h.set_preview(preview);
-      for (uint64_t id : sk) h.add_skipped_pose_ids(id);
-      samples += h.samples();
-      if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) return Status(StatusCode::CANCELLED, "client went away");
-      return Status::OK;
-    };
-    if (previewScale > 1) {
-      // The cheap frame first (the pose's frame state is cached for the full one).
-      ResolvedFrame pv = rf;
-      const int ps = int(previewScale);
-      if (pv.autoFrame) pv.size = std::max(8, (pv.size + ps - 1) / ps);
-      else {
-        NeuralCamera& c = pv.params.cam;
-        c.K(0, 0) /= float(ps);
-        c.K(1, 1) /= float(ps);
-        c.K(0, 2) = (c.K(0, 2) + 0.5f) / float(ps) - 0.5f;  // pixel centres stay on the same rays
-        c.K(1, 2) = (c.K(1, 2) + 0.5f) / float(ps) - 0.5f;
-        c.width = std::max(1, (c.width + ps - 1) / ps);
-        c.height = std::max(1, (c.height + ps - 1) / ps);
-      }
-      if (Status e = send(pv, true); !e.ok()) { result = e; break; }
-      sk.clear();  // reported with the preview
-      bool newer = false;
-      {
-        std::lock_guard<std::mutex> lock(mu);
-        newer = have;
-      }
-      if (newer) continue;  // the newest pose's preview comes before this one's full frame
+      Status e = renderFrame(ctx, tenant, *av, rfs[size_t(i)], q->options(), uint32_t(i), callEnd, &h, &bytes);  // a slot per frame
+      call.queueMs += h.queue_ms();
+      if (!e.ok()) return e;
+      call.samples += h.samples();
+      if (!stream(w, h, bytes, q->options().output().chunk_bytes())) return Status(StatusCode::CANCELLED, "client went away");
     }
-    if (Status e = send(rf, false); !e.ok()) { result = e; break; }
-  }
-  if (!result.ok()) ctx->TryCancel();
-  reader.join();
-  log("RenderLive", base.avatar(), "frames=" + std::to_string(index), msSince(t0), samples, result);
-  return result;
+    return Status::OK;
+  });
+  log(call, s);
+  return s;
 }
 
-Status HandRendererService::CreateAppearance(grpc::ServerContext*, const pb::CreateAppearanceRequest* q, pb::Appearance* a) {
-  if (!reg_->get(q->avatar())) return Status(StatusCode::NOT_FOUND, "avatar '" + q->avatar() + "' not found");
-  std::string e = api::validateEdit(q->edit(), "edit");
-  if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
-  std::lock_guard<std::mutex> lock(appMu_);
-  char id[32];
-  std::snprintf(id, sizeof id, "app-%06llu", (unsigned long long)nextApp_++);
-  a->set_id(id);
-  a->set_avatar(q->avatar());
-  *a->mutable_edit() = q->edit();
-  apps_[id] = *a;
-  return Status::OK;
+// RenderLive: the handler reads the first pose itself (the watchdog bounds the wait), validates it and
+// returns its real status when it is bad; then a reader thread keeps only the newest pose while frames
+// render, each taking a render slot only while it renders. Later bad poses and the reasons for closing
+// (idle, call too long) are reported in a frame header (error_code / error_message).
+Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerReaderWriter<pb::FrameChunk, pb::LiveRequest>* rw) {
+  Call call{++requestId_, "RenderLive", ctx->peer(), ""};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  uint32_t index = 0;
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    StreamSlot slot(&streams_, opt_.maxStreams);
+    if (!slot.ok) return streamsExhausted(opt_.maxStreams);
+    const auto idle = std::chrono::milliseconds(int64_t(opt_.streamIdleS * 1000));
+    const auto callEnd = callDeadline(ctx, opt_.maxCallS);
+    auto watch = watchdog_.watch(ctx, Clock::now() + idle, callEnd);
+    pb::LiveRequest first;
+    if (!rw->Read(&first)) {
+      if (watch->fired())
+        return Status(StatusCode::DEADLINE_EXCEEDED, "RenderLive: no pose within the idle timeout of " + std::to_string(int(opt_.streamIdleS)) + " s");
+      return Status(StatusCode::INVALID_ARGUMENT, "RenderLive: the stream ended before the first pose");
+    }
+    watch->extend(callEnd);  // from here the loop below keeps the idle time (and can say why it closes)
+    const pb::RenderRequest base = first.render();
+    call.avatar = base.avatar();
+    auto av = reg_->get(base.avatar());
+    if (!av) return notFound(base.avatar());
+    const uint32_t previewScale = first.preview_scale();
+    if (previewScale > 8) return Status(StatusCode::INVALID_ARGUMENT, fmtRange("preview_scale", previewScale, 0, 8));
+    {
+      ResolvedFrame rf;
+      if (Status e = resolve(base.frame(), base.options(), base.avatar(), *av, tenant, "render.frame", &rf); !e.ok()) return e;
+    }
+    // Reader: keeps only the newest pose; the ids it overwrote are reported as skipped.
+    std::mutex mu;
+    std::condition_variable cv;
+    bool have = true, done = false;
+    pb::LiveRequest latest = first;
+    std::vector<uint64_t> skipped;
+    Clock::time_point lastPose = Clock::now();
+    std::thread reader([&] {
+      pb::LiveRequest r;
+      while (rw->Read(&r)) {
+        std::lock_guard<std::mutex> lock(mu);
+        if (have) skipped.push_back(latest.pose_id());
+        latest = std::move(r);
+        have = true;
+        lastPose = Clock::now();
+        cv.notify_one();
+      }
+      std::lock_guard<std::mutex> lock(mu);
+      done = true;
+      cv.notify_one();
+    });
+    Status result = Status::OK;
+    bool closing = false;  // the stream must end: the client left or cannot be written to
+    // A frame that carries only an error for this pose (or the reason the server closes the stream).
+    auto sendError = [&](uint64_t poseId, const std::vector<uint64_t>& sk, const Status& e) {
+      pb::FrameHeader h;
+      h.set_index(index++);
+      h.set_pose_id(poseId);
+      for (uint64_t id : sk) h.add_skipped_pose_ids(id);
+      h.set_error_code(int(e.error_code()));
+      h.set_error_message(e.error_message());
+      if (!stream(rw, h, {}, 0)) closing = true;
+    };
+    while (!closing) {
+      pb::LiveRequest cur;
+      std::vector<uint64_t> sk;
+      {
+        std::unique_lock<std::mutex> lock(mu);
+        while (!have && !done && !ctx->IsCancelled()) {
+          if (Clock::now() - lastPose >= idle) break;
+          cv.wait_until(lock, std::min(lastPose + idle, Clock::now() + std::chrono::milliseconds(200)));
+        }
+        if (!have) {
+          if (!done && !ctx->IsCancelled()) {  // idle: say so, then close
+            result = Status(StatusCode::DEADLINE_EXCEEDED, "RenderLive: no new pose for " + std::to_string(int(opt_.streamIdleS)) +
+                                                               " s (the server's stream idle timeout); closing");
+            const uint64_t lastId = latest.pose_id();
+            lock.unlock();
+            sendError(lastId, {}, result);
+          } else if (watch->fired()) {
+            result = Status(StatusCode::DEADLINE_EXCEEDED, "RenderLive: the call exceeded its deadline (at most " + std::to_string(int(opt_.maxCallS)) + " s)");
+          }
+          break;
+        }
+        cur = latest;
+        have = false;
+        sk.swap(skipped);
+      }
+      const pb::Frame& fr = cur.render().has_frame() ? cur.render().frame() : base.frame();
+      ResolvedFrame rf;
+      if (Status e = resolve(fr, base.options(), base.avatar(), *av, tenant, "render.frame", &rf); !e.ok()) {
+        sendError(cur.pose_id(), sk, e);  // this pose only; the stream goes on
+        continue;
+      }
+      // Renders one frame of this pose and streams it with the pose id and the poses skipped before it.
+      auto send = [&](const ResolvedFrame& f, bool preview) -> bool {
+        pb::FrameHeader h;
+        std::vector<uint8_t> bytes;
+        Status e = renderFrame(ctx, tenant, *av, f, base.options(), index, callEnd, &h, &bytes);
+        call.queueMs += h.queue_ms();
+        if (!e.ok()) {
+          if (ctx->IsCancelled()) {
+            closing = true;
+            if (watch->fired()) result = Status(StatusCode::DEADLINE_EXCEEDED, "RenderLive: the call exceeded its deadline");
+            return false;
+          }
+          if (e.error_code() == StatusCode::DEADLINE_EXCEEDED || e.error_code() == StatusCode::UNAVAILABLE) {
+            result = e;
+            closing = true;
+          }
+          sendError(cur.pose_id(), sk, e);
+          return false;
+        }
+        ++index;
+        h.set_pose_id(cur.pose_id());
+        h.set_preview(preview);
+        for (uint64_t id : sk) h.add_skipped_pose_ids(id);
+        call.samples += h.samples();
+        if (!stream(rw, h, bytes, base.options().output().chunk_bytes())) closing = true;
+        return !closing;
+      };
+      if (previewScale > 1) {
+        // The cheap frame first (the pose's frame state is cached for the full one).
+        ResolvedFrame pv = rf;
+        const int ps = int(previewScale);
+        if (pv.autoFrame) pv.size = std::max(8, (pv.size + ps - 1) / ps);
+        else {
+          NeuralCamera& c = pv.params.cam;
+          c.K(0, 0) /= float(ps);
+          c.K(1, 1) /= float(ps);
+          c.K(0, 2) = (c.K(0, 2) + 0.5f) / float(ps) - 0.5f;  // pixel centres stay on the same rays
+          c.K(1, 2) = (c.K(1, 2) + 0.5f) / float(ps) - 0.5f;
+          c.width = std::max(1, (c.width + ps - 1) / ps);
+          c.height = std::max(1, (c.height + ps - 1) / ps);
+        }
+        if (!send(pv, true)) continue;
+        sk.clear();  // reported with the preview
+        bool newer = false;
+        {
+          std::lock_guard<std::mutex> lock(mu);
+          newer = have;
+        }
+        if (newer) continue;  // the newest pose's preview comes before this one's full frame
+      }
+      send(rf, false);
+    }
+    const bool clientCancelled = ctx->IsCancelled() && !watch->fired();
+    {
+      std::lock_guard<std::mutex> lock(mu);
+      if (!done) ctx->TryCancel();  // unblocks the reader; the client has been told why in a frame
+    }
+    reader.join();
+    if (result.ok() && clientCancelled) result = Status(StatusCode::CANCELLED, "client went away");
+    return result;
+  });
+  call.fields.push_back({"frames", std::to_string(index)});
+  log(call, s);
+  return s;
 }
 
-Status HandRendererService::GetAppearance(grpc::ServerContext*, const pb::GetAppearanceRequest* q, pb::Appearance* a) {
-  std::lock_guard<std::mutex> lock(appMu_);
-  auto it = apps_.find(q->id());
-  if (it == apps_.end()) return Status(StatusCode::NOT_FOUND, "appearance '" + q->id() + "' not found");
-  *a = it->second;
-  return Status::OK;
+Status HandRendererService::CreateAppearance(grpc::ServerContext* ctx, const pb::CreateAppearanceRequest* q, pb::Appearance* a) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    if (!reg_->get(q->avatar())) return notFound(q->avatar());
+    std::string e = api::validateEdit(q->edit(), "edit");
+    if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
+    std::lock_guard<std::mutex> lock(appMu_);
+    if (int(apps_.size()) >= opt_.maxAppearances)
+      return Status(StatusCode::RESOURCE_EXHAUSTED, "the server stores " + std::to_string(apps_.size()) +
+                                                        " appearances, its max appearances; delete some (DeleteAppearance) first");
+    if (t.maxAppearances > 0) {
+      int own = 0;
+      for (auto& [id, x] : apps_) own += x.owner == t.name;
+      if (own >= t.maxAppearances)
+        return Status(StatusCode::RESOURCE_EXHAUSTED, "tenant " + api::echo(t.name) + " stores " + std::to_string(own) +
+                                                          " appearances, its max_appearances; delete some first");
+    }
+    std::string id = randomId();  // unguessable: 128 random bits
+    while (apps_.count(id)) id = randomId();
+    a->set_id(id);
+    a->set_avatar(q->avatar());
+    *a->mutable_edit() = q->edit();
+    apps_[id] = StoredAppearance{*a, t.name};
+    return Status::OK;
+  });
 }
 
-Status HandRendererService::ListAppearances(grpc::ServerContext*, const pb::ListAppearancesRequest* q, pb::ListAppearancesResponse* r) {
-  std::lock_guard<std::mutex> lock(appMu_);
-  for (auto& [id, a] : apps_)
-    if (q->avatar().empty() || a.avatar() == q->avatar()) *r->add_appearances() = a;
-  return Status::OK;
+Status HandRendererService::GetAppearance(grpc::ServerContext* ctx, const pb::GetAppearanceRequest* q, pb::Appearance* a) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    std::lock_guard<std::mutex> lock(appMu_);
+    const pb::Appearance* app = nullptr;
+    if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;
+    *a = *app;
+    return Status::OK;
+  });
 }
 
-Status HandRendererService::DeleteAppearance(grpc::ServerContext*, const pb::DeleteAppearanceRequest* q, pb::DeleteAppearanceResponse*) {
-  std::lock_guard<std::mutex> lock(appMu_);
-  if (!apps_.erase(q->id())) return Status(StatusCode::NOT_FOUND, "appearance '" + q->id() + "' not found");
-  return Status::OK;
+Status HandRendererService::ListAppearances(grpc::ServerContext* ctx, const pb::ListAppearancesRequest* q, pb::ListAppearancesResponse* r) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    std::lock_guard<std::mutex> lock(appMu_);
+    for (auto& [id, x] : apps_)
+      if (x.owner == t.name && (q->avatar().empty() || x.a.avatar() == q->avatar())) *r->add_appearances() = x.a;
+    return Status::OK;
+  });
+}
+
+Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb::DeleteAppearanceRequest* q, pb::DeleteAppearanceResponse*) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+    std::lock_guard<std::mutex> lock(appMu_);
+    const pb::Appearance* app = nullptr;
+    if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;
+    apps_.erase(q->id());
+    return Status::OK;
+  });
 }
 
 }  // namespace hvr::server

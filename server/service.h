@@ -4,6 +4,7 @@
 #include <grpcpp/grpcpp.h>
 
 #include <atomic>
+#include <chrono>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -16,17 +17,25 @@
 #include "core/frame_cache.h"
 #include "core/image_io.h"
 #include "core/neural_render.h"
+#include "server/admission.h"
+#include "server/auth.h"
 #include "hvr/v1/hvr.grpc.pb.h"
 
 namespace hvr::server {
 
 struct ServerOptions {
   std::string avatarsDir;       // *.avatar.safetensors (name = file name without the suffix)
-  int maxConcurrent = 2;        // renders in flight; more are RESOURCE_EXHAUSTED
+  int maxConcurrent = 2;        // frames being rendered at once (a slot per frame, never per stream)
+  int maxQueued = 64;           // frames waiting for a slot (served round-robin across clients); more are RESOURCE_EXHAUSTED
+  double queueTimeoutS = 30;    // longest wait for a slot
   int threadsPerRender = 0;     // 0 = all cores
   int maxImageSide = 2048;
   int maxFrames = 1000;         // per RenderSequence
-  double defaultDeadlineS = 300;  // applied when the client sets none
+  double defaultDeadlineS = 300;  // whole-call deadline of Render / RenderSequence when the client sets none
+  int maxStreams = 16;          // RenderSequence + RenderLive calls open at once
+  double streamIdleS = 30;      // RenderLive: longest wait for the first or the next pose
+  double maxCallS = 3600;       // any call, whatever deadline the client set
+  int maxAppearances = 1024;    // stored appearances (server-wide)
   size_t frameCache = 16;
   bool quiet = false;           // no per-request log lines
 };
@@ -35,6 +44,7 @@ class AvatarRegistry {
  public:
   struct Report {
     std::vector<std::string> loaded, refused;  // refused: "file: reason"
+    std::vector<std::string> unverified;       // loaded without an integrity digest to check
   };
   // (Re)loads every *.avatar.safetensors of `dir`; a file that fails to load keeps the avatar it
   // would replace. Avatars whose file disappeared are dropped.
@@ -60,7 +70,8 @@ struct ResolvedFrame {
 
 class HandRendererService final : public hvr::v1::HandRenderer::Service {
  public:
-  HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg);
+  // `tokens`: bearer-token authentication (null or never loaded: off, every call is the anonymous tenant).
+  HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg, std::shared_ptr<const TokenStore> tokens = nullptr);
 
   grpc::Status ListAvatars(grpc::ServerContext*, const hvr::v1::ListAvatarsRequest*, hvr::v1::ListAvatarsResponse*) override;
   grpc::Status GetAvatar(grpc::ServerContext*, const hvr::v1::GetAvatarRequest*, hvr::v1::AvatarInfo*) override;
@@ -74,30 +85,51 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*, hvr::v1::DeleteAppearanceResponse*) override;
 
   AvatarRegistry& registry() { return *reg_; }
-  // Stops accepting new renders (UNAVAILABLE) for a graceful shutdown.
-  void drain() { draining_ = true; }
-  int inFlight() const { return inflight_; }
+  // Stops accepting new renders (UNAVAILABLE) for a graceful shutdown; frames in flight finish.
+  void drain() {
+    draining_ = true;
+    queue_.drain();
+  }
+  int inFlight() const { return queue_.inFlight(); }
+  int queued() const { return queue_.queued(); }
+  int openStreams() const { return streams_; }
 
  private:
-  struct Admission;
-  grpc::Status admit(std::unique_ptr<Admission>* a);
+  struct Call;
+  using Clock = std::chrono::steady_clock;
   grpc::Status resolve(const hvr::v1::Frame& f, const hvr::v1::RenderOptions& o, const std::string& avatarName, const Avatar& av,
-                       const std::string& field, ResolvedFrame* out);
-  grpc::Status renderFrame(grpc::ServerContext* ctx, const Avatar& av, const ResolvedFrame& rf, const hvr::v1::RenderOptions& o,
-                           uint32_t index, hvr::v1::FrameHeader* header, std::vector<uint8_t>* bytes);
+                       const Tenant& tenant, const std::string& field, ResolvedFrame* out);
+  // Waits for a slot (the tenant's or connection's fair-queue turn), renders, encodes. `callEnd`: the
+  // call's soft deadline.
+  grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rf,
+                           const hvr::v1::RenderOptions& o, uint32_t index, Clock::time_point callEnd, hvr::v1::FrameHeader* header,
+                           std::vector<uint8_t>* bytes);
+  grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call* call) const;
+  // An appearance the tenant may use: NOT_FOUND, or PERMISSION_DENIED when another tenant owns it.
+  grpc::Status findAppearance(const std::string& id, const Tenant& t, const hvr::v1::Appearance** out) const;
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk);
-  void log(const std::string& rpc, const std::string& avatar, const std::string& detail, double ms, int64_t samples, const grpc::Status& s);
+  grpc::Status notFound(const std::string& avatar) const;
+  Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
+  void log(const Call& c, const grpc::Status& s);
 
   ServerOptions opt_;
   std::shared_ptr<AvatarRegistry> reg_;
   FrameCache cache_;
-  std::atomic<int> inflight_{0};
+  AdmissionQueue queue_;
+  Watchdog watchdog_;
+  std::atomic<int> streams_{0};
   std::atomic<bool> draining_{false};
   std::atomic<uint64_t> requestId_{0};
-  std::mutex appMu_;
-  std::map<std::string, hvr::v1::Appearance> apps_;
-  uint64_t nextApp_ = 1;
+  std::shared_ptr<const TokenStore> tokens_;
+  std::mutex tenantMu_;
+  std::map<std::string, int> tenantFrames_;  // per tenant: frames queued or rendering
+  mutable std::mutex appMu_;
+  struct StoredAppearance {
+    hvr::v1::Appearance a;
+    std::string owner;  // tenant name ("" when authentication is off)
+  };
+  std::map<std::string, StoredAppearance> apps_;
 };
 
 // Encodes a rendered image for the wire: layer subset, half conversion, EXR compression or PNG.

@@ -13,6 +13,7 @@ add_executable(hvr_tests
   test_metrics.cpp
   test_train_data.cpp
   test_fast_paths.cpp
+  test_fuzz_regressions.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests PRIVATE
@@ -58,7 +59,7 @@ if(HVR_CLANGXX)
 endif()
 
 # Service tests (in process, loopback) on the fixture avatar.
-add_executable(hvr_tests_service test_service.cpp)
+add_executable(hvr_tests_service test_service.cpp test_admission.cpp)
 target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar)
@@ -68,6 +69,10 @@ add_test(NAME service.python_client
 add_test(NAME service.batch_two_servers_three_shards
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_batch.py ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors
           ${HVR_FIXTURES}/import/MANO_RIGHT.pkl)
+add_test(NAME service.reliability_short
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_reliability.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/avatar/avatar.safetensors)
+set_tests_properties(service.reliability_short PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
 set_tests_properties(service.python_client PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
 set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED "avatar;import" TIMEOUT 600)
 

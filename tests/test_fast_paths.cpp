@@ -6,9 +6,12 @@
 #include <tbb/task_arena.h>
 
 #include <cmath>
+#include <functional>
 #include <random>
 
 #include "core/avatar.h"
+#include "core/camera.h"
+#include "core/error.h"
 #include "core/frame_state.h"
 #include "core/image_io.h"
 #include "core/neural_render.h"
@@ -249,4 +252,38 @@ TEST(FastSampling, WithoutMarginsFallsBackToBoneBoxes) {
   const NeuralFrame fast = renderNeural(a, fs, p);
   EXPECT_EQ(fast.image.attributes.at("hvr/sampling"), "fast (bone-box intervals)");
   EXPECT_GE(psnr(fast.rgb, ref.rgb), 70.0) << "bone boxes are exact; only early termination differs";
+}
+
+// Translations finite in a request but unusable after the metres -> network-units conversion (a camera
+// 2e18 m away made Embree abort in mesh mode) are refused by name, on the camera JSON path and at the
+// renderer's entry, which every caller (CLI, server, batch) goes through.
+TEST(Validation, FarTranslationsAreRefusedByName) {
+  auto msgOf = [](const std::function<void()>& f) -> std::string {
+    try {
+      f();
+    } catch (const hvr::Error& e) {
+      return e.what();
+    }
+    return "";
+  };
+  EXPECT_NE(msgOf([] { Camera::fromJson(R"({"fx":480,"fy":480,"cx":8,"cy":8,"width":16,"height":16,"t":[2e18,0,0]})"); })
+                .find("field 't'[0] is 2e+18 m, expected |t| <= 1000 m"),
+            std::string::npos);
+  HandPose hp;
+  hp.hand.assign(45, 0.f);
+  hp.transl = Vec3f(0, 0, 5e3f);
+  EXPECT_NE(msgOf([&] { hp.validate(); }).find("field 'transl'[2] is 5000 m"), std::string::npos);
+  const Avatar& a = defaultAvatar();
+  const FrameState fs = buildFrame(a, FrameInput{});
+  NeuralRenderParams p;
+  autoFrame(fs, 16, 0.5f * a.cfg.scale, &p.cam, &p.Th);
+  NeuralRenderParams far = p;
+  far.cam.T = Vec3f(0, 3e38f, 0) * a.cfg.scale;  // +inf after scaling
+  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera translation[1]"), std::string::npos);
+  far = p;
+  far.Th = Vec3f(2e4f * a.cfg.scale, 0, 0);
+  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: hand translation[0] is 20000 m"), std::string::npos);
+  far = p;
+  far.cam.R(0, 0) = 2.f;
+  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera R is not a finite rotation"), std::string::npos);
 }

@@ -1,7 +1,9 @@
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <cstring>
 #include <filesystem>
+#include <nlohmann/json.hpp>
 
 #include "core/error.h"
 #include "core/safetensors.h"
@@ -43,7 +45,10 @@ TEST(Safetensors, RoundTripThroughFile) {
   TensorFile f = sample();
   writeSafetensors(path, f);
   TensorFile g = readSafetensors(path);
-  EXPECT_EQ(g.metadata, f.metadata);
+  EXPECT_TRUE(g.digestVerified);
+  auto meta = g.metadata;
+  EXPECT_EQ(meta.erase(kDigestKey), 1u) << "hvr records the digest";
+  EXPECT_EQ(meta, f.metadata);
   ASSERT_EQ(g.tensors.size(), 3u);
   for (auto& [k, t] : f.tensors) {
     EXPECT_EQ(g.tensors.at(k).dtype, t.dtype);
@@ -93,4 +98,65 @@ TEST(Safetensors, LookupErrorsNameKeyAndShapes) {
     EXPECT_STREQ(e.what(), "avatar: tensor 'a' has shape (2, 3), expected (3, 2)");
   }
   EXPECT_THROW(f.get("zz", {}, "avatar"), Error);
+}
+
+// hvr records a SHA-256 digest over metadata and tensors when it writes a file and checks it on read:
+// every single-byte corruption of a written file is refused (before digests, 8 of 25 corruptions of an
+// avatar's data section rendered silently different images). Files without a digest still load.
+TEST(Safetensors, DigestCatchesEveryCorruption) {
+  std::vector<float> big(4096);
+  for (size_t i = 0; i < big.size(); ++i) big[i] = std::sin(float(i));
+  TensorFile f = sample();
+  f.tensors["w"] = Tensor::fromFloat({64, 64}, big.data());
+  const std::vector<uint8_t> bytes = serializeSafetensors(f);
+  TensorFile back = parseSafetensors(bytes.data(), bytes.size());
+  EXPECT_TRUE(back.digestVerified);
+  EXPECT_EQ(back.meta(kDigestKey), tensorFileDigest(f));
+  EXPECT_EQ(back.meta(kDigestKey).rfind("sha256:", 0), 0u);
+  EXPECT_EQ(back.meta(kDigestKey).size(), 7u + 64u);
+  uint64_t hlen;
+  std::memcpy(&hlen, bytes.data(), 8);
+  int refused = 0, digestErrors = 0, tries = 0;
+  for (size_t pos = 8; pos < bytes.size(); pos += bytes.size() / 97 + 1) {
+    for (uint8_t flip : {uint8_t(0x01), uint8_t(0x80)}) {
+      std::vector<uint8_t> bad = bytes;
+      bad[pos] ^= flip;
+      if (pos >= 8 && pos < 8 + hlen && (bad[pos] == ' ' || bytes[pos] == ' ')) continue;  // JSON whitespace padding is not content
+      ++tries;
+      try {
+        parseSafetensors(bad.data(), bad.size(), "bad.safetensors");
+      } catch (const Error& e) {
+        ++refused;
+        digestErrors += std::string(e.what()).find("integrity check failed") != std::string::npos;
+        continue;
+      }
+      ADD_FAILURE() << "a flip of byte " << pos << " (0x" << std::hex << int(flip) << ") loaded silently";
+    }
+  }
+  EXPECT_EQ(refused, tries);
+  EXPECT_GT(digestErrors, tries / 2) << "most corruptions (all in the data section) are caught by the digest";
+  // Without a digest (another tool's file): loads, not verified.
+  TensorFile plain = sample();
+  std::vector<uint8_t> noDigest = serializeSafetensors(plain);
+  {
+    TensorFile t = parseSafetensors(noDigest.data(), noDigest.size());
+    t.metadata.erase(kDigestKey);
+    // re-encode by hand without the key: the header JSON as another writer would produce it
+    nlohmann::json h = nlohmann::json::object();
+    h["__metadata__"] = t.metadata;
+    uint64_t off = 0;
+    for (auto& [k, v] : t.tensors) {
+      h[k] = {{"dtype", dtypeName(v.dtype)}, {"shape", v.shape}, {"data_offsets", {off, off + v.data.size()}}};
+      off += v.data.size();
+    }
+    std::vector<uint8_t> other = withHeader(h.dump(), size_t(off));
+    uint8_t* p = other.data() + 8 + h.dump().size();
+    for (auto& [k, v] : t.tensors) {
+      std::memcpy(p, v.data.data(), v.data.size());
+      p += v.data.size();
+    }
+    TensorFile o = parseSafetensors(other.data(), other.size());
+    EXPECT_FALSE(o.digestVerified);
+    EXPECT_EQ(o.tensors.at("a").data, plain.tensors.at("a").data);
+  }
 }

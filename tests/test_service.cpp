@@ -7,6 +7,8 @@
 
 #include <filesystem>
 #include <fstream>
+#include <set>
+#include <sstream>
 #include <thread>
 
 #include "core/error.h"
@@ -26,7 +28,9 @@ struct Server {
   std::unique_ptr<server::HandRendererService> service;
   std::unique_ptr<grpc::Server> grpc;
   std::unique_ptr<pb::HandRenderer::Stub> stub;
-  explicit Server(server::ServerOptions opt) {
+  explicit Server(server::ServerOptions opt, std::shared_ptr<grpc::ServerCredentials> serverCreds = grpc::InsecureServerCredentials(),
+                  std::shared_ptr<grpc::ChannelCredentials> channelCreds = grpc::InsecureChannelCredentials(),
+                  std::shared_ptr<const server::TokenStore> tokens = nullptr) {
     dir = (std::filesystem::temp_directory_path() / ("hvr-svc-" + std::to_string(::getpid()) + "-" + std::to_string(counter()++))).string();
     std::filesystem::create_directories(dir);
     std::filesystem::copy_file(fixtureAvatar(), dir + "/synth.avatar.safetensors", std::filesystem::copy_options::overwrite_existing);
@@ -35,16 +39,19 @@ struct Server {
     auto reg = std::make_shared<server::AvatarRegistry>();
     auto rep = reg->reload(dir);
     EXPECT_EQ(rep.loaded.size(), 1u);
-    service = std::make_unique<server::HandRendererService>(opt, reg);
+    service = std::make_unique<server::HandRendererService>(opt, reg, tokens);
     grpc::ServerBuilder b;
-    int port = 0;
-    b.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    b.AddListeningPort("127.0.0.1:0", serverCreds, &port);
     b.RegisterService(service.get());
     grpc = b.BuildAndStart();
+    stub = connect(channelCreds);
+  }
+  std::unique_ptr<pb::HandRenderer::Stub> connect(std::shared_ptr<grpc::ChannelCredentials> creds, const std::string& host = "127.0.0.1") {
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(8 << 20);
-    stub = pb::HandRenderer::NewStub(grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials(), args));
+    return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(host + ":" + std::to_string(port), creds, args));
   }
+  int port = 0;
   ~Server() {
     grpc->Shutdown();
     std::filesystem::remove_all(dir);
@@ -127,7 +134,7 @@ TEST(Service, ListGetAndRenderMatchesInProcess) {
   pb::GetAvatarRequest g;
   g.set_name("nobody");
   pb::AvatarInfo info;
-  expectCode(s.stub->GetAvatar(&c2, g, &info), grpc::StatusCode::NOT_FOUND, "avatar 'nobody' not found");
+  expectCode(s.stub->GetAvatar(&c2, g, &info), grpc::StatusCode::NOT_FOUND, "avatar \"nobody\" not found; served: \"synth\"");
   pb::RenderRequest q = request();
   Got r = render(s, q);
   ASSERT_TRUE(r.status.ok()) << r.status.error_message();
@@ -193,7 +200,7 @@ TEST(Service, InvalidArgumentsNameTheField) {
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has 16, allowed 0 .. 15");
   q = request();
   q.mutable_options()->mutable_output()->add_layers("sparkles");
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.output.layers has 'sparkles'");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.output.layers has \"sparkles\"");
   q = request();
   auto* cam = q.mutable_frame()->mutable_camera();
   cam->set_fx(100); cam->set_fy(100); cam->set_width(0); cam->set_height(10);
@@ -208,10 +215,10 @@ TEST(Service, InvalidArgumentsNameTheField) {
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "reference sampling always runs f32");
   q = request();
   q.set_avatar("ghost");
-  expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "avatar 'ghost' not found");
+  expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "avatar \"ghost\" not found");
   q = request();
   q.mutable_options()->set_appearance_id("app-999");
-  expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "appearance 'app-999' not found");
+  expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "appearance \"app-999\" not found");
   pb::RenderSequenceRequest sq;
   sq.set_avatar("synth");
   for (int i = 0; i < 4; ++i) *sq.add_frames() = request().frame();
@@ -284,6 +291,7 @@ TEST(Service, AppearancesCreateGetListRenderDelete) {
 TEST(Service, DeadlineCancellationAndAdmission) {
   server::ServerOptions o;
   o.maxConcurrent = 1;
+  o.maxQueued = 0;  // no queue: a second render is refused at once
   Server s(o);
   // Deadline: a 96x96 reference frame cannot finish in 150 ms.
   auto big = request(96);
@@ -293,7 +301,7 @@ TEST(Service, DeadlineCancellationAndAdmission) {
   std::thread slow([&] { EXPECT_TRUE(render(s, big).status.ok()); });
   while (s.service->inFlight() == 0) std::this_thread::sleep_for(std::chrono::milliseconds(1));
   const int seen = s.service->inFlight();
-  expectCode(render(s, request()).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "max concurrent renders");
+  expectCode(render(s, request()).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "max queued renders");
   EXPECT_EQ(seen, 1);
   slow.join();
   // Cancellation mid-stream: take the first frame of a sequence, then cancel.
@@ -365,7 +373,7 @@ TEST(Service, ReloadRefusesABrokenFileAndKeepsServing) {
   EXPECT_TRUE(r.status.ok()) << "the old avatar keeps serving: " << r.status.error_message();
   std::filesystem::remove(f);
   s.service->registry().reload(s.dir);
-  expectCode(render(s, request()).status, grpc::StatusCode::NOT_FOUND, "avatar 'synth' not found");
+  expectCode(render(s, request()).status, grpc::StatusCode::NOT_FOUND, "avatar \"synth\" not found; served: none");
 }
 
 TEST(Service, LiveNewestPoseWins) {
@@ -428,4 +436,404 @@ TEST(Service, LivePreviewThenFullFrame) {
   ASSERT_TRUE(rw2->Write(q));
   rw2->WritesDone();
   expectCode(drain(rw2).status, grpc::StatusCode::INVALID_ARGUMENT, "preview_scale is 9");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reliability regressions (issue 12): each failed on the code before it.
+
+namespace {
+pb::LiveRequest livePose(uint64_t id, int size = 16) {
+  pb::LiveRequest q;
+  q.set_pose_id(id);
+  *q.mutable_render() = request(size);
+  return q;
+}
+}  // namespace
+
+// Idle RenderLive streams (one that never sent a pose, one that sent one and went quiet) hold no render
+// slot: with one slot, renders still succeed at once. The idle timeout closes both streams; the one that
+// had sent a pose is told why in a frame before the call ends.
+TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
+  server::ServerOptions o;
+  o.maxConcurrent = 1;
+  o.maxQueued = 0;  // a held slot would show as RESOURCE_EXHAUSTED at once
+  o.streamIdleS = 1.5;
+  Server s(o);
+  grpc::ClientContext silentCtx, quietCtx;
+  auto silent = s.stub->RenderLive(&silentCtx);
+  auto quiet = s.stub->RenderLive(&quietCtx);
+  ASSERT_TRUE(quiet->Write(livePose(1)));
+  pb::FrameChunk c;
+  ASSERT_TRUE(quiet->Read(&c));  // its frame came: the stream is now idle
+  ASSERT_TRUE(c.has_header());
+  EXPECT_EQ(c.header().error_code(), 0);
+  for (int i = 0; i < 3; ++i) {
+    Got r = render(s, request(16));
+    EXPECT_TRUE(r.status.ok()) << "render " << i << " beside two idle streams: " << r.status.error_message();
+  }
+  EXPECT_EQ(s.service->openStreams(), 2);
+  // Idle timeout: the quiet stream gets a frame saying why, then the call ends; the silent one just ends.
+  Got q = drain(quiet);
+  ASSERT_GE(q.headers.size(), 1u);
+  EXPECT_EQ(q.headers.back().error_code(), int(grpc::StatusCode::DEADLINE_EXCEEDED));
+  EXPECT_NE(q.headers.back().error_message().find("idle timeout"), std::string::npos) << q.headers.back().error_message();
+  EXPECT_FALSE(q.status.ok());
+  EXPECT_FALSE(drain(silent).status.ok());
+  for (int i = 0; i < 200 && s.service->openStreams() != 0; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  EXPECT_EQ(s.service->openStreams(), 0);
+}
+
+// More streaming calls than --max-streams: RESOURCE_EXHAUSTED at once, naming the limit.
+TEST(Service, StreamCapRefusesExtraStreams) {
+  server::ServerOptions o;
+  o.maxStreams = 2;
+  o.streamIdleS = 20;
+  Server s(o);
+  grpc::ClientContext c1, c2, c3;
+  auto a = s.stub->RenderLive(&c1);
+  auto b = s.stub->RenderLive(&c2);
+  for (int i = 0; i < 400 && s.service->openStreams() < 2; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  ASSERT_EQ(s.service->openStreams(), 2);
+  auto extra = s.stub->RenderLive(&c3);
+  expectCode(drain(extra).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "max streams");
+  c1.TryCancel();
+  c2.TryCancel();
+  drain(a);
+  drain(b);
+}
+
+// A sequence takes a slot per frame: with one slot, a Render sent while a 5-frame sequence runs waits
+// for one frame (queued), not for the whole sequence, and reports its queue time.
+TEST(Service, SequenceTakesASlotPerFrame) {
+  server::ServerOptions o;
+  o.maxConcurrent = 1;
+  Server s(o);
+  pb::RenderSequenceRequest sq;
+  sq.set_avatar("synth");
+  for (int i = 0; i < 5; ++i) *sq.add_frames() = request(40).frame();
+  grpc::ClientContext ctx;
+  auto rd = s.stub->RenderSequence(&ctx, sq);
+  pb::FrameChunk c;
+  ASSERT_TRUE(rd->Read(&c));  // frame 0 arrived: the sequence is running
+  Got r = render(s, request(16));
+  ASSERT_TRUE(r.status.ok()) << r.status.error_message();
+  int frames = 0;
+  while (rd->Read(&c))
+    if (c.last()) ++frames;
+  ASSERT_TRUE(rd->Finish().ok());
+  EXPECT_GE(frames, 3) << "the render finished while the sequence still had frames to go";
+}
+
+// A bad first pose ends RenderLive with its real status (it was CANCELLED); a bad later pose is
+// reported in its own frame and the stream goes on.
+TEST(Service, LiveReportsBadPosesWithTheirStatus) {
+  Server s({});
+  {
+    grpc::ClientContext ctx;
+    auto rw = s.stub->RenderLive(&ctx);
+    auto q = livePose(1);
+    q.mutable_render()->mutable_frame()->mutable_pose()->mutable_hand_pose()->RemoveLast();
+    ASSERT_TRUE(rw->Write(q));
+    expectCode(drain(rw).status, grpc::StatusCode::INVALID_ARGUMENT, "render.frame.pose.hand_pose has 44 values, expected 45");
+  }
+  grpc::ClientContext ctx;
+  auto rw = s.stub->RenderLive(&ctx);
+  ASSERT_TRUE(rw->Write(livePose(1)));
+  pb::FrameChunk c;
+  ASSERT_TRUE(rw->Read(&c));
+  auto bad = livePose(2);
+  bad.mutable_render()->mutable_frame()->mutable_pose()->set_hand_pose(3, std::nanf(""));
+  ASSERT_TRUE(rw->Write(bad));
+  while (!c.has_header() || c.header().pose_id() != 2) ASSERT_TRUE(rw->Read(&c));
+  EXPECT_EQ(c.header().error_code(), int(grpc::StatusCode::INVALID_ARGUMENT));
+  EXPECT_NE(c.header().error_message().find("render.frame.pose.hand_pose[3]"), std::string::npos) << c.header().error_message();
+  EXPECT_TRUE(c.last());
+  ASSERT_TRUE(rw->Write(livePose(3)));
+  rw->WritesDone();
+  Got g = drain(rw);
+  ASSERT_TRUE(g.status.ok()) << g.status.error_message();
+  ASSERT_FALSE(g.headers.empty());
+  EXPECT_EQ(g.headers.back().pose_id(), 3u);
+  EXPECT_EQ(g.headers.back().error_code(), 0);
+}
+
+// Unknown enum values, translations beyond the limit (finite, but unusable: a camera 2e18 m away made
+// Embree abort) and over-long edits are INVALID_ARGUMENT naming the field.
+TEST(Service, RefusesUnknownEnumsAndOutOfRangeValues) {
+  Server s({});
+  auto q = request();
+  q.mutable_options()->set_sampling(pb::Sampling(99));
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.sampling is 99");
+  q = request();
+  q.mutable_options()->mutable_output()->set_encoding(pb::Encoding(99));
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.output.encoding is 99");
+  q = request();
+  auto* cam = q.mutable_frame()->mutable_camera();
+  cam->set_fx(480); cam->set_fy(480); cam->set_cx(8); cam->set_cy(8); cam->set_width(16); cam->set_height(16);
+  for (float v : {2e18f, 0.f, 0.f}) cam->add_translation(v);
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.camera.translation[0] is 2e+18, allowed -1000 .. 1000");
+  q = request();
+  for (float v : {0.f, 3e37f, 0.f}) q.mutable_frame()->mutable_pose()->add_transl(v);
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.transl[1]");
+  q = request();
+  for (int i = 0; i < 17; ++i) q.mutable_options()->mutable_edit()->add_shadow_bones(uint32_t(i % 16));
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has 17 entries, allowed at most 16");
+  q = request();
+  for (uint32_t b : {5u, 11u, 5u}) q.mutable_options()->mutable_edit()->add_shadow_bones(b);
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has bone 5 twice");
+}
+
+// The appearance store is bounded and its ids are unguessable (128 random bits, not a counter).
+TEST(Service, AppearanceStoreIsBoundedWithRandomIds) {
+  server::ServerOptions o;
+  o.maxAppearances = 3;
+  Server s(o);
+  pb::CreateAppearanceRequest cq;
+  cq.set_avatar("synth");
+  cq.mutable_edit()->set_light_scale(1.2f);
+  std::set<std::string> ids;
+  for (int i = 0; i < 3; ++i) {
+    grpc::ClientContext ctx;
+    pb::Appearance a;
+    ASSERT_TRUE(s.stub->CreateAppearance(&ctx, cq, &a).ok());
+    EXPECT_EQ(a.id().size(), 4u + 32u) << a.id();
+    EXPECT_EQ(a.id().find_first_not_of("0123456789abcdef", 4), std::string::npos) << a.id();
+    ids.insert(a.id());
+  }
+  EXPECT_EQ(ids.size(), 3u);
+  grpc::ClientContext ctx;
+  pb::Appearance a;
+  expectCode(s.stub->CreateAppearance(&ctx, cq, &a), grpc::StatusCode::RESOURCE_EXHAUSTED, "max appearances");
+}
+
+// Client strings reach the log escaped and cut: a name with a newline cannot forge a log line, and a
+// 10 MB name gives a short error (it overflowed gRPC's metadata limit before).
+TEST(Service, LogAndErrorsEscapeClientStrings) {
+  Server s({});  // for its avatar folder; the service below logs
+  {
+    server::ServerOptions o;
+    o.avatarsDir = s.dir;
+    auto reg = std::make_shared<server::AvatarRegistry>();
+    reg->reload(s.dir);
+    auto svc = std::make_unique<server::HandRendererService>(o, reg);
+    grpc::ServerBuilder b;
+    int port = 0;
+    b.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    b.RegisterService(svc.get());
+    b.SetMaxReceiveMessageSize(16 << 20);  // as hvr-server
+    auto srv = b.BuildAndStart();
+    auto stub = pb::HandRenderer::NewStub(grpc::CreateChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials()));
+    testing::internal::CaptureStderr();
+    auto q = request();
+    q.set_avatar("evil\nhvr-server: id=999 rpc=Render forged=1");
+    {
+      grpc::ClientContext ctx;
+      auto rd = stub->Render(&ctx, q);
+      expectCode(drain(rd).status, grpc::StatusCode::NOT_FOUND, "avatar \"evil\\x0ahvr-server");
+    }
+    q.set_avatar(std::string(10 << 20, 'n'));
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+    auto rd = stub->Render(&ctx, q);
+    Got g = drain(rd);
+    const std::string err = testing::internal::GetCapturedStderr();
+    EXPECT_EQ(g.status.error_code(), grpc::StatusCode::NOT_FOUND) << g.status.error_message().substr(0, 200);
+    EXPECT_LT(g.status.error_message().size(), 400u);
+    int lines = 0;
+    std::istringstream in(err);
+    for (std::string l; std::getline(in, l);) {
+      ++lines;
+      EXPECT_EQ(l.rfind("hvr-server: id=", 0), 0u) << l.substr(0, 200);
+      EXPECT_LT(l.size(), 1000u);
+    }
+    EXPECT_EQ(lines, 2) << "one line per request";
+    srv->Shutdown();
+  }
+}
+
+// PNG frames are encoded in memory: an unwritable TMPDIR does not matter.
+TEST(Service, PngEncodingNeedsNoTemporaryFile) {
+  Server s({});
+  const char* old = std::getenv("TMPDIR");
+  const std::string keep = old ? old : "";
+  setenv("TMPDIR", "/proc/hvr-no-such-dir", 1);
+  auto q = request(16);
+  q.mutable_options()->mutable_output()->set_encoding(pb::ENCODING_PNG);
+  Got g = render(s, q);
+  if (old) setenv("TMPDIR", keep.c_str(), 1);
+  else unsetenv("TMPDIR");
+  ASSERT_TRUE(g.status.ok()) << g.status.error_message();
+  ASSERT_EQ(g.frames.size(), 1u);
+  ASSERT_GT(g.frames[0].size(), 8u);
+  EXPECT_EQ(std::string(g.frames[0].begin() + 1, g.frames[0].begin() + 4), "PNG");
+}
+
+// TLS and mTLS with certificates made at test time (openssl): a TLS client renders; a plaintext client
+// and, under mTLS, a client without a certificate are refused.
+namespace {
+std::string slurp(const std::string& p) {
+  std::ifstream f(p, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+struct Pki {
+  std::string dir, ca, serverCert, serverKey, clientCert, clientKey;
+  Pki() {
+    dir = (std::filesystem::temp_directory_path() / ("hvr-pki-" + std::to_string(::getpid()))).string();
+    std::filesystem::create_directories(dir);
+    const std::string d = dir;
+    const std::string cmd =
+        "cd " + d + " && openssl req -x509 -newkey rsa:2048 -nodes -keyout ca.key -out ca.pem -days 2 -subj /CN=hvr-test-ca 2>/dev/null"
+        " && openssl req -newkey rsa:2048 -nodes -keyout server.key -out server.csr -subj /CN=localhost 2>/dev/null"
+        " && printf 'subjectAltName=DNS:localhost,IP:127.0.0.1\\n' > san.ext"
+        " && openssl x509 -req -in server.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out server.pem -days 2 -extfile san.ext 2>/dev/null"
+        " && openssl req -newkey rsa:2048 -nodes -keyout client.key -out client.csr -subj /CN=hvr-test-client 2>/dev/null"
+        " && openssl x509 -req -in client.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out client.pem -days 2 2>/dev/null";
+    EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;
+    ca = slurp(d + "/ca.pem");
+    serverCert = slurp(d + "/server.pem");
+    serverKey = slurp(d + "/server.key");
+    clientCert = slurp(d + "/client.pem");
+    clientKey = slurp(d + "/client.key");
+  }
+  ~Pki() { std::filesystem::remove_all(dir); }
+};
+}  // namespace
+
+TEST(Service, TlsAndMutualTls) {
+  Pki pki;
+  ASSERT_FALSE(pki.serverCert.empty());
+  grpc::SslCredentialsOptions clientTls;
+  clientTls.pem_root_certs = pki.ca;
+  for (bool mutual : {false, true}) {
+    grpc::SslServerCredentialsOptions so(mutual ? GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY : GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+    so.pem_key_cert_pairs.push_back({pki.serverKey, pki.serverCert});
+    if (mutual) so.pem_root_certs = pki.ca;
+    grpc::SslCredentialsOptions withCert = clientTls;
+    withCert.pem_cert_chain = pki.clientCert;
+    withCert.pem_private_key = pki.clientKey;
+    Server s({}, grpc::SslServerCredentials(so), grpc::SslCredentials(mutual ? withCert : clientTls));
+    Got ok = render(s, request(16), 20);
+    EXPECT_TRUE(ok.status.ok()) << (mutual ? "mTLS: " : "TLS: ") << ok.status.error_message();
+    {
+      auto plain = s.connect(grpc::InsecureChannelCredentials());
+      grpc::ClientContext ctx;
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+      pb::ListAvatarsResponse r;
+      EXPECT_EQ(plain->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE) << "plaintext to a TLS server";
+    }
+    if (mutual) {
+      auto noCert = s.connect(grpc::SslCredentials(clientTls));
+      grpc::ClientContext ctx;
+      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+      pb::ListAvatarsResponse r;
+      EXPECT_EQ(noCert->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE) << "mTLS without a client certificate";
+    }
+  }
+}
+
+// Bearer tokens: no or a wrong token is UNAUTHENTICATED; appearances are the creating tenant's own
+// (another tenant gets PERMISSION_DENIED and does not see them listed); per-tenant quotas hold.
+TEST(Service, TokensAuthenticateAndScopeAppearances) {
+  const std::string tf = (std::filesystem::temp_directory_path() / ("hvr-tokens-" + std::to_string(::getpid()))).string();
+  {
+    std::ofstream(tf) << "# test tokens\n"
+                         "alice aaaaaaaaaaaaaaaaaaaaaaaa max_appearances=1\n"
+                         "bob   bbbbbbbbbbbbbbbbbbbbbbbb max_concurrent=1\n";
+  }
+  auto tokens = std::make_shared<server::TokenStore>();
+  tokens->load(tf);
+  EXPECT_EQ(tokens->size(), 2u);
+  Server s({}, grpc::InsecureServerCredentials(), grpc::InsecureChannelCredentials(), tokens);
+  auto as = [](grpc::ClientContext* c, const std::string& tok) {
+    c->AddMetadata("authorization", "Bearer " + tok);
+    c->set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+  };
+  {
+    expectCode(render(s, request(16)).status, grpc::StatusCode::UNAUTHENTICATED, "needs a token");
+    grpc::ClientContext c;
+    as(&c, "wrongwrongwrongwrongwrong");
+    pb::ListAvatarsResponse r;
+    expectCode(s.stub->ListAvatars(&c, {}, &r), grpc::StatusCode::UNAUTHENTICATED, "unknown token");
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    auto rd = s.stub->Render(&c, request(16));
+    EXPECT_TRUE(drain(rd).status.ok());
+  }
+  pb::CreateAppearanceRequest cq;
+  cq.set_avatar("synth");
+  cq.mutable_edit()->set_light_scale(1.3f);
+  pb::Appearance mine;
+  {
+    grpc::ClientContext c;
+    as(&c, "aaaaaaaaaaaaaaaaaaaaaaaa");
+    ASSERT_TRUE(s.stub->CreateAppearance(&c, cq, &mine).ok());
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "aaaaaaaaaaaaaaaaaaaaaaaa");
+    pb::Appearance a2;
+    expectCode(s.stub->CreateAppearance(&c, cq, &a2), grpc::StatusCode::RESOURCE_EXHAUSTED, "max_appearances");
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    pb::GetAppearanceRequest g;
+    g.set_id(mine.id());
+    pb::Appearance a;
+    expectCode(s.stub->GetAppearance(&c, g, &a), grpc::StatusCode::PERMISSION_DENIED, "belongs to another tenant");
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    pb::ListAppearancesResponse l;
+    ASSERT_TRUE(s.stub->ListAppearances(&c, {}, &l).ok());
+    EXPECT_EQ(l.appearances_size(), 0) << "bob does not see alice's appearance";
+    auto q = request(16);
+    q.mutable_options()->set_appearance_id(mine.id());
+    grpc::ClientContext c2;
+    as(&c2, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    auto rd = s.stub->Render(&c2, q);
+    expectCode(drain(rd).status, grpc::StatusCode::PERMISSION_DENIED, "belongs to another tenant");
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "aaaaaaaaaaaaaaaaaaaaaaaa");
+    auto q = request(16);
+    q.mutable_options()->set_appearance_id(mine.id());
+    auto rd = s.stub->Render(&c, q);
+    EXPECT_TRUE(drain(rd).status.ok());
+  }
+  // bob: max_concurrent=1 -> while a big render of his runs, his second is refused; alice is not affected.
+  std::thread slow([&] {
+    grpc::ClientContext c;
+    as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    auto rd = s.stub->Render(&c, request(96));
+    EXPECT_TRUE(drain(rd).status.ok());
+  });
+  while (s.service->inFlight() == 0) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  {
+    grpc::ClientContext c;
+    as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");
+    auto rd = s.stub->Render(&c, request(16));
+    expectCode(drain(rd).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "its max_concurrent");
+  }
+  {
+    grpc::ClientContext c;
+    as(&c, "aaaaaaaaaaaaaaaaaaaaaaaa");
+    auto rd = s.stub->Render(&c, request(16));
+    EXPECT_TRUE(drain(rd).status.ok()) << "another tenant queues and renders";
+  }
+  slow.join();
+  // A broken token file is refused naming the line; the old tokens stay in force.
+  { std::ofstream(tf) << "carol short\n"; }
+  try {
+    tokens->load(tf);
+    ADD_FAILURE() << "a short token was accepted";
+  } catch (const hvr::Error& e) {
+    EXPECT_NE(std::string(e.what()).find("line 1"), std::string::npos) << e.what();
+  }
+  EXPECT_EQ(tokens->size(), 2u);
+  std::filesystem::remove(tf);
 }

@@ -14,14 +14,14 @@ jobs="${HVR_JOBS:-$(nproc)}"
 
 # One source of truth for packages (the Dockerfile and CI use this script).
 packages=(
-  build-essential cmake pkg-config zlib1g-dev
+  build-essential cmake pkg-config zlib1g-dev libssl-dev
   libembree-dev libtbb-dev libeigen3-dev
   libopenimageio-dev openimageio-tools libopenexr-dev libimath-dev
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   nlohmann-json3-dev libcli11-dev libtinygltf-dev
   libgtest-dev libgmock-dev libbenchmark-dev libdnnl-dev
 )
-test_packages=(python3-numpy python3-torch python3-scipy python3-pil libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml clang)
+test_packages=(openssl python3-numpy python3-torch python3-scipy python3-pil libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml clang)
 
 need=()
 want=("${packages[@]}")

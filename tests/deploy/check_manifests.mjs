@@ -45,7 +45,17 @@ for (const o of overlays) {
   }
   const dep = by("Deployment")[0], job = by("Job")[0], hpa = by("HorizontalPodAutoscaler")[0];
   const c = dep.spec.template.spec.containers[0], jc = job.spec.template.spec.containers[0];
-  check(c.readinessProbe?.grpc?.port === 50051 && c.livenessProbe?.grpc?.port === 50051, `${o}: native gRPC readiness and liveness probes`);
+  const tls = c.args.some((a) => a.startsWith("--tls-cert="));
+  const healthPort = tls ? Number((c.args.find((a) => a.startsWith("--health-listen=")) || ":0").split(":").pop()) : 50051;
+  check(c.readinessProbe?.grpc?.port === healthPort && c.livenessProbe?.grpc?.port === healthPort,
+        `${o}: native gRPC readiness and liveness probes on port ${healthPort}${tls ? " (plaintext health-only port beside TLS)" : ""}`);
+  check(c.args.some((a) => a.startsWith("--listen=0.0.0.0:")), `${o}: the server listens on every interface explicitly`);
+  if (tls) {
+    const vol = dep.spec.template.spec.volumes.find((v) => v.secret?.secretName);
+    check(vol && c.volumeMounts.some((m) => m.name === vol.name && m.readOnly && m.mountPath === "/etc/hvr/tls") &&
+          c.args.includes("--tls-key=/etc/hvr/tls/tls.key"), `${o}: TLS certificate mounted read-only from Secret ${vol?.secret?.secretName}`);
+    check(jc.env.some((e) => e.name === "HVR_TLS_CA") && jc.volumeMounts.some((m) => m.mountPath === "/etc/hvr/tls"), `${o}: batch pods verify the servers (HVR_TLS_CA)`);
+  }
   check(c.resources?.limits?.cpu && c.resources?.limits?.memory && c.resources?.requests?.cpu, `${o}: server requests and limits`);
   const th = c.env.find((e) => e.name === "HVR_THREADS");
   check(th?.valueFrom?.resourceFieldRef?.resource === "limits.cpu" && c.args.includes("--threads-per-render=$(HVR_THREADS)"), `${o}: threads per render from the CPU limit`);

@@ -11,7 +11,7 @@ def start_server(bin_dir, avatars, extra=()):
                          stderr=log, stdout=log)
     for _ in range(300):
         log.seek(0)
-        m = re.search(r"\(port (\d+)\)", log.read())
+        m = re.search(r"\(port (\d+)", log.read())
         if m:
             return p, f"127.0.0.1:{m.group(1)}", log
         if p.poll() is not None:

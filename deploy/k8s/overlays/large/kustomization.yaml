@@ -1,4 +1,7 @@
-# A large cluster: 8-core pods (8 threads per render), 4-32 server replicas, a 32-shard batch job.
+# A large cluster: 8-core pods (8 threads per render), 4-32 server replicas, a 32-shard batch job, TLS.
+# TLS: the Secret hvr-server-tls (type kubernetes.io/tls, with ca.crt, e.g. from cert-manager) is
+# mounted at /etc/hvr/tls in the servers and the batch pods; kubelet's gRPC probes cannot speak TLS, so
+# they use the server's plaintext health-only port 50052.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: hvr-large
@@ -11,6 +14,14 @@ patches:
   - target: {kind: Deployment, name: hvr-server}
     patch: |-
       - {op: replace, path: /spec/template/spec/containers/0/resources, value: {requests: {cpu: "8", memory: 8Gi}, limits: {cpu: "8", memory: 12Gi}}}
+      - {op: add, path: /spec/template/spec/containers/0/args/-, value: --tls-cert=/etc/hvr/tls/tls.crt}
+      - {op: add, path: /spec/template/spec/containers/0/args/-, value: --tls-key=/etc/hvr/tls/tls.key}
+      - {op: add, path: /spec/template/spec/containers/0/args/-, value: "--health-listen=0.0.0.0:50052"}
+      - {op: add, path: /spec/template/spec/containers/0/ports/-, value: {name: health, containerPort: 50052, protocol: TCP}}
+      - {op: replace, path: /spec/template/spec/containers/0/readinessProbe/grpc/port, value: 50052}
+      - {op: replace, path: /spec/template/spec/containers/0/livenessProbe/grpc/port, value: 50052}
+      - {op: add, path: /spec/template/spec/containers/0/volumeMounts/-, value: {name: tls, mountPath: /etc/hvr/tls, readOnly: true}}
+      - {op: add, path: /spec/template/spec/volumes/-, value: {name: tls, secret: {secretName: hvr-server-tls, defaultMode: 0440}}}
   - target: {kind: HorizontalPodAutoscaler, name: hvr-server}
     patch: |-
       - {op: replace, path: /spec/minReplicas, value: 4}
@@ -23,6 +34,9 @@ patches:
       - {op: replace, path: /spec/completions, value: 32}
       - {op: replace, path: /spec/parallelism, value: 16}
       - {op: replace, path: /spec/template/spec/containers/0/resources, value: {requests: {cpu: "8", memory: 8Gi}, limits: {cpu: "8", memory: 12Gi}}}
+      - {op: add, path: /spec/template/spec/containers/0/env/-, value: {name: HVR_TLS_CA, value: /etc/hvr/tls/ca.crt}}
+      - {op: add, path: /spec/template/spec/containers/0/volumeMounts/-, value: {name: tls, mountPath: /etc/hvr/tls, readOnly: true}}
+      - {op: add, path: /spec/template/spec/volumes/-, value: {name: tls, secret: {secretName: hvr-server-tls, items: [{key: ca.crt, path: ca.crt}]}}}
 replacements:
   # JOB_COMPLETION_COUNT always equals spec.completions (after this overlay's patches).
   - source: {kind: Job, name: hvr-batch, fieldPath: spec.completions}

@@ -1,0 +1,98 @@
+#include "server/auth.h"
+
+#include <fstream>
+#include <set>
+#include <sstream>
+
+#include "core/error.h"
+
+namespace hvr::server {
+
+using grpc::Status;
+using grpc::StatusCode;
+
+namespace {
+bool validName(const std::string& s) {
+  if (s.empty() || s.size() > 64) return false;
+  for (char c : s)
+    if (!(std::isalnum(static_cast<unsigned char>(c)) || c == '_' || c == '.' || c == '-')) return false;
+  return true;
+}
+bool validToken(const std::string& s) {
+  if (s.size() < 16 || s.size() > 256) return false;
+  for (char c : s)
+    if (c <= ' ' || c > '~') return false;
+  return true;
+}
+}  // namespace
+
+void TokenStore::load(const std::string& path) {
+  std::ifstream f(path);
+  if (!f) fail("tokens: cannot open '", path, "'");
+  std::map<std::string, Tenant> next;
+  std::set<std::string> names;
+  std::string line;
+  int lineNo = 0;
+  while (std::getline(f, line)) {
+    ++lineNo;
+    if (auto h = line.find('#'); h != std::string::npos) line.resize(h);
+    std::istringstream in(line);
+    std::string name, token, opt;
+    if (!(in >> name)) continue;
+    if (!(in >> token)) fail("tokens '", path, "' line ", lineNo, ": expected NAME TOKEN [max_concurrent=N] [max_appearances=N]");
+    if (!validName(name)) fail("tokens '", path, "' line ", lineNo, ": tenant name must be 1..64 of [A-Za-z0-9_.-]");
+    if (!validToken(token)) fail("tokens '", path, "' line ", lineNo, ": token must be 16..256 printable characters without spaces");
+    Tenant t;
+    t.name = name;
+    while (in >> opt) {
+      const auto eq = opt.find('=');
+      const std::string k = opt.substr(0, eq);
+      int v = -1;
+      try {
+        v = eq == std::string::npos ? -1 : std::stoi(opt.substr(eq + 1));
+      } catch (const std::exception&) {
+      }
+      if (v < 0 || v > 1000000) fail("tokens '", path, "' line ", lineNo, ": option '", opt, "' needs a value 0..1000000");
+      if (k == "max_concurrent") t.maxConcurrent = v;
+      else if (k == "max_appearances") t.maxAppearances = v;
+      else fail("tokens '", path, "' line ", lineNo, ": unknown option '", k, "' (max_concurrent, max_appearances)");
+    }
+    if (!names.insert(name).second) fail("tokens '", path, "' line ", lineNo, ": tenant '", name, "' appears twice");
+    if (next.count(token)) fail("tokens '", path, "' line ", lineNo, ": token of '", name, "' is already used by another tenant");
+    next[token] = t;
+  }
+  if (next.empty()) fail("tokens '", path, "': no tokens (an empty file would lock every client out)");
+  std::unique_lock lock(mu_);
+  byToken_.swap(next);
+  enabled_ = true;
+}
+
+bool TokenStore::enabled() const {
+  std::shared_lock lock(mu_);
+  return enabled_;
+}
+
+size_t TokenStore::size() const {
+  std::shared_lock lock(mu_);
+  return byToken_.size();
+}
+
+Status TokenStore::authenticate(const grpc::ServerContext* ctx, Tenant* out) const {
+  std::shared_lock lock(mu_);
+  if (!enabled_) {
+    *out = Tenant{};
+    return Status::OK;
+  }
+  const auto& md = ctx->client_metadata();
+  auto it = md.find("authorization");
+  if (it == md.end()) return Status(StatusCode::UNAUTHENTICATED, "this server needs a token: send 'authorization: Bearer TOKEN' metadata");
+  const std::string v(it->second.data(), it->second.size());
+  const std::string prefix = "Bearer ";
+  if (v.compare(0, prefix.size(), prefix) != 0) return Status(StatusCode::UNAUTHENTICATED, "authorization metadata must be 'Bearer TOKEN'");
+  auto t = byToken_.find(v.substr(prefix.size()));
+  if (t == byToken_.end()) return Status(StatusCode::UNAUTHENTICATED, "unknown token");
+  *out = t->second;
+  return Status::OK;
+}
+
+}  // namespace hvr::server

@@ -1,0 +1,109 @@
+// The server's admission queue (slots, bounded queue, round-robin across clients, timeouts) and the
+// echo of client strings into logs and errors; no gRPC traffic.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <mutex>
+#include <thread>
+#include <vector>
+
+#include "proto/edit.h"
+#include "server/admission.h"
+
+using hvr::server::AdmissionQueue;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+Clock::time_point far() { return Clock::now() + std::chrono::hours(1); }
+void waitFor(const std::function<bool()>& f) {
+  for (int i = 0; i < 4000 && !f(); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  ASSERT_TRUE(f());
+}
+}  // namespace
+
+// One slot, client A queues 4 renders before client B queues 1: B is served second, not fifth.
+TEST(Admission, RoundRobinAcrossClients) {
+  AdmissionQueue q({1, 16, 30});
+  std::unique_ptr<AdmissionQueue::Ticket> held;
+  ASSERT_TRUE(q.acquire("A", nullptr, far(), &held).ok());
+  EXPECT_EQ(held->queueMs(), 0.0);
+  std::mutex mu;
+  std::vector<std::string> order;
+  std::vector<std::thread> ts;
+  auto waiter = [&](std::string c) {
+    std::unique_ptr<AdmissionQueue::Ticket> t;
+    ASSERT_TRUE(q.acquire(c, nullptr, far(), &t).ok());
+    std::lock_guard<std::mutex> lock(mu);
+    order.push_back(c);
+  };
+  for (int i = 0; i < 4; ++i) {
+    ts.emplace_back(waiter, "A");
+    waitFor([&] { return q.queued() == i + 1; });
+  }
+  ts.emplace_back(waiter, "B");
+  waitFor([&] { return q.queued() == 5; });
+  held.reset();  // each waiter releases its slot at once, so grants follow the turn order
+  for (auto& t : ts) t.join();
+  ASSERT_EQ(order.size(), 5u);
+  EXPECT_EQ(order[0], "A");
+  EXPECT_EQ(order[1], "B") << "client B waits for one of A's renders, not all four";
+  EXPECT_EQ(q.inFlight(), 0);
+  EXPECT_EQ(q.queued(), 0);
+}
+
+TEST(Admission, FullQueueTimeoutCancelDrain) {
+  AdmissionQueue q({1, 1, 0.2});
+  std::unique_ptr<AdmissionQueue::Ticket> held, t;
+  ASSERT_TRUE(q.acquire("A", nullptr, far(), &held).ok());
+  // The one queue place is taken by a waiter that then times out after 0.2 s.
+  grpc::Status timedOut;
+  std::thread w([&] {
+    std::unique_ptr<AdmissionQueue::Ticket> x;
+    timedOut = q.acquire("B", nullptr, far(), &x);
+  });
+  waitFor([&] { return q.queued() == 1; });
+  grpc::Status full = q.acquire("C", nullptr, far(), &t);
+  EXPECT_EQ(full.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_NE(full.error_message().find("max queued renders"), std::string::npos) << full.error_message();
+  w.join();
+  EXPECT_EQ(timedOut.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_NE(timedOut.error_message().find("queue timeout"), std::string::npos) << timedOut.error_message();
+  EXPECT_EQ(q.queued(), 0);
+  // The caller's deadline comes before the queue timeout.
+  grpc::Status late = q.acquire("B", nullptr, Clock::now() + std::chrono::milliseconds(20), &t);
+  EXPECT_EQ(late.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+  // Cancellation is polled while waiting.
+  std::atomic<bool> cancel{false};
+  grpc::Status cancelled;
+  AdmissionQueue q2({1, 4, 30});
+  std::unique_ptr<AdmissionQueue::Ticket> h2;
+  ASSERT_TRUE(q2.acquire("A", nullptr, far(), &h2).ok());
+  std::thread c([&] {
+    std::unique_ptr<AdmissionQueue::Ticket> x;
+    cancelled = q2.acquire("B", [&] { return cancel.load(); }, far(), &x);
+  });
+  waitFor([&] { return q2.queued() == 1; });
+  cancel = true;
+  c.join();
+  EXPECT_EQ(cancelled.error_code(), grpc::StatusCode::CANCELLED);
+  // Drain: waiting and new requests are UNAVAILABLE; the held slot is still released normally.
+  std::thread d([&] {
+    std::unique_ptr<AdmissionQueue::Ticket> x;
+    EXPECT_EQ(q2.acquire("B", nullptr, far(), &x).error_code(), grpc::StatusCode::UNAVAILABLE);
+  });
+  waitFor([&] { return q2.queued() == 1; });
+  q2.drain();
+  d.join();
+  EXPECT_EQ(q2.acquire("C", nullptr, far(), &t).error_code(), grpc::StatusCode::UNAVAILABLE);
+  h2.reset();
+  EXPECT_EQ(q2.inFlight(), 0);
+}
+
+TEST(Echo, EscapesControlBytesAndTruncates) {
+  EXPECT_EQ(hvr::api::echo("synth"), "\"synth\"");
+  EXPECT_EQ(hvr::api::echo("a\nb\"c\\d\x1b"), "\"a\\x0ab\\\"c\\\\d\\x1b\"");
+  const std::string big(10 << 20, 'x');
+  const std::string e = hvr::api::echo(big);
+  EXPECT_LT(e.size(), 240u);
+  EXPECT_NE(e.find("(10485760 bytes)"), std::string::npos) << e;
+}

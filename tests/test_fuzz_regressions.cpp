@@ -1,0 +1,43 @@
+// Inputs the fuzzers found crashing (tests/fuzz/regressions/<target>/): each must now fail with a clear
+// hvr::Error naming the problem, or load; never another exception or a crash.
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "core/error.h"
+#include "core/image_io.h"
+#include "core/npy.h"
+#include "core/safetensors.h"
+
+using namespace hvr;
+
+namespace {
+std::vector<uint8_t> bytesOf(const std::filesystem::path& p) {
+  std::ifstream f(p, std::ios::binary);
+  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+}  // namespace
+
+TEST(FuzzRegressions, EveryFoundInputIsAClearError) {
+  const std::filesystem::path root = std::filesystem::path(HVR_SOURCE_DIR) / "tests/fuzz/regressions";
+  int files = 0;
+  for (auto& dir : std::filesystem::directory_iterator(root)) {
+    const std::string target = dir.path().filename().string();
+    for (auto& f : std::filesystem::directory_iterator(dir.path())) {
+      const auto b = bytesOf(f.path());
+      ++files;
+      try {
+        if (target == "npy") parseNpy(b.data(), b.size(), f.path().string());
+        else if (target == "safetensors") parseSafetensors(b.data(), b.size(), f.path().string());
+        else if (target == "image") readExr(f.path().string());
+        else ADD_FAILURE() << "no parser for regression folder " << target;
+      } catch (const Error& e) {
+        EXPECT_GT(std::string(e.what()).size(), 10u) << f.path();
+      } catch (const std::exception& e) {
+        ADD_FAILURE() << f.path() << ": escaped as " << typeid(e).name() << ": " << e.what();
+      }
+    }
+  }
+  EXPECT_GE(files, 1);
+}
