@@ -40,7 +40,6 @@ Status AdmissionQueue::acquire(const std::string& client, const std::function<bo
   const auto t0 = Clock::now();
   const auto queueEnd = t0 + std::chrono::milliseconds(int64_t(opt_.queueTimeoutS * 1000));
   std::unique_lock<std::mutex> lock(mu_);
-  if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
   if (busy_ < opt_.slots && turn_.empty()) {
     ++busy_;
     t->reset(new Ticket(this, 0.0));
@@ -57,8 +56,7 @@ Status AdmissionQueue::acquire(const std::string& client, const std::function<bo
   Status why;
   while (!w.granted) {
     const auto now = Clock::now();
-    if (draining_) why = Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
-    else if (now >= deadline) why = Status(StatusCode::DEADLINE_EXCEEDED, "deadline passed while waiting for a render slot");
+    if (now >= deadline) why = Status(StatusCode::DEADLINE_EXCEEDED, "deadline passed while waiting for a render slot");
     else if (now >= queueEnd)
       why = Status(StatusCode::RESOURCE_EXHAUSTED, "server busy: no render slot within the queue timeout of " +
                                                        std::to_string(int(opt_.queueTimeoutS)) + " s (max concurrent renders " +
@@ -80,12 +78,6 @@ Status AdmissionQueue::acquire(const std::string& client, const std::function<bo
   }
   t->reset(new Ticket(this, std::chrono::duration<double, std::milli>(Clock::now() - t0).count()));
   return Status::OK;
-}
-
-void AdmissionQueue::drain() {
-  std::lock_guard<std::mutex> lock(mu_);
-  draining_ = true;
-  cv_.notify_all();
 }
 
 int AdmissionQueue::inFlight() const {

@@ -46,10 +46,10 @@ class AdmissionQueue {
   explicit AdmissionQueue(Options o) : opt_(o) {}
   // Waits for a slot, served round-robin over `client` keys. OK with *t set; RESOURCE_EXHAUSTED when the
   // queue is full or the wait exceeds the queue timeout; DEADLINE_EXCEEDED when `deadline` comes first;
-  // CANCELLED when `cancelled()` turns true (polled); UNAVAILABLE once draining.
+  // CANCELLED when `cancelled()` turns true (polled). A draining server refuses new calls before they get
+  // here; frames of calls already running (queued ones too) are still served within the grace period.
   grpc::Status acquire(const std::string& client, const std::function<bool()>& cancelled, Clock::time_point deadline,
                        std::unique_ptr<Ticket>* t);
-  void drain();  // waiting and new requests get UNAVAILABLE; held slots finish
   int inFlight() const;
   int queued() const;
   const Options& options() const { return opt_; }
@@ -66,7 +66,6 @@ class AdmissionQueue {
   mutable std::mutex mu_;
   std::condition_variable cv_;
   int busy_ = 0, queued_ = 0;
-  bool draining_ = false;
   std::map<std::string, std::deque<Waiter*>> waiting_;  // per client, in arrival order
   std::list<std::string> turn_;                          // clients with waiters; the front is served next
 };

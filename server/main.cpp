@@ -4,7 +4,11 @@
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
+#include <fcntl.h>
 #include <signal.h>
+#include <unistd.h>
+
+#include <cerrno>
 
 #include <chrono>
 #include <cstdio>
@@ -13,6 +17,16 @@
 #include "core/camera.h"
 #include "core/error.h"
 #include "server/service.h"
+
+namespace {
+int gSignalPipe[2] = {-1, -1};
+void onSignal(int sig) {
+  const int saved = errno;
+  const unsigned char b = static_cast<unsigned char>(sig);
+  [[maybe_unused]] ssize_t n = write(gSignalPipe[1], &b, 1);  // async-signal-safe
+  errno = saved;
+}
+}  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app{"hvr-server: gRPC service rendering HandAvatar-style neural hand avatars"};
@@ -55,13 +69,19 @@ int main(int argc, char** argv) {
   app.add_flag("--quiet", opt.quiet, "no per-request log lines");
   CLI11_PARSE(app, argc, argv);
 
-  // Signals are taken by one thread with sigwait; every other thread (gRPC, TBB) has them blocked.
-  sigset_t set;
-  sigemptyset(&set);
-  sigaddset(&set, SIGTERM);
-  sigaddset(&set, SIGINT);
-  sigaddset(&set, SIGHUP);
-  pthread_sigmask(SIG_BLOCK, &set, nullptr);
+  // Signals go through a self-pipe: the handler (on whichever thread the kernel picks) writes the signal
+  // number, the main loop reads it. Masks alone are not enough: a library thread started by a static
+  // initializer, before main, has none blocked, and a SIGHUP sent while the main thread was busy
+  // reloading was delivered to it and killed the server (found by tools/loadtest.py's SIGHUP storm).
+  if (pipe2(gSignalPipe, O_CLOEXEC) != 0) {
+    std::perror("hvr-server: pipe");
+    return 1;
+  }
+  struct sigaction sa {};
+  sa.sa_handler = onSignal;
+  sigemptyset(&sa.sa_mask);
+  sa.sa_flags = SA_RESTART;
+  for (int sig : {SIGTERM, SIGINT, SIGHUP}) sigaction(sig, &sa, nullptr);
 
   auto reg = std::make_shared<hvr::server::AvatarRegistry>();
   auto rep = reg->reload(opt.avatarsDir);
@@ -152,13 +172,16 @@ int main(int argc, char** argv) {
   if (healthServer) std::fprintf(stderr, "hvr-server: health only, plaintext, on %s (health port %d)\n", healthListen.c_str(), healthPort);
   std::fflush(stderr);
   while (true) {
-    int sig = 0;
-    sigwait(&set, &sig);
+    unsigned char b = 0;
+    const ssize_t got = read(gSignalPipe[0], &b, 1);
+    if (got < 0 && errno == EINTR) continue;
+    if (got != 1) break;
+    const int sig = b;
     if (sig == SIGHUP) {
       auto r = reg->reload(opt.avatarsDir);
       for (auto& x : r.refused) std::fprintf(stderr, "hvr-server: reload refused %s (the old avatar keeps serving)\n", x.c_str());
       warnUnverified(r);
-      std::fprintf(stderr, "hvr-server: reloaded %zu avatar(s)\n", r.loaded.size());
+      std::fprintf(stderr, "hvr-server: reloaded %zu avatar(s), %zu unchanged\n", r.loaded.size(), r.unchanged.size());
       if (!tokensFile.empty()) {
         try {
           tokens->load(tokensFile);

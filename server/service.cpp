@@ -40,6 +40,7 @@ AvatarRegistry::Report AvatarRegistry::reload(const std::string& dir) {
     next = avatars_;
   }
   std::map<std::string, bool> seen;
+  std::map<std::string, std::pair<uintmax_t, int64_t>> newStamps;
   std::error_code ec;
   if (!dir.empty() && std::filesystem::is_directory(dir, ec)) {
     for (auto& e : std::filesystem::directory_iterator(dir, ec)) {
@@ -47,11 +48,24 @@ AvatarRegistry::Report AvatarRegistry::reload(const std::string& dir) {
       if (file.size() <= kSuffix.size() || file.substr(file.size() - kSuffix.size()) != kSuffix) continue;
       const std::string name = file.substr(0, file.size() - kSuffix.size());
       seen[name] = true;
+      // Unchanged files (same size and modification time) keep their loaded avatar: a reload storm costs
+      // a stat per file, not a parse and a new copy of every network.
+      std::error_code se;
+      const auto stamp = std::make_pair(std::filesystem::file_size(e.path(), se), std::filesystem::last_write_time(e.path(), se).time_since_epoch().count());
+      {
+        std::shared_lock lock(mu_);
+        auto st = stamps_.find(name);
+        if (!se && st != stamps_.end() && st->second == stamp && next.count(name)) {
+          rep.unchanged.push_back(name);
+          continue;
+        }
+      }
       try {
         auto a = std::make_shared<Avatar>(Avatar::load(e.path().string()));
         a->cfg.name = name;
         next[name] = a;
         rep.loaded.push_back(name);
+        if (!se) newStamps[name] = stamp;
         if (!a->source.digestVerified) rep.unverified.push_back(file);
       } catch (const std::exception& ex) {
         rep.refused.push_back(file + ": " + ex.what());  // the previous avatar of that name keeps serving
@@ -63,6 +77,8 @@ AvatarRegistry::Report AvatarRegistry::reload(const std::string& dir) {
     if (!seen.count(n)) next.erase(n);  // the file was removed
   fromDir_.clear();
   for (auto& [n, v] : seen) fromDir_.insert(n);
+  for (auto& [n, st] : newStamps) stamps_[n] = st;
+  for (auto it = stamps_.begin(); it != stamps_.end();) it = seen.count(it->first) ? std::next(it) : stamps_.erase(it);
   avatars_.swap(next);
   return rep;
 }
@@ -352,6 +368,14 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
     if (!(rf->distance >= 0.05f && rf->distance <= 100.f)) return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".distance").c_str(), rf->distance, 0.05, 100));
   }
   return Status::OK;
+}
+
+Status HandRendererService::validate(const pb::RenderRequest& q, ResolvedFrame* out) {
+  return guarded([&] {
+    auto av = reg_->get(q.avatar());
+    if (!av) return notFound(q.avatar());
+    return resolve(q.frame(), q.options(), q.avatar(), *av, Tenant{}, "frame", out);
+  });
 }
 
 Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rfIn,
@@ -647,9 +671,16 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
       std::vector<uint64_t> sk;
       {
         std::unique_lock<std::mutex> lock(mu);
-        while (!have && !done && !ctx->IsCancelled()) {
+        while (!have && !done && !ctx->IsCancelled() && !draining_) {
           if (Clock::now() - lastPose >= idle) break;
           cv.wait_until(lock, std::min(lastPose + idle, Clock::now() + std::chrono::milliseconds(200)));
+        }
+        if (!have && draining_ && !done && !ctx->IsCancelled()) {  // shutting down: say so, then close
+          result = Status(StatusCode::UNAVAILABLE, "server is shutting down; reconnect to another replica");
+          const uint64_t lastId = latest.pose_id();
+          lock.unlock();
+          sendError(lastId, {}, result);
+          break;
         }
         if (!have) {
           if (!done && !ctx->IsCancelled()) {  // idle: say so, then close
@@ -666,6 +697,11 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
         cur = latest;
         have = false;
         sk.swap(skipped);
+      }
+      if (draining_) {  // say so and end; the client reconnects to another replica
+        result = Status(StatusCode::UNAVAILABLE, "server is shutting down; reconnect to another replica");
+        sendError(cur.pose_id(), sk, result);
+        break;
       }
       const pb::Frame& fr = cur.render().has_frame() ? cur.render().frame() : base.frame();
       ResolvedFrame rf;

@@ -45,6 +45,7 @@ class AvatarRegistry {
   struct Report {
     std::vector<std::string> loaded, refused;  // refused: "file: reason"
     std::vector<std::string> unverified;       // loaded without an integrity digest to check
+    std::vector<std::string> unchanged;        // same size and modification time: the loaded avatar stays
   };
   // (Re)loads every *.avatar.safetensors of `dir`; a file that fails to load keeps the avatar it
   // would replace. Avatars whose file disappeared are dropped.
@@ -57,6 +58,7 @@ class AvatarRegistry {
   mutable std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<const Avatar>> avatars_;
   std::set<std::string> fromDir_;
+  std::map<std::string, std::pair<uintmax_t, int64_t>> stamps_;  // file size and mtime of each loaded file
 };
 
 // Resolved, validated request (everything the core needs).
@@ -85,11 +87,12 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*, hvr::v1::DeleteAppearanceResponse*) override;
 
   AvatarRegistry& registry() { return *reg_; }
-  // Stops accepting new renders (UNAVAILABLE) for a graceful shutdown; frames in flight finish.
-  void drain() {
-    draining_ = true;
-    queue_.drain();
-  }
+  // Validates a Render request and converts it to render parameters exactly as Render does, for the
+  // anonymous tenant, without rendering or admission (the request fuzzer and tests use it).
+  grpc::Status validate(const hvr::v1::RenderRequest& q, ResolvedFrame* out);
+  // Graceful shutdown: new calls get UNAVAILABLE; calls already running (their queued frames too) go on,
+  // except that RenderLive streams are told to reconnect elsewhere and end after their current frame.
+  void drain() { draining_ = true; }
   int inFlight() const { return queue_.inFlight(); }
   int queued() const { return queue_.queued(); }
   int openStreams() const { return streams_; }

@@ -51,7 +51,7 @@ TEST(Admission, RoundRobinAcrossClients) {
   EXPECT_EQ(q.queued(), 0);
 }
 
-TEST(Admission, FullQueueTimeoutCancelDrain) {
+TEST(Admission, FullQueueTimeoutAndCancel) {
   AdmissionQueue q({1, 1, 0.2});
   std::unique_ptr<AdmissionQueue::Ticket> held, t;
   ASSERT_TRUE(q.acquire("A", nullptr, far(), &held).ok());
@@ -86,15 +86,6 @@ TEST(Admission, FullQueueTimeoutCancelDrain) {
   cancel = true;
   c.join();
   EXPECT_EQ(cancelled.error_code(), grpc::StatusCode::CANCELLED);
-  // Drain: waiting and new requests are UNAVAILABLE; the held slot is still released normally.
-  std::thread d([&] {
-    std::unique_ptr<AdmissionQueue::Ticket> x;
-    EXPECT_EQ(q2.acquire("B", nullptr, far(), &x).error_code(), grpc::StatusCode::UNAVAILABLE);
-  });
-  waitFor([&] { return q2.queued() == 1; });
-  q2.drain();
-  d.join();
-  EXPECT_EQ(q2.acquire("C", nullptr, far(), &t).error_code(), grpc::StatusCode::UNAVAILABLE);
   h2.reset();
   EXPECT_EQ(q2.inFlight(), 0);
 }

@@ -364,6 +364,14 @@ TEST(Service, LargeFrameStreamsInChunks) {
 TEST(Service, ReloadRefusesABrokenFileAndKeepsServing) {
   Server s({});
   const std::string f = s.dir + "/synth.avatar.safetensors";
+  {
+    // An unchanged file keeps its loaded avatar (a SIGHUP storm costs a stat per file).
+    auto before = s.service->registry().get("synth");
+    auto rep = s.service->registry().reload(s.dir);
+    EXPECT_EQ(rep.unchanged, std::vector<std::string>{"synth"});
+    EXPECT_TRUE(rep.loaded.empty());
+    EXPECT_EQ(s.service->registry().get("synth"), before);
+  }
   { std::ofstream(f, std::ios::trunc) << "not an avatar"; }
   { std::ofstream(s.dir + "/other.avatar.safetensors", std::ios::trunc) << "junk"; }
   auto rep = s.service->registry().reload(s.dir);

@@ -138,6 +138,18 @@ try:
     hold.set()
     for c in chans:
         c.close()
+    # SIGHUP storm while rendering: a SIGHUP during a reload used to kill the server (the signal reached
+    # a thread that had not blocked it).
+    storm_stub = hvr_pb2_grpc.HandRendererStub(grpc.insecure_channel(addr))
+    storm_codes = []
+    for i in range(20):
+        os.kill(proc.pid, signal.SIGHUP)
+        time.sleep(0.05)
+        if i % 5 == 0:
+            storm_codes.append(render(storm_stub, request(16))[0])
+    time.sleep(0.5)
+    check(proc.poll() is None and all(c == grpc.StatusCode.OK for c in storm_codes),
+          f"20 SIGHUPs in 1 s while rendering: server alive ({proc.poll()}), renders {[c.name for c in storm_codes]}")
     time.sleep(0.5)
     after = proc_status(proc.pid, "Threads")
     check(after <= base_threads + 8, f"threads back near the start after the streams closed: {after} (start {base_threads})")
