@@ -185,11 +185,13 @@ static void checkExrHeader(const std::string& path) {
   const std::vector<uint8_t> b = readFileBytes(path, size_t(4) << 30);
   if (b.size() < 8 || b[0] != 0x76 || b[1] != 0x2f || b[2] != 0x31 || b[3] != 0x01) fail("EXR '", path, "': not an OpenEXR file");
   const bool multipart = (b[5] & 0x10) != 0;
+  const size_t maxName = (b[5] & 0x04) ? 255 : 31;  // OpenEXR's limit: 31 bytes unless the long-names flag is set
   size_t p = 8;
   auto cstr = [&](const char* what) {
     const size_t start = p;
-    while (p < b.size() && b[p] != 0 && p - start < 256) ++p;
-    if (p >= b.size() || b[p] != 0) fail("EXR '", path, "': header ", what, " at byte ", start, " is not a terminated name of at most 255 bytes");
+    while (p < b.size() && b[p] != 0 && p - start <= maxName) ++p;
+    if (p >= b.size() || b[p] != 0)
+      fail("EXR '", path, "': header ", what, " at byte ", start, " is not a terminated name of at most ", maxName, " bytes");
     ++p;
     return p - start - 1;
   };
@@ -197,6 +199,7 @@ static void checkExrHeader(const std::string& path) {
     for (int attr = 0;; ++attr) {
       if (attr > 10000) fail("EXR '", path, "': more than 10000 header attributes");
       if (cstr("attribute name") == 0) break;  // end of this header
+      const size_t typeStart = p;
       cstr("attribute type");
       if (p + 4 > b.size()) fail("EXR '", path, "': header truncated");
       int32_t n;
@@ -204,6 +207,31 @@ static void checkExrHeader(const std::string& path) {
       p += 4;
       if (n < 0 || size_t(n) > b.size() - p)
         fail("EXR '", path, "': header attribute at byte ", p - 4, " declares ", n, " bytes, only ", b.size() - p, " remain");
+      // OpenEXR reads fixed-size types and channel lists by their structure, not by the declared size;
+      // a size that disagrees would make its reader continue mid-value (and allocate what garbage says).
+      static const std::pair<const char*, int> fixed[] = {
+          {"int", 4},      {"float", 4},     {"double", 8},   {"box2i", 16},   {"box2f", 16},       {"v2i", 8},
+          {"v2f", 8},      {"v2d", 16},      {"v3i", 12},     {"v3f", 12},     {"v3d", 24},         {"m33f", 36},
+          {"m44f", 64},    {"m33d", 72},     {"m44d", 128},   {"compression", 1}, {"lineOrder", 1}, {"envmap", 1},
+          {"deepImageState", 1}, {"chromaticities", 32}, {"rational", 8}, {"timecode", 8}, {"keycode", 28}, {"tiledesc", 9}};
+      const std::string type(reinterpret_cast<const char*>(b.data()) + typeStart);
+      for (auto& [t, sz] : fixed)
+        if (type == t && n != sz) fail("EXR '", path, "': header attribute of type ", type, " declares ", n, " bytes, expected ", sz);
+      if (type == "chlist") {
+        size_t q = p;
+        const size_t end = p + size_t(n);
+        while (true) {
+          const size_t s0 = q;
+          while (q < end && b[q] != 0 && q - s0 <= maxName) ++q;
+          if (q >= end || b[q] != 0) fail("EXR '", path, "': channel list entry at byte ", s0, " is not a terminated name inside the attribute");
+          const bool last = q == s0;
+          ++q;
+          if (last) break;
+          q += 16;  // pixel type, pLinear + reserved, x and y sampling
+          if (q > end) fail("EXR '", path, "': channel list runs past its declared ", n, " bytes");
+        }
+        if (q != end) fail("EXR '", path, "': channel list is ", q - p, " bytes, its attribute declares ", n);
+      }
       p += size_t(n);
     }
     if (!multipart || (p < b.size() && b[p] == 0)) return;

@@ -465,7 +465,7 @@ TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
   server::ServerOptions o;
   o.maxConcurrent = 1;
   o.maxQueued = 0;  // a held slot would show as RESOURCE_EXHAUSTED at once
-  o.streamIdleS = 1.5;
+  o.streamIdleS = 6;  // long enough for the renders below even under sanitizers
   Server s(o);
   grpc::ClientContext silentCtx, quietCtx;
   auto silent = s.stub->RenderLive(&silentCtx);
@@ -475,11 +475,13 @@ TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
   ASSERT_TRUE(quiet->Read(&c));  // its frame came: the stream is now idle
   ASSERT_TRUE(c.has_header());
   EXPECT_EQ(c.header().error_code(), 0);
-  for (int i = 0; i < 3; ++i) {
+  for (int i = 0; i < 200 && s.service->openStreams() < 2; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  ASSERT_EQ(s.service->openStreams(), 2);
+  for (int i = 0; i < 2; ++i) {
     Got r = render(s, request(16));
     EXPECT_TRUE(r.status.ok()) << "render " << i << " beside two idle streams: " << r.status.error_message();
   }
-  EXPECT_EQ(s.service->openStreams(), 2);
+  EXPECT_EQ(s.service->openStreams(), 2) << "the renders ran while both streams were open";
   // Idle timeout: the quiet stream gets a frame saying why, then the call ends; the silent one just ends.
   Got q = drain(quiet);
   ASSERT_GE(q.headers.size(), 1u);

@@ -65,7 +65,7 @@ gl = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(pos), "uri": "
       "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}], "nodes": [{"mesh": 0}], "scenes": [{"nodes": [0]}]}
 open(os.path.join(seeds, "gltf", "triangle.gltf"), "w").write(json.dumps(gl))
 PY
-export LSAN_OPTIONS="suppressions=$here/tests/fuzz/lsan.supp${LSAN_OPTIONS:+:$LSAN_OPTIONS}"
+export LSAN_OPTIONS="suppressions=$here/tests/sanitizers/lsan.supp${LSAN_OPTIONS:+:$LSAN_OPTIONS}"
 for t in "${targets[@]}"; do
   mkdir -p "$build/corpus/$t"
   echo "fuzzing $t for ${secs}s"
