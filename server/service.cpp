@@ -187,6 +187,16 @@ Status guarded(F&& f) {
   }
 }
 
+// A handler body run for the caller's tenant (UNAUTHENTICATED before any work when tokens are on).
+template <typename F>
+Status asTenant(const TokenStore& tokens, grpc::ServerContext* ctx, F&& f) {
+  return guarded([&] {
+    Tenant t;
+    if (Status e = tokens.authenticate(ctx, &t); !e.ok()) return e;
+    return f(t);
+  });
+}
+
 // hvr::Error is the input's fault (a message naming the field); anything else is the server's.
 Status fromException(const char* stage) {
   try {
@@ -217,9 +227,9 @@ HandRendererService::HandRendererService(ServerOptions opt, std::shared_ptr<Avat
       queue_(AdmissionQueue::Options{opt_.maxConcurrent, opt_.maxQueued, opt_.queueTimeoutS}),
       tokens_(tokens ? std::move(tokens) : std::make_shared<const TokenStore>()) {}
 
-Status HandRendererService::authenticate(grpc::ServerContext* ctx, Tenant* t, Call* call) const {
+Status HandRendererService::authenticate(grpc::ServerContext* ctx, Tenant* t, Call& call) const {
   Status s = tokens_->authenticate(ctx, t);
-  if (call && s.ok() && !t->name.empty()) call->fields.push_back({"tenant", t->name});
+  if (s.ok() && !t->name.empty()) call.fields.push_back({"tenant", t->name});
   return s;
 }
 
@@ -395,11 +405,9 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   if (tenant.maxConcurrent > 0) {
     std::lock_guard<std::mutex> lock(tenantMu_);
     int& n = tenantFrames_[tenant.name];
-    if (n >= tenant.maxConcurrent) {
-      if (n == 0) tenantFrames_.erase(tenant.name);
+    if (n >= tenant.maxConcurrent)
       return Status(StatusCode::RESOURCE_EXHAUSTED, "tenant " + api::echo(tenant.name) + " has " + std::to_string(n) +
                                                         " frames queued or rendering, its max_concurrent; retry later");
-    }
     ++n;
     quota.mu = &tenantMu_;
   }
@@ -495,46 +503,40 @@ bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vect
 }
 
 Status HandRendererService::ListAvatars(grpc::ServerContext* ctx, const pb::ListAvatarsRequest*, pb::ListAvatarsResponse* r) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
-    for (auto& n : reg_->names()) {
-      pb::GetAvatarRequest q;
-      q.set_name(n);
-      GetAvatar(ctx, &q, r->add_avatars());
-    }
+  return asTenant(*tokens_, ctx, [&](const Tenant&) {
+    for (auto& n : reg_->names()) avatarInfo(n, r->add_avatars());  // an avatar removed meanwhile stays a bare entry
     return Status::OK;
   });
 }
 
 Status HandRendererService::GetAvatar(grpc::ServerContext* ctx, const pb::GetAvatarRequest* q, pb::AvatarInfo* info) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
-    auto a = reg_->get(q->name());
-    if (!a) return notFound(q->name());
-    info->set_name(q->name());
-    info->set_side(sideName(a->cfg.side));
-    info->set_vertices(uint32_t(a->numVertices()));
-    info->set_joints(21);
-    info->set_source(a->source.meta("source"));
-    for (const char* o : {"rgba", "albedo", "illum", "depth", "normal", "occupancy"}) info->add_outputs(o);
-    try {
-      auto fs = cache_.get(*a, FrameInput{});  // the rest pose, built once per avatar
-      NeuralCamera cam;
-      Vec3f th;
-      autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
-      auto* c = info->mutable_default_camera();
-      c->set_fx(cam.K(0, 0));
-      c->set_fy(cam.K(1, 1));
-      c->set_cx(cam.K(0, 2));
-      c->set_cy(cam.K(1, 2));
-      c->set_width(256);
-      c->set_height(256);
-    } catch (const hvr::Error&) {  // an avatar whose rest pose cannot be framed has no default camera
-    }
-    return Status::OK;
-  });
+  return asTenant(*tokens_, ctx, [&](const Tenant&) { return avatarInfo(q->name(), info); });
+}
+
+Status HandRendererService::avatarInfo(const std::string& name, pb::AvatarInfo* info) {
+  auto a = reg_->get(name);
+  if (!a) return notFound(name);
+  info->set_name(name);
+  info->set_side(sideName(a->cfg.side));
+  info->set_vertices(uint32_t(a->numVertices()));
+  info->set_joints(21);
+  info->set_source(a->source.meta("source"));
+  for (const char* o : {"rgba", "albedo", "illum", "depth", "normal", "occupancy"}) info->add_outputs(o);
+  try {
+    auto fs = cache_.get(*a, FrameInput{});  // the rest pose, built once per avatar
+    NeuralCamera cam;
+    Vec3f th;
+    autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
+    auto* c = info->mutable_default_camera();
+    c->set_fx(cam.K(0, 0));
+    c->set_fy(cam.K(1, 1));
+    c->set_cx(cam.K(0, 2));
+    c->set_cy(cam.K(1, 2));
+    c->set_width(256);
+    c->set_height(256);
+  } catch (const hvr::Error&) {  // an avatar whose rest pose cannot be framed has no default camera
+  }
+  return Status::OK;
 }
 
 Status HandRendererService::Render(grpc::ServerContext* ctx, const pb::RenderRequest* q, grpc::ServerWriter<pb::FrameChunk>* w) {
@@ -542,7 +544,7 @@ Status HandRendererService::Render(grpc::ServerContext* ctx, const pb::RenderReq
   ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
   Status s = guarded([&]() -> Status {
     Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
     auto av = reg_->get(q->avatar());
@@ -570,7 +572,7 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::R
   call.fields.push_back({"frames", std::to_string(q->frames_size())});
   Status s = guarded([&]() -> Status {
     Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     StreamSlot slot(&streams_, opt_.maxStreams);
     if (!slot.ok) return streamsExhausted(opt_.maxStreams);
@@ -609,7 +611,7 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
   uint32_t index = 0;
   Status s = guarded([&]() -> Status {
     Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, &call); !e.ok()) return e;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     StreamSlot slot(&streams_, opt_.maxStreams);
     if (!slot.ok) return streamsExhausted(opt_.maxStreams);
@@ -776,9 +778,7 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
 }
 
 Status HandRendererService::CreateAppearance(grpc::ServerContext* ctx, const pb::CreateAppearanceRequest* q, pb::Appearance* a) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
     if (!reg_->get(q->avatar())) return notFound(q->avatar());
     std::string e = api::validateEdit(q->edit(), "edit");
     if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
@@ -804,9 +804,7 @@ Status HandRendererService::CreateAppearance(grpc::ServerContext* ctx, const pb:
 }
 
 Status HandRendererService::GetAppearance(grpc::ServerContext* ctx, const pb::GetAppearanceRequest* q, pb::Appearance* a) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     const pb::Appearance* app = nullptr;
     if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;
@@ -816,9 +814,7 @@ Status HandRendererService::GetAppearance(grpc::ServerContext* ctx, const pb::Ge
 }
 
 Status HandRendererService::ListAppearances(grpc::ServerContext* ctx, const pb::ListAppearancesRequest* q, pb::ListAppearancesResponse* r) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     for (auto& [id, x] : apps_)
       if (x.owner == t.name && (q->avatar().empty() || x.a.avatar() == q->avatar())) *r->add_appearances() = x.a;
@@ -827,9 +823,7 @@ Status HandRendererService::ListAppearances(grpc::ServerContext* ctx, const pb::
 }
 
 Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb::DeleteAppearanceRequest* q, pb::DeleteAppearanceResponse*) {
-  return guarded([&] {
-    Tenant t;
-    if (Status e = authenticate(ctx, &t, nullptr); !e.ok()) return e;
+  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     const pb::Appearance* app = nullptr;
     if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;

@@ -107,12 +107,14 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rf,
                            const hvr::v1::RenderOptions& o, uint32_t index, Clock::time_point callEnd, hvr::v1::FrameHeader* header,
                            std::vector<uint8_t>* bytes);
-  grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call* call) const;
+  // The streaming and Render handlers: the tenant, also recorded in the call's log line.
+  grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call& call) const;
   // An appearance the tenant may use: NOT_FOUND, or PERMISSION_DENIED when another tenant owns it.
   grpc::Status findAppearance(const std::string& id, const Tenant& t, const hvr::v1::Appearance** out) const;
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk);
   grpc::Status notFound(const std::string& avatar) const;
+  grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
   void log(const Call& c, const grpc::Status& s);
 

@@ -3,7 +3,6 @@
 #include <gtest/gtest.h>
 
 #include <filesystem>
-#include <fstream>
 
 #include "core/error.h"
 #include "core/image_io.h"
@@ -12,20 +11,13 @@
 
 using namespace hvr;
 
-namespace {
-std::vector<uint8_t> bytesOf(const std::filesystem::path& p) {
-  std::ifstream f(p, std::ios::binary);
-  return std::vector<uint8_t>((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-}
-}  // namespace
-
 TEST(FuzzRegressions, EveryFoundInputIsAClearError) {
   const std::filesystem::path root = std::filesystem::path(HVR_SOURCE_DIR) / "tests/fuzz/regressions";
   int files = 0;
   for (auto& dir : std::filesystem::directory_iterator(root)) {
     const std::string target = dir.path().filename().string();
     for (auto& f : std::filesystem::directory_iterator(dir.path())) {
-      const auto b = bytesOf(f.path());
+      const auto b = readFileBytes(f.path().string());
       ++files;
       try {
         if (target == "npy") parseNpy(b.data(), b.size(), f.path().string());

@@ -682,8 +682,8 @@ TEST(Service, PngEncodingNeedsNoTemporaryFile) {
 // and, under mTLS, a client without a certificate are refused.
 namespace {
 std::string slurp(const std::string& p) {
-  std::ifstream f(p, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  const auto b = readFileBytes(p);
+  return std::string(b.begin(), b.end());
 }
 struct Pki {
   std::string dir, ca, serverCert, serverKey, clientCert, clientKey;

@@ -16,10 +16,8 @@ Prints one JSON line per scenario (for docs/reliability.md) and a readable summa
 import argparse
 import json
 import os
-import re
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,45 +38,14 @@ if a.seconds > 3600 or max(int(c) for c in a.clients.split(",")) > 256:
 
 src = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 work = tempfile.mkdtemp(prefix="hvr-load-")
-gen = os.path.join(work, "gen")
-os.makedirs(gen)
-for inc, proto in ((os.path.join(src, "proto"), "hvr/v1/hvr.proto"), (os.path.join(src, "tests", "service"), "health.proto")):
-    subprocess.run(["protoc", "-I", inc, f"--python_out={gen}", f"--grpc_python_out={gen}",
-                    "--plugin=protoc-gen-grpc_python=/usr/bin/grpc_python_plugin", proto], check=True)
-sys.path.insert(0, gen)
+sys.path.insert(0, os.path.join(src, "tests", "service"))
+from common import avatar_folder, generate_stubs, proc_status, start_server  # noqa: E402
+
+generate_stubs(src, work)
 import grpc  # noqa: E402
 from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
 
-avatars = os.path.join(work, "avatars")
-os.makedirs(avatars)
-shutil.copy(a.avatar, os.path.join(avatars, "load.avatar.safetensors"))
-
-
-def start(extra=()):
-    log = open(os.path.join(work, f"server-{time.time_ns()}.log"), "w+")
-    p = subprocess.Popen([os.path.join(a.bin_dir, "server", "hvr-server"), "--listen", "127.0.0.1:0", "--avatars", avatars, "--quiet",
-                          *a.server_args.split(), *extra], stdout=log, stderr=log)
-    for _ in range(600):
-        log.seek(0)
-        m = re.search(r"\(port (\d+)", log.read())
-        if m:
-            return p, f"127.0.0.1:{m.group(1)}"
-        if p.poll() is not None:
-            log.seek(0)
-            sys.exit("hvr-server exited: " + log.read())
-        time.sleep(0.05)
-    sys.exit("hvr-server did not start")
-
-
-def proc(pid, key):
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except FileNotFoundError:
-        pass
-    return 0
+avatars = avatar_folder(work, a.avatar, "load")
 
 
 def request(size, i=0):
@@ -141,8 +108,8 @@ def load(addr, pid, n, seconds, sighup=False):
         t.start()
     rss, thr, hups = [], [], 0
     while any(t.is_alive() for t in ts):
-        rss.append(proc(pid, "VmRSS") // 1024)
-        thr.append(proc(pid, "Threads"))
+        rss.append(proc_status(pid, "VmRSS") // 1024)
+        thr.append(proc_status(pid, "Threads"))
         if sighup and time.time() < stop:
             os.kill(pid, signal.SIGHUP)
             hups += 1
@@ -161,7 +128,7 @@ def load(addr, pid, n, seconds, sighup=False):
 
 results = []
 try:
-    p, addr = start()
+    p, addr, _log = start_server(a.bin_dir, avatars, ["--quiet", *a.server_args.split()])
     hold = threading.Event()
 
     def silent():

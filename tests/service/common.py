@@ -1,8 +1,41 @@
-"""Helpers for the service tests: start hvr-server processes on free loopback ports."""
+"""Helpers for the service tests and tools/loadtest.py: Python gRPC stubs, an avatar folder, hvr-server
+processes on free loopback ports, /proc readings."""
 import os
 import re
+import shutil
 import subprocess
+import sys
 import time
+
+
+def generate_stubs(src, work):
+    """Generates the hvr and health stubs into WORK/gen (protoc + grpc_python_plugin) and puts them on sys.path."""
+    gen = os.path.join(work, "gen")
+    os.makedirs(gen, exist_ok=True)
+    for inc, proto in ((os.path.join(src, "proto"), "hvr/v1/hvr.proto"), (os.path.join(src, "tests", "service"), "health.proto")):
+        subprocess.run(["protoc", "-I", inc, f"--python_out={gen}", f"--grpc_python_out={gen}",
+                        "--plugin=protoc-gen-grpc_python=/usr/bin/grpc_python_plugin", proto], check=True)
+    sys.path.insert(0, gen)
+
+
+def avatar_folder(work, avatar, name):
+    """WORK/avatars holding AVATAR as NAME.avatar.safetensors (what hvr-server serves as NAME)."""
+    avatars = os.path.join(work, "avatars")
+    os.makedirs(avatars, exist_ok=True)
+    shutil.copy(avatar, os.path.join(avatars, name + ".avatar.safetensors"))
+    return avatars
+
+
+def proc_status(pid, key):
+    """A /proc/PID/status field as an integer (VmRSS in kB, Threads), 0 when the process is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except FileNotFoundError:
+        pass
+    return 0
 
 
 def start_server(bin_dir, avatars, extra=()):

@@ -11,23 +11,16 @@ import tempfile
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import Checks, start_server, stop  # noqa: E402
+from common import Checks, avatar_folder, generate_stubs, start_server, stop  # noqa: E402
 
 work = tempfile.mkdtemp(prefix="hvr-py-")
-gen = os.path.join(work, "gen")
-os.makedirs(gen)
-for inc, proto in ((os.path.join(src, "proto"), "hvr/v1/hvr.proto"), (os.path.join(src, "tests", "service"), "health.proto")):
-    subprocess.run(["protoc", "-I", inc, f"--python_out={gen}", f"--grpc_python_out={gen}",
-                    "--plugin=protoc-gen-grpc_python=/usr/bin/grpc_python_plugin", proto], check=True)
-sys.path.insert(0, gen)
+generate_stubs(src, work)
 import grpc  # noqa: E402
 import health_pb2  # noqa: E402
 import health_pb2_grpc  # noqa: E402
 from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
 
-avatars = os.path.join(work, "avatars")
-os.makedirs(avatars)
-shutil.copy(avatar, os.path.join(avatars, "synth.avatar.safetensors"))
+avatars = avatar_folder(work, avatar, "synth")
 proc, addr, log = start_server(bin_dir, avatars)
 check = Checks()
 
