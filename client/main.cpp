@@ -336,11 +336,16 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
   auto peak = [&](kern::Precision prec, int nt) {
     std::vector<double> rate(size_t(nt), 0.0);
     double best = 0;
-    for (auto [K, N] : {std::pair{128, 128}, {256, 256}}) {
-      tbb::parallel_for(0, nt, [&](int i) { rate[size_t(i)] = kern::measureGemmGflops({kern::GemmBackend::Dnnl, prec}, 512, K, N); }, tbb::static_partitioner());
-      double sum = 0;
-      for (double r : rate) sum += r;
-      best = std::max(best, sum);
+    // The better of oneDNN and (bf16 on AVX512-BF16) hvr's own kernel: efficiency is stated against the
+    // fastest GEMM this machine ran, not against the library the render happened to use.
+    for (kern::GemmBackend be : {kern::GemmBackend::Dnnl, kern::GemmBackend::Hvr}) {
+      if (be == kern::GemmBackend::Hvr && kern::bestBackend(prec) != kern::GemmBackend::Hvr) continue;
+      for (auto [K, N] : {std::pair{128, 128}, {256, 256}}) {
+        tbb::parallel_for(0, nt, [&](int i) { rate[size_t(i)] = kern::measureGemmGflops({be, prec}, 512, K, N); }, tbb::static_partitioner());
+        double sum = 0;
+        for (double r : rate) sum += r;
+        best = std::max(best, sum);
+      }
     }
     return best;
   };
@@ -371,7 +376,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
       run["height"] = req.params.cam.height;
       run["frame_state_ms"] = tFrame;
       if (!json) {
-        std::printf("\n[%d thread%s] %dx%d; measured GEMM peak (batch 512, one GEMM per thread): f32 %.0f GFLOP/s, bf16 %s\n", nt,
+        std::printf("\n[%d thread%s] %dx%d; measured GEMM peak (best of oneDNN and hvr's kernel, batch 512, one GEMM per thread): f32 %.0f GFLOP/s, bf16 %s\n", nt,
                     nt > 1 ? "s" : "", req.params.cam.width, req.params.cam.height, pf32,
                     pbf16 > 0 ? (std::to_string(int(pbf16 + 0.5)) + " GFLOP/s").c_str() : "n/a (no native bf16)");
         std::printf("  %-26s %10s %10s %9s %10s %9s %7s\n", "stage", "ms", "samples", "per ray", "GMAC", "GFLOP/s", "% peak");

@@ -202,10 +202,10 @@ bool parsePrecision(const std::string& s, PrecisionRequest* out) {
 
 kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req) {
   kern::GemmConfig c;
-  c.backend = kern::dnnlAvailable() ? kern::GemmBackend::Dnnl : kern::GemmBackend::Eigen;
   const bool bf = sampling == Sampling::Fast && kern::nativeBf16() &&
                   (req == PrecisionRequest::BF16 || req == PrecisionRequest::Auto);
   c.precision = bf ? kern::Precision::BF16 : kern::Precision::F32;
+  c.backend = kern::bestBackend(c.precision);
   return c;
 }
 

@@ -5,6 +5,7 @@ add_library(hvr_kernels STATIC
   shading.cpp
   knn.cpp
   gemm.cpp
+  gemm_avx512.cpp
 )
 target_include_directories(hvr_kernels PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_kernels PUBLIC Eigen3::Eigen)

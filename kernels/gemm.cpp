@@ -1,7 +1,10 @@
 #include "kernels/gemm.h"
 
+#include "kernels/gemm_avx512.h"
+
 #include <chrono>
 #include <cstdlib>
+#include <algorithm>
 #include <cstring>
 #include <map>
 #include <memory>
@@ -227,6 +230,7 @@ bool nativeBf16() { return false; }
 #endif
 
 std::string describe(GemmConfig c) {
+  if (c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && isaHasAvx512Bf16()) return "hvr bf16 avx512_bf16";
   if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
   const bool bf = c.precision == Precision::BF16 && nativeBf16();
   return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
@@ -253,13 +257,95 @@ double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs) {
   return 2.0 * double(M) * K * N * double(reps) / (ms * 1e6);
 }
 
+namespace {
+
+std::mutex gPackMutex;
+const detail::PackedBf16& packedBf16(const Dense& L) {
+  std::lock_guard<std::mutex> g(gPackMutex);
+  if (!L.packedBf16) L.packedBf16 = std::make_shared<const detail::PackedBf16>(detail::packBf16(L));
+  return *L.packedBf16;
+}
+
+bool hvrKernelRuns(const GemmConfig& c, int64_t K, int64_t r0) {
+  return c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && isaHasAvx512Bf16() && r0 % 2 == 0 && K <= detail::kMaxK;
+}
+
+void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
+                 Act act) {
+#ifdef HVR_HAVE_DNNL
+  if (tlConfig.backend != GemmBackend::Eigen) return dnnlGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act, tlConfig.precision);
+#endif
+  eigenGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
+}
+
+}  // namespace
+
+GemmBackend bestBackend(Precision p) {
+  static const bool forceDnnl = [] {
+    const char* v = std::getenv("HVR_GEMM");
+    return v && std::string(v) == "onednn";
+  }();
+  if (p == Precision::BF16 && isaHasAvx512Bf16() && !forceDnnl) return GemmBackend::Hvr;
+  return dnnlAvailable() ? GemmBackend::Dnnl : GemmBackend::Eigen;
+}
+
+bool hvrKernelActive() { return hvrKernelRuns(tlConfig, 0, 0); }
+
 void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
           Act act) {
   if (M <= 0) return;
-#ifdef HVR_HAVE_DNNL
-  if (tlConfig.backend == GemmBackend::Dnnl) return dnnlGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act, tlConfig.precision);
-#endif
-  eigenGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
+  if (hvrKernelRuns(tlConfig, K, r0)) {
+    GemmEpilogue e;
+    e.bias = bias;
+    e.accumulate = acc;
+    e.act = act;
+    const GemmSource s{X, K, ldx, false, nullptr};
+    return detail::gemmBf16Avx512(&s, 1, M, packedBf16(L), r0, Y, ldy, e);
+  }
+  libraryGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
+}
+
+void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+  if (M <= 0) return;
+  int64_t K = 0;
+  bool aligned = true;
+  for (int s = 0; s < nsrc; ++s) {
+    K += src[s].K;
+    if (s + 1 < nsrc && src[s].K % 32) aligned = false;
+  }
+  if (aligned && hvrKernelRuns(tlConfig, K, r0)) return detail::gemmBf16Avx512(src, nsrc, M, packedBf16(L), r0, Y, ldy, e);
+  // The other backends: the input row assembled, and the addend added, as passes of their own.
+  thread_local std::vector<float> xin;
+  const float* x = src[0].X;
+  int64_t lx = src[0].ldx;
+  if (nsrc > 1 || src[0].relu || src[0].rows) {
+    xin.resize(size_t(M * K));
+    for (int64_t i = 0; i < M; ++i) {
+      float* d = xin.data() + i * K;
+      for (int s = 0; s < nsrc; ++s) {
+        const GemmSource& g = src[s];
+        const float* r = g.X + (g.rows ? int64_t(g.rows[i]) : i) * g.ldx;
+        for (int64_t k = 0; k < g.K; ++k) d[k] = g.relu ? std::max(r[k], 0.f) : r[k];
+        d += g.K;
+      }
+    }
+    x = xin.data();
+    lx = K;
+  }
+  bool acc = e.accumulate;
+  if (e.addend) {
+    const int64_t N = L.out();
+    for (int64_t i = 0; i < M; ++i) {
+      const float* a = e.addend + (i % e.addPeriod) * e.ldAdd;
+      float* y = Y + i * ldy;
+      if (acc)
+        for (int64_t n = 0; n < N; ++n) y[n] += a[n];
+      else
+        std::copy(a, a + N, y);
+    }
+    acc = true;
+  }
+  libraryGemm(x, M, K, lx, L, r0, Y, ldy, acc, e.bias, e.act);
 }
 
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act) {

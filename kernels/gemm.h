@@ -1,7 +1,8 @@
 // The GEMM behind every batched layer: Y (M x N) (+)= X (M x K) W[r0 : r0 + K, :] (+ b), W a Dense's
 // (in x out) weight. Backends: oneDNN matmul primitives (JIT-compiled for the CPU at run time: AVX2,
-// AVX-512, AVX512-BF16, AMX; one primitive per layer shape and thread, reused), or Eigen (the compiled
-// x86-64-v3 baseline; the scalar oracle's backend). Precision bf16 rounds X and W to bfloat16 and
+// AVX-512, AVX512-BF16, AMX; one primitive per layer shape and thread, reused), hvr's own AVX512-BF16
+// kernel (kernels/gemm_avx512: conversion, bias, addend, accumulation and activation fused; bf16 only),
+// or Eigen (the compiled x86-64-v3 baseline; the scalar oracle's backend). Precision bf16 rounds X and W to bfloat16 and
 // accumulates and writes in f32. The backend and precision are per thread (GemmScope), so a render
 // chooses them for its own tiles. No I/O, no logging.
 #pragma once
@@ -13,7 +14,7 @@
 namespace hvr::kern {
 
 enum class Precision : uint8_t { F32, BF16 };
-enum class GemmBackend : uint8_t { Eigen, Dnnl };
+enum class GemmBackend : uint8_t { Eigen, Dnnl, Hvr };
 // Activation applied to the output (ReLU fused into the oneDNN primitive as a post-op; softplus with
 // beta = 100 applied after it by kernels/mlp's vectorised softplus100InPlace).
 enum class Act : uint8_t { None, Relu, Softplus100 };
@@ -46,13 +47,39 @@ bool isaAtLeastAvx512();
 bool isaHasAvx512Bf16();
 std::string gemmIsa();
 bool nativeBf16();
-// Short description of a configuration, e.g. "onednn f32 avx512_core".
+// Short description of a configuration, e.g. "onednn f32 avx512_core" or "hvr bf16 avx512_bf16".
 std::string describe(GemmConfig c);
+// The fastest backend here for a precision: hvr's kernel for bf16 on AVX512-BF16 (unless HVR_GEMM=onednn),
+// else oneDNN when built in, else Eigen. Hvr requested where it cannot run (no AVX512-BF16, f32) runs
+// oneDNN (or Eigen).
+GemmBackend bestBackend(Precision p);
 
 // Y (M x N, row stride ldy) = act(X (M x K, row stride ldx) * L.Wt[r0 : r0 + K, :] (+ bias[N]) (+ Y when
 // accumulate)). bias may be null.
 void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool accumulate,
           const float* bias, Act act = Act::None);
+
+// What a layer does around its product, fused into hvr's kernel and emulated by the other backends:
+// Y = act(X W[r0 : r0 + K, :] + bias + addend[(i % addPeriod) rows] + (Y when accumulate)).
+struct GemmEpilogue {
+  const float* bias = nullptr;    // [N] or null
+  const float* addend = nullptr;  // row i adds addend[(i % addPeriod) * ldAdd : + N], or null
+  int64_t ldAdd = 0, addPeriod = 1;
+  bool accumulate = false;
+  Act act = Act::None;
+};
+// One block of input columns: row i of it is X + (rows ? rows[i] : i) * ldx, K wide, rectified first
+// when relu. Several sources side by side form the product's input row (each but the last K % 32 == 0).
+struct GemmSource {
+  const float* X = nullptr;
+  int64_t K = 0, ldx = 0;
+  bool relu = false;
+  const int32_t* rows = nullptr;
+};
+void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e);
+// Whether the calling thread's products run hvr's fused kernel (its configuration is Hvr + bf16 and the
+// CPU has AVX512-BF16): callers may then lay out their layers for it (sources side by side, addends).
+bool hvrKernelActive();
 
 // Eigen-matrix conveniences: Y = act(X W + L.b) (Y resized), and Y (=|+=) act(X W[r0 : r0 + X.cols(), :] + bias).
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act = Act::None);

@@ -4,9 +4,14 @@
 #include <Eigen/Core>
 #include <cmath>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 namespace hvr::kern {
+
+namespace detail {
+struct PackedBf16;
+}
 
 using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using RowVec = Eigen::Matrix<float, 1, Eigen::Dynamic>;
@@ -16,6 +21,7 @@ struct Dense {
   RowMat Wt;
   RowVec b;  // empty = no bias
   mutable std::vector<uint16_t> WtBf16;  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
+  mutable std::shared_ptr<const detail::PackedBf16> packedBf16;  // hvr's kernel layout, made on first use
   int in() const { return int(Wt.rows()); }
   int out() const { return int(Wt.cols()); }
   // From a PyTorch (out x in) row-major weight.

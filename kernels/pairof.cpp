@@ -1,6 +1,8 @@
 #include "kernels/pairof.h"
 
 #include <algorithm>
+#include <cstdlib>
+#include <mutex>
 
 #include "kernels/gemm.h"
 
@@ -116,6 +118,21 @@ float* grow(std::vector<float>& v, size_t n) {
   return v.data();
 }
 
+std::mutex gFuseMutex;
+// [fc1; shortcut rows [0, rows)] with fc1's bias (see ResBlock::fc1Shortcut).
+const Dense& fc1Shortcut(const ResBlock& b, int rows) {
+  std::lock_guard<std::mutex> g(gFuseMutex);
+  if (!b.fc1Shortcut) {
+    auto d = std::make_shared<Dense>();
+    d->Wt.resize(b.fc1.in() + rows, b.fc1.out());
+    d->Wt.topRows(b.fc1.in()) = b.fc1.Wt;
+    d->Wt.bottomRows(rows) = b.shortcut.Wt.topRows(rows);
+    d->b = b.fc1.b;
+    b.fc1Shortcut = std::move(d);
+  }
+  return *b.fc1Shortcut;
+}
+
 void reluCopy(const float* x, float* y, size_t n) {
   for (size_t i = 0; i < n; ++i) y[i] = std::max(x[i], 0.f);
 }
@@ -160,6 +177,70 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       }
   }
   const ResBlock& b0 = net.local.blk[0];
+  const bool fused = hvrKernelActive();
+  float* Hs = nullptr;
+  const size_t mc = size_t(M) * C;
+  if (fused) {
+    // hvr's kernel: rectified inputs, the pooled halves as addends and fc1 + shortcut as one product are
+    // fused into the GEMMs, and block 1 reads its pair points from F0 through a row index.
+    float* T0 = grow(s.bT, size_t(R) * C);
+    float* F0 = grow(s.bF0, size_t(R) * C);
+    GemmEpilogue e;
+    e.bias = b0.fc0.b.data();
+    e.act = Act::Relu;
+    const GemmSource x0r{X0, H, H, true, nullptr};
+    gemmEx(&x0r, 1, R, b0.fc0, 0, T0, C, e);
+    const GemmSource cat0[2] = {{T0, C, C, false, nullptr}, {X0, H, H, false, nullptr}};
+    e = GemmEpilogue{};
+    e.bias = b0.fc1.b.data();
+    gemmEx(cat0, 2, R, fc1Shortcut(b0, H), 0, F0, C, e);
+    std::vector<int32_t>& rows = s.stackRows;
+    rows.resize(size_t(2 * M));
+    for (int m = 0; m < M; ++m) {
+      const int i = s.pairPoint[size_t(m)], c = s.pairId[size_t(m)];
+      rows[size_t(m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])];
+      rows[size_t(M + m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])];
+    }
+    float* P = grow(s.bP, mc);
+    float* T = grow(s.bT2, mc);
+    float* S = grow(s.bS, mc);
+    float* U = grow(s.bU, 2 * mc);
+    float* Y = grow(s.bY, 2 * mc);
+    float* Yn = grow(s.bH, 2 * mc);
+    for (int b = 1; b < 4; ++b) {
+      const ResBlock& blk = net.local.blk[size_t(b)];
+      // This block's input rows: the pair points in F0 (block 1) or the previous block's output.
+      const GemmSource h{b == 1 ? F0 : Y, C, C, false, b == 1 ? rows.data() : nullptr};
+      for (int m = 0; m < M; ++m) {
+        const float* ha = h.X + (h.rows ? rows[size_t(m)] : m) * C;
+        const float* hb = h.X + (h.rows ? rows[size_t(M + m)] : M + m) * C;
+        float* pm = P + size_t(m) * C;
+        for (int j = 0; j < C; ++j) pm[j] = std::max(ha[j], hb[j]);
+      }
+      const GemmSource pr{P, C, C, true, nullptr}, pp{P, C, C, false, nullptr};
+      e = GemmEpilogue{};
+      e.bias = blk.fc0.b.data();
+      gemmEx(&pr, 1, M, blk.fc0, blk.fc0.in() - C, T, C, e);
+      gemmEx(&pp, 1, M, blk.shortcut, blk.shortcut.in() - C, S, C, GemmEpilogue{});
+      GemmSource hr = h;
+      hr.relu = true;
+      e = GemmEpilogue{};
+      e.addend = T;
+      e.ldAdd = C;
+      e.addPeriod = M;
+      e.act = Act::Relu;
+      gemmEx(&hr, 1, 2 * M, blk.fc0, 0, U, C, e);
+      const GemmSource cat[2] = {{U, C, C, false, nullptr}, h};
+      e = GemmEpilogue{};
+      e.bias = blk.fc1.b.data();
+      e.addend = S;
+      e.ldAdd = C;
+      e.addPeriod = M;
+      gemmEx(cat, 2, 2 * M, fc1Shortcut(blk, C), 0, Yn, C, e);
+      std::swap(Y, Yn);
+    }
+    Hs = Y;
+  } else {
   float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
   float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
   float* F0 = grow(s.bF0, size_t(R) * C);
@@ -168,7 +249,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   gemm(T0, R, C, C, b0.fc1, 0, F0, C, false, b0.fc1.b.data());
   gemm(X0, R, H, H, b0.shortcut, 0, F0, C, true, nullptr);
   // Pair rows, both points stacked.
-  float* Hs = grow(s.bH, size_t(2 * M) * C);
+  Hs = grow(s.bH, size_t(2 * M) * C);
   for (int m = 0; m < M; ++m) {
     const int i = s.pairPoint[size_t(m)], c = s.pairId[size_t(m)];
     const float* fa = F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])]) * C;
@@ -184,7 +265,6 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   float* Y = grow(s.bY, size_t(2 * M) * C);
   for (int b = 1; b < 4; ++b) {
     const ResBlock& blk = net.local.blk[size_t(b)];
-    const size_t mc = size_t(M) * C;
     for (size_t e = 0; e < mc; ++e) P[e] = std::max(Hs[e], Hs[mc + e]);
     reluCopy(P, RX, mc);
     gemm(RX, M, C, C, blk.fc0, blk.fc0.in() - C, T, C, false, blk.fc0.b.data());
@@ -200,6 +280,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     std::swap(s.bH, s.bY);
     std::swap(Hs, Y);
   }
+  }
   // Item 6: fc_c + decoder only for slots whose bone is inside its own box.
   std::vector<int32_t>& slotRow = s.slotRow;  // stacked row of the slot's point; pair row m = row % M
   slotRow.clear();
@@ -212,14 +293,21 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   const int K = int(slotRow.size());
   const auto& d = net.dec;
   const int D0 = d[0].out(), D1 = d[1].out(), D2 = d[2].out(), D3 = d[3].out(), Cc = net.local.fcC.out();
-  float* Z = grow(s.bZ, size_t(K) * C);
-  for (int r = 0; r < K; ++r) reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
   // feat (K x Cc) is written straight into the right half of the skip layer's input.
   const int W2in = D1 + Cc;
   float* Dcat = grow(s.bD2, size_t(K) * W2in);
   float* Da = grow(s.bD0, size_t(K) * std::max(D0, D3));
   float* Db = grow(s.bD1, size_t(K) * std::max(D1, D2));
-  gemm(Z, K, C, C, net.local.fcC, 0, Dcat + D1, W2in, false, net.local.fcC.b.data());
+  if (fused) {
+    const GemmSource z{Hs, C, C, true, slotRow.data()};
+    GemmEpilogue e;
+    e.bias = net.local.fcC.b.data();
+    gemmEx(&z, 1, K, net.local.fcC, 0, Dcat + D1, W2in, e);
+  } else {
+    float* Z = grow(s.bZ, size_t(K) * C);
+    for (int r = 0; r < K; ++r) reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
+    gemm(Z, K, C, C, net.local.fcC, 0, Dcat + D1, W2in, false, net.local.fcC.b.data());
+  }
   gemm(Dcat + D1, K, Cc, W2in, d[0], 0, Da, D0, false, d[0].b.data(), Act::Softplus100);
   gemm(Da, K, D0, D0, d[1], 0, Dcat, W2in, false, d[1].b.data(), Act::Softplus100);
   for (size_t e = 0; e < size_t(K) * W2in; ++e) Dcat[e] *= kInvSqrt2;
@@ -268,8 +356,10 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
 void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
                  PairOFScratch& s, PairOFStats* stats) {
   s.inside.resize(size_t(N));
-  for (int b = 0; b < N; b += kChunkPoints) {
-    pairofChunk(net, fr, x + 3 * size_t(b), std::min(kChunkPoints, N - b), occ + b, soft + size_t(kBones) * size_t(b),
+  static const int hvrChunk = std::getenv("HVR_CHUNK") ? std::atoi(std::getenv("HVR_CHUNK")) : 32;
+  const int chunk = hvrKernelActive() ? hvrChunk : kChunkPoints;
+  for (int b = 0; b < N; b += chunk) {
+    pairofChunk(net, fr, x + 3 * size_t(b), std::min(chunk, N - b), occ + b, soft + size_t(kBones) * size_t(b),
                 part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats);
     std::copy(s.in.begin(), s.in.end(), s.inside.begin() + b);
   }

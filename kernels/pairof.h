@@ -4,6 +4,7 @@
 #pragma once
 #include <array>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "kernels/mlp.h"
@@ -15,6 +16,9 @@ constexpr int kPairs = 15;
 
 struct ResBlock {
   Dense fc0, fc1, shortcut;  // shortcut has no bias
+  // For hvr's fused kernel: rows [fc1; shortcut (the point half)] with fc1's bias, so fc1(u) + shortcut(h)
+  // is one product over [u, h]; made on first use (kernels/pairof.cpp).
+  mutable std::shared_ptr<const Dense> fc1Shortcut;
 };
 // ResnetPointnet with blocks block_0, block_1, block_3, block_4 (block_2 absent).
 struct PointNet {
@@ -64,7 +68,8 @@ struct PairOFScratch {
   std::vector<float> q;          // per point 16 x 3
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
-  std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;  // layer buffers (only grow)
+  std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
+  std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points  // layer buffers (only grow)
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
   std::vector<float> f;          // decoder output per slot

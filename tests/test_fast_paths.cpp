@@ -6,6 +6,7 @@
 #include <tbb/task_arena.h>
 
 #include <cmath>
+#include <cstring>
 #include <functional>
 #include <random>
 
@@ -100,7 +101,7 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
       const kern::RowMat absXW = X.cwiseAbs() * L.Wt.cwiseAbs();
       for (kern::Act act : {kern::Act::None, kern::Act::Relu, kern::Act::Softplus100})
         for (bool acc : {false, true}) {
-          kern::RowMat ye = kern::RowMat::Constant(M, N, 0.25f), yd = ye, yb = ye;
+          kern::RowMat ye = kern::RowMat::Constant(M, N, 0.25f), yd = ye, yb = ye, yh = ye;
           {
             kern::GemmScope s({kern::GemmBackend::Eigen, kern::Precision::F32});
             kern::matmulRows(X, L, 0, ye, acc, L.b.data(), act);
@@ -112,6 +113,10 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
           {
             kern::GemmScope s({kern::GemmBackend::Dnnl, kern::Precision::BF16});
             kern::matmulRows(X, L, 0, yb, acc, L.b.data(), act);
+          }
+          {
+            kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::BF16});  // hvr's AVX512-BF16 kernel where the CPU has it
+            kern::matmulRows(X, L, 0, yh, acc, L.b.data(), act);
           }
           // f32: two summation orders of K products each within K u |x||w| of the exact sum (u = 2^-24),
           // plus the bias/accumulator additions; the activations are 1-Lipschitz.
@@ -127,10 +132,67 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
               ASSERT_LE(std::abs(double(yd(i, j)) - ye(i, j)), f32Bound) << "f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
               ASSERT_LE(std::abs(double(yb(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
                   << "bf16 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+              ASSERT_LE(std::abs(double(yh(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
+                  << "hvr bf16 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
             }
         }
     }
   }
+}
+
+// gemmEx's fused forms (two sources side by side, one rectified and read through a row index, an addend
+// repeating every P rows, accumulation, softplus) against the same product written out in double on the
+// bf16-rounded operands: the only difference left is f32 accumulation order, K u |x||w| (u = 2^-24), and
+// the rounding of the epilogue's few additions. On a CPU without AVX512-BF16 the request runs oneDNN/Eigen
+// in f32 and is held to the bf16 bound against the unrounded product.
+TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
+  std::mt19937 g(11);
+  std::normal_distribution<float> n(0.f, 0.5f);
+  const int K1 = 64, K2 = 40, N = 72, M = 23, P = 5, Rsrc = 31;
+  kern::RowMat W(N, K1 + K2), A(Rsrc, K1), B(M, K2), Add(P, N), Y0(M, N);
+  kern::RowVec b(N);
+  for (auto* m : {&W, &A, &B, &Add, &Y0})
+    for (int i = 0; i < m->size(); ++i) m->data()[i] = n(g);
+  for (int i = 0; i < N; ++i) b[i] = n(g);
+  const kern::Dense L = kern::Dense::fromTorch(W.data(), N, K1 + K2, b.data());
+  std::vector<int32_t> rows(M);
+  for (int i = 0; i < M; ++i) rows[size_t(i)] = (i * 7 + 3) % Rsrc;
+  const kern::GemmSource src[2] = {{A.data(), K1, K1, true, rows.data()}, {B.data(), K2, K2, false, nullptr}};
+  kern::GemmEpilogue e;
+  e.bias = b.data();
+  e.addend = Add.data();
+  e.ldAdd = N;
+  e.addPeriod = P;
+  e.accumulate = true;
+  e.act = kern::Act::Softplus100;
+  kern::RowMat Y = Y0;
+  {
+    kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::BF16});
+    kern::gemmEx(src, 2, M, L, 0, Y.data(), N, e);
+  }
+  const bool native = kern::isaHasAvx512Bf16();
+  auto rb = [&](float v) {
+    if (!native) return double(v);
+    const uint32_t u = uint32_t(kern::toBf16(v)) << 16;
+    float f;
+    std::memcpy(&f, &u, 4);
+    return double(f);
+  };
+  const double uf = std::ldexp(1.0, -24), ub = std::ldexp(1.0, -8);
+  for (int i = 0; i < M; ++i)
+    for (int j = 0; j < N; ++j) {
+      double acc = 0, mag = 0;
+      for (int k = 0; k < K1 + K2; ++k) {
+        const float x = k < K1 ? std::max(A(rows[size_t(i)], k), 0.f) : B(i, k - K1);
+        acc += rb(x) * rb(L.Wt(k, j));
+        mag += std::abs(double(x) * L.Wt(k, j));
+      }
+      const double pre = acc + b[j] + Add(i % P, j) + Y0(i, j);
+      const double want = 100 * pre > 20 ? pre : std::log1p(std::exp(100 * pre)) / 100;
+      const double sum = mag + std::abs(b[j]) + std::abs(Add(i % P, j)) + std::abs(Y0(i, j));
+      const double bound = (native ? 0.0 : (2 * ub + ub * ub) * mag) + 2.0 * (K1 + K2 + 4) * uf * sum + 1e-6;
+      ASSERT_LE(std::abs(double(Y(i, j)) - want), bound) << "row " << i << " col " << j;
+    }
 }
 
 TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
@@ -145,10 +207,11 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     for (float d : {-0.06f, -0.02f, 0.f, 0.02f, 0.06f})
       for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
   const int N = int(x.size() / 3);
-  for (kern::Precision prec : {kern::Precision::F32, kern::Precision::BF16}) {
+  for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32}, {kern::GemmBackend::Dnnl, kern::Precision::BF16},
+                                {kern::GemmBackend::Hvr, kern::Precision::BF16}}) {
     std::vector<float> occ(static_cast<size_t>(N)), soft(static_cast<size_t>(N) * 16);
     {
-      kern::GemmScope s({kern::GemmBackend::Dnnl, prec});
+      kern::GemmScope s({backend, prec});
       kern::PairOFScratch scratch;
       for (int b = 0; b < N; b += 1024)
         kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], std::min(1024, N - b), &occ[size_t(b)], &soft[size_t(16 * b)], nullptr, scratch, nullptr);
@@ -162,7 +225,7 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
       for (int k = 0; k < 16; ++k) es = std::max(es, double(std::abs(so[k] - soft[size_t(16 * i + k)])));
     }
     const bool bf = prec == kern::Precision::BF16 && kern::nativeBf16();
-    std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n", bf ? "bf16" : "f32", N, eo, mean, es);
+    std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n", kern::describe({backend, prec}).c_str(), N, eo, mean, es);
     if (!bf) {
       EXPECT_LT(eo, 2e-5);
       EXPECT_LT(es, 2e-5);

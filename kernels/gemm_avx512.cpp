@@ -1,0 +1,131 @@
+#include "kernels/gemm_avx512.h"
+
+#include <algorithm>
+#include <immintrin.h>
+
+#include "kernels/softplus_avx512.h"
+
+namespace hvr::kern::detail {
+
+PackedBf16 packBf16(const Dense& L) {
+  PackedBf16 p;
+  p.rows = L.in();
+  p.N = L.out();
+  p.Npad = (p.N + 15) / 16 * 16;
+  const int64_t KP = (p.rows + 1) / 2;
+  p.w.assign(size_t(KP * p.Npad * 2), 0);
+  for (int64_t r = 0; r < p.rows; ++r)
+    for (int64_t n = 0; n < p.N; ++n) p.w[size_t(((r / 2) * p.Npad + n) * 2 + (r & 1))] = toBf16(L.Wt(r, n));
+  return p;
+}
+
+namespace {
+
+#define HVR_AVX512BF16 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16")))
+
+constexpr int kMR = 6;        // rows per tile: 6 x 4 accumulators + 4 weight vectors + 1 broadcast = 29 zmm
+
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+
+// Tile rows of the sources -> bf16 pairs (round to nearest even; zero-padded to a multiple of 32 columns).
+HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int rows, uint32_t* A, int64_t lda) {
+  for (int r = 0; r < rows; ++r) {
+    uint16_t* a = reinterpret_cast<uint16_t*>(A + r * lda);
+    for (int s = 0; s < nsrc; ++s) {
+      const GemmSource& g = src[s];
+      const float* x = g.X + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
+      const int64_t K = g.K;
+      for (int64_t k = 0; k < K; k += 32) {
+        const int64_t rem = K - k;
+        const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
+        const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
+        __m512 lo = _mm512_maskz_loadu_ps(k0, x + k), hi = _mm512_maskz_loadu_ps(k1, x + k + 16);
+        if (g.relu) {
+          lo = _mm512_max_ps(lo, _mm512_setzero_ps());
+          hi = _mm512_max_ps(hi, _mm512_setzero_ps());
+        }
+        _mm512_storeu_si512(a + k, (__m512i)_mm512_cvtne2ps_pbh(hi, lo));
+      }
+      a += K;
+    }
+  }
+}
+
+// One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
+template <int MR, int NV>
+HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, int64_t N,
+                         float* Y, int64_t ldy, const GemmEpilogue& e) {
+  __m512 acc[MR][NV];
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t kp = 0; kp < KP; ++kp) {
+    __m512bh w[NV];
+    for (int v = 0; v < NV; ++v) w[v] = (__m512bh)_mm512_loadu_si512(W + kp * wStride + 32 * v);
+    for (int r = 0; r < MR; ++r) {
+      const __m512bh a = (__m512bh)_mm512_set1_epi32(int(A[r * lda + kp]));
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
+    }
+  }
+  __mmask16 mk[NV];
+  __m512 b[NV];
+  for (int v = 0; v < NV; ++v) {
+    const int64_t n = n0 + 16 * v;
+    mk[v] = n + 16 <= N ? __mmask16(0xffff) : __mmask16((1u << (N - n)) - 1);
+    b[v] = e.bias ? _mm512_maskz_loadu_ps(mk[v], e.bias + n) : _mm512_setzero_ps();
+  }
+  for (int r = 0; r < MR; ++r) {
+    const int64_t i = m0 + r;
+    const float* add = e.addend ? e.addend + (i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    float* yp = Y + i * ldy + n0;
+    for (int v = 0; v < NV; ++v) {
+      __m512 y = _mm512_add_ps(acc[r][v], b[v]);
+      if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
+      if (e.accumulate) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
+      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
+      _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
+    }
+  }
+}
+
+#pragma GCC diagnostic pop
+
+using TileFn = void (*)(const uint32_t*, int64_t, const uint16_t*, int64_t, int64_t, int64_t, int64_t, int64_t, float*, int64_t,
+                        const GemmEpilogue&);
+
+template <int MR>
+constexpr TileFn tileFor(int nv) {
+  return nv == 1 ? &tile<MR, 1> : nv == 2 ? &tile<MR, 2> : nv == 3 ? &tile<MR, 3> : &tile<MR, 4>;
+}
+TileFn pick(int mr, int nv) {
+  switch (mr) {
+    case 1: return tileFor<1>(nv);
+    case 2: return tileFor<2>(nv);
+    case 3: return tileFor<3>(nv);
+    case 4: return tileFor<4>(nv);
+    case 5: return tileFor<5>(nv);
+    default: return tileFor<6>(nv);
+  }
+}
+
+}  // namespace
+
+void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0, float* Y, int64_t ldy,
+                    const GemmEpilogue& e) {
+  int64_t K = 0;
+  for (int s = 0; s < nsrc; ++s) K += src[s].K;
+  const int64_t KP = (K + 1) / 2, lda = (K + 31) / 32 * 16, wStride = W.Npad * 2;
+  alignas(64) uint32_t A[kMR * (kMaxK / 2)];
+  const uint16_t* Wb = W.w.data() + (r0 / 2) * wStride;
+  for (int64_t m0 = 0; m0 < M; m0 += kMR) {
+    const int mr = int(std::min<int64_t>(kMR, M - m0));
+    convertRows(src, nsrc, m0, mr, A, lda);
+    for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
+      const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
+      pick(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
+    }
+  }
+}
+
+}  // namespace hvr::kern::detail
