@@ -67,6 +67,13 @@ bool isaHasAvx512Bf16() {
   return ok;
 }
 
+float bf16ToFloat(uint16_t b) {
+  const uint32_t u = uint32_t(b) << 16;
+  float f;
+  std::memcpy(&f, &u, 4);
+  return f;
+}
+
 uint16_t toBf16(float x) {
   uint32_t u;
   std::memcpy(&u, &x, 4);
@@ -315,26 +322,34 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
   }
   if (aligned && hvrKernelRuns(tlConfig, K, r0)) return detail::gemmBf16Avx512(src, nsrc, M, packedBf16(L), r0, Y, ldy, e);
   // The other backends: the input row assembled, and the addend added, as passes of their own.
-  thread_local std::vector<float> xin;
+  thread_local std::vector<float> xin, yout;
   const float* x = src[0].X;
   int64_t lx = src[0].ldx;
-  if (nsrc > 1 || src[0].relu || src[0].rows) {
+  if (nsrc > 1 || src[0].relu || src[0].rows || src[0].Xb) {
     xin.resize(size_t(M * K));
     for (int64_t i = 0; i < M; ++i) {
       float* d = xin.data() + i * K;
       for (int s = 0; s < nsrc; ++s) {
         const GemmSource& g = src[s];
-        const float* r = g.X + (g.rows ? int64_t(g.rows[i]) : i) * g.ldx;
-        for (int64_t k = 0; k < g.K; ++k) d[k] = g.relu ? std::max(r[k], 0.f) : r[k];
+        const int64_t row = g.rows ? int64_t(g.rows[i]) : i;
+        for (int64_t k = 0; k < g.K; ++k) {
+          const float v = g.Xb ? bf16ToFloat(g.Xb[row * g.ldx + k]) : g.X[row * g.ldx + k];
+          d[k] = g.relu ? std::max(v, 0.f) : v;
+        }
         d += g.K;
       }
     }
     x = xin.data();
     lx = K;
   }
-  bool acc = e.accumulate;
+  const int64_t N = L.out();
+  if (e.outBf16) {  // into f32 first, then rounded
+    yout.resize(size_t(M * N));
+    Y = yout.data();
+    ldy = N;
+  }
+  bool acc = e.accumulate && !e.outBf16;
   if (e.addend) {
-    const int64_t N = L.out();
     for (int64_t i = 0; i < M; ++i) {
       const float* a = e.addend + (i % e.addPeriod) * e.ldAdd;
       float* y = Y + i * ldy;
@@ -346,6 +361,9 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
     acc = true;
   }
   libraryGemm(x, M, K, lx, L, r0, Y, ldy, acc, e.bias, e.act);
+  if (e.outBf16)
+    for (int64_t i = 0; i < M; ++i)
+      for (int64_t n = 0; n < N; ++n) e.outBf16[i * e.ldOut + n] = toBf16(Y[i * ldy + n]);
 }
 
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act) {

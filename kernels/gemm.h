@@ -67,14 +67,20 @@ struct GemmEpilogue {
   int64_t ldAdd = 0, addPeriod = 1;
   bool accumulate = false;
   Act act = Act::None;
+  // When set, the result is stored rounded to bfloat16 here (row stride ldOut) instead of into Y, for a
+  // next layer that would round it anyway; accumulate must then be false.
+  uint16_t* outBf16 = nullptr;
+  int64_t ldOut = 0;
 };
-// One block of input columns: row i of it is X + (rows ? rows[i] : i) * ldx, K wide, rectified first
-// when relu. Several sources side by side form the product's input row (each but the last K % 32 == 0).
+// One block of input columns: row i of it is X (or Xb, bfloat16 values) + (rows ? rows[i] : i) * ldx,
+// K wide, rectified first when relu. Several sources side by side form the product's input row (each but
+// the last K % 32 == 0).
 struct GemmSource {
   const float* X = nullptr;
   int64_t K = 0, ldx = 0;
   bool relu = false;
   const int32_t* rows = nullptr;
+  const uint16_t* Xb = nullptr;
 };
 void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e);
 // Whether the calling thread's products run hvr's fused kernel (its configuration is Hvr + bf16 and the
@@ -90,7 +96,8 @@ void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool acc
 // state efficiency against.
 double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs = 150);
 
-// Round-to-nearest-even f32 -> bf16 (NaN kept quiet).
+// Round-to-nearest-even f32 -> bf16 (NaN kept quiet), and back (exact).
 uint16_t toBf16(float x);
+float bf16ToFloat(uint16_t b);
 
 }  // namespace hvr::kern

@@ -34,8 +34,21 @@ HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int
     uint16_t* a = reinterpret_cast<uint16_t*>(A + r * lda);
     for (int s = 0; s < nsrc; ++s) {
       const GemmSource& g = src[s];
-      const float* x = g.X + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
+      const int64_t row = g.rows ? int64_t(g.rows[m0 + r]) : m0 + r;
       const int64_t K = g.K;
+      if (g.Xb) {  // already bfloat16: copied (ReLU as a signed 16-bit max, exact for bfloat16 bit patterns)
+        const uint16_t* xb = g.Xb + row * g.ldx;
+        for (int64_t k = 0; k < K; k += 32) {
+          const int64_t rem = K - k;
+          const __mmask32 km = rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1u << rem) - 1);
+          __m512i v = _mm512_maskz_loadu_epi16(km, xb + k);
+          if (g.relu) v = _mm512_max_epi16(v, _mm512_setzero_si512());
+          _mm512_storeu_si512(a + k, v);
+        }
+        a += K;
+        continue;
+      }
+      const float* x = g.X + row * g.ldx;
       for (int64_t k = 0; k < K; k += 32) {
         const int64_t rem = K - k;
         const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
@@ -77,17 +90,21 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
   for (int r = 0; r < MR; ++r) {
     const int64_t i = m0 + r;
     const float* add = e.addend ? e.addend + (i % e.addPeriod) * e.ldAdd + n0 : nullptr;
-    float* yp = Y + i * ldy + n0;
+    float* yp = e.outBf16 ? nullptr : Y + i * ldy + n0;
+    uint16_t* yb = e.outBf16 ? e.outBf16 + i * e.ldOut + n0 : nullptr;
     for (int v = 0; v < NV; ++v) {
       __m512 y = _mm512_add_ps(acc[r][v], b[v]);
       if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
       if (e.accumulate) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
       if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
       else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
-      _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
+      if (yb) _mm256_mask_storeu_epi16(yb + 16 * v, mk[v], (__m256i)_mm512_cvtneps_pbh(y));
+      else _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
     }
   }
 }
+
+HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
 #pragma GCC diagnostic pop
 
@@ -127,5 +144,22 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
     }
   }
 }
+
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+HVR_AVX512BF16 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C, uint16_t* P) {
+  for (int64_t m = 0; m < M; ++m) {
+    const uint16_t* ha = h + (rows ? int64_t(rows[m]) : m) * C;
+    const uint16_t* hb = h + (rows ? int64_t(rows[M + m]) : M + m) * C;
+    uint16_t* pm = P + m * C;
+    for (int64_t j = 0; j < C; j += 16) {
+      const __mmask16 k = C - j >= 16 ? __mmask16(0xffff) : __mmask16((1u << (C - j)) - 1);
+      const __m256i a = _mm256_maskz_loadu_epi16(k, ha + j), b = _mm256_maskz_loadu_epi16(k, hb + j);
+      const __mmask16 ge = _mm512_cmp_ps_mask(bf16Lanes(a), bf16Lanes(b), _CMP_GE_OQ);
+      _mm256_mask_storeu_epi16(pm + j, k, _mm256_mask_blend_epi16(ge, b, a));
+    }
+  }
+}
+#pragma GCC diagnostic pop
 
 }  // namespace hvr::kern::detail

@@ -27,4 +27,8 @@ constexpr int64_t kMaxK = 1024;
 void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0, float* Y, int64_t ldy,
                     const GemmEpilogue& e);
 
+// P[m] = max(h[row a of m], h[row b of m]) over C-wide bfloat16 rows (exact: compared as f32, ties keep
+// the a value), a = rows[m] (or m), b = rows[M + m] (or M + m).
+void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C, uint16_t* P);
+
 }  // namespace hvr::kern::detail

@@ -5,6 +5,7 @@
 #include <mutex>
 
 #include "kernels/gemm.h"
+#include "kernels/gemm_avx512.h"
 
 namespace hvr::kern {
 
@@ -118,7 +119,23 @@ float* grow(std::vector<float>& v, size_t n) {
   return v.data();
 }
 
+uint16_t* growB(std::vector<uint16_t>& v, size_t n) {
+  if (v.size() < n) v.resize(n);
+  return v.data();
+}
+
 std::mutex gFuseMutex;
+// lin2 with its weights scaled by 1/sqrt(2), the skip input's scale (PairOFNet::decSkipScaled).
+const Dense& skipScaled(const PairOFNet& net) {
+  std::lock_guard<std::mutex> g(gFuseMutex);
+  if (!net.decSkipScaled) {
+    auto d = std::make_shared<Dense>();
+    d->Wt = net.dec[2].Wt * kInvSqrt2;
+    d->b = net.dec[2].b;
+    net.decSkipScaled = std::move(d);
+  }
+  return *net.decSkipScaled;
+}
 // [fc1; shortcut rows [0, rows)] with fc1's bias (see ResBlock::fc1Shortcut).
 const Dense& fc1Shortcut(const ResBlock& b, int rows) {
   std::lock_guard<std::mutex> g(gFuseMutex);
@@ -178,22 +195,29 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   }
   const ResBlock& b0 = net.local.blk[0];
   const bool fused = hvrKernelActive();
-  float* Hs = nullptr;
+  float* Hs = nullptr;          // the last block's output rows (f32, library path)
+  const uint16_t* HsB = nullptr;  // the same in bfloat16 (hvr kernel path)
   const size_t mc = size_t(M) * C;
   if (fused) {
     // hvr's kernel: rectified inputs, the pooled halves as addends and fc1 + shortcut as one product are
-    // fused into the GEMMs, and block 1 reads its pair points from F0 through a row index.
-    float* T0 = grow(s.bT, size_t(R) * C);
-    float* F0 = grow(s.bF0, size_t(R) * C);
+    // fused into the GEMMs; every activation that only feeds products is kept in bfloat16 (the product
+    // would round it anyway: the same numbers, half the traffic); block 1 reads its pair points from F0
+    // through a row index.
+    uint16_t* T0 = growB(s.hT0, size_t(R) * C);
+    uint16_t* F0 = growB(s.hF0, size_t(R) * C);
     GemmEpilogue e;
     e.bias = b0.fc0.b.data();
     e.act = Act::Relu;
-    const GemmSource x0r{X0, H, H, true, nullptr};
-    gemmEx(&x0r, 1, R, b0.fc0, 0, T0, C, e);
-    const GemmSource cat0[2] = {{T0, C, C, false, nullptr}, {X0, H, H, false, nullptr}};
+    e.outBf16 = T0;
+    e.ldOut = C;
+    const GemmSource x0r{X0, H, H, true, nullptr, nullptr};
+    gemmEx(&x0r, 1, R, b0.fc0, 0, nullptr, 0, e);
+    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0}, {X0, H, H, false, nullptr, nullptr}};
     e = GemmEpilogue{};
     e.bias = b0.fc1.b.data();
-    gemmEx(cat0, 2, R, fc1Shortcut(b0, H), 0, F0, C, e);
+    e.outBf16 = F0;
+    e.ldOut = C;
+    gemmEx(cat0, 2, R, fc1Shortcut(b0, H), 0, nullptr, 0, e);
     std::vector<int32_t>& rows = s.stackRows;
     rows.resize(size_t(2 * M));
     for (int m = 0; m < M; ++m) {
@@ -201,23 +225,18 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       rows[size_t(m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])];
       rows[size_t(M + m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])];
     }
-    float* P = grow(s.bP, mc);
+    uint16_t* P = growB(s.hP, mc);
     float* T = grow(s.bT2, mc);
     float* S = grow(s.bS, mc);
-    float* U = grow(s.bU, 2 * mc);
-    float* Y = grow(s.bY, 2 * mc);
-    float* Yn = grow(s.bH, 2 * mc);
+    uint16_t* U = growB(s.hU, 2 * mc);
+    uint16_t* Y = growB(s.hY, 2 * mc);
+    uint16_t* Yn = growB(s.hYn, 2 * mc);
     for (int b = 1; b < 4; ++b) {
       const ResBlock& blk = net.local.blk[size_t(b)];
       // This block's input rows: the pair points in F0 (block 1) or the previous block's output.
-      const GemmSource h{b == 1 ? F0 : Y, C, C, false, b == 1 ? rows.data() : nullptr};
-      for (int m = 0; m < M; ++m) {
-        const float* ha = h.X + (h.rows ? rows[size_t(m)] : m) * C;
-        const float* hb = h.X + (h.rows ? rows[size_t(M + m)] : M + m) * C;
-        float* pm = P + size_t(m) * C;
-        for (int j = 0; j < C; ++j) pm[j] = std::max(ha[j], hb[j]);
-      }
-      const GemmSource pr{P, C, C, true, nullptr}, pp{P, C, C, false, nullptr};
+      const GemmSource h{nullptr, C, C, false, b == 1 ? rows.data() : nullptr, b == 1 ? F0 : Y};
+      detail::maxPairsBf16Avx512(h.Xb, h.rows, M, C, P);
+      const GemmSource pr{nullptr, C, C, true, nullptr, P}, pp{nullptr, C, C, false, nullptr, P};
       e = GemmEpilogue{};
       e.bias = blk.fc0.b.data();
       gemmEx(&pr, 1, M, blk.fc0, blk.fc0.in() - C, T, C, e);
@@ -229,17 +248,21 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       e.ldAdd = C;
       e.addPeriod = M;
       e.act = Act::Relu;
-      gemmEx(&hr, 1, 2 * M, blk.fc0, 0, U, C, e);
-      const GemmSource cat[2] = {{U, C, C, false, nullptr}, h};
+      e.outBf16 = U;
+      e.ldOut = C;
+      gemmEx(&hr, 1, 2 * M, blk.fc0, 0, nullptr, 0, e);
+      const GemmSource cat[2] = {{nullptr, C, C, false, nullptr, U}, h};
       e = GemmEpilogue{};
       e.bias = blk.fc1.b.data();
       e.addend = S;
       e.ldAdd = C;
       e.addPeriod = M;
-      gemmEx(cat, 2, 2 * M, fc1Shortcut(blk, C), 0, Yn, C, e);
+      e.outBf16 = Yn;
+      e.ldOut = C;
+      gemmEx(cat, 2, 2 * M, fc1Shortcut(blk, C), 0, nullptr, 0, e);
       std::swap(Y, Yn);
     }
-    Hs = Y;
+    HsB = Y;
   } else {
   float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
   float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
@@ -299,20 +322,43 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   float* Da = grow(s.bD0, size_t(K) * std::max(D0, D3));
   float* Db = grow(s.bD1, size_t(K) * std::max(D1, D2));
   if (fused) {
-    const GemmSource z{Hs, C, C, true, slotRow.data()};
+    // bfloat16 between the decoder's layers too; the skip input's 1/sqrt(2) is folded into lin2's weights.
+    uint16_t* Fe = growB(s.hFe, size_t(K) * Cc);
+    uint16_t* E0 = growB(s.hE0, size_t(K) * D0);
+    uint16_t* E1 = growB(s.hE1, size_t(K) * D1);
+    uint16_t* E2 = growB(s.hE2, size_t(K) * D2);
+    auto toBf = [](GemmEpilogue e, uint16_t* out, int ld) {
+      e.outBf16 = out;
+      e.ldOut = ld;
+      return e;
+    };
     GemmEpilogue e;
     e.bias = net.local.fcC.b.data();
-    gemmEx(&z, 1, K, net.local.fcC, 0, Dcat + D1, W2in, e);
+    const GemmSource z{nullptr, C, C, true, slotRow.data(), HsB};
+    gemmEx(&z, 1, K, net.local.fcC, 0, nullptr, 0, toBf(e, Fe, Cc));
+    e.act = Act::Softplus100;
+    e.bias = d[0].b.data();
+    const GemmSource fe{nullptr, Cc, Cc, false, nullptr, Fe};
+    gemmEx(&fe, 1, K, d[0], 0, nullptr, 0, toBf(e, E0, D0));
+    e.bias = d[1].b.data();
+    const GemmSource e0{nullptr, D0, D0, false, nullptr, E0};
+    gemmEx(&e0, 1, K, d[1], 0, nullptr, 0, toBf(e, E1, D1));
+    e.bias = d[2].b.data();
+    const GemmSource skip[2] = {{nullptr, D1, D1, false, nullptr, E1}, fe};
+    gemmEx(skip, 2, K, skipScaled(net), 0, nullptr, 0, toBf(e, E2, D2));
+    e.bias = d[3].b.data();
+    const GemmSource e2{nullptr, D2, D2, false, nullptr, E2};
+    gemmEx(&e2, 1, K, d[3], 0, Da, D3, e);
   } else {
     float* Z = grow(s.bZ, size_t(K) * C);
     for (int r = 0; r < K; ++r) reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
     gemm(Z, K, C, C, net.local.fcC, 0, Dcat + D1, W2in, false, net.local.fcC.b.data());
+    gemm(Dcat + D1, K, Cc, W2in, d[0], 0, Da, D0, false, d[0].b.data(), Act::Softplus100);
+    gemm(Da, K, D0, D0, d[1], 0, Dcat, W2in, false, d[1].b.data(), Act::Softplus100);
+    for (size_t e = 0; e < size_t(K) * W2in; ++e) Dcat[e] *= kInvSqrt2;
+    gemm(Dcat, K, W2in, W2in, d[2], 0, Db, D2, false, d[2].b.data(), Act::Softplus100);
+    gemm(Db, K, D2, D2, d[3], 0, Da, D3, false, d[3].b.data(), Act::Softplus100);
   }
-  gemm(Dcat + D1, K, Cc, W2in, d[0], 0, Da, D0, false, d[0].b.data(), Act::Softplus100);
-  gemm(Da, K, D0, D0, d[1], 0, Dcat, W2in, false, d[1].b.data(), Act::Softplus100);
-  for (size_t e = 0; e < size_t(K) * W2in; ++e) Dcat[e] *= kInvSqrt2;
-  gemm(Dcat, K, W2in, W2in, d[2], 0, Db, D2, false, d[2].b.data(), Act::Softplus100);
-  gemm(Db, K, D2, D2, d[3], 0, Da, D3, false, d[3].b.data(), Act::Softplus100);
   std::vector<float>& f = s.f;
   f.resize(size_t(K));
   Eigen::Map<Eigen::VectorXf>(f.data(), K) =

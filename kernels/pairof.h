@@ -32,6 +32,7 @@ struct PairOFNet {
   std::array<Dense, 5> dec;                       // lin0..lin4, skip into lin2
   std::array<std::array<int, 2>, kPairs> pairs{};  // (a, b) bones of each kinematic pair
   float sigma = 0.05f, softBeta = 0.05f;
+  mutable std::shared_ptr<const Dense> decSkipScaled;  // hvr's kernel: lin2 / sqrt(2), made on first use
 };
 
 struct BoneFrame {
@@ -69,7 +70,8 @@ struct PairOFScratch {
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
   std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
-  std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points  // layer buffers (only grow)
+  std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points
+  std::vector<uint16_t> hT0, hF0, hP, hU, hY, hYn, hFe, hE0, hE1, hE2;  // hvr kernel path: bfloat16 activations  // layer buffers (only grow)
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
   std::vector<float> f;          // decoder output per slot
