@@ -351,7 +351,7 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
   bool acc = e.accumulate && !e.outBf16;
   if (e.addend) {
     for (int64_t i = 0; i < M; ++i) {
-      const float* a = e.addend + (i % e.addPeriod) * e.ldAdd;
+      const float* a = e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd;
       float* y = Y + i * ldy;
       if (acc)
         for (int64_t n = 0; n < N; ++n) y[n] += a[n];

@@ -89,7 +89,7 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
   }
   for (int r = 0; r < MR; ++r) {
     const int64_t i = m0 + r;
-    const float* add = e.addend ? e.addend + (i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
     float* yp = e.outBf16 ? nullptr : Y + i * ldy + n0;
     uint16_t* yb = e.outBf16 ? e.outBf16 + i * e.ldOut + n0 : nullptr;
     for (int v = 0; v < NV; ++v) {

@@ -193,6 +193,17 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
         Eigen::Map<RowVec>(X0 + size_t(r) * H, H) = fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
       }
   }
+  // Item 6: fc_c + decoder only for slots whose bone is inside its own box (listed here: hvr's path also
+  // runs block_4's point rows only for them, as nothing pools after block_4).
+  std::vector<int32_t>& slotRow = s.slotRow;  // stacked row of the slot's point; pair row m = row % M
+  slotRow.clear();
+  for (int m = 0; m < M; ++m) {
+    const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];
+    const int c = s.pairId[size_t(m)];
+    if ((in >> net.pairs[size_t(c)][0]) & 1) slotRow.push_back(m);
+    if ((in >> net.pairs[size_t(c)][1]) & 1) slotRow.push_back(M + m);
+  }
+  const int K = int(slotRow.size());
   const ResBlock& b0 = net.local.blk[0];
   const bool fused = hvrKernelActive();
   float* Hs = nullptr;          // the last block's output rows (f32, library path)
@@ -231,38 +242,47 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     uint16_t* U = growB(s.hU, 2 * mc);
     uint16_t* Y = growB(s.hY, 2 * mc);
     uint16_t* Yn = growB(s.hYn, 2 * mc);
+    std::vector<int32_t>& slotPair = s.slotPair;
+    slotPair.resize(size_t(K));
+    for (int r = 0; r < K; ++r) slotPair[size_t(r)] = slotRow[size_t(r)] % M;
     for (int b = 1; b < 4; ++b) {
       const ResBlock& blk = net.local.blk[size_t(b)];
+      const bool last = b == 3;  // block_4: only the slots' rows go on (to fc_c and the decoder)
       // This block's input rows: the pair points in F0 (block 1) or the previous block's output.
       const GemmSource h{nullptr, C, C, false, b == 1 ? rows.data() : nullptr, b == 1 ? F0 : Y};
+      GemmSource ho = h;  // the rows this block outputs
+      if (last) ho.rows = slotRow.data();
+      const int64_t rowsOut = last ? K : 2 * M;
       detail::maxPairsBf16Avx512(h.Xb, h.rows, M, C, P);
       const GemmSource pr{nullptr, C, C, true, nullptr, P}, pp{nullptr, C, C, false, nullptr, P};
       e = GemmEpilogue{};
       e.bias = blk.fc0.b.data();
       gemmEx(&pr, 1, M, blk.fc0, blk.fc0.in() - C, T, C, e);
       gemmEx(&pp, 1, M, blk.shortcut, blk.shortcut.in() - C, S, C, GemmEpilogue{});
-      GemmSource hr = h;
+      GemmSource hr = ho;
       hr.relu = true;
       e = GemmEpilogue{};
       e.addend = T;
       e.ldAdd = C;
       e.addPeriod = M;
+      e.addRows = last ? slotPair.data() : nullptr;
       e.act = Act::Relu;
       e.outBf16 = U;
       e.ldOut = C;
-      gemmEx(&hr, 1, 2 * M, blk.fc0, 0, nullptr, 0, e);
-      const GemmSource cat[2] = {{nullptr, C, C, false, nullptr, U}, h};
+      gemmEx(&hr, 1, rowsOut, blk.fc0, 0, nullptr, 0, e);
+      const GemmSource cat[2] = {{nullptr, C, C, false, nullptr, U}, ho};
       e = GemmEpilogue{};
       e.bias = blk.fc1.b.data();
       e.addend = S;
       e.ldAdd = C;
       e.addPeriod = M;
+      e.addRows = last ? slotPair.data() : nullptr;
       e.outBf16 = Yn;
       e.ldOut = C;
-      gemmEx(cat, 2, 2 * M, fc1Shortcut(blk, C), 0, nullptr, 0, e);
+      gemmEx(cat, 2, rowsOut, fc1Shortcut(blk, C), 0, nullptr, 0, e);
       std::swap(Y, Yn);
     }
-    HsB = Y;
+    HsB = Y;  // one row per slot, in slot order
   } else {
   float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
   float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
@@ -304,16 +324,6 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     std::swap(Hs, Y);
   }
   }
-  // Item 6: fc_c + decoder only for slots whose bone is inside its own box.
-  std::vector<int32_t>& slotRow = s.slotRow;  // stacked row of the slot's point; pair row m = row % M
-  slotRow.clear();
-  for (int m = 0; m < M; ++m) {
-    const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];
-    const int c = s.pairId[size_t(m)];
-    if ((in >> net.pairs[size_t(c)][0]) & 1) slotRow.push_back(m);
-    if ((in >> net.pairs[size_t(c)][1]) & 1) slotRow.push_back(M + m);
-  }
-  const int K = int(slotRow.size());
   const auto& d = net.dec;
   const int D0 = d[0].out(), D1 = d[1].out(), D2 = d[2].out(), D3 = d[3].out(), Cc = net.local.fcC.out();
   // feat (K x Cc) is written straight into the right half of the skip layer's input.
@@ -334,7 +344,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     };
     GemmEpilogue e;
     e.bias = net.local.fcC.b.data();
-    const GemmSource z{nullptr, C, C, true, slotRow.data(), HsB};
+    const GemmSource z{nullptr, C, C, true, nullptr, HsB};
     gemmEx(&z, 1, K, net.local.fcC, 0, nullptr, 0, toBf(e, Fe, Cc));
     e.act = Act::Softplus100;
     e.bias = d[0].b.data();
@@ -390,7 +400,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     const double h = double(H), c = double(C);
     double macs = double(R) * (3 * h + h * c + c * c + h * c);
     // Blocks 1, 3, 4: the pooled halves of fc_0 and the shortcut once per pair, then both points.
-    macs += 3.0 * (double(M) * (2 * c * c) + 2.0 * M * (3 * c * c));
+    macs += 3.0 * double(M) * (2 * c * c) + (fused ? 2.0 * 2.0 * M + double(K) : 3.0 * 2.0 * M) * (3 * c * c);
     macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
                                         d[3].in() * d[3].out() + d[4].in() * d[4].out()));
     stats->macs += macs;

@@ -74,6 +74,7 @@ struct PairOFScratch {
   std::vector<uint16_t> hT0, hF0, hP, hU, hY, hYn, hFe, hE0, hE1, hE2;  // hvr kernel path: bfloat16 activations  // layer buffers (only grow)
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
+  std::vector<int32_t> slotPair; // hvr kernel path: the pair row of each slot
   std::vector<float> f;          // decoder output per slot
 };
 
