@@ -52,11 +52,16 @@ struct NeuralRenderParams {
   std::optional<std::pair<Vec3f, Vec3f>> rayBox;  // world-frame ray box (after +Th, before the test padding)
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
-  float fastTermination = 1e-4f;          // fast mode stops a ray when transmittance falls below this
+  // Fast mode stops a ray when transmittance falls below this (1e-4 -> 1e-3: 3 % fewer samples, worst
+  // held-out frame of the default avatar 59.07 -> 59.01 dB alpha).
+  float fastTermination = 1e-3f;
   // Fast mode, coarse-then-refine: every coarseStride-th wanted grid sample until one's alpha exceeds
   // coarseTrigger, then the skipped ones before it and every one after (1 = off). Stride 4 missed grazing
-  // finger chords of a trained avatar entirely (36 dB alpha on a held-out pose); 2 and 3 held 58.9 dB.
-  int coarseStride = 2;
+  // finger chords of a trained avatar entirely (36 dB alpha on a held-out pose; 3 with a 1e-4 trigger
+  // too); stride 3 with the 1e-6 trigger held every frame measured (the default avatar's held-out poses
+  // 59.0 dB alpha worst, the demo 48.0, official-case-1 62.8, unchanged from stride 2) with 7-13 % fewer
+  // samples.
+  int coarseStride = 3;
   float coarseTrigger = 1e-6f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
