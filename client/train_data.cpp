@@ -209,6 +209,8 @@ bool TrainDataCommands::run(int* rc) {
         p.fastSamples = avatar.cfg.nRaySamples;
         p.useShell = false;
         p.coarseStride = 1;                    // every grid sample (coarse-then-refine is an approximation)
+        p.fastTermination = 1e-4f;             // rays end only when nothing visible is left, and are not
+        p.fastClose = false;                   //   closed (a closed ray's last weight would differ from its record)
         p.fastShadeThreshold = shadeThreshold_;
         p.precision = PrecisionRequest::F32;
         const NeuralFrame nf = renderNeural(avatar, st, p);

@@ -71,6 +71,7 @@ struct RayState {
   bool stash = false, triggered = false;  // triggered: this round's later samples of the ray are discarded
   int stashIdx = 0;
   float stashAlpha = 0, stashT = 0, stashX[3] = {}, stashSoft[16] = {};
+  int lastShaded = -1;  // fast mode: index of the ray's latest shaded sample in its tile's list
 };
 
 struct ThreadScratch {
@@ -378,9 +379,22 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         if (w > shadeEps) {
           S.shadeX.insert(S.shadeX.end(), x, x + 3);
           for (int k = 0; k < 16; ++k) S.shadeD.push_back(((p.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
+          r.lastShaded = int(out.size());
           out.push_back({r.pixel, w, t, 0.f, {0, 0, 0}});
         }
-        if (termEps > 0 && r.acc.T < termEps) r.done = true;
+        if (termEps > 0 && r.acc.T < termEps) {
+          r.done = true;
+          // Closed: the transmittance left would be absorbed just behind, by the surface the ray is in;
+          // the ray's last shaded sample takes it (alpha -> 1 as in the reference, colour and depth of
+          // that surface), instead of losing it.
+          if (p.fastClose && r.lastShaded >= 0) {
+            Shaded& last = out[size_t(r.lastShaded)];
+            last.w += r.acc.T;
+            r.acc.A += r.acc.T;
+            r.acc.wt += r.acc.T * last.t;
+            r.acc.T = 0;
+          }
+        }
       };
       auto flush = [&](RayState& r) {
         r.stash = false;

@@ -52,9 +52,12 @@ struct NeuralRenderParams {
   std::optional<std::pair<Vec3f, Vec3f>> rayBox;  // world-frame ray box (after +Th, before the test padding)
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
-  // Fast mode stops a ray when transmittance falls below this (1e-4 -> 1e-3: 3 % fewer samples, worst
-  // held-out frame of the default avatar 59.07 -> 59.01 dB alpha).
-  float fastTermination = 1e-3f;
+  // Fast mode stops a ray when transmittance falls below this and gives what is left to the ray's last
+  // shaded sample (closing it: alpha -> 1 as the reference's ray through the rest of the surface). 1e-4
+  // -> 1e-2: 4-5 % fewer samples, 9-11 % fewer shaded; worst held-out frame of the default avatar 59.07 ->
+  // 58.92 dB alpha, demo 48.0 dB, official-case-1 62.96 -> 62.47 dB.
+  float fastTermination = 1e-2f;
+  bool fastClose = true;                  // false: the ray just stops (hvr prepare: its records are the render)
   // Fast mode, coarse-then-refine: every coarseStride-th wanted grid sample until one's alpha exceeds
   // coarseTrigger, then the skipped ones before it and every one after (1 = off). Stride 4 missed grazing
   // finger chords of a trained avatar entirely (36 dB alpha on a held-out pose; 3 with a 1e-4 trigger
