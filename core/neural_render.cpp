@@ -250,14 +250,15 @@ void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam
   cam->width = cam->height = size;
 }
 
-NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p) {
-  const auto tStart = Clock::now();
+namespace {
+
+// Stage 0: everything a request controls, refused by name when unusable (after the callers' unit
+// conversion, so a value finite in a request but not after scaling is caught here too).
+void validate(const Avatar& a, const NeuralRenderParams& p) {
   const NeuralCamera& cam = p.cam;
   const int W = cam.width, H = cam.height;
   if (W < 1 || H < 1 || W > kMaxImageSide || H > kMaxImageSide) fail("render: image size ", W, "x", H, " outside 1..", kMaxImageSide);
   if (!cam.K.allFinite() || !(cam.K(0, 0) > 0) || !(cam.K(1, 1) > 0)) fail("render: camera K must be finite with fx, fy > 0");
-  // Every caller's camera and translation pass here, after their unit conversion (metres -> network
-  // units), so a value finite in a request but unusable after scaling is refused by name.
   const float maxT = kMaxTranslationM * a.cfg.scale;
   if (!cam.R.allFinite() || (cam.R * cam.R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff() > 1e-3f || cam.R.determinant() < 0)
     fail("render: camera R is not a finite rotation matrix");
@@ -272,40 +273,378 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   }
   if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024)) fail("render: fast samples ", p.fastSamples, " outside 2..1024");
   if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale)) fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
-  const AvatarConfig& cfg = a.cfg;
-  const int nRef = cfg.nRaySamples;
-  // Ray box (reference mode): given, or the posed avatar mesh's AABB + offset, in the world frame.
-  Vec3f boxMin, boxMax;
-  if (p.rayBox) {
-    boxMin = p.rayBox->first;
-    boxMax = p.rayBox->second;
-  } else {
-    boxMin = fs.posed.colwise().minCoeff().transpose() - Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
-    boxMax = fs.posed.colwise().maxCoeff().transpose() + Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
+}
+
+// What every tile of one frame shares: the camera, the ray box, the sample grid, the shell, thresholds.
+struct FrameSetup {
+  const Avatar& a;
+  const FrameState& fs;
+  const NeuralRenderParams& p;
+  int W = 0, H = 0, ns = 0;
+  Vec3f boxMin, boxMax, origin;
+  Mat3f Kinv;
+  int tileSide = 0, tilesX = 0, tilesY = 0, nTiles = 0;
+  std::unique_ptr<ProxyShell> shell;  // fast mode with calibrated margins
+  float shadeEps = 0, termEps = 0;
+  bool closeRays = false;
+  FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
+    const AvatarConfig& cfg = a.cfg;
+    W = p.cam.width;
+    H = p.cam.height;
+    // Ray box (reference mode): given, or the posed avatar mesh's AABB + offset, in the world frame.
+    if (p.rayBox) {
+      boxMin = p.rayBox->first;
+      boxMax = p.rayBox->second;
+    } else {
+      boxMin = fs.posed.colwise().minCoeff().transpose() - Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
+      boxMax = fs.posed.colwise().maxCoeff().transpose() + Vec3f::Constant(cfg.rayBoxOffset) + p.Th;
+    }
+    Kinv = p.cam.K.inverse();
+    origin = -p.cam.R.transpose() * p.cam.T;
+    ns = p.sampling == Sampling::Reference ? cfg.nRaySamples : p.fastSamples;
+    // Small frames (live previews) get smaller tiles so that threads have work: at least 16 tiles, of
+    // 8..p.tile pixels. The tiling depends on the image size only (never on the thread count: same
+    // request, same bytes).
+    tileSide = std::max(1, p.tile);
+    while (tileSide > 8 && ((W + tileSide - 1) / tileSide) * ((H + tileSide - 1) / tileSide) < 16) tileSide /= 2;
+    tilesX = (W + tileSide - 1) / tileSide;
+    tilesY = (H + tileSide - 1) / tileSide;
+    nTiles = tilesX * tilesY;
+    shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
+    termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
+    closeRays = p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
+    if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = std::make_unique<ProxyShell>(fs, cfg.shell);
   }
-  const Mat3f Kinv = cam.K.inverse();
-  const Vec3f origin = -cam.R.transpose() * cam.T;
-  const int ns = p.sampling == Sampling::Reference ? nRef : p.fastSamples;
-  // Small frames (live previews) get smaller tiles so that threads have work: at least 16 tiles, of 8..p.tile
-  // pixels. The tiling depends on the image size only (never on the thread count: same request, same bytes).
-  int tileSide = std::max(1, p.tile);
-  while (tileSide > 8 && ((W + tileSide - 1) / tileSide) * ((H + tileSide - 1) / tileSide) < 16) tileSide /= 2;
-  const int tilesX = (W + tileSide - 1) / tileSide, tilesY = (H + tileSide - 1) / tileSide, nTiles = tilesX * tilesY;
-  std::vector<std::vector<Shaded>> tileShaded(static_cast<size_t>(nTiles));
-  std::vector<std::vector<SampleRecord>> tileRecords(p.samples ? static_cast<size_t>(nTiles) : 0);
-  std::vector<float> alphaBuf(size_t(W) * H, 0.f), depthBuf(size_t(W) * H, 0.f);
-  std::vector<uint8_t> mask(size_t(W) * H, 0);
-  std::vector<float> boneOcc(p.perBoneOccupancy ? size_t(W) * H * 16 : 0, 0.f);
+};
+
+// What the tiles write per pixel.
+struct FrameBuffers {
+  std::vector<std::vector<Shaded>> tileShaded;
+  std::vector<std::vector<SampleRecord>> tileRecords;
+  std::vector<float> alpha, depth, boneOcc;
+  std::vector<uint8_t> mask;
+  FrameBuffers(const FrameSetup& f)
+      : tileShaded(size_t(f.nTiles)),
+        tileRecords(f.p.samples ? size_t(f.nTiles) : 0),
+        alpha(size_t(f.W) * f.H, 0.f),
+        depth(size_t(f.W) * f.H, 0.f),
+        boneOcc(f.p.perBoneOccupancy ? size_t(f.W) * f.H * 16 : 0, 0.f),
+        mask(size_t(f.W) * f.H, 0) {}
+};
+
+// Stage 1: the tile's rays and their sample intervals. Rays outside every bound are background (mask
+// set when they were inside the ray box: no network work).
+void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays, std::vector<uint8_t>& mask) {
+  const NeuralRenderParams& p = f.p;
+  const int tx = tile % f.tilesX, ty = tile / f.tilesX, ns = f.ns;
+  for (int v = ty * f.tileSide; v < std::min(f.H, (ty + 1) * f.tileSide); ++v)
+    for (int u = tx * f.tileSide; u < std::min(f.W, (tx + 1) * f.tileSide); ++u) {
+      const Eigen::Vector3d dc = f.Kinv.cast<double>() * Eigen::Vector3d(u, v, 1.0);
+      RayState r;
+      r.pixel = v * f.W + u;
+      r.o = f.origin;
+      r.d = (p.cam.R.cast<double>().transpose() * dc).cast<float>();
+      // Both modes place samples on the reference grid over the ray box; fast mode evaluates only
+      // the grid points inside the union of the bone boxes (exact: occupancy and soft occupancy
+      // are zero outside) and stops a ray once its transmittance is negligible.
+      bool ok = referenceRayBox(f.boxMin, f.boxMax, f.a.cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
+      r.i1 = ns;
+      if (ok && p.sampling == Sampling::Fast) {
+        float b0, b1;
+        ok = boneBoxInterval(f.fs, r.o - p.Th, r.d, &b0, &b1) && b1 >= r.near && b0 <= r.far;
+        if (ok && f.shell) {
+          r.nIv = f.shell->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far), r.iv0, r.iv1);
+          ok = r.nIv > 0;
+          if (ok) b0 = r.iv0[0], b1 = r.iv1[r.nIv - 1];
+          if (!ok) mask[size_t(r.pixel)] = 1;  // inside the ray box, outside the shell: background, no work
+        }
+        if (ok && r.far > r.near) {
+          const float span = (r.far - r.near) / float(ns - 1);
+          r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
+          r.i1 = std::min(ns, int(std::ceil((b1 - r.near) / span)) + 2);
+        }
+      }
+      if (!ok) continue;
+      mask[size_t(r.pixel)] = 1;
+      rays.push_back(r);
+    }
+  const bool coarseFirst = p.sampling == Sampling::Fast && p.coarseStride > 1;
+  for (RayState& r : rays) {
+    r.cur = r.i0;
+    r.coarse = coarseFirst;
+  }
+}
+
+// Stages 2-5 on one tile, round by round: the sample scheduler picks each active ray's next samples
+// (ascending along each ray, so compositing and the directed occupancy's running maximum stay
+// sequential), PairOF evaluates them, compositing folds them into their rays (coarse-then-refine
+// triggers, termination, closing), and SELF shades the ones whose weight matters.
+class TileMarch {
+ public:
+  TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays, std::vector<Shaded>& out, std::vector<SampleRecord>* records)
+      : f_(f), p_(f.p), S_(S), rays_(rays), out_(out), records_(records),
+        wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)) {}
+
+  void run() {
+    for (;;) {
+      auto t0 = Clock::now();
+      const bool pending = schedule();
+      const int n = int(S_.sampleRay.size());
+      if (n == 0 && !pending) break;
+      occupancy(n, t0);
+      t0 = Clock::now();
+      composite(n);
+      S_.st.composite.ms += msSince(t0);
+      t0 = Clock::now();
+      shade();
+      S_.st.shading.ms += msSince(t0);
+    }
+  }
+
+ private:
+  float sampleT(const RayState& r, int i) const {
+    const float s = linspace01(i, f_.ns);
+    return r.near * (1.f - s) + r.far * s;
+  }
+  void take(int ri, int i, float t) {
+    const RayState& r = rays_[size_t(ri)];
+    const Vec3f x = r.o + t * r.d - p_.Th;
+    S_.x.insert(S_.x.end(), {x.x(), x.y(), x.z()});
+    S_.sampleRay.push_back(ri);
+    S_.sampleIdx.push_back(i);
+    S_.sampleT.push_back(t);
+  }
+
+  // The sample scheduler: each active ray's back-fill, then its next `wave` wanted samples (every
+  // stride-th while coarse). Returns whether a ray has a stashed trigger sample still to composite.
+  bool schedule() {
+    S_.x.clear();
+    S_.sampleRay.clear();
+    S_.sampleIdx.clear();
+    S_.sampleT.clear();
+    bool pending = false;
+    for (size_t ri = 0; ri < rays_.size(); ++ri) {
+      RayState& r = rays_[ri];
+      if (r.done) continue;
+      pending |= r.stash;
+      for (int i = r.backFrom; i < r.backTo; ++i) {
+        const float t = sampleT(r, i);
+        if (r.wants(t)) take(int(ri), i, t);
+      }
+      r.backFrom = r.backTo;
+      for (int taken = 0; r.cur < r.i1 && taken < wave_;) {
+        const int i = r.cur++;
+        const float t = sampleT(r, i);
+        if (!r.wants(t)) continue;
+        if (r.coarse && (r.wantedSeen++ % stride_) != 0) continue;
+        take(int(ri), i, t);
+        ++taken;
+      }
+    }
+    return pending;
+  }
+
+  // PairOF on this round's samples.
+  void occupancy(int n, Clock::time_point t0) {
+    S_.occ.resize(size_t(n));
+    S_.soft.resize(size_t(n) * 16);
+    kern::PairOFStats ps;
+    for (int b = 0; b < n; b += kMaxBatch) {
+      const int m = std::min(kMaxBatch, n - b);
+      kern::pairofBatch(f_.a.pairof, f_.fs.pairof, &S_.x[size_t(3 * b)], m, &S_.occ[size_t(b)], &S_.soft[size_t(16 * b)], nullptr, S_.pof, &ps);
+    }
+    S_.st.pairof.ms += msSince(t0);
+    S_.st.pairof.samples += n;
+    S_.st.pairof.macs += ps.macs;
+    S_.st.samples += n;
+    S_.st.inBox += ps.inBox;
+    S_.st.pairEvals += ps.pairEvals;
+  }
+
+  // One sample into its ray: weights, the samples to shade (ray order, then sample order), termination.
+  void compose(RayState& r, float alpha, const float* soft, const float* x, float t) {
+    const float w = kern::compositeSample(r.acc, alpha, soft, t);
+    if (w > f_.shadeEps) {
+      S_.shadeX.insert(S_.shadeX.end(), x, x + 3);
+      for (int k = 0; k < 16; ++k) S_.shadeD.push_back(((p_.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
+      r.lastShaded = int(out_.size());
+      out_.push_back({r.pixel, w, t, 0.f, {0, 0, 0}});
+    }
+    if (f_.termEps > 0 && r.acc.T < f_.termEps) {
+      r.done = true;
+      // Closed: the transmittance left would be absorbed just behind, by the surface the ray is in;
+      // the ray's last shaded sample takes it (alpha -> 1 as in the reference, colour and depth of
+      // that surface), instead of losing it.
+      if (f_.closeRays && r.lastShaded >= 0) {
+        Shaded& last = out_[size_t(r.lastShaded)];
+        last.w += r.acc.T;
+        r.acc.A += r.acc.T;
+        r.acc.wt += r.acc.T * last.t;
+        r.acc.T = 0;
+      }
+    }
+  }
+  void flush(RayState& r) {
+    r.stash = false;
+    if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT);
+  }
+
+  // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and the
+  // ray's skipped samples before it are scheduled (the back-fill) for the next round.
+  void composite(int n) {
+    S_.shadeX.clear();
+    S_.shadeD.clear();
+    for (int j = 0; j < n; ++j) {
+      RayState& r = rays_[size_t(S_.sampleRay[size_t(j)])];
+      if (r.done || r.triggered) continue;
+      const int idx = S_.sampleIdx[size_t(j)];
+      if (r.stash && idx > r.stashIdx) flush(r);  // the back-fill is in: the trigger sample, then the rest
+      if (r.done) continue;
+      const float alpha = S_.occ[size_t(j)];
+      const float* so = &S_.soft[size_t(16 * j)];
+      const float* xj = &S_.x[size_t(3 * j)];
+      if (r.coarse) {
+        if (alpha > p_.coarseTrigger) {
+          r.coarse = false;
+          r.triggered = r.stash = true;
+          r.stashIdx = idx;
+          r.stashAlpha = alpha;
+          r.stashT = S_.sampleT[size_t(j)];
+          std::copy(xj, xj + 3, r.stashX);
+          std::copy(so, so + 16, r.stashSoft);
+          r.backFrom = r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0;
+          r.backTo = idx;
+          r.cur = idx + 1;  // the coarse samples taken beyond it this round are discarded
+          continue;
+        }
+        r.lastCoarse = idx;
+      }
+      compose(r, alpha, so, xj, S_.sampleT[size_t(j)]);
+    }
+    for (RayState& r : rays_) {
+      if (r.stash && !r.triggered) flush(r);  // nothing after the back-fill this round
+      r.triggered = false;
+    }
+  }
+
+  // SELF on the samples composited this round with weight above the threshold (and their training
+  // records when asked for).
+  void shade() {
+    const int m = int(S_.shadeX.size() / 3);
+    if (m == 0) return;
+    S_.alb.resize(size_t(3 * m));
+    S_.ill.resize(size_t(m));
+    double macs = 0;
+    kern::shadeBatch(f_.a.self, f_.fs.self, f_.fs.grid, S_.shadeX.data(), S_.shadeD.data(), m, S_.alb.data(), S_.ill.data(), S_.self, &macs);
+    Shaded* dst = out_.data() + (out_.size() - size_t(m));
+    for (int i = 0; i < m; ++i) {
+      dst[i].s = S_.ill[size_t(i)];
+      for (int c = 0; c < 3; ++c) dst[i].a[c] = S_.alb[size_t(3 * i + c)];
+    }
+    if (records_)
+      for (int i = 0; i < m; ++i) {
+        SampleRecord r{};
+        r.pixel = dst[i].pixel;
+        r.w = dst[i].w;
+        r.t = dst[i].t;
+        std::memcpy(r.x, &S_.shadeX[size_t(3 * i)], sizeof r.x);
+        std::memcpy(r.D, &S_.shadeD[size_t(16 * i)], sizeof r.D);
+        float d2[4];
+        f_.fs.grid.query4(r.x, r.knn, d2);
+        float sum = 0;
+        for (int k = 0; k < 4; ++k) sum += (r.idw[k] = 1.f / std::max(std::sqrt(d2[k]), 1e-4f));
+        for (float& v : r.idw) v /= sum;
+        records_->push_back(r);
+      }
+    S_.st.shading.macs += macs;
+    S_.st.shading.samples += m;
+    S_.st.shaded += m;
+  }
+
+  const FrameSetup& f_;
+  const NeuralRenderParams& p_;
+  ThreadScratch& S_;
+  std::vector<RayState>& rays_;
+  std::vector<Shaded>& out_;
+  std::vector<SampleRecord>* records_;
+  const int wave_, stride_;
+};
+
+// Stage 6, the film: the albedo edit's shift, the per-pixel sums of the shaded samples (light scale on
+// the sums, so the illumination layer and the foreground colour scale by exactly lambda), the
+// background, the proxy normals and the EXR layers.
+void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
+  const NeuralRenderParams& p = f.p;
+  NeuralRenderStats& st = fr.stats;
+  auto t0 = Clock::now();
+  double sumA = 0;
+  for (float v : b.alpha) sumA += v;
+  auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {
+    Eigen::Vector3d s = Eigen::Vector3d::Zero();
+    for (auto& ts : b.tileShaded)
+      for (const Shaded& x : ts)
+        for (int c = 0; c < 3; ++c) {
+          float v = x.a[c] + delta[c];
+          if (clamp) v = std::clamp(v, 0.f, 1.f);
+          s[c] += double(x.w) * v;
+        }
+    return sumA > 0 ? Vec3f((s / sumA).cast<float>()) : Vec3f::Zero();
+  };
+  st.albedoMean = meanAlbedo(Vec3f::Zero(), false);
+  Vec3f delta = p.edit.albedoShift ? *p.edit.albedoShift : Vec3f::Zero();
+  if (p.edit.albedoTargetMean) {
+    delta = *p.edit.albedoTargetMean - st.albedoMean;
+    if (p.edit.albedoClamp)  // the clamp makes the mean non-linear in delta: a few fixed-point steps
+      for (int it = 0; it < 20; ++it) delta += *p.edit.albedoTargetMean - meanAlbedo(delta, true);
+  }
+  st.albedoDelta = delta;
+  const size_t np = size_t(f.W) * f.H;
+  fr.rgb.assign(3 * np, 0.f);
+  fr.albedo.assign(3 * np, 0.f);
+  fr.illum.assign(np, 0.f);
+  fr.alpha = b.alpha;
+  fr.rayMask = b.mask;
+  const float lam = p.edit.lightScale;
+  for (auto& ts : b.tileShaded)
+    for (const Shaded& x : ts) {
+      const size_t px = size_t(x.pixel);
+      for (int c = 0; c < 3; ++c) {
+        float av = x.a[c] + delta[c];
+        if (p.edit.albedoClamp) av = std::clamp(av, 0.f, 1.f);
+        fr.rgb[3 * px + size_t(c)] += x.w * (av * x.s);
+        fr.albedo[3 * px + size_t(c)] += x.w * av;
+      }
+      fr.illum[px] += x.w * x.s;
+    }
+  for (size_t i = 0; i < np; ++i) {
+    fr.illum[i] *= lam;
+    for (int c = 0; c < 3; ++c) {
+      fr.rgb[3 * i + size_t(c)] = lam * fr.rgb[3 * i + size_t(c)] + (1.f - b.alpha[i]) * p.background[c];
+      fr.albedo[3 * i + size_t(c)] += (1.f - b.alpha[i]) * p.background[c];
+    }
+  }
+  st.composite.ms += msSince(t0);
+  // Normals from the proxy (the sealed posed MANO-HD mesh), then the film.
+  t0 = Clock::now();
+  const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha);
+  st.composite.ms += msSince(t0);
+  writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
+  Image& img = fr.image;
+  img.attributes["hvr/gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
+  img.attributes["hvr/sampling"] = p.sampling == Sampling::Fast ? (f.shell ? "fast (calibrated proxy shell)" : "fast (bone-box intervals)") : "reference";
+}
+
+}  // namespace
+
+NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p) {
+  const auto tStart = Clock::now();
+  validate(a, p);
+  const FrameSetup f(a, fs, p);
+  FrameBuffers buf(f);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
-  const float shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
-  const float termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
-  // Fast mode with calibrated margins: the proxy inflated by them bounds every ray's samples.
-  std::unique_ptr<ProxyShell> shell;
-  if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = std::make_unique<ProxyShell>(fs, cfg.shell);
-
   const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
-  tbb::parallel_for(tbb::blocked_range<int>(0, nTiles, 1), [&](const tbb::blocked_range<int>& range) {
+  tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
     const kern::GemmScope gemmScope(gemmCfg);
     for (int tile = range.begin(); tile < range.end(); ++tile) {
@@ -314,209 +653,17 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         cancelled = true;
         return;
       }
-      const int tx = tile % tilesX, ty = tile / tilesX;
       auto t0 = Clock::now();
-      // Rays and intervals.
       std::vector<RayState> rays;
-      for (int v = ty * tileSide; v < std::min(H, (ty + 1) * tileSide); ++v)
-        for (int u = tx * tileSide; u < std::min(W, (tx + 1) * tileSide); ++u) {
-          const Eigen::Vector3d dc = Kinv.cast<double>() * Eigen::Vector3d(u, v, 1.0);
-          RayState r;
-          r.pixel = v * W + u;
-          r.o = origin;
-          r.d = (cam.R.cast<double>().transpose() * dc).cast<float>();
-          // Both modes place samples on the reference grid over the ray box; fast mode evaluates only
-          // the grid points inside the union of the bone boxes (exact: occupancy and soft occupancy
-          // are zero outside) and stops a ray once its transmittance is negligible.
-          bool ok = referenceRayBox(boxMin, boxMax, cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
-          r.i1 = ns;
-          if (ok && p.sampling == Sampling::Fast) {
-            float b0, b1;
-            ok = boneBoxInterval(fs, r.o - p.Th, r.d, &b0, &b1) && b1 >= r.near && b0 <= r.far;
-            if (ok && shell) {
-              r.nIv = shell->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far), r.iv0, r.iv1);
-              ok = r.nIv > 0;
-              if (ok) b0 = r.iv0[0], b1 = r.iv1[r.nIv - 1];
-              if (!ok) mask[size_t(r.pixel)] = 1;  // inside the ray box, outside the shell: background, no work
-            }
-            if (ok && r.far > r.near) {
-              const float span = (r.far - r.near) / float(ns - 1);
-              r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
-              r.i1 = std::min(ns, int(std::ceil((b1 - r.near) / span)) + 2);
-            }
-          }
-          if (!ok) continue;
-          mask[size_t(r.pixel)] = 1;
-          rays.push_back(r);
-        }
+      setupRays(f, tile, rays, buf.mask);
       S.st.rays.ms += msSince(t0);
       S.st.validRays += int64_t(rays.size());
-      std::vector<Shaded>& out = tileShaded[size_t(tile)];
-      const bool coarseFirst = p.sampling == Sampling::Fast && p.coarseStride > 1;
-      for (RayState& r : rays) {
-        r.cur = r.i0;
-        r.coarse = coarseFirst;
-      }
-      // Each round takes the next `wave` wanted samples of every active ray (ascending along each ray,
-      // so compositing and the directed occupancy's running maximum stay sequential per ray).
-      const int wave = p.sampling == Sampling::Fast ? kWaveFast : kWave;
-      const int stride = std::max(1, p.coarseStride);
-      auto sampleT = [&](const RayState& r, int i) {
-        const float s = linspace01(i, ns);
-        return r.near * (1.f - s) + r.far * s;
-      };
-      auto take = [&](int ri, int i, float t) {
-        const RayState& r = rays[size_t(ri)];
-        const Vec3f x = r.o + t * r.d - p.Th;
-        S.x.insert(S.x.end(), {x.x(), x.y(), x.z()});
-        S.sampleRay.push_back(ri);
-        S.sampleIdx.push_back(i);
-        S.sampleT.push_back(t);
-      };
-      // One sample into its ray: weights, the samples to shade (ray order, then sample order), termination.
-      auto compose = [&](RayState& r, float alpha, const float* soft, const float* x, float t) {
-        const float w = kern::compositeSample(r.acc, alpha, soft, t);
-        if (w > shadeEps) {
-          S.shadeX.insert(S.shadeX.end(), x, x + 3);
-          for (int k = 0; k < 16; ++k) S.shadeD.push_back(((p.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
-          r.lastShaded = int(out.size());
-          out.push_back({r.pixel, w, t, 0.f, {0, 0, 0}});
-        }
-        if (termEps > 0 && r.acc.T < termEps) {
-          r.done = true;
-          // Closed: the transmittance left would be absorbed just behind, by the surface the ray is in;
-          // the ray's last shaded sample takes it (alpha -> 1 as in the reference, colour and depth of
-          // that surface), instead of losing it.
-          if (p.fastClose && r.lastShaded >= 0) {
-            Shaded& last = out[size_t(r.lastShaded)];
-            last.w += r.acc.T;
-            r.acc.A += r.acc.T;
-            r.acc.wt += r.acc.T * last.t;
-            r.acc.T = 0;
-          }
-        }
-      };
-      auto flush = [&](RayState& r) {
-        r.stash = false;
-        if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT);
-      };
-      for (;;) {
-        t0 = Clock::now();
-        S.x.clear();
-        S.sampleRay.clear();
-        S.sampleIdx.clear();
-        S.sampleT.clear();
-        bool pending = false;
-        for (size_t ri = 0; ri < rays.size(); ++ri) {
-          RayState& r = rays[ri];
-          if (r.done) continue;
-          pending |= r.stash;
-          for (int i = r.backFrom; i < r.backTo; ++i) {
-            const float t = sampleT(r, i);
-            if (r.wants(t)) take(int(ri), i, t);
-          }
-          r.backFrom = r.backTo;
-          for (int taken = 0; r.cur < r.i1 && taken < wave;) {
-            const int i = r.cur++;
-            const float t = sampleT(r, i);
-            if (!r.wants(t)) continue;
-            if (r.coarse && (r.wantedSeen++ % stride) != 0) continue;
-            take(int(ri), i, t);
-            ++taken;
-          }
-        }
-        const int n = int(S.sampleRay.size());
-        if (n == 0 && !pending) break;
-        S.occ.resize(size_t(n));
-        S.soft.resize(size_t(n) * 16);
-        kern::PairOFStats ps;
-        for (int b = 0; b < n; b += kMaxBatch) {
-          const int m = std::min(kMaxBatch, n - b);
-          kern::pairofBatch(a.pairof, fs.pairof, &S.x[size_t(3 * b)], m, &S.occ[size_t(b)], &S.soft[size_t(16 * b)], nullptr, S.pof, &ps);
-        }
-        S.st.pairof.ms += msSince(t0);
-        S.st.pairof.samples += n;
-        S.st.pairof.macs += ps.macs;
-        S.st.samples += n;
-        S.st.inBox += ps.inBox;
-        S.st.pairEvals += ps.pairEvals;
-        // Compositing in ray order, then sample order.
-        t0 = Clock::now();
-        S.shadeX.clear();
-        S.shadeD.clear();
-        for (int j = 0; j < n; ++j) {
-          RayState& r = rays[size_t(S.sampleRay[size_t(j)])];
-          if (r.done || r.triggered) continue;
-          const int idx = S.sampleIdx[size_t(j)];
-          if (r.stash && idx > r.stashIdx) flush(r);  // the back-fill is in: the trigger sample, then the rest
-          if (r.done) continue;
-          const float alpha = S.occ[size_t(j)];
-          const float* so = &S.soft[size_t(16 * j)];
-          const float* xj = &S.x[size_t(3 * j)];
-          if (r.coarse) {
-            if (alpha > p.coarseTrigger) {
-              r.coarse = false;
-              r.triggered = r.stash = true;
-              r.stashIdx = idx;
-              r.stashAlpha = alpha;
-              r.stashT = S.sampleT[size_t(j)];
-              std::copy(xj, xj + 3, r.stashX);
-              std::copy(so, so + 16, r.stashSoft);
-              r.backFrom = r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0;
-              r.backTo = idx;
-              r.cur = idx + 1;  // the coarse samples taken beyond it this round are discarded
-              continue;
-            }
-            r.lastCoarse = idx;
-          }
-          compose(r, alpha, so, xj, S.sampleT[size_t(j)]);
-        }
-        for (RayState& r : rays) {
-          if (r.stash && !r.triggered) flush(r);  // nothing after the back-fill this round
-          r.triggered = false;
-        }
-        S.st.composite.ms += msSince(t0);
-        // SELF shading.
-        t0 = Clock::now();
-        const int m = int(S.shadeX.size() / 3);
-        if (m > 0) {
-          S.alb.resize(size_t(3 * m));
-          S.ill.resize(size_t(m));
-          double macs = 0;
-          kern::shadeBatch(a.self, fs.self, fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
-          Shaded* dst = out.data() + (out.size() - size_t(m));
-          for (int i = 0; i < m; ++i) {
-            dst[i].s = S.ill[size_t(i)];
-            for (int c = 0; c < 3; ++c) dst[i].a[c] = S.alb[size_t(3 * i + c)];
-          }
-          if (p.samples) {
-            auto& rec = tileRecords[size_t(tile)];
-            for (int i = 0; i < m; ++i) {
-              SampleRecord r{};
-              r.pixel = dst[i].pixel;
-              r.w = dst[i].w;
-              r.t = dst[i].t;
-              std::memcpy(r.x, &S.shadeX[size_t(3 * i)], sizeof r.x);
-              std::memcpy(r.D, &S.shadeD[size_t(16 * i)], sizeof r.D);
-              float d2[4];
-              fs.grid.query4(r.x, r.knn, d2);
-              float sum = 0;
-              for (int k = 0; k < 4; ++k) sum += (r.idw[k] = 1.f / std::max(std::sqrt(d2[k]), 1e-4f));
-              for (float& v : r.idw) v /= sum;
-              rec.push_back(r);
-            }
-          }
-          S.st.shading.macs += macs;
-          S.st.shading.samples += m;
-          S.st.shaded += m;
-        }
-        S.st.shading.ms += msSince(t0);
-      }
+      TileMarch(f, S, rays, buf.tileShaded[size_t(tile)], p.samples ? &buf.tileRecords[size_t(tile)] : nullptr).run();
       for (const RayState& r : rays) {
-        alphaBuf[size_t(r.pixel)] = r.acc.A;
-        depthBuf[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / cfg.scale : 0.f;
+        buf.alpha[size_t(r.pixel)] = r.acc.A;
+        buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / a.cfg.scale : 0.f;
         if (p.perBoneOccupancy)
-          for (int k = 0; k < 16; ++k) boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
+          for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
       }
     }
   });
@@ -542,68 +689,9 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   }
   if (p.samples) {
     p.samples->clear();
-    for (auto& tr : tileRecords) p.samples->insert(p.samples->end(), tr.begin(), tr.end());
+    for (auto& tr : buf.tileRecords) p.samples->insert(p.samples->end(), tr.begin(), tr.end());
   }
-  // Albedo edit: the shift, from the foreground alpha-weighted mean when a target is given.
-  auto t0 = Clock::now();
-  double sumA = 0;
-  for (float v : alphaBuf) sumA += v;
-  auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {
-    Eigen::Vector3d s = Eigen::Vector3d::Zero();
-    for (auto& ts : tileShaded)
-      for (const Shaded& x : ts)
-        for (int c = 0; c < 3; ++c) {
-          float v = x.a[c] + delta[c];
-          if (clamp) v = std::clamp(v, 0.f, 1.f);
-          s[c] += double(x.w) * v;
-        }
-    return sumA > 0 ? Vec3f((s / sumA).cast<float>()) : Vec3f::Zero();
-  };
-  st.albedoMean = meanAlbedo(Vec3f::Zero(), false);
-  Vec3f delta = p.edit.albedoShift ? *p.edit.albedoShift : Vec3f::Zero();
-  if (p.edit.albedoTargetMean) {
-    delta = *p.edit.albedoTargetMean - st.albedoMean;
-    if (p.edit.albedoClamp)  // the clamp makes the mean non-linear in delta: a few fixed-point steps
-      for (int it = 0; it < 20; ++it) delta += *p.edit.albedoTargetMean - meanAlbedo(delta, true);
-  }
-  st.albedoDelta = delta;
-  // Composite.
-  const size_t np = size_t(W) * H;
-  fr.rgb.assign(3 * np, 0.f);
-  fr.albedo.assign(3 * np, 0.f);
-  fr.illum.assign(np, 0.f);
-  fr.alpha = alphaBuf;
-  fr.rayMask = mask;
-  // Light scale is applied to the accumulated sums, so the illumination layer and the foreground
-  // colour scale by exactly lambda (compositing is linear).
-  const float lam = p.edit.lightScale;
-  for (auto& ts : tileShaded)
-    for (const Shaded& x : ts) {
-      const size_t px = size_t(x.pixel);
-      for (int c = 0; c < 3; ++c) {
-        float av = x.a[c] + delta[c];
-        if (p.edit.albedoClamp) av = std::clamp(av, 0.f, 1.f);
-        fr.rgb[3 * px + size_t(c)] += x.w * (av * x.s);
-        fr.albedo[3 * px + size_t(c)] += x.w * av;
-      }
-      fr.illum[px] += x.w * x.s;
-    }
-  for (size_t i = 0; i < np; ++i) {
-    fr.illum[i] *= lam;
-    for (int c = 0; c < 3; ++c) {
-      fr.rgb[3 * i + size_t(c)] = lam * fr.rgb[3 * i + size_t(c)] + (1.f - alphaBuf[i]) * p.background[c];
-      fr.albedo[3 * i + size_t(c)] += (1.f - alphaBuf[i]) * p.background[c];
-    }
-  }
-  st.composite.ms += msSince(t0);
-  // Normals from the proxy (the sealed posed MANO-HD mesh), then the film.
-  t0 = Clock::now();
-  const std::vector<float> nrm = proxyNormals(fs, cam, p.Th, alphaBuf);
-  st.composite.ms += msSince(t0);
-  writeFilm(fr, depthBuf, nrm, p.perBoneOccupancy ? &boneOcc : nullptr, cam, cfg.scale);
-  Image& img = fr.image;
-  img.attributes["hvr/gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
-  img.attributes["hvr/sampling"] = p.sampling == Sampling::Fast ? (shell ? "fast (calibrated proxy shell)" : "fast (bone-box intervals)") : "reference";
+  developFilm(f, buf, fr);
   st.wallMs = msSince(tStart);
   return fr;
 }
