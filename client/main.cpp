@@ -358,7 +358,9 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
   if (!json)
     std::printf("hvr bench: avatar %s (%d vertices), %s\n  CPU %s; GEMMs: %s\n", av.cfg.name.c_str(), av.numVertices(),
                 a.referenceInput.empty() ? a.pose.c_str() : a.referenceInput.c_str(), out["cpu"].get<std::string>().c_str(),
-                kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str());
+                (kern::describe({kern::bestBackend(kern::Precision::F32), kern::Precision::F32}) + ", " +
+                 kern::describe({kern::bestBackend(kern::Precision::BF16), kern::Precision::BF16}))
+                    .c_str());
   for (int nt : threads) {
     tbb::task_arena arena(nt);
     auto body = [&] {

@@ -22,13 +22,16 @@ extern "C" void omp_set_num_threads(int);
 namespace hvr::kern {
 
 namespace {
-thread_local GemmConfig tlConfig{
-#ifdef HVR_HAVE_DNNL
-    GemmBackend::Dnnl,
-#else
-    GemmBackend::Eigen,
-#endif
-    Precision::F32};
+// Default: hvr's kernels where they run (they fall back to oneDNN, or Eigen, where they do not).
+thread_local GemmConfig tlConfig{GemmBackend::Hvr, Precision::F32};
+
+bool forceDnnl() {
+  static const bool force = [] {
+    const char* v = std::getenv("HVR_GEMM");
+    return v && std::string(v) == "onednn";
+  }();
+  return force;
+}
 
 void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
                Act act) {
@@ -237,7 +240,8 @@ bool nativeBf16() { return false; }
 #endif
 
 std::string describe(GemmConfig c) {
-  if (c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && isaHasAvx512Bf16()) return "hvr bf16 avx512_bf16";
+  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::BF16 && isaHasAvx512Bf16()) return "hvr bf16 avx512_bf16";
+  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::F32 && isaAtLeastAvx512()) return "hvr f32 avx512";
   if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
   const bool bf = c.precision == Precision::BF16 && nativeBf16();
   return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
@@ -273,8 +277,17 @@ const detail::PackedBf16& packedBf16(const Dense& L) {
   return *L.packedBf16;
 }
 
+const detail::PackedF32& packedF32(const Dense& L) {
+  std::lock_guard<std::mutex> g(gPackMutex);
+  if (!L.packedF32) L.packedF32 = std::make_shared<const detail::PackedF32>(detail::packF32(L));
+  return *L.packedF32;
+}
+
 bool hvrKernelRuns(const GemmConfig& c, int64_t K, int64_t r0) {
-  return c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && isaHasAvx512Bf16() && r0 % 2 == 0 && K <= detail::kMaxK;
+  return c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && !forceDnnl() && isaHasAvx512Bf16() && r0 % 2 == 0 && K <= detail::kMaxK;
+}
+bool hvrF32Runs(const GemmConfig& c, int64_t K) {
+  return c.backend == GemmBackend::Hvr && c.precision == Precision::F32 && !forceDnnl() && isaAtLeastAvx512() && K <= detail::kMaxK;
 }
 
 void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
@@ -288,11 +301,7 @@ void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense&
 }  // namespace
 
 GemmBackend bestBackend(Precision p) {
-  static const bool forceDnnl = [] {
-    const char* v = std::getenv("HVR_GEMM");
-    return v && std::string(v) == "onednn";
-  }();
-  if (p == Precision::BF16 && isaHasAvx512Bf16() && !forceDnnl) return GemmBackend::Hvr;
+  if (!forceDnnl() && ((p == Precision::BF16 && isaHasAvx512Bf16()) || (p == Precision::F32 && isaAtLeastAvx512()))) return GemmBackend::Hvr;
   return dnnlAvailable() ? GemmBackend::Dnnl : GemmBackend::Eigen;
 }
 
@@ -309,6 +318,14 @@ void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int
     const GemmSource s{X, K, ldx, false, nullptr};
     return detail::gemmBf16Avx512(&s, 1, M, packedBf16(L), r0, Y, ldy, e);
   }
+  if (hvrF32Runs(tlConfig, K)) {
+    GemmEpilogue e;
+    e.bias = bias;
+    e.accumulate = acc;
+    e.act = act;
+    const GemmSource s{X, K, ldx, false, nullptr};
+    return detail::gemmF32Avx512(&s, 1, M, packedF32(L), r0, Y, ldy, e);
+  }
   libraryGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
 }
 
@@ -321,6 +338,9 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
     if (s + 1 < nsrc && src[s].K % 32) aligned = false;
   }
   if (aligned && hvrKernelRuns(tlConfig, K, r0)) return detail::gemmBf16Avx512(src, nsrc, M, packedBf16(L), r0, Y, ldy, e);
+  bool f32Sources = true;
+  for (int s = 0; s < nsrc; ++s) f32Sources = f32Sources && !src[s].Xb;
+  if (aligned && f32Sources && !e.outBf16 && hvrF32Runs(tlConfig, K)) return detail::gemmF32Avx512(src, nsrc, M, packedF32(L), r0, Y, ldy, e);
   // The other backends: the input row assembled, and the addend added, as passes of their own.
   thread_local std::vector<float> xin, yout;
   const float* x = src[0].X;

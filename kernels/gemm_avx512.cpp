@@ -7,6 +7,17 @@
 
 namespace hvr::kern::detail {
 
+PackedF32 packF32(const Dense& L) {
+  PackedF32 p;
+  p.rows = L.in();
+  p.N = L.out();
+  p.Npad = (p.N + 15) / 16 * 16;
+  p.w.assign(size_t(p.rows * p.Npad), 0.f);
+  for (int64_t r = 0; r < p.rows; ++r)
+    for (int64_t n = 0; n < p.N; ++n) p.w[size_t(r * p.Npad + n)] = L.Wt(r, n);
+  return p;
+}
+
 PackedBf16 packBf16(const Dense& L) {
   PackedBf16 p;
   p.rows = L.in();
@@ -104,6 +115,64 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
   }
 }
 
+#define HVR_AVX512F __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq")))
+
+// f32: tile rows of the sources copied (rectified where asked) into a local buffer.
+HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int rows, float* A, int64_t lda) {
+  for (int r = 0; r < rows; ++r) {
+    float* a = A + r * lda;
+    for (int s = 0; s < nsrc; ++s) {
+      const GemmSource& g = src[s];
+      const float* x = g.X + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
+      for (int64_t k = 0; k < g.K; k += 16) {
+        const int64_t rem = g.K - k;
+        const __mmask16 km = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
+        __m512 v = _mm512_maskz_loadu_ps(km, x + k);
+        if (g.relu) v = _mm512_max_ps(v, _mm512_setzero_ps());
+        _mm512_storeu_ps(a + k, v);
+      }
+      a += g.K;
+    }
+  }
+}
+
+// One MR x (16 NV) f32 tile: broadcast-FMA K loop, then the same epilogue (f32 output only).
+template <int MR, int NV>
+HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K, int64_t m0, int64_t n0, int64_t N, float* Y,
+                         int64_t ldy, const GemmEpilogue& e) {
+  __m512 acc[MR][NV];
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t k = 0; k < K; ++k) {
+    __m512 w[NV];
+    for (int v = 0; v < NV; ++v) w[v] = _mm512_loadu_ps(W + k * wStride + 16 * v);
+    for (int r = 0; r < MR; ++r) {
+      const __m512 a = _mm512_set1_ps(A[r * lda + k]);
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(a, w[v], acc[r][v]);
+    }
+  }
+  __mmask16 mk[NV];
+  __m512 b[NV];
+  for (int v = 0; v < NV; ++v) {
+    const int64_t n = n0 + 16 * v;
+    mk[v] = n + 16 <= N ? __mmask16(0xffff) : __mmask16((1u << (N - n)) - 1);
+    b[v] = e.bias ? _mm512_maskz_loadu_ps(mk[v], e.bias + n) : _mm512_setzero_ps();
+  }
+  for (int r = 0; r < MR; ++r) {
+    const int64_t i = m0 + r;
+    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    float* yp = Y + i * ldy + n0;
+    for (int v = 0; v < NV; ++v) {
+      __m512 y = _mm512_add_ps(acc[r][v], b[v]);
+      if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
+      if (e.accumulate) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
+      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
+      _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
+    }
+  }
+}
+
 HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
 #pragma GCC diagnostic pop
@@ -126,7 +195,42 @@ TileFn pick(int mr, int nv) {
   }
 }
 
+using TileF32Fn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, int64_t, int64_t, int64_t, float*, int64_t, const GemmEpilogue&);
+template <int MR>
+constexpr TileF32Fn tileF32For(int nv) {
+  return nv == 1 ? &tileF32<MR, 1> : nv == 2 ? &tileF32<MR, 2> : nv == 3 ? &tileF32<MR, 3> : &tileF32<MR, 4>;
+}
+TileF32Fn pickF32(int mr, int nv) {
+  switch (mr) {
+    case 1: return tileF32For<1>(nv);
+    case 2: return tileF32For<2>(nv);
+    case 3: return tileF32For<3>(nv);
+    case 4: return tileF32For<4>(nv);
+    case 5: return tileF32For<5>(nv);
+    default: return tileF32For<6>(nv);
+  }
+}
+
 }  // namespace
+
+void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& W, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+  int64_t K = 0;
+  for (int s = 0; s < nsrc; ++s) K += src[s].K;
+  const bool direct = nsrc == 1 && !src[0].relu && !src[0].rows && !src[0].Xb;
+  const int64_t lda = direct ? src[0].ldx : (K + 15) / 16 * 16;
+  alignas(64) float A[kMR * kMaxK];
+  const float* Wb = W.w.data() + r0 * W.Npad;
+  for (int64_t m0 = 0; m0 < M; m0 += kMR) {
+    const int mr = int(std::min<int64_t>(kMR, M - m0));
+    const float* At = A;
+    if (direct) At = src[0].X + m0 * src[0].ldx;
+    else packRowsF32(src, nsrc, m0, mr, A, lda);
+    for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
+      const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
+      pickF32(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
+    }
+  }
+}
 
 void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0, float* Y, int64_t ldy,
                     const GemmEpilogue& e) {

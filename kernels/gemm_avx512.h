@@ -21,11 +21,21 @@ struct PackedBf16 {
 };
 PackedBf16 packBf16(const Dense& L);
 
+// f32 weights padded to a multiple of 16 columns: element [r * Npad + n] = Wt[r, n].
+struct PackedF32 {
+  int64_t rows = 0, N = 0, Npad = 0;
+  std::vector<float> w;
+};
+PackedF32 packF32(const Dense& L);
+
 // Y = act([sources] * W[r0 : r0 + K, :] + bias + addend + (Y)), K the sources' total. r0 must be even,
 // K <= 1024, every source but the last a multiple of 32 wide.
 constexpr int64_t kMaxK = 1024;
 void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0, float* Y, int64_t ldy,
                     const GemmEpilogue& e);
+
+// The same on AVX-512F in f32 (broadcast FMA; f32 sources only, no bf16 output; any r0).
+void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& W, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e);
 
 // P[m] = max(h[row a of m], h[row b of m]) over C-wide bfloat16 rows (exact: compared as f32, ties keep
 // the a value), a = rows[m] (or m), b = rows[M + m] (or M + m).

@@ -101,7 +101,7 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
       const kern::RowMat absXW = X.cwiseAbs() * L.Wt.cwiseAbs();
       for (kern::Act act : {kern::Act::None, kern::Act::Relu, kern::Act::Softplus100})
         for (bool acc : {false, true}) {
-          kern::RowMat ye = kern::RowMat::Constant(M, N, 0.25f), yd = ye, yb = ye, yh = ye;
+          kern::RowMat ye = kern::RowMat::Constant(M, N, 0.25f), yd = ye, yb = ye, yh = ye, yf = ye;
           {
             kern::GemmScope s({kern::GemmBackend::Eigen, kern::Precision::F32});
             kern::matmulRows(X, L, 0, ye, acc, L.b.data(), act);
@@ -118,6 +118,10 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
             kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::BF16});  // hvr's AVX512-BF16 kernel where the CPU has it
             kern::matmulRows(X, L, 0, yh, acc, L.b.data(), act);
           }
+          {
+            kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::F32});  // hvr's AVX-512 f32 kernel where the CPU has it
+            kern::matmulRows(X, L, 0, yf, acc, L.b.data(), act);
+          }
           // f32: two summation orders of K products each within K u |x||w| of the exact sum (u = 2^-24),
           // plus the bias/accumulator additions; the activations are 1-Lipschitz.
           // bf16: x and w rounded to 8 significant bits (u = 2^-8): |x~w~ - xw| <= (2u + u^2)|x||w|,
@@ -130,6 +134,7 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
               const double f32Bound = 2.0 * (K + 2) * uf * s + 1e-30;
               const double bfBound = (2 * ub + ub * ub) * absXW(i, j) + f32Bound;
               ASSERT_LE(std::abs(double(yd(i, j)) - ye(i, j)), f32Bound) << "f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+              ASSERT_LE(std::abs(double(yf(i, j)) - ye(i, j)), f32Bound) << "hvr f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
               ASSERT_LE(std::abs(double(yb(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
                   << "bf16 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
               ASSERT_LE(std::abs(double(yh(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
@@ -208,7 +213,7 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
       for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
   const int N = int(x.size() / 3);
   for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32}, {kern::GemmBackend::Dnnl, kern::Precision::BF16},
-                                {kern::GemmBackend::Hvr, kern::Precision::BF16}}) {
+                                {kern::GemmBackend::Hvr, kern::Precision::BF16}, {kern::GemmBackend::Hvr, kern::Precision::F32}}) {
     std::vector<float> occ(static_cast<size_t>(N)), soft(static_cast<size_t>(N) * 16);
     {
       kern::GemmScope s({backend, prec});
