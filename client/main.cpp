@@ -17,6 +17,7 @@
 #include "client/remote.h"
 #include "client/train_data.h"
 #include "core/avatar.h"
+#include "core/default_assets.h"
 #include "core/camera.h"
 #include "core/frame_state.h"
 #include "core/neural_render.h"
@@ -43,7 +44,7 @@ using Clock = std::chrono::steady_clock;
 double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 struct RenderArgs {
-  std::string mode = "mesh", hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "piz";
+  std::string mode, hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "piz";
   int size = 256, threads = 0, hdLevels = 2;
   uint64_t seed = 0;
   // neural
@@ -317,8 +318,8 @@ double peakRssMb() {
 
 int runBench(RenderArgs a, const std::string& threadList, bool json) {
   using namespace hvr;
-  if (a.avatar.empty()) a.avatar = HVR_DEFAULT_AVATAR;
-  if (a.pose.empty() && a.referenceInput.empty()) a.pose = HVR_DEFAULT_POSE;
+  if (a.avatar.empty()) a.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
+  if (a.pose.empty() && a.referenceInput.empty()) a.pose = hvr::defaultAsset(hvr::kDefaultPoseRel);
   Avatar av = Avatar::load(a.avatar);
   std::vector<int> threads;
   {
@@ -526,10 +527,10 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   RenderArgs ra;
   auto* render = app.add_subcommand("render", "render one frame locally");
-  render->add_option("--mode", ra.mode, "neural (the avatar, default when --avatar is given) or mesh (MANO-HD preview)")
+  render->add_option("--mode", ra.mode, "neural (default; the avatar) or mesh (MANO-HD preview; default when --hand is given)")
       ->check(CLI::IsMember({"mesh", "neural"}));
-  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh");
-  render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural");
+  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh; default: the shipped default hand");
+  render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural; default: the shipped default avatar");
   render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (calibrated proxy shell, coarse-then-refine)");
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
   render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
@@ -571,8 +572,8 @@ int main(int argc, char** argv) {
   bool benchJson = false;
   auto* bench = app.add_subcommand("bench", "time one neural frame per stage (reference and fast sampling), 1 and 2 threads");
   bench->add_option("--avatar", ba.avatar, "avatar (*.avatar.safetensors or a reference latest.tar); default: the committed default avatar")
-      ->default_str(HVR_DEFAULT_AVATAR);
-  bench->add_option("--pose", ba.pose, "pose JSON; default: the README demo pose")->default_str(HVR_DEFAULT_POSE);
+      ->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+  bench->add_option("--pose", ba.pose, "pose JSON; default: the README demo pose")->default_str(hvr::defaultAsset(hvr::kDefaultPoseRel));
   bench->add_flag("--json", benchJson, "print one JSON document (for scripts) instead of the table");
   bench->add_option("--camera", ba.camera, "camera JSON");
   bench->add_option("--reference-input", ba.referenceInput, "network-level inputs (conformance input.json format)");
@@ -731,8 +732,15 @@ int main(int argc, char** argv) {
       return hvr::client::runBatch(bo);
     }
     if (*render) {
-      if (ra.mode == "neural" || (!ra.avatar.empty() && ra.hand.empty())) return runNeuralRender(ra);
-      if (ra.hand.empty()) hvr::fail("--mode mesh needs --hand");
+      // Neural unless --mode mesh or a --hand asks for the mesh preview; without --avatar / --hand the
+      // shipped default avatar / hand (locally; a server's avatar must be named).
+      const bool neural = ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty());
+      if (neural) {
+        if (ra.avatar.empty() && ra.server.empty()) ra.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
+        return runNeuralRender(ra);
+      }
+      if (!ra.avatar.empty()) hvr::fail("--avatar is for --mode neural; --mode mesh renders --hand (default: the shipped default hand)");
+      if (ra.hand.empty()) ra.hand = hvr::defaultAsset(hvr::kDefaultHandRel);
       return runMeshRender(ra);
     }
     if (*impGltf) {

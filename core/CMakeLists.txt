@@ -1,5 +1,6 @@
 add_library(hvr_core STATIC
   error.cpp
+  default_assets.cpp
   safetensors.cpp
   hand_model.cpp
   mano_hd.cpp
@@ -27,3 +28,5 @@ target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_core
   PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
   PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB OpenSSL::Crypto)
+# The shipped assets of this source tree (core/default_assets: the default avatar, hands and poses).
+set_source_files_properties(default_assets.cpp PROPERTIES COMPILE_DEFINITIONS HVR_SOURCE_ASSETS_DIR="${PROJECT_SOURCE_DIR}/assets")

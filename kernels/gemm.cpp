@@ -301,6 +301,9 @@ void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense&
 }  // namespace
 
 GemmBackend bestBackend(Precision p) {
+  // With AMX oneDNN's bf16 tiles outrun AVX512-BF16 several times over (1346 vs ~700 GFLOP/s on two
+  // threads of the Intel kind): bf16 stays on oneDNN there.
+  if (p == Precision::BF16 && gemmIsa() == "avx512_core_amx") return GemmBackend::Dnnl;
   if (!forceDnnl() && ((p == Precision::BF16 && isaHasAvx512Bf16()) || (p == Precision::F32 && isaAtLeastAvx512()))) return GemmBackend::Hvr;
   return dnnlAvailable() ? GemmBackend::Dnnl : GemmBackend::Eigen;
 }

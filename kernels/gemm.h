@@ -49,9 +49,9 @@ std::string gemmIsa();
 bool nativeBf16();
 // Short description of a configuration, e.g. "onednn f32 avx512_core" or "hvr bf16 avx512_bf16".
 std::string describe(GemmConfig c);
-// The fastest backend here for a precision: hvr's kernels for bf16 on AVX512-BF16 and for f32 on AVX-512
-// (unless HVR_GEMM=onednn), else oneDNN when built in, else Eigen. Hvr requested where it cannot run
-// runs oneDNN (or Eigen).
+// The fastest backend here for a precision: hvr's kernels for bf16 on AVX512-BF16 without AMX (with AMX,
+// oneDNN's AMX tiles) and for f32 on AVX-512 (unless HVR_GEMM=onednn), else oneDNN when built in, else
+// Eigen. Hvr requested where it cannot run runs oneDNN (or Eigen).
 GemmBackend bestBackend(Precision p);
 
 // Y (M x N, row stride ldy) = act(X (M x K, row stride ldx) * L.Wt[r0 : r0 + K, :] (+ bias[N]) (+ Y when

@@ -14,6 +14,7 @@
 #include <cstdio>
 #include <thread>
 
+#include "core/default_assets.h"
 #include "core/camera.h"
 #include "core/error.h"
 #include "server/service.h"
@@ -38,7 +39,9 @@ int main(int argc, char** argv) {
   bool reflection = false;
   std::string tlsCert, tlsKey, tlsClientCa, tokensFile, healthListen;
   app.add_option("--listen", listen, "address:port to listen on (loopback by default; 0.0.0.0:PORT for every interface)");
-  app.add_option("--avatars", opt.avatarsDir, "folder of *.avatar.safetensors (reloaded on SIGHUP)")->required();
+  opt.avatarsDir = hvr::defaultAsset("avatars");
+  app.add_option("--avatars", opt.avatarsDir, "folder of *.avatar.safetensors (reloaded on SIGHUP); default: the shipped avatars (the default avatar)")
+      ->capture_default_str();
   app.add_option("--max-concurrent", opt.maxConcurrent, "frames rendered at once (a slot per frame, not per stream)")->check(CLI::Range(1, 1024));
   app.add_option("--max-queued", opt.maxQueued, "frames waiting for a slot, served round-robin across clients; more are RESOURCE_EXHAUSTED")
       ->check(CLI::Range(0, 100000));

@@ -78,6 +78,8 @@ set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_
 
 # Deployment: kustomize overlays validated against the Kubernetes schemas, and a local simulation of
 # the Indexed batch Job against servers on loopback.
+# The CLI's shipped defaults (default avatar and hand) against naming them.
+add_test(NAME cli.defaults COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/defaults.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
 add_test(NAME deploy.manifests COMMAND bash ${PROJECT_SOURCE_DIR}/tests/deploy/run_checks.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}/npm)
 set_tests_properties(deploy.manifests PROPERTIES TIMEOUT 600)
 add_test(NAME deploy.simulate_indexed_job
