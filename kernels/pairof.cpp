@@ -1,7 +1,6 @@
 #include "kernels/pairof.h"
 
 #include <algorithm>
-#include <cstdlib>
 #include <mutex>
 
 #include "kernels/gemm.h"
@@ -412,8 +411,9 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
 void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
                  PairOFScratch& s, PairOFStats* stats) {
   s.inside.resize(size_t(N));
-  static const int hvrChunk = std::getenv("HVR_CHUNK") ? std::atoi(std::getenv("HVR_CHUNK")) : 32;
-  const int chunk = hvrKernelActive() ? hvrChunk : kChunkPoints;
+  // hvr's kernel path: chunks of 32 points (measured 24-32 best on the demo frame; 96 left L2 with the
+  // fused layout's extra buffers). Its results do not depend on the chunking.
+  const int chunk = hvrKernelActive() ? 32 : kChunkPoints;
   for (int b = 0; b < N; b += chunk) {
     pairofChunk(net, fr, x + 3 * size_t(b), std::min(chunk, N - b), occ + b, soft + size_t(kBones) * size_t(b),
                 part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats);
