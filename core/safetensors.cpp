@@ -68,8 +68,6 @@ float halfToFloat(uint16_t h) {
   }
   return std::bit_cast<float>(bits);
 }
-float bf16ToFloat(uint16_t h) { return std::bit_cast<float>(uint32_t(h) << 16); }
-
 int64_t Tensor::numel() const {
   int64_t n = 1;
   for (int64_t s : shape) n *= s;

@@ -1,5 +1,6 @@
 // A dtype-tagged, shape-tagged array: the unit of every asset file (safetensors, torch checkpoints, npy).
 #pragma once
+#include "kernels/bf16.h"
 #include <cstdint>
 #include <map>
 #include <string>
@@ -29,7 +30,7 @@ struct Tensor {
 };
 
 float halfToFloat(uint16_t h);
-float bf16ToFloat(uint16_t h);
+using kern::bf16ToFloat;  // bf16 -> f32 (kernels/bf16.h)
 
 // A named set of tensors plus a string metadata map (safetensors `__metadata__`).
 struct TensorFile {

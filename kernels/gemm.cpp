@@ -70,21 +70,6 @@ bool isaHasAvx512Bf16() {
   return ok;
 }
 
-float bf16ToFloat(uint16_t b) {
-  const uint32_t u = uint32_t(b) << 16;
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
-}
-
-uint16_t toBf16(float x) {
-  uint32_t u;
-  std::memcpy(&u, &x, 4);
-  if ((u & 0x7fffffffu) > 0x7f800000u) return uint16_t((u >> 16) | 0x40);
-  u += 0x7fffu + ((u >> 16) & 1u);
-  return uint16_t(u >> 16);
-}
-
 GemmScope::GemmScope(GemmConfig c) : prev_(tlConfig) {
   if (c.backend == GemmBackend::Dnnl && !dnnlAvailable()) c.backend = GemmBackend::Eigen;
   tlConfig = c;
@@ -312,24 +297,12 @@ bool hvrKernelActive() { return hvrKernelRuns(tlConfig, 0, 0); }
 
 void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
           Act act) {
-  if (M <= 0) return;
-  if (hvrKernelRuns(tlConfig, K, r0)) {
-    GemmEpilogue e;
-    e.bias = bias;
-    e.accumulate = acc;
-    e.act = act;
-    const GemmSource s{X, K, ldx, false, nullptr};
-    return detail::gemmBf16Avx512(&s, 1, M, packedBf16(L), r0, Y, ldy, e);
-  }
-  if (hvrF32Runs(tlConfig, K)) {
-    GemmEpilogue e;
-    e.bias = bias;
-    e.accumulate = acc;
-    e.act = act;
-    const GemmSource s{X, K, ldx, false, nullptr};
-    return detail::gemmF32Avx512(&s, 1, M, packedF32(L), r0, Y, ldy, e);
-  }
-  libraryGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
+  GemmEpilogue e;
+  e.bias = bias;
+  e.accumulate = acc;
+  e.act = act;
+  const GemmSource s{X, K, ldx, false, nullptr};
+  gemmEx(&s, 1, M, L, r0, Y, ldy, e);
 }
 
 void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e) {

@@ -9,6 +9,7 @@
 #include <cstdint>
 #include <string>
 
+#include "kernels/bf16.h"
 #include "kernels/mlp.h"
 
 namespace hvr::kern {
@@ -97,8 +98,5 @@ void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool acc
 // state efficiency against.
 double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs = 150);
 
-// Round-to-nearest-even f32 -> bf16 (NaN kept quiet), and back (exact).
-uint16_t toBf16(float x);
-float bf16ToFloat(uint16_t b);
 
 }  // namespace hvr::kern

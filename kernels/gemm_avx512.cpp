@@ -1,6 +1,8 @@
 #include "kernels/gemm_avx512.h"
 
 #include <algorithm>
+#include <array>
+#include <utility>
 #include <immintrin.h>
 
 #include "kernels/softplus_avx512.h"
@@ -76,6 +78,34 @@ HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int
   }
 }
 
+#define HVR_AVX512F __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq")))
+
+// The epilogue on a tile's accumulators, in place: bias, addend, accumulation into Y, activation. The
+// tile then stores them (f32, or bf16 where asked). Inlined into both tiles (its ISA is a subset of theirs).
+template <int MR, int NV>
+HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64_t m0, int64_t n0, int64_t N, const float* Y, int64_t ldy,
+                               const GemmEpilogue& e) {
+  __m512 b[NV];
+  for (int v = 0; v < NV; ++v) {
+    const int64_t n = n0 + 16 * v;
+    mk[v] = n + 16 <= N ? __mmask16(0xffff) : __mmask16((1u << (N - n)) - 1);
+    b[v] = e.bias ? _mm512_maskz_loadu_ps(mk[v], e.bias + n) : _mm512_setzero_ps();
+  }
+  for (int r = 0; r < MR; ++r) {
+    const int64_t i = m0 + r;
+    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    const float* yp = e.accumulate ? Y + i * ldy + n0 : nullptr;
+    for (int v = 0; v < NV; ++v) {
+      __m512 y = _mm512_add_ps(acc[r][v], b[v]);
+      if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
+      if (yp) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
+      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
+      acc[r][v] = y;
+    }
+  }
+}
+
 // One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
 template <int MR, int NV>
 HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, int64_t N,
@@ -92,30 +122,14 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
     }
   }
   __mmask16 mk[NV];
-  __m512 b[NV];
-  for (int v = 0; v < NV; ++v) {
-    const int64_t n = n0 + 16 * v;
-    mk[v] = n + 16 <= N ? __mmask16(0xffff) : __mmask16((1u << (N - n)) - 1);
-    b[v] = e.bias ? _mm512_maskz_loadu_ps(mk[v], e.bias + n) : _mm512_setzero_ps();
-  }
-  for (int r = 0; r < MR; ++r) {
-    const int64_t i = m0 + r;
-    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
-    float* yp = e.outBf16 ? nullptr : Y + i * ldy + n0;
-    uint16_t* yb = e.outBf16 ? e.outBf16 + i * e.ldOut + n0 : nullptr;
+  finish<MR, NV>(acc, mk, m0, n0, N, Y, ldy, e);
+  for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) {
-      __m512 y = _mm512_add_ps(acc[r][v], b[v]);
-      if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
-      if (e.accumulate) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
-      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
-      if (yb) _mm256_mask_storeu_epi16(yb + 16 * v, mk[v], (__m256i)_mm512_cvtneps_pbh(y));
-      else _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
+      const int64_t i = m0 + r, n = n0 + 16 * v;
+      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
     }
-  }
 }
-
-#define HVR_AVX512F __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq")))
 
 // f32: tile rows of the sources copied (rectified where asked) into a local buffer.
 HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int rows, float* A, int64_t lda) {
@@ -152,63 +166,32 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
     }
   }
   __mmask16 mk[NV];
-  __m512 b[NV];
-  for (int v = 0; v < NV; ++v) {
-    const int64_t n = n0 + 16 * v;
-    mk[v] = n + 16 <= N ? __mmask16(0xffff) : __mmask16((1u << (N - n)) - 1);
-    b[v] = e.bias ? _mm512_maskz_loadu_ps(mk[v], e.bias + n) : _mm512_setzero_ps();
-  }
-  for (int r = 0; r < MR; ++r) {
-    const int64_t i = m0 + r;
-    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
-    float* yp = Y + i * ldy + n0;
-    for (int v = 0; v < NV; ++v) {
-      __m512 y = _mm512_add_ps(acc[r][v], b[v]);
-      if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
-      if (e.accumulate) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
-      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
-      _mm512_mask_storeu_ps(yp + 16 * v, mk[v], y);
-    }
-  }
+  finish<MR, NV>(acc, mk, m0, n0, N, Y, ldy, e);
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
 }
 
 HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
 #pragma GCC diagnostic pop
 
-using TileFn = void (*)(const uint32_t*, int64_t, const uint16_t*, int64_t, int64_t, int64_t, int64_t, int64_t, float*, int64_t,
-                        const GemmEpilogue&);
-
-template <int MR>
-constexpr TileFn tileFor(int nv) {
-  return nv == 1 ? &tile<MR, 1> : nv == 2 ? &tile<MR, 2> : nv == 3 ? &tile<MR, 3> : &tile<MR, 4>;
+// Tile kernels by rows (1..kMR) and 16-column vectors (1..4), one table per element type.
+template <int MR, int NV>
+struct TileBf16 {
+  static constexpr auto fn = &tile<MR, NV>;
+};
+template <int MR, int NV>
+struct TileF32 {
+  static constexpr auto fn = &tileF32<MR, NV>;
+};
+template <template <int, int> class T, int... I>
+constexpr auto tileTable(std::integer_sequence<int, I...>) {
+  return std::array<decltype(T<1, 1>::fn), sizeof...(I)>{T<I / 4 + 1, I % 4 + 1>::fn...};
 }
-TileFn pick(int mr, int nv) {
-  switch (mr) {
-    case 1: return tileFor<1>(nv);
-    case 2: return tileFor<2>(nv);
-    case 3: return tileFor<3>(nv);
-    case 4: return tileFor<4>(nv);
-    case 5: return tileFor<5>(nv);
-    default: return tileFor<6>(nv);
-  }
-}
-
-using TileF32Fn = void (*)(const float*, int64_t, const float*, int64_t, int64_t, int64_t, int64_t, int64_t, float*, int64_t, const GemmEpilogue&);
-template <int MR>
-constexpr TileF32Fn tileF32For(int nv) {
-  return nv == 1 ? &tileF32<MR, 1> : nv == 2 ? &tileF32<MR, 2> : nv == 3 ? &tileF32<MR, 3> : &tileF32<MR, 4>;
-}
-TileF32Fn pickF32(int mr, int nv) {
-  switch (mr) {
-    case 1: return tileF32For<1>(nv);
-    case 2: return tileF32For<2>(nv);
-    case 3: return tileF32For<3>(nv);
-    case 4: return tileF32For<4>(nv);
-    case 5: return tileF32For<5>(nv);
-    default: return tileF32For<6>(nv);
-  }
+template <template <int, int> class T>
+auto pickTile(int mr, int nv) {
+  static constexpr auto table = tileTable<T>(std::make_integer_sequence<int, kMR * 4>{});
+  return table[size_t((mr - 1) * 4 + (nv - 1))];
 }
 
 }  // namespace
@@ -227,7 +210,7 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
     else packRowsF32(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      pickF32(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
+      pickTile<TileF32>(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
     }
   }
 }
@@ -244,7 +227,7 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
     convertRows(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      pick(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
+      pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
     }
   }
 }

@@ -113,12 +113,8 @@ namespace {
 // layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes. Buffers are
 // plain vectors that only grow (Eigen matrices reallocate on every size change), and the two points of
 // each pair are stacked (rows [0, M) the a-points, [M, 2M) the b-points) so each layer is one GEMM.
-float* grow(std::vector<float>& v, size_t n) {
-  if (v.size() < n) v.resize(n);
-  return v.data();
-}
-
-uint16_t* growB(std::vector<uint16_t>& v, size_t n) {
+template <class T>
+T* grow(std::vector<T>& v, size_t n) {
   if (v.size() < n) v.resize(n);
   return v.data();
 }
@@ -213,8 +209,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     // fused into the GEMMs; every activation that only feeds products is kept in bfloat16 (the product
     // would round it anyway: the same numbers, half the traffic); block 1 reads its pair points from F0
     // through a row index.
-    uint16_t* T0 = growB(s.hT0, size_t(R) * C);
-    uint16_t* F0 = growB(s.hF0, size_t(R) * C);
+    uint16_t* T0 = grow(s.hT0, size_t(R) * C);
+    uint16_t* F0 = grow(s.hF0, size_t(R) * C);
     GemmEpilogue e;
     e.bias = b0.fc0.b.data();
     e.act = Act::Relu;
@@ -235,12 +231,12 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       rows[size_t(m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])];
       rows[size_t(M + m)] = s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])];
     }
-    uint16_t* P = growB(s.hP, mc);
+    uint16_t* P = grow(s.hP, mc);
     float* T = grow(s.bT2, mc);
     float* S = grow(s.bS, mc);
-    uint16_t* U = growB(s.hU, 2 * mc);
-    uint16_t* Y = growB(s.hY, 2 * mc);
-    uint16_t* Yn = growB(s.hYn, 2 * mc);
+    uint16_t* U = grow(s.hU, 2 * mc);
+    uint16_t* Y = grow(s.hY, 2 * mc);
+    uint16_t* Yn = grow(s.hYn, 2 * mc);
     std::vector<int32_t>& slotPair = s.slotPair;
     slotPair.resize(size_t(K));
     for (int r = 0; r < K; ++r) slotPair[size_t(r)] = slotRow[size_t(r)] % M;
@@ -332,10 +328,10 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   float* Db = grow(s.bD1, size_t(K) * std::max(D1, D2));
   if (fused) {
     // bfloat16 between the decoder's layers too; the skip input's 1/sqrt(2) is folded into lin2's weights.
-    uint16_t* Fe = growB(s.hFe, size_t(K) * Cc);
-    uint16_t* E0 = growB(s.hE0, size_t(K) * D0);
-    uint16_t* E1 = growB(s.hE1, size_t(K) * D1);
-    uint16_t* E2 = growB(s.hE2, size_t(K) * D2);
+    uint16_t* Fe = grow(s.hFe, size_t(K) * Cc);
+    uint16_t* E0 = grow(s.hE0, size_t(K) * D0);
+    uint16_t* E1 = grow(s.hE1, size_t(K) * D1);
+    uint16_t* E2 = grow(s.hE2, size_t(K) * D2);
     auto toBf = [](GemmEpilogue e, uint16_t* out, int ld) {
       e.outBf16 = out;
       e.ldOut = ld;

@@ -176,13 +176,7 @@ TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
     kern::gemmEx(src, 2, M, L, 0, Y.data(), N, e);
   }
   const bool native = kern::isaHasAvx512Bf16();
-  auto rb = [&](float v) {
-    if (!native) return double(v);
-    const uint32_t u = uint32_t(kern::toBf16(v)) << 16;
-    float f;
-    std::memcpy(&f, &u, 4);
-    return double(f);
-  };
+  auto rb = [&](float v) { return native ? double(kern::bf16ToFloat(kern::toBf16(v))) : double(v); };
   const double uf = std::ldexp(1.0, -24), ub = std::ldexp(1.0, -8);
   for (int i = 0; i < M; ++i)
     for (int j = 0; j < N; ++j) {
