@@ -51,6 +51,7 @@ struct RenderArgs {
   std::string precision = "auto";
   std::string sampling = "reference", referenceInput, albedoShift, albedoTarget, shadowBones;
   int fastSamples = 64;
+  int interpStride = 0;  // 0 = the avatar's calibrated stride
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
   // remote
@@ -61,6 +62,7 @@ struct RenderArgs {
 };
 
 hvr::client::RemoteRender toRemote(const RenderArgs& a) {
+  if (a.interpStride) hvr::fail("--interp-stride applies to local renders only (a server uses each avatar's calibrated stride)");
   hvr::client::RemoteRender r;
   r.server = a.server;
   r.avatar = a.avatar;
@@ -194,6 +196,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   if (!parseSamplingOk(a.sampling)) fail("--sampling is '", a.sampling, "', expected reference or fast");
   p.sampling = a.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
   p.fastSamples = a.fastSamples;
+  p.fastInterpStride = a.interpStride;
   if (!parsePrecision(a.precision, &p.precision)) fail("--precision is '", a.precision, "', expected f32, bf16 or auto");
   p.perBoneOccupancy = a.boneOccupancy;
   p.edit.lightScale = a.lightScale;
@@ -472,14 +475,24 @@ int runCalibrate(const CalibrateArgs& c) {
   };
   ShellMargins m = calibrateShell(av, opt);
   av.setShell(m);
+  {
+    const auto ti = Clock::now();
+    const InterpCalibration ic = calibrateInterpolation(av, 6, 4, 50.0, [&](int done, int total) {
+      std::fprintf(stderr, "\rhvr calibrate: interpolation, render %d/%d  %.1f s", done, total, msSince(ti) / 1000);
+      if (done == total) std::fprintf(stderr, "\n");
+    });
+    m.interpStride = ic.stride;
+    m.how += "; " + ic.how;
+    av.setShell(m);
+  }
   ensureParent(out);
   av.save(out);
   static const char* names[17] = {"wrist/palm", "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2",
                                   "pinky3",     "ring1",  "ring2",  "ring3",  "thumb1",  "thumb2",  "thumb3",  "wrist cap"};
   std::printf("hvr calibrate: %s -> %s (%.1f s)\n  shell outside the proxy, largest per region (mm):", c.avatar.c_str(), out.c_str(), msSince(t0) / 1000);
   for (int r = 0; r < 17; ++r) std::printf("%s %s %.1f", r ? "," : "", names[r], 100.f * m.outside[size_t(r)]);
-  std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  %s\n", 100.f * m.inside,
-              100.f * m.opaqueFraction, m.how.c_str());
+  std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  dense-phase interpolation stride %d\n  %s\n",
+              100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.how.c_str());
   return 0;
 }
 
@@ -506,8 +519,9 @@ int runInfo(const std::string& path) {
     if (a.cfg.shell.valid) {
       float lo = 1e9f, hi = 0;
       for (float v : a.cfg.shell.outside) lo = std::min(lo, v), hi = std::max(hi, v);
-      std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm\n", 100 * lo,
-                  100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside);
+      std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm, interpolation stride %d%s\n",
+                  100 * lo, 100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside, a.cfg.shell.interpStride,
+                  a.cfg.shell.interpStride > 1 ? "" : " (off)");
     } else {
       std::printf("  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box intervals\n");
     }
@@ -533,6 +547,8 @@ int main(int argc, char** argv) {
   render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural; default: the shipped default avatar");
   render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (calibrated proxy shell, coarse-then-refine)");
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
+  render->add_option("--interp-stride", ra.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
+      ->check(CLI::Range(0, 8));
   render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
   render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
   render->add_option("--albedo-shift", ra.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
@@ -579,6 +595,8 @@ int main(int argc, char** argv) {
   bench->add_option("--reference-input", ba.referenceInput, "network-level inputs (conformance input.json format)");
   bench->add_option("--size", ba.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
   bench->add_option("--samples", ba.fastSamples, "fast-mode samples per ray")->check(CLI::Range(2, 1024));
+  bench->add_option("--interp-stride", ba.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
+      ->check(CLI::Range(0, 8));
   bench->add_option("--precision", ba.precision, "fast-mode GEMM precision: f32, bf16 or auto");
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");

@@ -202,6 +202,12 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
         if (j.contains("inside_dm") && j["inside_dm"].is_number()) m.inside = j["inside_dm"].get<float>();
         if (j.contains("opaque_fraction") && j["opaque_fraction"].is_number()) m.opaqueFraction = j["opaque_fraction"].get<float>();
         if (j.contains("how") && j["how"].is_string()) m.how = j["how"].get<std::string>();
+        if (j.contains("interp_stride")) {
+          const auto& v = j["interp_stride"];
+          if (!v.is_number_integer() || v.get<int64_t>() < 1 || v.get<int64_t>() > 8)
+            fail(what, ": metadata 'shell_margins.interp_stride' is ", v.dump().substr(0, 40), ", expected an integer in [1, 8]");
+          m.interpStride = v.get<int>();
+        }
       }
       m.valid = true;
     }
@@ -354,6 +360,7 @@ void Avatar::setShell(const ShellMargins& m) {
   j["inside_dm"] = m.inside;
   j["opaque_fraction"] = m.opaqueFraction;
   j["how"] = m.how;
+  j["interp_stride"] = m.interpStride;
   source.metadata["shell_margins"] = j.dump();
   source.tensors["hvr.shell_outside_dm"] = Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
 }

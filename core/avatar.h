@@ -23,6 +23,7 @@ struct ShellMargins {
   float inside = 0;                 // dm: depth inside where transmittance fell below 1e-4 (1 mm steps)
   float opaqueFraction = 0;         // fraction of probed vertices where it did before leaving the proxy
   std::string how;                  // how they were found (poses, points, thresholds)
+  int interpStride = 1;             // fast sampling's dense-phase interpolation stride (calibrateInterpolation)
 };
 
 // Largest value per region (0..15 dominant bone, 16 wrist cap) of a per-vertex array.

@@ -7,10 +7,12 @@
 
 #include <malloc.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <cstdlib>
 #include <memory>
 
 #include "core/embree_mesh.h"
@@ -72,6 +74,12 @@ struct RayState {
   int stashIdx = 0;
   float stashAlpha = 0, stashT = 0, stashX[3] = {}, stashSoft[16] = {};
   int lastShaded = -1;  // fast mode: index of the ray's latest shaded sample in its tile's list
+  // Interpolated dense phase (fast mode): the last evaluated, composited sample; an anchor taken
+  // interpStride samples ahead of it; the samples between them are interpolated or, where the field
+  // changes too much between the two, evaluated (the anchor waits in the stash meanwhile).
+  int lastIdx = -1, lastEntry = -1;
+  float lastAlpha = 0, lastSoft[16] = {};
+  int anchorIdx = -1;
 };
 
 struct ThreadScratch {
@@ -383,7 +391,10 @@ class TileMarch {
  public:
   TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays, std::vector<Shaded>& out, std::vector<SampleRecord>* records)
       : f_(f), p_(f.p), S_(S), rays_(rays), out_(out), records_(records),
-        wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)) {}
+        wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)),
+        interp_(f.p.sampling != Sampling::Fast || records ? 1
+                : f.p.fastInterpStride > 0 ? f.p.fastInterpStride
+                : f.shell ? std::max(1, f.a.cfg.shell.interpStride) : 1) {}
 
   void run() {
     for (;;) {
@@ -433,6 +444,19 @@ class TileMarch {
       }
       r.backFrom = r.backTo;
       for (int taken = 0; r.cur < r.i1 && taken < wave_;) {
+        if (interp_ > 1 && !r.coarse && !r.stash && r.lastIdx == r.cur - 1 && r.cur + interp_ - 1 < r.i1) {
+          // Dense phase with interpolation: the next anchor, if every sample up to it is wanted.
+          const int a = r.cur + interp_ - 1;
+          bool all = true;
+          for (int i = r.cur; i <= a && all; ++i) all = r.wants(sampleT(r, i));
+          if (all) {
+            take(int(ri), a, sampleT(r, a));
+            r.anchorIdx = a;
+            r.cur = a + 1;
+            ++taken;
+            continue;
+          }
+        }
         const int i = r.cur++;
         const float t = sampleT(r, i);
         if (!r.wants(t)) continue;
@@ -462,14 +486,22 @@ class TileMarch {
   }
 
   // One sample into its ray: weights, the samples to shade (ray order, then sample order), termination.
-  void compose(RayState& r, float alpha, const float* soft, const float* x, float t) {
+  // carry: colour weight of interpolated samples before this one (their alpha is composited already).
+  void compose(RayState& r, float alpha, const float* soft, const float* x, float t, int idx, float carry = 0.f) {
     const float w = kern::compositeSample(r.acc, alpha, soft, t);
-    if (w > f_.shadeEps) {
+    r.lastIdx = idx;
+    r.lastAlpha = alpha;
+    std::copy(soft, soft + 16, r.lastSoft);
+    r.lastEntry = -1;
+    if (w + carry > f_.shadeEps) {
       S_.shadeX.insert(S_.shadeX.end(), x, x + 3);
       for (int k = 0; k < 16; ++k) S_.shadeD.push_back(((p_.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
-      r.lastShaded = int(out_.size());
-      out_.push_back({r.pixel, w, t, 0.f, {0, 0, 0}});
+      r.lastShaded = r.lastEntry = int(out_.size());
+      out_.push_back({r.pixel, w + carry, t, 0.f, {0, 0, 0}});
     }
+    terminate(r);
+  }
+  void terminate(RayState& r) {
     if (f_.termEps > 0 && r.acc.T < f_.termEps) {
       r.done = true;
       // Closed: the transmittance left would be absorbed just behind, by the surface the ray is in;
@@ -486,7 +518,54 @@ class TileMarch {
   }
   void flush(RayState& r) {
     r.stash = false;
-    if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT);
+    if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT, r.stashIdx);
+  }
+
+  // An anchor of the interpolated dense phase. Where alpha changes by at most fastInterpAlpha between
+  // the last sample and the anchor, the samples between are composited with linearly interpolated alpha
+  // and soft occupancies, and their colour weight goes to the two samples' shading (split linearly; all
+  // to the anchor when the last sample was not shaded). The directed occupancy at the anchor - the
+  // running maximum - is what full evaluation gives unless a soft occupancy peaks between the two (a
+  // linear interpolant never exceeds its ends). Otherwise the samples between are evaluated first (the
+  // back-fill) and the anchor waits in the stash.
+  bool anchor(RayState& r, int idx, float alpha, const float* so, const float* xj, float t) {
+    r.anchorIdx = -1;
+    if (std::abs(alpha - r.lastAlpha) > p_.fastInterpAlpha) {
+      r.triggered = r.stash = true;
+      r.stashIdx = idx;
+      r.stashAlpha = alpha;
+      r.stashT = t;
+      std::copy(xj, xj + 3, r.stashX);
+      std::copy(so, so + 16, r.stashSoft);
+      r.backFrom = r.lastIdx + 1;
+      r.backTo = idx;
+      return true;
+    }
+    const int l = r.lastIdx;
+    const float a0 = r.lastAlpha;
+    float s0[16], sm[16];
+    std::copy(r.lastSoft, r.lastSoft + 16, s0);
+    const int e0 = r.lastEntry;
+    float carry = 0;
+    for (int m = l + 1; m < idx; ++m) {
+      const float lam = float(m - l) / float(idx - l);
+      for (int k = 0; k < 16; ++k) sm[k] = s0[k] + lam * (so[k] - s0[k]);
+      const float w = kern::compositeSample(r.acc, a0 + lam * (alpha - a0), sm, sampleT(r, m));
+      if (e0 >= 0) {
+        out_[size_t(e0)].w += (1.f - lam) * w;
+        carry += lam * w;
+      } else {
+        carry += w;
+      }
+      if (f_.termEps > 0 && r.acc.T < f_.termEps) {
+        // Ends between the two: the anchor's share to the last shading, then the usual closing.
+        if (r.lastShaded >= 0) out_[size_t(r.lastShaded)].w += carry;
+        terminate(r);
+        return true;
+      }
+    }
+    compose(r, alpha, so, xj, t, idx, carry);
+    return true;
   }
 
   // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and the
@@ -503,6 +582,7 @@ class TileMarch {
       const float alpha = S_.occ[size_t(j)];
       const float* so = &S_.soft[size_t(16 * j)];
       const float* xj = &S_.x[size_t(3 * j)];
+      if (idx == r.anchorIdx && anchor(r, idx, alpha, so, xj, S_.sampleT[size_t(j)])) continue;
       if (r.coarse) {
         if (alpha > p_.coarseTrigger) {
           r.coarse = false;
@@ -519,7 +599,7 @@ class TileMarch {
         }
         r.lastCoarse = idx;
       }
-      compose(r, alpha, so, xj, S_.sampleT[size_t(j)]);
+      compose(r, alpha, so, xj, S_.sampleT[size_t(j)], idx);
     }
     for (RayState& r : rays_) {
       if (r.stash && !r.triggered) flush(r);  // nothing after the back-fill this round
@@ -567,7 +647,7 @@ class TileMarch {
   std::vector<RayState>& rays_;
   std::vector<Shaded>& out_;
   std::vector<SampleRecord>* records_;
-  const int wave_, stride_;
+  const int wave_, stride_, interp_;
 };
 
 // Stage 6, the film: the albedo edit's shift, the per-pixel sums of the shaded samples (light scale on
@@ -694,6 +774,62 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   developFilm(f, buf, fr);
   st.wallMs = msSince(tStart);
   return fr;
+}
+
+namespace {
+double psnrOf(const std::vector<float>& a, const std::vector<float>& b) {
+  double se = 0;
+  for (size_t i = 0; i < a.size(); ++i) se += double(a[i] - b[i]) * double(a[i] - b[i]);
+  const double mse = se / double(std::max<size_t>(1, a.size()));
+  return mse <= 1e-10 ? 100.0 : std::min(100.0, 10.0 * std::log10(1.0 / mse));
+}
+}  // namespace
+
+InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
+                                         const std::function<void(int, int)>& progress) {
+  if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
+  maxStride = std::clamp(maxStride, 1, 8);
+  poses = std::clamp(poses, 1, 64);
+  const auto keys = priorKeyPoses();
+  std::vector<double> worstRgb(size_t(maxStride + 1), 1e9), worstAlpha(size_t(maxStride + 1), 1e9);
+  int64_t samples[9] = {};
+  const int total = poses * (maxStride + 1);
+  int done = 0;
+  for (int k = 0; k < poses; ++k) {
+    // Halfway blends of neighbouring key poses, turned a little (not the test suite's held-out poses).
+    FrameInput in;
+    in.seed = uint64_t(101 + k);
+    const auto& p0 = keys[size_t(k % 8)];
+    const auto& p1 = keys[size_t((k + 1) % 8)];
+    for (int i = 0; i < 45; ++i) in.pose45[i] = 0.5f * (p0[size_t(i)] + p1[size_t(i)]);
+    in.root = Vec3f(0.35f - 0.12f * float(k % 6), 0.25f * float(k % 3) - 0.25f, -0.1f);
+    const FrameState fs = buildFrame(a, in);
+    NeuralRenderParams p;
+    autoFrame(fs, 64, 5.f, &p.cam, &p.Th);
+    const NeuralFrame ref = renderNeural(a, fs, p);
+    if (progress) progress(++done, total);
+    p.sampling = Sampling::Fast;
+    for (int s = 1; s <= maxStride; ++s) {
+      p.fastInterpStride = s;
+      const NeuralFrame fast = renderNeural(a, fs, p);
+      worstRgb[size_t(s)] = std::min(worstRgb[size_t(s)], psnrOf(fast.rgb, ref.rgb));
+      worstAlpha[size_t(s)] = std::min(worstAlpha[size_t(s)], psnrOf(fast.alpha, ref.alpha));
+      samples[s] += fast.stats.samples;
+      if (progress) progress(++done, total);
+    }
+  }
+  InterpCalibration c;
+  for (int s = 2; s <= maxStride && worstRgb[size_t(s)] >= gateDb && worstAlpha[size_t(s)] >= gateDb; ++s) c.stride = s;
+  std::string how = "interpolation stride " + std::to_string(c.stride) + " (the largest whose worst frame of " + std::to_string(poses) +
+                    " poses at 64x64 holds " + std::to_string(int(gateDb)) + " dB against reference; worst rgb/alpha dB, samples by stride:";
+  char buf[96];
+  for (int s = 1; s <= maxStride; ++s) {
+    std::snprintf(buf, sizeof buf, " %d: %.1f/%.1f, %lld;", s, worstRgb[size_t(s)], worstAlpha[size_t(s)], (long long)samples[s]);
+    how += buf;
+  }
+  how.back() = ')';
+  c.how = how;
+  return c;
 }
 
 }  // namespace hvr

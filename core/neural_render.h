@@ -66,6 +66,15 @@ struct NeuralRenderParams {
   // samples.
   int coarseStride = 3;
   float coarseTrigger = 1e-6f;
+  // Fast mode, interpolated dense phase: after the trigger, every fastInterpStride-th grid sample is
+  // evaluated; the ones between two evaluated samples are interpolated linearly where alpha changes by
+  // at most fastInterpAlpha between them, and evaluated otherwise. 0 = the avatar's calibrated stride
+  // (hvr calibrate: the largest that holds its gate; 1 = off, and without calibration); always off for
+  // hvr prepare, whose records are the evaluated samples. A smooth, loosely fitted field (official-case-1:
+  // alpha rises over ~30 grid samples) gains most; a tight one (the default avatar) hides thin finger
+  // chords between two samples and calibrates to 1.
+  int fastInterpStride = 0;
+  float fastInterpAlpha = 0.05f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
@@ -111,5 +120,16 @@ bool referenceRayBox(const Vec3f& boxMin, const Vec3f& boxMax, float pad, const 
 // Default framing for the network frame: a camera looking along +z at the posed hand, square crop
 // 1.3x around its projection (as the reference crops), with Th placing the hand `distance` dm away.
 void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam, Vec3f* Th);
+
+// Fast sampling's interpolation stride for an avatar with shell margins: renders `poses` blends of the
+// pose prior's key poses at 64x64 in reference and fast mode for strides 1..maxStride and returns the
+// largest stride (with every smaller one) whose worst frame holds gateDb PSNR in rgb and alpha; *how
+// says what was measured.
+struct InterpCalibration {
+  int stride = 1;
+  std::string how;
+};
+InterpCalibration calibrateInterpolation(const Avatar& a, int poses = 6, int maxStride = 4, double gateDb = 50.0,
+                                         const std::function<void(int done, int total)>& progress = {});
 
 }  // namespace hvr

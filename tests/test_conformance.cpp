@@ -285,14 +285,26 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   FrameState fs = buildFrame(a, in);
   NeuralRenderParams p = referenceParams(*C);
   NeuralFrame ref = renderNeural(a, fs, p);
-  for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
-    p.sampling = Sampling::Fast;
-    p.precision = pr;
-    NeuralFrame fast = renderNeural(a, fs, p);
-    const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
-    std::printf("official-case-1 fast (%s) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld samples\n", fast.stats.gemm.c_str(), prgb, pa,
-                (long long)fast.stats.samples, (long long)ref.stats.samples);
-    EXPECT_GE(prgb, 40.0);
-    EXPECT_GE(pa, 40.0);
-  }
+  // The dense-phase interpolation stride this loose field calibrates to (hvr calibrate's second step);
+  // 1 = without interpolation, both must hold the gate.
+  ShellMargins m = a.cfg.shell;
+  m.interpStride = calibrateInterpolation(a, 4, 3).stride;
+  a.setShell(m);
+  std::printf("calibrated interpolation stride %d\n", m.interpStride);
+  EXPECT_GE(m.interpStride, 2) << "a smooth, loose field interpolates";
+  int64_t samples[2] = {};
+  for (int stride : {1, 0})
+    for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
+      p.sampling = Sampling::Fast;
+      p.precision = pr;
+      p.fastInterpStride = stride;
+      NeuralFrame fast = renderNeural(a, fs, p);
+      const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
+      std::printf("official-case-1 fast (%s, interpolation stride %d) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld samples\n",
+                  fast.stats.gemm.c_str(), stride ? stride : m.interpStride, prgb, pa, (long long)fast.stats.samples, (long long)ref.stats.samples);
+      EXPECT_GE(prgb, 40.0);
+      EXPECT_GE(pa, 40.0);
+      samples[stride ? 0 : 1] = fast.stats.samples;
+    }
+  EXPECT_LT(samples[1], samples[0] * 0.85) << "interpolation must save samples on this field";
 }
