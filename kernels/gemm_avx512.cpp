@@ -100,7 +100,7 @@ HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64
       if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
       if (yp) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
       if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if (e.act == Act::Softplus100) y = simd::softplus100x16(y);
+      else if (e.act == Act::Softplus100) y = simd::softplus100x16Sparse(y);
       acc[r][v] = y;
     }
   }
