@@ -4,6 +4,9 @@
 #pragma once
 #include <array>
 #include <cstdint>
+#include <memory>
+#include <mutex>
+#include <vector>
 
 #include "core/avatar.h"
 #include "kernels/knn.h"
@@ -26,6 +29,19 @@ struct FrameTimings {
   double deformMacs = 0, encodeMacs = 0;
 };
 
+class EmbreeMesh;
+class ProxyShell;
+
+// Embree scenes over a pose's proxy, built on first use and then shared by every render of the pose
+// (other cameras, edits, sampling modes; the server's and batch jobs' FrameCache hands out one state
+// per pose): the sealed posed proxy (normals layer) and the calibrated shell (fast sampling's intervals).
+struct FrameScenes {
+  std::mutex sealedMu, shellMu;  // two: a render builds both at once
+  std::shared_ptr<const EmbreeMesh> sealed;
+  std::shared_ptr<const ProxyShell> shell;
+  std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other margins builds its own)
+};
+
 struct FrameState {
   MatX3f shaped;   // (V,3) metres, after M_shape and re-centring
   MatX3f posed;    // (V+1,3) network frame (dm), seal vertex last
@@ -40,6 +56,7 @@ struct FrameState {
   kern::AnchorGrid grid;
   kern::SelfFrame self;
   FrameTimings timings;
+  std::shared_ptr<FrameScenes> scenes = std::make_shared<FrameScenes>();  // shared by copies of this state
 };
 
 FrameState buildFrame(const Avatar& a, const FrameInput& in);

@@ -4,6 +4,7 @@
 #include <tbb/blocked_range.h>
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
+#include <tbb/task_group.h>
 
 #include <malloc.h>
 
@@ -133,8 +134,8 @@ std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, c
   const Mat3f Kinv = cam.K.inverse();
   const Vec3f origin = -cam.R.transpose() * cam.T;
   std::vector<float> nrm(3 * np, 0.f);
-  const EmbreeMesh mesh(fs.posed, fs.sealedFaces);
-  const RTCScene scene = mesh.scene();
+  const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
+  const RTCScene scene = mesh->scene();
   tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
@@ -292,7 +293,7 @@ struct FrameSetup {
   Vec3f boxMin, boxMax, origin;
   Mat3f Kinv;
   int tileSide = 0, tilesX = 0, tilesY = 0, nTiles = 0;
-  std::unique_ptr<ProxyShell> shell;  // fast mode with calibrated margins
+  std::shared_ptr<const ProxyShell> shell;  // fast mode with calibrated margins (built once per pose)
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
@@ -321,7 +322,7 @@ struct FrameSetup {
     shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
     termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
     closeRays = p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
-    if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = std::make_unique<ProxyShell>(fs, cfg.shell);
+    if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = proxyShellScene(fs, cfg.shell);
   }
 };
 
@@ -719,6 +720,19 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
 NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p) {
   const auto tStart = Clock::now();
   validate(a, p);
+  // The sealed proxy's scene (normals, at the end) is built beside the shell's (FrameSetup, needed
+  // first) and the march; both are kept in fs.scenes for the pose's next render.
+  tbb::task_group sceneBuild;
+  sceneBuild.run([&] {
+    try {
+      sealedProxyScene(fs);
+    } catch (...) {  // the film builds it again and reports the error there
+    }
+  });
+  struct Join {
+    tbb::task_group& g;
+    ~Join() { g.wait(); }  // also on the error paths: the task refers to fs
+  } join{sceneBuild};
   const FrameSetup f(a, fs, p);
   FrameBuffers buf(f);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;

@@ -55,6 +55,25 @@ ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
 
 ProxyShell::~ProxyShell() = default;
 
+std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs) {
+  FrameScenes& c = *fs.scenes;
+  std::lock_guard<std::mutex> lock(c.sealedMu);
+  if (!c.sealed) c.sealed = std::make_shared<const EmbreeMesh>(fs.posed, fs.sealedFaces);
+  return c.sealed;
+}
+
+std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const ShellMargins& m) {
+  FrameScenes& c = *fs.scenes;
+  std::lock_guard<std::mutex> lock(c.shellMu);
+  if (c.shell && c.shellMargins == m.perVertex) return c.shell;
+  auto shell = std::make_shared<const ProxyShell>(fs, m);
+  if (!c.shell) {
+    c.shell = shell;
+    c.shellMargins = m.perVertex;
+  }
+  return shell;
+}
+
 int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const {
   // Every crossing of the inflated shell along the ray (the camera is outside it), entering or leaving
   // by the inflated face's orientation.

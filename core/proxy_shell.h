@@ -35,6 +35,10 @@ class ProxyShell {
   MatX3f faceN_;  // outward normals of the inflated faces (unnormalised)
 };
 
+// This pose's sealed proxy scene and its shell for margins m, from fs.scenes (built there on first use).
+std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs);
+std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const ShellMargins& m);
+
 struct CalibrateOptions {
   int poses = 24;             // rest pose, the pose prior's 8 key poses, then samples of the prior
   int probesPerPose = 3000;  // probed vertices per pose (hashed; a different subset per pose)

@@ -279,6 +279,34 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
 }
 
+// A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused by
+// the next camera; the reused scenes give the bytes a fresh build gives.
+TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
+  const Avatar& a = defaultAvatar();
+  ASSERT_TRUE(a.cfg.shell.valid);
+  FrameInput in;
+  in.seed = 5;
+  in.pose45 = Eigen::Map<const Eigen::Matrix<float, 45, 1>>(priorKeyPoses()[2].data());
+  const FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  autoFrame(fs, 48, 5.f, &p.cam, &p.Th);
+  renderNeural(a, fs, p);
+  const auto shell = fs.scenes->shell;
+  const auto sealed = fs.scenes->sealed;
+  ASSERT_TRUE(shell && sealed) << "the first render builds both scenes";
+  NeuralRenderParams q = p;  // a second camera: shifted sideways and back, another principal point
+  q.cam.T = p.cam.T + Vec3f(0.1f, -0.05f, 0.3f);
+  q.cam.K(0, 2) += 3.f;
+  const NeuralFrame reused = renderNeural(a, fs, q);
+  EXPECT_EQ(fs.scenes->shell, shell) << "the second camera reuses the shell";
+  EXPECT_EQ(fs.scenes->sealed, sealed);
+  const FrameState fresh = buildFrame(a, in);
+  const NeuralFrame built = renderNeural(a, fresh, q);
+  EXPECT_GT(built.stats.shaded, 0);
+  EXPECT_EQ(encodeExr(reused.image, ExrCompression::Zip), encodeExr(built.image, ExrCompression::Zip));
+}
+
 // Same bytes in any TBB arena (the server and hvr bench render inside arenas): Embree's parallel BVH
 // builds once made the shell's crossings at shared edges, and so this frame, depend on the arena.
 TEST(FastSampling, SameBytesInAnyArena) {
