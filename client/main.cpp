@@ -2,6 +2,7 @@
 #include <CLI/CLI.hpp>
 #include <tbb/global_control.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -31,6 +32,7 @@
 #include "core/metrics.h"
 #include "core/official_import.h"
 #include "core/pose.h"
+#include "core/version.h"
 #include "core/proxy_shell.h"
 #include "core/safetensors.h"
 #include "core/torch_checkpoint.h"
@@ -49,7 +51,7 @@ struct RenderArgs {
   uint64_t seed = 0;
   // neural
   std::string precision = "auto";
-  std::string sampling = "reference", referenceInput, albedoShift, albedoTarget, shadowBones;
+  std::string sampling = "fast", referenceInput, albedoShift, albedoTarget, shadowBones;
   int fastSamples = 64;
   int interpStride = 0;  // 0 = the avatar's calibrated stride
   float lightScale = 1.f, distance = 0.5f;
@@ -279,7 +281,6 @@ int runNeuralRender(const RenderArgs& a) {
   Image& img = fr.image;
   img.attributes["mode"] = "neural";
   img.attributes["avatar"] = av.cfg.name;
-  img.attributes["sampling"] = a.sampling;
   img.attributes["seed"] = std::to_string(a.seed);
   img.attributes["request"] = req.describe.dump();
   nlohmann::json edit = {{"light_scale", a.lightScale}, {"albedo_shift", a.albedoShift}, {"albedo_target", a.albedoTarget},
@@ -536,8 +537,36 @@ int runInfo(const std::string& path) {
 
 }  // namespace
 
+std::string parentDir(const std::string& path) {
+  const size_t slash = path.find_last_of('/');
+  return slash == std::string::npos ? std::string(".") : path.substr(0, slash);
+}
+
+// hvr avatars (local): the names hvr-server would serve from this folder, with what each file holds.
+int listLocalAvatars(const std::string& dir) {
+  std::vector<std::string> files;
+  std::error_code ec;
+  for (auto& e : std::filesystem::directory_iterator(dir, ec))
+    if (!hvr::avatarNameFromPath(e.path().filename().string()).empty()) files.push_back(e.path().string());
+  if (ec) hvr::fail("hvr avatars: cannot list ", dir, ": ", ec.message());
+  std::sort(files.begin(), files.end());
+  std::printf("%zu avatar(s) in %s (hvr-server --avatars %s serves them by these names)\n", files.size(), dir.c_str(), dir.c_str());
+  for (auto& f : files) {
+    try {
+      const hvr::Avatar a = hvr::Avatar::load(f);
+      std::printf("  %-24s %-5s %6d vertices  fast sampling: %s\n", a.cfg.name.c_str(), hvr::sideName(a.cfg.side), a.numVertices(),
+                  a.cfg.shell.valid ? "calibrated shell" : "bone-box intervals (run hvr calibrate)");
+    } catch (const std::exception& e) {
+      std::printf("  %-24s refused: %s\n", hvr::avatarNameFromPath(f.substr(f.find_last_of('/') + 1)).c_str(), e.what());
+    }
+  }
+  return 0;
+}
+
 int main(int argc, char** argv) {
   CLI::App app{"hvr: CPU renderer for HandAvatar-style neural hand avatars"};
+  app.set_version_flag("--version", "hvr " + hvr::versionString());
+  app.option_defaults()->always_capture_default();  // --help shows every option's default
   app.require_subcommand(1);
   RenderArgs ra;
   auto* render = app.add_subcommand("render", "render one frame locally");
@@ -709,6 +738,10 @@ int main(int argc, char** argv) {
   calCmd->add_option("--poses", cal.poses, "calibration poses (rest, 8 pose-prior key poses, then prior samples)")->check(CLI::Range(1, 1000));
   calCmd->add_option("--probes", cal.probes, "probed vertices per pose")->check(CLI::Range(1, 1000000));
   calCmd->add_option("--seed", cal.seed, "seed of the probe selection and part samples");
+  std::string avatarsServer, avatarsDir = parentDir(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+  auto* avatarsCmd = app.add_subcommand("avatars", "list avatars: a folder's *.avatar.safetensors (default: the shipped ones) or a server's");
+  avatarsCmd->add_option("--server", avatarsServer, "HOST:PORT: list what hvr-server serves (ListAvatars)");
+  avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
   bool infoWriteDigest = false;
@@ -771,6 +804,10 @@ int main(int argc, char** argv) {
       std::printf("hvr import gltf: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n", gltfIn.c_str(), gltfOut.c_str(),
                   m.numVertices(), int(m.faces.rows()), m.numBetas(), hvr::sideName(m.side));
       return 0;
+    }
+    if (*avatarsCmd) {
+      if (!avatarsServer.empty()) return hvr::client::listRemoteAvatars(avatarsServer);
+      return listLocalAvatars(avatarsDir);
     }
     if (*info) {
       if (infoWriteDigest) {

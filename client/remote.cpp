@@ -389,6 +389,19 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
   return errors ? 1 : 0;
 }
 
+int listRemoteAvatars(const std::string& server) {
+  auto stub = stubFor(server);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, 30);
+  pb::ListAvatarsRequest q;
+  pb::ListAvatarsResponse resp;
+  check(stub->ListAvatars(&ctx, q, &resp), "ListAvatars");
+  std::printf("%zu avatar(s) served by %s\n", size_t(resp.avatars_size()), server.c_str());
+  for (auto& a : resp.avatars())
+    std::printf("  %-24s %-5s %6u vertices  %s\n", a.name().c_str(), a.side().c_str(), a.vertices(), a.source().substr(0, 80).c_str());
+  return 0;
+}
+
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
                       const RemoteRender& r) {
   auto stub = stubFor(server);
@@ -523,7 +536,7 @@ int runBatch(const BatchOptions& o) {
   std::vector<nlohmann::json> apps = job.value("appearances", std::vector<nlohmann::json>{});
   if (apps.empty()) apps.push_back(nlohmann::json::object());
   const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
-  const std::string sampling = job.value("sampling", std::string("reference"));
+  const std::string sampling = job.value("sampling", std::string("fast"));
   const std::string precision = job.value("precision", std::string("auto"));
   PrecisionRequest precisionReq{};
   if (!parsePrecision(precision, &precisionReq)) fail(o.job, ": \"precision\" is '", precision, "', expected f32, bf16 or auto");

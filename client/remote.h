@@ -20,7 +20,7 @@ struct ClientSecurity {
 void setClientSecurity(const ClientSecurity& s);
 
 struct RemoteRender {
-  std::string server, avatar, pose, camera, out, sampling = "reference", appearance, encoding = "piz", precision = "auto";
+  std::string server, avatar, pose, camera, out, sampling = "fast", appearance, encoding = "piz", precision = "auto";
   int size = 256, samples = 0;
   float distance = 0.5f, lightScale = 1.f;
   uint64_t seed = 0;
@@ -37,6 +37,8 @@ int remoteRender(const RemoteRender& r);
 int remoteSequence(const RemoteRender& r, const std::string& posesFile, const std::string& outDir);
 // Pose JSON lines on stdin -> frames in outDir (frame_<pose id>.exr); prints skipped poses.
 int remoteLive(const RemoteRender& r, const std::string& outDir);
+// hvr avatars --server: ListAvatars.
+int listRemoteAvatars(const std::string& server);
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
                       const RemoteRender& edit);
 

@@ -23,8 +23,18 @@ add_library(hvr_core STATIC
   official_import.cpp
   interhand.cpp
   metrics.cpp
+  version.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
+# The commit of the source tree, refreshed at every build (cmake/git_version.cmake).
+add_custom_target(hvr_git_version
+  COMMAND ${CMAKE_COMMAND} -DSRC=${PROJECT_SOURCE_DIR} -DOUT=${CMAKE_CURRENT_BINARY_DIR}/generated/hvr_git_version.h
+          -P ${PROJECT_SOURCE_DIR}/cmake/git_version.cmake
+  BYPRODUCTS ${CMAKE_CURRENT_BINARY_DIR}/generated/hvr_git_version.h)
+add_dependencies(hvr_core hvr_git_version)
+target_include_directories(hvr_core PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated)
+set_source_files_properties(version.cpp PROPERTIES COMPILE_DEFINITIONS "HVR_VERSION=\"${PROJECT_VERSION}\""
+                            OBJECT_DEPENDS ${CMAKE_CURRENT_BINARY_DIR}/generated/hvr_git_version.h)
 target_link_libraries(hvr_core
   PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
   PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB OpenSSL::Crypto)

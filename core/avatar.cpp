@@ -343,7 +343,19 @@ Avatar Avatar::load(const std::string& path) {
     f.metadata["source"] = "reference checkpoint " + path;
     return fromTensorFile(std::move(f), path);
   }
-  return fromTensorFile(parseSafetensors(bytes.data(), bytes.size(), path), path);
+  Avatar a = fromTensorFile(parseSafetensors(bytes.data(), bytes.size(), path), path);
+  // One name everywhere: an avatar file's name is its stem (what hvr-server serves it as), not the
+  // metadata name it was written with.
+  if (std::string n = avatarNameFromPath(path); !n.empty()) a.cfg.name = n;
+  return a;
+}
+
+std::string avatarNameFromPath(const std::string& path) {
+  static const std::string kSuffix = ".avatar.safetensors";
+  const size_t slash = path.find_last_of('/');
+  const std::string file = slash == std::string::npos ? path : path.substr(slash + 1);
+  if (file.size() <= kSuffix.size() || file.compare(file.size() - kSuffix.size(), kSuffix.size(), kSuffix) != 0) return "";
+  return file.substr(0, file.size() - kSuffix.size());
 }
 
 std::array<float, 17> shellRegionMaxima(const std::vector<float>& perVertex, const std::vector<uint8_t>& region) {

@@ -75,6 +75,10 @@ struct Avatar {
   void save(const std::string& path) const;
 };
 
+// NAME for ".../NAME.avatar.safetensors" (an avatar's one name: hvr-server serves it as NAME, hvr render
+// and the EXR headers call it NAME); "" for other paths.
+std::string avatarNameFromPath(const std::string& path);
+
 // Folds every `<layer>.weight_g` / `<layer>.weight_v` pair into `<layer>.weight` (W = g V / |V|_row).
 void foldWeightNorm(TensorFile* f);
 // Writes the default metadata (reference test_cap0 configuration) for keys not yet present.

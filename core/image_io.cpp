@@ -20,6 +20,7 @@
 
 #include "core/camera.h"
 #include "core/error.h"
+#include "core/version.h"
 
 namespace hvr {
 
@@ -81,7 +82,9 @@ std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c) {
     case ExrCompression::Piz: h.compression() = Imf::PIZ_COMPRESSION; break;
     case ExrCompression::Dwaa: h.compression() = Imf::DWAA_COMPRESSION; break;
   }
-  for (auto& [k, v] : img.attributes) h.insert("hvr/" + k, Imf::StringAttribute(v));
+  h.insert("hvr/version", Imf::StringAttribute(versionString()));  // every EXR hvr writes
+  for (auto& [k, v] : img.attributes)
+    if (k != "version") h.insert("hvr/" + k, Imf::StringAttribute(v));
   if (img.hasCamera) {
     Imf::addWorldToCamera(h, toImath(img.worldToCamera));
     Imf::addWorldToNDC(h, toImath(img.worldToNDC));

@@ -296,6 +296,7 @@ struct FrameSetup {
   std::shared_ptr<const ProxyShell> shell;  // fast mode with calibrated margins (built once per pose)
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
+  int interpStride = 1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
     const AvatarConfig& cfg = a.cfg;
     W = p.cam.width;
@@ -323,6 +324,8 @@ struct FrameSetup {
     termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
     closeRays = p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
     if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = proxyShellScene(fs, cfg.shell);
+    if (p.sampling == Sampling::Fast && !p.samples)
+      interpStride = p.fastInterpStride > 0 ? p.fastInterpStride : shell ? std::max(1, cfg.shell.interpStride) : 1;
   }
 };
 
@@ -393,9 +396,7 @@ class TileMarch {
   TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays, std::vector<Shaded>& out, std::vector<SampleRecord>* records)
       : f_(f), p_(f.p), S_(S), rays_(rays), out_(out), records_(records),
         wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)),
-        interp_(f.p.sampling != Sampling::Fast || records ? 1
-                : f.p.fastInterpStride > 0 ? f.p.fastInterpStride
-                : f.shell ? std::max(1, f.a.cfg.shell.interpStride) : 1) {}
+        interp_(f.interpStride) {}
 
   void run() {
     for (;;) {
@@ -711,8 +712,10 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   st.composite.ms += msSince(t0);
   writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
   Image& img = fr.image;
-  img.attributes["hvr/gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
-  img.attributes["hvr/sampling"] = p.sampling == Sampling::Fast ? (f.shell ? "fast (calibrated proxy shell)" : "fast (bone-box intervals)") : "reference";
+  img.attributes["gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
+  img.attributes["sampling"] = p.sampling != Sampling::Fast ? "reference"
+                               : !f.shell                   ? "fast (bone-box intervals)"
+                               : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) + ")";
 }
 
 }  // namespace

@@ -17,6 +17,7 @@
 #include "core/default_assets.h"
 #include "core/camera.h"
 #include "core/error.h"
+#include "core/version.h"
 #include "server/service.h"
 
 namespace {
@@ -31,6 +32,7 @@ void onSignal(int sig) {
 
 int main(int argc, char** argv) {
   CLI::App app{"hvr-server: gRPC service rendering HandAvatar-style neural hand avatars"};
+  app.set_version_flag("--version", "hvr-server " + hvr::versionString());
   app.option_defaults()->always_capture_default();
   std::string listen = "127.0.0.1:50051";
   hvr::server::ServerOptions opt;
@@ -94,7 +96,13 @@ int main(int argc, char** argv) {
   };
   for (auto& r : rep.refused) std::fprintf(stderr, "hvr-server: refused %s\n", r.c_str());
   warnUnverified(rep);
-  std::fprintf(stderr, "hvr-server: %zu avatar(s) from %s\n", rep.loaded.size(), opt.avatarsDir.c_str());
+  auto servedNames = [&reg] {
+    std::string s;
+    for (auto& n : reg->names()) s += (s.empty() ? "" : ", ") + n;
+    return s.empty() ? std::string("none") : s;
+  };
+  std::fprintf(stderr, "hvr-server: %s; %zu avatar(s) from %s: %s\n", hvr::versionString().c_str(), rep.loaded.size(), opt.avatarsDir.c_str(),
+               servedNames().c_str());
   auto tokens = std::make_shared<hvr::server::TokenStore>();
   if (!tokensFile.empty()) {
     try {
@@ -184,7 +192,8 @@ int main(int argc, char** argv) {
       auto r = reg->reload(opt.avatarsDir);
       for (auto& x : r.refused) std::fprintf(stderr, "hvr-server: reload refused %s (the old avatar keeps serving)\n", x.c_str());
       warnUnverified(r);
-      std::fprintf(stderr, "hvr-server: reloaded %zu avatar(s), %zu unchanged\n", r.loaded.size(), r.unchanged.size());
+      std::fprintf(stderr, "hvr-server: reloaded %zu avatar(s), %zu unchanged; serving: %s\n", r.loaded.size(), r.unchanged.size(),
+                   servedNames().c_str());
       if (!tokensFile.empty()) {
         try {
           tokens->load(tokensFile);

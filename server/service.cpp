@@ -26,7 +26,6 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 double msSince(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
-const std::string kSuffix = ".avatar.safetensors";
 using api::finiteAll;
 using api::fmtRange;
 }  // namespace
@@ -45,8 +44,8 @@ AvatarRegistry::Report AvatarRegistry::reload(const std::string& dir) {
   if (!dir.empty() && std::filesystem::is_directory(dir, ec)) {
     for (auto& e : std::filesystem::directory_iterator(dir, ec)) {
       const std::string file = e.path().filename().string();
-      if (file.size() <= kSuffix.size() || file.substr(file.size() - kSuffix.size()) != kSuffix) continue;
-      const std::string name = file.substr(0, file.size() - kSuffix.size());
+      const std::string name = avatarNameFromPath(file);
+      if (name.empty()) continue;
       seen[name] = true;
       // Unchanged files (same size and modification time) keep their loaded avatar: a reload storm costs
       // a stat per file, not a parse and a new copy of every network.
@@ -447,7 +446,6 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   }
   const double renderMs = msSince(t0);
   fr.image.attributes["avatar"] = av.cfg.name;
-  fr.image.attributes["sampling"] = rf.params.sampling == Sampling::Fast ? "fast" : "reference";
   fr.image.attributes["seed"] = std::to_string(rf.input.seed);
   {
     nlohmann::json pose = {{"hand_pose", std::vector<float>(rf.input.pose45.data(), rf.input.pose45.data() + 45)},

@@ -340,7 +340,7 @@ TEST(FastSampling, WithoutMarginsFallsBackToBoneBoxes) {
   p.sampling = Sampling::Fast;
   p.precision = PrecisionRequest::F32;
   const NeuralFrame fast = renderNeural(a, fs, p);
-  EXPECT_EQ(fast.image.attributes.at("hvr/sampling"), "fast (bone-box intervals)");
+  EXPECT_EQ(fast.image.attributes.at("sampling"), "fast (bone-box intervals)");
   EXPECT_GE(psnr(fast.rgb, ref.rgb), 70.0) << "bone boxes are exact; only early termination differs";
 }
 

@@ -175,7 +175,7 @@ TEST(Service, PrecisionOptionSelectsTheGemms) {
     Got g = render(s, q);
     ASSERT_TRUE(g.status.ok()) << g.status.error_message();
     ASSERT_EQ(g.frames.size(), 1u);
-    const std::string gemm = decode(g.frames[0]).attributes.at("hvr/gemm");
+    const std::string gemm = decode(g.frames[0]).attributes.at("gemm");
     const bool bf = kern::nativeBf16() && pr != pb::PRECISION_F32;
     EXPECT_EQ(gemm.find(" bf16 ") != std::string::npos, bf) << gemm << " precision " << int(pr);  // "onednn bf16 <isa>"
   }

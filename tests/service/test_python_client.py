@@ -32,6 +32,10 @@ try:
     stub = hvr_pb2_grpc.HandRendererStub(ch)
     names = [a.name for a in stub.ListAvatars(hvr_pb2.ListAvatarsRequest(), timeout=30).avatars]
     check(names == ["synth"], f"ListAvatars: {names}")
+    ls = subprocess.run([os.path.join(bin_dir, "client", "hvr"), "avatars", "--server", addr], capture_output=True, text=True)
+    check(ls.returncode == 0 and "1 avatar(s) served" in ls.stdout and "\n  synth " in ls.stdout, f"hvr avatars --server: {ls.stdout.strip()!r}")
+    log.seek(0)
+    check("from " + avatars + ": synth" in log.read(), "the server logs the names it serves at start-up")
     pose = [0.05 * (i % 5) for i in range(45)]
     req = hvr_pb2.RenderRequest(avatar="synth", frame=hvr_pb2.Frame(pose=hvr_pb2.Pose(hand_pose=pose, global_orient=[0.1, 1.5, 0.1]), size=24),
                                 options=hvr_pb2.RenderOptions(seed=3))
@@ -53,7 +57,7 @@ try:
     json.dump({"hand_pose": pose, "global_orient": [0.1, 1.5, 0.1]}, open(pose_file, "w"))
     local = os.path.join(work, "local.exr")
     subprocess.run([os.path.join(bin_dir, "client", "hvr"), "render", "--avatar", os.path.join(avatars, "synth.avatar.safetensors"),
-                    "--pose", pose_file, "--size", "24", "--seed", "3", "--out", local], check=True, capture_output=True)
+                    "--pose", pose_file, "--size", "24", "--seed", "3", "--sampling", "reference", "--out", local], check=True, capture_output=True)
     d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", remote, local], capture_output=True, text=True)
     check(d.returncode == 0, "remote EXR equals the in-process render: " + d.stdout.strip().splitlines()[-1])
     # SIGTERM: in-flight renders finish within the grace period, then the server exits 0.
