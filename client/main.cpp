@@ -502,6 +502,29 @@ int runInfo(const std::string& path) {
   {
     auto head = readFileBytes(path, size_t(16) << 30);
     if (looksLikeZip(head.data(), head.size()) || (head.size() > 1 && head[0] == 0x80)) return runTorchInfo(path);
+    auto starts = [&](std::initializer_list<uint8_t> magic) {
+      return head.size() >= magic.size() && std::equal(magic.begin(), magic.end(), head.begin());
+    };
+    if (starts({0x76, 0x2f, 0x31, 0x01})) {  // OpenEXR: the images hvr render / hvr-server / hvr batch write
+      const Image img = readExr(path);
+      std::printf("%s: OpenEXR image %dx%d, %zu channels:", path.c_str(), img.width, img.height, img.channels.size());
+      for (auto& c : img.channels) std::printf(" %s", c.name.c_str());
+      std::printf("\n");
+      for (auto& [k, v] : img.attributes) std::printf("  hvr/%-12s %s\n", k.c_str(), v.size() > 160 ? (v.substr(0, 157) + "...").c_str() : v.c_str());
+      if (img.hasCamera) std::printf("  worldToCamera and worldToNDC present\n");
+      return 0;
+    }
+    if (starts({0x89, 'P', 'N', 'G'}) || starts({0xff, 0xd8, 0xff})) {
+      const Image8 img = readImage8(path);
+      std::printf("%s: %s image %dx%d, %d channels (8 bits)\n", path.c_str(), head[0] == 0x89 ? "PNG" : "JPEG", img.width, img.height, img.channels);
+      return 0;
+    }
+    // safetensors: an 8-byte little-endian header length, then a JSON header starting with '{'.
+    if (head.size() < 9 || head[8] != '{') {
+      std::string what = head.empty() ? "an empty file" : head[0] == '{' || head[0] == '[' ? "JSON text (a pose, camera or job file?)" : "not a format hvr knows";
+      fail(path, ": not a safetensors asset, EXR, PNG, JPEG or PyTorch checkpoint (", what,
+           "); hvr info reads *.avatar.safetensors, *.hand.safetensors, EXR/PNG outputs and latest.tar");
+    }
   }
   TensorFile f = readSafetensors(path);
   std::string fmt = f.meta("format", "?");
@@ -536,6 +559,46 @@ int runInfo(const std::string& path) {
 }
 
 }  // namespace
+
+bool endsWith(const std::string& s, const std::string& suffix) {
+  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+
+// No flag of `hvr render` is silently ignored: each given flag applies to the render asked for, or the
+// render is refused with the conflict named. The remote encoding follows --out's extension unless given.
+void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
+  auto given = [&](const char* f) { return cmd.count(f) > 0; };
+  auto refuse = [&](const std::vector<const char*>& flags, const std::string& why) {
+    for (const char* f : flags)
+      if (given(f)) hvr::fail(f, " ", why);
+  };
+  const bool remote = !ra.server.empty();
+  const bool neural = ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty());
+  const std::vector<const char*> edits = {"--light-scale", "--albedo-shift", "--albedo-target", "--albedo-clamp", "--shadow-bones"};
+  if (remote) {
+    refuse({"--png", "--compression"}, "does not apply with --server (the server encodes: --encoding png|piz|zip|none|dwaa, or an --out ending in .png)");
+    refuse({"--threads"}, "does not apply with --server (the server's threads render)");
+    refuse({"--mode", "--hand", "--hd-levels"}, "does not apply with --server (servers render neural avatars)");
+    refuse({"--reference-input", "--interp-stride"}, "does not apply with --server (local renders only)");
+    if (!ra.appearance.empty())
+      refuse(edits, "conflicts with --appearance (the appearance holds the edit; give one or the other)");
+    const bool png = endsWith(ra.out, ".png");
+    if (!given("--encoding")) ra.encoding = png ? "png" : "piz";
+    else if ((ra.encoding == "png") != png)
+      hvr::fail("--encoding ", ra.encoding, " conflicts with --out ", ra.out, " (", png ? "a .png name needs --encoding png" : "PNG bytes need an --out ending in .png", ")");
+  } else {
+    refuse({"--appearance", "--encoding", "--layers", "--half", "--deadline"}, "applies to remote renders only (give --server HOST:PORT)");
+  }
+  if (!ra.camera.empty()) refuse({"--size", "--distance"}, "applies to automatic framing only (the --camera JSON sets the image size and pose)");
+  if (!ra.referenceInput.empty()) refuse({"--pose", "--camera", "--size", "--distance"}, "conflicts with --reference-input (it holds the pose and the camera)");
+  if (neural) {
+    refuse({"--hd-levels"}, "applies to --mode mesh (an avatar carries its own MANO-HD mesh)");
+  } else {
+    refuse({"--sampling", "--samples", "--interp-stride", "--precision", "--bone-occupancy", "--reference-input"}, "applies to --mode neural only");
+    refuse(edits, "applies to --mode neural only");
+  }
+  if (ra.sampling != "fast") refuse({"--samples", "--interp-stride"}, "applies to --sampling fast only");
+}
 
 std::string parentDir(const std::string& path) {
   const size_t slash = path.find_last_of('/');
@@ -753,6 +816,7 @@ int main(int argc, char** argv) {
     hvr::client::setClientSecurity(sec);
     std::unique_ptr<tbb::global_control> gc;
     if (ra.threads > 0) gc = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(ra.threads));
+    if (*render) checkRenderFlags(*render, ra);
     if (*render && !ra.server.empty()) {
       if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
       return hvr::client::remoteRender(toRemote(ra));

@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <zlib.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -462,6 +463,38 @@ uint32_t crcOf(const std::vector<uint8_t>& b) { return uint32_t(crc32(0, b.data(
 
 }  // namespace
 
+namespace {
+size_t editDistance(const std::string& a, const std::string& b) {
+  std::vector<size_t> d(b.size() + 1);
+  for (size_t j = 0; j <= b.size(); ++j) d[j] = j;
+  for (size_t i = 1; i <= a.size(); ++i) {
+    size_t prev = d[0];
+    d[0] = i;
+    for (size_t j = 1; j <= b.size(); ++j) {
+      const size_t cur = d[j];
+      d[j] = std::min({d[j] + 1, d[j - 1] + 1, prev + (a[i - 1] == b[j - 1] ? 0 : 1)});
+      prev = cur;
+    }
+  }
+  return d[b.size()];
+}
+
+// A job's fields are checked by name: a misspelt one ("sampeling") is an error, not a silent default.
+void checkFields(const nlohmann::json& obj, const std::vector<std::string>& known, const std::string& where) {
+  if (!obj.is_object()) fail(where, " must be a JSON object");
+  for (auto it = obj.begin(); it != obj.end(); ++it) {
+    if (std::find(known.begin(), known.end(), it.key()) != known.end()) continue;
+    std::string best;
+    size_t bestD = 3;
+    for (auto& k : known)
+      if (size_t d = editDistance(it.key(), k); d < bestD) bestD = d, best = k;
+    std::string list;
+    for (auto& k : known) list += (list.empty() ? "" : ", ") + k;
+    fail(where, ": unknown field ", api::echo(it.key()), best.empty() ? "" : " (did you mean '" + best + "'?)", "; the fields are: ", list);
+  }
+}
+}  // namespace
+
 int runBatch(const BatchOptions& o) {
   std::ifstream jf(o.job);
   if (!jf) fail("cannot open job file '", o.job, "'");
@@ -469,14 +502,17 @@ int runBatch(const BatchOptions& o) {
   try { job = nlohmann::json::parse(jf); } catch (const std::exception& e) { fail(o.job, ": not valid JSON: ", e.what()); }
   auto base = std::filesystem::path(o.job).parent_path();
   auto rel = [&](const std::string& p) { return std::filesystem::path(p).is_absolute() || base.empty() ? p : (base / p).string(); };
+  checkFields(job, {"avatar", "servers", "poses", "poses_file", "cameras", "interhand", "appearances", "sampling", "precision", "samples", "seed",
+                   "size", "output_dir", "deadline"}, o.job);
   if (!job.contains("avatar")) fail(o.job, ": missing field 'avatar' (a server avatar name, or a file path for local rendering)");
   const std::string avatar = job["avatar"].get<std::string>();
   std::vector<std::string> servers = job.value("servers", std::vector<std::string>{});
   // Items: poses x cameras, or the frames of an InterHand2.6M capture.
-  const float scale = job.value("scale", 10.f);
+  const float scale = 10.f;  // metres -> the network's decimetres (every avatar's cfg.scale)
   std::vector<Item> items;
   if (job.contains("interhand")) {
     const auto& ih = job["interhand"];
+    checkFields(ih, {"annotations", "split", "subject", "camera", "every", "mano"}, o.job + ": interhand");
     InterHandOptions io;
     io.annotations = rel(ih.at("annotations").get<std::string>());
     io.split = ih.value("split", std::string("test"));
@@ -537,6 +573,7 @@ int runBatch(const BatchOptions& o) {
   if (apps.empty()) apps.push_back(nlohmann::json::object());
   const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
   const std::string sampling = job.value("sampling", std::string("fast"));
+  if (sampling != "fast" && sampling != "reference") fail(o.job, ": \"sampling\" is ", api::echo(sampling), ", expected fast or reference");
   const std::string precision = job.value("precision", std::string("auto"));
   PrecisionRequest precisionReq{};
   if (!parsePrecision(precision, &precisionReq)) fail(o.job, ": \"precision\" is '", precision, "', expected f32, bf16 or auto");

@@ -91,7 +91,7 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
       else fail(what, ": field 'convention' is ", v.dump(), ", expected \"flat\" or \"mean\"");
     } else if (k == "comment" || k == "name") {
     } else {
-      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas)");
+      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas; comment and name are free text)");
     }
   }
   if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);

@@ -80,6 +80,10 @@ set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_
 # the Indexed batch Job against servers on loopback.
 # The CLI's shipped defaults (default avatar and hand) against naming them.
 add_test(NAME cli.defaults COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/defaults.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
+# Flags never silently ignored (render conflicts, batch job fields, hvr info on other files).
+add_test(NAME cli.flags COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/flags.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
+# Every JSON example in README.md and docs/ parses.
+add_test(NAME docs.json_examples COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/cli/docs_json.py ${PROJECT_SOURCE_DIR})
 add_test(NAME deploy.manifests COMMAND bash ${PROJECT_SOURCE_DIR}/tests/deploy/run_checks.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}/npm)
 set_tests_properties(deploy.manifests PROPERTIES TIMEOUT 600)
 add_test(NAME deploy.simulate_indexed_job

@@ -1,0 +1,46 @@
+#!/bin/bash
+# No flag is silently ignored: `hvr render` refuses a flag that does not apply to the render asked for,
+# naming it and the conflict; batch jobs refuse unknown fields (naming the nearest known one) and
+# unknown sampling values; hvr info says what a non-asset file is. Usage: flags.sh SOURCE_DIR BINARY_DIR
+set -uo pipefail
+src=$1; bin=$2
+hvr=$bin/client/hvr
+t=$(mktemp -d); trap 'rm -rf "$t"' EXIT
+fails=0
+# refused ARGS... -- EXPECTED: the command fails and stderr holds EXPECTED.
+refused() {
+  local args=() expect
+  while [ "$1" != "--" ]; do args+=("$1"); shift; done
+  expect=$2
+  if "$hvr" "${args[@]}" > "$t/out" 2> "$t/err"; then echo "FAIL: accepted: hvr ${args[*]}"; fails=$((fails + 1)); return; fi
+  if ! grep -qF -- "$expect" "$t/err"; then echo "FAIL: hvr ${args[*]}: expected '$expect', got: $(cat "$t/err")"; fails=$((fails + 1)); return; fi
+  echo "ok   hvr ${args[*]} -> $(head -c 150 "$t/err")"
+}
+echo '{"fx": 40, "fy": 40, "cx": 8, "cy": 8, "width": 16, "height": 16}' > "$t/cam.json"
+refused render --camera "$t/cam.json" --size 32 --out "$t/a.exr" -- "--size applies to automatic framing only"
+refused render --server 127.0.0.1:1 --avatar a --png "$t/a.png" -- "--png does not apply with --server"
+refused render --server 127.0.0.1:1 --avatar a --threads 1 -- "--threads does not apply with --server"
+refused render --server 127.0.0.1:1 --avatar a --compression zip -- "--compression does not apply with --server"
+refused render --server 127.0.0.1:1 --avatar a --encoding png --out "$t/a.exr" -- "--encoding png conflicts with --out"
+refused render --server 127.0.0.1:1 --avatar a --appearance app-1 --light-scale 2 -- "--light-scale conflicts with --appearance"
+refused render --encoding zip --out "$t/a.exr" -- "--encoding applies to remote renders only"
+refused render --mode mesh --sampling fast --out "$t/a.exr" -- "--sampling applies to --mode neural only"
+refused render --hd-levels 1 --out "$t/a.exr" -- "--hd-levels applies to --mode mesh"
+refused render --sampling reference --samples 32 --out "$t/a.exr" -- "--samples applies to --sampling fast only"
+# Batch jobs: fields by name.
+pose='{"hand_pose": [0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0]}'
+echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose], \"sampeling\": \"fast\", \"size\": 16}" > "$t/typo.json"
+refused batch "$t/typo.json" -- "unknown field \"sampeling\" (did you mean 'sampling'?)"
+echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose], \"scale\": 10}" > "$t/scale.json"
+refused batch "$t/scale.json" -- "unknown field \"scale\""
+echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose], \"sampling\": \"fsat\"}" > "$t/bad.json"
+refused batch "$t/bad.json" -- "\"sampling\" is \"fsat\", expected fast or reference"
+# hvr info: what a file is.
+refused info "$t/cam.json" -- "not a safetensors asset, EXR, PNG, JPEG or PyTorch checkpoint (JSON text"
+"$hvr" render --size 16 --out "$t/f.exr" > /dev/null || { echo "FAIL: render"; exit 1; }
+if "$hvr" info "$t/f.exr" > "$t/info.txt" && grep -q "OpenEXR image 16x16" "$t/info.txt" && grep -q "hvr/avatar *default_right" "$t/info.txt"; then
+  echo "ok   hvr info on an EXR: $(head -1 "$t/info.txt")"
+else
+  echo "FAIL: hvr info on an EXR: $(cat "$t/info.txt")"; fails=$((fails + 1))
+fi
+[ $fails -eq 0 ] && echo "PASS" || { echo "$fails failure(s)"; exit 1; }
