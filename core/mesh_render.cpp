@@ -198,7 +198,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           const size_t p = size_t(y) * size_t(W) + size_t(x0 + i);
           if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
             R[p] = opt.background.x(); G[p] = opt.background.y(); B[p] = opt.background.z();
-            A[p] = 0.f; Z[p] = 0.f; BONE[p] = kNoBone;
+            A[p] = 0.f; Z[p] = std::numeric_limits<float>::infinity(); BONE[p] = kNoBone;  // background: Z = +inf (OpenEXR)
             if (synth) {
               AR[p] = opt.background.x(); AG[p] = opt.background.y(); AB[p] = opt.background.z(); SY[p] = 0.f;
             }

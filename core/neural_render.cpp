@@ -339,7 +339,7 @@ struct FrameBuffers {
       : tileShaded(size_t(f.nTiles)),
         tileRecords(f.p.samples ? size_t(f.nTiles) : 0),
         alpha(size_t(f.W) * f.H, 0.f),
-        depth(size_t(f.W) * f.H, 0.f),
+        depth(size_t(f.W) * f.H, std::numeric_limits<float>::infinity()),  // background: Z = +inf (OpenEXR)
         boneOcc(f.p.perBoneOccupancy ? size_t(f.W) * f.H * 16 : 0, 0.f),
         mask(size_t(f.W) * f.H, 0) {}
 };
@@ -758,7 +758,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       TileMarch(f, S, rays, buf.tileShaded[size_t(tile)], p.samples ? &buf.tileRecords[size_t(tile)] : nullptr).run();
       for (const RayState& r : rays) {
         buf.alpha[size_t(r.pixel)] = r.acc.A;
-        buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / a.cfg.scale : 0.f;
+        buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / a.cfg.scale : std::numeric_limits<float>::infinity();
         if (p.perBoneOccupancy)
           for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
       }

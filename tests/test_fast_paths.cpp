@@ -295,15 +295,30 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
   const auto shell = fs.scenes->shell;
   const auto sealed = fs.scenes->sealed;
   ASSERT_TRUE(shell && sealed) << "the first render builds both scenes";
-  NeuralRenderParams q = p;  // a second camera: shifted sideways and back, another principal point
+  NeuralRenderParams q = p;  // a second camera: shifted sideways and back, wider, another principal point
   q.cam.T = p.cam.T + Vec3f(0.1f, -0.05f, 0.3f);
   q.cam.K(0, 2) += 3.f;
+  q.cam.K(0, 0) *= 0.5f;  // wider: background around the hand
+  q.cam.K(1, 1) *= 0.5f;
   const NeuralFrame reused = renderNeural(a, fs, q);
   EXPECT_EQ(fs.scenes->shell, shell) << "the second camera reuses the shell";
   EXPECT_EQ(fs.scenes->sealed, sealed);
   const FrameState fresh = buildFrame(a, in);
   const NeuralFrame built = renderNeural(a, fresh, q);
   EXPECT_GT(built.stats.shaded, 0);
+  // Background depth is +infinity (OpenEXR's convention), foreground finite.
+  const Channel* Z = built.image.find("Z");
+  ASSERT_NE(Z, nullptr);
+  size_t bg = 0;
+  for (size_t i = 0; i < built.alpha.size(); ++i) {
+    if (built.alpha[i] == 0.f) {
+      EXPECT_TRUE(std::isinf(Z->data[i])) << i;
+      ++bg;
+    } else {
+      EXPECT_TRUE(std::isfinite(Z->data[i])) << i;
+    }
+  }
+  EXPECT_GT(bg, 0u);
   EXPECT_EQ(encodeExr(reused.image, ExrCompression::Zip), encodeExr(built.image, ExrCompression::Zip));
 }
 

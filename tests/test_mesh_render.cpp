@@ -38,11 +38,12 @@ TEST(MeshRender, DemoMatchesGolden) {
   ASSERT_EQ(ref.width, size);
   for (const char* c : {"R", "G", "B", "A", "Z", "N.X", "N.Y", "N.Z", "bone"}) ASSERT_NE(ref.find(c), nullptr) << c;
   const size_t n = size_t(size * size);
-  size_t coverDiff = 0, both = 0, zBad = 0, covered = 0;
+  size_t coverDiff = 0, both = 0, zBad = 0, covered = 0, bgNotInf = 0;
   double se = 0;
   for (size_t i = 0; i < n; ++i) {
     bool a = img.find("A")->data[i] > 0.5f, b = ref.find("A")->data[i] > 0.5f;
     covered += a;
+    if (img.find("A")->data[i] == 0.f) bgNotInf += !std::isinf(img.find("Z")->data[i]);  // background Z = +inf (OpenEXR)
     if (a != b) { ++coverDiff; continue; }
     if (!a) continue;
     ++both;
@@ -56,6 +57,7 @@ TEST(MeshRender, DemoMatchesGolden) {
   EXPECT_LE(coverDiff, n / 200);
   EXPECT_LE(std::sqrt(se / double(3 * std::max<size_t>(both, 1))), 0.01);
   EXPECT_LE(zBad, both / 100);
+  EXPECT_EQ(bgNotInf, 0u);
   // Every bone id in the image is a valid part, background is kNoBone.
   std::vector<int> seen(kNumJoints, 0);
   for (size_t i = 0; i < n; ++i) {
