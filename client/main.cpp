@@ -8,13 +8,16 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <optional>
 #include <nlohmann/json.hpp>
 #include <sstream>
 #include <sys/resource.h>
+#include <unistd.h>
 #include <tbb/parallel_for.h>
 #include <tbb/partitioner.h>
 #include <tbb/task_arena.h>
 
+#include "client/progress.h"
 #include "client/remote.h"
 #include "client/train_data.h"
 #include "core/avatar.h"
@@ -277,7 +280,15 @@ int runNeuralRender(const RenderArgs& a) {
   FrameState fs = buildFrame(av, req.frame);
   const double tFrame = msSince(t0);
   if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
+  // A bar per tile on a terminal (a long render shows it is alive); nothing in logs for one frame.
+  std::optional<hvr::client::Progress> bar;
+  if (isatty(STDERR_FILENO) == 1)
+    req.params.progress = [&](int done, int total) {
+      if (!bar) bar.emplace("hvr render: tiles", size_t(total));
+      bar->update(size_t(done));
+    };
   NeuralFrame fr = renderNeural(av, fs, req.params);
+  bar.reset();
   Image& img = fr.image;
   img.attributes["mode"] = "neural";
   img.attributes["avatar"] = av.cfg.name;
@@ -470,18 +481,20 @@ int runCalibrate(const CalibrateArgs& c) {
   opt.poses = c.poses;
   opt.probesPerPose = c.probes;
   opt.seed = c.seed;
+  std::optional<hvr::client::Progress> bar;
   opt.progress = [&](int done, int total) {
-    std::fprintf(stderr, "\rhvr calibrate: pose %d/%d  %.1f s", done, total, msSince(t0) / 1000);
-    if (done == total) std::fprintf(stderr, "\n");
+    if (!bar) bar.emplace("hvr calibrate: shell, poses", size_t(total));
+    bar->update(size_t(done));
   };
   ShellMargins m = calibrateShell(av, opt);
   av.setShell(m);
+  bar.reset();
   {
-    const auto ti = Clock::now();
     const InterpCalibration ic = calibrateInterpolation(av, 6, 4, 50.0, [&](int done, int total) {
-      std::fprintf(stderr, "\rhvr calibrate: interpolation, render %d/%d  %.1f s", done, total, msSince(ti) / 1000);
-      if (done == total) std::fprintf(stderr, "\n");
+      if (!bar) bar.emplace("hvr calibrate: interpolation, renders", size_t(total));
+      bar->update(size_t(done));
     });
+    bar.reset();
     m.interpStride = ic.stride;
     m.how += "; " + ic.how;
     av.setShell(m);

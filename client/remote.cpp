@@ -12,10 +12,12 @@
 #include <fstream>
 #include <iostream>
 #include <mutex>
+#include <optional>
 #include <set>
 #include <sstream>
 #include <thread>
 
+#include "client/progress.h"
 #include "core/avatar.h"
 #include "core/camera.h"
 #include "core/error.h"
@@ -296,14 +298,15 @@ int remoteSequence(const RemoteRender& r, const std::string& posesFile, const st
   const std::string ext = r.encoding == "png" ? ".png" : ".exr";
   auto rd = stub->RenderSequence(&ctx, q);
   size_t n = 0;
+  Progress bar("hvr sequence: frames", size_t(q.frames_size()));
   receive(rd.get(), [&](Received& f) {
     char name[64];
     std::snprintf(name, sizeof name, "frame_%06u%s", f.header.index(), ext.c_str());
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
     ++n;
-    std::fprintf(stderr, "\rhvr sequence: %zu/%d frames", n, q.frames_size());
+    bar.update(n);
   });
-  std::fprintf(stderr, "\n");
+  bar.finish();
   check(rd->Finish(), "RenderSequence");
   std::printf("hvr sequence: %zu frames -> %s\n", n, outDir.c_str());
   return 0;
@@ -642,6 +645,8 @@ int runBatch(const BatchOptions& o) {
   }
   const auto t0 = Clock::now();
   size_t rendered = 0;
+  std::optional<Progress> bar;
+  if (!o.quiet) bar.emplace("hvr batch: frames", todo.size());
   for (size_t k = 0; k < todo.size(); ++k) {
     if (o.maxFrames >= 0 && int(rendered) >= o.maxFrames) break;
     const JobFrame& f = todo[k];
@@ -730,15 +735,15 @@ int runBatch(const BatchOptions& o) {
     mout << line.dump() << "\n";
     mout.flush();
     ++rendered;
-    if (!o.quiet) {
+    if (bar) {
       const double s = std::chrono::duration<double>(Clock::now() - t0).count();
-      const double fps = double(rendered) / std::max(s, 1e-9);
-      const size_t total = todo.size(), bar = 30, fill = total ? bar * (k + 1) / total : bar;
-      std::fprintf(stderr, "\r[%s%s] %zu/%zu frames  %.2f fps  ETA %.0f s ", std::string(fill, '#').c_str(), std::string(bar - fill, '.').c_str(), k + 1,
-                   total, fps, double(total - k - 1) / std::max(fps, 1e-9));
+      char fps[32];
+      std::snprintf(fps, sizeof fps, "%.2f fps", double(rendered) / std::max(s, 1e-9));
+      bar->update(k + 1, fps);
     }
   }
-  if (!o.quiet) std::fprintf(stderr, "\nhvr batch: rendered %zu frames -> %s (manifest %s)\n", rendered, outDir.c_str(), manifest.c_str());
+  if (bar) bar->finish();
+  if (!o.quiet) std::fprintf(stderr, "hvr batch: rendered %zu frames -> %s (manifest %s)\n", rendered, outDir.c_str(), manifest.c_str());
   return 0;
 }
 

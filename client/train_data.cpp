@@ -5,6 +5,7 @@
 #include <filesystem>
 #include <sstream>
 
+#include "client/progress.h"
 #include "core/avatar.h"
 #include "core/error.h"
 #include "core/frame_state.h"
@@ -21,7 +22,6 @@ namespace {
 
 namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
-double secondsSince(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
 
 std::vector<std::string> splitList(const std::string& s) {
   std::vector<std::string> out;
@@ -42,12 +42,6 @@ std::vector<InterHandFrame> framesOf(const std::string& root, const std::string&
   auto frames = loadInterHand(o, base);
   if (frames.empty()) fail(o.annotations, ": no right-hand frames with MANO parameters");
   return frames;
-}
-
-void progress(const char* what, const std::string& split, size_t done, size_t total, Clock::time_point t0) {
-  const double el = secondsSince(t0), eta = done ? el / double(done) * double(total - done) : 0;
-  std::fprintf(stderr, "\r%s %s: %zu/%zu frames, %.0f s elapsed, ETA %.0f s   ", what, split.c_str(), done, total, el, eta);
-  if (done == total) std::fprintf(stderr, "\n");
 }
 
 void ensureDir(const std::string& file) {
@@ -135,7 +129,7 @@ bool TrainDataCommands::run(int* rc) {
     const MatX3f albedo = proceduralAlbedo(hd);
     for (const std::string& split : splitList(splits_)) {
       auto frames = framesOf(root_, split, base, 256, 1);
-      const auto t0 = Clock::now();
+      Progress bar("hvr synth " + split + ": frames", frames.size());
       for (size_t i = 0; i < frames.size(); ++i) {
         InterHandFrame f = frames[i];
         const int ss = supersample_;
@@ -166,7 +160,7 @@ bool TrainDataCommands::run(int* rc) {
           ensureDir(path);
           writeImage8(path, W, H, 3, px->data());
         }
-        progress("hvr synth", split, i + 1, frames.size(), t0);
+        bar.update(i + 1);
       }
     }
     *rc = 0;
@@ -177,7 +171,7 @@ bool TrainDataCommands::run(int* rc) {
     const HandModel base = HandModel::load(base_);
     for (const std::string& split : splitList(splits_)) {
       auto frames = framesOf(root_, split, base, size_, every_);
-      const auto t0 = Clock::now();
+      Progress bar("hvr prepare " + split + ": frames", frames.size());
       size_t nSamples = 0;
       for (size_t i = 0; i < frames.size(); ++i) {
         const InterHandFrame& f = frames[i];
@@ -243,7 +237,7 @@ bool TrainDataCommands::run(int* rc) {
         ensureDir(path);
         writeSafetensors(path, out);
         nSamples += rec.size();
-        progress("hvr prepare", split, i + 1, frames.size(), t0);
+        bar.update(i + 1);
       }
       std::printf("hvr prepare: %s: %zu frames, %zu shaded samples (%.1f per frame) -> %s/%s\n", split.c_str(), frames.size(), nSamples,
                   double(nSamples) / double(frames.size()), out_.c_str(), split.c_str());

@@ -15,6 +15,7 @@
 #include <cstring>
 #include <cstdlib>
 #include <memory>
+#include <mutex>
 
 #include "core/embree_mesh.h"
 #include "core/error.h"
@@ -740,6 +741,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   FrameBuffers buf(f);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
+  std::mutex progressMu;
+  int tilesDone = 0;
   const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
   tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
@@ -761,6 +764,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / a.cfg.scale : std::numeric_limits<float>::infinity();
         if (p.perBoneOccupancy)
           for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
+      }
+      if (p.progress) {
+        const std::lock_guard<std::mutex> lock(progressMu);
+        p.progress(++tilesDone, f.nTiles);
       }
     }
   });

@@ -85,6 +85,7 @@ struct NeuralRenderParams {
                                           //   30 % fewer shaded samples, rgb vs reference 67.37 -> 67.38 dB)
   int tile = 32;
   std::function<bool()> cancelled;        // polled between tiles
+  std::function<void(int done, int total)> progress;  // after each tile, one call at a time (any thread)
   std::vector<SampleRecord>* samples = nullptr;  // when set: every shaded sample, in tile, ray, sample order
 };
 

@@ -3,7 +3,7 @@
 # naming it and the conflict; batch jobs refuse unknown fields (naming the nearest known one) and
 # unknown sampling values; hvr info says what a non-asset file is. Usage: flags.sh SOURCE_DIR BINARY_DIR
 set -uo pipefail
-src=$1; bin=$2
+src=$(cd "$1" && pwd); bin=$2
 hvr=$bin/client/hvr
 t=$(mktemp -d); trap 'rm -rf "$t"' EXIT
 fails=0
@@ -42,5 +42,12 @@ if "$hvr" info "$t/f.exr" > "$t/info.txt" && grep -q "OpenEXR image 16x16" "$t/i
   echo "ok   hvr info on an EXR: $(head -1 "$t/info.txt")"
 else
   echo "FAIL: hvr info on an EXR: $(cat "$t/info.txt")"; fails=$((fails + 1))
+fi
+# Progress in a log (stderr not a terminal): plain lines, no carriage returns.
+echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose, $pose], \"size\": 16, \"output_dir\": \"$t/job\"}" > "$t/job.json"
+if "$hvr" batch "$t/job.json" > "$t/batch.out" 2> "$t/batch.err" && grep -q "hvr batch: frames: 2/2" "$t/batch.err" && ! grep -q $'\r' "$t/batch.err"; then
+  echo "ok   hvr batch progress in a log: $(grep -c . "$t/batch.err") plain line(s), no carriage return"
+else
+  echo "FAIL: hvr batch progress in a log: $(cat -A "$t/batch.err" | head -5)"; fails=$((fails + 1))
 fi
 [ $fails -eq 0 ] && echo "PASS" || { echo "$fails failure(s)"; exit 1; }
