@@ -1,6 +1,6 @@
 find_package(gRPC CONFIG REQUIRED)
 add_library(hvr_server_lib STATIC service.cpp admission.cpp auth.cpp)
 target_include_directories(hvr_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(hvr_server_lib PUBLIC hvr_core hvr_api gRPC::grpc++ TBB::tbb)
+target_link_libraries(hvr_server_lib PUBLIC hvr_core hvr_api gRPC::grpc++ TBB::tbb PRIVATE OpenSSL::Crypto)
 add_executable(hvr-server main.cpp)
 target_link_libraries(hvr-server PRIVATE hvr_server_lib gRPC::grpc++_reflection CLI11::CLI11)

@@ -1,5 +1,8 @@
 #include "server/auth.h"
 
+#include <openssl/crypto.h>
+#include <openssl/evp.h>
+
 #include <fstream>
 #include <set>
 #include <sstream>
@@ -23,6 +26,15 @@ bool validToken(const std::string& s) {
   for (char c : s)
     if (c <= ' ' || c > '~') return false;
   return true;
+}
+// Tokens are kept and looked up as their SHA-256: the lookup's timing depends on digests, which a
+// client cannot steer toward a valid token's, not on how many leading characters of a guess are right;
+// the plaintext tokens are not kept in memory.
+std::string tokenDigest(const std::string& token) {
+  unsigned char d[EVP_MAX_MD_SIZE];
+  unsigned int n = 0;
+  if (EVP_Digest(token.data(), token.size(), d, &n, EVP_sha256(), nullptr) != 1 || n != 32) fail("tokens: SHA-256 failed");
+  return std::string(reinterpret_cast<const char*>(d), n);
 }
 }  // namespace
 
@@ -58,8 +70,9 @@ void TokenStore::load(const std::string& path) {
       else fail("tokens '", path, "' line ", lineNo, ": unknown option '", k, "' (max_concurrent, max_appearances)");
     }
     if (!names.insert(name).second) fail("tokens '", path, "' line ", lineNo, ": tenant '", name, "' appears twice");
-    if (next.count(token)) fail("tokens '", path, "' line ", lineNo, ": token of '", name, "' is already used by another tenant");
-    next[token] = t;
+    const std::string key = tokenDigest(token);
+    if (next.count(key)) fail("tokens '", path, "' line ", lineNo, ": token of '", name, "' is already used by another tenant");
+    next[key] = t;
   }
   if (next.empty()) fail("tokens '", path, "': no tokens (an empty file would lock every client out)");
   std::unique_lock lock(mu_);
@@ -89,8 +102,9 @@ Status TokenStore::authenticate(const grpc::ServerContext* ctx, Tenant* out) con
   const std::string v(it->second.data(), it->second.size());
   const std::string prefix = "Bearer ";
   if (v.compare(0, prefix.size(), prefix) != 0) return Status(StatusCode::UNAUTHENTICATED, "authorization metadata must be 'Bearer TOKEN'");
-  auto t = byToken_.find(v.substr(prefix.size()));
-  if (t == byToken_.end()) return Status(StatusCode::UNAUTHENTICATED, "unknown token");
+  const std::string d = tokenDigest(v.substr(prefix.size()));
+  auto t = byToken_.find(d);
+  if (t == byToken_.end() || CRYPTO_memcmp(t->first.data(), d.data(), d.size()) != 0) return Status(StatusCode::UNAUTHENTICATED, "unknown token");
   *out = t->second;
   return Status::OK;
 }

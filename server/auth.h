@@ -36,7 +36,7 @@ class TokenStore {
  private:
   mutable std::shared_mutex mu_;
   bool enabled_ = false;
-  std::map<std::string, Tenant> byToken_;
+  std::map<std::string, Tenant> byToken_;  // by the token's SHA-256 (auth.cpp: tokenDigest)
 };
 
 }  // namespace hvr::server
