@@ -795,9 +795,13 @@ int main(int argc, char** argv) {
   evalCmd->add_option("--pred", evalPred, "folder of rendered frames (*.exr, *.png)")->required()->check(CLI::ExistingDirectory);
   evalCmd->add_option("--gt", evalGt, "folder of ground-truth images with the same stems (*.png, *.jpg, *.exr)")->required()->check(CLI::ExistingDirectory);
 
+  std::string avatarsServer, avatarsDir = parentDir(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+  auto* avatarsCmd = app.add_subcommand("avatars", "list avatars: a folder's *.avatar.safetensors (default: the shipped ones) or a server's");
+  avatarsCmd->add_option("--server", avatarsServer, "HOST:PORT: list what hvr-server serves (ListAvatars)");
+  avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
   // Transport security of every command that talks to hvr-server.
   hvr::client::ClientSecurity sec;
-  for (CLI::App* sub : {render, seq, live, appc, batch}) {
+  for (CLI::App* sub : {render, seq, live, appc, batch, avatarsCmd}) {
     sub->add_option("--tls-ca", sec.tlsCa, "PEM CA bundle: connect with TLS and verify the server")->envname("HVR_TLS_CA")->check(CLI::ExistingFile);
     sub->add_option("--tls-cert", sec.tlsCert, "PEM client certificate (mTLS; implies TLS)")->envname("HVR_TLS_CERT")->check(CLI::ExistingFile);
     sub->add_option("--tls-key", sec.tlsKey, "PEM private key of --tls-cert")->envname("HVR_TLS_KEY")->check(CLI::ExistingFile);
@@ -814,10 +818,6 @@ int main(int argc, char** argv) {
   calCmd->add_option("--poses", cal.poses, "calibration poses (rest, 8 pose-prior key poses, then prior samples)")->check(CLI::Range(1, 1000));
   calCmd->add_option("--probes", cal.probes, "probed vertices per pose")->check(CLI::Range(1, 1000000));
   calCmd->add_option("--seed", cal.seed, "seed of the probe selection and part samples");
-  std::string avatarsServer, avatarsDir = parentDir(hvr::defaultAsset(hvr::kDefaultAvatarRel));
-  auto* avatarsCmd = app.add_subcommand("avatars", "list avatars: a folder's *.avatar.safetensors (default: the shipped ones) or a server's");
-  avatarsCmd->add_option("--server", avatarsServer, "HOST:PORT: list what hvr-server serves (ListAvatars)");
-  avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
   auto* info = app.add_subcommand("info", "summarise an asset file");
   info->add_option("file", infoPath)->required()->check(CLI::ExistingFile);
   bool infoWriteDigest = false;

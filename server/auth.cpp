@@ -3,6 +3,11 @@
 #include <openssl/crypto.h>
 #include <openssl/evp.h>
 
+#include <grpcpp/security/server_credentials.h>
+#include <grpcpp/security/tls_certificate_provider.h>
+#include <grpcpp/security/tls_credentials_options.h>
+
+#include <algorithm>
 #include <fstream>
 #include <set>
 #include <sstream>
@@ -107,6 +112,28 @@ Status TokenStore::authenticate(const grpc::ServerContext* ctx, Tenant* out) con
   if (t == byToken_.end() || CRYPTO_memcmp(t->first.data(), d.data(), d.size()) != 0) return Status(StatusCode::UNAUTHENTICATED, "unknown token");
   *out = t->second;
   return Status::OK;
+}
+
+std::shared_ptr<grpc::ServerCredentials> tlsServerCredentials(const std::string& certPath, const std::string& keyPath,
+                                                              const std::string& clientCaPath, unsigned refreshSeconds) {
+  for (const std::string* p : {&certPath, &keyPath, &clientCaPath}) {
+    if (p->empty()) continue;
+    const auto b = readFileBytes(*p, 1 << 20);  // readable, at most 1 MiB
+    const std::string text(b.begin(), b.end());
+    if (text.find("-----BEGIN ") == std::string::npos) fail("TLS: '", *p, "' is not a PEM file");
+  }
+  auto provider = clientCaPath.empty()
+                      ? std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(keyPath, certPath, std::max(1u, refreshSeconds))
+                      : std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(keyPath, certPath, clientCaPath, std::max(1u, refreshSeconds));
+  grpc::experimental::TlsServerCredentialsOptions o(provider);
+  o.watch_identity_key_cert_pairs();
+  if (!clientCaPath.empty()) {
+    o.watch_root_certs();
+    o.set_cert_request_type(GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+  } else {
+    o.set_cert_request_type(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+  }
+  return grpc::experimental::TlsServerCredentials(o);
 }
 
 }  // namespace hvr::server

@@ -39,4 +39,12 @@ class TokenStore {
   std::map<std::string, Tenant> byToken_;  // by the token's SHA-256 (auth.cpp: tokenDigest)
 };
 
+// TLS (mTLS with clientCaPath) server credentials that follow their files: gRPC's file watcher re-reads
+// the key, the certificate chain and the client CA bundle every refreshSeconds and serves the new ones
+// from then on when they changed (certificate rotation, e.g. cert-manager, without a restart); a
+// half-written or mismatched pair keeps the previous one serving. The files are checked once here:
+// errors name the file.
+std::shared_ptr<grpc::ServerCredentials> tlsServerCredentials(const std::string& certPath, const std::string& keyPath,
+                                                              const std::string& clientCaPath, unsigned refreshSeconds);
+
 }  // namespace hvr::server

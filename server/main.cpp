@@ -66,6 +66,9 @@ int main(int argc, char** argv) {
   app.add_option("--tls-cert", tlsCert, "PEM certificate chain: serve TLS (with --tls-key)")->check(CLI::ExistingFile);
   app.add_option("--tls-key", tlsKey, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
   app.add_option("--tls-client-ca", tlsClientCa, "PEM CA bundle: require and verify client certificates (mTLS)")->check(CLI::ExistingFile);
+  unsigned tlsRefresh = 60;
+  app.add_option("--tls-refresh", tlsRefresh, "seconds between checks of the TLS files: rotated certificates are served without a restart")
+      ->check(CLI::Range(1u, 86400u));
   app.add_option("--tokens", tokensFile, "bearer-token file (NAME TOKEN [max_concurrent=N] [max_appearances=N] per line; reloaded on SIGHUP)")
       ->check(CLI::ExistingFile);
   app.add_option("--health-listen", healthListen,
@@ -119,17 +122,12 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "hvr-server: --tls-cert and --tls-key go together (and --tls-client-ca needs both)\n");
       return 1;
     }
-    auto read = [](const std::string& p) { auto b = hvr::readFileBytes(p, 1 << 20); return std::string(b.begin(), b.end()); };
-    grpc::SslServerCredentialsOptions so(tlsClientCa.empty() ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
-                                                             : GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
     try {
-      if (!tlsClientCa.empty()) so.pem_root_certs = read(tlsClientCa);
-      so.pem_key_cert_pairs.push_back({read(tlsKey), read(tlsCert)});
+      creds = hvr::server::tlsServerCredentials(tlsCert, tlsKey, tlsClientCa, tlsRefresh);
     } catch (const std::exception& e) {
       std::fprintf(stderr, "hvr-server: %s\n", e.what());
       return 1;
     }
-    creds = grpc::SslServerCredentials(so);
   } else if (listen.rfind("127.", 0) != 0 && listen.rfind("localhost:", 0) != 0 && listen.rfind("[::1]", 0) != 0) {
     std::fprintf(stderr, "hvr-server: warning: plaintext on %s (no --tls-cert/--tls-key): only for a trusted network\n", listen.c_str());
   }

@@ -687,8 +687,8 @@ std::string slurp(const std::string& p) {
 }
 struct Pki {
   std::string dir, ca, serverCert, serverKey, clientCert, clientKey;
-  Pki() {
-    dir = (std::filesystem::temp_directory_path() / ("hvr-pki-" + std::to_string(::getpid()))).string();
+  explicit Pki(const std::string& tag = "") {
+    dir = (std::filesystem::temp_directory_path() / ("hvr-pki-" + std::to_string(::getpid()) + tag)).string();
     std::filesystem::create_directories(dir);
     const std::string d = dir;
     const std::string cmd =
@@ -739,6 +739,46 @@ TEST(Service, TlsAndMutualTls) {
       EXPECT_EQ(noCert->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE) << "mTLS without a client certificate";
     }
   }
+}
+
+// TLS from files that rotate: hvr-server's credentials (tlsServerCredentials, as --tls-cert/--tls-key)
+// serve a new certificate after the files change, without a restart; clients trusting only the old CA
+// are then refused.
+TEST(Service, TlsCertificatesRotateWithoutRestart) {
+  Pki a("-a"), b("-b");
+  const std::string dir = a.dir + "-live";
+  std::filesystem::create_directories(dir);
+  auto put = [&](const Pki& p) {  // the key and the chain, each replaced atomically (as cert-manager does)
+    for (auto [name, text] : {std::pair{"tls.key", &p.serverKey}, {"tls.crt", &p.serverCert}}) {
+      std::ofstream(dir + "/" + name + ".tmp") << *text;
+      std::filesystem::rename(dir + "/" + name + ".tmp", dir + "/" + name);
+    }
+  };
+  put(a);
+  auto trusting = [](const Pki& p) {
+    grpc::SslCredentialsOptions o;
+    o.pem_root_certs = p.ca;
+    return grpc::SslCredentials(o);
+  };
+  auto listWith = [](Server& s, std::shared_ptr<grpc::ChannelCredentials> c) {
+    auto stub = s.connect(c, "localhost");
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+    pb::ListAvatarsResponse r;
+    return stub->ListAvatars(&ctx, {}, &r).error_code();
+  };
+  Server s({}, server::tlsServerCredentials(dir + "/tls.crt", dir + "/tls.key", "", 1), trusting(a));
+  EXPECT_EQ(listWith(s, trusting(a)), grpc::StatusCode::OK) << "the first certificate";
+  put(b);
+  grpc::StatusCode withB = grpc::StatusCode::UNAVAILABLE;
+  for (int i = 0; i < 40 && withB != grpc::StatusCode::OK; ++i) {  // the watcher checks every second
+    std::this_thread::sleep_for(std::chrono::milliseconds(250));
+    withB = listWith(s, trusting(b));
+  }
+  EXPECT_EQ(withB, grpc::StatusCode::OK) << "the rotated certificate is served";
+  EXPECT_EQ(listWith(s, trusting(a)), grpc::StatusCode::UNAVAILABLE) << "the old CA no longer verifies the server";
+  EXPECT_THROW(server::tlsServerCredentials(dir + "/missing.crt", dir + "/tls.key", "", 1), std::exception);
+  std::filesystem::remove_all(dir);
 }
 
 // Bearer tokens: no or a wrong token is UNAUTHENTICATED; appearances are the creating tenant's own
