@@ -87,11 +87,14 @@ check("hvr.avatar/1" in info, "hvr info reads the exported avatar")
 exr = os.path.join(tmp, "render.exr")
 r = subprocess.run([hvr, "render", "--avatar", final, "--size", "32", "--sampling", "fast", "--out", exr], capture_output=True, text=True)
 shaded = re.search(r"(\d+) shaded", r.stdout + r.stderr)
-stats = sh("iinfo", "--stats", exr)
-counts = [ln.split(":")[1].split() for ln in stats.splitlines() if "NanCount" in ln or "InfCount" in ln]
-finite = bool(counts) and all(v == "0" for c in counts for v in c)
+stats = sh("iinfo", "-v", "--stats", exr)
+names = [c.split(" (")[0] for c in re.search(r"channel list: (.*)", stats).group(1).split(", ")]
+nans = next(ln.split(":")[1].split() for ln in stats.splitlines() if "NanCount" in ln)
+infs = next(ln.split(":")[1].split() for ln in stats.splitlines() if "InfCount" in ln)
+# No NaN anywhere; infinity only in Z, where it marks the background (OpenEXR's convention).
+finite = len(names) == len(nans) == len(infs) and all(v == "0" for v in nans) and all(v == "0" for n, v in zip(names, infs) if n != "Z")
 check(r.returncode == 0 and shaded and int(shaded.group(1)) > 0 and finite,
-      f"the exported avatar renders: rc {r.returncode}, {shaded.group(1) if shaded else '?'} shaded samples, no NaN/Inf in any layer")
+      f"the exported avatar renders: rc {r.returncode}, {shaded.group(1) if shaded else '?'} shaded samples, no NaN in any layer, Inf only in Z")
 # 4. The one documented command on the same folder (tiny settings), stages and resume markers included.
 outdir = os.path.join(tmp, "fit")
 cmd = ["/usr/bin/python3", os.path.join(src, "tools/train/fit.py"), root, "--base", base, "-o", outdir, "--pairof-steps", "20",
