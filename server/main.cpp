@@ -34,7 +34,6 @@ int main(int argc, char** argv) {
   CLI::App app{"hvr-server: gRPC service rendering HandAvatar-style neural hand avatars"};
   app.set_version_flag("--version", "hvr-server " + hvr::versionString());
   app.option_defaults()->always_capture_default();  // --help shows every option's default
-  app.option_defaults()->always_capture_default();
   std::string listen = "127.0.0.1:50051";
   hvr::server::ServerOptions opt;
   double grace = 30, drainDelay = 5, connectionIdle = 300;
