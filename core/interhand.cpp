@@ -23,12 +23,34 @@ Vec3f aaOf(const Mat3f& R) {
   Eigen::AngleAxisf aa(R);
   return aa.axis() * aa.angle();
 }
+std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, const HandModel& mano, const nlohmann::json& data,
+                                                     const nlohmann::json& cams, const nlohmann::json& j3d, const nlohmann::json& mano_j,
+                                                     const std::string& pre);
 }  // namespace
 
 std::vector<InterHandFrame> loadInterHand(const InterHandOptions& o, const HandModel& mano) {
   const std::string pre = o.annotations + "/InterHand2.6M_" + o.split + "_";
-  const nlohmann::json data = readJson(pre + "data.json"), cams = readJson(pre + "camera.json"), j3d = readJson(pre + "joint_3d.json"),
-                       mano_j = readJson(pre + "MANO_NeuralAnnot.json");
+  return interHandFrames(o, mano, readJson(pre + "data.json"), readJson(pre + "camera.json"), readJson(pre + "joint_3d.json"),
+                         readJson(pre + "MANO_NeuralAnnot.json"), pre + "*.json");
+}
+
+std::vector<InterHandFrame> interHandFrames(const InterHandOptions& o, const HandModel& mano, const nlohmann::json& data,
+                                            const nlohmann::json& cams, const nlohmann::json& j3d, const nlohmann::json& mano_j,
+                                            const std::string& pre) {
+  if (o.size < 8 || o.size > 8192) fail("InterHand: crop size ", o.size, ", expected 8..8192");
+  if (mano.hands_mean.size() != 45)
+    fail("InterHand: the MANO model has ", mano.hands_mean.size(), " hands_mean values, expected 45 (import your MANO_RIGHT.pkl with hvr import mano)");
+  try {
+    return interHandFramesUnchecked(o, mano, data, cams, j3d, mano_j, pre);
+  } catch (const nlohmann::json::exception& e) {  // a missing field or a wrong type, named by the library
+    fail(pre, ": ", e.what());
+  }
+}
+
+namespace {
+std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, const HandModel& mano, const nlohmann::json& data,
+                                                     const nlohmann::json& cams, const nlohmann::json& j3d, const nlohmann::json& mano_j,
+                                                     const std::string& pre) {
   std::map<int64_t, nlohmann::json> images;
   for (auto& im : data.at("images")) images[im.at("id").get<int64_t>()] = im;
   std::vector<InterHandFrame> out;
@@ -100,9 +122,13 @@ std::vector<InterHandFrame> loadInterHand(const InterHandOptions& o, const HandM
     f.cropScale = s;
     f.cropCenter = Eigen::Vector2f(cx, cy);
     f.params.sampling = Sampling::Reference;
+    if (!f.input.pose45.allFinite() || !f.input.root.allFinite() || !f.params.Th.allFinite() || !f.params.cam.K.allFinite() ||
+        !f.params.rayBox->first.allFinite() || !f.params.rayBox->second.allFinite() || !(W >= 1 && W <= 100000 && H >= 1 && H <= 100000))
+      fail(file, ": non-finite or out-of-range MANO, camera, joint or image values (width ", W, ", height ", H, ")");
     out.push_back(f);
   }
   return out;
 }
+}  // namespace
 
 }  // namespace hvr

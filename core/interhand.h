@@ -3,6 +3,8 @@
 // MANO model), the root rotated into the camera, Th from the wrist joint, the square bbox x1.3 crop to
 // 256x256 with matching intrinsics, and the ray box from the posed original MANO.
 #pragma once
+#include <nlohmann/json_fwd.hpp>
+
 #include <string>
 #include <vector>
 
@@ -35,5 +37,10 @@ struct InterHandFrame {
 };
 
 std::vector<InterHandFrame> loadInterHand(const InterHandOptions& opt, const HandModel& mano);
+// The same from the four documents already parsed (what: how errors name them); every error is an
+// hvr::Error naming the file and the field.
+std::vector<InterHandFrame> interHandFrames(const InterHandOptions& opt, const HandModel& mano, const nlohmann::json& data,
+                                            const nlohmann::json& camera, const nlohmann::json& joint3d, const nlohmann::json& manoNeuralAnnot,
+                                            const std::string& what);
 
 }  // namespace hvr

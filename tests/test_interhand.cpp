@@ -5,7 +5,9 @@
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
+#include <sstream>
 
+#include "core/error.h"
 #include "core/interhand.h"
 #include "tests/synthetic.h"
 
@@ -86,4 +88,48 @@ TEST(InterHand, ReferenceConventions) {
     }
   }
   std::filesystem::remove_all(dir);
+}
+
+// Hostile annotations (the fuzz target's seed, then damaged): every failure is an hvr::Error naming the
+// file and the field, never a library exception, a crash or non-finite frame parameters.
+TEST(InterHand, DamagedAnnotationsAreErrorsNamingTheField) {
+  HandModel mano = test::makeSyntheticHand(4);
+  mano.hands_mean = Eigen::VectorXf::Zero(45);
+  std::ifstream f(std::string(HVR_SOURCE_DIR) + "/tests/fuzz/seeds/interhand/one_frame.txt");
+  std::stringstream ss;
+  ss << f.rdbuf();
+  const std::string text = ss.str();
+  std::vector<nlohmann::json> d;
+  for (size_t s = 0, e; s <= text.size(); s = e + 5) {
+    e = text.find("\n---\n", s);
+    d.push_back(nlohmann::json::parse(text.substr(s, e == std::string::npos ? std::string::npos : e - s)));
+    if (e == std::string::npos) break;
+  }
+  ASSERT_EQ(d.size(), 4u);
+  InterHandOptions o;
+  o.size = 64;
+  ASSERT_EQ(interHandFrames(o, mano, d[0], d[1], d[2], d[3], "seed").size(), 1u) << "the seed itself is one valid frame";
+  auto expectError = [&](std::vector<nlohmann::json> docs, const std::string& needle, const HandModel& m) {
+    try {
+      interHandFrames(o, m, docs[0], docs[1], docs[2], docs[3], "ann");
+      ADD_FAILURE() << "accepted; expected an error with '" << needle << "'";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();
+    }
+  };
+  auto damaged = d;
+  damaged[1]["0"].erase("camrot");
+  expectError(damaged, "camrot", mano);
+  damaged = d;
+  damaged[0]["annotations"][0]["bbox"] = "wide";
+  expectError(damaged, "type must be array", mano);
+  damaged = d;
+  damaged[1]["0"]["focal"]["400262"][0] = 1e39;  // finite in JSON, infinite as a float
+  expectError(damaged, "non-finite", mano);
+  damaged = d;
+  damaged[3]["0"]["1000"]["right"]["pose"] = std::vector<float>(12, 0.f);
+  expectError(damaged, "MANO pose has 12 values, expected 48", mano);
+  HandModel noMean = mano;
+  noMean.hands_mean.resize(0);
+  expectError(d, "hands_mean", noMean);
 }

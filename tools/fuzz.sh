@@ -15,7 +15,7 @@ CC=clang CXX=clang++ cmake -S . -B "$build" -DCMAKE_BUILD_TYPE=RelWithDebInfo -D
   -DHVR_SANITIZE=address,undefined >/dev/null
 shift || true
 targets=("$@")
-[ ${#targets[@]} -gt 0 ] || targets=(pickle zip safetensors npy json gltf image request)
+[ ${#targets[@]} -gt 0 ] || targets=(pickle zip safetensors npy json gltf image interhand request)
 cmake --build "$build" -j "$(nproc)" --target $(printf 'fuzz_%s ' "${targets[@]}")
 seeds="$build/seeds"
 mkdir -p "$seeds/zip" "$seeds/pickle" "$seeds/safetensors" "$seeds/npy" "$seeds/gltf" "$seeds/json" "$seeds/image" "$seeds/request"
