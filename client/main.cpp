@@ -830,6 +830,9 @@ int main(int argc, char** argv) {
     std::unique_ptr<tbb::global_control> gc;
     if (ra.threads > 0) gc = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(ra.threads));
     if (*render) checkRenderFlags(*render, ra);
+    for (auto [cmd, args] : {std::pair{seq, &sa}, {live, &la}})
+      if (*cmd && !args->camera.empty() && cmd->count("--size"))
+        hvr::fail("--size applies to automatic framing only (the --camera JSON sets the image size and pose)");
     if (*render && !ra.server.empty()) {
       if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
       return hvr::client::remoteRender(toRemote(ra));

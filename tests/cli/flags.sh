@@ -18,6 +18,7 @@ refused() {
 }
 echo '{"fx": 40, "fy": 40, "cx": 8, "cy": 8, "width": 16, "height": 16}' > "$t/cam.json"
 refused render --camera "$t/cam.json" --size 32 --out "$t/a.exr" -- "--size applies to automatic framing only"
+refused sequence --server 127.0.0.1:1 --avatar a --poses "$t/cam.json" --camera "$t/cam.json" --size 32 -- "--size applies to automatic framing only"
 refused render --server 127.0.0.1:1 --avatar a --png "$t/a.png" -- "--png does not apply with --server"
 refused render --server 127.0.0.1:1 --avatar a --threads 1 -- "--threads does not apply with --server"
 refused render --server 127.0.0.1:1 --avatar a --compression zip -- "--compression does not apply with --server"
