@@ -67,7 +67,6 @@ struct RenderArgs {
 };
 
 hvr::client::RemoteRender toRemote(const RenderArgs& a) {
-  if (a.interpStride) hvr::fail("--interp-stride applies to local renders only (a server uses each avatar's calibrated stride)");
   hvr::client::RemoteRender r;
   r.server = a.server;
   r.avatar = a.avatar;
@@ -308,12 +307,6 @@ int runNeuralRender(const RenderArgs& a) {
   return 0;
 }
 
-double psnrOf(const std::vector<float>& a, const std::vector<float>& b) {
-  double se = 0;
-  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
-  return 10.0 * std::log10(1.0 / std::max(se / double(std::max<size_t>(a.size(), 1)), 1e-20));
-}
-
 std::string cpuModel() {
   std::ifstream f("/proc/cpuinfo");
   std::string line;
@@ -447,7 +440,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
         m["stages"] = ms;
         if (mode == Sampling::Reference) refRgb = fr.rgb, refAlpha = fr.alpha;
         else if (refRgb.size() == fr.rgb.size()) {
-          const double pr = psnrOf(fr.rgb, refRgb), pa = psnrOf(fr.alpha, refAlpha);
+          const double pr = psnr(fr.rgb, refRgb), pa = psnr(fr.alpha, refAlpha);
           m["psnr_vs_reference"] = {{"rgb", pr}, {"alpha", pa}};
           if (!json) std::printf("  fast vs reference: rgb PSNR %.2f dB, alpha PSNR %.2f dB\n", pr, pa);
         }
@@ -571,11 +564,10 @@ int runInfo(const std::string& path) {
   return 0;
 }
 
-}  // namespace
+// Neural unless --mode mesh or a --hand asks for the mesh preview.
+bool isNeural(const RenderArgs& ra) { return ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty()); }
 
-bool endsWith(const std::string& s, const std::string& suffix) {
-  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
+constexpr const char* kSizeWithCamera = "--size applies to automatic framing only (the --camera JSON sets the image size and pose)";
 
 // No flag of `hvr render` is silently ignored: each given flag applies to the render asked for, or the
 // render is refused with the conflict named. The remote encoding follows --out's extension unless given.
@@ -586,7 +578,7 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
       if (given(f)) hvr::fail(f, " ", why);
   };
   const bool remote = !ra.server.empty();
-  const bool neural = ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty());
+  const bool neural = isNeural(ra);
   const std::vector<const char*> edits = {"--light-scale", "--albedo-shift", "--albedo-target", "--albedo-clamp", "--shadow-bones"};
   if (remote) {
     refuse({"--png", "--compression"}, "does not apply with --server (the server encodes: --encoding png|piz|zip|none|dwaa, or an --out ending in .png)");
@@ -595,14 +587,17 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
     refuse({"--reference-input", "--interp-stride"}, "does not apply with --server (local renders only)");
     if (!ra.appearance.empty())
       refuse(edits, "conflicts with --appearance (the appearance holds the edit; give one or the other)");
-    const bool png = endsWith(ra.out, ".png");
+    const bool png = ra.out.ends_with(".png");
     if (!given("--encoding")) ra.encoding = png ? "png" : "piz";
     else if ((ra.encoding == "png") != png)
       hvr::fail("--encoding ", ra.encoding, " conflicts with --out ", ra.out, " (", png ? "a .png name needs --encoding png" : "PNG bytes need an --out ending in .png", ")");
   } else {
     refuse({"--appearance", "--encoding", "--layers", "--half", "--deadline"}, "applies to remote renders only (give --server HOST:PORT)");
   }
-  if (!ra.camera.empty()) refuse({"--size", "--distance"}, "applies to automatic framing only (the --camera JSON sets the image size and pose)");
+  if (!ra.camera.empty()) {
+    if (given("--size")) hvr::fail(kSizeWithCamera);
+    refuse({"--distance"}, "applies to automatic framing only (the --camera JSON sets the image size and pose)");
+  }
   if (!ra.referenceInput.empty()) refuse({"--pose", "--camera", "--size", "--distance"}, "conflicts with --reference-input (it holds the pose and the camera)");
   if (neural) {
     refuse({"--hd-levels"}, "applies to --mode mesh (an avatar carries its own MANO-HD mesh)");
@@ -611,11 +606,6 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
     refuse(edits, "applies to --mode neural only");
   }
   if (ra.sampling != "fast") refuse({"--samples", "--interp-stride"}, "applies to --sampling fast only");
-}
-
-std::string parentDir(const std::string& path) {
-  const size_t slash = path.find_last_of('/');
-  return slash == std::string::npos ? std::string(".") : path.substr(0, slash);
 }
 
 // hvr avatars (local): the names hvr-server would serve from this folder, with what each file holds.
@@ -638,6 +628,8 @@ int listLocalAvatars(const std::string& dir) {
   }
   return 0;
 }
+
+}  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app{"hvr: CPU renderer for HandAvatar-style neural hand avatars"};
@@ -795,7 +787,7 @@ int main(int argc, char** argv) {
   evalCmd->add_option("--pred", evalPred, "folder of rendered frames (*.exr, *.png)")->required()->check(CLI::ExistingDirectory);
   evalCmd->add_option("--gt", evalGt, "folder of ground-truth images with the same stems (*.png, *.jpg, *.exr)")->required()->check(CLI::ExistingDirectory);
 
-  std::string avatarsServer, avatarsDir = parentDir(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+  std::string avatarsServer, avatarsDir = std::filesystem::path(hvr::defaultAsset(hvr::kDefaultAvatarRel)).parent_path().string();
   auto* avatarsCmd = app.add_subcommand("avatars", "list avatars: a folder's *.avatar.safetensors (default: the shipped ones) or a server's");
   avatarsCmd->add_option("--server", avatarsServer, "HOST:PORT: list what hvr-server serves (ListAvatars)");
   avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
@@ -832,7 +824,7 @@ int main(int argc, char** argv) {
     if (*render) checkRenderFlags(*render, ra);
     for (auto [cmd, args] : {std::pair{seq, &sa}, {live, &la}})
       if (*cmd && !args->camera.empty() && cmd->count("--size"))
-        hvr::fail("--size applies to automatic framing only (the --camera JSON sets the image size and pose)");
+        hvr::fail(kSizeWithCamera);
     if (*render && !ra.server.empty()) {
       if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
       return hvr::client::remoteRender(toRemote(ra));
@@ -863,10 +855,8 @@ int main(int argc, char** argv) {
       return hvr::client::runBatch(bo);
     }
     if (*render) {
-      // Neural unless --mode mesh or a --hand asks for the mesh preview; without --avatar / --hand the
-      // shipped default avatar / hand (locally; a server's avatar must be named).
-      const bool neural = ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty());
-      if (neural) {
+      // Without --avatar / --hand the shipped default avatar / hand (locally; a server's avatar must be named).
+      if (isNeural(ra)) {
         if (ra.avatar.empty() && ra.server.empty()) ra.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
         return runNeuralRender(ra);
       }

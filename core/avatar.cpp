@@ -1,6 +1,8 @@
 #include "core/avatar.h"
 
 #include <cmath>
+#include <filesystem>
+#include <string_view>
 #include <nlohmann/json.hpp>
 
 #include "core/error.h"
@@ -351,10 +353,9 @@ Avatar Avatar::load(const std::string& path) {
 }
 
 std::string avatarNameFromPath(const std::string& path) {
-  static const std::string kSuffix = ".avatar.safetensors";
-  const size_t slash = path.find_last_of('/');
-  const std::string file = slash == std::string::npos ? path : path.substr(slash + 1);
-  if (file.size() <= kSuffix.size() || file.compare(file.size() - kSuffix.size(), kSuffix.size(), kSuffix) != 0) return "";
+  constexpr std::string_view kSuffix = ".avatar.safetensors";
+  const std::string file = std::filesystem::path(path).filename().string();
+  if (file.size() <= kSuffix.size() || !file.ends_with(kSuffix)) return "";
   return file.substr(0, file.size() - kSuffix.size());
 }
 

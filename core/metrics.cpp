@@ -25,9 +25,14 @@ RgbImage quantize8(const RgbImage& img) {
 
 double psnr(const RgbImage& a, const RgbImage& b) {
   sameSize(a, b);
+  return psnr(a.rgb, b.rgb);
+}
+
+double psnr(const std::vector<float>& a, const std::vector<float>& b) {
+  if (a.size() != b.size()) fail("metrics: PSNR of ", a.size(), " against ", b.size(), " values");
   double se = 0;
-  for (size_t i = 0; i < a.rgb.size(); ++i) se += (double(a.rgb[i]) - b.rgb[i]) * (double(a.rgb[i]) - b.rgb[i]);
-  const double mse = se / double(std::max<size_t>(a.rgb.size(), 1));
+  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
+  const double mse = se / double(std::max<size_t>(a.size(), 1));
   return mse <= 1e-10 ? 100.0 : 20.0 * std::log10(1.0 / std::sqrt(mse));
 }
 

@@ -15,6 +15,8 @@ struct RgbImage {
 
 RgbImage quantize8(const RgbImage& img);
 double psnr(const RgbImage& a, const RgbImage& b);  // capped at 100 dB for identical images
+// The same on two float buffers of equal length, without quantisation (fast vs reference renders).
+double psnr(const std::vector<float>& a, const std::vector<float>& b);
 double ssim(const RgbImage& a, const RgbImage& b);
 
 // Reads R,G,B of an EXR, or an 8-bit PNG/JPEG (via OpenImageIO); alpha-free.

@@ -13,12 +13,12 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
-#include <cstdlib>
 #include <memory>
 #include <mutex>
 
 #include "core/embree_mesh.h"
 #include "core/error.h"
+#include "core/metrics.h"
 #include "core/mesh_render.h"
 #include "core/proxy_shell.h"
 #include "kernels/composite.h"
@@ -531,25 +531,17 @@ class TileMarch {
   // running maximum - is what full evaluation gives unless a soft occupancy peaks between the two (a
   // linear interpolant never exceeds its ends). Otherwise the samples between are evaluated first (the
   // back-fill) and the anchor waits in the stash.
-  bool anchor(RayState& r, int idx, float alpha, const float* so, const float* xj, float t) {
+  void anchor(RayState& r, int idx, float alpha, const float* so, const float* xj, float t) {
     r.anchorIdx = -1;
     if (std::abs(alpha - r.lastAlpha) > p_.fastInterpAlpha) {
-      r.triggered = r.stash = true;
-      r.stashIdx = idx;
-      r.stashAlpha = alpha;
-      r.stashT = t;
-      std::copy(xj, xj + 3, r.stashX);
-      std::copy(so, so + 16, r.stashSoft);
-      r.backFrom = r.lastIdx + 1;
-      r.backTo = idx;
-      return true;
+      stashForBackFill(r, idx, alpha, so, xj, t, r.lastIdx + 1);
+      return;
     }
-    const int l = r.lastIdx;
+    // (compose() below is the first to overwrite r.last*.)
+    const int l = r.lastIdx, e0 = r.lastEntry;
     const float a0 = r.lastAlpha;
-    float s0[16], sm[16];
-    std::copy(r.lastSoft, r.lastSoft + 16, s0);
-    const int e0 = r.lastEntry;
-    float carry = 0;
+    const float* s0 = r.lastSoft;
+    float sm[16], carry = 0;
     for (int m = l + 1; m < idx; ++m) {
       const float lam = float(m - l) / float(idx - l);
       for (int k = 0; k < 16; ++k) sm[k] = s0[k] + lam * (so[k] - s0[k]);
@@ -564,11 +556,25 @@ class TileMarch {
         // Ends between the two: the anchor's share to the last shading, then the usual closing.
         if (r.lastShaded >= 0) out_[size_t(r.lastShaded)].w += carry;
         terminate(r);
-        return true;
+        return;
       }
     }
     compose(r, alpha, so, xj, t, idx, carry);
-    return true;
+  }
+
+  // A sample that waits (the stash) until the ray's skipped samples from backFrom up to it have been
+  // evaluated next round (the back-fill): the coarse phase's trigger, or an anchor whose interval the
+  // field changes too much in. Later samples of this round for the ray are discarded.
+  void stashForBackFill(RayState& r, int idx, float alpha, const float* so, const float* xj, float t, int backFrom) {
+    r.triggered = r.stash = true;
+    r.stashIdx = idx;
+    r.stashAlpha = alpha;
+    r.stashT = t;
+    std::copy(xj, xj + 3, r.stashX);
+    std::copy(so, so + 16, r.stashSoft);
+    r.backFrom = backFrom;
+    r.backTo = idx;
+    r.cur = idx + 1;
   }
 
   // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and the
@@ -585,19 +591,15 @@ class TileMarch {
       const float alpha = S_.occ[size_t(j)];
       const float* so = &S_.soft[size_t(16 * j)];
       const float* xj = &S_.x[size_t(3 * j)];
-      if (idx == r.anchorIdx && anchor(r, idx, alpha, so, xj, S_.sampleT[size_t(j)])) continue;
+      if (idx == r.anchorIdx) {
+        anchor(r, idx, alpha, so, xj, S_.sampleT[size_t(j)]);
+        continue;
+      }
       if (r.coarse) {
         if (alpha > p_.coarseTrigger) {
           r.coarse = false;
-          r.triggered = r.stash = true;
-          r.stashIdx = idx;
-          r.stashAlpha = alpha;
-          r.stashT = S_.sampleT[size_t(j)];
-          std::copy(xj, xj + 3, r.stashX);
-          std::copy(so, so + 16, r.stashSoft);
-          r.backFrom = r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0;
-          r.backTo = idx;
-          r.cur = idx + 1;  // the coarse samples taken beyond it this round are discarded
+          // (the coarse samples taken beyond it this round are discarded)
+          stashForBackFill(r, idx, alpha, so, xj, S_.sampleT[size_t(j)], r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0);
           continue;
         }
         r.lastCoarse = idx;
@@ -800,15 +802,6 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   return fr;
 }
 
-namespace {
-double psnrOf(const std::vector<float>& a, const std::vector<float>& b) {
-  double se = 0;
-  for (size_t i = 0; i < a.size(); ++i) se += double(a[i] - b[i]) * double(a[i] - b[i]);
-  const double mse = se / double(std::max<size_t>(1, a.size()));
-  return mse <= 1e-10 ? 100.0 : std::min(100.0, 10.0 * std::log10(1.0 / mse));
-}
-}  // namespace
-
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
                                          const std::function<void(int, int)>& progress) {
   if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
@@ -836,8 +829,8 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     for (int s = 1; s <= maxStride; ++s) {
       p.fastInterpStride = s;
       const NeuralFrame fast = renderNeural(a, fs, p);
-      worstRgb[size_t(s)] = std::min(worstRgb[size_t(s)], psnrOf(fast.rgb, ref.rgb));
-      worstAlpha[size_t(s)] = std::min(worstAlpha[size_t(s)], psnrOf(fast.alpha, ref.alpha));
+      worstRgb[size_t(s)] = std::min(worstRgb[size_t(s)], psnr(fast.rgb, ref.rgb));
+      worstAlpha[size_t(s)] = std::min(worstAlpha[size_t(s)], psnr(fast.alpha, ref.alpha));
       samples[s] += fast.stats.samples;
       if (progress) progress(++done, total);
     }
