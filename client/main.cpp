@@ -57,6 +57,7 @@ struct RenderArgs {
   std::string sampling = "fast", referenceInput, albedoShift, albedoTarget, shadowBones;
   int fastSamples = 64;
   int interpStride = 0;  // 0 = the avatar's calibrated stride
+  float pixelTolerance = -1.f;  // -1 = the avatar's calibrated image-space tolerance, 0 = off
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
   // remote
@@ -201,6 +202,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   p.sampling = a.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
   p.fastSamples = a.fastSamples;
   p.fastInterpStride = a.interpStride;
+  p.fastPixelTolerance = a.pixelTolerance;
   if (!parsePrecision(a.precision, &p.precision)) fail("--precision is '", a.precision, "', expected f32, bf16 or auto");
   p.perBoneOccupancy = a.boneOccupancy;
   p.edit.lightScale = a.lightScale;
@@ -299,11 +301,11 @@ int runNeuralRender(const RenderArgs& a) {
   writeOutputs(a, img);
   const auto& st = fr.stats;
   std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall (%s%s); "
-              "%lld valid rays, %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
+              "%lld valid rays (%lld interpolated), %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
               av.cfg.name.c_str(), req.params.cam.width, req.params.cam.height, a.sampling.c_str(), a.out.c_str(), a.png.empty() ? "" : ", ",
               a.png.c_str(), tLoad, tFrame, st.wallMs, st.gemm.c_str(),
               req.params.sampling == Sampling::Fast ? (av.cfg.shell.valid ? ", calibrated shell" : ", bone-box intervals: run hvr calibrate") : "",
-              (long long)st.validRays, (long long)st.samples, (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
+              (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
   return 0;
 }
 
@@ -425,9 +427,10 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
         raysNow = st.validRays;
         const char* mname = mode == Sampling::Reference ? "reference" : "fast";
         if (!json)
-          std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays, %lld samples, %lld pair evals, %lld shaded\n", mname, st.gemm.c_str(), st.wallMs,
-                      (long long)st.validRays, (long long)st.samples, (long long)st.pairEvals, (long long)st.shaded);
-        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"valid_rays", st.validRays}, {"samples", st.samples},
+          std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays (%lld interpolated), %lld samples, %lld pair evals, %lld shaded\n", mname,
+                      st.gemm.c_str(), st.wallMs, (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.pairEvals,
+                      (long long)st.shaded);
+        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"samples", st.samples},
                          {"pair_evals", st.pairEvals}, {"shaded", st.shaded}};
         nlohmann::json ms;
         stages = &ms;
@@ -489,6 +492,7 @@ int runCalibrate(const CalibrateArgs& c) {
     });
     bar.reset();
     m.interpStride = ic.stride;
+    m.pixelTolerance = ic.pixelTolerance;
     m.how += "; " + ic.how;
     av.setShell(m);
   }
@@ -498,8 +502,9 @@ int runCalibrate(const CalibrateArgs& c) {
                                   "pinky3",     "ring1",  "ring2",  "ring3",  "thumb1",  "thumb2",  "thumb3",  "wrist cap"};
   std::printf("hvr calibrate: %s -> %s (%.1f s)\n  shell outside the proxy, largest per region (mm):", c.avatar.c_str(), out.c_str(), msSince(t0) / 1000);
   for (int r = 0; r < 17; ++r) std::printf("%s %s %.1f", r ? "," : "", names[r], 100.f * m.outside[size_t(r)]);
-  std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  dense-phase interpolation stride %d\n  %s\n",
-              100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.how.c_str());
+  std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  dense-phase interpolation stride %d\n"
+              "  image-space pixel tolerance %g%s\n  %s\n",
+              100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.pixelTolerance, m.pixelTolerance > 0 ? "" : " (off)", m.how.c_str());
   return 0;
 }
 
@@ -549,9 +554,10 @@ int runInfo(const std::string& path) {
     if (a.cfg.shell.valid) {
       float lo = 1e9f, hi = 0;
       for (float v : a.cfg.shell.outside) lo = std::min(lo, v), hi = std::max(hi, v);
-      std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm, interpolation stride %d%s\n",
+      std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm, interpolation stride %d%s, "
+                  "pixel tolerance %g%s\n",
                   100 * lo, 100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside, a.cfg.shell.interpStride,
-                  a.cfg.shell.interpStride > 1 ? "" : " (off)");
+                  a.cfg.shell.interpStride > 1 ? "" : " (off)", a.cfg.shell.pixelTolerance, a.cfg.shell.pixelTolerance > 0 ? "" : " (off)");
     } else {
       std::printf("  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box intervals\n");
     }
@@ -584,7 +590,7 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
     refuse({"--png", "--compression"}, "does not apply with --server (the server encodes: --encoding png|piz|zip|none|dwaa, or an --out ending in .png)");
     refuse({"--threads"}, "does not apply with --server (the server's threads render)");
     refuse({"--mode", "--hand", "--hd-levels"}, "does not apply with --server (servers render neural avatars)");
-    refuse({"--reference-input", "--interp-stride"}, "does not apply with --server (local renders only)");
+    refuse({"--reference-input", "--interp-stride", "--pixel-tolerance"}, "does not apply with --server (local renders only)");
     if (!ra.appearance.empty())
       refuse(edits, "conflicts with --appearance (the appearance holds the edit; give one or the other)");
     const bool png = ra.out.ends_with(".png");
@@ -602,10 +608,10 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
   if (neural) {
     refuse({"--hd-levels"}, "applies to --mode mesh (an avatar carries its own MANO-HD mesh)");
   } else {
-    refuse({"--sampling", "--samples", "--interp-stride", "--precision", "--bone-occupancy", "--reference-input"}, "applies to --mode neural only");
+    refuse({"--sampling", "--samples", "--interp-stride", "--pixel-tolerance", "--precision", "--bone-occupancy", "--reference-input"}, "applies to --mode neural only");
     refuse(edits, "applies to --mode neural only");
   }
-  if (ra.sampling != "fast") refuse({"--samples", "--interp-stride"}, "applies to --sampling fast only");
+  if (ra.sampling != "fast") refuse({"--samples", "--interp-stride", "--pixel-tolerance"}, "applies to --sampling fast only");
 }
 
 // hvr avatars (local): the names hvr-server would serve from this folder, with what each file holds.
@@ -646,6 +652,8 @@ int main(int argc, char** argv) {
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
   render->add_option("--interp-stride", ra.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
       ->check(CLI::Range(0, 8));
+  render->add_option("--pixel-tolerance", ra.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1.f));
   render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
   render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
   render->add_option("--albedo-shift", ra.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
@@ -694,6 +702,8 @@ int main(int argc, char** argv) {
   bench->add_option("--samples", ba.fastSamples, "fast-mode samples per ray")->check(CLI::Range(2, 1024));
   bench->add_option("--interp-stride", ba.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
       ->check(CLI::Range(0, 8));
+  bench->add_option("--pixel-tolerance", ba.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1.f));
   bench->add_option("--precision", ba.precision, "fast-mode GEMM precision: f32, bf16 or auto");
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");

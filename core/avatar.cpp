@@ -210,6 +210,12 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
             fail(what, ": metadata 'shell_margins.interp_stride' is ", v.dump().substr(0, 40), ", expected an integer in [1, 8]");
           m.interpStride = v.get<int>();
         }
+        if (j.contains("pixel_tolerance")) {
+          const auto& v = j["pixel_tolerance"];
+          if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= 1))
+            fail(what, ": metadata 'shell_margins.pixel_tolerance' is ", v.dump().substr(0, 40), ", expected a number in [0, 1]");
+          m.pixelTolerance = v.get<float>();
+        }
       }
       m.valid = true;
     }
@@ -374,6 +380,7 @@ void Avatar::setShell(const ShellMargins& m) {
   j["opaque_fraction"] = m.opaqueFraction;
   j["how"] = m.how;
   j["interp_stride"] = m.interpStride;
+  j["pixel_tolerance"] = std::round(double(m.pixelTolerance) * 1e6) / 1e6;  // 0.1, not 0.10000000149
   source.metadata["shell_margins"] = j.dump();
   source.tensors["hvr.shell_outside_dm"] = Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
 }

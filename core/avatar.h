@@ -24,6 +24,7 @@ struct ShellMargins {
   float opaqueFraction = 0;         // fraction of probed vertices where it did before leaving the proxy
   std::string how;                  // how they were found (poses, points, thresholds)
   int interpStride = 1;             // fast sampling's dense-phase interpolation stride (calibrateInterpolation)
+  float pixelTolerance = 0;         // fast sampling's image-space interpolation tolerance (the same; 0 = off)
 };
 
 // Largest value per region (0..15 dominant bone, 16 wrist cap) of a per-vertex array.

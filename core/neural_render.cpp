@@ -128,9 +128,35 @@ bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, floa
   return true;
 }
 
-// Camera-space normals of the sealed posed proxy (Embree, one ray per pixel with alpha > 0; 0 elsewhere).
-std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, const Vec3f& Th, const std::vector<float>& alpha) {
-  const int W = cam.width;
+// The sealed posed proxy (MANO-HD mesh) seen through one pixel: the first hit's ray parameter (+inf on
+// a miss) and its camera-space normal facing the camera.
+struct ProxyHit {
+  float t = std::numeric_limits<float>::infinity();
+  float n[3] = {0, 0, 0};
+};
+ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, const Vec3f& origin, const Vec3f& Th, int pixel) {
+  RTCIntersectContext ctx;
+  rtcInitIntersectContext(&ctx);
+  const int u = pixel % cam.width, v = pixel / cam.width;
+  const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
+  const Vec3f o = origin - Th;
+  RTCRayHit rh = makeRayHit(o, d, 0.f);
+  rtcIntersect1(scene, &ctx, &rh);
+  ProxyHit h;
+  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return h;
+  h.t = rh.ray.tfar;
+  Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
+  n.normalize();
+  if (n.dot(d) > 0) n = -n;
+  const Vec3f nc = cam.R * n;
+  for (int c = 0; c < 3; ++c) h.n[c] = nc[c];
+  return h;
+}
+
+// Camera-space normals of the sealed posed proxy (Embree, one ray per pixel with alpha > 0; 0 elsewhere);
+// pixels whose hit was traced already (image-space interpolation) reuse it.
+std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, const Vec3f& Th, const std::vector<float>& alpha,
+                                const std::vector<ProxyHit>& traced, const std::vector<uint8_t>& tracedDone) {
   const size_t np = alpha.size();
   const Mat3f Kinv = cam.K.inverse();
   const Vec3f origin = -cam.R.transpose() * cam.T;
@@ -138,24 +164,19 @@ std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, c
   const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
   const RTCScene scene = mesh->scene();
   tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
-    RTCIntersectContext ctx;
-    rtcInitIntersectContext(&ctx);
     for (size_t i = r.begin(); i < r.end(); ++i) {
       if (alpha[i] <= 0) continue;
-      const int u = int(i % size_t(W)), v = int(i / size_t(W));
-      const Vec3f d = cam.R.transpose() * (Kinv * Vec3f(float(u), float(v), 1.f));
-      const Vec3f o = origin - Th;
-      RTCRayHit rh = makeRayHit(o, d, 0.f);
-      rtcIntersect1(scene, &ctx, &rh);
-      if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
-      Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
-      n.normalize();
-      if (n.dot(d) > 0) n = -n;
-      const Vec3f nc = cam.R * n;
-      for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = nc[c];
+      const ProxyHit h = !tracedDone.empty() && tracedDone[i] ? traced[i] : traceProxy(scene, cam, Kinv, origin, Th, int(i));
+      for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = h.n[c];
     }
   });
   return nrm;
+}
+
+std::string formatG(float v) {
+  char b[32];
+  std::snprintf(b, sizeof b, "%g", double(v));
+  return b;
 }
 
 // The film: per-pixel buffers -> EXR layers (RGBA, albedo, illumination, depth, normals, optional
@@ -282,6 +303,9 @@ void validate(const Avatar& a, const NeuralRenderParams& p) {
       fail("render: ray_box[", i, "] must be finite within ", kMaxTranslationM, " m");
   }
   if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024)) fail("render: fast samples ", p.fastSamples, " outside 2..1024");
+  if (!(p.fastPixelTolerance >= -1 && p.fastPixelTolerance <= 1)) fail("render: pixel tolerance ", p.fastPixelTolerance, " outside [0, 1] (-1 = the avatar's)");
+  if (!(p.fastPixelDepth >= 0 && p.fastPixelDepth <= 1)) fail("render: pixel depth tolerance ", p.fastPixelDepth, " m outside [0, 1]");
+  if (p.fastPixelLevels < 0 || p.fastPixelLevels > 4) fail("render: pixel interpolation levels ", p.fastPixelLevels, " outside 0..4");
   if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale)) fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
 }
 
@@ -298,6 +322,9 @@ struct FrameSetup {
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
   int interpStride = 1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
+  bool pixelInterp = false;  // fast mode's image-space interpolation (off with training records)
+  int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
+  float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
     const AvatarConfig& cfg = a.cfg;
     W = p.cam.width;
@@ -325,6 +352,9 @@ struct FrameSetup {
     termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
     closeRays = p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
     if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = proxyShellScene(fs, cfg.shell);
+    pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance : shell ? cfg.shell.pixelTolerance : 0.f;
+    pixelInterp = p.sampling == Sampling::Fast && !p.samples && pixelTolerance > 0 && p.fastPixelLevels > 0;
+    if (pixelInterp) pixelTop = 1 << std::min(p.fastPixelLevels, 4);
     if (p.sampling == Sampling::Fast && !p.samples)
       interpStride = p.fastInterpStride > 0 ? p.fastInterpStride : shell ? std::max(1, cfg.shell.interpStride) : 1;
   }
@@ -333,6 +363,14 @@ struct FrameSetup {
 // What the tiles write per pixel.
 struct FrameBuffers {
   std::vector<std::vector<Shaded>> tileShaded;
+  // Image-space interpolation: per tile the rays not yet marched; per pixel the shaded sums the
+  // decisions compare (7: sum w a s (3), w a (3), w s) and 1 where the pixel is interpolated.
+  std::vector<std::vector<RayState>> waiting;
+  std::vector<float> sums;
+  std::vector<uint8_t> resolved, interpolated, hasRay;
+  std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (after the first pass)
+  std::vector<float> chord;         // each ray's length inside the shell (its sample intervals)
+  std::vector<uint8_t> proxyDone;
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -342,7 +380,19 @@ struct FrameBuffers {
         alpha(size_t(f.W) * f.H, 0.f),
         depth(size_t(f.W) * f.H, std::numeric_limits<float>::infinity()),  // background: Z = +inf (OpenEXR)
         boneOcc(f.p.perBoneOccupancy ? size_t(f.W) * f.H * 16 : 0, 0.f),
-        mask(size_t(f.W) * f.H, 0) {}
+        mask(size_t(f.W) * f.H, 0) {
+    if (f.pixelInterp) {
+      const size_t np = size_t(f.W) * f.H;
+      waiting.resize(size_t(f.nTiles));
+      sums.assign(7 * np, 0.f);
+      resolved.assign(np, 0);
+      interpolated.assign(np, 0);
+      hasRay.assign(np, 0);
+      chord.assign(np, 0.f);
+      proxy.resize(np);
+      proxyDone.assign(np, 0);
+    }
+  }
 };
 
 // Stage 1: the tile's rays and their sample intervals. Rays outside every bound are background (mask
@@ -655,6 +705,161 @@ class TileMarch {
   const int wave_, stride_, interp_;
 };
 
+// A marched ray's pixel outputs.
+void writeRays(const FrameSetup& f, const std::vector<RayState>& rays, FrameBuffers& buf) {
+  for (const RayState& r : rays) {
+    buf.alpha[size_t(r.pixel)] = r.acc.A;
+    buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / f.a.cfg.scale : std::numeric_limits<float>::infinity();
+    if (f.p.perBoneOccupancy)
+      for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
+  }
+}
+
+// Image-space interpolation. A pixel's step is the largest power of two (at most FrameSetup::pixelTop)
+// dividing both its coordinates; the pixels of the top step (the lattice) are marched first, then each
+// finer step's pixels between them, each from 2 (same row or column) or 4 (diagonal) neighbours one step
+// away - already marched or interpolated - or marched itself where they disagree.
+int pixelStep(const FrameSetup& f, int pixel) {
+  const int u = pixel % f.W, v = pixel / f.W;
+  int h = f.pixelTop;
+  while (h > 1 && ((u | v) & (h - 1))) h >>= 1;
+  return h;
+}
+
+// The tile's rays of this step stay in rays; the finer ones wait.
+void takeStep(const FrameSetup& f, int step, std::vector<RayState>& rays, std::vector<RayState>& waiting) {
+  size_t n = 0;
+  for (RayState& r : rays)
+    if (pixelStep(f, r.pixel) >= step) rays[n++] = r;
+    else waiting.push_back(r);
+  rays.resize(n);
+}
+
+// A marched ray's shaded sums (the decisions' inputs; the film sums its samples itself).
+void sumShaded(const std::vector<Shaded>& out, size_t from, FrameBuffers& buf) {
+  for (size_t i = from; i < out.size(); ++i) {
+    const Shaded& x = out[i];
+    float* s = &buf.sums[7 * size_t(x.pixel)];
+    for (int c = 0; c < 3; ++c) {
+      s[c] += x.w * (x.a[c] * x.s);
+      s[3 + c] += x.w * x.a[c];
+    }
+    s[6] += x.w * x.s;
+  }
+}
+
+// The neighbours a pixel of `step` is interpolated from (outside the image: none, returns 0).
+int pixelNeighbours(const FrameSetup& f, int pixel, int step, int nb[4]) {
+  const int u = pixel % f.W, v = pixel / f.W;
+  const bool ou = (u / step) & 1, ov = (v / step) & 1;
+  int k = 0;
+  auto add = [&](int x, int y) {
+    if (x < 0 || y < 0 || x >= f.W || y >= f.H) return false;
+    nb[k++] = y * f.W + x;
+    return true;
+  };
+  bool ok;
+  if (ou && ov) ok = add(u - step, v - step) && add(u + step, v - step) && add(u - step, v + step) && add(u + step, v + step);
+  else if (ou) ok = add(u - step, v) && add(u + step, v);
+  else ok = add(u, v - step) && add(u, v + step);
+  return ok ? k : 0;
+}
+
+// One step's waiting rays of a tile: interpolated where their neighbours all hit and agree within
+// fastPixelTolerance (alpha, premultiplied colour, albedo, illumination) and fastPixelDepth (depth);
+// the rest go into *march. Returns the pixels interpolated.
+int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& waiting, FrameBuffers& buf, std::vector<RayState>* march) {
+  const float tol = f.pixelTolerance / float(step), dtol = f.p.fastPixelDepth;
+  int64_t n = 0;
+  size_t keep = 0;
+  for (RayState& r : waiting) {
+    if (pixelStep(f, r.pixel) != step) {
+      waiting[keep++] = r;
+      continue;
+    }
+    int nb[4];
+    const int k = pixelNeighbours(f, r.pixel, step, nb);
+    bool ok = k > 0;
+    for (int j = 0; j < k && ok; ++j) ok = buf.resolved[size_t(nb[j])] && buf.alpha[size_t(nb[j])] > 0;
+    if (ok) {
+      float lo[9], hi[9];
+      for (int j = 0; j < k; ++j) {
+        const size_t q = size_t(nb[j]);
+        float val[9];
+        std::copy(&buf.sums[7 * q], &buf.sums[7 * q] + 7, val);
+        val[7] = buf.alpha[q];
+        val[8] = buf.depth[q];
+        for (int c = 0; c < 9; ++c) {
+          lo[c] = j ? std::min(lo[c], val[c]) : val[c];
+          hi[c] = j ? std::max(hi[c], val[c]) : val[c];
+        }
+      }
+      for (int c = 0; c < 8 && ok; ++c) ok = hi[c] - lo[c] <= tol;
+      ok = ok && hi[8] - lo[8] <= dtol;
+      // The proxy through this pixel where its neighbours' proxy depths put it (a gap between fingers,
+      // a fingertip or a fold narrower than the step shows here, not in the neighbours' colours).
+      // Where none of them sees the proxy (the field's fringe around it), this pixel must not either.
+      float tMean = 0;
+      for (int j = 0; j < k; ++j) tMean += buf.proxy[size_t(nb[j])].t / float(k);
+      const float tp = buf.proxy[size_t(r.pixel)].t;
+      bool miss = true;
+      for (int j = 0; j < k; ++j) miss = miss && std::isinf(buf.proxy[size_t(nb[j])].t);
+      ok = ok && (miss ? std::isinf(tp) : std::isfinite(tMean) && std::abs(tp - tMean) <= dtol * f.a.cfg.scale);
+      // And its ray's length inside the shell (a grazing chord through the field's fringe).
+      float cMean = 0;
+      for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
+      ok = ok && std::abs(buf.chord[size_t(r.pixel)] - cMean) <= dtol * f.a.cfg.scale;
+    }
+    if (!ok) {
+      march->push_back(r);
+      continue;
+    }
+    ++n;
+    const size_t px = size_t(r.pixel);
+    const float share = 1.f / float(k);
+    float A = 0, wt = 0;
+    for (int j = 0; j < k; ++j) {
+      const size_t q = size_t(nb[j]);
+      for (int c = 0; c < 7; ++c) buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
+      A += share * buf.alpha[q];
+      wt += share * buf.alpha[q] * buf.depth[q];
+      if (f.p.perBoneOccupancy)
+        for (int b = 0; b < 16; ++b) buf.boneOcc[px * 16 + size_t(b)] += share * buf.boneOcc[q * 16 + size_t(b)];
+    }
+    buf.alpha[px] = A;
+    buf.depth[px] = wt / A;
+    buf.resolved[px] = buf.interpolated[px] = 1;
+  }
+  waiting.resize(keep);
+  return n;
+}
+
+// The film's last step for interpolated pixels: each is the mean of its neighbours' final values,
+// coarse steps first (their neighbours are final by then).
+void developInterpolated(const FrameSetup& f, const FrameBuffers& b, NeuralFrame& fr) {
+  for (int step = f.pixelTop / 2; step >= 1; step /= 2)
+    for (int px = 0; px < f.W * f.H; ++px) {
+      if (!b.interpolated[size_t(px)] || pixelStep(f, px) != step) continue;
+      int nb[4];
+      const int k = pixelNeighbours(f, px, step, nb);
+      const float share = 1.f / float(k);
+      float rgb[3] = {}, alb[3] = {}, ill = 0;
+      for (int j = 0; j < k; ++j) {
+        const size_t q = size_t(nb[j]);
+        for (int c = 0; c < 3; ++c) {
+          rgb[c] += share * fr.rgb[3 * q + size_t(c)];
+          alb[c] += share * fr.albedo[3 * q + size_t(c)];
+        }
+        ill += share * fr.illum[q];
+      }
+      for (int c = 0; c < 3; ++c) {
+        fr.rgb[3 * size_t(px) + size_t(c)] = rgb[c];
+        fr.albedo[3 * size_t(px) + size_t(c)] = alb[c];
+      }
+      fr.illum[size_t(px)] = ill;
+    }
+}
+
 // Stage 6, the film: the albedo edit's shift, the per-pixel sums of the shaded samples (light scale on
 // the sums, so the illumination layer and the foreground colour scale by exactly lambda), the
 // background, the proxy normals and the EXR layers.
@@ -662,8 +867,9 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   const NeuralRenderParams& p = f.p;
   NeuralRenderStats& st = fr.stats;
   auto t0 = Clock::now();
-  double sumA = 0;
-  for (float v : b.alpha) sumA += v;
+  double sumA = 0;  // over the marched pixels (the interpolated ones have no shaded samples of their own)
+  for (size_t i = 0; i < b.alpha.size(); ++i)
+    if (!f.pixelInterp || !b.interpolated[i]) sumA += b.alpha[i];
   auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {
     Eigen::Vector3d s = Eigen::Vector3d::Zero();
     for (auto& ts : b.tileShaded)
@@ -689,6 +895,7 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   fr.illum.assign(np, 0.f);
   fr.alpha = b.alpha;
   fr.rayMask = b.mask;
+  fr.interpolated = b.interpolated;
   const float lam = p.edit.lightScale;
   for (auto& ts : b.tileShaded)
     for (const Shaded& x : ts) {
@@ -708,17 +915,19 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
       fr.albedo[3 * i + size_t(c)] += (1.f - b.alpha[i]) * p.background[c];
     }
   }
+  if (f.pixelInterp) developInterpolated(f, b, fr);
   st.composite.ms += msSince(t0);
   // Normals from the proxy (the sealed posed MANO-HD mesh), then the film.
   t0 = Clock::now();
-  const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha);
+  const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha, b.proxy, b.proxyDone);
   st.composite.ms += msSince(t0);
   writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
   Image& img = fr.image;
   img.attributes["gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
   img.attributes["sampling"] = p.sampling != Sampling::Fast ? "reference"
                                : !f.shell                   ? "fast (bone-box intervals)"
-                               : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) + ")";
+                               : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) + ", pixel tolerance " +
+                                     (f.pixelInterp ? formatG(f.pixelTolerance) : std::string("off")) + ")";
 }
 
 }  // namespace
@@ -745,6 +954,9 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   std::atomic<bool> cancelled{false};
   std::mutex progressMu;
   int tilesDone = 0;
+  int levels = 1;
+  for (int h = f.pixelTop; h > 1; h /= 2) ++levels;
+  const int totalSteps = levels * f.nTiles;
   const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
   tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
@@ -760,19 +972,66 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       setupRays(f, tile, rays, buf.mask);
       S.st.rays.ms += msSince(t0);
       S.st.validRays += int64_t(rays.size());
-      TileMarch(f, S, rays, buf.tileShaded[size_t(tile)], p.samples ? &buf.tileRecords[size_t(tile)] : nullptr).run();
-      for (const RayState& r : rays) {
-        buf.alpha[size_t(r.pixel)] = r.acc.A;
-        buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / a.cfg.scale : std::numeric_limits<float>::infinity();
-        if (p.perBoneOccupancy)
-          for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
+      if (f.pixelInterp) {
+        for (const RayState& r : rays) {
+          buf.hasRay[size_t(r.pixel)] = 1;
+          float len = 0;
+          for (int k = 0; k < r.nIv; ++k) len += r.iv1[k] - r.iv0[k];
+          buf.chord[size_t(r.pixel)] = len;
+        }
+        takeStep(f, f.pixelTop, rays, buf.waiting[size_t(tile)]);
+      }
+      std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
+      TileMarch(f, S, rays, out, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr).run();
+      writeRays(f, rays, buf);
+      if (f.pixelInterp) {
+        sumShaded(out, 0, buf);
+        for (const RayState& r : rays) buf.resolved[size_t(r.pixel)] = 1;
       }
       if (p.progress) {
         const std::lock_guard<std::mutex> lock(progressMu);
-        p.progress(++tilesDone, f.nTiles);
+        p.progress(++tilesDone, totalSteps);
       }
     }
   });
+  // Image-space interpolation: the proxy through every pixel with a ray (the decisions compare its
+  // depth; the film reuses its normals), then the finer steps, one pass over the tiles each.
+  if (f.pixelInterp && !cancelled) {
+    sceneBuild.wait();
+    const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
+    const RTCScene scene = mesh->scene();
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, buf.hasRay.size(), 1024), [&](const tbb::blocked_range<size_t>& r) {
+      for (size_t i = r.begin(); i < r.end(); ++i)
+        if (buf.hasRay[i]) {
+          buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
+          buf.proxyDone[i] = 1;
+        }
+    });
+  }
+  for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !cancelled && !(p.cancelled && p.cancelled()); step /= 2)
+    tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
+      ThreadScratch& S = scratch.local();
+      const kern::GemmScope gemmScope(gemmCfg);
+      for (int tile = range.begin(); tile < range.end(); ++tile) {
+        if (cancelled.load(std::memory_order_relaxed)) return;
+        if (p.cancelled && p.cancelled()) {
+          cancelled = true;
+          return;
+        }
+        std::vector<RayState> rays;
+        S.st.interpolatedPixels += interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays);
+        std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
+        const size_t from = out.size();
+        TileMarch(f, S, rays, out, nullptr).run();
+        writeRays(f, rays, buf);
+        sumShaded(out, from, buf);
+        for (const RayState& r : rays) buf.resolved[size_t(r.pixel)] = 1;
+        if (p.progress) {
+          const std::lock_guard<std::mutex> lock(progressMu);
+          p.progress(++tilesDone, totalSteps);
+        }
+      }
+    });
 
   NeuralFrame fr;
   NeuralRenderStats& st = fr.stats;
@@ -788,6 +1047,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     st.inBox += s.st.inBox;
     st.pairEvals += s.st.pairEvals;
     st.shaded += s.st.shaded;
+    st.interpolatedPixels += s.st.interpolatedPixels;
   }
   if (cancelled || (p.cancelled && p.cancelled())) {
     st.cancelled = true;
@@ -803,15 +1063,21 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
 }
 
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
-                                         const std::function<void(int, int)>& progress) {
+                                         const std::function<void(int, int)>& progress, double pixelGateDb) {
   if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
   maxStride = std::clamp(maxStride, 1, 8);
   poses = std::clamp(poses, 1, 64);
+  static constexpr float kTolerances[] = {0.025f, 0.05f, 0.1f, 0.2f};
+  constexpr int nTol = int(std::size(kTolerances));
   const auto keys = priorKeyPoses();
   std::vector<double> worstRgb(size_t(maxStride + 1), 1e9), worstAlpha(size_t(maxStride + 1), 1e9);
-  int64_t samples[9] = {};
-  const int total = poses * (maxStride + 1);
+  std::vector<double> tolRgb(nTol, 1e9), tolAlpha(nTol, 1e9);
+  int64_t samples[9] = {}, tolSamples[nTol] = {};
+  const int total = poses * (maxStride + 1 + nTol);
   int done = 0;
+  std::vector<FrameState> states;
+  std::vector<NeuralRenderParams> params;
+  std::vector<NeuralFrame> refs;
   for (int k = 0; k < poses; ++k) {
     // Halfway blends of neighbouring key poses, turned a little (not the test suite's held-out poses).
     FrameInput in;
@@ -820,28 +1086,52 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     const auto& p1 = keys[size_t((k + 1) % 8)];
     for (int i = 0; i < 45; ++i) in.pose45[i] = 0.5f * (p0[size_t(i)] + p1[size_t(i)]);
     in.root = Vec3f(0.35f - 0.12f * float(k % 6), 0.25f * float(k % 3) - 0.25f, -0.1f);
-    const FrameState fs = buildFrame(a, in);
+    states.push_back(buildFrame(a, in));
     NeuralRenderParams p;
-    autoFrame(fs, 64, 5.f, &p.cam, &p.Th);
-    const NeuralFrame ref = renderNeural(a, fs, p);
+    autoFrame(states.back(), 64, 5.f, &p.cam, &p.Th);
+    refs.push_back(renderNeural(a, states.back(), p));
     if (progress) progress(++done, total);
     p.sampling = Sampling::Fast;
+    p.fastPixelTolerance = 0;  // the stride first, on its own
     for (int s = 1; s <= maxStride; ++s) {
       p.fastInterpStride = s;
-      const NeuralFrame fast = renderNeural(a, fs, p);
-      worstRgb[size_t(s)] = std::min(worstRgb[size_t(s)], psnr(fast.rgb, ref.rgb));
-      worstAlpha[size_t(s)] = std::min(worstAlpha[size_t(s)], psnr(fast.alpha, ref.alpha));
+      const NeuralFrame fast = renderNeural(a, states.back(), p);
+      worstRgb[size_t(s)] = std::min(worstRgb[size_t(s)], psnr(fast.rgb, refs.back().rgb));
+      worstAlpha[size_t(s)] = std::min(worstAlpha[size_t(s)], psnr(fast.alpha, refs.back().alpha));
       samples[s] += fast.stats.samples;
       if (progress) progress(++done, total);
     }
+    params.push_back(p);
   }
   InterpCalibration c;
   for (int s = 2; s <= maxStride && worstRgb[size_t(s)] >= gateDb && worstAlpha[size_t(s)] >= gateDb; ++s) c.stride = s;
+  // Then the image-space tolerance with that stride (64x64 is the hardest case: the lattice steps
+  // cover the most of the hand there).
+  for (int k = 0; k < poses; ++k) {
+    NeuralRenderParams p = params[size_t(k)];
+    p.fastInterpStride = c.stride;
+    for (int t = 0; t < nTol; ++t) {
+      p.fastPixelTolerance = kTolerances[t];
+      const NeuralFrame fast = renderNeural(a, states[size_t(k)], p);
+      tolRgb[size_t(t)] = std::min(tolRgb[size_t(t)], psnr(fast.rgb, refs[size_t(k)].rgb));
+      tolAlpha[size_t(t)] = std::min(tolAlpha[size_t(t)], psnr(fast.alpha, refs[size_t(k)].alpha));
+      tolSamples[t] += fast.stats.samples;
+      if (progress) progress(++done, total);
+    }
+  }
+  for (int t = 0; t < nTol && tolRgb[size_t(t)] >= pixelGateDb && tolAlpha[size_t(t)] >= pixelGateDb; ++t) c.pixelTolerance = kTolerances[t];
   std::string how = "interpolation stride " + std::to_string(c.stride) + " (the largest whose worst frame of " + std::to_string(poses) +
                     " poses at 64x64 holds " + std::to_string(int(gateDb)) + " dB against reference; worst rgb/alpha dB, samples by stride:";
   char buf[96];
   for (int s = 1; s <= maxStride; ++s) {
     std::snprintf(buf, sizeof buf, " %d: %.1f/%.1f, %lld;", s, worstRgb[size_t(s)], worstAlpha[size_t(s)], (long long)samples[s]);
+    how += buf;
+  }
+  how.back() = ')';
+  std::snprintf(buf, sizeof buf, "; pixel tolerance %g (the largest holding %d dB with that stride; by tolerance:", c.pixelTolerance, int(pixelGateDb));
+  how += buf;
+  for (int t = 0; t < nTol; ++t) {
+    std::snprintf(buf, sizeof buf, " %g: %.1f/%.1f, %lld;", kTolerances[t], tolRgb[size_t(t)], tolAlpha[size_t(t)], (long long)tolSamples[t]);
     how += buf;
   }
   how.back() = ')';

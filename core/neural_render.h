@@ -75,6 +75,19 @@ struct NeuralRenderParams {
   // chords between two samples and calibrates to 1.
   int fastInterpStride = 0;
   float fastInterpAlpha = 0.05f;
+  // Fast mode, image-space interpolation (FrameSetup, interpolateStep): the rays of every 4th pixel in x
+  // and y (the lattice) are marched first, then the pixels halfway between them, then the rest. A pixel
+  // takes the mean of its 2 (same row or column) or 4 (diagonal) neighbours one step away where they all
+  // have alpha > 0; their alpha, premultiplied colour, albedo and illumination differ by at most
+  // fastPixelTolerance / step; their depths by at most fastPixelDepth (metres); and the posed proxy seen
+  // through the pixel lies where its neighbours' proxy depths put it (within fastPixelDepth), or is
+  // missed by all of them - a gap between fingers or a fold narrower than the step shows there, not in
+  // the neighbours' colours. Otherwise its own ray is marched. -1 = the avatar's calibrated tolerance
+  // (hvr calibrate: the largest that holds its gate; without calibration off), 0 = off; always off for
+  // hvr prepare, whose records are the marched rays.
+  float fastPixelTolerance = -1.f;
+  float fastPixelDepth = 0.005f;
+  int fastPixelLevels = 2;  // lattice step 2^levels
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
@@ -99,6 +112,7 @@ struct NeuralRenderStats {
   StageStats frame, rays, pairof, shading, composite;
   double wallMs = 0;
   int64_t validRays = 0, samples = 0, inBox = 0, pairEvals = 0, shaded = 0;
+  int64_t interpolatedPixels = 0;  // fast mode's image-space interpolation: valid rays not marched
   Vec3f albedoMean = Vec3f::Zero();  // foreground alpha-weighted mean albedo before edits
   Vec3f albedoDelta = Vec3f::Zero(); // shift applied
   bool cancelled = false;
@@ -110,6 +124,7 @@ struct NeuralFrame {
   NeuralRenderStats stats;
   std::vector<float> rgb, albedo, alpha, illum;  // plain buffers (H*W*3 / H*W) for tests and metrics
   std::vector<uint8_t> rayMask;
+  std::vector<uint8_t> interpolated;  // 1 where image-space interpolation filled the pixel (empty when off)
 };
 
 NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p);
@@ -124,13 +139,16 @@ void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam
 
 // Fast sampling's interpolation stride for an avatar with shell margins: renders `poses` blends of the
 // pose prior's key poses at 64x64 in reference and fast mode for strides 1..maxStride and returns the
-// largest stride (with every smaller one) whose worst frame holds gateDb PSNR in rgb and alpha; *how
+// largest stride (with every smaller one) whose worst frame holds gateDb PSNR in rgb and alpha; how
 // says what was measured.
 struct InterpCalibration {
   int stride = 1;
+  float pixelTolerance = 0;  // image-space interpolation (0 = off)
   std::string how;
 };
+// Then, with that stride, the largest image-space pixel tolerance (0.025, 0.05, 0.1, 0.2) whose worst
+// frame holds pixelGateDb (0 = none does).
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses = 6, int maxStride = 4, double gateDb = 50.0,
-                                         const std::function<void(int done, int total)>& progress = {});
+                                         const std::function<void(int done, int total)>& progress = {}, double pixelGateDb = 45.0);
 
 }  // namespace hvr

@@ -285,26 +285,41 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   FrameState fs = buildFrame(a, in);
   NeuralRenderParams p = referenceParams(*C);
   NeuralFrame ref = renderNeural(a, fs, p);
-  // The dense-phase interpolation stride this loose field calibrates to (hvr calibrate's second step);
-  // 1 = without interpolation, both must hold the gate.
+  // The dense-phase interpolation stride and the image-space pixel tolerance this loose field
+  // calibrates to (hvr calibrate's second step); without either, with the stride, with both: each
+  // must hold the gate.
   ShellMargins m = a.cfg.shell;
-  m.interpStride = calibrateInterpolation(a, 4, 3).stride;
+  const InterpCalibration ic = calibrateInterpolation(a, 4, 3);
+  m.interpStride = ic.stride;
+  m.pixelTolerance = ic.pixelTolerance;
   a.setShell(m);
-  std::printf("calibrated interpolation stride %d\n", m.interpStride);
+  std::printf("calibrated interpolation stride %d, pixel tolerance %g\n", m.interpStride, m.pixelTolerance);
   EXPECT_GE(m.interpStride, 2) << "a smooth, loose field interpolates";
-  int64_t samples[2] = {};
-  for (int stride : {1, 0})
+  EXPECT_GT(m.pixelTolerance, 0.f) << "and its image is smooth between neighbouring rays";
+  struct Config {
+    int stride;
+    float pixel;
+  };
+  int64_t samples[3] = {};
+  int c = 0;
+  for (Config cfg : {Config{1, 0.f}, Config{0, 0.f}, Config{0, -1.f}}) {
     for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
       p.sampling = Sampling::Fast;
       p.precision = pr;
-      p.fastInterpStride = stride;
+      p.fastInterpStride = cfg.stride;
+      p.fastPixelTolerance = cfg.pixel;
       NeuralFrame fast = renderNeural(a, fs, p);
       const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
-      std::printf("official-case-1 fast (%s, interpolation stride %d) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld samples\n",
-                  fast.stats.gemm.c_str(), stride ? stride : m.interpStride, prgb, pa, (long long)fast.stats.samples, (long long)ref.stats.samples);
+      std::printf("official-case-1 fast (%s, interpolation stride %d, pixel tolerance %g) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld "
+                  "samples, %lld of %lld rays interpolated\n",
+                  fast.stats.gemm.c_str(), cfg.stride ? cfg.stride : m.interpStride, cfg.pixel < 0 ? m.pixelTolerance : cfg.pixel, prgb, pa,
+                  (long long)fast.stats.samples, (long long)ref.stats.samples, (long long)fast.stats.interpolatedPixels, (long long)fast.stats.validRays);
       EXPECT_GE(prgb, 40.0);
       EXPECT_GE(pa, 40.0);
-      samples[stride ? 0 : 1] = fast.stats.samples;
+      samples[c] = fast.stats.samples;
     }
-  EXPECT_LT(samples[1], samples[0] * 0.85) << "interpolation must save samples on this field";
+    ++c;
+  }
+  EXPECT_LT(samples[1], samples[0] * 0.85) << "interpolation along the rays must save samples on this field";
+  EXPECT_LT(samples[2], samples[1] * 0.75) << "and interpolation between them";
 }

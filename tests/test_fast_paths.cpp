@@ -279,6 +279,71 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
 }
 
+// Image-space interpolation (NeuralRenderParams::fastPixelTolerance): every pixel it fills is exactly the
+// mean of its 2 or 4 neighbours one lattice step away (steps 4, 2, 1 by the pixel's coordinates), all of
+// them foreground; the filled pixels stay close to their own marched rays; and tolerance 0 marches every
+// ray, byte for byte the frame without it.
+TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
+  const Avatar& a = defaultAvatar();
+  ASSERT_GT(a.cfg.shell.pixelTolerance, 0.f) << "the committed default avatar is calibrated with a pixel tolerance";
+  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
+  FrameInput in;
+  for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
+  in.root = pose.global_orient;
+  const FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  autoFrame(fs, 128, 5.f, &p.cam, &p.Th);
+  const NeuralFrame fr = renderNeural(a, fs, p);
+  p.fastPixelTolerance = 0;
+  const NeuralFrame marched = renderNeural(a, fs, p);
+  ASSERT_EQ(fr.interpolated.size(), fr.alpha.size());
+  EXPECT_TRUE(marched.interpolated.empty());
+  const int W = p.cam.width, H = p.cam.height;
+  int64_t n = 0;
+  double maxErr = 0;
+  for (int v = 0; v < H; ++v)
+    for (int u = 0; u < W; ++u) {
+      const size_t px = size_t(v) * size_t(W) + size_t(u);
+      if (!fr.interpolated[px]) continue;
+      ++n;
+      int h = 4;
+      while (h > 1 && ((u | v) & (h - 1))) h >>= 1;
+      ASSERT_LT(h, 4) << "lattice pixels are always marched";
+      std::vector<size_t> nb;
+      const bool ou = (u / h) & 1, ov = (v / h) & 1;
+      if (ou && ov) nb = {size_t((v - h) * W + u - h), size_t((v - h) * W + u + h), size_t((v + h) * W + u - h), size_t((v + h) * W + u + h)};
+      else if (ou) nb = {size_t(v * W + u - h), size_t(v * W + u + h)};
+      else nb = {size_t((v - h) * W + u), size_t((v + h) * W + u)};
+      float alpha = 0, rgb[3] = {};
+      for (size_t q : nb) {
+        EXPECT_GT(fr.alpha[q], 0.f) << "neighbours are foreground";
+        alpha += fr.alpha[q] / float(nb.size());
+        for (int c = 0; c < 3; ++c) rgb[c] += fr.rgb[3 * q + size_t(c)] / float(nb.size());
+      }
+      EXPECT_NEAR(fr.alpha[px], alpha, 1e-6f) << u << "," << v;
+      for (int c = 0; c < 3; ++c) {
+        EXPECT_NEAR(fr.rgb[3 * px + size_t(c)], rgb[c], 1e-6f) << u << "," << v;
+        maxErr = std::max(maxErr, double(std::abs(fr.rgb[3 * px + size_t(c)] - marched.rgb[3 * px + size_t(c)])));
+      }
+    }
+  const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha);
+  std::printf("%lld of %lld rays interpolated (tolerance %g), %lld vs %lld samples; against marching them: rgb %.2f dB, alpha %.2f dB, "
+              "worst pixel %.3f\n",
+              (long long)n, (long long)fr.stats.validRays, a.cfg.shell.pixelTolerance, (long long)fr.stats.samples, (long long)marched.stats.samples,
+              prgb, pa, maxErr);
+  EXPECT_EQ(n, fr.stats.interpolatedPixels);
+  EXPECT_GT(n, fr.stats.validRays / 5) << "the demo hand's interior interpolates";
+  EXPECT_LT(fr.stats.samples, marched.stats.samples * 0.85);
+  EXPECT_GE(prgb, 45.0);
+  EXPECT_GE(pa, 45.0);
+  EXPECT_LT(maxErr, 0.15) << "the tolerance bounds the neighbours' spread, so the mean stays near the pixel's own ray";
+  p.fastPixelTolerance = 0;
+  NeuralRenderParams q = p;
+  q.fastPixelLevels = 0;
+  EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip), encodeExr(marched.image, ExrCompression::Zip));
+}
+
 // A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused by
 // the next camera; the reused scenes give the bytes a fresh build gives.
 TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
