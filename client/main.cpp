@@ -757,7 +757,7 @@ int main(int argc, char** argv) {
   RenderArgs la;
   std::string liveOut = "out/live";
   double liveRate = 0;
-  int livePreview = 0;
+  int livePreview = 2;  // progressive by default: what reaches an interactive rate on 2 cores
   auto* live = app.add_subcommand("live", "stream poses (JSON lines on stdin) to hvr-server (RenderLive); newest pose wins");
   live->add_option("--server", la.server, "HOST:PORT")->required();
   live->add_option("--avatar", la.avatar, "server avatar name")->required();
@@ -766,7 +766,7 @@ int main(int argc, char** argv) {
   live->add_option("--sampling", la.sampling, "reference or fast");
   live->add_option("--precision", la.precision, "GEMM precision: f32, bf16 or auto");
   live->add_option("--rate", liveRate, "send the stdin poses at this many per second (0 = as they come)")->check(CLI::Range(0.0, 1000.0));
-  live->add_option("--preview", livePreview, "progressive: each new pose first at 1/N of the resolution, then full unless a newer pose came (0 = off)")
+  live->add_option("--preview", livePreview, "progressive: each new pose first at 1/N of the resolution, then full unless a newer pose came (0 or 1 = full frames only)")
       ->check(CLI::Range(0, 8));
   live->add_option("--size", la.size, "automatic framing side");
   live->add_option("--deadline", la.deadline, "seconds for the whole stream");
