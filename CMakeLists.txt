@@ -72,6 +72,11 @@ if(HVR_FUZZ)
   target_compile_options(fuzz_interhand PRIVATE -fsanitize=fuzzer)
   target_link_options(fuzz_interhand PRIVATE -fsanitize=fuzzer)
   target_link_libraries(fuzz_interhand PRIVATE hvr_core)
+  # Batch job documents (the client's parser; no rendering, no network).
+  add_executable(fuzz_batch tests/fuzz/fuzz_batch.cpp)
+  target_compile_options(fuzz_batch PRIVATE -fsanitize=fuzzer)
+  target_link_options(fuzz_batch PRIVATE -fsanitize=fuzzer)
+  target_link_libraries(fuzz_batch PRIVATE hvr_client_lib)
   # Structure-aware: RenderRequest messages through the server's validation (custom protobuf mutator).
   add_executable(fuzz_request tests/fuzz/fuzz_request.cpp)
   target_compile_options(fuzz_request PRIVATE -fsanitize=fuzzer)

@@ -17,6 +17,7 @@
 #include <sstream>
 #include <thread>
 
+#include "client/batch_job.h"
 #include "client/progress.h"
 #include "core/avatar.h"
 #include "core/camera.h"
@@ -54,19 +55,6 @@ std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t
 }
 
 namespace {
-
-void fillEdit(const nlohmann::json& j, pb::Edit* e) {
-  if (!j.is_object()) fail("edit must be a JSON object");
-  for (auto& [k, v] : j.items()) {
-    if (k == "light_scale") e->set_light_scale(v.get<float>());
-    else if (k == "albedo_shift") for (float x : v.get<std::vector<float>>()) e->add_albedo_shift(x);
-    else if (k == "albedo_target") for (float x : v.get<std::vector<float>>()) e->add_albedo_target_mean(x);
-    else if (k == "albedo_clamp") e->set_albedo_clamp(v.get<bool>());
-    else if (k == "shadow_bones") for (int b : v.get<std::vector<int>>()) e->add_shadow_bones(uint32_t(b));
-    else if (k == "name" || k == "comment") {}
-    else fail("edit: unknown field '", k, "' (expected light_scale, albedo_shift, albedo_target, albedo_clamp, shadow_bones)");
-  }
-}
 
 void fillPose(const HandPose& p, pb::Pose* out) {
   if (p.convention == PoseConvention::MeanRelative) fail("pose: avatars take flat-hand relative poses (\"convention\": \"flat\")");
@@ -200,31 +188,6 @@ void check(const grpc::Status& s, const std::string& what) {
 void ensureParent(const std::string& path) {
   auto p = std::filesystem::path(path).parent_path();
   if (!p.empty()) std::filesystem::create_directories(p);
-}
-
-std::vector<HandPose> readPoses(const std::string& file) {
-  std::ifstream f(file);
-  if (!f) fail("cannot open poses file '", file, "'");
-  std::stringstream ss;
-  ss << f.rdbuf();
-  std::string text = ss.str();
-  std::vector<HandPose> out;
-  size_t first = text.find_first_not_of(" \t\r\n");
-  if (first != std::string::npos && text[first] == '[') {
-    nlohmann::json j;
-    try { j = nlohmann::json::parse(text); } catch (const std::exception& e) { fail(file, ": not valid JSON: ", e.what()); }
-    for (size_t i = 0; i < j.size(); ++i) out.push_back(HandPose::fromJson(j[i].dump(), file + "[" + std::to_string(i) + "]"));
-  } else {
-    std::stringstream ls(text);
-    std::string line;
-    int n = 0;
-    while (std::getline(ls, line)) {
-      ++n;
-      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
-      out.push_back(HandPose::fromJson(line, file + ":" + std::to_string(n)));
-    }
-  }
-  return out;
 }
 
 }  // namespace
@@ -451,138 +414,24 @@ struct JobFrame {
   size_t index, pose, camera, appearance;  // pose = item index
 };
 
-struct Item {
-  Eigen::Matrix<float, 45, 1> pose45 = Eigen::Matrix<float, 45, 1>::Zero();
-  Vec3f root = Vec3f::Zero(), transl = Vec3f::Zero(), t = Vec3f::Zero();  // metres
-  bool camera = false;
-  Mat3f K = Mat3f::Identity(), R = Mat3f::Identity();
-  int width = 256, height = 256;
-  std::optional<std::pair<Vec3f, Vec3f>> box;  // world metres
-  size_t pose = 0, cam = 0;
-  std::string source;
-};
-
 uint32_t crcOf(const std::vector<uint8_t>& b) { return uint32_t(crc32(0, b.data(), uInt(b.size()))); }
 
-}  // namespace
-
-namespace {
-size_t editDistance(const std::string& a, const std::string& b) {
-  std::vector<size_t> d(b.size() + 1);
-  for (size_t j = 0; j <= b.size(); ++j) d[j] = j;
-  for (size_t i = 1; i <= a.size(); ++i) {
-    size_t prev = d[0];
-    d[0] = i;
-    for (size_t j = 1; j <= b.size(); ++j) {
-      const size_t cur = d[j];
-      d[j] = std::min({d[j] + 1, d[j - 1] + 1, prev + (a[i - 1] == b[j - 1] ? 0 : 1)});
-      prev = cur;
-    }
-  }
-  return d[b.size()];
-}
-
-// A job's fields are checked by name: a misspelt one ("sampeling") is an error, not a silent default.
-void checkFields(const nlohmann::json& obj, const std::vector<std::string>& known, const std::string& where) {
-  if (!obj.is_object()) fail(where, " must be a JSON object");
-  for (auto it = obj.begin(); it != obj.end(); ++it) {
-    if (std::find(known.begin(), known.end(), it.key()) != known.end()) continue;
-    std::string best;
-    size_t bestD = 3;
-    for (auto& k : known)
-      if (size_t d = editDistance(it.key(), k); d < bestD) bestD = d, best = k;
-    std::string list;
-    for (auto& k : known) list += (list.empty() ? "" : ", ") + k;
-    fail(where, ": unknown field ", api::echo(it.key()), best.empty() ? "" : " (did you mean '" + best + "'?)", "; the fields are: ", list);
-  }
-}
 }  // namespace
 
 int runBatch(const BatchOptions& o) {
   std::ifstream jf(o.job);
   if (!jf) fail("cannot open job file '", o.job, "'");
-  nlohmann::json job;
-  try { job = nlohmann::json::parse(jf); } catch (const std::exception& e) { fail(o.job, ": not valid JSON: ", e.what()); }
-  auto base = std::filesystem::path(o.job).parent_path();
-  auto rel = [&](const std::string& p) { return std::filesystem::path(p).is_absolute() || base.empty() ? p : (base / p).string(); };
-  checkFields(job, {"avatar", "servers", "poses", "poses_file", "cameras", "interhand", "appearances", "sampling", "precision", "samples", "seed",
-                   "size", "output_dir", "deadline"}, o.job);
-  if (!job.contains("avatar")) fail(o.job, ": missing field 'avatar' (a server avatar name, or a file path for local rendering)");
-  const std::string avatar = job["avatar"].get<std::string>();
-  std::vector<std::string> servers = job.value("servers", std::vector<std::string>{});
-  // Items: poses x cameras, or the frames of an InterHand2.6M capture.
-  const float scale = 10.f;  // metres -> the network's decimetres (every avatar's cfg.scale)
-  std::vector<Item> items;
-  if (job.contains("interhand")) {
-    const auto& ih = job["interhand"];
-    checkFields(ih, {"annotations", "split", "subject", "camera", "every", "mano"}, o.job + ": interhand");
-    InterHandOptions io;
-    io.annotations = rel(ih.at("annotations").get<std::string>());
-    io.split = ih.value("split", std::string("test"));
-    io.subject = ih.value("subject", std::string());
-    io.camera = ih.value("camera", std::string());
-    io.every = ih.value("every", 1);
-    io.size = job.value("size", 256);
-    io.scale = scale;
-    if (!ih.contains("mano")) fail(o.job, ": interhand needs 'mano' (your MANO_RIGHT imported with hvr import mano) for hands_mean, Th and the ray box");
-    HandModel mano = HandModel::load(rel(ih["mano"].get<std::string>()));
-    for (auto& f : loadInterHand(io, mano)) {
-      Item it;
-      it.pose45 = f.input.pose45;
-      it.root = f.input.root;
-      it.camera = true;
-      it.K = f.params.cam.K;
-      it.width = f.params.cam.width;
-      it.height = f.params.cam.height;
-      it.transl = f.params.Th / scale;
-      it.box = std::make_pair(Vec3f(f.params.rayBox->first / scale), Vec3f(f.params.rayBox->second / scale));
-      it.source = f.fileName;
-      it.pose = items.size();
-      items.push_back(it);
-    }
-    if (items.empty()) fail(o.job, ": no InterHand frames matched (right hand with MANO parameters)");
-  } else {
-    std::vector<HandPose> poses;
-    if (job.contains("poses_file")) poses = readPoses(rel(job["poses_file"].get<std::string>()));
-    if (job.contains("poses"))
-      for (size_t i = 0; i < job["poses"].size(); ++i) poses.push_back(HandPose::fromJson(job["poses"][i].dump(), o.job + ": poses[" + std::to_string(i) + "]"));
-    if (poses.empty()) fail(o.job, ": no poses ('poses', 'poses_file' or 'interhand')");
-    std::vector<std::optional<Camera>> cameras;
-    if (job.contains("cameras"))
-      for (size_t i = 0; i < job["cameras"].size(); ++i) cameras.push_back(Camera::fromJson(job["cameras"][i].dump(), o.job + ": cameras[" + std::to_string(i) + "]"));
-    if (cameras.empty()) cameras.push_back(std::nullopt);
-    for (size_t p = 0; p < poses.size(); ++p)
-      for (size_t c = 0; c < cameras.size(); ++c) {
-        Item it;
-        if (poses[p].hand.size() != 45) fail(o.job, ": poses[", p, "] needs 45 'hand_pose' values");
-        for (int i = 0; i < 45; ++i) it.pose45[i] = poses[p].hand[size_t(i)];
-        it.root = poses[p].global_orient;
-        it.transl = poses[p].transl;
-        if (cameras[c]) {
-          const Camera& cm = *cameras[c];
-          it.camera = true;
-          it.K << cm.fx, 0, cm.cx, 0, cm.fy, cm.cy, 0, 0, 1;
-          it.R = cm.R;
-          it.t = cm.t;
-          it.width = cm.width;
-          it.height = cm.height;
-        }
-        it.pose = p;
-        it.cam = c;
-        items.push_back(it);
-      }
-  }
-  std::vector<nlohmann::json> apps = job.value("appearances", std::vector<nlohmann::json>{});
-  if (apps.empty()) apps.push_back(nlohmann::json::object());
-  const std::string outDir = rel(job.value("output_dir", std::string("out/batch")));
-  const std::string sampling = job.value("sampling", std::string("fast"));
-  if (sampling != "fast" && sampling != "reference") fail(o.job, ": \"sampling\" is ", api::echo(sampling), ", expected fast or reference");
-  const std::string precision = job.value("precision", std::string("auto"));
+  std::stringstream jobText;
+  jobText << jf.rdbuf();
+  const BatchJob job = parseBatchJob(jobText.str(), o.job, std::filesystem::path(o.job).parent_path().string());
+  const std::vector<BatchItem>& items = job.items;
+  const std::vector<nlohmann::json>& apps = job.appearances;
+  const std::vector<std::string>& servers = job.servers;
+  const std::string& outDir = job.outDir;
   PrecisionRequest precisionReq{};
-  if (!parsePrecision(precision, &precisionReq)) fail(o.job, ": \"precision\" is '", precision, "', expected f32, bf16 or auto");
-  if (sampling != "fast" && precisionReq == PrecisionRequest::BF16) fail(o.job, ": \"precision\": \"bf16\" needs \"sampling\": \"fast\"");
-  const int size = job.value("size", 256), samples = job.value("samples", 0);
-  const uint64_t seed = job.value("seed", uint64_t(0));
+  parsePrecision(job.precision, &precisionReq);
+  const pb::Output output = batchOutput(job);
+  const bool occupancy = std::find(job.layers.begin(), job.layers.end(), "occupancy") != job.layers.end();
   // Shard.
   int shard = o.shard, shards = o.shards;
   if (shards <= 0) {
@@ -625,7 +474,7 @@ int runBatch(const BatchOptions& o) {
   std::vector<JobFrame> todo;
   for (auto& f : mine) {
     char name[64];
-    std::snprintf(name, sizeof name, "frame_%06zu.exr", f.index);
+    std::snprintf(name, sizeof name, "frame_%06zu%s", f.index, job.extension().c_str());
     if (!complete(name)) todo.push_back(f);
   }
   const std::string manifest = outDir + "/manifest-" + std::to_string(shard) + "-of-" + std::to_string(shards) + ".jsonl";
@@ -638,7 +487,7 @@ int runBatch(const BatchOptions& o) {
   std::unique_ptr<FrameCache> cache;
   std::vector<std::unique_ptr<pb::HandRenderer::Stub>> stubs;
   if (servers.empty()) {
-    local = std::make_unique<Avatar>(Avatar::load(rel(avatar)));
+    local = std::make_unique<Avatar>(Avatar::load(job.avatar));
     cache = std::make_unique<FrameCache>(4);
   } else {
     for (auto& s : servers) stubs.push_back(stubFor(s));
@@ -651,14 +500,15 @@ int runBatch(const BatchOptions& o) {
     if (o.maxFrames >= 0 && int(rendered) >= o.maxFrames) break;
     const JobFrame& f = todo[k];
     RemoteRender rr;
-    rr.sampling = sampling;
-    rr.precision = precision;
-    rr.samples = samples;
-    rr.seed = seed;
-    rr.size = size;
-    const Item& it = items[f.pose];
+    rr.sampling = job.sampling;
+    rr.precision = job.precision;
+    rr.samples = job.samples;
+    rr.seed = job.seed;
+    rr.size = job.size;
+    rr.boneOccupancy = occupancy;
+    const BatchItem& it = items[f.pose];
     pb::RenderRequest q;
-    q.set_avatar(avatar);
+    q.set_avatar(job.avatar);
     pb::Frame* fr = q.mutable_frame();
     for (int i = 0; i < 45; ++i) fr->mutable_pose()->add_hand_pose(it.pose45[i]);
     for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_global_orient(it.root[i]);
@@ -674,8 +524,9 @@ int runBatch(const BatchOptions& o) {
       for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->first[i]);
       for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->second[i]);
     }
-    fr->set_size(uint32_t(size));
+    fr->set_size(uint32_t(job.size));
     *q.mutable_options() = makeOptions(rr);
+    *q.mutable_options()->mutable_output() = output;
     fillEdit(apps[f.appearance], q.mutable_options()->mutable_edit());
     std::vector<uint8_t> bytes;
     if (!stubs.empty()) {
@@ -685,7 +536,7 @@ int runBatch(const BatchOptions& o) {
       for (int attempt = 0;; ++attempt) {
         const size_t si = (k + size_t(shard) + size_t(attempt)) % stubs.size();
         grpc::ClientContext ctx;
-        setDeadline(&ctx, job.value("deadline", 600.0));
+        setDeadline(&ctx, job.deadline);
         auto rd = stubs[si]->Render(&ctx, q);
         auto frames = receive(rd.get());
         st = rd->Finish();
@@ -701,12 +552,13 @@ int runBatch(const BatchOptions& o) {
       FrameInput in;
       in.pose45 = it.pose45;
       in.root = it.root;
-      in.seed = seed;
+      in.seed = job.seed;
       auto fs = cache->get(*local, in);
       NeuralRenderParams np;
-      np.sampling = sampling == "fast" ? Sampling::Fast : Sampling::Reference;
+      np.sampling = job.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
       np.precision = precisionReq;
-      if (samples) np.fastSamples = samples;
+      np.perBoneOccupancy = occupancy;
+      if (job.samples) np.fastSamples = job.samples;
       if (it.camera) {
         np.cam.K = it.K;
         np.cam.R = it.R;
@@ -715,23 +567,28 @@ int runBatch(const BatchOptions& o) {
         np.cam.height = it.height;
         np.Th = it.transl * local->cfg.scale;
       } else {
-        autoFrame(*fs, size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
+        autoFrame(*fs, job.size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
       }
       if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
       pb::Edit e;
-      fillEdit(apps[f.appearance], &e);
-      if (std::string err = api::validateEdit(e, o.job + ": appearances[" + std::to_string(f.appearance) + "]"); !err.empty()) fail(err);
+      fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
       np.edit = api::toRenderEdit(e);
       NeuralFrame out = renderNeural(*local, *fs, np);
       out.image.attributes["avatar"] = local->cfg.name;
-      bytes = encodeExr(out.image, ExrCompression::Piz);
+      std::vector<std::string> chans;
+      bytes = api::encodeOutput(out.image, output, &chans);
     }
     char name[64];
-    std::snprintf(name, sizeof name, "frame_%06zu.exr", f.index);
+    std::snprintf(name, sizeof name, "frame_%06zu%s", f.index, job.extension().c_str());
     writeFileAtomic(outDir + "/" + name, bytes.data(), bytes.size());
+    if (job.pngPreview) {  // beside the EXR, from the EXR just written
+      char png[64];
+      std::snprintf(png, sizeof png, "frame_%06zu.png", f.index);
+      writePng(outDir + "/" + png, readExr(outDir + "/" + name));
+    }
     nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)}, {"pose", it.pose},
                            {"camera", it.cam}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
-    if (!it.source.empty()) line["source"] = it.source;
+    line["source"] = it.source;
     mout << line.dump() << "\n";
     mout.flush();
     ++rendered;

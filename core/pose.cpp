@@ -11,9 +11,9 @@
 namespace hvr {
 
 namespace {
-void checkFiniteVec(const std::vector<float>& v, const char* field) {
+void checkFiniteVec(const std::vector<float>& v, const char* field, const std::string& what) {
   for (size_t i = 0; i < v.size(); ++i)
-    if (!std::isfinite(v[i])) fail("pose: field '", field, "'[", i, "] is ", v[i], ", expected a finite number");
+    if (!std::isfinite(v[i])) fail(what, ": field '", field, "'[", i, "] is ", v[i], ", expected a finite number");
 }
 std::vector<float> readFloats(const nlohmann::json& j, const char* field, const std::string& what) {
   if (!j.is_array()) fail(what, ": field '", field, "' must be an array of numbers");
@@ -31,17 +31,17 @@ Vec3f readVec3(const nlohmann::json& j, const char* field, const std::string& wh
 }
 }  // namespace
 
-void HandPose::validate() const {
-  if (pca.empty() && hand.size() != 45) fail("pose: field 'hand_pose' has length ", hand.size(), ", expected 45");
-  if (!pca.empty() && !hand.empty()) fail("pose: give either 'hand_pose' (45) or 'pca', not both");
-  if (pca.size() > 45) fail("pose: field 'pca' has length ", pca.size(), ", expected at most 45");
-  checkFiniteVec(hand, "hand_pose");
-  checkFiniteVec(pca, "pca");
-  checkFiniteVec(betas, "betas");
+void HandPose::validate(const std::string& what) const {
+  if (pca.empty() && hand.size() != 45) fail(what, ": field 'hand_pose' has length ", hand.size(), ", expected 45");
+  if (!pca.empty() && !hand.empty()) fail(what, ": give either 'hand_pose' (45) or 'pca', not both");
+  if (pca.size() > 45) fail(what, ": field 'pca' has length ", pca.size(), ", expected at most 45");
+  checkFiniteVec(hand, "hand_pose", what);
+  checkFiniteVec(pca, "pca", what);
+  checkFiniteVec(betas, "betas", what);
   for (int i = 0; i < 3; ++i) {
-    if (!std::isfinite(global_orient[i])) fail("pose: field 'global_orient'[", i, "] is ", global_orient[i], ", expected a finite number");
-    if (!std::isfinite(transl[i])) fail("pose: field 'transl'[", i, "] is ", transl[i], ", expected a finite number");
-    if (std::abs(transl[i]) > kMaxTranslationM) fail("pose: field 'transl'[", i, "] is ", transl[i], " m, expected |transl| <= ", kMaxTranslationM, " m");
+    if (!std::isfinite(global_orient[i])) fail(what, ": field 'global_orient'[", i, "] is ", global_orient[i], ", expected a finite number");
+    if (!std::isfinite(transl[i])) fail(what, ": field 'transl'[", i, "] is ", transl[i], ", expected a finite number");
+    if (std::abs(transl[i]) > kMaxTranslationM) fail(what, ": field 'transl'[", i, "] is ", transl[i], " m, expected |transl| <= ", kMaxTranslationM, " m");
   }
 }
 
@@ -95,7 +95,7 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
     }
   }
   if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);
-  p.validate();
+  p.validate(what);
   return p;
 }
 

@@ -19,7 +19,7 @@ struct HandPose {
   std::vector<float> betas;       // any length <= model betas; missing = 0
 
   // Checks lengths and finiteness; errors name the field.
-  void validate() const;
+  void validate(const std::string& what = "pose") const;
   // Flat-hand relative 16x3 axis-angles (root first) for `m` (applies PCA and hands_mean).
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> fullPose(const HandModel& m) const;
   Eigen::VectorXf betaVector(const HandModel& m) const;

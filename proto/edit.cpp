@@ -74,4 +74,41 @@ RenderEdit toRenderEdit(const pb::Edit& e) {
   return r;
 }
 
+std::vector<uint8_t> encodeOutput(const Image& src, const hvr::v1::Output& out, std::vector<std::string>* channels) {
+  if (out.encoding() == hvr::v1::ENCODING_PNG) {
+    channels->assign({"R", "G", "B", "A"});
+    return encodePng(src);  // in memory
+  }
+  Image img;
+  img.width = src.width;
+  img.height = src.height;
+  img.attributes = src.attributes;
+  img.hasCamera = src.hasCamera;
+  img.worldToCamera = src.worldToCamera;
+  img.worldToNDC = src.worldToNDC;
+  auto wanted = [&](const std::string& name) {
+    if (out.layers_size() == 0) return true;
+    for (const std::string& l : out.layers()) {
+      if (l == "rgba" && (name == "R" || name == "G" || name == "B" || name == "A")) return true;
+      if (l == "albedo" && name.rfind("albedo.", 0) == 0) return true;
+      if (l == "illum" && name.rfind("illum.", 0) == 0) return true;
+      if (l == "depth" && name == "Z") return true;
+      if (l == "normal" && name.rfind("N.", 0) == 0) return true;
+      if (l == "occupancy" && name.rfind("occ.", 0) == 0) return true;
+    }
+    return false;
+  };
+  for (const Channel& c : src.channels)
+    if (wanted(c.name)) {
+      img.channels.push_back(c);
+      if (out.half() && img.channels.back().type == PixelType::Float && c.name != "Z") img.channels.back().type = PixelType::Half;
+      channels->push_back(c.name);
+    }
+  ExrCompression c = ExrCompression::Piz;
+  if (out.encoding() == hvr::v1::ENCODING_EXR_ZIP) c = ExrCompression::Zip;
+  if (out.encoding() == hvr::v1::ENCODING_EXR_NONE) c = ExrCompression::None;
+  if (out.encoding() == hvr::v1::ENCODING_EXR_DWAA) c = ExrCompression::Dwaa;
+  return encodeExr(img, c);
+}
+
 }  // namespace hvr::api

@@ -3,6 +3,9 @@
 #pragma once
 #include <string>
 #include <string_view>
+#include <vector>
+
+#include "core/image_io.h"
 
 #include "core/neural_render.h"
 #include "hvr/v1/hvr.pb.h"
@@ -20,5 +23,10 @@ bool finiteAll(const google::protobuf::RepeatedField<float>& r);
 // Empty when valid, else the error naming the field and the allowed range.
 std::string validateEdit(const hvr::v1::Edit& e, const std::string& field);
 RenderEdit toRenderEdit(const hvr::v1::Edit& e);
+
+// A rendered frame as a request's Output asks for it: PNG (8-bit RGBA) or EXR with the chosen
+// compression, layers (rgba albedo illum depth normal occupancy; none = all) and half floats (depth
+// stays float). *channels gets the channel names written. Shared by the server and local batch jobs.
+std::vector<uint8_t> encodeOutput(const Image& img, const hvr::v1::Output& out, std::vector<std::string>* channels);
 
 }  // namespace hvr::api

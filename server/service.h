@@ -137,7 +137,5 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   std::map<std::string, StoredAppearance> apps_;
 };
 
-// Encodes a rendered image for the wire: layer subset, half conversion, EXR compression or PNG.
-std::vector<uint8_t> encodeOutput(const Image& img, const hvr::v1::Output& out, std::vector<std::string>* channels);
 
 }  // namespace hvr::server

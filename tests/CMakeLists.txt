@@ -59,8 +59,8 @@ if(HVR_CLANGXX)
 endif()
 
 # Service tests (in process, loopback) on the fixture avatar.
-add_executable(hvr_tests_service test_service.cpp test_admission.cpp)
-target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib GTest::gtest_main Imath::Imath)
+add_executable(hvr_tests_service test_service.cpp test_admission.cpp test_batch_job.cpp)
+target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib hvr_client_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar)
 add_test(NAME service.python_client

@@ -35,7 +35,7 @@ refused batch "$t/typo.json" -- "unknown field \"sampeling\" (did you mean 'samp
 echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose], \"scale\": 10}" > "$t/scale.json"
 refused batch "$t/scale.json" -- "unknown field \"scale\""
 echo "{\"avatar\": \"$src/assets/avatars/default_right.avatar.safetensors\", \"poses\": [$pose], \"sampling\": \"fsat\"}" > "$t/bad.json"
-refused batch "$t/bad.json" -- "\"sampling\" is \"fsat\", expected fast or reference"
+refused batch "$t/bad.json" -- "\"sampling\" is \"fsat\", expected one of fast, reference"
 # hvr info: what a file is.
 refused info "$t/cam.json" -- "not a safetensors asset, EXR, PNG, JPEG or PyTorch checkpoint (JSON text"
 "$hvr" render --size 16 --out "$t/f.exr" > /dev/null || { echo "FAIL: render"; exit 1; }
