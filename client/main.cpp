@@ -190,7 +190,6 @@ hvr::Vec3f parseRgb(const std::string& s, const char* flag) {
 struct NeuralRequest {
   hvr::FrameInput frame;
   hvr::NeuralRenderParams params;
-  nlohmann::json describe;
 };
 
 NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
@@ -247,7 +246,6 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
     auto bmin = vec("ray_box_min", 3), bmax = vec("ray_box_max", 3);
     p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
     if (j.contains("bgcolor_0_255")) { auto bg = vec("bgcolor_0_255", 3); p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f; }
-    r.describe["reference_input"] = a.referenceInput;
     return r;
   }
   HandPose pose = a.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(a.pose);
@@ -265,8 +263,6 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
     p.cam.height = c.height;
     p.Th = pose.transl * scale;
   }
-  r.describe["pose"] = a.pose;
-  r.describe["camera"] = a.camera.empty() ? "auto" : a.camera;
   return r;
 }
 
@@ -291,13 +287,7 @@ int runNeuralRender(const RenderArgs& a) {
   NeuralFrame fr = renderNeural(av, fs, req.params);
   bar.reset();
   Image& img = fr.image;
-  img.attributes["mode"] = "neural";
-  img.attributes["avatar"] = av.cfg.name;
-  img.attributes["seed"] = std::to_string(a.seed);
-  img.attributes["request"] = req.describe.dump();
-  nlohmann::json edit = {{"light_scale", a.lightScale}, {"albedo_shift", a.albedoShift}, {"albedo_target", a.albedoTarget},
-                         {"albedo_clamp", a.albedoClamp}, {"shadow_bones", a.shadowBones}};
-  img.attributes["edit"] = edit.dump();
+  img.attributes["mode"] = "neural";  // (avatar, seed, pose, camera, edit: renderNeural, as on the server)
   writeOutputs(a, img);
   const auto& st = fr.stats;
   std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall (%s%s); "

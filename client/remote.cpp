@@ -574,7 +574,7 @@ int runBatch(const BatchOptions& o) {
       fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
       np.edit = api::toRenderEdit(e);
       NeuralFrame out = renderNeural(*local, *fs, np);
-      out.image.attributes["avatar"] = local->cfg.name;
+      out.image.attributes["mode"] = "neural";
       std::vector<std::string> chans;
       bytes = api::encodeOutput(out.image, output, &chans);
     }

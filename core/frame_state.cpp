@@ -64,6 +64,9 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   const int V = h.numVertices();
   FrameState fs;
   if (!in.pose45.allFinite() || !in.root.allFinite()) fail("frame: pose has a non-finite value");
+  fs.input = in;
+  fs.input.partSamples = nullptr;
+  fs.injected = in.partSamples != nullptr;
   // 1. pose conventions: theta' = theta + offset, full pose [root, theta'].
   Eigen::Matrix<float, 45, 1> th = in.pose45;
   if (!in.poseHasOffset) th.array() += c.poseOffset;

@@ -56,6 +56,8 @@ struct FrameState {
   kern::AnchorGrid grid;
   kern::SelfFrame self;
   FrameTimings timings;
+  FrameInput input;  // what it was built from (partSamples cleared: `injected` says whether there were any)
+  bool injected = false;
   std::shared_ptr<FrameScenes> scenes = std::make_shared<FrameScenes>();  // shared by copies of this state
 };
 

@@ -1,6 +1,7 @@
 #include "core/neural_render.h"
 
 #include <embree3/rtcore.h>
+#include <nlohmann/json.hpp>
 #include <tbb/blocked_range.h>
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
@@ -220,6 +221,7 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
   c.R = cam.R;
   c.t = cam.T / scale;
   setCameraAttributes(c, &img);
+  img.attributes["camera"] = c.toJson();  // the camera that ran, in the camera JSON format (pixels, metres)
 }
 
 }  // namespace
@@ -923,6 +925,28 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   st.composite.ms += msSince(t0);
   writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
   Image& img = fr.image;
+  // What ran, in the formats a request takes (docs/formats.md): local renders, the server and batch
+  // jobs write the same header.
+  img.attributes["avatar"] = f.a.cfg.name;
+  img.attributes["seed"] = f.fs.injected ? "injected part samples" : std::to_string(f.fs.input.seed);
+  {
+    const FrameInput& in = f.fs.input;
+    const Vec3f transl = p.Th / f.a.cfg.scale;
+    nlohmann::json pose = {{"hand_pose", std::vector<float>(in.pose45.data(), in.pose45.data() + 45)},
+                           {"global_orient", {in.root.x(), in.root.y(), in.root.z()}},
+                           {"transl", {transl.x(), transl.y(), transl.z()}}};
+    if (in.poseHasOffset) pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
+    img.attributes["pose"] = pose.dump();
+    const RenderEdit& e = p.edit;
+    nlohmann::json edit = {{"light_scale", e.lightScale}, {"albedo_clamp", e.albedoClamp}};
+    if (e.albedoShift) edit["albedo_shift"] = {e.albedoShift->x(), e.albedoShift->y(), e.albedoShift->z()};
+    if (e.albedoTargetMean) edit["albedo_target"] = {e.albedoTargetMean->x(), e.albedoTargetMean->y(), e.albedoTargetMean->z()};
+    std::vector<int> bones;
+    for (int k = 0; k < 16; ++k)
+      if ((e.shadowMask >> k) & 1) bones.push_back(k);
+    edit["shadow_bones"] = bones;
+    img.attributes["edit"] = edit.dump();
+  }
   img.attributes["gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
   img.attributes["sampling"] = p.sampling != Sampling::Fast ? "reference"
                                : !f.shell                   ? "fast (bone-box intervals)"

@@ -408,18 +408,10 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     return Status(StatusCode::DEADLINE_EXCEEDED, "render stopped at the deadline");
   }
   const double renderMs = msSince(t0);
-  fr.image.attributes["avatar"] = av.cfg.name;
-  fr.image.attributes["seed"] = std::to_string(rf.input.seed);
-  {
-    nlohmann::json pose = {{"hand_pose", std::vector<float>(rf.input.pose45.data(), rf.input.pose45.data() + 45)},
-                           {"global_orient", {rf.input.root.x(), rf.input.root.y(), rf.input.root.z()}},
-                           {"Th_dm", {rf.params.Th.x(), rf.params.Th.y(), rf.params.Th.z()}}};
-    fr.image.attributes["pose"] = pose.dump();
-    const RenderEdit& e = rf.params.edit;
-    nlohmann::json edit = {{"light_scale", e.lightScale}, {"albedo_clamp", e.albedoClamp}, {"shadow_mask", e.shadowMask}};
-    if (e.albedoShift) edit["albedo_shift"] = {e.albedoShift->x(), e.albedoShift->y(), e.albedoShift->z()};
-    if (e.albedoTargetMean) edit["albedo_target_mean"] = {e.albedoTargetMean->x(), e.albedoTargetMean->y(), e.albedoTargetMean->z()};
-    if (!o.appearance_id().empty()) edit["appearance_id"] = o.appearance_id();
+  fr.image.attributes["mode"] = "neural";
+  if (!o.appearance_id().empty()) {  // the rest of the header is renderNeural's, as for local renders
+    nlohmann::json edit = nlohmann::json::parse(fr.image.attributes["edit"]);
+    edit["appearance_id"] = o.appearance_id();
     fr.image.attributes["edit"] = edit.dump();
   }
   ticket.reset();  // encoding needs no slot

@@ -10,6 +10,8 @@
 #include <functional>
 #include <random>
 
+#include <nlohmann/json.hpp>
+
 #include "core/avatar.h"
 #include "core/camera.h"
 #include "core/error.h"
@@ -342,6 +344,45 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   NeuralRenderParams q = p;
   q.fastPixelLevels = 0;
   EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip), encodeExr(marched.image, ExrCompression::Zip));
+}
+
+// Every neural frame's header records what ran in the formats a request takes (local renders, the
+// server and batch jobs alike): the pose, the camera (fed back as --camera it is the same camera), the
+// edit (fed back as an appearance it is the same edit), the avatar and the seed.
+TEST(FastSampling, FrameHeaderRecordsWhatRan) {
+  const Avatar& a = defaultAvatar();
+  FrameInput in;
+  in.seed = 9;
+  in.pose45 = Eigen::Map<const Eigen::Matrix<float, 45, 1>>(priorKeyPoses()[3].data());
+  in.root = Vec3f(0.1f, -0.2f, 0.3f);
+  const FrameState fs = buildFrame(a, in);
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  autoFrame(fs, 32, 5.f, &p.cam, &p.Th);
+  p.cam.T = Vec3f(0.2f, -0.1f, 0.5f);  // a camera that is not the identity
+  p.edit.lightScale = 1.5f;
+  p.edit.shadowMask = (1u << 13) | (1u << 14);
+  p.edit.albedoShift = Vec3f(0.1f, 0, -0.05f);
+  const NeuralFrame fr = renderNeural(a, fs, p);
+  const auto& at = fr.image.attributes;
+  EXPECT_EQ(at.at("avatar"), "default_right");
+  EXPECT_EQ(at.at("seed"), "9");
+  const HandPose pose = HandPose::fromJson(at.at("pose"), "hvr/pose");
+  for (int i = 0; i < 45; ++i) EXPECT_EQ(pose.hand[size_t(i)], in.pose45[i]);
+  EXPECT_EQ(pose.global_orient, in.root);
+  EXPECT_NEAR((pose.transl - p.Th / a.cfg.scale).norm(), 0, 1e-7);
+  const Camera cam = Camera::fromJson(at.at("camera"), "hvr/camera");
+  EXPECT_EQ(cam.width, 32);
+  EXPECT_FLOAT_EQ(cam.fx, p.cam.K(0, 0));
+  EXPECT_FLOAT_EQ(cam.cy, p.cam.K(1, 2));
+  EXPECT_NEAR((cam.t - p.cam.T / a.cfg.scale).norm(), 0, 1e-7) << "metres";
+  EXPECT_NEAR((cam.R - p.cam.R).norm(), 0, 1e-7);
+  const auto edit = nlohmann::json::parse(at.at("edit"));
+  EXPECT_EQ(edit.at("shadow_bones"), (std::vector<int>{13, 14}));
+  EXPECT_FLOAT_EQ(edit.at("light_scale").get<float>(), 1.5f);
+  EXPECT_FLOAT_EQ(edit.at("albedo_shift")[2].get<float>(), -0.05f);
+  EXPECT_NE(at.at("sampling").find("fast"), std::string::npos);
+  EXPECT_FALSE(at.at("gemm").empty());
 }
 
 // A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused by
