@@ -1,6 +1,9 @@
 find_package(gRPC CONFIG REQUIRED)
-add_library(hvr_server_lib STATIC service.cpp admission.cpp auth.cpp)
+# The HTTP side port (metrics, health): Debian's libcpp-httplib-dev, a small, well-kept embedded server.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+add_library(hvr_server_lib STATIC service.cpp admission.cpp auth.cpp metrics.cpp http.cpp)
 target_include_directories(hvr_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(hvr_server_lib PUBLIC hvr_core hvr_api gRPC::grpc++ TBB::tbb PRIVATE OpenSSL::Crypto)
+target_link_libraries(hvr_server_lib PUBLIC hvr_core hvr_api gRPC::grpc++ TBB::tbb PRIVATE OpenSSL::Crypto PkgConfig::HTTPLIB)
 add_executable(hvr-server main.cpp)
 target_link_libraries(hvr-server PRIVATE hvr_server_lib gRPC::grpc++_reflection CLI11::CLI11)

@@ -18,6 +18,7 @@
 #include "core/camera.h"
 #include "core/error.h"
 #include "core/version.h"
+#include "server/http.h"
 #include "server/service.h"
 
 namespace {
@@ -39,7 +40,7 @@ int main(int argc, char** argv) {
   double grace = 30, drainDelay = 5, connectionIdle = 300;
   int maxThreads = 64, streamsPerConnection = 32;
   bool reflection = false;
-  std::string tlsCert, tlsKey, tlsClientCa, tokensFile, healthListen;
+  std::string tlsCert, tlsKey, tlsClientCa, tokensFile, healthListen, httpListen;
   app.add_option("--listen", listen, "address:port to listen on (loopback by default; 0.0.0.0:PORT for every interface)");
   opt.avatarsDir = hvr::defaultAsset("avatars");
   app.add_option("--avatars", opt.avatarsDir, "folder of *.avatar.safetensors (reloaded on SIGHUP); default: the shipped avatars (the default avatar)")
@@ -73,6 +74,8 @@ int main(int argc, char** argv) {
       ->check(CLI::ExistingFile);
   app.add_option("--health-listen", healthListen,
                  "also serve grpc.health.v1 alone, in plaintext, on this address (for probes that cannot speak TLS, e.g. Kubernetes)");
+  app.add_option("--http", httpListen,
+                 "HTTP side port HOST:PORT (off by default): /metrics (Prometheus text), /healthz, /readyz (503 while draining)");
   app.add_flag("--reflection", reflection, "serve gRPC server reflection (for grpcurl and similar tools)");
   app.add_flag("--quiet", opt.quiet, "no per-request log lines");
   CLI11_PARSE(app, argc, argv);
@@ -174,11 +177,22 @@ int main(int argc, char** argv) {
     healthServer->GetHealthCheckService()->SetServingStatus(true);
     healthPort = hport;
   }
+  std::unique_ptr<hvr::server::HttpSidePort> http;
+  if (!httpListen.empty()) {
+    try {
+      http = std::make_unique<hvr::server::HttpSidePort>(
+          httpListen, hvr::server::HttpSidePort::Handlers{[&service] { return service.prometheus(); }, [&service] { return !service.draining(); }});
+    } catch (const std::exception& e) {
+      std::fprintf(stderr, "hvr-server: %s\n", e.what());
+      return 1;
+    }
+  }
   server->GetHealthCheckService()->SetServingStatus(true);
   std::fprintf(stderr, "hvr-server: listening on %s (port %d%s), %d concurrent renders, %d queued, %d streams, %d threads%s\n", listen.c_str(), port,
                tlsCert.empty() ? "" : tlsClientCa.empty() ? ", TLS" : ", mTLS", opt.maxConcurrent, opt.maxQueued, opt.maxStreams, maxThreads,
                reflection ? ", reflection on" : "");
   if (healthServer) std::fprintf(stderr, "hvr-server: health only, plaintext, on %s (health port %d)\n", healthListen.c_str(), healthPort);
+  if (http) std::fprintf(stderr, "hvr-server: HTTP /metrics /healthz /readyz on %s (http port %d)\n", httpListen.c_str(), http->port());
   std::fflush(stderr);
   while (true) {
     unsigned char b = 0;
@@ -222,6 +236,7 @@ int main(int argc, char** argv) {
     break;
   }
   server->Wait();
+  http.reset();
   if (healthServer) healthServer->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
   std::fprintf(stderr, "hvr-server: stopped\n");
   return 0;

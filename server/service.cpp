@@ -204,6 +204,7 @@ Status HandRendererService::findAppearance(const std::string& id, const Tenant& 
 }
 
 void HandRendererService::log(const Call& c, const Status& s) {
+  metrics_.call(c.rpc, int(s.error_code()));
   if (opt_.quiet) return;
   std::string line = "hvr-server: id=" + std::to_string(c.id) + " rpc=" + c.rpc + " peer=" + api::echo(c.peer) +
                      " avatar=" + api::echo(c.avatar);
@@ -367,16 +368,21 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   if (tenant.maxConcurrent > 0) {
     std::lock_guard<std::mutex> lock(tenantMu_);
     int& n = tenantFrames_[tenant.name];
-    if (n >= tenant.maxConcurrent)
+    if (n >= tenant.maxConcurrent) {
+      metrics_.rejected("tenant_quota");
       return Status(StatusCode::RESOURCE_EXHAUSTED, "tenant " + api::echo(tenant.name) + " has " + std::to_string(n) +
                                                         " frames queued or rendering, its max_concurrent; retry later");
+    }
     ++n;
     quota.mu = &tenantMu_;
   }
   // A slot for this frame only, in the tenant's (or, without authentication, the connection's) turn.
   std::unique_ptr<AdmissionQueue::Ticket> ticket;
   const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
-  if (Status s = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !s.ok()) return s;
+  if (Status s = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !s.ok()) {
+    if (s.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
+    return s;
+  }
   h->set_queue_ms(ticket->queueMs());
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
@@ -408,6 +414,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     return Status(StatusCode::DEADLINE_EXCEEDED, "render stopped at the deadline");
   }
   const double renderMs = msSince(t0);
+  metrics_.frame(renderMs / 1000, fr.stats.samples);
   fr.image.attributes["mode"] = "neural";
   if (!o.appearance_id().empty()) {  // the rest of the header is renderNeural's, as for local renders
     nlohmann::json edit = nlohmann::json::parse(fr.image.attributes["edit"]);
@@ -528,7 +535,10 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::R
     if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     StreamSlot slot(&streams_, opt_.maxStreams);
-    if (!slot.ok) return streamsExhausted(opt_.maxStreams);
+    if (!slot.ok) {
+      metrics_.rejected("streams");
+      return streamsExhausted(opt_.maxStreams);
+    }
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);  // the whole sequence, not each frame
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
@@ -567,7 +577,10 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
     if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     StreamSlot slot(&streams_, opt_.maxStreams);
-    if (!slot.ok) return streamsExhausted(opt_.maxStreams);
+    if (!slot.ok) {
+      metrics_.rejected("streams");
+      return streamsExhausted(opt_.maxStreams);
+    }
     const auto idle = std::chrono::milliseconds(int64_t(opt_.streamIdleS * 1000));
     const auto callEnd = callDeadline(ctx, opt_.maxCallS);
     auto watch = watchdog_.watch(ctx, Clock::now() + idle, callEnd);

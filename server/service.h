@@ -19,6 +19,7 @@
 #include "core/neural_render.h"
 #include "server/admission.h"
 #include "server/auth.h"
+#include "server/metrics.h"
 #include "hvr/v1/hvr.grpc.pb.h"
 
 namespace hvr::server {
@@ -96,6 +97,11 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   int inFlight() const { return queue_.inFlight(); }
   int queued() const { return queue_.queued(); }
   int openStreams() const { return streams_; }
+  bool draining() const { return draining_; }
+  // /metrics on the HTTP side port: the counters and the current gauges.
+  std::string prometheus() const {
+    return metrics_.prometheus({inFlight(), queued(), openStreams(), int(reg_->names().size()), !draining_});
+  }
 
  private:
   struct Call;
@@ -126,6 +132,7 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   std::atomic<int> streams_{0};
   std::atomic<bool> draining_{false};
   std::atomic<uint64_t> requestId_{0};
+  Metrics metrics_;
   std::shared_ptr<const TokenStore> tokens_;
   std::mutex tenantMu_;
   std::map<std::string, int> tenantFrames_;  // per tenant: frames queued or rendering

@@ -47,8 +47,18 @@ for (const o of overlays) {
   const c = dep.spec.template.spec.containers[0], jc = job.spec.template.spec.containers[0];
   const tls = c.args.some((a) => a.startsWith("--tls-cert="));
   const healthPort = tls ? Number((c.args.find((a) => a.startsWith("--health-listen=")) || ":0").split(":").pop()) : 50051;
-  check(c.readinessProbe?.grpc?.port === healthPort && c.livenessProbe?.grpc?.port === healthPort,
-        `${o}: native gRPC readiness and liveness probes on port ${healthPort}${tls ? " (plaintext health-only port beside TLS)" : ""}`);
+  check(c.livenessProbe?.grpc?.port === healthPort,
+        `${o}: native gRPC liveness probe on port ${healthPort}${tls ? " (plaintext health-only port beside TLS)" : ""}`);
+  // Readiness and metrics: the HTTP side port (plaintext, /readyz turns 503 when a drain starts).
+  const http = c.args.find((a) => a.startsWith("--http="));
+  const httpPort = http ? Number(http.split(":").pop()) : 0;
+  const httpNamed = c.ports.find((p) => p.name === "http");
+  check(http && httpNamed && httpNamed.containerPort === httpPort && c.readinessProbe?.httpGet?.path === "/readyz" &&
+          c.readinessProbe?.httpGet?.port === "http",
+        `${o}: readiness from /readyz on the HTTP side port ${httpPort}`);
+  const ann = dep.spec.template.metadata.annotations || {};
+  check(ann["prometheus.io/scrape"] === "true" && Number(ann["prometheus.io/port"]) === httpPort && ann["prometheus.io/path"] === "/metrics",
+        `${o}: pods annotated for scraping /metrics on port ${httpPort}`);
   check(c.args.some((a) => a.startsWith("--listen=0.0.0.0:")), `${o}: the server listens on every interface explicitly`);
   if (tls) {
     const vol = dep.spec.template.spec.volumes.find((v) => v.secret?.secretName);

@@ -10,6 +10,8 @@ spec:
   template:
     metadata:
       labels: {app.kubernetes.io/name: hvr, app.kubernetes.io/component: server}
+      # The HTTP side port's /metrics (Prometheus text format), for annotation-based scraping.
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "8080", prometheus.io/path: /metrics}
     spec:
       # Longer than the server's --grace (30 s): SIGTERM drains in-flight renders before the kill.
       terminationGracePeriodSeconds: 45
@@ -27,6 +29,7 @@ spec:
             - --threads-per-render=$(HVR_THREADS)
             - --max-concurrent=1
             - --grace=30
+            - --http=0.0.0.0:8080
           env:
             # Threads per render follow the CPU limit (whole cores, rounded up).
             - name: HVR_THREADS
@@ -34,8 +37,9 @@ spec:
                 resourceFieldRef: {containerName: hvr-server, resource: limits.cpu, divisor: "1"}
           ports:
             - {name: grpc, containerPort: 50051, protocol: TCP}
+            - {name: http, containerPort: 8080, protocol: TCP}
           readinessProbe:
-            grpc: {port: 50051}
+            httpGet: {path: /readyz, port: http}  # 503 as soon as a drain starts
             initialDelaySeconds: 2
             periodSeconds: 5
           livenessProbe:

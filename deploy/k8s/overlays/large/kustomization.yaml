@@ -18,7 +18,6 @@ patches:
       - {op: add, path: /spec/template/spec/containers/0/args/-, value: --tls-key=/etc/hvr/tls/tls.key}
       - {op: add, path: /spec/template/spec/containers/0/args/-, value: "--health-listen=0.0.0.0:50052"}
       - {op: add, path: /spec/template/spec/containers/0/ports/-, value: {name: health, containerPort: 50052, protocol: TCP}}
-      - {op: replace, path: /spec/template/spec/containers/0/readinessProbe/grpc/port, value: 50052}
       - {op: replace, path: /spec/template/spec/containers/0/livenessProbe/grpc/port, value: 50052}
       - {op: add, path: /spec/template/spec/containers/0/volumeMounts/-, value: {name: tls, mountPath: /etc/hvr/tls, readOnly: true}}
       - {op: add, path: /spec/template/spec/volumes/-, value: {name: tls, secret: {secretName: hvr-server-tls, defaultMode: 0440}}}

@@ -1,0 +1,87 @@
+#!/usr/bin/python3
+"""The HTTP side port of hvr-server (--http): /healthz, /readyz (503 while draining), and /metrics in
+the Prometheus text format whose counters follow the calls made (one OK render, one NOT_FOUND, the
+samples the render reported, the avatars served).
+
+Usage: test_http.py SRC BIN AVATAR"""
+import os
+import re
+import shutil
+import signal
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+
+src, bin_dir, avatar = sys.argv[1:4]
+sys.path.insert(0, os.path.join(src, "tests", "service"))
+from common import Checks, avatar_folder, generate_stubs, start_server, stop  # noqa: E402
+
+work = tempfile.mkdtemp(prefix="hvr-http-")
+generate_stubs(src, work)
+import grpc  # noqa: E402
+from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
+
+avatars = avatar_folder(work, avatar, "synth")
+check = Checks()
+
+
+def get(port, path):
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=10) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+
+
+def metric(text, name):
+    m = re.search(r"^" + re.escape(name) + r" ([0-9.e+-]+)$", text, re.M)
+    return float(m.group(1)) if m else None
+
+
+p, addr, log = start_server(bin_dir, avatars, ["--http", "127.0.0.1:0", "--drain-delay", "2"])
+try:
+    for _ in range(100):
+        log.seek(0)
+        m = re.search(r"http port (\d+)", log.read())
+        if m:
+            break
+        time.sleep(0.05)
+    check(m is not None, "the server prints its HTTP port")
+    port = int(m.group(1))
+    check(get(port, "/healthz") == (200, "ok\n"), "/healthz answers 200")
+    check(get(port, "/readyz")[0] == 200, "/readyz answers 200 while serving")
+    check(get(port, "/nothing")[0] == 404, "other paths are 404")
+    stub = hvr_pb2_grpc.HandRendererStub(grpc.insecure_channel(addr))
+    q = hvr_pb2.RenderRequest(avatar="synth")
+    q.frame.pose.hand_pose.extend([0.05 * (i % 5) for i in range(45)])
+    q.frame.size = 16
+    q.options.sampling = hvr_pb2.SAMPLING_FAST
+    header = next(c for c in stub.Render(q, timeout=120) if c.HasField("header")).header
+    bad = hvr_pb2.RenderRequest(avatar="nope")
+    bad.frame.size = 16
+    try:
+        list(stub.Render(bad, timeout=30))
+    except grpc.RpcError as e:
+        check(e.code() == grpc.StatusCode.NOT_FOUND, "the unknown avatar is NOT_FOUND")
+    status, text = get(port, "/metrics")
+    check(status == 200, "/metrics answers 200")
+    check(metric(text, 'hvr_calls_total{rpc="Render",code="OK"}') == 1, "one OK Render counted")
+    check(metric(text, 'hvr_calls_total{rpc="Render",code="NOT_FOUND"}') == 1, "one NOT_FOUND Render counted")
+    check(metric(text, "hvr_render_seconds_count") == 1, "one frame in the render histogram")
+    check(metric(text, 'hvr_render_seconds_bucket{le="+Inf"}') == 1, "the +Inf bucket holds every frame")
+    check(0 < metric(text, "hvr_render_seconds_sum") <= header.render_ms / 1000 + 1e-3, "render seconds as the header reports them")
+    check(metric(text, "hvr_samples_total") == header.samples, f"samples as the header reports them ({header.samples})")
+    check(metric(text, "hvr_avatars") == 1 and metric(text, "hvr_ready") == 1 and metric(text, "hvr_frames_in_flight") == 0, "gauges")
+    check("# TYPE hvr_render_seconds histogram" in text, "typed for Prometheus")
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    check(get(port, "/readyz")[0] == 503, "/readyz answers 503 while draining")
+    check(metric(get(port, "/metrics")[1], "hvr_ready") == 0, "hvr_ready 0 while draining")
+    check(p.wait(timeout=60) == 0, "the server exits 0 after the drain")
+finally:
+    if p.poll() is None:
+        stop(p)
+shutil.rmtree(work, ignore_errors=True)
+check.exit()
