@@ -73,6 +73,10 @@ add_test(NAME service.reliability_short
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_reliability.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
 set_tests_properties(service.reliability_short PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+add_test(NAME service.python_package
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_package.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+          ${HVR_FIXTURES}/avatar/avatar.safetensors)
+set_tests_properties(service.python_package PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 300)
 add_test(NAME service.http_side_port
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_http.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
