@@ -281,6 +281,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
         for (int i = 0; i < 45; ++i) it.pose45[i] = poses[p].hand[size_t(i)];
         it.root = poses[p].global_orient;
         it.transl = poses[p].transl;
+        it.side = poses[p].side;
         if (cameras[c]) {
           const Camera& cm = *cameras[c];
           it.camera = true;

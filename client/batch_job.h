@@ -33,6 +33,7 @@ struct BatchItem {
   int width = 256, height = 256;
   std::optional<std::pair<Vec3f, Vec3f>> box;  // world metres
   size_t pose = 0, cam = 0;
+  Side side = Side::Right;  // the pose's hand
   std::string source;  // where the pose came from: "poses[3]", "poses.jsonl[3]" or the InterHand image file
 };
 

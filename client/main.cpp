@@ -190,6 +190,7 @@ hvr::Vec3f parseRgb(const std::string& s, const char* flag) {
 struct NeuralRequest {
   hvr::FrameInput frame;
   hvr::NeuralRenderParams params;
+  hvr::Side side = hvr::Side::Right;  // the pose's hand
 };
 
 NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
@@ -253,6 +254,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   if (!pose.pca.empty()) fail(a.pose, ": avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
   for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pose.hand[size_t(i)];
   r.frame.root = pose.global_orient;
+  r.side = pose.side;
   const float scale = av.cfg.scale;
   if (!a.camera.empty()) {
     Camera c = Camera::load(a.camera);
@@ -273,10 +275,13 @@ int runNeuralRender(const RenderArgs& a) {
   Avatar av = Avatar::load(a.avatar);
   const double tLoad = msSince(t0);
   NeuralRequest req = resolveNeural(a, av);
+  // The other hand than the avatar's: rendered in the mirrored world, flipped back (docs/rendering.md).
+  const bool mirror = req.side != av.cfg.side;
   t0 = Clock::now();
-  FrameState fs = buildFrame(av, req.frame);
+  FrameState fs = buildFrame(av, mirror ? mirrorInput(req.frame) : req.frame);
   const double tFrame = msSince(t0);
   if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
+  else if (mirror) req.params = mirrorParams(req.params);
   // A bar per tile on a terminal (a long render shows it is alive); nothing in logs for one frame.
   std::optional<hvr::client::Progress> bar;
   if (isatty(STDERR_FILENO) == 1)
@@ -285,6 +290,7 @@ int runNeuralRender(const RenderArgs& a) {
       bar->update(size_t(done));
     };
   NeuralFrame fr = renderNeural(av, fs, req.params);
+  if (mirror) mirrorFrame(&fr, mirrorParams(req.params), req.frame, req.side, av.cfg.scale);
   bar.reset();
   Image& img = fr.image;
   img.attributes["mode"] = "neural";  // (avatar, seed, pose, camera, edit: renderNeural, as on the server)

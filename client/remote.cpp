@@ -62,6 +62,7 @@ void fillPose(const HandPose& p, pb::Pose* out) {
   for (float v : p.hand) out->add_hand_pose(v);
   for (int i = 0; i < 3; ++i) out->add_global_orient(p.global_orient[i]);
   for (int i = 0; i < 3; ++i) out->add_transl(p.transl[i]);
+  if (p.side == Side::Left) out->set_side("left");
 }
 
 void fillCamera(const Camera& c, pb::Camera* out) {
@@ -513,6 +514,7 @@ int runBatch(const BatchOptions& o) {
     for (int i = 0; i < 45; ++i) fr->mutable_pose()->add_hand_pose(it.pose45[i]);
     for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_global_orient(it.root[i]);
     for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_transl(it.transl[i]);
+    if (it.side == Side::Left) fr->mutable_pose()->set_side("left");
     if (it.camera) {
       auto* c = fr->mutable_camera();
       c->set_fx(it.K(0, 0)); c->set_fy(it.K(1, 1)); c->set_cx(it.K(0, 2)); c->set_cy(it.K(1, 2));
@@ -553,7 +555,8 @@ int runBatch(const BatchOptions& o) {
       in.pose45 = it.pose45;
       in.root = it.root;
       in.seed = job.seed;
-      auto fs = cache->get(*local, in);
+      const bool mirror = it.side != local->cfg.side;  // the other hand: rendered mirrored, flipped back
+      auto fs = cache->get(*local, mirror ? mirrorInput(in) : in);
       NeuralRenderParams np;
       np.sampling = job.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
       np.precision = precisionReq;
@@ -570,10 +573,12 @@ int runBatch(const BatchOptions& o) {
         autoFrame(*fs, job.size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
       }
       if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
+      if (mirror && it.camera) np = mirrorParams(np);
       pb::Edit e;
       fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
       np.edit = api::toRenderEdit(e);
       NeuralFrame out = renderNeural(*local, *fs, np);
+      if (mirror) mirrorFrame(&out, mirrorParams(np), in, it.side, local->cfg.scale);
       out.image.attributes["mode"] = "neural";
       std::vector<std::string> chans;
       bytes = api::encodeOutput(out.image, output, &chans);

@@ -1086,6 +1086,72 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   return fr;
 }
 
+FrameInput mirrorInput(const FrameInput& in) {
+  FrameInput m = in;
+  for (int j = 0; j < 15; ++j) {
+    m.pose45[3 * j + 1] = -in.pose45[3 * j + 1];
+    m.pose45[3 * j + 2] = -in.pose45[3 * j + 2];
+  }
+  m.root = Vec3f(in.root.x(), -in.root.y(), -in.root.z());
+  return m;
+}
+
+NeuralRenderParams mirrorParams(const NeuralRenderParams& p) {
+  NeuralRenderParams m = p;
+  const Eigen::DiagonalMatrix<float, 3> S(-1.f, 1.f, 1.f);
+  m.cam.R = S * p.cam.R * S;
+  m.cam.T = S * p.cam.T;
+  m.cam.K(0, 2) = float(p.cam.width - 1) - p.cam.K(0, 2);
+  m.cam.K(0, 1) = -p.cam.K(0, 1);  // (skew, 0 for every camera hvr builds)
+  m.Th = S * p.Th;
+  if (p.rayBox) {
+    const auto& [lo, hi] = *p.rayBox;
+    m.rayBox = std::make_pair(Vec3f(-hi.x(), lo.y(), lo.z()), Vec3f(-lo.x(), hi.y(), hi.z()));
+  }
+  return m;
+}
+
+void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInput& reqIn, Side side, float scale) {
+  const int W = req.cam.width, H = req.cam.height;
+  auto flip = [&](auto& v, int stride) {
+    if (v.size() != size_t(W) * size_t(H) * size_t(stride)) return;
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W / 2; ++x)
+        for (int c = 0; c < stride; ++c)
+          std::swap(v[(size_t(y) * W + size_t(x)) * size_t(stride) + size_t(c)], v[(size_t(y) * W + size_t(W - 1 - x)) * size_t(stride) + size_t(c)]);
+  };
+  flip(fr->rgb, 3);
+  flip(fr->albedo, 3);
+  flip(fr->alpha, 1);
+  flip(fr->illum, 1);
+  flip(fr->rayMask, 1);
+  flip(fr->interpolated, 1);
+  Image& img = fr->image;
+  for (Channel& c : img.channels) {
+    flip(c.data, 1);
+    if (c.name == "N.X")
+      for (float& v : c.data) v = -v;
+  }
+  Camera c;
+  c.fx = req.cam.K(0, 0);
+  c.fy = req.cam.K(1, 1);
+  c.cx = req.cam.K(0, 2);
+  c.cy = req.cam.K(1, 2);
+  c.width = W;
+  c.height = H;
+  c.R = req.cam.R;
+  c.t = req.cam.T / scale;
+  setCameraAttributes(c, &img);
+  img.attributes["camera"] = c.toJson();
+  const Vec3f transl = req.Th / scale;
+  nlohmann::json pose = {{"hand_pose", std::vector<float>(reqIn.pose45.data(), reqIn.pose45.data() + 45)},
+                         {"global_orient", {reqIn.root.x(), reqIn.root.y(), reqIn.root.z()}},
+                         {"transl", {transl.x(), transl.y(), transl.z()}},
+                         {"side", sideName(side)}};
+  img.attributes["pose"] = pose.dump();
+  img.attributes["mirrored"] = "rendered from the mirror image (the avatar is a " + std::string(side == Side::Left ? "right" : "left") + " hand)";
+}
+
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
                                          const std::function<void(int, int)>& progress, double pixelGateDb) {
   if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");

@@ -129,6 +129,17 @@ struct NeuralFrame {
 
 NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p);
 
+// The other hand by exact mirroring (a left hand from a right avatar, or the reverse): x -> -x in the
+// world (S) and in the camera (M). mirrorInput flips the pose's axis-angles joint by joint and the root,
+// (x, y, z) -> (x, -y, -z): the mirror image of a hand in that pose is the other hand in the input pose.
+// mirrorParams maps a camera and hand translation into the mirrored world (R -> M R S, T -> M T, Th -> S Th,
+// cx -> W - 1 - cx, the ray box mirrored) and is its own inverse. mirrorFrame turns a frame rendered there
+// into the requested one: every layer flipped left-right, the normals' x negated, and the header's camera
+// and pose set to the request's (with "side").
+FrameInput mirrorInput(const FrameInput& in);
+NeuralRenderParams mirrorParams(const NeuralRenderParams& p);
+void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& requested, const FrameInput& requestedInput, Side side, float scale);
+
 // Reference ray-box test (rays_intersect_3d_bbox of the reference): d's tiny components replaced by
 // +1e-5 in place; valid iff exactly two of the six slab intersections lie in the padded box.
 bool referenceRayBox(const Vec3f& boxMin, const Vec3f& boxMax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far);

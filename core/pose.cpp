@@ -89,9 +89,14 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
       if (c == "flat") p.convention = PoseConvention::FlatRelative;
       else if (c == "mean") p.convention = PoseConvention::MeanRelative;
       else fail(what, ": field 'convention' is ", v.dump(), ", expected \"flat\" or \"mean\"");
+    } else if (k == "side") {
+      const std::string c = v.is_string() ? v.get<std::string>() : v.dump();
+      if (c == "right") p.side = Side::Right;
+      else if (c == "left") p.side = Side::Left;
+      else fail(what, ": field 'side' is ", v.dump().substr(0, 40), ", expected \"right\" or \"left\"");
     } else if (k == "comment" || k == "name") {
     } else {
-      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas; comment and name are free text)");
+      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas, side; comment and name are free text)");
     }
   }
   if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);

@@ -17,6 +17,7 @@ struct HandPose {
   Vec3f global_orient = Vec3f::Zero();
   Vec3f transl = Vec3f::Zero();
   std::vector<float> betas;       // any length <= model betas; missing = 0
+  Side side = Side::Right;        // "side": "left" renders a left hand (from a right avatar: mirrored)
 
   // Checks lengths and finiteness; errors name the field.
   void validate(const std::string& what = "pose") const;

@@ -254,6 +254,9 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   for (int i = 0; i < p.transl_size(); ++i)
     if (std::abs(p.transl(i)) > kMaxTranslationM)
       return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".pose.transl[" + std::to_string(i) + "]").c_str(), p.transl(i), -kMaxTranslationM, kMaxTranslationM));
+  if (p.side() == "left") rf->side = Side::Left;
+  else if (p.side().empty() || p.side() == "right") rf->side = Side::Right;
+  else return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.side is " + api::echo(p.side(), 40) + ", expected \"right\" or \"left\"");
   for (int i = 0; i < 45; ++i) rf->input.pose45[i] = p.hand_pose(i);
   if (p.global_orient_size() == 3) rf->input.root = Vec3f(p.global_orient(0), p.global_orient(1), p.global_orient(2));
   rf->input.seed = o.seed();
@@ -386,9 +389,11 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   h->set_queue_ms(ticket->queueMs());
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
+  // The other hand than the avatar's renders in the mirrored world and is flipped back.
+  const bool mirror = rf.side != av.cfg.side;
   std::shared_ptr<const FrameState> fs;
   try {
-    fs = cache_.get(av, rf.input);
+    fs = cache_.get(av, mirror ? mirrorInput(rf.input) : rf.input);
   } catch (...) {
     return fromException("pose");
   }
@@ -399,6 +404,8 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     } catch (...) {
       return fromException("frame");
     }
+  } else if (mirror) {
+    rf.params = mirrorParams(rf.params);
   }
   rf.params.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
   NeuralFrame fr;
@@ -413,6 +420,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     if (ctx->IsCancelled()) return Status(StatusCode::CANCELLED, "render cancelled by the client");
     return Status(StatusCode::DEADLINE_EXCEEDED, "render stopped at the deadline");
   }
+  if (mirror) mirrorFrame(&fr, mirrorParams(rf.params), rf.input, rf.side, av.cfg.scale);
   const double renderMs = msSince(t0);
   metrics_.frame(renderMs / 1000, fr.stats.samples);
   fr.image.attributes["mode"] = "neural";

@@ -65,6 +65,7 @@ class AvatarRegistry {
 // Resolved, validated request (everything the core needs).
 struct ResolvedFrame {
   FrameInput input;
+  Side side = Side::Right;  // the pose's hand (the other one than the avatar's renders mirrored)
   NeuralRenderParams params;
   bool autoFrame = true;
   int size = 256;

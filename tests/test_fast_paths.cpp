@@ -385,6 +385,69 @@ TEST(FastSampling, FrameHeaderRecordsWhatRan) {
   EXPECT_FALSE(at.at("gemm").empty());
 }
 
+// A left hand from the right avatar (issue 14): the pose mirrored (axis-angles (x, y, z) -> (x, -y, -z)),
+// rendered in the mirrored world and flipped back. So the left hand whose mirror image is pose P, seen by
+// the mirror of camera C, is exactly the right hand in P seen by C, flipped left-right - every layer, the
+// normals' x negated - and its header names the left pose and the requested camera. A non-square image
+// with an off-centre principal point and a turned camera catches a wrong flip axis or cx.
+TEST(FastSampling, LeftHandIsTheMirrorImageOfTheRightHand) {
+  const Avatar& a = defaultAvatar();
+  ASSERT_EQ(a.cfg.side, Side::Right);
+  FrameInput right;
+  right.seed = 4;
+  right.pose45 = Eigen::Map<const Eigen::Matrix<float, 45, 1>>(priorKeyPoses()[5].data());
+  right.root = Vec3f(0.3f, 1.2f, -0.2f);
+  const FrameInput left = mirrorInput(right);
+  EXPECT_EQ(mirrorInput(left).pose45, right.pose45) << "an involution";
+  EXPECT_FLOAT_EQ(left.pose45[4], -right.pose45[4]);
+  EXPECT_FLOAT_EQ(left.pose45[3], right.pose45[3]);
+  const FrameState fs = buildFrame(a, right);
+  NeuralRenderParams C;
+  C.sampling = Sampling::Fast;
+  autoFrame(fs, 40, 5.f, &C.cam, &C.Th);
+  C.cam.width = 40;
+  C.cam.height = 32;
+  C.cam.K(0, 2) -= 3.5f;
+  C.cam.R = Eigen::AngleAxisf(0.2f, Vec3f(0.3f, 1.f, 0.1f).normalized()).toRotationMatrix();
+  C.cam.T = Vec3f(0.4f, -0.2f, 0.6f);
+  const NeuralRenderParams Q = mirrorParams(C);  // the camera the left request asks for
+  EXPECT_NEAR((mirrorParams(Q).cam.R - C.cam.R).norm(), 0, 1e-7);
+  EXPECT_FLOAT_EQ(Q.cam.K(0, 2), 39.f - C.cam.K(0, 2));
+  const NeuralFrame r = renderNeural(a, fs, C);
+  // The left request as the renderers run it: the mirrored input's frame state is `fs`.
+  NeuralFrame l = renderNeural(a, buildFrame(a, mirrorInput(left)), mirrorParams(Q));
+  mirrorFrame(&l, Q, left, Side::Left, a.cfg.scale);
+  const int W = 40, H = 32;
+  int64_t fg = 0;
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const size_t i = size_t(y * W + x), m = size_t(y * W + (W - 1 - x));
+      ASSERT_EQ(l.alpha[i], r.alpha[m]) << x << "," << y;
+      for (int c = 0; c < 3; ++c) ASSERT_EQ(l.rgb[3 * i + size_t(c)], r.rgb[3 * m + size_t(c)]);
+      fg += r.alpha[m] > 0.5f;
+    }
+  EXPECT_GT(fg, 50) << "the hand is in view";
+  for (const char* ch : {"Z", "N.X", "N.Y", "illum.Y", "albedo.G"}) {
+    const Channel* cl = l.image.find(ch);
+    const Channel* cr = r.image.find(ch);
+    ASSERT_TRUE(cl && cr) << ch;
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x) {
+        const float want = (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * W + (W - 1 - x))];
+        const float got = cl->data[size_t(y * W + x)];
+        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want))) << ch << " at " << x << "," << y;
+      }
+  }
+  const auto& at = l.image.attributes;
+  const HandPose pose = HandPose::fromJson(at.at("pose"), "hvr/pose");
+  EXPECT_EQ(pose.side, Side::Left);
+  for (int i = 0; i < 45; ++i) EXPECT_EQ(pose.hand[size_t(i)], left.pose45[i]);
+  const Camera cam = Camera::fromJson(at.at("camera"), "hvr/camera");
+  EXPECT_FLOAT_EQ(cam.cx, Q.cam.K(0, 2));
+  EXPECT_NEAR((cam.R - Q.cam.R).norm(), 0, 1e-6);
+  EXPECT_NEAR((cam.t - Q.cam.T / a.cfg.scale).norm(), 0, 1e-6);
+}
+
 // A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused by
 // the next camera; the reused scenes give the bytes a fresh build gives.
 TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {

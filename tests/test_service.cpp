@@ -181,6 +181,36 @@ TEST(Service, PrecisionOptionSelectsTheGemms) {
   }
 }
 
+// "side": "left" on the right avatar: the mirror image of the right hand in the mirrored pose (auto
+// framing frames the mirrored hand, so the whole frame flips); an unknown side names the field.
+TEST(Service, LeftHandsRenderMirrored) {
+  Server s({});
+  auto q = request(20);
+  Got right = render(s, q);
+  ASSERT_TRUE(right.status.ok()) << right.status.error_message();
+  auto* pose = q.mutable_frame()->mutable_pose();
+  for (int j = 0; j < 15; ++j)
+    for (int k : {1, 2}) pose->set_hand_pose(3 * j + k, -pose->hand_pose(3 * j + k));
+  for (int k : {1, 2}) pose->set_global_orient(k, -pose->global_orient(k));
+  pose->set_side("left");
+  Got left = render(s, q);
+  ASSERT_TRUE(left.status.ok()) << left.status.error_message();
+  const Image r = decode(right.frames.at(0)), l = decode(left.frames.at(0));
+  ASSERT_EQ(l.width, 20);
+  for (const char* ch : {"R", "A", "Z", "N.X"}) {
+    const Channel *cl = l.find(ch), *cr = r.find(ch);
+    ASSERT_TRUE(cl && cr) << ch;
+    for (int y = 0; y < 20; ++y)
+      for (int x = 0; x < 20; ++x) {
+        const float want = (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * 20 + 19 - x)], got = cl->data[size_t(y * 20 + x)];
+        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want))) << ch << " " << x << "," << y;
+      }
+  }
+  EXPECT_NE(l.attributes.at("pose").find("\"side\":\"left\""), std::string::npos) << l.attributes.at("pose");
+  pose->set_side("middle");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.side is \"middle\", expected \"right\" or \"left\"");
+}
+
 TEST(Service, InvalidArgumentsNameTheField) {
   server::ServerOptions o;
   o.maxImageSide = 512;
