@@ -471,14 +471,14 @@ bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vect
 }
 
 Status HandRendererService::ListAvatars(grpc::ServerContext* ctx, const pb::ListAvatarsRequest*, pb::ListAvatarsResponse* r) {
-  return asTenant(*tokens_, ctx, [&](const Tenant&) {
+  return counted("ListAvatars", asTenant(*tokens_, ctx, [&](const Tenant&) {
     for (auto& n : reg_->names()) avatarInfo(n, r->add_avatars());  // an avatar removed meanwhile stays a bare entry
     return Status::OK;
-  });
+  }));
 }
 
 Status HandRendererService::GetAvatar(grpc::ServerContext* ctx, const pb::GetAvatarRequest* q, pb::AvatarInfo* info) {
-  return asTenant(*tokens_, ctx, [&](const Tenant&) { return avatarInfo(q->name(), info); });
+  return counted("GetAvatar", asTenant(*tokens_, ctx, [&](const Tenant&) { return avatarInfo(q->name(), info); }));
 }
 
 Status HandRendererService::avatarInfo(const std::string& name, pb::AvatarInfo* info) {
@@ -752,7 +752,7 @@ Status HandRendererService::RenderLive(grpc::ServerContext* ctx, grpc::ServerRea
 }
 
 Status HandRendererService::CreateAppearance(grpc::ServerContext* ctx, const pb::CreateAppearanceRequest* q, pb::Appearance* a) {
-  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
+  return counted("CreateAppearance", asTenant(*tokens_, ctx, [&](const Tenant& t) {
     if (!reg_->get(q->avatar())) return notFound(q->avatar());
     std::string e = api::validateEdit(q->edit(), "edit");
     if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
@@ -774,36 +774,36 @@ Status HandRendererService::CreateAppearance(grpc::ServerContext* ctx, const pb:
     *a->mutable_edit() = q->edit();
     apps_[id] = StoredAppearance{*a, t.name};
     return Status::OK;
-  });
+  }));
 }
 
 Status HandRendererService::GetAppearance(grpc::ServerContext* ctx, const pb::GetAppearanceRequest* q, pb::Appearance* a) {
-  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
+  return counted("GetAppearance", asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     const pb::Appearance* app = nullptr;
     if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;
     *a = *app;
     return Status::OK;
-  });
+  }));
 }
 
 Status HandRendererService::ListAppearances(grpc::ServerContext* ctx, const pb::ListAppearancesRequest* q, pb::ListAppearancesResponse* r) {
-  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
+  return counted("ListAppearances", asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     for (auto& [id, x] : apps_)
       if (x.owner == t.name && (q->avatar().empty() || x.a.avatar() == q->avatar())) *r->add_appearances() = x.a;
     return Status::OK;
-  });
+  }));
 }
 
 Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb::DeleteAppearanceRequest* q, pb::DeleteAppearanceResponse*) {
-  return asTenant(*tokens_, ctx, [&](const Tenant& t) {
+  return counted("DeleteAppearance", asTenant(*tokens_, ctx, [&](const Tenant& t) {
     std::lock_guard<std::mutex> lock(appMu_);
     const pb::Appearance* app = nullptr;
     if (Status e = findAppearance(q->id(), t, &app); !e.ok()) return e;
     apps_.erase(q->id());
     return Status::OK;
-  });
+  }));
 }
 
 }  // namespace hvr::server

@@ -124,6 +124,11 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
   void log(const Call& c, const grpc::Status& s);
+  // A unary call's status, counted in the metrics (the streaming and Render calls count in log()).
+  grpc::Status counted(const char* rpc, grpc::Status s) {
+    metrics_.call(rpc, int(s.error_code()));
+    return s;
+  }
 
   ServerOptions opt_;
   std::shared_ptr<AvatarRegistry> reg_;

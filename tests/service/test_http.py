@@ -65,10 +65,12 @@ try:
         list(stub.Render(bad, timeout=30))
     except grpc.RpcError as e:
         check(e.code() == grpc.StatusCode.NOT_FOUND, "the unknown avatar is NOT_FOUND")
+    stub.ListAvatars(hvr_pb2.ListAvatarsRequest(), timeout=30)
     status, text = get(port, "/metrics")
     check(status == 200, "/metrics answers 200")
     check(metric(text, 'hvr_calls_total{rpc="Render",code="OK"}') == 1, "one OK Render counted")
     check(metric(text, 'hvr_calls_total{rpc="Render",code="NOT_FOUND"}') == 1, "one NOT_FOUND Render counted")
+    check(metric(text, 'hvr_calls_total{rpc="ListAvatars",code="OK"}') == 1, "unary calls counted too")
     check(metric(text, "hvr_render_seconds_count") == 1, "one frame in the render histogram")
     check(metric(text, 'hvr_render_seconds_bucket{le="+Inf"}') == 1, "the +Inf bucket holds every frame")
     check(0 < metric(text, "hvr_render_seconds_sum") <= header.render_ms / 1000 + 1e-3, "render seconds as the header reports them")
