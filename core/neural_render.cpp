@@ -180,6 +180,32 @@ std::string formatG(float v) {
   return b;
 }
 
+// A frame's camera in its header: worldToCamera / worldToNDC as the mesh preview writes them and
+// hvr/camera in the camera-JSON format (pixels, metres): the camera that ran.
+void setFrameCamera(const NeuralCamera& cam, float scale, Image* img) {
+  Camera c;
+  c.fx = cam.K(0, 0);
+  c.fy = cam.K(1, 1);
+  c.cx = cam.K(0, 2);
+  c.cy = cam.K(1, 2);
+  c.width = cam.width;
+  c.height = cam.height;
+  c.R = cam.R;
+  c.t = cam.T / scale;
+  setCameraAttributes(c, img);
+  img->attributes["camera"] = c.toJson();
+}
+
+// hvr/pose: a pose object (docs/formats.md) of what ran, the hand translation in metres.
+nlohmann::json poseJson(const FrameInput& in, const Vec3f& Th, float scale) {
+  const Vec3f transl = Th / scale;
+  nlohmann::json pose = {{"hand_pose", std::vector<float>(in.pose45.data(), in.pose45.data() + 45)},
+                         {"global_orient", {in.root.x(), in.root.y(), in.root.z()}},
+                         {"transl", {transl.x(), transl.y(), transl.z()}}};
+  if (in.poseHasOffset) pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
+  return pose;
+}
+
 // The film: per-pixel buffers -> EXR layers (RGBA, albedo, illumination, depth, normals, optional
 // per-bone occupancy) and the camera attributes (metres, as the mesh preview writes them).
 void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vector<float>& nrm, const std::vector<float>* boneOcc,
@@ -211,17 +237,7 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
       std::snprintf(name, sizeof name, "occ.b%02d", k);
       layer(name, PixelType::Half, *boneOcc, 16, k);
     }
-  Camera c;  // the same worldToCamera / worldToNDC attributes as the mesh preview, in metres
-  c.fx = cam.K(0, 0);
-  c.fy = cam.K(1, 1);
-  c.cx = cam.K(0, 2);
-  c.cy = cam.K(1, 2);
-  c.width = W;
-  c.height = H;
-  c.R = cam.R;
-  c.t = cam.T / scale;
-  setCameraAttributes(c, &img);
-  img.attributes["camera"] = c.toJson();  // the camera that ran, in the camera JSON format (pixels, metres)
+  setFrameCamera(cam, scale, &img);
 }
 
 }  // namespace
@@ -370,9 +386,8 @@ struct FrameBuffers {
   std::vector<std::vector<RayState>> waiting;
   std::vector<float> sums;
   std::vector<uint8_t> resolved, interpolated, hasRay;
-  std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (after the first pass)
+  std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (hasRay; after the first pass)
   std::vector<float> chord;         // each ray's length inside the shell (its sample intervals)
-  std::vector<uint8_t> proxyDone;
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -392,7 +407,6 @@ struct FrameBuffers {
       hasRay.assign(np, 0);
       chord.assign(np, 0.f);
       proxy.resize(np);
-      proxyDone.assign(np, 0);
     }
   }
 };
@@ -921,7 +935,7 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   st.composite.ms += msSince(t0);
   // Normals from the proxy (the sealed posed MANO-HD mesh), then the film.
   t0 = Clock::now();
-  const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha, b.proxy, b.proxyDone);
+  const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha, b.proxy, b.hasRay);
   st.composite.ms += msSince(t0);
   writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
   Image& img = fr.image;
@@ -929,14 +943,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   // jobs write the same header.
   img.attributes["avatar"] = f.a.cfg.name;
   img.attributes["seed"] = f.fs.injected ? "injected part samples" : std::to_string(f.fs.input.seed);
+  img.attributes["pose"] = poseJson(f.fs.input, p.Th, f.a.cfg.scale).dump();
   {
-    const FrameInput& in = f.fs.input;
-    const Vec3f transl = p.Th / f.a.cfg.scale;
-    nlohmann::json pose = {{"hand_pose", std::vector<float>(in.pose45.data(), in.pose45.data() + 45)},
-                           {"global_orient", {in.root.x(), in.root.y(), in.root.z()}},
-                           {"transl", {transl.x(), transl.y(), transl.z()}}};
-    if (in.poseHasOffset) pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
-    img.attributes["pose"] = pose.dump();
     const RenderEdit& e = p.edit;
     nlohmann::json edit = {{"light_scale", e.lightScale}, {"albedo_clamp", e.albedoClamp}};
     if (e.albedoShift) edit["albedo_shift"] = {e.albedoShift->x(), e.albedoShift->y(), e.albedoShift->z()};
@@ -982,15 +990,33 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   for (int h = f.pixelTop; h > 1; h /= 2) ++levels;
   const int totalSteps = levels * f.nTiles;
   const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
+  // Polled between tiles: the caller's cancellation, once seen, holds for every later tile and pass.
+  auto stop = [&] {
+    if (cancelled.load(std::memory_order_relaxed)) return true;
+    if (p.cancelled && p.cancelled()) cancelled = true;
+    return cancelled.load(std::memory_order_relaxed);
+  };
+  // One tile's rays of one pass: marched, their pixels written; with image-space interpolation also
+  // their sums and that they are resolved (what the next pass's decisions read). Then the progress.
+  auto march = [&](ThreadScratch& S, int tile, std::vector<RayState>& rays, std::vector<SampleRecord>* records) {
+    std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
+    const size_t from = out.size();
+    TileMarch(f, S, rays, out, records).run();
+    writeRays(f, rays, buf);
+    if (f.pixelInterp) {
+      sumShaded(out, from, buf);
+      for (const RayState& r : rays) buf.resolved[size_t(r.pixel)] = 1;
+    }
+    if (p.progress) {
+      const std::lock_guard<std::mutex> lock(progressMu);
+      p.progress(++tilesDone, totalSteps);
+    }
+  };
   tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
     ThreadScratch& S = scratch.local();
     const kern::GemmScope gemmScope(gemmCfg);
     for (int tile = range.begin(); tile < range.end(); ++tile) {
-      if (cancelled.load(std::memory_order_relaxed)) return;
-      if (p.cancelled && p.cancelled()) {
-        cancelled = true;
-        return;
-      }
+      if (stop()) return;
       auto t0 = Clock::now();
       std::vector<RayState> rays;
       setupRays(f, tile, rays, buf.mask);
@@ -1005,55 +1031,29 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         }
         takeStep(f, f.pixelTop, rays, buf.waiting[size_t(tile)]);
       }
-      std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
-      TileMarch(f, S, rays, out, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr).run();
-      writeRays(f, rays, buf);
-      if (f.pixelInterp) {
-        sumShaded(out, 0, buf);
-        for (const RayState& r : rays) buf.resolved[size_t(r.pixel)] = 1;
-      }
-      if (p.progress) {
-        const std::lock_guard<std::mutex> lock(progressMu);
-        p.progress(++tilesDone, totalSteps);
-      }
+      march(S, tile, rays, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr);
     }
   });
   // Image-space interpolation: the proxy through every pixel with a ray (the decisions compare its
   // depth; the film reuses its normals), then the finer steps, one pass over the tiles each.
-  if (f.pixelInterp && !cancelled) {
+  if (f.pixelInterp && !stop()) {
     sceneBuild.wait();
     const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
     const RTCScene scene = mesh->scene();
     tbb::parallel_for(tbb::blocked_range<size_t>(0, buf.hasRay.size(), 1024), [&](const tbb::blocked_range<size_t>& r) {
       for (size_t i = r.begin(); i < r.end(); ++i)
-        if (buf.hasRay[i]) {
-          buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
-          buf.proxyDone[i] = 1;
-        }
+        if (buf.hasRay[i]) buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
     });
   }
-  for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !cancelled && !(p.cancelled && p.cancelled()); step /= 2)
+  for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !stop(); step /= 2)
     tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
       ThreadScratch& S = scratch.local();
       const kern::GemmScope gemmScope(gemmCfg);
       for (int tile = range.begin(); tile < range.end(); ++tile) {
-        if (cancelled.load(std::memory_order_relaxed)) return;
-        if (p.cancelled && p.cancelled()) {
-          cancelled = true;
-          return;
-        }
+        if (stop()) return;
         std::vector<RayState> rays;
         S.st.interpolatedPixels += interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays);
-        std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
-        const size_t from = out.size();
-        TileMarch(f, S, rays, out, nullptr).run();
-        writeRays(f, rays, buf);
-        sumShaded(out, from, buf);
-        for (const RayState& r : rays) buf.resolved[size_t(r.pixel)] = 1;
-        if (p.progress) {
-          const std::lock_guard<std::mutex> lock(progressMu);
-          p.progress(++tilesDone, totalSteps);
-        }
+        march(S, tile, rays, nullptr);
       }
     });
 
@@ -1132,22 +1132,9 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
     if (c.name == "N.X")
       for (float& v : c.data) v = -v;
   }
-  Camera c;
-  c.fx = req.cam.K(0, 0);
-  c.fy = req.cam.K(1, 1);
-  c.cx = req.cam.K(0, 2);
-  c.cy = req.cam.K(1, 2);
-  c.width = W;
-  c.height = H;
-  c.R = req.cam.R;
-  c.t = req.cam.T / scale;
-  setCameraAttributes(c, &img);
-  img.attributes["camera"] = c.toJson();
-  const Vec3f transl = req.Th / scale;
-  nlohmann::json pose = {{"hand_pose", std::vector<float>(reqIn.pose45.data(), reqIn.pose45.data() + 45)},
-                         {"global_orient", {reqIn.root.x(), reqIn.root.y(), reqIn.root.z()}},
-                         {"transl", {transl.x(), transl.y(), transl.z()}},
-                         {"side", sideName(side)}};
+  setFrameCamera(req.cam, scale, &img);
+  nlohmann::json pose = poseJson(reqIn, req.Th, scale);
+  pose["side"] = sideName(side);
   img.attributes["pose"] = pose.dump();
   img.attributes["mirrored"] = "rendered from the mirror image (the avatar is a " + std::string(side == Side::Left ? "right" : "left") + " hand)";
 }

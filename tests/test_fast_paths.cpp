@@ -32,6 +32,15 @@ const Avatar& defaultAvatar() {
   return a;
 }
 
+// The README demo pose as a frame input.
+FrameInput demoInput() {
+  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
+  FrameInput in;
+  for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
+  in.root = pose.global_orient;
+  return in;
+}
+
 double psnr(const std::vector<float>& a, const std::vector<float>& b) {
   double se = 0;
   for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
@@ -288,11 +297,7 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
 TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   const Avatar& a = defaultAvatar();
   ASSERT_GT(a.cfg.shell.pixelTolerance, 0.f) << "the committed default avatar is calibrated with a pixel tolerance";
-  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
-  FrameInput in;
-  for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
-  in.root = pose.global_orient;
-  const FrameState fs = buildFrame(a, in);
+  const FrameState fs = buildFrame(a, demoInput());
   NeuralRenderParams p;
   p.sampling = Sampling::Fast;
   autoFrame(fs, 128, 5.f, &p.cam, &p.Th);
@@ -495,11 +500,7 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
 // builds once made the shell's crossings at shared edges, and so this frame, depend on the arena.
 TEST(FastSampling, SameBytesInAnyArena) {
   const Avatar& a = defaultAvatar();
-  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
-  FrameInput in;
-  for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
-  in.root = pose.global_orient;
-  const FrameState fs = buildFrame(a, in);
+  const FrameState fs = buildFrame(a, demoInput());
   NeuralRenderParams p;
   autoFrame(fs, 256, 0.5f * a.cfg.scale, &p.cam, &p.Th);
   p.sampling = Sampling::Fast;
