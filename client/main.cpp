@@ -322,7 +322,7 @@ double peakRssMb() {
   return double(u.ru_maxrss) / 1024.0;  // Linux: kilobytes
 }
 
-int runBench(RenderArgs a, const std::string& threadList, bool json) {
+int runBench(RenderArgs a, const std::string& threadList, bool json, const std::string& sampling, int repeat) {
   using namespace hvr;
   if (a.avatar.empty()) a.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
   if (a.pose.empty() && a.referenceInput.empty()) a.pose = hvr::defaultAsset(hvr::kDefaultPoseRel);
@@ -413,10 +413,23 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
       run["frame_stages"] = frameStages;
       if (!json) std::printf("  frame state wall %.1f ms\n", tFrame);
       std::vector<float> refRgb, refAlpha;
-      for (Sampling mode : {Sampling::Reference, Sampling::Fast}) {
+      std::vector<Sampling> modes;
+      if (sampling != "fast") modes.push_back(Sampling::Reference);
+      if (sampling != "reference") modes.push_back(Sampling::Fast);
+      for (Sampling mode : modes) {
         NeuralRenderParams p = req.params;
         p.sampling = mode;
-        NeuralFrame fr = renderNeural(av, fs, p);
+        // --repeat: the same frame N times (same bytes each time); the table shows the last run's stages and
+        // the wall time's median and minimum over the runs.
+        std::vector<double> walls;
+        NeuralFrame fr;
+        for (int r = 0; r < repeat; ++r) {
+          fs.scenes = std::make_shared<FrameScenes>();  // as for a new pose: the Embree scenes are built again
+          fr = renderNeural(av, fs, p);
+          walls.push_back(fr.stats.wallMs);
+        }
+        std::sort(walls.begin(), walls.end());
+        const double wallMedian = walls[walls.size() / 2], wallMin = walls.front();
         const auto& st = fr.stats;
         const bool bf = st.gemm.find(" bf16 ") != std::string::npos;  // "onednn bf16 <isa>"
         peakNow = bf ? pbf16 : pf32;
@@ -426,7 +439,8 @@ int runBench(RenderArgs a, const std::string& threadList, bool json) {
           std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays (%lld interpolated), %lld samples, %lld pair evals, %lld shaded\n", mname,
                       st.gemm.c_str(), st.wallMs, (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.pairEvals,
                       (long long)st.shaded);
-        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"samples", st.samples},
+        if (!json && repeat > 1) std::printf("  %d runs: wall median %.1f ms, min %.1f ms\n", repeat, wallMedian, wallMin);
+        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"runs", repeat}, {"wall_ms_median", wallMedian}, {"wall_ms_min", wallMin}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"samples", st.samples},
                          {"pair_evals", st.pairEvals}, {"shaded", st.shaded}};
         nlohmann::json ms;
         stages = &ms;
@@ -687,6 +701,8 @@ int main(int argc, char** argv) {
   RenderArgs ba;
   std::string threadList = "1,2";
   bool benchJson = false;
+  std::string benchSampling = "both";
+  int benchRepeat = 1;
   auto* bench = app.add_subcommand("bench", "time one neural frame per stage (reference and fast sampling), 1 and 2 threads");
   bench->add_option("--avatar", ba.avatar, "avatar (*.avatar.safetensors or a reference latest.tar); default: the committed default avatar")
       ->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
@@ -703,6 +719,9 @@ int main(int argc, char** argv) {
   bench->add_option("--precision", ba.precision, "fast-mode GEMM precision: f32, bf16 or auto");
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");
+  bench->add_option("--sampling", benchSampling, "which sampling modes to time: both, fast or reference (fast-vs-reference PSNR needs both)")
+      ->check(CLI::IsMember({"both", "fast", "reference"}));
+  bench->add_option("--repeat", benchRepeat, "render each timed frame this many times; report the median and minimum wall time")->check(CLI::Range(1, 1000));
 
   std::string hdIn, hdOut;
   int hdLevels = 2;
@@ -992,7 +1011,7 @@ int main(int argc, char** argv) {
                   int(hd.faces.rows()), hd.seal_loop.size());
       return 0;
     }
-    if (*bench) return runBench(ba, threadList, benchJson);
+    if (*bench) return runBench(ba, threadList, benchJson, benchSampling, benchRepeat);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hvr: error: %s\n", e.what());
     return 1;

@@ -76,6 +76,7 @@ struct RayState {
   bool stash = false, triggered = false;  // triggered: this round's later samples of the ray are discarded
   int stashIdx = 0;
   float stashAlpha = 0, stashT = 0, stashX[3] = {}, stashSoft[16] = {};
+  float mergedW = 0;    // fast mode: colour weight merged into earlier shaded samples (shade merging)
   int lastShaded = -1;  // fast mode: index of the ray's latest shaded sample in its tile's list
   // Interpolated dense phase (fast mode): the last evaluated, composited sample; an anchor taken
   // interpStride samples ahead of it; the samples between them are interpolated or, where the field
@@ -340,6 +341,7 @@ struct FrameSetup {
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
   int interpStride = 1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
+  float mergeEps = 0, mergeBudget = 0;  // fast mode's shade merging (0 = off; off with training records)
   bool pixelInterp = false;  // fast mode's image-space interpolation (off with training records)
   int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
   float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
@@ -373,6 +375,10 @@ struct FrameSetup {
     pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance : shell ? cfg.shell.pixelTolerance : 0.f;
     pixelInterp = p.sampling == Sampling::Fast && !p.samples && pixelTolerance > 0 && p.fastPixelLevels > 0;
     if (pixelInterp) pixelTop = 1 << std::min(p.fastPixelLevels, 4);
+    if (p.sampling == Sampling::Fast && !p.samples) {
+      mergeEps = p.fastShadeMerge;
+      mergeBudget = p.fastShadeMergeBudget;
+    }
     if (p.sampling == Sampling::Fast && !p.samples)
       interpStride = p.fastInterpStride > 0 ? p.fastInterpStride : shell ? std::max(1, cfg.shell.interpStride) : 1;
   }
@@ -562,7 +568,11 @@ class TileMarch {
     r.lastAlpha = alpha;
     std::copy(soft, soft + 16, r.lastSoft);
     r.lastEntry = -1;
-    if (w + carry > f_.shadeEps) {
+    if (f_.mergeEps > 0 && r.lastShaded >= 0 && w + carry < f_.mergeEps && r.mergedW + w + carry <= f_.mergeBudget) {
+      // Shade merging: a small weight goes to the ray's previous shaded sample.
+      r.mergedW += w + carry;
+      out_[size_t(r.lastShaded)].w += w + carry;
+    } else if (w + carry > f_.shadeEps) {
       S_.shadeX.insert(S_.shadeX.end(), x, x + 3);
       for (int k = 0; k < 16; ++k) S_.shadeD.push_back(((p_.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
       r.lastShaded = r.lastEntry = int(out_.size());
@@ -797,6 +807,20 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
     const int k = pixelNeighbours(f, r.pixel, step, nb);
     bool ok = k > 0;
     for (int j = 0; j < k && ok; ++j) ok = buf.resolved[size_t(nb[j])] && buf.alpha[size_t(nb[j])] > 0;
+    // Background: every neighbour outside the shell or marched to (almost) nothing, the proxy missed
+    // here too, and the same chord guard as below (a grazing chord through the field's fringe).
+    bool bg = k > 0 && f.p.fastPixelBackground >= 0;
+    for (int j = 0; j < k && bg; ++j) {
+      const size_t q = size_t(nb[j]);
+      bg = !buf.hasRay[q] || (buf.resolved[q] && buf.alpha[q] <= f.p.fastPixelBackground);
+    }
+    if (bg) {
+      ok = false;
+      bg = std::isinf(buf.proxy[size_t(r.pixel)].t);
+      float cMean = 0;
+      for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
+      bg = bg && std::abs(buf.chord[size_t(r.pixel)] - cMean) <= dtol * f.a.cfg.scale;
+    }
     if (ok) {
       float lo[9], hi[9];
       for (int j = 0; j < k; ++j) {
@@ -826,7 +850,7 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
       ok = ok && std::abs(buf.chord[size_t(r.pixel)] - cMean) <= dtol * f.a.cfg.scale;
     }
-    if (!ok) {
+    if (!ok && !bg) {
       march->push_back(r);
       continue;
     }
@@ -838,12 +862,12 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       const size_t q = size_t(nb[j]);
       for (int c = 0; c < 7; ++c) buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
       A += share * buf.alpha[q];
-      wt += share * buf.alpha[q] * buf.depth[q];
+      if (buf.alpha[q] > 0) wt += share * buf.alpha[q] * buf.depth[q];
       if (f.p.perBoneOccupancy)
         for (int b = 0; b < 16; ++b) buf.boneOcc[px * 16 + size_t(b)] += share * buf.boneOcc[q * 16 + size_t(b)];
     }
     buf.alpha[px] = A;
-    buf.depth[px] = wt / A;
+    buf.depth[px] = A > 0 ? wt / A : std::numeric_limits<float>::infinity();
     buf.resolved[px] = buf.interpolated[px] = 1;
   }
   waiting.resize(keep);

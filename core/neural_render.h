@@ -88,6 +88,11 @@ struct NeuralRenderParams {
   float fastPixelTolerance = -1.f;
   float fastPixelDepth = 0.005f;
   int fastPixelLevels = 2;  // lattice step 2^levels
+  // ... and a pixel whose neighbours are all background - outside the shell, or marched to alpha at most
+  // fastPixelBackground - is background too (their mean) where the proxy misses it and its chord
+  // through the shell is theirs (negative: off). The README demo marched 3,000 such rays of 7,900
+  // (12 % fewer pair evaluations, the same PSNR against reference).
+  float fastPixelBackground = 1e-3f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
@@ -96,6 +101,14 @@ struct NeuralRenderParams {
   float shadeThreshold = 1e-6f;           // reference mode: samples with w <= this are not shaded
   float fastShadeThreshold = 1e-4f;       // fast mode: the same (the scale of fastTermination; on official-case-1
                                           //   30 % fewer shaded samples, rgb vs reference 67.37 -> 67.38 dB)
+  // Fast mode, shade merging: a sample whose colour weight is below fastShadeMerge is not shaded; its
+  // weight goes to the ray's previous shaded sample while the ray's merged weight stays within
+  // fastShadeMergeBudget, so a pixel's colour moves by at most the budget times the colour difference
+  // between the merged samples (a millimetre or two apart on the ray). 0 = off; off with training
+  // records. Official-case-1: 32.7 k -> 18.9 k shaded samples, rgb vs reference 49.83 -> 49.82 dB; the
+  // README demo 18.1 k -> 13.6 k, 47.65 -> 48.05 dB.
+  float fastShadeMerge = 0.03f;
+  float fastShadeMergeBudget = 0.1f;
   int tile = 32;
   std::function<bool()> cancelled;        // polled between tiles
   std::function<void(int done, int total)> progress;  // after each tile, one call at a time (any thread)

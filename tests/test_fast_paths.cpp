@@ -307,7 +307,7 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   ASSERT_EQ(fr.interpolated.size(), fr.alpha.size());
   EXPECT_TRUE(marched.interpolated.empty());
   const int W = p.cam.width, H = p.cam.height;
-  int64_t n = 0;
+  int64_t n = 0, nBackground = 0;
   double maxErr = 0;
   for (int v = 0; v < H; ++v)
     for (int u = 0; u < W; ++u) {
@@ -323,8 +323,16 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
       else if (ou) nb = {size_t(v * W + u - h), size_t(v * W + u + h)};
       else nb = {size_t((v - h) * W + u), size_t((v + h) * W + u)};
       float alpha = 0, rgb[3] = {};
+      int fg = 0;
+      for (size_t q : nb) fg += fr.alpha[q] > p.fastPixelBackground;
+      if (fg == 0) {
+        // Background from background neighbours: what its own ray gives is (almost) nothing too.
+        ++nBackground;
+        EXPECT_LE(marched.alpha[px], 0.02f) << u << "," << v;
+      } else {
+        for (size_t q : nb) EXPECT_GT(fr.alpha[q], 0.f) << "neighbours are all foreground or all background";
+      }
       for (size_t q : nb) {
-        EXPECT_GT(fr.alpha[q], 0.f) << "neighbours are foreground";
         alpha += fr.alpha[q] / float(nb.size());
         for (int c = 0; c < 3; ++c) rgb[c] += fr.rgb[3 * q + size_t(c)] / float(nb.size());
       }
@@ -335,11 +343,12 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
       }
     }
   const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha);
-  std::printf("%lld of %lld rays interpolated (tolerance %g), %lld vs %lld samples; against marching them: rgb %.2f dB, alpha %.2f dB, "
+  std::printf("%lld of %lld rays interpolated (%lld as background; tolerance %g), %lld vs %lld samples; against marching them: rgb %.2f dB, alpha %.2f dB, "
               "worst pixel %.3f\n",
-              (long long)n, (long long)fr.stats.validRays, a.cfg.shell.pixelTolerance, (long long)fr.stats.samples, (long long)marched.stats.samples,
+              (long long)n, (long long)fr.stats.validRays, (long long)nBackground, a.cfg.shell.pixelTolerance, (long long)fr.stats.samples, (long long)marched.stats.samples,
               prgb, pa, maxErr);
   EXPECT_EQ(n, fr.stats.interpolatedPixels);
+  EXPECT_GT(nBackground, n / 10) << "the fringe around the hand interpolates as background";
   EXPECT_GT(n, fr.stats.validRays / 5) << "the demo hand's interior interpolates";
   EXPECT_LT(fr.stats.samples, marched.stats.samples * 0.85);
   EXPECT_GE(prgb, 45.0);
@@ -349,6 +358,31 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   NeuralRenderParams q = p;
   q.fastPixelLevels = 0;
   EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip), encodeExr(marched.image, ExrCompression::Zip));
+}
+
+// Shade merging moves only colour weight: alpha is the same bits, a pixel's colour moves by at most the
+// merge budget (colours are in [0, 1]) and far less on average, and SELF runs on fewer samples.
+TEST(FastSampling, ShadeMergingMovesOnlySmallWeights) {
+  const Avatar& a = defaultAvatar();
+  const FrameState fs = buildFrame(a, demoInput());
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  p.fastPixelTolerance = 0;  // the same rays marched either way
+  autoFrame(fs, 96, 5.f, &p.cam, &p.Th);
+  ASSERT_GT(p.fastShadeMerge, 0.f);
+  const NeuralFrame merged = renderNeural(a, fs, p);
+  NeuralRenderParams q = p;
+  q.fastShadeMerge = 0;
+  const NeuralFrame full = renderNeural(a, fs, q);
+  EXPECT_EQ(merged.alpha, full.alpha);
+  double worst = 0;
+  for (size_t i = 0; i < full.rgb.size(); ++i) worst = std::max(worst, double(std::abs(merged.rgb[i] - full.rgb[i])));
+  const double prgb = psnr(merged.rgb, full.rgb);
+  std::printf("shade merging: %lld -> %lld shaded samples, rgb %.2f dB against shading every sample, worst %.4f\n", (long long)full.stats.shaded,
+              (long long)merged.stats.shaded, prgb, worst);
+  EXPECT_LE(worst, p.fastShadeMergeBudget);
+  EXPECT_GE(prgb, 50.0);
+  EXPECT_LT(merged.stats.shaded, full.stats.shaded * 0.9);
 }
 
 // Every neural frame's header records what ran in the formats a request takes (local renders, the
