@@ -21,6 +21,7 @@
 #include "client/remote.h"
 #include "client/train_data.h"
 #include "core/avatar.h"
+#include "core/mesh_export.h"
 #include "core/default_assets.h"
 #include "core/camera.h"
 #include "core/frame_state.h"
@@ -469,6 +470,58 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
   return 0;
 }
 
+struct MeshArgs {
+  std::string avatar, pose, out, server;
+  double deadline = 300;
+  int resolution = 128;
+  float level = 0.5f;
+  bool noColour = false;
+  uint64_t seed = 0;
+};
+
+// hvr mesh: the posed avatar's occupancy surface as a mesh (docs/rendering.md, "Mesh export").
+int runMesh(const MeshArgs& m) {
+  using namespace hvr;
+  auto t0 = Clock::now();
+  Avatar av = Avatar::load(m.avatar.empty() ? defaultAsset(kDefaultAvatarRel) : m.avatar);
+  RenderArgs ra;
+  ra.pose = m.pose.empty() ? defaultAsset(kDefaultPoseRel) : m.pose;
+  ra.seed = m.seed;
+  NeuralRequest req = resolveNeural(ra, av);
+  const bool mirror = req.side != av.cfg.side;
+  const FrameState fs = buildFrame(av, mirror ? mirrorInput(req.frame) : req.frame);
+  MeshExportOptions opt;
+  opt.resolution = m.resolution;
+  opt.level = m.level;
+  opt.colour = !m.noColour;
+  ExtractedMesh mesh = avatarMesh(av, fs, opt);
+  // The posed proxy (the sealed MANO-HD mesh) in the same frame, for the distance report.
+  MatX3f proxy = fs.posed / av.cfg.scale;
+  if (mirror) {  // the other hand: the mirrored world's mesh, mirrored back
+    mirrorMesh(&mesh);
+    proxy.col(0) *= -1.f;
+  }
+  const Vec3f transl = HandPose::load(ra.pose).transl;  // the pose's translation (metres)
+  mesh.V.rowwise() += transl.transpose();
+  proxy.rowwise() += transl.transpose();
+  std::vector<float> d = distancesToMesh(mesh, proxy, fs.sealedFaces);
+  double mean = 0;
+  for (float v : d) mean += v / double(std::max<size_t>(1, d.size()));
+  std::vector<float> sorted = d;
+  std::sort(sorted.begin(), sorted.end());
+  const float p95 = sorted.empty() ? 0.f : sorted[std::min(sorted.size() - 1, size_t(0.95 * double(sorted.size())))];
+  ensureParent(m.out);
+  writeMesh(mesh, m.out);
+  std::printf("hvr mesh: %s%s -> %s\n  grid %dx%dx%d (voxel %.2f mm, %lld occupancy evaluations), level %g: %lld vertices, %lld triangles, %s\n"
+              "  distance to the posed MANO-HD proxy: mean %.2f mm, 95th percentile %.2f mm, max %.2f mm\n"
+              "  occupancy %.0f ms, extraction %.0f ms, colour %.0f ms, total %.0f ms\n",
+              av.cfg.name.c_str(), mirror ? " (the other hand: mirrored)" : "", m.out.c_str(), mesh.grid[0], mesh.grid[1], mesh.grid[2], 1e3 * mesh.voxel,
+              (long long)mesh.evaluated, double(m.level), (long long)mesh.V.rows(), (long long)mesh.F.rows(),
+              isClosedManifold(mesh) ? "closed" : "NOT closed", 1e3 * mean, 1e3 * p95, sorted.empty() ? 0.0 : 1e3 * sorted.back(), mesh.fieldMs,
+              mesh.extractMs, mesh.colourMs, msSince(t0));
+  return 0;
+}
+
 struct CalibrateArgs {
   std::string avatar, out;
   int poses = 24, probes = 3000;
@@ -723,6 +776,20 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"both", "fast", "reference"}));
   bench->add_option("--repeat", benchRepeat, "render each timed frame this many times; report the median and minimum wall time")->check(CLI::Range(1, 1000));
 
+  MeshArgs meshArgs;
+  auto* meshCmd = app.add_subcommand("mesh", "the posed avatar's occupancy surface as a mesh (glTF binary, PLY or OBJ) with M_albedo vertex colours");
+  meshCmd->add_option("--avatar", meshArgs.avatar, "avatar; default: the committed default avatar")->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+  meshCmd->add_option("--pose", meshArgs.pose, "pose JSON ('side': 'left' mirrors); default: the README demo pose")
+      ->default_str(hvr::defaultAsset(hvr::kDefaultPoseRel));
+  meshCmd->add_option("-o,--out", meshArgs.out, "output mesh: *.glb, *.ply or *.obj")->required();
+  meshCmd->add_option("--resolution", meshArgs.resolution, "voxels along the longest axis of the bone boxes' bounds")->check(CLI::Range(8, 512))
+      ->capture_default_str();
+  meshCmd->add_option("--level", meshArgs.level, "occupancy iso-level")->check(CLI::Range(0.01f, 0.99f))->capture_default_str();
+  meshCmd->add_flag("--no-colour", meshArgs.noColour, "no per-vertex M_albedo colours");
+  meshCmd->add_option("--seed", meshArgs.seed, "part sample seed")->capture_default_str();
+  meshCmd->add_option("--server", meshArgs.server, "HOST:PORT of hvr-server: ExportMesh there (--avatar is then a served name)");
+  meshCmd->add_option("--deadline", meshArgs.deadline, "remote: seconds")->check(CLI::Range(1.0, 86400.0))->capture_default_str();
+
   std::string hdIn, hdOut;
   int hdLevels = 2;
   auto* hdCmd = app.add_subcommand("hd", "build the MANO-HD version of a hand model (subdivision, smoothing, wrist loop)");
@@ -818,7 +885,7 @@ int main(int argc, char** argv) {
   avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
   // Transport security of every command that talks to hvr-server.
   hvr::client::ClientSecurity sec;
-  for (CLI::App* sub : {render, seq, live, appc, batch, avatarsCmd}) {
+  for (CLI::App* sub : {render, seq, live, appc, batch, avatarsCmd, meshCmd}) {
     sub->add_option("--tls-ca", sec.tlsCa, "PEM CA bundle: connect with TLS and verify the server")->envname("HVR_TLS_CA")->check(CLI::ExistingFile);
     sub->add_option("--tls-cert", sec.tlsCert, "PEM client certificate (mTLS; implies TLS)")->envname("HVR_TLS_CERT")->check(CLI::ExistingFile);
     sub->add_option("--tls-key", sec.tlsKey, "PEM private key of --tls-cert")->envname("HVR_TLS_KEY")->check(CLI::ExistingFile);
@@ -1011,6 +1078,20 @@ int main(int argc, char** argv) {
                   int(hd.faces.rows()), hd.seal_loop.size());
       return 0;
     }
+    if (*meshCmd && !meshArgs.server.empty()) {
+      hvr::client::RemoteMesh rm;
+      rm.server = meshArgs.server;
+      rm.avatar = meshArgs.avatar.empty() ? "default_right" : meshArgs.avatar;
+      rm.pose = meshArgs.pose.empty() ? hvr::defaultAsset(hvr::kDefaultPoseRel) : meshArgs.pose;
+      rm.out = meshArgs.out;
+      rm.resolution = meshArgs.resolution;
+      rm.level = meshArgs.level;
+      rm.noColour = meshArgs.noColour;
+      rm.seed = meshArgs.seed;
+      rm.deadline = meshArgs.deadline;
+      return hvr::client::remoteMesh(rm);
+    }
+    if (*meshCmd) return runMesh(meshArgs);
     if (*bench) return runBench(ba, threadList, benchJson, benchSampling, benchRepeat);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "hvr: error: %s\n", e.what());

@@ -357,6 +357,44 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
   return errors ? 1 : 0;
 }
 
+int remoteMesh(const RemoteMesh& m) {
+  pb::ExportMeshRequest q;
+  q.set_avatar(m.avatar);
+  fillPose(m.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(m.pose), q.mutable_pose());
+  q.set_resolution(uint32_t(m.resolution));
+  q.set_level(m.level);
+  q.set_no_colour(m.noColour);
+  q.set_seed(m.seed);
+  std::string ext = std::filesystem::path(m.out).extension().string();
+  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  if (ext == ".ply") q.set_format(pb::MESH_FORMAT_PLY);
+  else if (ext == ".obj") q.set_format(pb::MESH_FORMAT_OBJ);
+  else if (ext == ".glb") q.set_format(pb::MESH_FORMAT_GLB);
+  else fail("--out ", m.out, ": expected a .glb, .ply or .obj file name");
+  auto stub = stubFor(m.server);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, m.deadline);
+  auto rd = stub->ExportMesh(&ctx, q);
+  pb::MeshChunk c;
+  pb::MeshHeader h;
+  std::string bytes;
+  bool last = false;
+  while (rd->Read(&c)) {
+    if (c.has_header()) h = c.header();
+    if (c.offset() != bytes.size()) fail("ExportMesh: chunk at offset ", c.offset(), ", expected ", bytes.size());
+    bytes += c.data();
+    last = c.last();
+  }
+  check(rd->Finish(), "ExportMesh");
+  if (!last || bytes.size() != h.encoded_bytes()) fail("ExportMesh: the stream ended after ", bytes.size(), " of ", h.encoded_bytes(), " bytes");
+  ensureParent(m.out);
+  writeFileAtomic(m.out, bytes.data(), bytes.size());
+  std::printf("hvr mesh: %s on %s -> %s\n  %u vertices, %u triangles, %s, voxel %.2f mm; queue %.0f ms, mesh %.0f ms\n", m.avatar.c_str(),
+              m.server.c_str(), m.out.c_str(), h.vertices(), h.triangles(), h.closed() ? "closed" : "NOT closed", 1e3 * h.voxel_m(), h.queue_ms(),
+              h.mesh_ms());
+  return 0;
+}
+
 int listRemoteAvatars(const std::string& server) {
   auto stub = stubFor(server);
   grpc::ClientContext ctx;

@@ -37,6 +37,16 @@ int remoteRender(const RemoteRender& r);
 int remoteSequence(const RemoteRender& r, const std::string& posesFile, const std::string& outDir);
 // Pose JSON lines on stdin -> frames in outDir (frame_<pose id>.exr); prints skipped poses.
 int remoteLive(const RemoteRender& r, const std::string& outDir);
+// hvr mesh --server: ExportMesh (format from the extension of out: .glb, .ply or .obj), written atomically.
+struct RemoteMesh {
+  std::string server, avatar, pose, out;
+  int resolution = 128;
+  float level = 0.5f;
+  bool noColour = false;
+  uint64_t seed = 0;
+  double deadline = 300;
+};
+int remoteMesh(const RemoteMesh& m);
 // hvr avatars --server: ListAvatars.
 int listRemoteAvatars(const std::string& server);
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,

@@ -23,6 +23,7 @@ add_library(hvr_core STATIC
   official_import.cpp
   interhand.cpp
   metrics.cpp
+  mesh_export.cpp
   version.cpp
 )
 target_include_directories(hvr_core PUBLIC ${PROJECT_SOURCE_DIR})
@@ -35,6 +36,12 @@ add_dependencies(hvr_core hvr_git_version)
 target_include_directories(hvr_core PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated)
 set_source_files_properties(version.cpp PROPERTIES COMPILE_DEFINITIONS "HVR_VERSION=\"${PROJECT_VERSION}\""
                             OBJECT_DEPENDS ${CMAKE_CURRENT_BINARY_DIR}/generated/hvr_git_version.h)
+# Mesh export (core/mesh_export): OpenVDB's volume-to-mesh from Debian's libopenvdb-dev - a well-kept,
+# widely used level-set library instead of a hand-written marching-cubes table.
+find_path(OPENVDB_INCLUDE_DIR openvdb/openvdb.h REQUIRED)
+find_library(OPENVDB_LIBRARY openvdb REQUIRED)
+target_include_directories(hvr_core PRIVATE ${OPENVDB_INCLUDE_DIR})
+target_link_libraries(hvr_core PRIVATE ${OPENVDB_LIBRARY})
 target_link_libraries(hvr_core
   PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
   PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB OpenSSL::Crypto)

@@ -13,7 +13,7 @@ FROM ${DEBIAN}-slim AS runtime
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
       libembree3-3 libtbb12 libopenimageio2.4 libopenexr-3-1-30 libimath-3-1-29 \
-      libgrpc++1.51 libprotobuf32 zlib1g libssl3 libcpp-httplib0.11 ca-certificates \
+      libgrpc++1.51 libprotobuf32 zlib1g libssl3 libcpp-httplib0.11 libopenvdb10.0 ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home /var/lib/hvr --create-home hvr
 COPY --from=build /build/server/hvr-server /build/client/hvr /usr/local/bin/

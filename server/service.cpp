@@ -15,6 +15,7 @@
 #include "core/camera.h"
 #include "core/error.h"
 #include "core/frame_state.h"
+#include "core/mesh_export.h"
 #include "proto/edit.h"
 
 namespace hvr::server {
@@ -804,6 +805,105 @@ Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb:
     apps_.erase(q->id());
     return Status::OK;
   }));
+}
+
+Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::ExportMeshRequest* q, grpc::ServerWriter<pb::MeshChunk>* w) {
+  Call call{++requestId_, "ExportMesh", ctx->peer(), q->avatar()};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
+    if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
+    auto av = reg_->get(q->avatar());
+    if (!av) return notFound(q->avatar());
+    // The pose is checked as for renders (the same messages, under "request.pose").
+    pb::Frame f;
+    *f.mutable_pose() = q->pose();
+    pb::RenderOptions o;
+    o.set_seed(q->seed());
+    ResolvedFrame rf;
+    if (Status e = resolve(f, o, q->avatar(), *av, tenant, "request", &rf); !e.ok()) return e;
+    MeshExportOptions opt;
+    if (q->resolution() != 0 && (q->resolution() < 8 || q->resolution() > 256))
+      return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.resolution", q->resolution(), 8, 256));
+    if (q->resolution()) opt.resolution = int(q->resolution());
+    if (q->level() != 0.f) {
+      if (!(q->level() > 0.f && q->level() < 1.f))
+        return Status(StatusCode::INVALID_ARGUMENT, "request.level is " + std::to_string(q->level()) + ", expected an occupancy in (0, 1) (0 = 0.5)");
+      opt.level = q->level();
+    }
+    if (!pb::MeshFormat_IsValid(q->format()))
+      return Status(StatusCode::INVALID_ARGUMENT, "request.format is " + std::to_string(int(q->format())) +
+                                                      ", expected MESH_FORMAT_GLB (0), MESH_FORMAT_PLY (1) or MESH_FORMAT_OBJ (2)");
+    if (q->chunk_bytes() > (3u << 20)) return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.chunk_bytes", q->chunk_bytes(), 0, 3 << 20));
+    opt.colour = !q->no_colour();
+    call.fields.push_back({"resolution", std::to_string(opt.resolution)});
+    // A render slot for the grid's evaluation, in the tenant's (or connection's) turn.
+    std::unique_ptr<AdmissionQueue::Ticket> ticket;
+    const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
+    if (Status e = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !e.ok()) {
+      if (e.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
+      return e;
+    }
+    call.queueMs = ticket->queueMs();
+    const bool mirror = rf.side != av->cfg.side;
+    std::shared_ptr<const FrameState> fs;
+    try {
+      fs = cache_.get(*av, mirror ? mirrorInput(rf.input) : rf.input);
+    } catch (...) {
+      return fromException("pose");
+    }
+    opt.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
+    ExtractedMesh m;
+    const auto t0 = Clock::now();
+    try {
+      tbb::task_arena arena(opt_.threadsPerRender > 0 ? opt_.threadsPerRender : tbb::task_arena::automatic);
+      arena.execute([&] { m = avatarMesh(*av, *fs, opt); });
+    } catch (...) {
+      return fromException("mesh");
+    }
+    if (m.cancelled) {
+      if (ctx->IsCancelled()) return Status(StatusCode::CANCELLED, "mesh export cancelled by the client");
+      return Status(StatusCode::DEADLINE_EXCEEDED, "mesh export stopped at the deadline");
+    }
+    const double meshMs = msSince(t0);
+    ticket.reset();
+    if (mirror) mirrorMesh(&m);
+    const pb::Pose& p = q->pose();
+    if (p.transl_size() == 3) m.V.rowwise() += Eigen::RowVector3f(p.transl(0), p.transl(1), p.transl(2));
+    std::string bytes;
+    try {
+      bytes = q->format() == pb::MESH_FORMAT_PLY ? encodePly(m) : q->format() == pb::MESH_FORMAT_OBJ ? encodeObj(m) : encodeGlb(m);
+    } catch (...) {
+      return fromException("encode");
+    }
+    pb::MeshHeader h;
+    h.set_vertices(uint32_t(m.V.rows()));
+    h.set_triangles(uint32_t(m.F.rows()));
+    h.set_voxel_m(m.voxel);
+    h.set_encoded_bytes(bytes.size());
+    h.set_format(q->format() == pb::MESH_FORMAT_PLY ? "ply" : q->format() == pb::MESH_FORMAT_OBJ ? "obj" : "glb");
+    h.set_queue_ms(call.queueMs);
+    h.set_mesh_ms(meshMs);
+    h.set_closed(isClosedManifold(m));
+    call.fields.push_back({"triangles", std::to_string(m.F.rows())});
+    const size_t chunk = q->chunk_bytes() ? q->chunk_bytes() : (1u << 20);
+    size_t off = 0;
+    do {
+      pb::MeshChunk c;
+      if (off == 0) *c.mutable_header() = h;
+      const size_t n = std::min(chunk, bytes.size() - off);
+      c.set_offset(off);
+      c.set_data(bytes.data() + off, n);
+      off += n;
+      c.set_last(off == bytes.size());
+      if (!w->Write(c)) return Status(StatusCode::CANCELLED, "client went away");
+    } while (off < bytes.size());
+    return Status::OK;
+  });
+  log(call, s);
+  return s;
 }
 
 }  // namespace hvr::server

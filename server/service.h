@@ -87,6 +87,7 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status GetAppearance(grpc::ServerContext*, const hvr::v1::GetAppearanceRequest*, hvr::v1::Appearance*) override;
   grpc::Status ListAppearances(grpc::ServerContext*, const hvr::v1::ListAppearancesRequest*, hvr::v1::ListAppearancesResponse*) override;
   grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*, hvr::v1::DeleteAppearanceResponse*) override;
+  grpc::Status ExportMesh(grpc::ServerContext*, const hvr::v1::ExportMeshRequest*, grpc::ServerWriter<hvr::v1::MeshChunk>*) override;
 
   AvatarRegistry& registry() { return *reg_; }
   // Validates a Render request and converts it to render parameters exactly as Render does, for the

@@ -13,6 +13,7 @@ add_executable(hvr_tests
   test_metrics.cpp
   test_train_data.cpp
   test_fast_paths.cpp
+  test_mesh_export.cpp
   test_fuzz_regressions.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb)

@@ -13,6 +13,7 @@
 
 #include "core/error.h"
 #include "core/image_io.h"
+#include "core/mesh_export.h"
 #include <Imath/half.h>
 #include "server/service.h"
 
@@ -162,6 +163,81 @@ TEST(Service, ListGetAndRenderMatchesInProcess) {
   }
   // Twice: the same bytes.
   EXPECT_EQ(render(s, q).frames.at(0), r.frames[0]);
+}
+
+// ExportMesh: the in-process mesh's bytes, in chunks; a left hand is the mirror image of the right hand
+// of the mirrored pose; bad values name the field.
+TEST(Service, ExportMeshMatchesInProcess) {
+  Server s({});
+  // The trained default avatar (the random test avatar's occupancy has no surface to extract).
+  const std::string trained = std::string(HVR_SOURCE_DIR) + "/assets/avatars/default_right.avatar.safetensors";
+  std::filesystem::copy_file(trained, s.dir + "/default_right.avatar.safetensors");
+  ASSERT_EQ(s.service->registry().reload(s.dir).loaded.size(), 1u);  // (the new file; synth is unchanged)
+  pb::ExportMeshRequest q;
+  q.set_avatar("default_right");
+  for (int i = 0; i < 45; ++i) q.mutable_pose()->add_hand_pose(0.05f * float(i % 5));
+  for (float v : {0.1f, 1.5f, 0.1f}) q.mutable_pose()->add_global_orient(v);
+  q.set_resolution(24);
+  q.set_seed(3);
+  q.set_chunk_bytes(4096);
+  auto exportMesh = [&](const pb::ExportMeshRequest& r, pb::MeshHeader* h) {
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    auto rd = s.stub->ExportMesh(&ctx, r);
+    pb::MeshChunk c;
+    std::string bytes;
+    int chunks = 0;
+    while (rd->Read(&c)) {
+      if (c.has_header()) *h = c.header();
+      EXPECT_EQ(c.offset(), bytes.size());
+      bytes += c.data();
+      ++chunks;
+    }
+    const grpc::Status st = rd->Finish();
+    EXPECT_TRUE(st.ok()) << st.error_message();
+    EXPECT_GT(chunks, 1);
+    return bytes;
+  };
+  pb::MeshHeader h;
+  const std::string glb = exportMesh(q, &h);
+  EXPECT_EQ(h.encoded_bytes(), glb.size());
+  EXPECT_EQ(h.format(), "glb");
+  EXPECT_GT(h.vertices(), 100u) << glb.size() << " bytes";
+  Avatar av = Avatar::load(trained);
+  FrameInput in;
+  for (int i = 0; i < 45; ++i) in.pose45[i] = q.pose().hand_pose(i);
+  in.root = Vec3f(0.1f, 1.5f, 0.1f);
+  in.seed = 3;
+  MeshExportOptions opt;
+  opt.resolution = 24;
+  const ExtractedMesh m = avatarMesh(av, buildFrame(av, in), opt);
+  EXPECT_EQ(h.vertices(), uint32_t(m.V.rows()));
+  EXPECT_EQ(h.closed(), isClosedManifold(m));
+  EXPECT_EQ(glb, encodeGlb(m));
+  // The left hand of the mirrored pose, as PLY.
+  pb::ExportMeshRequest left = q;
+  for (int j = 0; j < 15; ++j)
+    for (int k : {1, 2}) left.mutable_pose()->set_hand_pose(3 * j + k, -q.pose().hand_pose(3 * j + k));
+  for (int k : {1, 2}) left.mutable_pose()->set_global_orient(k, -q.pose().global_orient(k));
+  left.mutable_pose()->set_side("left");
+  left.set_format(pb::MESH_FORMAT_PLY);
+  ExtractedMesh mirrored = m;
+  mirrorMesh(&mirrored);
+  EXPECT_EQ(exportMesh(left, &h), encodePly(mirrored));
+  for (auto [field, set] : std::vector<std::pair<std::string, std::function<void(pb::ExportMeshRequest&)>>>{
+           {"request.resolution is 4, allowed 8 .. 256", [](pb::ExportMeshRequest& r) { r.set_resolution(4); }},
+           {"request.level is 1.5", [](pb::ExportMeshRequest& r) { r.set_level(1.5f); }},
+           {"request.format is 9", [](pb::ExportMeshRequest& r) { r.set_format(pb::MeshFormat(9)); }},
+           {"request.pose.hand_pose has 3 values, expected 45", [](pb::ExportMeshRequest& r) { r.mutable_pose()->mutable_hand_pose()->Truncate(3); }}}) {
+    pb::ExportMeshRequest bad = q;
+    set(bad);
+    grpc::ClientContext ctx;
+    auto rd = s.stub->ExportMesh(&ctx, bad);
+    pb::MeshChunk c;
+    while (rd->Read(&c)) {
+    }
+    expectCode(rd->Finish(), grpc::StatusCode::INVALID_ARGUMENT, field);
+  }
 }
 
 // options.precision reaches the renderer and the EXR header says what ran; f32 fast frames are the bytes

@@ -19,7 +19,7 @@ packages=(
   libopenimageio-dev openimageio-tools libopenexr-dev libimath-dev
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   nlohmann-json3-dev libcli11-dev libtinygltf-dev
-  libgtest-dev libgmock-dev libbenchmark-dev libdnnl-dev libcpp-httplib-dev
+  libgtest-dev libgmock-dev libbenchmark-dev libdnnl-dev libcpp-httplib-dev libopenvdb-dev
 )
 test_packages=(openssl python3-numpy python3-torch python3-scipy python3-pil libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml python3-pip python3-setuptools clang)
 
