@@ -1004,8 +1004,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     tbb::task_group& g;
     ~Join() { g.wait(); }  // also on the error paths: the task refers to fs
   } join{sceneBuild};
+  auto tq = Clock::now();
   const FrameSetup f(a, fs, p);
   FrameBuffers buf(f);
+  const double tSetup = msSince(tq);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
   std::mutex progressMu;
@@ -1058,8 +1060,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       march(S, tile, rays, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr);
     }
   });
-  // Image-space interpolation: the proxy through every pixel with a ray (the decisions compare its
-  // depth; the film reuses its normals), then the finer steps, one pass over the tiles each.
+  const double tPass0 = msSince(tq);
   if (f.pixelInterp && !stop()) {
     sceneBuild.wait();
     const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
@@ -1069,6 +1070,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         if (buf.hasRay[i]) buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
     });
   }
+  const double tProxy = msSince(tq);
   for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !stop(); step /= 2)
     tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
       ThreadScratch& S = scratch.local();
@@ -1105,8 +1107,10 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     p.samples->clear();
     for (auto& tr : buf.tileRecords) p.samples->insert(p.samples->end(), tr.begin(), tr.end());
   }
+  const double tPasses = msSince(tq);
   developFilm(f, buf, fr);
   st.wallMs = msSince(tStart);
+  if (getenv("HVR_TMP_T")) fprintf(stderr, "setup %.1f pass0 %.1f proxy %.1f passes %.1f film %.1f total %.1f\n", tSetup, tPass0, tProxy, tPasses, msSince(tq), st.wallMs);
   return fr;
 }
 

@@ -40,6 +40,7 @@ constexpr int kMR = 6;        // rows per tile: 6 x 4 accumulators + 4 weight ve
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC diagnostic ignored "-Wuninitialized"
 
 // Tile rows of the sources -> bf16 pairs (round to nearest even; zero-padded to a multiple of 32 columns).
 HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int rows, uint32_t* A, int64_t lda) {
@@ -131,6 +132,51 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
     }
 }
 
+// The full 6 x 64 tile with the epilogue's choices fixed at compile time (bit 0 bias, 1 addend, 2
+// accumulate, 3 bf16 output, 4-5 activation): no branch inside the epilogue, and each row is finished
+// and stored before the next, so the accumulators stay in registers. The same arithmetic as tile + finish
+// in the same order (the same bytes).
+template <int Flags>
+HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, float* Y,
+                             int64_t ldy, const GemmEpilogue& e) {
+  constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4, kBf16 = Flags & 8;
+  constexpr int kAct = (Flags >> 4) & 3;  // 0 none, 1 relu, 2 softplus
+  __m512 acc[kMR][4];
+  for (int r = 0; r < kMR; ++r)
+    for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t kp = 0; kp < KP; ++kp) {
+    __m512bh w[4];
+    for (int v = 0; v < 4; ++v) w[v] = (__m512bh)_mm512_loadu_si512(W + kp * wStride + 32 * v);
+    for (int r = 0; r < kMR; ++r) {
+      const __m512bh a = (__m512bh)_mm512_set1_epi32(int(A[r * lda + kp]));
+      for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
+    }
+  }
+  for (int r = 0; r < kMR; ++r) {
+    const int64_t i = m0 + r;
+    const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    for (int v = 0; v < 4; ++v) {
+      __m512 y = _mm512_add_ps(acc[r][v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
+      if constexpr (kAdd) y = _mm512_add_ps(y, _mm512_loadu_ps(add + 16 * v));
+      if constexpr (kAcc) y = _mm512_add_ps(y, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
+      if constexpr (kAct == 1) y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if constexpr (kAct == 2) y = simd::softplus100x16Sparse(y);
+      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(y));
+      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, y);
+    }
+  }
+}
+
+template <int... F>
+constexpr auto fullTable(std::integer_sequence<int, F...>) {
+  return std::array<decltype(&tileFull<0>), sizeof...(F)>{&tileFull<F>...};
+}
+
+int fullFlags(const GemmEpilogue& e) {
+  const int act = e.act == Act::Relu ? 1 : e.act == Act::Softplus100 ? 2 : 0;
+  return (e.bias ? 1 : 0) | (e.addend ? 2 : 0) | (e.accumulate ? 4 : 0) | (e.outBf16 ? 8 : 0) | (act << 4);
+}
+
 // f32: tile rows of the sources copied (rectified where asked) into a local buffer.
 HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int rows, float* A, int64_t lda) {
   for (int r = 0; r < rows; ++r) {
@@ -171,6 +217,42 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
     for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
 }
 
+// The f32 twin of tileFull (f32 output only, as tileF32).
+template <int Flags>
+HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K, int64_t m0, int64_t n0, float* Y,
+                             int64_t ldy, const GemmEpilogue& e) {
+  constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4;
+  constexpr int kAct = (Flags >> 4) & 3;
+  __m512 acc[kMR][4];
+  for (int r = 0; r < kMR; ++r)
+    for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int64_t k = 0; k < K; ++k) {
+    __m512 w[4];
+    for (int v = 0; v < 4; ++v) w[v] = _mm512_loadu_ps(W + k * wStride + 16 * v);
+    for (int r = 0; r < kMR; ++r) {
+      const __m512 a = _mm512_set1_ps(A[r * lda + k]);
+      for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_fmadd_ps(a, w[v], acc[r][v]);
+    }
+  }
+  for (int r = 0; r < kMR; ++r) {
+    const int64_t i = m0 + r;
+    const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    for (int v = 0; v < 4; ++v) {
+      __m512 y = _mm512_add_ps(acc[r][v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
+      if constexpr (kAdd) y = _mm512_add_ps(y, _mm512_loadu_ps(add + 16 * v));
+      if constexpr (kAcc) y = _mm512_add_ps(y, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
+      if constexpr (kAct == 1) y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if constexpr (kAct == 2) y = simd::softplus100x16Sparse(y);
+      _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, y);
+    }
+  }
+}
+
+template <int... F>
+constexpr auto fullTableF32(std::integer_sequence<int, F...>) {
+  return std::array<decltype(&tileFullF32<0>), sizeof...(F)>{&tileFullF32<(F & 7) | ((F & 24) << 1)>...};
+}
+
 HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
 
 #pragma GCC diagnostic pop
@@ -203,6 +285,10 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
   const int64_t lda = direct ? src[0].ldx : (K + 15) / 16 * 16;
   alignas(64) float A[kMR * kMaxK];
   const float* Wb = W.w.data() + r0 * W.Npad;
+  // (f32 output only: flags bits 0-2 and the activation; index = bits 0-2 | act << 3)
+  static constexpr auto kFull = fullTableF32(std::make_integer_sequence<int, 32>{});
+  const int fl = fullFlags(e);
+  const auto full = kFull[size_t((fl & 7) | ((fl >> 4) << 3))];
   for (int64_t m0 = 0; m0 < M; m0 += kMR) {
     const int mr = int(std::min<int64_t>(kMR, M - m0));
     const float* At = A;
@@ -210,7 +296,8 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
     else packRowsF32(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      pickTile<TileF32>(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
+      if (mr == kMR && n0 + 64 <= W.N) full(At, lda, Wb + n0, W.Npad, K, m0, n0, Y, ldy, e);
+      else pickTile<TileF32>(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
     }
   }
 }
@@ -222,12 +309,15 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
   const int64_t KP = (K + 1) / 2, lda = (K + 31) / 32 * 16, wStride = W.Npad * 2;
   alignas(64) uint32_t A[kMR * (kMaxK / 2)];
   const uint16_t* Wb = W.w.data() + (r0 / 2) * wStride;
+  static constexpr auto kFull = fullTable(std::make_integer_sequence<int, 64>{});
+  const auto full = kFull[size_t(fullFlags(e))];
   for (int64_t m0 = 0; m0 < M; m0 += kMR) {
     const int mr = int(std::min<int64_t>(kMR, M - m0));
     convertRows(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
+      if (mr == kMR && n0 + 64 <= W.N) full(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, Y, ldy, e);
+      else pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
     }
   }
 }
