@@ -83,7 +83,7 @@ HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int
 
 // The epilogue on a tile's accumulators, in place: bias, addend, accumulation into Y, activation. The
 // tile then stores them (f32, or bf16 where asked). Inlined into both tiles (its ISA is a subset of theirs).
-template <int MR, int NV>
+template <int MR, int NV, bool Bf16Kernel>
 HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64_t m0, int64_t n0, int64_t N, const float* Y, int64_t ldy,
                                const GemmEpilogue& e) {
   __m512 b[NV];
@@ -101,7 +101,7 @@ HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64
       if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
       if (yp) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
       if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if (e.act == Act::Softplus100) y = simd::softplus100x16Sparse(y);
+      else if (e.act == Act::Softplus100) y = Bf16Kernel ? simd::softplus100x16Deg2Sparse(y) : simd::softplus100x16Sparse(y);
       acc[r][v] = y;
     }
   }
@@ -123,7 +123,7 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
     }
   }
   __mmask16 mk[NV];
-  finish<MR, NV>(acc, mk, m0, n0, N, Y, ldy, e);
+  finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) {
       const int64_t i = m0 + r, n = n0 + 16 * v;
@@ -160,7 +160,7 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
       if constexpr (kAdd) y = _mm512_add_ps(y, _mm512_loadu_ps(add + 16 * v));
       if constexpr (kAcc) y = _mm512_add_ps(y, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
       if constexpr (kAct == 1) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if constexpr (kAct == 2) y = simd::softplus100x16Sparse(y);
+      else if constexpr (kAct == 2) y = simd::softplus100x16Deg2Sparse(y);
       if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(y));
       else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, y);
     }
@@ -212,7 +212,7 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
     }
   }
   __mmask16 mk[NV];
-  finish<MR, NV>(acc, mk, m0, n0, N, Y, ldy, e);
+  finish<MR, NV, false>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
 }
@@ -319,6 +319,13 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
       if (mr == kMR && n0 + 64 <= W.N) full(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, Y, ldy, e);
       else pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
     }
+  }
+}
+
+HVR_AVX512F void softplus100Deg2Avx512(float* x, int64_t n) {
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 k = n - i >= 16 ? __mmask16(0xffff) : __mmask16((1u << (n - i)) - 1);
+    _mm512_mask_storeu_ps(x + i, k, simd::softplus100x16Deg2(_mm512_maskz_loadu_ps(k, x + i)));
   }
 }
 

@@ -39,6 +39,8 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
 
 // P[m] = max(h[row a of m], h[row b of m]) over C-wide bfloat16 rows (exact: compared as f32, ties keep
 // the a value), a = rows[m] (or m), b = rows[M + m] (or M + m).
+// The bf16 kernel's softplus (kernels/softplus_avx512.h, softplus100x16Deg2) on n values, for its test.
+void softplus100Deg2Avx512(float* x, int64_t n);
 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C, uint16_t* P);
 
 }  // namespace hvr::kern::detail

@@ -39,6 +39,35 @@ __attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
   return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(v, _mm512_set1_ps(0.2f), _CMP_GT_OQ), soft, v);
 }
 
+// The bf16 GEMM kernel's variant: the same scheme with a degree-2 polynomial per interval (fitted the
+// same way: tools/fit_softplus_table.py 2; max error 1.2e-4 on the log term, 1.2e-6 on the result). Its
+// inputs are products of bfloat16-rounded operands (relative error up to 2^-8 each) and most of its
+// outputs are stored in bfloat16 (half an ulp: 2^-9 relative, i.e. >= 1.4e-5 for softplus's minimum
+// 0.0069), so the result's 1.2e-6 is below what that path rounds away anyway; 4 permutes and 4 FMAs
+// fewer than the f32 table. Test: Kernels.Softplus100Bf16VariantWithinItsBound.
+alignas(64) inline constexpr float kSoftplusTab2[3][32] = {
+{6.931053400e-01f, 4.285915792e-01f, 2.518097162e-01f, 1.425810158e-01f, 7.882752270e-02f, 4.296170548e-02f, 2.322416939e-02f, 1.249778178e-02f, 6.708923262e-03f, 3.596602473e-03f, 1.926724799e-03f, 1.031761291e-03f, 5.523938453e-04f, 2.957129327e-04f, 1.582945551e-04f, 8.473207708e-05f, 4.535469998e-05f, 2.427687650e-05f, 1.299454834e-05f, 6.955501703e-06f, 3.723017699e-06f, 1.992789521e-06f, 1.066663799e-06f, 5.709441666e-07f, 3.056044307e-07f, 1.635782780e-07f, 8.755714020e-08f, 4.686596355e-08f, 2.508554253e-08f, 1.342732325e-08f, 7.187128226e-09f, 3.846992502e-09f},
+    {-4.989246130e-01f, -3.455612659e-01f, -2.192463577e-01f, -1.302111447e-01f, -7.402486354e-02f, -4.098235071e-02f, -2.234631218e-02f, -1.208193414e-02f, -6.502136588e-03f, -3.490494099e-03f, -1.871248009e-03f, -1.002445817e-03f, -5.368112470e-04f, -2.874033235e-04f, -1.538556971e-04f, -8.235868154e-05f, -4.408505265e-05f, -2.359749305e-05f, -1.263096055e-05f, -6.760904398e-06f, -3.618862365e-06f, -1.937040452e-06f, -1.036823960e-06f, -5.549721322e-07f, -2.970552657e-07f, -1.590022407e-07f, -8.510777150e-08f, -4.555490918e-08f, -2.438378566e-08f, -1.305170017e-08f, -6.986071721e-09f, -3.739375032e-09f},
+    {1.215390861e-01f, 1.009323522e-01f, 7.171009481e-02f, 4.551845416e-02f, 2.686901949e-02f, 1.518757176e-02f, 8.375421166e-03f, 4.556060303e-03f, 2.460003830e-03f, 1.322916127e-03f, 7.098836941e-04f, 3.804841836e-04f, 2.038051025e-04f, 1.091310405e-04f, 5.842568498e-05f, 3.127646778e-05f, 1.674207670e-05f, 8.961670574e-06f, 4.796917892e-06f, 2.567628371e-06f, 1.374359158e-06f, 7.356433684e-07f, 3.937620647e-07f, 2.107658048e-07f, 1.128148455e-07f, 6.038544598e-08f, 3.232200640e-08f, 1.730072441e-08f, 9.260410216e-09f, 4.956740796e-09f, 2.653152142e-09f, 1.420130014e-09f},
+};
+
+__attribute__((target("avx512f"))) inline __m512 softplus100x16Deg2(__m512 v) {
+  const __m512 a = _mm512_abs_ps(_mm512_mul_ps(_mm512_set1_ps(100.f), v));
+  const __m512i idx = _mm512_min_epi32(_mm512_cvttps_epi32(_mm512_mul_ps(a, _mm512_set1_ps(1.6f))), _mm512_set1_epi32(31));
+  const __m512 u = _mm512_fnmadd_ps(_mm512_cvtepi32_ps(idx), _mm512_set1_ps(0.625f), a);
+  auto coef = [&](int j) __attribute__((target("avx512f"))) {
+    return _mm512_permutex2var_ps(_mm512_load_ps(kSoftplusTab2[j]), idx, _mm512_load_ps(kSoftplusTab2[j] + 16));
+  };
+  __m512 p = _mm512_fmadd_ps(_mm512_fmadd_ps(coef(2), u, coef(1)), u, coef(0));
+  p = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(a, _mm512_set1_ps(20.f), _CMP_LT_OQ), p);
+  const __m512 soft = _mm512_fmadd_ps(p, _mm512_set1_ps(0.01f), _mm512_max_ps(v, _mm512_setzero_ps()));
+  return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(v, _mm512_set1_ps(0.2f), _CMP_GT_OQ), soft, v);
+}
+__attribute__((target("avx512f"))) inline __m512 softplus100x16Deg2Sparse(__m512 v) {
+  if (_mm512_cmp_ps_mask(_mm512_abs_ps(v), _mm512_set1_ps(0.2f), _CMP_LT_OQ) == 0) return _mm512_max_ps(v, _mm512_setzero_ps());
+  return softplus100x16Deg2(v);
+}
+
 // The same values, with the table skipped when no lane has |x| < 0.2 (then softplus100x16 returns
 // max(x, 0) bit for bit: x above 0.2, 0 below -0.2). Most vectors of the trained networks' layers are
 // such (76 % of the demo frame's), so the branch pays for itself.

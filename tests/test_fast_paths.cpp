@@ -22,6 +22,7 @@
 #include "core/proxy_shell.h"
 #include "kernels/composite.h"
 #include "kernels/gemm.h"
+#include "kernels/gemm_avx512.h"
 
 using namespace hvr;
 
@@ -66,6 +67,27 @@ TEST(Kernels, Softplus100MatchesDoubleReference) {
       ASSERT_NEAR(y[i], ref, tol) << "x = " << x;
     }
   }
+}
+
+// The bf16 kernel's cheaper softplus (a degree-2 table): within 1.2e-6 + 2 f32 ulp of the double
+// reference - the fit's 1.19e-4 on the log term, times 0.01 - which is below half a bfloat16 ulp of
+// softplus's smallest value (0.0069 * 2^-9 = 1.35e-5), so rounding to bfloat16 hides it but at ties.
+TEST(Kernels, Softplus100Bf16VariantWithinItsBound) {
+  if (!kern::isaAtLeastAvx512()) GTEST_SKIP() << "AVX-512 only (the bf16 kernel's epilogue)";
+  std::vector<float> xs;
+  for (int i = -40000; i <= 40000; ++i) xs.push_back(float(i) * 1e-5f);
+  for (float v : {-90.f, -1.f, 0.19999f, 0.2f, 0.20001f, 5.f, 0.f}) xs.push_back(v);
+  std::vector<float> y = xs;
+  kern::detail::softplus100Deg2Avx512(y.data(), int64_t(y.size()));
+  double worst = 0;
+  for (size_t i = 0; i < xs.size(); ++i) {
+    const double x = xs[i], bx = 100.0 * x;
+    const double ref = bx > 20 ? x : std::log1p(std::exp(bx)) / 100.0;
+    worst = std::max(worst, std::abs(y[i] - ref));
+    ASSERT_NEAR(y[i], ref, 1.2e-6 + 2.0 * std::ldexp(1.0, -23) * std::max(std::abs(x), 0.01)) << "x = " << x;
+  }
+  std::printf("degree-2 softplus: worst |error| %.2e (half a bf16 ulp at the minimum: 1.35e-5)\n", worst);
+  EXPECT_LT(worst, 1.35e-5 / 5);
 }
 
 // Compositing against the closed form: constant alpha a over n samples at t_i = i gives

@@ -7,7 +7,9 @@ of every interval per row) together with the worst f32 Horner error against the 
 """
 import numpy as np
 
-W, N, DEG = 0.625, 32, 6
+import sys
+W, N = 0.625, 32
+DEG = int(sys.argv[1]) if len(sys.argv) > 1 else 6
 
 
 def g(a):
