@@ -62,7 +62,7 @@ struct RenderArgs {
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
   // remote
-  std::string server, appearance, encoding = "piz";
+  std::string server, appearance, encoding = "piz", framing = "union";
   std::vector<std::string> layers;
   bool half = false;
   double deadline = 300;
@@ -73,6 +73,7 @@ hvr::client::RemoteRender toRemote(const RenderArgs& a) {
   r.server = a.server;
   r.avatar = a.avatar;
   r.pose = a.pose;
+  r.framing = a.framing;
   r.camera = a.camera;
   r.out = a.out;
   r.sampling = a.sampling;
@@ -832,6 +833,9 @@ int main(int argc, char** argv) {
   seq->add_option("--sampling", sa.sampling, "reference or fast");
   seq->add_option("--precision", sa.precision, "GEMM precision: f32, bf16 or auto");
   seq->add_option("--size", sa.size, "automatic framing side");
+  seq->add_option("--framing", sa.framing, "automatic framing: one camera for all poses (union), the first pose's (first), or each pose anew (each)")
+      ->check(CLI::IsMember({"union", "first", "each"}))
+      ->capture_default_str();
   seq->add_option("--seed", sa.seed, "part sample seed");
   seq->add_option("--encoding", sa.encoding, "piz, zip, none, dwaa or png");
   seq->add_option("--deadline", sa.deadline, "seconds");

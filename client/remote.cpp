@@ -256,6 +256,10 @@ int remoteSequence(const RemoteRender& r, const std::string& posesFile, const st
   q.set_avatar(r.avatar);
   for (auto& p : readPoses(posesFile)) *q.add_frames() = makeFrame(p, r.camera, r.size, r.distance);
   *q.mutable_options() = makeOptions(r);
+  if (r.framing == "union") q.set_framing(pb::FRAMING_UNION);
+  else if (r.framing == "first") q.set_framing(pb::FRAMING_FIRST);
+  else if (r.framing == "each") q.set_framing(pb::FRAMING_EACH);
+  else fail("--framing is '", r.framing, "', expected union, first or each");
   grpc::ClientContext ctx;
   setDeadline(&ctx, r.deadline);
   std::filesystem::create_directories(outDir);

@@ -160,6 +160,12 @@ bool referenceRayBox(const Vec3f& boxMin, const Vec3f& boxMax, float pad, const 
 // Default framing for the network frame: a camera looking along +z at the posed hand, square crop
 // 1.3x around its projection (as the reference crops), with Th placing the hand `distance` dm away.
 void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam, Vec3f* Th);
+// One automatic framing for several poses (a sequence that should not zoom in and out): the square
+// camera that holds every pose's posed proxy, each placed as autoFrame places one. mirrored[i]: pose i is
+// the other hand than the avatar's, its state built from mirrorInput (its proxy is mirrored back, x -> -x,
+// so the camera is the real world's: give it to the frames as a fixed camera, mirrorParams does the rest).
+void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vector<bool>& mirrored, int size, float distance, NeuralCamera* cam,
+                    Vec3f* Th);
 
 // Fast sampling's interpolation stride for an avatar with shell margins: renders `poses` blends of the
 // pose prior's key poses at 64x64 in reference and fast mode for strides 1..maxStride and returns the

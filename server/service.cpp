@@ -558,6 +558,10 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::R
     std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
     for (int i = 0; i < q->frames_size(); ++i)
       if (Status e = resolve(q->frames(i), q->options(), q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
+    if (!pb::Framing_IsValid(q->framing()))
+      return Status(StatusCode::INVALID_ARGUMENT, "framing is " + std::to_string(int(q->framing())) +
+                                                      ", expected FRAMING_UNION (0), FRAMING_FIRST (1) or FRAMING_EACH (2)");
+    if (Status e = shareFraming(*av, q->framing(), &rfs); !e.ok()) return e;
     for (int i = 0; i < q->frames_size(); ++i) {
       pb::FrameHeader h;
       std::vector<uint8_t> bytes;
@@ -805,6 +809,48 @@ Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb:
     apps_.erase(q->id());
     return Status::OK;
   }));
+}
+
+Status HandRendererService::shareFraming(const Avatar& av, int framing, std::vector<ResolvedFrame>* rfs) {
+  if (framing == pb::FRAMING_EACH) return Status::OK;
+  const ResolvedFrame* ref = nullptr;
+  std::vector<std::shared_ptr<const FrameState>> held;
+  std::vector<const FrameState*> states;
+  std::vector<bool> mirrored;
+  for (size_t i = 0; i < rfs->size(); ++i) {
+    const ResolvedFrame& rf = (*rfs)[i];
+    if (!rf.autoFrame) continue;
+    if (!ref) ref = &rf;
+    else if (rf.size != ref->size || rf.distance != ref->distance)
+      return Status(StatusCode::INVALID_ARGUMENT, "frames[" + std::to_string(i) + "] asks for automatic framing at size " + std::to_string(rf.size) +
+                                                      ", distance " + std::to_string(rf.distance) + " m, but the sequence's first such frame has size " +
+                                                      std::to_string(ref->size) + ", distance " + std::to_string(ref->distance) +
+                                                      " m; one framing needs one size and distance (or framing FRAMING_EACH)");
+    if (framing == pb::FRAMING_FIRST && states.size() == 1) continue;
+    const bool mirror = rf.side != av.cfg.side;
+    try {
+      held.push_back(cache_.get(av, mirror ? mirrorInput(rf.input) : rf.input));
+    } catch (...) {
+      return fromException("pose");
+    }
+    states.push_back(held.back().get());
+    mirrored.push_back(mirror);
+  }
+  if (!ref) return Status::OK;
+  NeuralCamera cam;
+  Vec3f Th;
+  try {
+    autoFrameUnion(states, mirrored, ref->size, ref->distance * av.cfg.scale, &cam, &Th);
+  } catch (...) {
+    return fromException("framing");
+  }
+  for (ResolvedFrame& rf : *rfs)
+    if (rf.autoFrame) {
+      rf.autoFrame = false;  // a fixed camera now, in the real world (renderFrame mirrors it for the other hand)
+      rf.params.cam = cam;
+      rf.params.Th = Th;
+    }
+  return Status::OK;
 }
 
 Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::ExportMeshRequest* q, grpc::ServerWriter<pb::MeshChunk>* w) {

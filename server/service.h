@@ -122,6 +122,9 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk);
   grpc::Status notFound(const std::string& avatar) const;
+  // RenderSequence's framing: the auto-framed frames get one camera (union of their poses, or the
+  // first's) as a fixed camera; FRAMING_EACH leaves them to frame themselves.
+  grpc::Status shareFraming(const Avatar& av, int framing, std::vector<ResolvedFrame>* rfs);
   grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
   void log(const Call& c, const grpc::Status& s);

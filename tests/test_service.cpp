@@ -1,6 +1,7 @@
 // In-process tests of hvr-server's service: every RPC and error code, deadline, cancellation,
 // admission, a > 4 MiB frame in chunks, reload of a broken avatar file.
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "kernels/gemm.h"
 #include <grpcpp/grpcpp.h>
@@ -444,6 +445,66 @@ TEST(Service, SequenceStreamsFramesInOrderWithAttributes) {
   EXPECT_NE(img.attributes.at("pose").find("hand_pose"), std::string::npos);
   EXPECT_NE(img.attributes.at("edit").find("\"light_scale\":1.25"), std::string::npos) << img.attributes.at("edit");
   EXPECT_EQ(img.attributes.at("avatar"), "synth");
+}
+
+// A sequence's automatically framed frames share one camera by default (the union of their poses: the
+// video does not zoom); FRAMING_FIRST takes the first pose's own, FRAMING_EACH frames each anew. The
+// union camera is what core's autoFrameUnion gives for the same poses, left hands included.
+TEST(Service, SequenceFramingIsSharedByDefault) {
+  Server s({});
+  pb::RenderSequenceRequest sq;
+  sq.set_avatar("synth");
+  for (int i = 0; i < 3; ++i) {
+    *sq.add_frames() = request(16).frame();
+    sq.mutable_frames(i)->mutable_pose()->set_hand_pose(2, 0.6f * float(i));  // the hand curls: its bounds change
+  }
+  sq.mutable_frames(2)->mutable_pose()->set_side("left");
+  auto cameras = [&](pb::Framing framing) {
+    sq.set_framing(framing);
+    grpc::ClientContext ctx;
+    auto rd = s.stub->RenderSequence(&ctx, sq);
+    Got g = drain(rd);
+    EXPECT_TRUE(g.status.ok()) << g.status.error_message();
+    std::vector<std::string> cams;
+    for (auto& f : g.frames) cams.push_back(decode(f).attributes.at("camera"));
+    return cams;
+  };
+  const auto each = cameras(pb::FRAMING_EACH), uni = cameras(pb::FRAMING_UNION), first = cameras(pb::FRAMING_FIRST);
+  ASSERT_EQ(each.size(), 3u);
+  EXPECT_NE(each[0], each[1]);
+  EXPECT_EQ(uni[0], uni[1]);
+  EXPECT_EQ(uni[0], uni[2]);
+  EXPECT_EQ(first[0], each[0]);
+  EXPECT_EQ(first[1], first[0]);
+  EXPECT_EQ(first[2], first[0]);
+  // The same union in process (frame 2 is the other hand: its state from the mirrored pose).
+  Avatar av = Avatar::load(fixtureAvatar());
+  std::vector<FrameState> states;
+  for (int i = 0; i < 3; ++i) {
+    FrameInput in;
+    for (int k = 0; k < 45; ++k) in.pose45[k] = sq.frames(i).pose().hand_pose(k);
+    in.root = Vec3f(0.1f, 1.5f, 0.1f);
+    in.seed = 3;
+    states.push_back(buildFrame(av, i == 2 ? mirrorInput(in) : in));
+  }
+  NeuralCamera cam;
+  Vec3f Th;
+  autoFrameUnion({&states[0], &states[1], &states[2]}, {false, false, true}, 16, 0.5f * av.cfg.scale, &cam, &Th);
+  NeuralCamera one;
+  Vec3f Th1;
+  for (int i = 0; i < 3; ++i) {  // it holds every pose: its field of view is at least each pose's own
+    autoFrame(states[size_t(i)], 16, 0.5f * av.cfg.scale, &one, &Th1);
+    EXPECT_LE(cam.K(0, 0), one.K(0, 0) * (1 + 1e-6f));
+  }
+  const nlohmann::json j = nlohmann::json::parse(uni[0]);
+  EXPECT_NEAR(j.at("fx").get<float>(), cam.K(0, 0), 1e-3f * cam.K(0, 0)) << uni[0];
+  EXPECT_NEAR(j.at("cx").get<float>(), cam.K(0, 2), 1e-3f) << uni[0];
+  // One framing needs one size.
+  sq.mutable_frames(1)->set_size(32);
+  sq.set_framing(pb::FRAMING_UNION);
+  grpc::ClientContext ctx;
+  auto rd = s.stub->RenderSequence(&ctx, sq);
+  expectCode(drain(rd).status, grpc::StatusCode::INVALID_ARGUMENT, "frames[1] asks for automatic framing at size 32");
 }
 
 TEST(Service, LargeFrameStreamsInChunks) {
