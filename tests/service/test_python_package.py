@@ -54,6 +54,10 @@ try:
         check(e.code == "NOT_FOUND" and "synth" in e.message, f"HvrError carries the code and the message ({e})")
     seq = list(c.sequence("synth", [pose, dict(pose, global_orient=[0, 1, 0])], size=16))
     check([s.header["index"] for s in seq] == [0, 1] and all(s.layers["rgba"].shape == (16, 16, 4) for s in seq), "sequence(): two frames in order")
+    each = list(c.sequence("synth", [pose, dict(pose, global_orient=[0, 1, 0])], size=16, framing="each"))
+    check(seq[0].header["index"] == 0 and len(each) == 2, "sequence(framing='each'): two frames")
+    glb, mh = c.mesh("synth", pose, resolution=16)
+    check(glb[:4] == b"glTF" and mh["encoded_bytes"] == len(glb) and mh["format"] == "glb", f"mesh(): glTF binary bytes and their header ({mh})")
     live = list(c.live("synth", [pose, pose], size=32, preview=2))
     check(any(x.header["preview"] for x in live) and not live[-1].header["preview"] and live[-1].layers["rgba"].shape == (32, 32, 4),
           "live(): previews at 1/2, then the full frame of the last pose")

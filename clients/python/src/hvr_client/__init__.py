@@ -174,9 +174,14 @@ class Client:
         except StopIteration:
             raise HvrError("UNKNOWN", "the server sent no frame") from None
 
-    def sequence(self, avatar, poses, camera=None, size=256, distance=0.5, **kw):
-        """A generator of Frames, one per pose (RenderSequence: one call, frames streamed as they finish)."""
-        q = hvr_pb2.RenderSequenceRequest(avatar=avatar)
+    def sequence(self, avatar, poses, camera=None, size=256, distance=0.5, framing="union", **kw):
+        """A generator of Frames, one per pose (RenderSequence: one call, frames streamed as they finish).
+        framing (without a camera): 'union' one camera holding every pose, 'first' the first pose's, 'each'
+        every pose framed anew."""
+        framings = {"union": hvr_pb2.FRAMING_UNION, "first": hvr_pb2.FRAMING_FIRST, "each": hvr_pb2.FRAMING_EACH}
+        if framing not in framings:
+            raise ValueError(f"framing is {framing!r}, expected 'union', 'first' or 'each'")
+        q = hvr_pb2.RenderSequenceRequest(avatar=avatar, framing=framings[framing])
         for p in poses:
             self._frame(p, camera, size, distance, q.frames.add())
         q.options.CopyFrom(self._options(kw.pop("sampling", "fast"), kw.pop("precision", "auto"), kw.pop("edit", None),
@@ -205,6 +210,28 @@ class Client:
                 yield r
 
         yield from self._frames(self._stub.RenderLive(requests(), timeout=self.timeout, metadata=self._md), errors_raise=False)
+
+    def mesh(self, avatar, pose, resolution=128, level=0.5, format="glb", colour=True, seed=0):
+        """The posed avatar's occupancy surface (ExportMesh) as bytes: 'glb', 'ply' or 'obj'; returns
+        (bytes, header dict: vertices, triangles, voxel_m, closed, ...)."""
+        formats = {"glb": hvr_pb2.MESH_FORMAT_GLB, "ply": hvr_pb2.MESH_FORMAT_PLY, "obj": hvr_pb2.MESH_FORMAT_OBJ}
+        if format not in formats:
+            raise ValueError(f"format is {format!r}, expected 'glb', 'ply' or 'obj'")
+        q = hvr_pb2.ExportMeshRequest(avatar=avatar, resolution=resolution, level=level, format=formats[format],
+                                      no_colour=not colour, seed=seed)
+        _pose(pose, q.pose)
+        header, parts = None, []
+        try:
+            for c in self._stub.ExportMesh(q, timeout=self.timeout, metadata=self._md):
+                if c.HasField("header"):
+                    header = c.header
+                parts.append(c.data)
+        except grpc.RpcError as e:
+            _raise(e)
+        data = b"".join(parts)
+        if header is None or len(data) != header.encoded_bytes:
+            raise HvrError("DATA_LOSS", "the mesh stream ended early")
+        return data, {f.name: v for f, v in header.ListFields()}
 
     # Avatars and appearances ---------------------------------------------------------------------
     def _call(self, fn, req):
