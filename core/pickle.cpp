@@ -2,6 +2,7 @@
 
 #include <cstring>
 #include <map>
+#include <unordered_map>
 #include <set>
 
 #include "core/error.h"
@@ -32,10 +33,47 @@ const std::set<std::string> kAllowed = {
     "torch._utils._rebuild_tensor_v2", "torch._utils._rebuild_parameter", "collections.OrderedDict",
     "builtins.set", "__builtin__.set", "builtins.frozenset", "torch.device", "builtins.complex"};
 
+// Every object of the load in progress (loadPickle), so that cycles a hostile file builds (a list
+// appended to itself, a dict holding itself through the memo) can be found and broken: shared_ptr
+// cycles would otherwise leak on every load.
+thread_local std::vector<std::weak_ptr<PyObj>>* tMade = nullptr;
+
 PyRef make(PyObj::Kind k) {
   auto p = std::make_shared<PyObj>();
   p->kind = k;
+  if (tMade) tMade->push_back(p);
   return p;
+}
+
+// Whether any object of the load refers back to itself through its children (iterative DFS).
+bool hasCycle(const std::vector<std::weak_ptr<PyObj>>& made) {
+  std::unordered_map<const PyObj*, int> colour;  // 1 on the path, 2 done
+  for (const auto& w : made) {
+    const PyRef root = w.lock();
+    if (!root || colour.count(root.get())) continue;
+    std::vector<std::pair<const PyObj*, size_t>> path{{root.get(), 0}};
+    colour[root.get()] = 1;
+    while (!path.empty()) {
+      auto& [o, next] = path.back();
+      const size_t nKids = o->items.size() + 3;
+      if (next == nKids) {
+        colour[o] = 2;
+        path.pop_back();
+        continue;
+      }
+      const size_t k = next++;
+      const PyObj* c = k < o->items.size() ? o->items[k].get() : k == o->items.size() ? o->callable.get() : k == o->items.size() + 1 ? o->args.get() : o->state.get();
+      if (!c) continue;
+      auto it = colour.find(c);
+      if (it == colour.end()) {
+        colour[c] = 1;
+        path.push_back({c, 0});
+      } else if (it->second == 1) {
+        return true;
+      }
+    }
+  }
+  return false;
 }
 
 class Unpickler {
@@ -365,7 +403,37 @@ class Unpickler {
 }  // namespace
 
 PyRef loadPickle(const uint8_t* data, size_t size, const PickleOptions& opt, const std::string& name) {
-  return Unpickler(data, size, opt, name).run();
+  std::vector<std::weak_ptr<PyObj>> made;
+  struct Scope {
+    std::vector<std::weak_ptr<PyObj>>* prev;
+    std::vector<std::weak_ptr<PyObj>>& made;
+    bool broken = false;
+    void breakAll() {  // no object keeps another alive: every cycle is released
+      for (auto& w : made)
+        if (PyRef o = w.lock()) {
+          o->items.clear();
+          o->callable = o->args = o->state = nullptr;
+        }
+      broken = true;
+    }
+    ~Scope() {
+      tMade = prev;
+    }
+  } scope{tMade, made};
+  tMade = &made;
+  PyRef out;
+  try {
+    out = Unpickler(data, size, opt, name).run();
+  } catch (...) {
+    if (hasCycle(made)) scope.breakAll();
+    throw;
+  }
+  if (hasCycle(made)) {
+    out.reset();
+    scope.breakAll();
+    fail(name, ": the pickle's objects refer to themselves (a cycle); no checkpoint does that");
+  }
+  return out;
 }
 
 }  // namespace hvr

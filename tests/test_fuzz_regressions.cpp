@@ -7,6 +7,7 @@
 #include "core/error.h"
 #include "core/image_io.h"
 #include "core/npy.h"
+#include "core/pickle.h"
 #include "core/safetensors.h"
 
 using namespace hvr;
@@ -23,6 +24,10 @@ TEST(FuzzRegressions, EveryFoundInputIsAClearError) {
         if (target == "npy") parseNpy(b.data(), b.size(), f.path().string());
         else if (target == "safetensors") parseSafetensors(b.data(), b.size(), f.path().string());
         else if (target == "image") readExr(f.path().string());
+        else if (target == "pickle") {  // (a cycle found by the fuzzer leaked on every load: now refused)
+          loadPickle(b.data(), b.size(), PickleOptions{}, f.path().string());
+          ADD_FAILURE() << f.path() << ": loaded; expected an error";
+        }
         else ADD_FAILURE() << "no parser for regression folder " << target;
       } catch (const Error& e) {
         EXPECT_GT(std::string(e.what()).size(), 10u) << f.path();
