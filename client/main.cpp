@@ -484,11 +484,7 @@ struct MeshArgs {
 int runMesh(const MeshArgs& m) {
   using namespace hvr;
   auto t0 = Clock::now();
-  {  // the output's format before any work
-    std::string ext = std::filesystem::path(m.out).extension().string();
-    std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
-    if (ext != ".glb" && ext != ".ply" && ext != ".obj") fail("-o ", m.out, ": expected a .glb, .ply or .obj file name");
-  }
+  meshFormatOf(m.out);  // the output's format before any work
   Avatar av = Avatar::load(m.avatar.empty() ? defaultAsset(kDefaultAvatarRel) : m.avatar);
   RenderArgs ra;
   ra.pose = m.pose.empty() ? defaultAsset(kDefaultPoseRel) : m.pose;

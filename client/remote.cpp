@@ -24,6 +24,7 @@
 #include "core/error.h"
 #include "core/frame_cache.h"
 #include "core/interhand.h"
+#include "core/mesh_export.h"
 #include "core/neural_render.h"
 #include "core/pose.h"
 #include "hvr/v1/hvr.grpc.pb.h"
@@ -369,12 +370,8 @@ int remoteMesh(const RemoteMesh& m) {
   q.set_level(m.level);
   q.set_no_colour(m.noColour);
   q.set_seed(m.seed);
-  std::string ext = std::filesystem::path(m.out).extension().string();
-  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
-  if (ext == ".ply") q.set_format(pb::MESH_FORMAT_PLY);
-  else if (ext == ".obj") q.set_format(pb::MESH_FORMAT_OBJ);
-  else if (ext == ".glb") q.set_format(pb::MESH_FORMAT_GLB);
-  else fail("--out ", m.out, ": expected a .glb, .ply or .obj file name");
+  const MeshFormat f = meshFormatOf(m.out);
+  q.set_format(f == MeshFormat::Ply ? pb::MESH_FORMAT_PLY : f == MeshFormat::Obj ? pb::MESH_FORMAT_OBJ : pb::MESH_FORMAT_GLB);
   auto stub = stubFor(m.server);
   grpc::ClientContext ctx;
   setDeadline(&ctx, m.deadline);

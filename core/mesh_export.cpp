@@ -10,6 +10,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <filesystem>
 #include <limits>
 #include <map>
 #include <mutex>
@@ -289,19 +290,18 @@ std::string encodeObj(const ExtractedMesh& m) {
   return os.str();
 }
 
+MeshFormat meshFormatOf(const std::string& path) {
+  std::string ext = std::filesystem::path(path).extension().string();
+  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  if (ext == ".glb") return MeshFormat::Glb;
+  if (ext == ".ply") return MeshFormat::Ply;
+  if (ext == ".obj") return MeshFormat::Obj;
+  fail("mesh output ", path, ": expected a .glb, .ply or .obj file name");
+}
+
 void writeMesh(const ExtractedMesh& m, const std::string& path) {
-  auto ends = [&](const char* e) {
-    const size_t n = std::strlen(e);
-    if (path.size() < n) return false;
-    std::string tail = path.substr(path.size() - n);
-    std::transform(tail.begin(), tail.end(), tail.begin(), [](unsigned char c) { return char(std::tolower(c)); });
-    return tail == e;
-  };
-  std::string bytes;
-  if (ends(".glb")) bytes = encodeGlb(m);
-  else if (ends(".ply")) bytes = encodePly(m);
-  else if (ends(".obj")) bytes = encodeObj(m);
-  else fail("mesh output ", path, ": expected a .glb, .ply or .obj file name");
+  const MeshFormat f = meshFormatOf(path);
+  const std::string bytes = f == MeshFormat::Glb ? encodeGlb(m) : f == MeshFormat::Ply ? encodePly(m) : encodeObj(m);
   writeFileAtomic(path, bytes.data(), bytes.size());
 }
 

@@ -53,7 +53,11 @@ void mirrorMesh(ExtractedMesh* m);
 std::string encodeGlb(const ExtractedMesh& m);
 std::string encodePly(const ExtractedMesh& m);
 std::string encodeObj(const ExtractedMesh& m);
-// By the extension of path (.glb, .ply, .obj), written atomically.
+// The encoding a mesh file name asks for, by its extension (.glb, .ply, .obj, any case); fails naming
+// the path otherwise.
+enum class MeshFormat { Glb, Ply, Obj };
+MeshFormat meshFormatOf(const std::string& path);
+// By the extension of path (meshFormatOf), written atomically.
 void writeMesh(const ExtractedMesh& m, const std::string& path);
 
 // Closed and consistently oriented: every edge is shared by exactly two triangles, once in each direction.
