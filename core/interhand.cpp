@@ -19,6 +19,12 @@ nlohmann::json readJson(const std::string& path) {
     fail(path, ": not valid JSON: ", e.what());
   }
 }
+// A fixed-length list of numbers from an annotation, or a clear error naming the field and both lengths.
+std::vector<float> numbers(const nlohmann::json& j, size_t n, const std::string& file, const char* field) {
+  auto v = j.get<std::vector<float>>();
+  if (v.size() < n) fail(file, ": '", field, "' has ", v.size(), " values, expected ", n);
+  return v;
+}
 Vec3f aaOf(const Mat3f& R) {
   Eigen::AngleAxisf aa(R);
   return aa.axis() * aa.angle();
@@ -76,10 +82,10 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     auto cr = c.at("camrot").at(cam);
     for (int i = 0; i < 3; ++i)
       for (int k = 0; k < 3; ++k) camrot(i, k) = cr.at(size_t(i)).at(size_t(k)).get<float>();
-    auto cp = c.at("campos").at(cam).get<std::vector<float>>();
-    auto focal = c.at("focal").at(cam).get<std::vector<float>>();
-    auto pp = c.at("princpt").at(cam).get<std::vector<float>>();
-    const Vec3f campos(cp.at(0), cp.at(1), cp.at(2));
+    const auto cp = numbers(c.at("campos").at(cam), 3, file, "campos");
+    const auto focal = numbers(c.at("focal").at(cam), 2, file, "focal");
+    const auto pp = numbers(c.at("princpt").at(cam), 2, file, "princpt");
+    const Vec3f campos(cp[0], cp[1], cp[2]);
     // Pose conventions: flat-relative = mean-relative + hands_mean; root into the camera.
     InterHandFrame f;
     f.fileName = file;
@@ -101,30 +107,31 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     V = ((V.rowwise() - c4.transpose()) * o.scale).eval();
     const Vec3f wristN = (Vec3f(ho.joints.row(0)) - c4) * o.scale;
     // Th from InterHand's right wrist (row 20 of the 42 joints), mm -> camera -> network units.
-    auto wc = j3d.at(cap).at(fidx).at("world_coord").at(20).get<std::vector<float>>();
-    const Vec3f wristCam = camrot * (Vec3f(wc.at(0), wc.at(1), wc.at(2)) - campos) * (o.scale / 1000.f);
+    const auto wc = numbers(j3d.at(cap).at(fidx).at("world_coord").at(20), 3, file, "world_coord[20]");
+    const Vec3f wristCam = camrot * (Vec3f(wc[0], wc[1], wc[2]) - campos) * (o.scale / 1000.f);
     f.params.Th = wristCam - wristN;
     f.params.rayBox = std::make_pair(Vec3f(V.colwise().minCoeff().transpose()) - Vec3f::Constant(0.01f) + f.params.Th,
                                      Vec3f(V.colwise().maxCoeff().transpose()) + Vec3f::Constant(0.01f) + f.params.Th);
     // Crop: sanitised bbox, squared about its centre, x1.3 -> size x size.
     const float W = im.at("width").get<float>(), H = im.at("height").get<float>();
-    auto bb = an.at("bbox").get<std::vector<float>>();
-    float x1 = std::max(0.f, bb.at(0)), y1 = std::max(0.f, bb.at(1));
-    float x2 = std::min(W - 1, x1 + std::max(0.f, bb.at(2) - 1)), y2 = std::min(H - 1, y1 + std::max(0.f, bb.at(3) - 1));
+    const auto bb = numbers(an.at("bbox"), 4, file, "bbox");
+    float x1 = std::max(0.f, bb[0]), y1 = std::max(0.f, bb[1]);
+    float x2 = std::min(W - 1, x1 + std::max(0.f, bb[2] - 1)), y2 = std::min(H - 1, y1 + std::max(0.f, bb[3] - 1));
     if (!(x2 > x1 && y2 > y1)) continue;  // the reference drops degenerate boxes
     const float bw = x2 - x1, bh = y2 - y1, cx = x1 + 0.5f * bw, cy = y1 + 0.5f * bh, side = std::max(bw, bh);
     const float s = float(o.size) / (1.3f * side);
-    f.params.cam.K << s * focal.at(0), 0, s * (pp.at(0) - cx) + 0.5f * float(o.size), 0, s * focal.at(1), s * (pp.at(1) - cy) + 0.5f * float(o.size), 0, 0, 1;
+    f.params.cam.K << s * focal[0], 0, s * (pp[0] - cx) + 0.5f * float(o.size), 0, s * focal[1], s * (pp[1] - cy) + 0.5f * float(o.size), 0, 0, 1;
     f.params.cam.width = f.params.cam.height = o.size;
-    f.imageK << focal.at(0), 0, pp.at(0), 0, focal.at(1), pp.at(1), 0, 0, 1;
+    f.imageK << focal[0], 0, pp[0], 0, focal[1], pp[1], 0, 0, 1;
+    if (!(W >= 1 && W <= 100000 && H >= 1 && H <= 100000)) fail(file, ": image size ", W, " x ", H, ", expected 1..100000 each");
     f.imageWidth = int(W);
     f.imageHeight = int(H);
     f.cropScale = s;
     f.cropCenter = Eigen::Vector2f(cx, cy);
     f.params.sampling = Sampling::Reference;
     if (!f.input.pose45.allFinite() || !f.input.root.allFinite() || !f.params.Th.allFinite() || !f.params.cam.K.allFinite() ||
-        !f.params.rayBox->first.allFinite() || !f.params.rayBox->second.allFinite() || !(W >= 1 && W <= 100000 && H >= 1 && H <= 100000))
-      fail(file, ": non-finite or out-of-range MANO, camera, joint or image values (width ", W, ", height ", H, ")");
+        !f.params.rayBox->first.allFinite() || !f.params.rayBox->second.allFinite())
+      fail(file, ": non-finite or out-of-range MANO, camera or joint values");
     out.push_back(f);
   }
   return out;

@@ -9,6 +9,7 @@
 #include "core/npy.h"
 #include "core/pickle.h"
 #include "core/safetensors.h"
+#include "tests/fuzz/interhand_input.h"
 
 using namespace hvr;
 
@@ -26,6 +27,11 @@ TEST(FuzzRegressions, EveryFoundInputIsAClearError) {
         else if (target == "image") readExr(f.path().string());
         else if (target == "pickle") {  // (a cycle found by the fuzzer leaked on every load: now refused)
           loadPickle(b.data(), b.size(), PickleOptions{}, f.path().string());
+          ADD_FAILURE() << f.path() << ": loaded; expected an error";
+        }
+        else if (target == "interhand") {  // (a too-short bbox escaped as std::out_of_range: now named)
+          const std::string text(b.begin(), b.end());
+          test::interHandFuzzFrames(text);
           ADD_FAILURE() << f.path() << ": loaded; expected an error";
         }
         else ADD_FAILURE() << "no parser for regression folder " << target;
