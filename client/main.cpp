@@ -426,7 +426,9 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
         std::vector<double> walls;
         NeuralFrame fr;
         for (int r = 0; r < repeat; ++r) {
-          fs.scenes = std::make_shared<FrameScenes>();  // as for a new pose: the Embree scenes are built again
+          auto fresh = std::make_shared<FrameScenes>();  // as for a new pose: the Embree scenes are made again
+          fresh->pool = fs.scenes->pool;                 // (refitted from the avatar's pool, as a new pose's are)
+          fs.scenes = fresh;
           fr = renderNeural(av, fs, p);
           walls.push_back(fr.stats.wallMs);
         }

@@ -49,6 +49,9 @@ struct AvatarConfig {
   ShellMargins shell;           // fast-sampling shell (hvr calibrate); invalid = bone-box intervals
 };
 
+struct ProxySceneSlot;  // the avatar's pool of refittable proxy scenes (core/frame_state.cpp), made on first use
+std::shared_ptr<ProxySceneSlot> newProxySceneSlot();
+
 struct Avatar {
   AvatarConfig cfg;
   HandModel hd;          // MANO-HD: v_template, faces, lbs_weights, J_regressor, posedirs, parents
@@ -64,6 +67,7 @@ struct Avatar {
   TensorFile source;     // the tensors as loaded (folded), for writing back
 
   std::vector<uint8_t> shellRegion;  // per sealed-proxy vertex (V+1): dominant bone, 16 = wrist cap
+  std::shared_ptr<ProxySceneSlot> proxyScenes = newProxySceneSlot();  // shared by copies (same topology)
 
   int numVertices() const { return hd.numVertices(); }
   // Stores calibrated shell margins in the config and the metadata written by save().

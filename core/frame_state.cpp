@@ -7,10 +7,17 @@
 #include <chrono>
 #include <cmath>
 
+#include "core/embree_mesh.h"
 #include "core/error.h"
 #include "kernels/gemm.h"
 
 namespace hvr {
+
+struct ProxySceneSlot {
+  std::once_flag once;
+  std::shared_ptr<RefitScenePool> pool;
+};
+std::shared_ptr<ProxySceneSlot> newProxySceneSlot() { return std::make_shared<ProxySceneSlot>(); }
 
 using kern::RowMat;
 
@@ -130,6 +137,20 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   {
     MatX3f tmp = fs.posed.topRows(V);
     sealMesh(c.sealLoop, &tmp, &fs.sealedFaces);
+  }
+  // The avatar's refittable scenes, their trees fixed by the sealed template (rest pose).
+  if (a.proxyScenes) {
+    ProxySceneSlot& slot = *a.proxyScenes;
+    std::call_once(slot.once, [&] {
+      MatX3f canon(V + 1, 3);
+      canon.topRows(V) = h.v_template * c.scale;
+      Vec3f m = Vec3f::Zero();
+      for (int i : c.sealLoop) m += canon.row(i).transpose();
+      if (!c.sealLoop.empty()) m /= float(c.sealLoop.size());
+      canon.row(V) = m.transpose();
+      slot.pool = std::make_shared<RefitScenePool>(std::move(canon), fs.sealedFaces);
+    });
+    fs.scenes->pool = slot.pool;
   }
   // Joints 0..15 and the distal vertices 16..20.
   for (int k = 0; k < 16; ++k)

@@ -31,6 +31,7 @@ struct FrameTimings {
 
 class EmbreeMesh;
 class ProxyShell;
+class RefitScenePool;
 
 // Embree scenes over a pose's proxy, built on first use and then shared by every render of the pose
 // (other cameras, edits, sampling modes; the server's and batch jobs' FrameCache hands out one state
@@ -40,6 +41,7 @@ struct FrameScenes {
   std::shared_ptr<const EmbreeMesh> sealed;
   std::shared_ptr<const ProxyShell> shell;
   std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other margins builds its own)
+  std::shared_ptr<RefitScenePool> pool;  // the avatar's refittable scenes (both come from it; null: built afresh)
 };
 
 struct FrameState {

@@ -50,7 +50,7 @@ ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
     const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
     faceN_.row(f) = orientation * (bi - ai).cross(ci - ai).transpose();
   }
-  mesh_ = std::make_unique<EmbreeMesh>(Vi, F);
+  mesh_ = fs.scenes->pool ? fs.scenes->pool->acquire(Vi, F) : std::make_shared<const EmbreeMesh>(Vi, F);
 }
 
 ProxyShell::~ProxyShell() = default;
@@ -58,7 +58,7 @@ ProxyShell::~ProxyShell() = default;
 std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs) {
   FrameScenes& c = *fs.scenes;
   std::lock_guard<std::mutex> lock(c.sealedMu);
-  if (!c.sealed) c.sealed = std::make_shared<const EmbreeMesh>(fs.posed, fs.sealedFaces);
+  if (!c.sealed) c.sealed = c.pool ? c.pool->acquire(fs.posed, fs.sealedFaces) : std::make_shared<const EmbreeMesh>(fs.posed, fs.sealedFaces);
   return c.sealed;
 }
 

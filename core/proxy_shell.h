@@ -29,9 +29,10 @@ class ProxyShell {
   // clipped to [tmin, tmax]. Returns their count (0 = the ray misses the shell). When the hits do not
   // pair up (grazing or self-intersecting shell), one interval from the first to the last hit.
   int intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const;
+  const EmbreeMesh& mesh() const { return *mesh_; }
 
  private:
-  std::unique_ptr<EmbreeMesh> mesh_;
+  std::shared_ptr<const EmbreeMesh> mesh_;  // from the avatar's refittable pool when the state has one
   MatX3f faceN_;  // outward normals of the inflated faces (unnormalised)
 };
 

@@ -9,11 +9,13 @@
 #include <cstring>
 #include <functional>
 #include <random>
+#include <set>
 
 #include <nlohmann/json.hpp>
 
 #include "core/avatar.h"
 #include "core/camera.h"
+#include "core/embree_mesh.h"
 #include "core/error.h"
 #include "core/frame_state.h"
 #include "core/image_io.h"
@@ -550,6 +552,46 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
   }
   EXPECT_GT(bg, 0u);
   EXPECT_EQ(encodeExr(reused.image, ExrCompression::Zip), encodeExr(built.image, ExrCompression::Zip));
+}
+
+// A pose's scenes are refitted from the avatar's pool (every tree built once over the rest-pose proxy):
+// what a frame traces depends on its pose only, not on which pose a pooled scene served before.
+TEST(FastSampling, RefittedScenesDependOnThePoseOnly) {
+  Avatar a = defaultAvatar();
+  a.proxyScenes = newProxySceneSlot();  // a pool of its own
+  FrameInput x, y;
+  x.seed = y.seed = 3;
+  x.pose45 = Eigen::Map<const Eigen::Matrix<float, 45, 1>>(priorKeyPoses()[1].data());
+  y.pose45 = Eigen::Map<const Eigen::Matrix<float, 45, 1>>(priorKeyPoses()[2].data());  // a fist
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  std::vector<uint8_t> first;
+  std::set<const EmbreeMesh*> pooled;
+  {
+    const FrameState fx = buildFrame(a, x);
+    autoFrame(fx, 48, 5.f, &p.cam, &p.Th);
+    first = encodeExr(renderNeural(a, fx, p).image, ExrCompression::Zip);
+    ASSERT_TRUE(fx.scenes->sealed && fx.scenes->shell);
+    pooled = {fx.scenes->sealed.get(), &fx.scenes->shell->mesh()};
+  }
+  {
+    const FrameState fy = buildFrame(a, y);
+    NeuralRenderParams q = p;
+    autoFrame(fy, 48, 5.f, &q.cam, &q.Th);
+    renderNeural(a, fy, q);
+    EXPECT_TRUE(pooled.count(fy.scenes->sealed.get()) && pooled.count(&fy.scenes->shell->mesh())) << "the fist refits the released scenes";
+  }
+  const FrameState fx2 = buildFrame(a, x);
+  const NeuralFrame again = renderNeural(a, fx2, p);
+  EXPECT_TRUE(pooled.count(fx2.scenes->sealed.get()) && pooled.count(&fx2.scenes->shell->mesh()));
+  EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip), first);
+  // Without a pool every scene is built over its own pose: another tree, the same crossings but at
+  // exactly shared edges.
+  Avatar b = a;
+  b.proxyScenes = nullptr;
+  const FrameState fb = buildFrame(b, x);
+  const NeuralFrame built = renderNeural(b, fb, p);
+  EXPECT_GE(psnr(built.rgb, again.rgb), 60.0);
 }
 
 // Same bytes in any TBB arena (the server and hvr bench render inside arenas): Embree's parallel BVH
