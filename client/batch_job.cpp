@@ -222,7 +222,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
       fail(where, ": \"interhand\" brings its own poses and cameras; drop \"poses\", \"poses_file\" and \"cameras\"");
     const json& ih = job["interhand"];
     const std::string w = where + ": interhand";
-    checkFields(ih, {"annotations", "split", "subject", "camera", "every", "mano"}, w);
+    checkFields(ih, {"annotations", "split", "subject", "camera", "every", "hands", "mano"}, w);
     InterHandOptions io;
     if (!ih.contains("annotations")) fail(w, ": missing field 'annotations' (the InterHand2.6M annotations folder)");
     io.annotations = rel(text(ih, "annotations", w, ""));
@@ -230,6 +230,9 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
     io.subject = text(ih, "subject", w, "");
     io.camera = text(ih, "camera", w, "");
     io.every = int(integer(ih, "every", w, 1, 1, 1'000'000));
+    const std::string hands = oneOf(ih, "hands", w, "both", {"both", "right", "left"});
+    io.right = hands != "left";
+    io.left = hands != "right";
     io.size = b.size;
     io.scale = scale;
     if (!ih.contains("mano")) fail(w, ": missing field 'mano' (your MANO_RIGHT imported with hvr import mano) for hands_mean, Th and the ray box");
@@ -245,10 +248,11 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
       it.transl = f.params.Th / scale;
       it.box = std::make_pair(Vec3f(f.params.rayBox->first / scale), Vec3f(f.params.rayBox->second / scale));
       it.source = f.fileName;
+      it.side = f.side;  // a left hand renders mirrored from a right avatar (and the other way round)
       it.pose = b.items.size();
       b.items.push_back(it);
     }
-    if (b.items.empty()) fail(where, ": no InterHand frames matched (right hand with MANO parameters)");
+    if (b.items.empty()) fail(where, ": no InterHand frames matched (hand_type ", hands == "both" ? "right or left" : hands, " with MANO parameters)");
   } else {
     std::vector<HandPose> poses;
     std::vector<std::string> sources;

@@ -633,6 +633,7 @@ int runBatch(const BatchOptions& o) {
     nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)}, {"pose", it.pose},
                            {"camera", it.cam}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
     line["source"] = it.source;
+    line["side"] = sideName(it.side);
     mout << line.dump() << "\n";
     mout.flush();
     ++rendered;

@@ -39,6 +39,7 @@ std::vector<InterHandFrame> framesOf(const std::string& root, const std::string&
   o.split = split;
   o.size = size;
   o.every = every;
+  o.left = false;  // the trainer fits a right-hand avatar
   auto frames = loadInterHand(o, base);
   if (frames.empty()) fail(o.annotations, ": no right-hand frames with MANO parameters");
   return frames;

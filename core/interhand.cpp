@@ -67,13 +67,16 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     const auto& im = images[iid];
     const std::string file = im.at("file_name").get<std::string>();
     if (!o.subject.empty() && file.find(o.subject) == std::string::npos) continue;
-    if (an.value("hand_type", std::string()) != "right") continue;
+    const std::string handType = an.value("hand_type", std::string());
+    const bool isLeft = handType == "left";
+    if (!((handType == "right" && o.right) || (isLeft && o.left))) continue;
+    const char* hand = isLeft ? "left" : "right";
     const std::string cap = std::to_string(im.at("capture").get<int64_t>()), cam = im.at("camera").get<std::string>();
     const std::string fidx = std::to_string(im.at("frame_idx").get<int64_t>());
     if (!o.camera.empty() && cam != o.camera) continue;
-    if (!mano_j.contains(cap) || !mano_j[cap].contains(fidx) || mano_j[cap][fidx].at("right").is_null()) continue;
+    if (!mano_j.contains(cap) || !mano_j[cap].contains(fidx) || !mano_j[cap][fidx].contains(hand) || mano_j[cap][fidx][hand].is_null()) continue;
     if (kept++ % std::max(1, o.every)) continue;
-    const auto& mp = mano_j[cap][fidx]["right"];
+    const auto& mp = mano_j[cap][fidx][hand];
     auto pose = mp.at("pose").get<std::vector<float>>();
     auto shape = mp.at("shape").get<std::vector<float>>();
     if (pose.size() != 48) fail(file, ": MANO pose has ", pose.size(), " values, expected 48");
@@ -86,17 +89,20 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     const auto focal = numbers(c.at("focal").at(cam), 2, file, "focal");
     const auto pp = numbers(c.at("princpt").at(cam), 2, file, "princpt");
     const Vec3f campos(cp[0], cp[1], cp[2]);
-    // Pose conventions: flat-relative = mean-relative + hands_mean; root into the camera.
+    // Pose conventions: flat-relative = mean-relative + hands_mean (the left one mirrored); root into the camera.
     InterHandFrame f;
     f.fileName = file;
     f.imageId = iid;
-    for (int i = 0; i < 45; ++i) f.input.pose45[i] = pose[size_t(3 + i)] + mano.hands_mean[i];
+    f.side = isLeft ? Side::Left : Side::Right;
+    for (int i = 0; i < 45; ++i) f.input.pose45[i] = pose[size_t(3 + i)] + (isLeft && i % 3 != 0 ? -mano.hands_mean[i] : mano.hands_mean[i]);
     const Mat3f Rw = rodrigues(Vec3f(pose[0], pose[1], pose[2]), 0.f);
     f.input.root = aaOf(camrot * Rw);
-    // Original MANO with betas and the un-offset pose, centred on joint 4, x scale (frame N).
+    // Original MANO with betas and the un-offset pose, centred on joint 4, x scale (frame N); a left hand
+    // as the mirror image of the right model in the mirrored pose.
+    const FrameInput geo = isLeft ? mirrorInput(f.input) : f.input;
     Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
-    P.row(0) = f.input.root.transpose();
-    for (int j = 0; j < 15; ++j) P.row(j + 1) << f.input.pose45[3 * j], f.input.pose45[3 * j + 1], f.input.pose45[3 * j + 2];
+    P.row(0) = geo.root.transpose();
+    for (int j = 0; j < 15; ++j) P.row(j + 1) << geo.pose45[3 * j], geo.pose45[3 * j + 1], geo.pose45[3 * j + 2];
     Eigen::VectorXf b = Eigen::VectorXf::Zero(mano.numBetas());
     for (int i = 0; i < std::min<int>(int(shape.size()), mano.numBetas()); ++i) b[i] = shape[size_t(i)];
     HandOutput ho = forwardHand(mano, P, b, Vec3f::Zero());
@@ -105,9 +111,13 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     MatX3i F = mano.faces;
     sealMesh(mano.seal_loop, &V, &F);
     V = ((V.rowwise() - c4.transpose()) * o.scale).eval();
-    const Vec3f wristN = (Vec3f(ho.joints.row(0)) - c4) * o.scale;
-    // Th from InterHand's right wrist (row 20 of the 42 joints), mm -> camera -> network units.
-    const auto wc = numbers(j3d.at(cap).at(fidx).at("world_coord").at(20), 3, file, "world_coord[20]");
+    Vec3f wristN = (Vec3f(ho.joints.row(0)) - c4) * o.scale;
+    if (isLeft) {
+      V.col(0) *= -1.f;
+      wristN.x() = -wristN.x();
+    }
+    // Th from InterHand's wrist (row 20 of the 42 joints for the right hand, 41 for the left), mm -> camera -> network units.
+    const auto wc = numbers(j3d.at(cap).at(fidx).at("world_coord").at(isLeft ? 41 : 20), 3, file, isLeft ? "world_coord[41]" : "world_coord[20]");
     const Vec3f wristCam = camrot * (Vec3f(wc[0], wc[1], wc[2]) - campos) * (o.scale / 1000.f);
     f.params.Th = wristCam - wristN;
     f.params.rayBox = std::make_pair(Vec3f(V.colwise().minCoeff().transpose()) - Vec3f::Constant(0.01f) + f.params.Th,

@@ -2,6 +2,10 @@
 // reference conventions (handavatar-reference.md section 10): hands_mean added (from the user's own
 // MANO model), the root rotated into the camera, Th from the wrist joint, the square bbox x1.3 crop to
 // 256x256 with matching intrinsics, and the ray box from the posed original MANO.
+// Left hands (hand_type "left", the "left" MANO parameters, wrist joint 41): MANO_LEFT is the mirror
+// image of MANO_RIGHT (x -> -x), so the left hand's hands_mean is the right one's with the y and z of
+// every axis-angle negated, and its posed geometry (wrist, ray box) is the mirror image of the right model
+// posed with the mirrored pose (mirrorInput). Renderers then draw it from a right avatar by mirroring.
 #pragma once
 #include <nlohmann/json_fwd.hpp>
 
@@ -20,6 +24,7 @@ struct InterHandOptions {
   std::string subject;      // substring of file_name, e.g. "Capture0/ROM03_RT_No_Occlusion/" (empty = all)
   std::string camera;       // only this camera id (empty = all)
   int every = 1;            // keep every n-th frame of the filtered list
+  bool right = true, left = true;  // which annotations' hand_type to keep ("interacting" crops hold both: skipped)
   int size = 256;
   float scale = 10.f;       // network units per metre (the avatar's scale)
 };
@@ -27,7 +32,8 @@ struct InterHandOptions {
 struct InterHandFrame {
   std::string fileName;
   int64_t imageId = 0;
-  FrameInput input;            // pose45 flat-relative (without the +0.01), camera-relative root
+  Side side = Side::Right;     // hand_type; a left hand's input and parameters are the real (left) world's
+  FrameInput input;            // pose45 flat-relative (without the +0.01), camera-relative root, in the hand's own convention
   NeuralRenderParams params;   // K (cropped), Th, ray box; reference sampling
   // The full image and its crop: u_crop = cropScale * (u_image - cropCenter.x) + size / 2 (same for v).
   Mat3f imageK = Mat3f::Identity();  // intrinsics of the full image (camera = network frame + Th)

@@ -133,3 +133,72 @@ TEST(InterHand, DamagedAnnotationsAreErrorsNamingTheField) {
   noMean.hands_mean.resize(0);
   expectError(d, "hands_mean", noMean);
 }
+
+// A left hand (hand_type "left", the "left" MANO parameters, wrist joint 41) in the mirror image of a
+// right hand's world - camera, wrist, pose and bbox mirrored (x -> -x; u -> W - 1 - u) - gives the right
+// frame's inputs and parameters mirrored: mirrorInput of its input is the right input, Th and the ray box
+// are mirrored, and the crop's principal point is the right one's mirrored about the crop's centre.
+TEST(InterHand, LeftHandsAreTheMirrorImageOfRightHands) {
+  HandModel mano = test::makeSyntheticHand(4);
+  mano.hands_mean = Eigen::VectorXf::LinSpaced(45, -0.3f, 0.4f);
+  const Eigen::DiagonalMatrix<float, 3> S(-1.f, 1.f, 1.f);
+  const Mat3f camrot = Eigen::AngleAxisf(0.4f, Vec3f(0.2f, 1.f, -0.3f).normalized()).toRotationMatrix();
+  const Mat3f camrotL = S * camrot * S;
+  const Vec3f campos(120.f, -40.f, -900.f), wrist(10.f, -20.f, 30.f);  // mm (world)
+  const int W = 334;
+  const float x1 = 100.f, w = 120.f;
+  std::vector<float> pose(48), poseL(48);
+  for (int k = 0; k < 48; ++k) {
+    pose[size_t(k)] = 0.2f * std::sin(float(k * 5 + 1));
+    poseL[size_t(k)] = k % 3 == 0 ? pose[size_t(k)] : -pose[size_t(k)];
+  }
+  const std::vector<float> shape{0.5f, -0.2f, 0, 0, 0, 0, 0, 0, 0, 0};
+  nlohmann::json data = {{"images", nlohmann::json::array()}, {"annotations", nlohmann::json::array()}};
+  nlohmann::json cams, j3d, annot;
+  for (int i = 0; i < 2; ++i) {  // camera 0: the right hand's world; camera 1: its mirror image, a left hand
+    const std::string cam = i == 0 ? "400262" : "400263";
+    data["images"].push_back({{"id", 10 + i}, {"file_name", "Capture0/ROM03/cam" + cam + "/image1000.jpg"}, {"width", W}, {"height", 512},
+                              {"capture", 0}, {"camera", cam}, {"frame_idx", 1000 + i}});
+    data["annotations"].push_back({{"image_id", 10 + i}, {"bbox", {i == 0 ? x1 : float(W) - x1 - w, 150.0, w, 90.0}}, {"hand_type", i == 0 ? "right" : "left"}});
+    std::vector<std::vector<float>> wc(42, std::vector<float>{0, 0, 0});
+    const Vec3f wv = i == 0 ? wrist : Vec3f(S * wrist);
+    wc[i == 0 ? 20 : 41] = {wv.x(), wv.y(), wv.z()};
+    j3d["0"][std::to_string(1000 + i)] = {{"world_coord", wc}};
+    const nlohmann::json params = {{"pose", i == 0 ? pose : poseL}, {"shape", shape}, {"trans", {0, 0, 0}}};
+    annot["0"][std::to_string(1000 + i)] = i == 0 ? nlohmann::json{{"right", params}, {"left", nullptr}} : nlohmann::json{{"right", nullptr}, {"left", params}};
+    const Mat3f R = i == 0 ? camrot : camrotL;
+    std::vector<std::vector<float>> cr(3, std::vector<float>(3));
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) cr[size_t(r)][size_t(c)] = R(r, c);
+    const Vec3f cp = i == 0 ? campos : Vec3f(S * campos);
+    cams["0"]["campos"][cam] = {cp.x(), cp.y(), cp.z()};
+    cams["0"]["camrot"][cam] = cr;
+    cams["0"]["focal"][cam] = {1200.f, 1190.f};
+    cams["0"]["princpt"][cam] = {i == 0 ? 167.f : float(W - 1) - 167.f, 256.f};
+  }
+  InterHandOptions o;
+  o.size = 64;
+  const auto both = interHandFrames(o, mano, data, cams, j3d, annot, "mirror");
+  ASSERT_EQ(both.size(), 2u);
+  const InterHandFrame &r = both[0], &l = both[1];
+  EXPECT_EQ(r.side, Side::Right);
+  EXPECT_EQ(l.side, Side::Left);
+  const FrameInput back = mirrorInput(l.input);
+  EXPECT_LT((back.pose45 - r.input.pose45).cwiseAbs().maxCoeff(), 1e-6f) << "the left hands_mean is the right one mirrored";
+  EXPECT_LT((rodrigues(back.root, 0.f) - rodrigues(r.input.root, 0.f)).cwiseAbs().maxCoeff(), 2e-5f);
+  EXPECT_LT((l.params.Th - Vec3f(S * r.params.Th)).cwiseAbs().maxCoeff(), 1e-4f);
+  EXPECT_NEAR(l.params.rayBox->first.x(), -r.params.rayBox->second.x(), 1e-4f);
+  EXPECT_NEAR(l.params.rayBox->second.x(), -r.params.rayBox->first.x(), 1e-4f);
+  EXPECT_LT((l.params.rayBox->first.tail<2>() - r.params.rayBox->first.tail<2>()).cwiseAbs().maxCoeff(), 1e-4f);
+  EXPECT_NEAR(l.params.cam.K(0, 2), float(o.size) - r.params.cam.K(0, 2), 1e-3f);
+  EXPECT_NEAR(l.params.cam.K(1, 2), r.params.cam.K(1, 2), 1e-4f);
+  EXPECT_EQ(l.params.cam.K(0, 0), r.params.cam.K(0, 0));
+  // Only the hands asked for.
+  o.left = false;
+  ASSERT_EQ(interHandFrames(o, mano, data, cams, j3d, annot, "mirror").size(), 1u);
+  o.left = true;
+  o.right = false;
+  const auto left = interHandFrames(o, mano, data, cams, j3d, annot, "mirror");
+  ASSERT_EQ(left.size(), 1u);
+  EXPECT_EQ(left[0].side, Side::Left);
+}

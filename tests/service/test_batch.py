@@ -109,6 +109,12 @@ try:
             wc[20] = [5.0 * i, 0.0, 0.0]
             j3d["0"][str(1000 + i)] = {"world_coord": wc}
             mp["0"][str(1000 + i)] = {"right": {"pose": [0.05 * ((k + i) % 7) for k in range(48)], "shape": [0.0] * 10, "trans": [0, 0, 0]}, "left": None}
+        # A left hand: image 0's world mirrored (x -> -x: the same camera, bbox and principal point mirrored).
+        images.append(dict(images[0], id=3, file_name="Capture0/ROM03_RT_No_Occlusion/cam400262/image1003.jpg", frame_idx=1003))
+        annots.append({"image_id": 3, "bbox": [334 - 120 - 100, 180, 100, 110], "hand_type": "left", "joint_valid": [1] * 42})
+        j3d["0"]["1003"] = {"world_coord": [[0, 0, 0]] * 42}
+        right0 = mp["0"]["1000"]["right"]["pose"]
+        mp["0"]["1003"] = {"right": None, "left": {"pose": [v if k % 3 == 0 else -v for k, v in enumerate(right0)], "shape": [0.0] * 10, "trans": [0, 0, 0]}}
         cams = {"0": {"campos": {"400262": [0, 0, -600]}, "camrot": {"400262": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
                       "focal": {"400262": [1000, 1000]}, "princpt": {"400262": [167, 256]}}}
         for name, obj in (("data", {"images": images, "annotations": annots}), ("camera", cams), ("joint_3d", j3d), ("MANO_NeuralAnnot", mp)):
@@ -120,6 +126,36 @@ try:
         check(r.returncode == 0, "InterHand batch job exits 0 " + r.stderr[-300:])
         lines = manifest_lines(os.path.join(work, "out5"))
         check(sorted(l.get("source", "") for l in lines) == [im["file_name"] for im in images], "one frame per InterHand annotation, named in the manifest")
+        sides = {l["source"]: l.get("side") for l in lines}
+        check(sides[images[3]["file_name"]] == "left" and sides[images[0]["file_name"]] == "right", "the left annotation renders a left hand: " + str(sides))
+        # Rendered from the right avatar in the mirrored world and flipped back: the left frame is image 0's
+        # frame mirrored, shifted by the reference crop's half-pixel asymmetry (K(0,2) -> size - K(0,2), one
+        # pixel from a mirror): with reference sampling (per-ray, no image-space decisions) left column
+        # 23 - x holds the rays of right column x + 1.
+        import numpy as np
+        ihjob = dict(ihjob, sampling="reference", output_dir="out6")
+        json.dump(ihjob, open(lpath, "w"))
+        r = subprocess.run([hvr, "batch", lpath, "--quiet"], capture_output=True, text=True)
+        check(r.returncode == 0, "InterHand batch job (reference sampling) exits 0 " + r.stderr[-300:])
+        lines = manifest_lines(os.path.join(work, "out6"))
+        byfile = {l["source"]: l["file"] for l in lines}
+        def rgb(name):  # R, G, B (the first three channels) of oiiotool's pixel dump
+            r = subprocess.run(["oiiotool", "--dumpdata", os.path.join(work, "out6", name)], capture_output=True, text=True)
+            a = np.zeros((24, 24, 3), dtype=np.float64)
+            for line in r.stdout.splitlines():
+                if line.strip().startswith("Pixel ("):
+                    xy, vals = line.split(":", 1)
+                    x, y = (int(v) for v in xy.strip()[len("Pixel ("):-1].split(","))
+                    a[y, x] = [float(v) for v in vals.split()[:3]]
+            return a
+        a0, a3 = rgb(byfile[images[0]["file_name"]]), rgb(byfile[images[3]["file_name"]])
+        # (The random test avatar's field amplifies the last bits of the mirrored root's axis-angle round
+        # trip, so pixels agree to ~1e-4, not bit for bit; the renderer's own mirroring is bit-exact, test
+        # FastSampling.LeftHandIsTheMirrorImageOfTheRightHand.) Compared with the frame not flipped back:
+        mirrored = np.abs(a3[:, ::-1][:, :23] - a0[:, 1:]).mean()
+        unflipped = np.abs(a3[:, :23] - a0[:, 1:]).mean()
+        check(a0.max() > 0.05 and mirrored < 3e-4 and unflipped > 10 * mirrored,
+              f"the left frame is image 0's mirrored (rgb up to {a0.max():.3f}; mean difference {mirrored:.1e}, not flipped back {unflipped:.1e})")
 finally:
     for p, _, _ in servers:
         stop(p)
