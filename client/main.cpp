@@ -116,14 +116,14 @@ void writeOutputs(const RenderArgs& a, const hvr::Image& img) {
 int runMeshRender(const RenderArgs& a) {
   using namespace hvr;
   auto t0 = Clock::now();
-  HandModel base = HandModel::load(a.hand);
-  HandModel hd = a.hdLevels > 0 ? buildManoHD(base, a.hdLevels) : base;
   HandPose pose = a.pose.empty() ? HandPose{} : HandPose::load(a.pose);
   if (pose.hand.empty() && pose.pca.empty()) pose.hand.assign(45, 0.f);
-  HandOutput o = forwardHand(hd, pose.fullPose(hd), pose.betaVector(hd), pose.transl);
-  MatX3f verts = o.vertices;
-  MatX3i faces = hd.faces;
-  sealMesh(hd.seal_loop, &verts, &faces);
+  // Without --hand the shipped default hand of the pose's side.
+  HandModel base = HandModel::load(!a.hand.empty() ? a.hand : defaultAsset(pose.side == Side::Left ? kDefaultLeftHandRel : kDefaultHandRel));
+  HandModel hd = a.hdLevels > 0 ? buildManoHD(base, a.hdLevels) : base;
+  bool mirror = false;
+  MatX3i faces;
+  MatX3f verts = posedHandMesh(hd, pose, &faces, &mirror);
   std::vector<uint8_t> bones = argmaxBones(hd.weights);
   bones.resize(size_t(verts.rows()), 0);  // the seal vertex belongs to the wrist
   Camera cam = a.camera.empty() ? Camera::lookAtPoints(verts, a.size) : Camera::load(a.camera);
@@ -134,6 +134,8 @@ int runMeshRender(const RenderArgs& a) {
   Image img = renderMesh(verts, faces, bones, cam, opt);
   img.attributes["mode"] = "mesh";
   img.attributes["hand"] = hd.name;
+  img.attributes["side"] = sideName(pose.side);
+  if (mirror) img.attributes["mirrored"] = std::string("posed mirrored (the hand model is a ") + sideName(hd.side) + " hand)";
   img.attributes["camera"] = cam.toJson();
   double tRender = msSince(t1);
   writeOutputs(a, img);
@@ -713,7 +715,7 @@ int main(int argc, char** argv) {
   auto* render = app.add_subcommand("render", "render one frame locally");
   render->add_option("--mode", ra.mode, "neural (default; the avatar) or mesh (MANO-HD preview; default when --hand is given)")
       ->check(CLI::IsMember({"mesh", "neural"}));
-  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh; default: the shipped default hand");
+  render->add_option("--hand", ra.hand, "hand model (*.hand.safetensors) for --mode mesh; default: the shipped default hand of the pose's side");
   render->add_option("--avatar", ra.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural; default: the shipped default avatar");
   render->add_option("--sampling", ra.sampling, "reference (the reference ray box, 64 uniform samples) or fast (calibrated proxy shell, coarse-then-refine)");
   render->add_option("--samples", ra.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
@@ -960,8 +962,7 @@ int main(int argc, char** argv) {
         return runNeuralRender(ra);
       }
       if (!ra.avatar.empty()) hvr::fail("--avatar is for --mode neural; --mode mesh renders --hand (default: the shipped default hand)");
-      if (ra.hand.empty()) ra.hand = hvr::defaultAsset(hvr::kDefaultHandRel);
-      return runMeshRender(ra);
+      return runMeshRender(ra);  // without --hand: the shipped default hand of the pose's side
     }
     if (*impGltf) {
       hvr::GltfImportOptions o;

@@ -12,6 +12,7 @@ std::string defaultAsset(const std::string& rel);
 
 inline const char* kDefaultAvatarRel = "avatars/default_right.avatar.safetensors";
 inline const char* kDefaultHandRel = "hands/webxr_right.hand.safetensors";
+inline const char* kDefaultLeftHandRel = "hands/webxr_left.hand.safetensors";  // the mesh preview of "side": "left" poses
 inline const char* kDefaultPoseRel = "poses/demo.pose.json";
 
 }  // namespace hvr

@@ -112,4 +112,27 @@ HandPose HandPose::load(const std::string& path) {
   return fromJson(ss.str(), path);
 }
 
+MatX3f posedHandMesh(const HandModel& m, const HandPose& p, MatX3i* faces, bool* mirrored) {
+  const bool mirror = p.side != m.side;
+  // The mirrored pose in the model's own terms: its hands_mean and PCA basis are the other hand's
+  // mirrored, so axis-angles are mirrored and PCA coefficients stay.
+  HandPose q = p;
+  if (mirror) {
+    for (size_t i = 0; i < q.hand.size(); ++i)
+      if (i % 3 != 0) q.hand[i] = -q.hand[i];
+    q.global_orient = Vec3f(p.global_orient.x(), -p.global_orient.y(), -p.global_orient.z());
+    q.transl.x() = -p.transl.x();
+    q.side = m.side;
+  }
+  MatX3f V = forwardHand(m, q.fullPose(m), q.betaVector(m), q.transl).vertices;
+  *faces = m.faces;
+  sealMesh(m.seal_loop, &V, faces);
+  if (mirror) {
+    V.col(0) *= -1.f;
+    faces->col(1).swap(faces->col(2));
+  }
+  if (mirrored) *mirrored = mirror;
+  return V;
+}
+
 }  // namespace hvr

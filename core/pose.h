@@ -29,4 +29,12 @@ struct HandPose {
   static HandPose load(const std::string& path);
 };
 
+// Model m posed by p and sealed (metres, the seal vertex last; *faces gets the sealed faces). A pose of
+// the other hand than the model's (p.side != m.side) is the mirror image of the model in the mirrored pose
+// (axis-angles (x, -y, -z), translation x negated; PCA coefficients and the mean-relative convention
+// unchanged, since the other hand's hands_mean and PCA basis are the model's mirrored), mirrored back:
+// x -> -x, faces rewound; *mirrored says so. (MANO_LEFT is MANO_RIGHT's mirror image, so a right model
+// poses a left hand exactly.)
+MatX3f posedHandMesh(const HandModel& m, const HandPose& p, MatX3i* faces, bool* mirrored = nullptr);
+
 }  // namespace hvr

@@ -157,3 +157,47 @@ TEST(HandPose, ConventionsAndPca) {
   for (int i = 0; i < 45; ++i)
     EXPECT_NEAR(Q(1 + i / 3, i % 3), 0.5f * m.hands_components(0, i) - 1.0f * m.hands_components(1, i), 1e-6f);
 }
+
+// A left pose on a right model (the mesh preview's path for "side": "left") equals the same pose on the
+// right model's mirror image - a left MANO-shaped model: template, shape directions, hands_mean and PCA
+// basis mirrored, faces rewound - for flat and mean-relative axis-angles and for PCA coefficients.
+TEST(HandPose, LeftPoseOnARightModelMatchesTheMirroredModel) {
+  const HandModel R = test::makeSyntheticHand(3, /*poseBlendShapes=*/false);
+  HandModel L = R;
+  L.side = Side::Left;
+  L.v_template.col(0) *= -1.f;
+  L.faces.col(1).swap(L.faces.col(2));
+  for (int v = 0; v < R.numVertices(); ++v) L.shapedirs.row(3 * v) *= -1.f;
+  L.hands_mean = R.hands_mean.size() == 45 ? R.hands_mean : Eigen::VectorXf::LinSpaced(45, -0.2f, 0.3f);
+  HandModel R2 = R;
+  R2.hands_mean = L.hands_mean;
+  if (R2.hands_components.rows() != 45) R2.hands_components = Eigen::MatrixXf::Identity(45, 45);
+  L.hands_components = R2.hands_components;
+  for (int i = 0; i < 45; ++i)
+    if (i % 3 != 0) {
+      L.hands_mean[i] = -L.hands_mean[i];
+      L.hands_components.col(i) *= -1.f;
+    }
+  std::mt19937 rng(7);
+  std::uniform_real_distribution<float> u(-0.4f, 0.4f);
+  for (int kind = 0; kind < 3; ++kind) {  // flat axis-angles, mean-relative axis-angles, PCA
+    HandPose p;
+    p.side = Side::Left;
+    p.global_orient = Vec3f(u(rng), u(rng), u(rng));
+    p.transl = Vec3f(0.03f, -0.01f, 0.02f);
+    p.betas = {0.5f, -0.3f};
+    p.convention = kind == 0 ? PoseConvention::FlatRelative : PoseConvention::MeanRelative;
+    if (kind < 2)
+      for (int i = 0; i < 45; ++i) p.hand.push_back(u(rng));
+    else
+      for (int i = 0; i < 6; ++i) p.pca.push_back(2.f * u(rng));
+    MatX3i fr, fl;
+    bool mr = false, ml = true;
+    const MatX3f vr = posedHandMesh(R2, p, &fr, &mr), vl = posedHandMesh(L, p, &fl, &ml);
+    EXPECT_TRUE(mr);
+    EXPECT_FALSE(ml);
+    ASSERT_EQ(vr.rows(), vl.rows());
+    EXPECT_LT((vr - vl).cwiseAbs().maxCoeff(), 2e-6f) << "pose kind " << kind;
+    EXPECT_TRUE(fr.topRows(L.faces.rows()) == L.faces) << "the faces rewound";
+  }
+}
