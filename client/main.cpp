@@ -446,8 +446,12 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
                       st.gemm.c_str(), st.wallMs, (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.pairEvals,
                       (long long)st.shaded);
         if (!json && repeat > 1) std::printf("  %d runs: wall median %.1f ms, min %.1f ms\n", repeat, wallMedian, wallMin);
+        if (!json)
+          std::printf("  wall: setup %.1f, first pass %.1f, proxy trace %.1f, finer passes %.1f, film %.1f ms\n", st.setupMs, st.firstPassMs, st.proxyMs,
+                      st.finerPassesMs, st.filmMs);
         nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"runs", repeat}, {"wall_ms_median", wallMedian}, {"wall_ms_min", wallMin}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"samples", st.samples},
-                         {"pair_evals", st.pairEvals}, {"shaded", st.shaded}};
+                         {"pair_evals", st.pairEvals}, {"shaded", st.shaded},
+                         {"wall_phases_ms", {{"setup", st.setupMs}, {"first_pass", st.firstPassMs}, {"proxy_trace", st.proxyMs}, {"finer_passes", st.finerPassesMs}, {"film", st.filmMs}}}};
         nlohmann::json ms;
         stages = &ms;
         row("rays + intervals (cpu)", st.rays.ms, st.validRays, 0);

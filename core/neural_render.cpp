@@ -1012,10 +1012,9 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     tbb::task_group& g;
     ~Join() { g.wait(); }  // also on the error paths: the task refers to fs
   } join{sceneBuild};
-  auto tq = Clock::now();
   const FrameSetup f(a, fs, p);
   FrameBuffers buf(f);
-  const double tSetup = msSince(tq);
+  const double tSetup = msSince(tStart);
   tbb::enumerable_thread_specific<ThreadScratch> scratch;
   std::atomic<bool> cancelled{false};
   std::mutex progressMu;
@@ -1068,7 +1067,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       march(S, tile, rays, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr);
     }
   });
-  const double tPass0 = msSince(tq);
+  const double tPass0 = msSince(tStart);
   if (f.pixelInterp && !stop()) {
     sceneBuild.wait();
     const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
@@ -1078,7 +1077,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
         if (buf.hasRay[i]) buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
     });
   }
-  const double tProxy = msSince(tq);
+  const double tProxy = msSince(tStart);
   for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !stop(); step /= 2)
     tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
       ThreadScratch& S = scratch.local();
@@ -1115,10 +1114,14 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     p.samples->clear();
     for (auto& tr : buf.tileRecords) p.samples->insert(p.samples->end(), tr.begin(), tr.end());
   }
-  const double tPasses = msSince(tq);
+  const double tPasses = msSince(tStart);
   developFilm(f, buf, fr);
   st.wallMs = msSince(tStart);
-  if (getenv("HVR_TMP_T")) fprintf(stderr, "setup %.1f pass0 %.1f proxy %.1f passes %.1f film %.1f total %.1f\n", tSetup, tPass0, tProxy, tPasses, msSince(tq), st.wallMs);
+  st.setupMs = tSetup;
+  st.firstPassMs = tPass0 - tSetup;
+  st.proxyMs = tProxy - tPass0;
+  st.finerPassesMs = tPasses - tProxy;
+  st.filmMs = st.wallMs - tPasses;
   return fr;
 }
 

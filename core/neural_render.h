@@ -124,6 +124,10 @@ struct StageStats {
 struct NeuralRenderStats {
   StageStats frame, rays, pairof, shading, composite;
   double wallMs = 0;
+  // Where the wall time went: setup (validation, the proxy shell, buffers), the first pass (every ray of
+  // the coarsest lattice, or every ray), the proxy trace of image-space interpolation, its finer passes
+  // (each a barrier across the threads), the film.
+  double setupMs = 0, firstPassMs = 0, proxyMs = 0, finerPassesMs = 0, filmMs = 0;
   int64_t validRays = 0, samples = 0, inBox = 0, pairEvals = 0, shaded = 0;
   int64_t interpolatedPixels = 0;  // fast mode's image-space interpolation: valid rays not marched
   Vec3f albedoMean = Vec3f::Zero();  // foreground alpha-weighted mean albedo before edits
