@@ -355,6 +355,33 @@ Status HandRendererService::validate(const pb::RenderRequest& q, ResolvedFrame* 
   });
 }
 
+Status HandRendererService::validateMesh(const pb::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt) {
+  return guarded([&]() -> Status {
+    auto av = reg_->get(q.avatar());
+    if (!av) return notFound(q.avatar());
+    // The pose is checked as for renders (the same messages, under "request.pose").
+    pb::Frame f;
+    *f.mutable_pose() = q.pose();
+    pb::RenderOptions o;
+    o.set_seed(q.seed());
+    if (Status e = resolve(f, o, q.avatar(), *av, tenant, "request", rf); !e.ok()) return e;
+    if (q.resolution() != 0 && (q.resolution() < 8 || q.resolution() > 256))
+      return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.resolution", q.resolution(), 8, 256));
+    if (q.resolution()) opt->resolution = int(q.resolution());
+    if (q.level() != 0.f) {
+      if (!(q.level() > 0.f && q.level() < 1.f))
+        return Status(StatusCode::INVALID_ARGUMENT, "request.level is " + std::to_string(q.level()) + ", expected an occupancy in (0, 1) (0 = 0.5)");
+      opt->level = q.level();
+    }
+    if (!pb::MeshFormat_IsValid(q.format()))
+      return Status(StatusCode::INVALID_ARGUMENT, "request.format is " + std::to_string(int(q.format())) +
+                                                      ", expected MESH_FORMAT_GLB (0), MESH_FORMAT_PLY (1) or MESH_FORMAT_OBJ (2)");
+    if (q.chunk_bytes() > (3u << 20)) return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.chunk_bytes", q.chunk_bytes(), 0, 3 << 20));
+    opt->colour = !q.no_colour();
+    return Status::OK;
+  });
+}
+
 Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rfIn,
                                         const pb::RenderOptions& o, uint32_t index, Clock::time_point callEnd, pb::FrameHeader* h,
                                         std::vector<uint8_t>* bytes) {
@@ -863,27 +890,9 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
-    // The pose is checked as for renders (the same messages, under "request.pose").
-    pb::Frame f;
-    *f.mutable_pose() = q->pose();
-    pb::RenderOptions o;
-    o.set_seed(q->seed());
     ResolvedFrame rf;
-    if (Status e = resolve(f, o, q->avatar(), *av, tenant, "request", &rf); !e.ok()) return e;
     MeshExportOptions opt;
-    if (q->resolution() != 0 && (q->resolution() < 8 || q->resolution() > 256))
-      return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.resolution", q->resolution(), 8, 256));
-    if (q->resolution()) opt.resolution = int(q->resolution());
-    if (q->level() != 0.f) {
-      if (!(q->level() > 0.f && q->level() < 1.f))
-        return Status(StatusCode::INVALID_ARGUMENT, "request.level is " + std::to_string(q->level()) + ", expected an occupancy in (0, 1) (0 = 0.5)");
-      opt.level = q->level();
-    }
-    if (!pb::MeshFormat_IsValid(q->format()))
-      return Status(StatusCode::INVALID_ARGUMENT, "request.format is " + std::to_string(int(q->format())) +
-                                                      ", expected MESH_FORMAT_GLB (0), MESH_FORMAT_PLY (1) or MESH_FORMAT_OBJ (2)");
-    if (q->chunk_bytes() > (3u << 20)) return Status(StatusCode::INVALID_ARGUMENT, fmtRange("request.chunk_bytes", q->chunk_bytes(), 0, 3 << 20));
-    opt.colour = !q->no_colour();
+    if (Status e = validateMesh(*q, tenant, &rf, &opt); !e.ok()) return e;
     call.fields.push_back({"resolution", std::to_string(opt.resolution)});
     // A render slot for the grid's evaluation, in the tenant's (or connection's) turn.
     std::unique_ptr<AdmissionQueue::Ticket> ticket;

@@ -16,6 +16,7 @@
 #include "core/avatar.h"
 #include "core/frame_cache.h"
 #include "core/image_io.h"
+#include "core/mesh_export.h"
 #include "core/neural_render.h"
 #include "server/admission.h"
 #include "server/auth.h"
@@ -93,6 +94,9 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   // Validates a Render request and converts it to render parameters exactly as Render does, for the
   // anonymous tenant, without rendering or admission (the request fuzzer and tests use it).
   grpc::Status validate(const hvr::v1::RenderRequest& q, ResolvedFrame* out);
+  // ExportMesh's checks, as the call makes them (the pose as for renders, under "request.pose"; the
+  // resolution, level, format and chunk size), for the given tenant; no admission, no evaluation.
+  grpc::Status validateMesh(const hvr::v1::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt);
   // Graceful shutdown: new calls get UNAVAILABLE; calls already running (their queued frames too) go on,
   // except that RenderLive streams are told to reconnect elsewhere and end after their current frame.
   void drain() { draining_ = true; }

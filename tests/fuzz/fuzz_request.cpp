@@ -1,5 +1,6 @@
 // libFuzzer target, structure-aware: serialized hvr.v1.RenderRequest messages through the server's
-// request validation (the path every Render takes before rendering). A custom mutator edits the parsed
+// request validation (the path every Render takes before rendering), and hvr.v1.ExportMeshRequest
+// messages through ExportMesh's (the first byte picks which: even = render, odd = mesh export). A custom mutator edits the parsed
 // message through protobuf reflection (fields set, cleared, repeated values added or removed, enum values
 // out of range, floats NaN / inf / huge, long and hostile strings), so inputs stay well-formed protobuf.
 #include <google/protobuf/descriptor.h>
@@ -117,24 +118,52 @@ void mutate(Message* m, std::mt19937& g, int depth) {
 }  // namespace
 
 extern "C" size_t LLVMFuzzerCustomMutator(uint8_t* data, size_t size, size_t maxSize, unsigned int seed) {
-  pb::RenderRequest q;
-  if (!q.ParseFromArray(data, int(size))) q.Clear();
   std::mt19937 g(seed);
-  if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
-  if (q.frame().pose().hand_pose_size() == 0 && g() % 2)
-    for (int i = 0; i < 45; ++i) q.mutable_frame()->mutable_pose()->add_hand_pose(0.1f);
-  for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
-  const std::string out = q.SerializeAsString();
-  if (out.size() > maxSize) return size;
-  std::memcpy(data, out.data(), out.size());
-  return out.size();
+  if (maxSize < 2) return size;
+  uint8_t kind = size > 0 ? data[0] : uint8_t(g());
+  if (g() % 16 == 0) kind = uint8_t(kind + 1);  // now and then the other message
+  std::string out;
+  if (kind % 2 == 0) {
+    pb::RenderRequest q;
+    if (size < 1 || !q.ParseFromArray(data + 1, int(size - 1))) q.Clear();
+    if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
+    if (q.frame().pose().hand_pose_size() == 0 && g() % 2)
+      for (int i = 0; i < 45; ++i) q.mutable_frame()->mutable_pose()->add_hand_pose(0.1f);
+    for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
+    out = q.SerializeAsString();
+  } else {
+    pb::ExportMeshRequest q;
+    if (size < 1 || !q.ParseFromArray(data + 1, int(size - 1))) q.Clear();
+    if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
+    if (q.pose().hand_pose_size() == 0 && g() % 2)
+      for (int i = 0; i < 45; ++i) q.mutable_pose()->add_hand_pose(0.1f);
+    for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
+    out = q.SerializeAsString();
+  }
+  if (out.size() + 1 > maxSize) return size;
+  data[0] = kind;
+  std::memcpy(data + 1, out.data(), out.size());
+  return out.size() + 1;
 }
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
-  pb::RenderRequest q;
-  if (!q.ParseFromArray(data, int(size))) return 0;
+  if (size < 1) return 0;
   hvr::server::ResolvedFrame rf;
-  const grpc::Status s = service().validate(q, &rf);
+  grpc::Status s;
+  if (data[0] % 2 == 0) {
+    pb::RenderRequest q;
+    if (!q.ParseFromArray(data + 1, int(size - 1))) return 0;
+    s = service().validate(q, &rf);
+  } else {
+    pb::ExportMeshRequest q;
+    if (!q.ParseFromArray(data + 1, int(size - 1))) return 0;
+    hvr::MeshExportOptions opt;
+    s = service().validateMesh(q, hvr::server::Tenant{}, &rf, &opt);
+    if (s.ok() && (opt.resolution < 8 || opt.resolution > 256 || !(opt.level > 0.f && opt.level < 1.f))) __builtin_trap();
+    if (s.ok() && (!rf.input.pose45.allFinite() || !rf.input.root.allFinite())) __builtin_trap();
+    if (!s.ok() && s.error_message().size() > 2000) __builtin_trap();
+    return 0;
+  }
   if (s.ok()) {
     // What validation lets through must be a render the core accepts: finite, within the limits.
     const auto& p = rf.params;
