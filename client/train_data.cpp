@@ -33,16 +33,27 @@ std::vector<std::string> splitList(const std::string& s) {
   return out;
 }
 
-std::vector<InterHandFrame> framesOf(const std::string& root, const std::string& split, const HandModel& base, int size, int every) {
+std::vector<InterHandFrame> framesOf(const std::string& root, const std::string& split, const HandModel& base, int size, int every,
+                                     const std::string& hands = "right") {
   InterHandOptions o;
   o.annotations = root + "/annotations/" + split;
   o.split = split;
   o.size = size;
   o.every = every;
-  o.left = false;  // the trainer fits a right-hand avatar
+  o.right = hands != "left";
+  o.left = hands != "right";
   auto frames = loadInterHand(o, base);
-  if (frames.empty()) fail(o.annotations, ": no right-hand frames with MANO parameters");
+  if (frames.empty()) fail(o.annotations, ": no ", hands == "both" ? "" : hands + "-hand ", "frames with MANO parameters");
   return frames;
+}
+
+// A crop (size x size x channels) mirrored left-right: pixel x <-> size - 1 - x, as mirrorParams maps cx.
+void flipCrop(std::vector<float>* v, int size, int channels) {
+  for (int y = 0; y < size; ++y)
+    for (int x = 0; x < size / 2; ++x)
+      for (int c = 0; c < channels; ++c)
+        std::swap((*v)[(size_t(y) * size_t(size) + size_t(x)) * size_t(channels) + size_t(c)],
+                  (*v)[(size_t(y) * size_t(size) + size_t(size - 1 - x)) * size_t(channels) + size_t(c)]);
 }
 
 void ensureDir(const std::string& file) {
@@ -88,6 +99,9 @@ void TrainDataCommands::add(CLI::App& app) {
   prepare_->add_option("--splits", splits_, "comma-separated splits");
   prepare_->add_option("--size", size_, "crop size")->check(CLI::Range(16, 1024));
   prepare_->add_option("--every", every_, "keep every n-th frame")->check(CLI::Range(1, 1000000));
+  prepare_->add_option("--hands", hands_, "annotations' hand_type to use: right, left or both; a hand of the other side than the avatar's "
+                                          "is mirrored into it (crops flipped, pose and camera mirrored)")
+      ->check(CLI::IsMember({"right", "left", "both"}));
   prepare_->add_option("--shade-threshold", shadeThreshold_, "record samples whose compositing weight exceeds this")->check(CLI::Range(0.0, 0.1));
 }
 
@@ -171,7 +185,7 @@ bool TrainDataCommands::run(int* rc) {
     const Avatar avatar = Avatar::load(avatar_);
     const HandModel base = HandModel::load(base_);
     for (const std::string& split : splitList(splits_)) {
-      auto frames = framesOf(root_, split, base, size_, every_);
+      auto frames = framesOf(root_, split, base, size_, every_, hands_);
       Progress bar("hvr prepare " + split + ": frames", frames.size());
       size_t nSamples = 0;
       for (size_t i = 0; i < frames.size(); ++i) {
@@ -181,19 +195,27 @@ bool TrainDataCommands::run(int* rc) {
         if (rgb.width != f.imageWidth || rgb.height != f.imageHeight)
           fail(root_, "/images/", rel, ": ", rgb.width, "x", rgb.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
         const int S = size_;
+        // The other hand than the avatar's is trained as its mirror image: the crops flipped, the pose
+        // and the camera mirrored (mirrorInput / mirrorParams, exact), so the avatar sees its own side.
+        const bool mirror = f.side != avatar.cfg.side;
+        auto crop = [&](const Image8& im, int ch) {
+          std::vector<float> c = cropImage(im, f, S, ch);
+          if (mirror) flipCrop(&c, S, ch);
+          return c;
+        };
         TensorFile out;
-        out.tensors["rgb"] = Tensor::fromFloat({S, S, 3}, cropImage(rgb, f, S, 3).data());
-        std::vector<float> m = cropImage(mask, f, S, 1);
+        out.tensors["rgb"] = Tensor::fromFloat({S, S, 3}, crop(rgb, 3).data());
+        std::vector<float> m = crop(mask, 1);
         for (float& v : m) v = v * 255.f > 150.f ? 1.f : 0.f;  // reference: bilinear, then > 150
         out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
         for (const char* extra : {"albedo", "shading", "palm"}) {
           const std::string path = root_ + "/" + extra + "/" + rel;
-          if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, cropImage(readImage8(path), f, S, 3).data());
+          if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, crop(readImage8(path), 3).data());
         }
-        FrameInput in = f.input;
+        FrameInput in = mirror ? mirrorInput(f.input) : f.input;
         in.seed = uint64_t(f.imageId);
         const FrameState st = buildFrame(avatar, in);
-        NeuralRenderParams p = f.params;
+        NeuralRenderParams p = mirror ? mirrorParams(f.params) : f.params;
         std::vector<SampleRecord> rec;
         p.samples = &rec;
         p.shadeThreshold = shadeThreshold_;
@@ -230,6 +252,8 @@ bool TrainDataCommands::run(int* rc) {
         out.tensors["full_pose"] = Tensor::fromFloat({48}, st.fullPose.data());
         out.tensors["render_rgb"] = Tensor::fromFloat({S, S, 3}, nf.rgb.data());
         out.metadata["file_name"] = f.fileName;
+        out.metadata["side"] = sideName(f.side);
+        if (mirror) out.metadata["mirrored"] = "1";
         out.metadata["image_id"] = std::to_string(f.imageId);
         out.metadata["avatar"] = avatar_;
         char name[64];

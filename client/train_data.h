@@ -14,7 +14,7 @@ class TrainDataCommands {
 
  private:
   CLI::App *synth_ = nullptr, *prepare_ = nullptr, *inside_ = nullptr;
-  std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val";
+  std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val", hands_ = "right";
   int size_ = 256, supersample_ = 2, every_ = 1;
   float shadeThreshold_ = 1e-4f;
 };

@@ -76,6 +76,56 @@ ref = torch.tensor(st.read(os.path.join(cache, "train", "frame_00000.safetensors
 d = float((rgb - ref).abs().max())
 check(d <= 1e-5 and float(fr.alpha.max()) > 0.5, f"trainer compositing vs hvr render: max |d rgb| {d:.2e} (<= 1e-5), max alpha {float(fr.alpha.max()):.3f}")
 
+# 2b. Left hands (hvr prepare --hands left): the video's mirror image - images flipped, cameras, wrists,
+# poses, bboxes and principal points mirrored, every annotation a left hand - caches as the right video.
+# The crop convention u_crop = s (u - cx) + size / 2 is one pixel from mirror-symmetric, so the left
+# cache's column x holds the right cache's column x + 1 (crops and hvr's render of the recorded samples).
+import json  # noqa: E402
+from PIL import Image  # noqa: E402
+left = os.path.join(tmp, "data_left")
+annr, annl = os.path.join(root, "annotations", "train"), os.path.join(left, "annotations", "train")
+os.makedirs(annl)
+S = np.diag([-1.0, 1.0, 1.0])
+docs = {n: json.load(open(os.path.join(annr, f"InterHand2.6M_train_{n}.json"))) for n in ("data", "camera", "joint_3d", "MANO_NeuralAnnot")}
+width = {im["id"]: im["width"] for im in docs["data"]["images"]}
+for a in docs["data"]["annotations"]:
+    x, y, w, h = a["bbox"]
+    a["bbox"] = [width[a["image_id"]] - x - w, y, w, h]
+    a["hand_type"] = "left"
+for cap in docs["camera"].values():
+    for c in cap["camrot"]:
+        cap["camrot"][c] = (S @ np.array(cap["camrot"][c]) @ S).tolist()
+        cap["campos"][c] = (S @ np.array(cap["campos"][c])).tolist()
+        W = next(im["width"] for im in docs["data"]["images"] if im["camera"] == c)
+        cap["princpt"][c] = [W - 1 - cap["princpt"][c][0], cap["princpt"][c][1]]
+for cap in docs["joint_3d"].values():
+    for fr in cap.values():
+        fr["world_coord"][41] = (S @ np.array(fr["world_coord"][20])).tolist()
+for cap in docs["MANO_NeuralAnnot"].values():
+    for fr in cap.values():
+        r = fr["right"]
+        fr["left"] = dict(r, pose=[v if k % 3 == 0 else -v for k, v in enumerate(r["pose"])]) if r else None
+        fr["right"] = None
+for n, d in docs.items():
+    json.dump(d, open(os.path.join(annl, f"InterHand2.6M_train_{n}.json"), "w"))
+for sub in ("images", "masks_removeblack", "albedo", "shading", "palm"):
+    for dirpath, _, files in os.walk(os.path.join(root, sub, "train")):
+        for f in files:
+            dst = os.path.join(left, os.path.relpath(os.path.join(dirpath, f), root))
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            Image.open(os.path.join(dirpath, f)).transpose(Image.FLIP_LEFT_RIGHT).save(dst)
+cache_l = os.path.join(tmp, "cache_left")
+sh(hvr, "prepare", left, "--avatar", geo, "--base", base, "-o", cache_l, "--size", "32", "--splits", "train", "--hands", "left")
+worst = {"rgb": 0.0, "mask": 0.0, "render_rgb": 0.0}
+for name in sorted(os.listdir(os.path.join(cache, "train"))):
+    tr, _ = st.read(os.path.join(cache, "train", name))
+    tl, ml = st.read(os.path.join(cache_l, "train", name))
+    check(ml.get("side") == "left" and ml.get("mirrored") == "1", f"{name}: a left frame, cached mirrored")
+    for k in worst:
+        worst[k] = max(worst[k], float(np.abs(tl[k][:, :31] - tr[k][:, 1:]).max()))
+check(worst["rgb"] <= 1e-5 and worst["mask"] == 0 and worst["render_rgb"] <= 1e-3,
+      f"the left video caches as the right one, one column over: max |d| rgb {worst['rgb']:.1e}, mask {worst['mask']:.0f}, render {worst['render_rgb']:.1e}")
+
 # 3. Fit, export, render.
 final = os.path.join(tmp, "avatar.safetensors")
 out = sh("/usr/bin/python3", os.path.join(src, "tools/train/fit_avatar.py"), cache, "--init", geo, "-o", final, "--steps", "60", "--frames", "2",

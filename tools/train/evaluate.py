@@ -32,6 +32,7 @@ def main():
     ap.add_argument("--split", default="val")
     ap.add_argument("--every", type=int, default=1, help="the --every given to hvr prepare")
     ap.add_argument("--sampling", default="fast")
+    ap.add_argument("--hands", choices=["right", "left"], default="right", help="the --hands given to hvr prepare")
     args = ap.parse_args()
     hvr = hvr_binary()
     gt_dir, pred_dir = os.path.join(args.out, "gt"), os.path.join(args.out, "render")
@@ -40,12 +41,15 @@ def main():
     if not frames:
         sys.exit(f"evaluate.py: no frames in {args.cache}")
     for i, p in enumerate(frames):
-        t, _ = st.read(p)
+        t, meta = st.read(p)
         m = (t["mask"] * t["ray_mask"])[..., None]
-        Image.fromarray(np.round(np.clip(t["rgb"] * m, 0, 1) * 255).astype(np.uint8)).save(os.path.join(gt_dir, f"frame_{i:06d}.png"))
+        gt = t["rgb"] * m
+        if meta.get("mirrored") == "1":  # a hand of the other side, cached as its mirror image: back to the real crop
+            gt = gt[:, ::-1]
+        Image.fromarray(np.round(np.clip(gt, 0, 1) * 255).astype(np.uint8)).save(os.path.join(gt_dir, f"frame_{i:06d}.png"))
     job = {"avatar": os.path.abspath(args.avatar), "sampling": args.sampling, "size": int(t["mask"].shape[0]), "seed": 0,
            "interhand": {"annotations": os.path.abspath(os.path.join(args.root, "annotations", args.split)), "split": args.split,
-                         "every": args.every, "mano": os.path.abspath(args.base)},
+                         "every": args.every, "hands": args.hands, "mano": os.path.abspath(args.base)},
            "output_dir": os.path.abspath(pred_dir)}
     with open(os.path.join(args.out, "job.json"), "w") as f:
         json.dump(job, f, indent=1)

@@ -51,6 +51,8 @@ def main():
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--every", type=int, default=1, help="use every n-th annotated frame")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--side", choices=["right", "left"], default="right",
+                    help="which hands of the video to fit; left hands are mirrored into a right-hand avatar (which renders them by mirroring)")
     ap.add_argument("--calibrate-poses", type=int, default=24, help="hvr calibrate --poses")
     ap.add_argument("--calibrate-probes", type=int, default=3000, help="hvr calibrate --probes (vertices per pose)")
     args = ap.parse_args()
@@ -71,7 +73,7 @@ def main():
     t = time.time()
     if not os.path.exists(geo):
         cmd = [py, os.path.join(HERE, "pairof_pretrain.py"), hd, geo, "--poses", ann(args.train_split), "--steps", str(args.pairof_steps),
-               "--pool", str(args.pairof_pool), "--lr", str(args.pairof_lr), "--coord-init", str(args.pairof_coord_init)]
+               "--pool", str(args.pairof_pool), "--lr", str(args.pairof_lr), "--coord-init", str(args.pairof_coord_init), "--side", args.side]
         if has_val:
             cmd += ["--val-poses", ann(args.val_split)]
         if args.threads:
@@ -83,7 +85,7 @@ def main():
     done_marker = os.path.join(cache, ".complete")
     if not os.path.exists(done_marker):
         run([hvr, "prepare", args.root, "--avatar", geo, "--base", args.base, "-o", cache, "--splits", ",".join(splits),
-             "--size", str(args.size), "--every", str(args.every)])
+             "--size", str(args.size), "--every", str(args.every), "--hands", args.side])
         if args.train_split != "train" or (has_val and args.val_split != "val"):
             for s, alias in ((args.train_split, "train"), (args.val_split, "val")):
                 if os.path.isdir(os.path.join(cache, s)) and not os.path.exists(os.path.join(cache, alias)):

@@ -101,9 +101,11 @@ def sealed_faces(hd):
     return faces
 
 
-def poses_from_annotations(folder):
-    """Flat-relative hand poses (n,45) of the right hands of InterHand2.6M_<split>_MANO_NeuralAnnot.json
-    (hands_mean of the default hand is 0; for a MANO hand pass --hands-mean)."""
+def poses_from_annotations(folder, side="right"):
+    """Hand poses (n,45) of one side's hands in InterHand2.6M_<split>_MANO_NeuralAnnot.json, taken as
+    flat-relative (the default hand's hands_mean is 0). Left hands come mirrored into right ones (the y
+    and z of every axis-angle negated: MANO_LEFT is MANO_RIGHT's mirror image), as hvr prepare --hands
+    left trains them."""
     name = [f for f in os.listdir(folder) if f.endswith("_MANO_NeuralAnnot.json")]
     if not name:
         sys.exit(f"pairof_pretrain.py: no *_MANO_NeuralAnnot.json in {folder}")
@@ -112,9 +114,15 @@ def poses_from_annotations(folder):
     out = []
     for cap in sorted(m, key=str):
         for fr in sorted(m[cap], key=int):
-            r = m[cap][fr].get("right")
+            r = m[cap][fr].get(side)
             if r:
-                out.append(np.asarray(r["pose"][3:], np.float32))
+                p = np.asarray(r["pose"][3:], np.float32)
+                if side == "left":
+                    p = p.reshape(15, 3) * np.array([1, -1, -1], np.float32)
+                    p = p.reshape(45)
+                out.append(p)
+    if not out:
+        sys.exit(f"pairof_pretrain.py: no {side}-hand MANO poses in {folder}")
     return np.stack(out)
 
 
@@ -212,6 +220,7 @@ def main():
     ap.add_argument("out")
     ap.add_argument("--poses", help="annotation folder whose MANO poses are the training poses (default: the pose prior)")
     ap.add_argument("--val-poses", help="annotation folder of held-out poses (default: the pose prior, another seed)")
+    ap.add_argument("--side", choices=["right", "left"], default="right", help="which hands of --poses / --val-poses (left: mirrored into right)")
     ap.add_argument("--prior-poses", type=int, default=64, help="training poses drawn from the pose prior when --poses is absent")
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--batch", type=int, default=1024, help="points per step")
@@ -227,8 +236,8 @@ def main():
     hd, meta = load_hd(args.hd)
     model = new_model(hd, args.seed, args.coord_init)
     faces = sealed_faces(hd)
-    train_poses = poses_from_annotations(args.poses) if args.poses else sample(np.random.default_rng(args.seed), args.prior_poses)
-    val_poses = poses_from_annotations(args.val_poses)[::3] if args.val_poses else sample(np.random.default_rng(args.seed + 999), 8)
+    train_poses = poses_from_annotations(args.poses, args.side) if args.poses else sample(np.random.default_rng(args.seed), args.prior_poses)
+    val_poses = poses_from_annotations(args.val_poses, args.side)[::3] if args.val_poses else sample(np.random.default_rng(args.seed + 999), 8)
     t0 = time.time()
     pool = make_pool(model, train_poses, args.pool, faces, args.seed)
     val = make_pool(model, val_poses, args.pool, faces, args.seed + 1)
