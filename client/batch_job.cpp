@@ -278,8 +278,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
     if (cameras.empty()) cameras.push_back(std::nullopt);
     if (poses.size() * cameras.size() > kMaxFrames) fail(where, ": ", poses.size(), " poses x ", cameras.size(), " cameras exceed ", kMaxFrames, " frames");
     for (size_t p = 0; p < poses.size(); ++p) {
-      if (poses[p].hand.size() != 45) fail(where, ": ", sources[p], " needs 45 'hand_pose' values (avatars take axis-angles, not PCA)");
-      if (poses[p].convention == PoseConvention::MeanRelative) fail(where, ": ", sources[p], ": avatars take flat-hand relative poses (\"convention\": \"flat\")");
+      poses[p].checkForAvatar(where + ": " + sources[p]);
       for (size_t c = 0; c < cameras.size(); ++c) {
         BatchItem it;
         for (int i = 0; i < 45; ++i) it.pose45[i] = poses[p].hand[size_t(i)];

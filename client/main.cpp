@@ -254,8 +254,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
     return r;
   }
   HandPose pose = a.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(a.pose);
-  if (pose.convention == PoseConvention::MeanRelative) fail(a.pose, ": avatars take flat-hand relative poses (\"convention\": \"flat\")");
-  if (!pose.pca.empty()) fail(a.pose, ": avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
+  pose.checkForAvatar(a.pose);
   for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pose.hand[size_t(i)];
   r.frame.root = pose.global_orient;
   r.side = pose.side;

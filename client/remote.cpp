@@ -58,8 +58,7 @@ std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t
 namespace {
 
 void fillPose(const HandPose& p, pb::Pose* out) {
-  if (p.convention == PoseConvention::MeanRelative) fail("pose: avatars take flat-hand relative poses (\"convention\": \"flat\")");
-  if (!p.pca.empty()) fail("pose: avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
+  p.checkForAvatar("pose");
   for (float v : p.hand) out->add_hand_pose(v);
   for (int i = 0; i < 3; ++i) out->add_global_orient(p.global_orient[i]);
   for (int i = 0; i < 3; ++i) out->add_transl(p.transl[i]);

@@ -15,12 +15,30 @@ void checkFiniteVec(const std::vector<float>& v, const char* field, const std::s
   for (size_t i = 0; i < v.size(); ++i)
     if (!std::isfinite(v[i])) fail(what, ": field '", field, "'[", i, "] is ", v[i], ", expected a finite number");
 }
-std::vector<float> readFloats(const nlohmann::json& j, const char* field, const std::string& what) {
-  if (!j.is_array()) fail(what, ": field '", field, "' must be an array of numbers");
+// Numbers as smplx's MANO layer writes them too: a batch of one ([[...]]) is that pose, and hand_pose may
+// be (15, 3) rows; a batch of more poses is an error (one pose per request; a poses file holds several).
+std::vector<float> readFloats(const nlohmann::json& jin, const char* field, const std::string& what) {
+  if (!jin.is_array()) fail(what, ": field '", field, "' must be an array of numbers");
+  const nlohmann::json* j = &jin;
+  if (j->size() == 1 && (*j)[0].is_array()) j = &(*j)[0];  // a batch of one
+  const bool rows = !j->empty() && (*j)[0].is_array();
+  if (rows && std::string(field) != "hand_pose")
+    fail(what, ": field '", field, "' holds ", j->size(), " rows: a batch of ", j->size(), " poses; hvr takes one pose per request");
   std::vector<float> out;
-  for (size_t i = 0; i < j.size(); ++i) {
-    if (!j[i].is_number()) fail(what, ": field '", field, "'[", i, "] is ", j[i].dump(), ", expected a number");
-    out.push_back(j[i].get<float>());
+  auto number = [&](const nlohmann::json& v, const std::string& at) {
+    if (!v.is_number()) fail(what, ": field '", field, "'", at, " is ", v.dump().substr(0, 40), ", expected a number");
+    out.push_back(v.get<float>());
+  };
+  for (size_t i = 0; i < j->size(); ++i) {
+    const nlohmann::json& e = (*j)[i];
+    if (!rows) {
+      number(e, "[" + std::to_string(i) + "]");
+      continue;
+    }
+    if (!e.is_array() || e.size() != 3 || j->size() != 15)
+      fail(what, ": field 'hand_pose' has ", j->size(), " rows", e.is_array() ? " of " + std::to_string(e.size()) : std::string(),
+           ", expected 45 numbers or 15 rows of 3 (a batch of more than one pose is not taken: one pose per request)");
+    for (size_t k = 0; k < 3; ++k) number(e[k], "[" + std::to_string(i) + "][" + std::to_string(k) + "]");
   }
   return out;
 }
@@ -78,6 +96,7 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
   }
   if (!j.is_object()) fail(what, ": expected a JSON object");
   HandPose p;
+  bool flatGiven = false;
   for (auto& [k, v] : j.items()) {
     if (k == "hand_pose") p.hand = readFloats(v, "hand_pose", what);
     else if (k == "pca") p.pca = readFloats(v, "pca", what);
@@ -86,9 +105,20 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
     else if (k == "betas") p.betas = readFloats(v, "betas", what);
     else if (k == "convention") {
       std::string c = v.is_string() ? v.get<std::string>() : v.dump();
-      if (c == "flat") p.convention = PoseConvention::FlatRelative;
-      else if (c == "mean") p.convention = PoseConvention::MeanRelative;
+      PoseConvention pc = PoseConvention::FlatRelative;
+      if (c == "flat") pc = PoseConvention::FlatRelative;
+      else if (c == "mean") pc = PoseConvention::MeanRelative;
       else fail(what, ": field 'convention' is ", v.dump(), ", expected \"flat\" or \"mean\"");
+      if (flatGiven && pc != p.convention)
+        fail(what, ": field 'convention' is ", v.dump(), " but 'flat_hand_mean' is ", j.at("flat_hand_mean").dump(), "; give one of them");
+      p.convention = pc;
+    } else if (k == "flat_hand_mean") {  // smplx's switch: true = hand_pose relative to the flat hand
+      if (!v.is_boolean()) fail(what, ": field 'flat_hand_mean' is ", v.dump().substr(0, 40), ", expected true or false");
+      const PoseConvention c = v.get<bool>() ? PoseConvention::FlatRelative : PoseConvention::MeanRelative;
+      if (j.contains("convention") && c != p.convention && j.at("convention").is_string())
+        fail(what, ": field 'flat_hand_mean' is ", v.dump(), " but 'convention' is ", j.at("convention").dump(), "; give one of them");
+      p.convention = c;
+      flatGiven = true;
     } else if (k == "side") {
       const std::string c = v.is_string() ? v.get<std::string>() : v.dump();
       if (c == "right") p.side = Side::Right;
@@ -96,12 +126,23 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
       else fail(what, ": field 'side' is ", v.dump().substr(0, 40), ", expected \"right\" or \"left\"");
     } else if (k == "comment" || k == "name") {
     } else {
-      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention, global_orient, transl, betas, side; comment and name are free text)");
+      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention or flat_hand_mean, global_orient, transl, betas, side; comment and name are free text)");
     }
   }
   if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);
   p.validate(what);
   return p;
+}
+
+void HandPose::checkForAvatar(const std::string& what) const {
+  if (!pca.empty()) fail(what, ": avatars take 45 axis-angles ('hand_pose'), not PCA coefficients");
+  if (convention == PoseConvention::MeanRelative)
+    fail(what, ": the pose is relative to hands_mean (\"convention\": \"mean\" or \"flat_hand_mean\": false), but a neural avatar "
+         "stores no hands_mean; send flat-hand relative poses (hand_pose + your MANO model's hands_mean, with \"convention\": \"flat\")");
+  for (size_t i = 0; i < betas.size(); ++i)
+    if (betas[i] != 0.f)
+      fail(what, ": field 'betas'[", i, "] is ", betas[i], ", but a neural avatar's shape is its own (fitted by M_shape; the original "
+           "code ignores betas too): betas shape the mesh preview (--mode mesh) only; drop them or set them to 0");
 }
 
 HandPose HandPose::load(const std::string& path) {

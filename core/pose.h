@@ -24,6 +24,9 @@ struct HandPose {
   // Flat-hand relative 16x3 axis-angles (root first) for `m` (applies PCA and hands_mean).
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> fullPose(const HandModel& m) const;
   Eigen::VectorXf betaVector(const HandModel& m) const;
+  // What a neural avatar takes: 45 flat-relative axis-angles; PCA, the mean-relative convention (an avatar
+  // stores no hands_mean) and non-zero betas (its shape is fitted, not parametric) are errors saying why.
+  void checkForAvatar(const std::string& what = "pose") const;
 
   static HandPose fromJson(const std::string& text, const std::string& what = "pose");
   static HandPose load(const std::string& path);

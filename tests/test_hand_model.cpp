@@ -3,6 +3,8 @@
 #include <Eigen/Geometry>
 #include <random>
 
+#include <nlohmann/json.hpp>
+
 #include "core/error.h"
 #include "core/hand_model.h"
 #include "core/pose.h"
@@ -200,4 +202,44 @@ TEST(HandPose, LeftPoseOnARightModelMatchesTheMirroredModel) {
     EXPECT_LT((vr - vl).cwiseAbs().maxCoeff(), 2e-6f) << "pose kind " << kind;
     EXPECT_TRUE(fr.topRows(L.faces.rows()) == L.faces) << "the faces rewound";
   }
+}
+
+// Poses as smplx's MANO layer writes them: hand_pose as (15, 3) rows, tensors batched [[...]] of one,
+// flat_hand_mean for the convention; a batch of more is refused, and so are what an avatar cannot take
+// (non-zero betas, the mean convention) with the reason.
+TEST(HandPose, SmplxLayoutsAreTheSamePose) {
+  std::vector<float> h(45);
+  for (int i = 0; i < 45; ++i) h[size_t(i)] = 0.01f * float(i) - 0.2f;
+  nlohmann::json flat = {{"hand_pose", h}, {"global_orient", {0.1, 0.2, 0.3}}, {"transl", {0.01, 0.02, 0.5}}};
+  nlohmann::json rows = flat, batched = flat;
+  rows["hand_pose"] = nlohmann::json::array();
+  for (int j = 0; j < 15; ++j) rows["hand_pose"].push_back({h[size_t(3 * j)], h[size_t(3 * j + 1)], h[size_t(3 * j + 2)]});
+  batched["hand_pose"] = {rows["hand_pose"]};
+  batched["global_orient"] = {flat["global_orient"]};
+  batched["transl"] = {flat["transl"]};
+  batched["betas"] = {{0, 0}};
+  batched["flat_hand_mean"] = true;
+  const HandPose a = HandPose::fromJson(flat.dump()), b = HandPose::fromJson(rows.dump()), c = HandPose::fromJson(batched.dump());
+  EXPECT_EQ(a.hand, b.hand);
+  EXPECT_EQ(a.hand, c.hand);
+  EXPECT_EQ(a.global_orient, c.global_orient);
+  EXPECT_EQ(a.transl, c.transl);
+  EXPECT_EQ(c.convention, PoseConvention::FlatRelative);
+  EXPECT_EQ(HandPose::fromJson(R"({"flat_hand_mean": false})").convention, PoseConvention::MeanRelative);
+  auto expectMsg = [](const std::string& json, const std::string& needle, bool forAvatar = false) {
+    try {
+      HandPose p = HandPose::fromJson(json);
+      if (forAvatar) p.checkForAvatar();
+      FAIL() << json;
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();
+    }
+  };
+  expectMsg(R"({"global_orient": [[0, 0, 0], [0, 0, 0]]})", "a batch of 2 poses");
+  expectMsg(R"({"hand_pose": [[0, 0, 0], [0, 0, 0]]})", "expected 45 numbers or 15 rows of 3");
+  expectMsg(R"({"flat_hand_mean": true, "convention": "mean"})", "give one of them");
+  expectMsg(R"({"flat_hand_mean": 1})", "expected true or false");
+  expectMsg(R"({"betas": [0.5]})", "betas shape the mesh preview", true);
+  expectMsg(R"({"flat_hand_mean": false})", "stores no hands_mean", true);
+  HandPose::fromJson(R"({"betas": [0, 0, 0]})").checkForAvatar();  // zeros say nothing: accepted
 }
