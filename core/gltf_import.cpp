@@ -1,11 +1,7 @@
 #include "core/gltf_import.h"
 
 #define TINYGLTF_IMPLEMENTATION
-#define TINYGLTF_NO_STB_IMAGE
-#define TINYGLTF_NO_STB_IMAGE_WRITE
-#define TINYGLTF_NO_EXTERNAL_IMAGE
-#define TINYGLTF_USE_CPP14
-#include <tiny_gltf.h>
+#include "core/tinygltf.h"
 
 #include <Eigen/Dense>
 #include <Eigen/Geometry>

@@ -17,11 +17,7 @@
 #include <sstream>
 #include <unordered_map>
 
-#define TINYGLTF_NO_STB_IMAGE
-#define TINYGLTF_NO_STB_IMAGE_WRITE
-#define TINYGLTF_NO_EXTERNAL_IMAGE
-#define TINYGLTF_USE_CPP14
-#include <tiny_gltf.h>
+#include "core/tinygltf.h"
 
 #include "core/error.h"
 #include "core/neural_render.h"

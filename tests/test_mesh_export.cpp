@@ -6,11 +6,7 @@
 #include <cmath>
 #include <cstring>
 
-#define TINYGLTF_NO_STB_IMAGE
-#define TINYGLTF_NO_STB_IMAGE_WRITE
-#define TINYGLTF_NO_EXTERNAL_IMAGE
-#define TINYGLTF_USE_CPP14
-#include <tiny_gltf.h>
+#include "core/tinygltf.h"
 
 #include "core/avatar.h"
 #include "core/frame_state.h"
