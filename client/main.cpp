@@ -279,12 +279,12 @@ int runNeuralRender(const RenderArgs& a) {
   const double tLoad = msSince(t0);
   NeuralRequest req = resolveNeural(a, av);
   // The other hand than the avatar's: rendered in the mirrored world, flipped back (docs/rendering.md).
-  const bool mirror = req.side != av.cfg.side;
+  const HandSide hs(av, req.frame, req.side);
   t0 = Clock::now();
-  FrameState fs = buildFrame(av, mirror ? mirrorInput(req.frame) : req.frame);
+  FrameState fs = buildFrame(av, hs.stateInput());
   const double tFrame = msSince(t0);
   if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
-  else if (mirror) req.params = mirrorParams(req.params);
+  else hs.intoAvatarWorld(&req.params);
   // A bar per tile on a terminal (a long render shows it is alive); nothing in logs for one frame.
   std::optional<hvr::client::Progress> bar;
   if (isatty(STDERR_FILENO) == 1)
@@ -293,7 +293,7 @@ int runNeuralRender(const RenderArgs& a) {
       bar->update(size_t(done));
     };
   NeuralFrame fr = renderNeural(av, fs, req.params);
-  if (mirror) mirrorFrame(&fr, mirrorParams(req.params), req.frame, req.side, av.cfg.scale);
+  hs.finish(&fr, req.params);
   bar.reset();
   Image& img = fr.image;
   img.attributes["mode"] = "neural";  // (avatar, seed, pose, camera, edit: renderNeural, as on the server)
@@ -497,8 +497,9 @@ int runMesh(const MeshArgs& m) {
   ra.pose = m.pose.empty() ? defaultAsset(kDefaultPoseRel) : m.pose;
   ra.seed = m.seed;
   NeuralRequest req = resolveNeural(ra, av);
-  const bool mirror = req.side != av.cfg.side;
-  const FrameState fs = buildFrame(av, mirror ? mirrorInput(req.frame) : req.frame);
+  const HandSide hs(av, req.frame, req.side);
+  const bool mirror = hs.mirror;
+  const FrameState fs = buildFrame(av, hs.stateInput());
   MeshExportOptions opt;
   opt.resolution = m.resolution;
   opt.level = m.level;

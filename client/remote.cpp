@@ -593,8 +593,8 @@ int runBatch(const BatchOptions& o) {
       in.pose45 = it.pose45;
       in.root = it.root;
       in.seed = job.seed;
-      const bool mirror = it.side != local->cfg.side;  // the other hand: rendered mirrored, flipped back
-      auto fs = cache->get(*local, mirror ? mirrorInput(in) : in);
+      const HandSide hs(*local, in, it.side);  // the other hand: rendered mirrored, flipped back
+      auto fs = cache->get(*local, hs.stateInput());
       NeuralRenderParams np;
       np.sampling = job.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
       np.precision = precisionReq;
@@ -611,12 +611,12 @@ int runBatch(const BatchOptions& o) {
         autoFrame(*fs, job.size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
       }
       if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
-      if (mirror && it.camera) np = mirrorParams(np);
+      if (it.camera) hs.intoAvatarWorld(&np);
       pb::Edit e;
       fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
       np.edit = api::toRenderEdit(e);
       NeuralFrame out = renderNeural(*local, *fs, np);
-      if (mirror) mirrorFrame(&out, mirrorParams(np), in, it.side, local->cfg.scale);
+      hs.finish(&out, np);
       out.image.attributes["mode"] = "neural";
       std::vector<std::string> chans;
       bytes = api::encodeOutput(out.image, output, &chans);

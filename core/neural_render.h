@@ -157,6 +157,27 @@ FrameInput mirrorInput(const FrameInput& in);
 NeuralRenderParams mirrorParams(const NeuralRenderParams& p);
 void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& requested, const FrameInput& requestedInput, Side side, float scale);
 
+// The steps every renderer (hvr render, batch jobs, the server) takes for a hand of either side:
+//   const HandSide hs(avatar, input, side);
+//   state = buildFrame(avatar, hs.stateInput());            (or the frame cache)
+//   autoFrame(state, ...) or hs.intoAvatarWorld(&params);   (a real-world camera)
+//   frame = renderNeural(avatar, state, params);  hs.finish(&frame, params);
+struct HandSide {
+  HandSide(const Avatar& a, const FrameInput& in, Side side) : input(in), side(side), scale(a.cfg.scale), mirror(side != a.cfg.side) {}
+  FrameInput input;  // as requested (the real world's hand)
+  Side side;
+  float scale;
+  bool mirror;       // the other hand than the avatar's: rendered in the mirrored world, flipped back
+  FrameInput stateInput() const { return mirror ? mirrorInput(input) : input; }
+  void intoAvatarWorld(NeuralRenderParams* p) const {
+    if (mirror) *p = mirrorParams(*p);
+  }
+  // p: the parameters the frame was rendered with (the avatar's world).
+  void finish(NeuralFrame* fr, const NeuralRenderParams& p) const {
+    if (mirror) mirrorFrame(fr, mirrorParams(p), input, side, scale);
+  }
+};
+
 // Reference ray-box test (rays_intersect_3d_bbox of the reference): d's tiny components replaced by
 // +1e-5 in place; valid iff exactly two of the six slab intersections lie in the padded box.
 bool referenceRayBox(const Vec3f& boxMin, const Vec3f& boxMax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far);

@@ -418,10 +418,10 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
   // The other hand than the avatar's renders in the mirrored world and is flipped back.
-  const bool mirror = rf.side != av.cfg.side;
+  const HandSide hs(av, rf.input, rf.side);
   std::shared_ptr<const FrameState> fs;
   try {
-    fs = cache_.get(av, mirror ? mirrorInput(rf.input) : rf.input);
+    fs = cache_.get(av, hs.stateInput());
   } catch (...) {
     return fromException("pose");
   }
@@ -432,8 +432,8 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     } catch (...) {
       return fromException("frame");
     }
-  } else if (mirror) {
-    rf.params = mirrorParams(rf.params);
+  } else {
+    hs.intoAvatarWorld(&rf.params);
   }
   rf.params.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
   NeuralFrame fr;
@@ -448,7 +448,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     if (ctx->IsCancelled()) return Status(StatusCode::CANCELLED, "render cancelled by the client");
     return Status(StatusCode::DEADLINE_EXCEEDED, "render stopped at the deadline");
   }
-  if (mirror) mirrorFrame(&fr, mirrorParams(rf.params), rf.input, rf.side, av.cfg.scale);
+  hs.finish(&fr, rf.params);
   const double renderMs = msSince(t0);
   metrics_.frame(renderMs / 1000, fr.stats.samples);
   fr.image.attributes["mode"] = "neural";
@@ -854,14 +854,14 @@ Status HandRendererService::shareFraming(const Avatar& av, int framing, std::vec
                                                       std::to_string(ref->size) + ", distance " + std::to_string(ref->distance) +
                                                       " m; one framing needs one size and distance (or framing FRAMING_EACH)");
     if (framing == pb::FRAMING_FIRST && states.size() == 1) continue;
-    const bool mirror = rf.side != av.cfg.side;
+    const HandSide hs(av, rf.input, rf.side);
     try {
-      held.push_back(cache_.get(av, mirror ? mirrorInput(rf.input) : rf.input));
+      held.push_back(cache_.get(av, hs.stateInput()));
     } catch (...) {
       return fromException("pose");
     }
     states.push_back(held.back().get());
-    mirrored.push_back(mirror);
+    mirrored.push_back(hs.mirror);
   }
   if (!ref) return Status::OK;
   NeuralCamera cam;
@@ -902,10 +902,10 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
       return e;
     }
     call.queueMs = ticket->queueMs();
-    const bool mirror = rf.side != av->cfg.side;
+    const HandSide hs(*av, rf.input, rf.side);
     std::shared_ptr<const FrameState> fs;
     try {
-      fs = cache_.get(*av, mirror ? mirrorInput(rf.input) : rf.input);
+      fs = cache_.get(*av, hs.stateInput());
     } catch (...) {
       return fromException("pose");
     }
@@ -924,7 +924,7 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     }
     const double meshMs = msSince(t0);
     ticket.reset();
-    if (mirror) mirrorMesh(&m);
+    if (hs.mirror) mirrorMesh(&m);
     const pb::Pose& p = q->pose();
     if (p.transl_size() == 3) m.V.rowwise() += Eigen::RowVector3f(p.transl(0), p.transl(1), p.transl(2));
     std::string bytes;

@@ -122,7 +122,7 @@ TEST(BatchJob, DamagedJobsAreErrorsNamingTheField) {
       {R"({"avatar": "s", "interhand": {"mano": "m"}})", "missing field 'annotations'"},
       {R"({"avatar": "s", "interhand": {"annotations": "a", "split": "dev", "mano": "m"}})", "\"split\" is \"dev\""},
       {R"({"avatar": "s", "poses": [{"hand_pose": [1, 2]}]})", "poses[0]"},
-      {R"({"avatar": "s", "poses": [{"pca": [0.1, 0.2]}]})", "needs 45 'hand_pose' values"},
+      {R"({"avatar": "s", "poses": [{"pca": [0.1, 0.2]}]})", "avatars take 45 axis-angles ('hand_pose'), not PCA coefficients"},
       {R"({"avatar": "s", "poses": [7]})", "poses[0]"},
       {R"({"avatar": "s", "poses_file": "missing.jsonl"})", "cannot open poses file"},
       {R"({"avatar": "s"})", "no poses"},
