@@ -64,7 +64,7 @@ struct RenderArgs {
   // remote
   std::string server, appearance, encoding = "piz", framing = "union";
   std::vector<std::string> layers;
-  bool half = false;
+  bool half = false, pngPreviews = false;  // (pngPreviews: hvr sequence / live)
   double deadline = 300;
 };
 
@@ -93,6 +93,7 @@ hvr::client::RemoteRender toRemote(const RenderArgs& a) {
   r.half = a.half;
   r.layers = a.layers;
   r.deadline = a.deadline;
+  r.pngPreviews = a.pngPreviews;
   return r;
 }
 
@@ -896,6 +897,20 @@ int main(int argc, char** argv) {
   auto* avatarsCmd = app.add_subcommand("avatars", "list avatars: a folder's *.avatar.safetensors (default: the shipped ones) or a server's");
   avatarsCmd->add_option("--server", avatarsServer, "HOST:PORT: list what hvr-server serves (ListAvatars)");
   avatarsCmd->add_option("--dir", avatarsDir, "folder of *.avatar.safetensors")->check(CLI::ExistingDirectory);
+  // What a frame looks like and what is written, for streams as for `hvr render`: the texture edit
+  // (inline or a stored appearance), the layers, half floats, PNG previews.
+  for (auto [sub, args] : {std::pair{seq, &sa}, {live, &la}}) {
+    sub->add_option("--appearance", args->appearance, "server appearance id (instead of inline edit flags)");
+    sub->add_option("--light-scale", args->lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
+    sub->add_option("--albedo-shift", args->albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
+    sub->add_option("--albedo-target", args->albedoTarget, "texture edit: target foreground mean albedo, e.g. 0.6,0.45,0.4");
+    sub->add_flag("--albedo-clamp", args->albedoClamp, "clamp the edited albedo to [0, 1]");
+    sub->add_option("--shadow-bones", args->shadowBones, "texture edit: bones whose directed occupancy is set to 0, e.g. 13,14,15");
+    sub->add_option("--layers", args->layers, "output layers: rgba albedo illum depth normal occupancy");
+    sub->add_flag("--half", args->half, "half-float layers");
+    sub->add_flag("--png-previews", args->pngPreviews, "an 8-bit sRGB PNG beside each EXR");
+  }
+  live->add_option("--encoding", la.encoding, "piz, zip, none, dwaa or png");
   // Transport security of every command that talks to hvr-server.
   hvr::client::ClientSecurity sec;
   for (CLI::App* sub : {render, seq, live, appc, batch, avatarsCmd, meshCmd}) {
@@ -933,6 +948,12 @@ int main(int argc, char** argv) {
     if (*render && !ra.server.empty()) {
       if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
       return hvr::client::remoteRender(toRemote(ra));
+    }
+    for (auto [sub, args] : {std::pair{seq, &sa}, {live, &la}}) {
+      if (!*sub) continue;
+      for (const char* f : {"--light-scale", "--albedo-shift", "--albedo-target", "--albedo-clamp", "--shadow-bones"})
+        if (!args->appearance.empty() && sub->count(f)) hvr::fail(f, " conflicts with --appearance (the appearance holds the edit; give one or the other)");
+      if (args->pngPreviews && args->encoding == "png") hvr::fail("--png-previews applies to EXR output (--encoding png already writes PNG frames)");
     }
     if (*seq) return hvr::client::remoteSequence(toRemote(sa), seqPoses, seqOut);
     if (*live) {

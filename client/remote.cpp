@@ -271,6 +271,7 @@ int remoteSequence(const RemoteRender& r, const std::string& posesFile, const st
     char name[64];
     std::snprintf(name, sizeof name, "frame_%06u%s", f.header.index(), ext.c_str());
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
+    if (r.pngPreviews) writePng(outDir + "/" + std::filesystem::path(name).replace_extension(".png").string(), readExr(outDir + "/" + name));
     ++n;
     bar.update(n);
   });
@@ -337,8 +338,10 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
       lastPose = f.header.pose_id();
     }
     char name[64];
-    std::snprintf(name, sizeof name, f.header.preview() ? "pose_%06llu.preview.exr" : "pose_%06llu.exr", (unsigned long long)f.header.pose_id());
+    std::snprintf(name, sizeof name, f.header.preview() ? "pose_%06llu.preview%s" : "pose_%06llu%s", (unsigned long long)f.header.pose_id(),
+                  r.encoding == "png" ? ".png" : ".exr");
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
+    if (r.pngPreviews) writePng(outDir + "/" + std::filesystem::path(name).replace_extension(".png").string(), readExr(outDir + "/" + name));
     ++n;
     previews += f.header.preview();
     skipped += size_t(f.header.skipped_pose_ids_size());

@@ -60,6 +60,27 @@ try:
                     "--pose", pose_file, "--size", "24", "--seed", "3", "--sampling", "reference", "--out", local], check=True, capture_output=True)
     d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", remote, local], capture_output=True, text=True)
     check(d.returncode == 0, "remote EXR equals the in-process render: " + d.stdout.strip().splitlines()[-1])
+    # hvr sequence / live take the render's look and output flags: an inline edit, layers, PNG previews.
+    hvr = os.path.join(bin_dir, "client", "hvr")
+    poses2 = os.path.join(work, "poses.jsonl")
+    with open(poses2, "w") as f:
+        f.write(json.dumps({"hand_pose": pose, "global_orient": [0.1, 1.5, 0.1]}) + "\n" + json.dumps({"hand_pose": pose}) + "\n")
+    seqdir = os.path.join(work, "seq")
+    r = subprocess.run([hvr, "sequence", "--server", addr, "--avatar", "synth", "--poses", poses2, "--size", "16", "--sampling", "reference",
+                        "--light-scale", "2", "--layers", "rgba", "illum", "--png-previews", "--out-dir", seqdir], capture_output=True, text=True)
+    files = sorted(os.listdir(seqdir)) if os.path.isdir(seqdir) else []
+    chans = subprocess.run(["oiiotool", "--info", "-v", os.path.join(seqdir, "frame_000000.exr")], capture_output=True, text=True).stdout
+    check(r.returncode == 0 and files == ["frame_000000.exr", "frame_000000.png", "frame_000001.exr", "frame_000001.png"]
+          and "channel list: R, G, B, A, illum.Y" in chans.replace(" (float)", "").replace(" (half)", "") and '"light_scale":2' in chans.replace(" ", ""),
+          f"hvr sequence --light-scale 2 --layers rgba illum --png-previews: {files}, {r.stderr.strip()[-200:]}")
+    livedir = os.path.join(work, "live")
+    r = subprocess.run([hvr, "live", "--server", addr, "--avatar", "synth", "--size", "16", "--preview", "0", "--encoding", "png", "--out-dir", livedir],
+                       input=open(poses2).read(), capture_output=True, text=True)
+    files = sorted(os.listdir(livedir)) if os.path.isdir(livedir) else []
+    check(r.returncode == 0 and files and all(f.endswith(".png") for f in files) and open(os.path.join(livedir, files[0]), "rb").read(4) == b"\x89PNG",
+          f"hvr live --encoding png writes .png files: {files}")
+    r = subprocess.run([hvr, "live", "--server", addr, "--avatar", "synth", "--appearance", "x", "--shadow-bones", "13"], input="", capture_output=True, text=True)
+    check(r.returncode != 0 and "--shadow-bones conflicts with --appearance" in r.stderr, "hvr live: an inline edit with --appearance is refused")
     # SIGTERM: in-flight renders finish within the grace period, then the server exits 0.
     import signal
     import threading
