@@ -231,8 +231,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
     io.camera = text(ih, "camera", w, "");
     io.every = int(integer(ih, "every", w, 1, 1, 1'000'000));
     const std::string hands = oneOf(ih, "hands", w, "both", {"both", "right", "left"});
-    io.right = hands != "left";
-    io.left = hands != "right";
+    io.keepHands(hands);
     io.size = b.size;
     io.scale = scale;
     if (!ih.contains("mano")) fail(w, ": missing field 'mano' (your MANO_RIGHT imported with hvr import mano) for hands_mean, Th and the ray box");

@@ -57,6 +57,11 @@ std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t
 
 namespace {
 
+// The sRGB PNG preview beside an EXR just written (same stem), from the file.
+void writePngBeside(const std::string& exrPath) {
+  writePng(std::filesystem::path(exrPath).replace_extension(".png").string(), readExr(exrPath));
+}
+
 void fillPose(const HandPose& p, pb::Pose* out) {
   p.checkForAvatar("pose");
   for (float v : p.hand) out->add_hand_pose(v);
@@ -271,7 +276,7 @@ int remoteSequence(const RemoteRender& r, const std::string& posesFile, const st
     char name[64];
     std::snprintf(name, sizeof name, "frame_%06u%s", f.header.index(), ext.c_str());
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
-    if (r.pngPreviews) writePng(outDir + "/" + std::filesystem::path(name).replace_extension(".png").string(), readExr(outDir + "/" + name));
+    if (r.pngPreviews) writePngBeside(outDir + "/" + name);
     ++n;
     bar.update(n);
   });
@@ -341,7 +346,7 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
     std::snprintf(name, sizeof name, f.header.preview() ? "pose_%06llu.preview%s" : "pose_%06llu%s", (unsigned long long)f.header.pose_id(),
                   r.encoding == "png" ? ".png" : ".exr");
     writeFileAtomic(outDir + "/" + name, f.bytes.data(), f.bytes.size());
-    if (r.pngPreviews) writePng(outDir + "/" + std::filesystem::path(name).replace_extension(".png").string(), readExr(outDir + "/" + name));
+    if (r.pngPreviews) writePngBeside(outDir + "/" + name);
     ++n;
     previews += f.header.preview();
     skipped += size_t(f.header.skipped_pose_ids_size());
@@ -627,11 +632,7 @@ int runBatch(const BatchOptions& o) {
     char name[64];
     std::snprintf(name, sizeof name, "frame_%06zu%s", f.index, job.extension().c_str());
     writeFileAtomic(outDir + "/" + name, bytes.data(), bytes.size());
-    if (job.pngPreview) {  // beside the EXR, from the EXR just written
-      char png[64];
-      std::snprintf(png, sizeof png, "frame_%06zu.png", f.index);
-      writePng(outDir + "/" + png, readExr(outDir + "/" + name));
-    }
+    if (job.pngPreview) writePngBeside(outDir + "/" + name);
     nlohmann::json line = {{"file", name}, {"frame", f.index}, {"bytes", bytes.size()}, {"crc32", crcOf(bytes)}, {"pose", it.pose},
                            {"camera", it.cam}, {"appearance", f.appearance}, {"shard", shard}, {"shards", shards}};
     line["source"] = it.source;

@@ -40,20 +40,10 @@ std::vector<InterHandFrame> framesOf(const std::string& root, const std::string&
   o.split = split;
   o.size = size;
   o.every = every;
-  o.right = hands != "left";
-  o.left = hands != "right";
+  o.keepHands(hands);
   auto frames = loadInterHand(o, base);
   if (frames.empty()) fail(o.annotations, ": no ", hands == "both" ? "" : hands + "-hand ", "frames with MANO parameters");
   return frames;
-}
-
-// A crop (size x size x channels) mirrored left-right: pixel x <-> size - 1 - x, as mirrorParams maps cx.
-void flipCrop(std::vector<float>* v, int size, int channels) {
-  for (int y = 0; y < size; ++y)
-    for (int x = 0; x < size / 2; ++x)
-      for (int c = 0; c < channels; ++c)
-        std::swap((*v)[(size_t(y) * size_t(size) + size_t(x)) * size_t(channels) + size_t(c)],
-                  (*v)[(size_t(y) * size_t(size) + size_t(size - 1 - x)) * size_t(channels) + size_t(c)]);
 }
 
 void ensureDir(const std::string& file) {
@@ -197,10 +187,10 @@ bool TrainDataCommands::run(int* rc) {
         const int S = size_;
         // The other hand than the avatar's is trained as its mirror image: the crops flipped, the pose
         // and the camera mirrored (mirrorInput / mirrorParams, exact), so the avatar sees its own side.
-        const bool mirror = f.side != avatar.cfg.side;
+        const HandSide hs(avatar, f.input, f.side);
         auto crop = [&](const Image8& im, int ch) {
           std::vector<float> c = cropImage(im, f, S, ch);
-          if (mirror) flipCrop(&c, S, ch);
+          if (hs.mirror) flipLeftRight(&c, S, S, ch);  // x <-> S - 1 - x, as mirrorParams maps cx
           return c;
         };
         TensorFile out;
@@ -212,10 +202,11 @@ bool TrainDataCommands::run(int* rc) {
           const std::string path = root_ + "/" + extra + "/" + rel;
           if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, crop(readImage8(path), 3).data());
         }
-        FrameInput in = mirror ? mirrorInput(f.input) : f.input;
+        FrameInput in = hs.stateInput();
         in.seed = uint64_t(f.imageId);
         const FrameState st = buildFrame(avatar, in);
-        NeuralRenderParams p = mirror ? mirrorParams(f.params) : f.params;
+        NeuralRenderParams p = f.params;
+        hs.intoAvatarWorld(&p);
         std::vector<SampleRecord> rec;
         p.samples = &rec;
         p.shadeThreshold = shadeThreshold_;
@@ -253,7 +244,7 @@ bool TrainDataCommands::run(int* rc) {
         out.tensors["render_rgb"] = Tensor::fromFloat({S, S, 3}, nf.rgb.data());
         out.metadata["file_name"] = f.fileName;
         out.metadata["side"] = sideName(f.side);
-        if (mirror) out.metadata["mirrored"] = "1";
+        if (hs.mirror) out.metadata["mirrored"] = "1";
         out.metadata["image_id"] = std::to_string(f.imageId);
         out.metadata["avatar"] = avatar_;
         char name[64];

@@ -41,7 +41,7 @@ inline RTCDevice sharedEmbreeDevice() {
 class EmbreeMesh {
  public:
   // refittable: a dynamic scene whose tree is kept and refitted by refit() (same faces, new vertices).
-  EmbreeMesh(const MatX3f& V, const MatX3i& F, bool refittable = false) : vertices_(V.rows()), faces_(F.rows()) {
+  EmbreeMesh(const MatX3f& V, const MatX3i& F, bool refittable = false) : vertices_(V.rows()) {
     device_ = sharedEmbreeDevice();
     rtcRetainDevice(device_);
     scene_ = rtcNewScene(device_);
@@ -74,8 +74,6 @@ class EmbreeMesh {
     rtcCommitGeometry(geom_);
     commit();
   }
-  Eigen::Index vertexCount() const { return vertices_; }
-  Eigen::Index faceCount() const { return faces_; }
 
  private:
   void commit() {
@@ -88,7 +86,7 @@ class EmbreeMesh {
   RTCScene scene_ = nullptr;
   RTCGeometry geom_ = nullptr;
   float* vb_ = nullptr;
-  Eigen::Index vertices_ = 0, faces_ = 0;
+  Eigen::Index vertices_ = 0;
 };
 
 // Refittable scenes over one mesh topology (an avatar's sealed proxy), every one built once over the same

@@ -129,10 +129,13 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   fs.posed.resize(V + 1, 3);
   for (int v = 0; v < V; ++v) fs.posed.row(v) = ((Vec3f(o.vertices.row(v)) - centre) * c.scale + a.transl).transpose();
   // 10. seal vertex = mean of the wrist loop.
-  Vec3f seal = Vec3f::Zero();
-  for (int i : c.sealLoop) seal += fs.posed.row(i).transpose();
-  if (!c.sealLoop.empty()) seal /= float(c.sealLoop.size());
-  fs.posed.row(V) = seal.transpose();
+  auto sealVertex = [&](MatX3f& M) {
+    Vec3f seal = Vec3f::Zero();
+    for (int i : c.sealLoop) seal += M.row(i).transpose();
+    if (!c.sealLoop.empty()) seal /= float(c.sealLoop.size());
+    M.row(V) = seal.transpose();
+  };
+  sealVertex(fs.posed);
   fs.sealedFaces = h.faces;
   {
     MatX3f tmp = fs.posed.topRows(V);
@@ -144,10 +147,7 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     std::call_once(slot.once, [&] {
       MatX3f canon(V + 1, 3);
       canon.topRows(V) = h.v_template * c.scale;
-      Vec3f m = Vec3f::Zero();
-      for (int i : c.sealLoop) m += canon.row(i).transpose();
-      if (!c.sealLoop.empty()) m /= float(c.sealLoop.size());
-      canon.row(V) = m.transpose();
+      sealVertex(canon);
       slot.pool = std::make_shared<RefitScenePool>(std::move(canon), fs.sealedFaces);
     });
     fs.scenes->pool = slot.pool;

@@ -3,6 +3,7 @@
 #include <cstdint>
 #include <map>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "core/hand_model.h"
@@ -19,6 +20,16 @@ struct Channel {
   std::vector<float> data;       // Half / Float channels
   std::vector<uint32_t> idata;   // UInt channels
 };
+
+// Pixels (width x height, stride values each, row-major) mirrored left-right in place: x <-> width - 1 - x.
+template <class T>
+void flipLeftRight(std::vector<T>* v, int width, int height, int stride) {
+  for (int y = 0; y < height; ++y)
+    for (int x = 0; x < width / 2; ++x)
+      for (int c = 0; c < stride; ++c)
+        std::swap((*v)[(size_t(y) * size_t(width) + size_t(x)) * size_t(stride) + size_t(c)],
+                  (*v)[(size_t(y) * size_t(width) + size_t(width - 1 - x)) * size_t(stride) + size_t(c)]);
+}
 
 struct Image {
   int width = 0, height = 0;

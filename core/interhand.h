@@ -25,6 +25,10 @@ struct InterHandOptions {
   std::string camera;       // only this camera id (empty = all)
   int every = 1;            // keep every n-th frame of the filtered list
   bool right = true, left = true;  // which annotations' hand_type to keep ("interacting" crops hold both: skipped)
+  void keepHands(const std::string& which) {  // "right", "left" or "both" (the caller has checked the word)
+    right = which != "left";
+    left = which != "right";
+  }
   int size = 256;
   float scale = 10.f;       // network units per metre (the avatar's scale)
 };

@@ -1153,11 +1153,7 @@ NeuralRenderParams mirrorParams(const NeuralRenderParams& p) {
 void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInput& reqIn, Side side, float scale) {
   const int W = req.cam.width, H = req.cam.height;
   auto flip = [&](auto& v, int stride) {
-    if (v.size() != size_t(W) * size_t(H) * size_t(stride)) return;
-    for (int y = 0; y < H; ++y)
-      for (int x = 0; x < W / 2; ++x)
-        for (int c = 0; c < stride; ++c)
-          std::swap(v[(size_t(y) * W + size_t(x)) * size_t(stride) + size_t(c)], v[(size_t(y) * W + size_t(W - 1 - x)) * size_t(stride) + size_t(c)]);
+    if (v.size() == size_t(W) * size_t(H) * size_t(stride)) flipLeftRight(&v, W, H, stride);
   };
   flip(fr->rgb, 3);
   flip(fr->albedo, 3);

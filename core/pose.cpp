@@ -17,12 +17,13 @@ void checkFiniteVec(const std::vector<float>& v, const char* field, const std::s
 }
 // Numbers as smplx's MANO layer writes them too: a batch of one ([[...]]) is that pose, and hand_pose may
 // be (15, 3) rows; a batch of more poses is an error (one pose per request; a poses file holds several).
-std::vector<float> readFloats(const nlohmann::json& jin, const char* field, const std::string& what) {
+// rowsOf3: the field may come as that many rows of 3 (hand_pose: 15).
+std::vector<float> readFloats(const nlohmann::json& jin, const char* field, const std::string& what, size_t rowsOf3 = 0) {
   if (!jin.is_array()) fail(what, ": field '", field, "' must be an array of numbers");
   const nlohmann::json* j = &jin;
   if (j->size() == 1 && (*j)[0].is_array()) j = &(*j)[0];  // a batch of one
   const bool rows = !j->empty() && (*j)[0].is_array();
-  if (rows && std::string(field) != "hand_pose")
+  if (rows && rowsOf3 == 0)
     fail(what, ": field '", field, "' holds ", j->size(), " rows: a batch of ", j->size(), " poses; hvr takes one pose per request");
   std::vector<float> out;
   auto number = [&](const nlohmann::json& v, const std::string& at) {
@@ -35,9 +36,9 @@ std::vector<float> readFloats(const nlohmann::json& jin, const char* field, cons
       number(e, "[" + std::to_string(i) + "]");
       continue;
     }
-    if (!e.is_array() || e.size() != 3 || j->size() != 15)
-      fail(what, ": field 'hand_pose' has ", j->size(), " rows", e.is_array() ? " of " + std::to_string(e.size()) : std::string(),
-           ", expected 45 numbers or 15 rows of 3 (a batch of more than one pose is not taken: one pose per request)");
+    if (!e.is_array() || e.size() != 3 || j->size() != rowsOf3)
+      fail(what, ": field '", field, "' has ", j->size(), " rows", e.is_array() ? " of " + std::to_string(e.size()) : std::string(), ", expected ",
+           3 * rowsOf3, " numbers or ", rowsOf3, " rows of 3 (a batch of more than one pose is not taken: one pose per request)");
     for (size_t k = 0; k < 3; ++k) number(e[k], "[" + std::to_string(i) + "][" + std::to_string(k) + "]");
   }
   return out;
@@ -96,29 +97,24 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
   }
   if (!j.is_object()) fail(what, ": expected a JSON object");
   HandPose p;
-  bool flatGiven = false;
   for (auto& [k, v] : j.items()) {
-    if (k == "hand_pose") p.hand = readFloats(v, "hand_pose", what);
+    if (k == "hand_pose") p.hand = readFloats(v, "hand_pose", what, 15);
     else if (k == "pca") p.pca = readFloats(v, "pca", what);
     else if (k == "global_orient") p.global_orient = readVec3(v, "global_orient", what);
     else if (k == "transl") p.transl = readVec3(v, "transl", what);
     else if (k == "betas") p.betas = readFloats(v, "betas", what);
     else if (k == "convention") {
       std::string c = v.is_string() ? v.get<std::string>() : v.dump();
-      PoseConvention pc = PoseConvention::FlatRelative;
-      if (c == "flat") pc = PoseConvention::FlatRelative;
-      else if (c == "mean") pc = PoseConvention::MeanRelative;
+      if (c == "flat") p.convention = PoseConvention::FlatRelative;
+      else if (c == "mean") p.convention = PoseConvention::MeanRelative;
       else fail(what, ": field 'convention' is ", v.dump(), ", expected \"flat\" or \"mean\"");
-      if (flatGiven && pc != p.convention)
-        fail(what, ": field 'convention' is ", v.dump(), " but 'flat_hand_mean' is ", j.at("flat_hand_mean").dump(), "; give one of them");
-      p.convention = pc;
     } else if (k == "flat_hand_mean") {  // smplx's switch: true = hand_pose relative to the flat hand
       if (!v.is_boolean()) fail(what, ": field 'flat_hand_mean' is ", v.dump().substr(0, 40), ", expected true or false");
+      // (the keys come in order: "convention", when given, has been read)
       const PoseConvention c = v.get<bool>() ? PoseConvention::FlatRelative : PoseConvention::MeanRelative;
-      if (j.contains("convention") && c != p.convention && j.at("convention").is_string())
+      if (j.contains("convention") && c != p.convention)
         fail(what, ": field 'flat_hand_mean' is ", v.dump(), " but 'convention' is ", j.at("convention").dump(), "; give one of them");
       p.convention = c;
-      flatGiven = true;
     } else if (k == "side") {
       const std::string c = v.is_string() ? v.get<std::string>() : v.dump();
       if (c == "right") p.side = Side::Right;

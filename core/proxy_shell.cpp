@@ -17,6 +17,10 @@ namespace hvr {
 namespace {
 // tools/train/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal), radians.
 constexpr float kJointLimit[3] = {1.6f, 1.9f, 1.4f};
+// A scene over (V, F): refitted from the avatar's pool when the state has one, else built.
+std::shared_ptr<const EmbreeMesh> sceneOver(const FrameScenes& c, const MatX3f& V, const MatX3i& F) {
+  return c.pool ? c.pool->acquire(V, F) : std::make_shared<const EmbreeMesh>(V, F);
+}
 }  // namespace
 
 MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F, float* orientation) {
@@ -50,7 +54,7 @@ ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
     const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
     faceN_.row(f) = orientation * (bi - ai).cross(ci - ai).transpose();
   }
-  mesh_ = fs.scenes->pool ? fs.scenes->pool->acquire(Vi, F) : std::make_shared<const EmbreeMesh>(Vi, F);
+  mesh_ = sceneOver(*fs.scenes, Vi, F);
 }
 
 ProxyShell::~ProxyShell() = default;
@@ -58,7 +62,7 @@ ProxyShell::~ProxyShell() = default;
 std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs) {
   FrameScenes& c = *fs.scenes;
   std::lock_guard<std::mutex> lock(c.sealedMu);
-  if (!c.sealed) c.sealed = c.pool ? c.pool->acquire(fs.posed, fs.sealedFaces) : std::make_shared<const EmbreeMesh>(fs.posed, fs.sealedFaces);
+  if (!c.sealed) c.sealed = sceneOver(c, fs.posed, fs.sealedFaces);
   return c.sealed;
 }
 

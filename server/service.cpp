@@ -355,10 +355,12 @@ Status HandRendererService::validate(const pb::RenderRequest& q, ResolvedFrame* 
   });
 }
 
-Status HandRendererService::validateMesh(const pb::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt) {
+Status HandRendererService::validateMesh(const pb::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt,
+                                         std::shared_ptr<const Avatar>* avatar) {
   return guarded([&]() -> Status {
     auto av = reg_->get(q.avatar());
     if (!av) return notFound(q.avatar());
+    if (avatar) *avatar = av;
     // The pose is checked as for renders (the same messages, under "request.pose").
     pb::Frame f;
     *f.mutable_pose() = q.pose();
@@ -888,11 +890,10 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
-    auto av = reg_->get(q->avatar());
-    if (!av) return notFound(q->avatar());
+    std::shared_ptr<const Avatar> av;
     ResolvedFrame rf;
     MeshExportOptions opt;
-    if (Status e = validateMesh(*q, tenant, &rf, &opt); !e.ok()) return e;
+    if (Status e = validateMesh(*q, tenant, &rf, &opt, &av); !e.ok()) return e;
     call.fields.push_back({"resolution", std::to_string(opt.resolution)});
     // A render slot for the grid's evaluation, in the tenant's (or connection's) turn.
     std::unique_ptr<AdmissionQueue::Ticket> ticket;

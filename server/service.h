@@ -96,7 +96,9 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status validate(const hvr::v1::RenderRequest& q, ResolvedFrame* out);
   // ExportMesh's checks, as the call makes them (the pose as for renders, under "request.pose"; the
   // resolution, level, format and chunk size), for the given tenant; no admission, no evaluation.
-  grpc::Status validateMesh(const hvr::v1::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt);
+  // *avatar (when given): the avatar it was checked against.
+  grpc::Status validateMesh(const hvr::v1::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt,
+                            std::shared_ptr<const Avatar>* avatar = nullptr);
   // Graceful shutdown: new calls get UNAVAILABLE; calls already running (their queued frames too) go on,
   // except that RenderLive streams are told to reconnect elsewhere and end after their current frame.
   void drain() { draining_ = true; }

@@ -117,29 +117,27 @@ void mutate(Message* m, std::mt19937& g, int depth) {
 }
 }  // namespace
 
+// One message of the input (after its kind byte) parsed, nudged towards the interesting paths (the fuzzer's
+// avatar, a full hand pose now and then), mutated and serialized.
+template <class Request>
+std::string mutatedRequest(const uint8_t* data, size_t size, std::mt19937& g, pb::Pose* (*pose)(Request&)) {
+  Request q;
+  if (size < 1 || !q.ParseFromArray(data + 1, int(size - 1))) q.Clear();
+  if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
+  if (pose(q)->hand_pose_size() == 0 && g() % 2)
+    for (int i = 0; i < 45; ++i) pose(q)->add_hand_pose(0.1f);
+  for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
+  return q.SerializeAsString();
+}
+
 extern "C" size_t LLVMFuzzerCustomMutator(uint8_t* data, size_t size, size_t maxSize, unsigned int seed) {
   std::mt19937 g(seed);
   if (maxSize < 2) return size;
   uint8_t kind = size > 0 ? data[0] : uint8_t(g());
   if (g() % 16 == 0) kind = uint8_t(kind + 1);  // now and then the other message
-  std::string out;
-  if (kind % 2 == 0) {
-    pb::RenderRequest q;
-    if (size < 1 || !q.ParseFromArray(data + 1, int(size - 1))) q.Clear();
-    if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
-    if (q.frame().pose().hand_pose_size() == 0 && g() % 2)
-      for (int i = 0; i < 45; ++i) q.mutable_frame()->mutable_pose()->add_hand_pose(0.1f);
-    for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
-    out = q.SerializeAsString();
-  } else {
-    pb::ExportMeshRequest q;
-    if (size < 1 || !q.ParseFromArray(data + 1, int(size - 1))) q.Clear();
-    if (q.avatar().empty() && g() % 4 != 0) q.set_avatar("synth");
-    if (q.pose().hand_pose_size() == 0 && g() % 2)
-      for (int i = 0; i < 45; ++i) q.mutable_pose()->add_hand_pose(0.1f);
-    for (unsigned k = 1 + g() % 3; k > 0; --k) mutate(&q, g, 0);
-    out = q.SerializeAsString();
-  }
+  const std::string out =
+      kind % 2 == 0 ? mutatedRequest<pb::RenderRequest>(data, size, g, [](pb::RenderRequest& q) { return q.mutable_frame()->mutable_pose(); })
+                    : mutatedRequest<pb::ExportMeshRequest>(data, size, g, [](pb::ExportMeshRequest& q) { return q.mutable_pose(); });
   if (out.size() + 1 > maxSize) return size;
   data[0] = kind;
   std::memcpy(data + 1, out.data(), out.size());
@@ -150,7 +148,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   if (size < 1) return 0;
   hvr::server::ResolvedFrame rf;
   grpc::Status s;
-  if (data[0] % 2 == 0) {
+  const bool render = data[0] % 2 == 0;
+  if (render) {
     pb::RenderRequest q;
     if (!q.ParseFromArray(data + 1, int(size - 1))) return 0;
     s = service().validate(q, &rf);
@@ -161,16 +160,14 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     s = service().validateMesh(q, hvr::server::Tenant{}, &rf, &opt);
     if (s.ok() && (opt.resolution < 8 || opt.resolution > 256 || !(opt.level > 0.f && opt.level < 1.f))) __builtin_trap();
     if (s.ok() && (!rf.input.pose45.allFinite() || !rf.input.root.allFinite())) __builtin_trap();
-    if (!s.ok() && s.error_message().size() > 2000) __builtin_trap();
-    return 0;
   }
-  if (s.ok()) {
+  if (s.ok() && render) {
     // What validation lets through must be a render the core accepts: finite, within the limits.
     const auto& p = rf.params;
     if (!p.cam.K.allFinite() || !p.cam.R.allFinite() || !p.cam.T.allFinite() || !p.Th.allFinite()) __builtin_trap();
     if (!rf.autoFrame && (p.cam.width < 1 || p.cam.height < 1 || p.cam.width > 2048 || p.cam.height > 2048)) __builtin_trap();
     if (rf.autoFrame && (rf.size < 8 || rf.size > 2048 || !(rf.distance >= 0.05f && rf.distance <= 100.f))) __builtin_trap();
-  } else if (s.error_message().size() > 2000) {
+  } else if (!s.ok() && s.error_message().size() > 2000) {
     __builtin_trap();  // echoed input must be cut
   }
   return 0;
