@@ -301,11 +301,12 @@ int runNeuralRender(const RenderArgs& a) {
   writeOutputs(a, img);
   const auto& st = fr.stats;
   std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall (%s%s); "
-              "%lld valid rays (%lld interpolated), %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
+              "%lld valid rays (%lld interpolated, %lld shaded at their neighbours' geometry), %lld samples (%lld in a bone box), %lld pair evaluations, %lld shaded\n",
               av.cfg.name.c_str(), req.params.cam.width, req.params.cam.height, a.sampling.c_str(), a.out.c_str(), a.png.empty() ? "" : ", ",
               a.png.c_str(), tLoad, tFrame, st.wallMs, st.gemm.c_str(),
               req.params.sampling == Sampling::Fast ? (av.cfg.shell.valid ? ", calibrated shell" : ", bone-box intervals: run hvr calibrate") : "",
-              (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.inBox, (long long)st.pairEvals, (long long)st.shaded);
+              (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.geometryShadedPixels, (long long)st.samples, (long long)st.inBox,
+              (long long)st.pairEvals, (long long)st.shaded);
   return 0;
 }
 
@@ -442,14 +443,14 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
         raysNow = st.validRays;
         const char* mname = mode == Sampling::Reference ? "reference" : "fast";
         if (!json)
-          std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays (%lld interpolated), %lld samples, %lld pair evals, %lld shaded\n", mname,
-                      st.gemm.c_str(), st.wallMs, (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.samples, (long long)st.pairEvals,
+          std::printf("  -- %s sampling (%s): wall %.1f ms, %lld valid rays (%lld interpolated, %lld shaded at their neighbours' geometry), %lld samples, %lld pair evals, %lld shaded\n", mname,
+                      st.gemm.c_str(), st.wallMs, (long long)st.validRays, (long long)st.interpolatedPixels, (long long)st.geometryShadedPixels, (long long)st.samples, (long long)st.pairEvals,
                       (long long)st.shaded);
         if (!json && repeat > 1) std::printf("  %d runs: wall median %.1f ms, min %.1f ms\n", repeat, wallMedian, wallMin);
         if (!json)
           std::printf("  wall: setup %.1f, first pass %.1f, proxy trace %.1f, finer passes %.1f, film %.1f ms\n", st.setupMs, st.firstPassMs, st.proxyMs,
                       st.finerPassesMs, st.filmMs);
-        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"runs", repeat}, {"wall_ms_median", wallMedian}, {"wall_ms_min", wallMin}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"samples", st.samples},
+        nlohmann::json m{{"gemm", st.gemm}, {"wall_ms", st.wallMs}, {"runs", repeat}, {"wall_ms_median", wallMedian}, {"wall_ms_min", wallMin}, {"valid_rays", st.validRays}, {"interpolated_pixels", st.interpolatedPixels}, {"geometry_shaded_pixels", st.geometryShadedPixels}, {"samples", st.samples},
                          {"pair_evals", st.pairEvals}, {"shaded", st.shaded},
                          {"wall_phases_ms", {{"setup", st.setupMs}, {"first_pass", st.firstPassMs}, {"proxy_trace", st.proxyMs}, {"finer_passes", st.finerPassesMs}, {"film", st.filmMs}}}};
         nlohmann::json ms;

@@ -84,6 +84,9 @@ struct RayState {
   int lastIdx = -1, lastEntry = -1;
   float lastAlpha = 0, lastSoft[16] = {};
   int anchorIdx = -1;
+  // Image-space interpolation: the weighted directed occupancy of the ray's shaded samples (what a
+  // neighbour shaded from this ray's geometry takes).
+  float dSum[16] = {}, dW = 0;
 };
 
 struct ThreadScratch {
@@ -353,6 +356,7 @@ struct FrameSetup {
   bool pixelInterp = false;  // fast mode's image-space interpolation (off with training records)
   int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
   float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
+  bool shadeGeometry = false;  // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
     const AvatarConfig& cfg = a.cfg;
     W = p.cam.width;
@@ -383,6 +387,7 @@ struct FrameSetup {
     pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance : shell ? cfg.shell.pixelTolerance : 0.f;
     pixelInterp = p.sampling == Sampling::Fast && !p.samples && pixelTolerance > 0 && p.fastPixelLevels > 0;
     if (pixelInterp) pixelTop = 1 << std::min(p.fastPixelLevels, 4);
+    shadeGeometry = pixelInterp && p.fastPixelShade;
     if (p.sampling == Sampling::Fast && !p.samples) {
       mergeEps = p.fastShadeMerge;
       mergeBudget = p.fastShadeMergeBudget;
@@ -402,6 +407,7 @@ struct FrameBuffers {
   std::vector<uint8_t> resolved, interpolated, hasRay;
   std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (hasRay; after the first pass)
   std::vector<float> chord;         // each ray's length inside the shell (its sample intervals)
+  std::vector<float> surfD;         // each resolved pixel's weighted directed occupancy (16; NaN: none)
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -420,6 +426,7 @@ struct FrameBuffers {
       interpolated.assign(np, 0);
       hasRay.assign(np, 0);
       chord.assign(np, 0.f);
+      surfD.assign(16 * np, std::numeric_limits<float>::quiet_NaN());
       proxy.resize(np);
     }
   }
@@ -582,7 +589,12 @@ class TileMarch {
       out_[size_t(r.lastShaded)].w += w + carry;
     } else if (w + carry > f_.shadeEps) {
       S_.shadeX.insert(S_.shadeX.end(), x, x + 3);
-      for (int k = 0; k < 16; ++k) S_.shadeD.push_back(((p_.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k]);
+      for (int k = 0; k < 16; ++k) {
+        const float d = ((p_.edit.shadowMask >> k) & 1) ? 0.f : r.acc.D[k];
+        S_.shadeD.push_back(d);
+        r.dSum[k] += (w + carry) * d;
+      }
+      r.dW += w + carry;
       r.lastShaded = r.lastEntry = int(out_.size());
       out_.push_back({r.pixel, w + carry, t, 0.f, {0, 0, 0}});
     }
@@ -746,6 +758,8 @@ void writeRays(const FrameSetup& f, const std::vector<RayState>& rays, FrameBuff
     buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / f.a.cfg.scale : std::numeric_limits<float>::infinity();
     if (f.p.perBoneOccupancy)
       for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
+    if (f.pixelInterp && r.dW > 0)
+      for (int k = 0; k < 16; ++k) buf.surfD[16 * size_t(r.pixel) + size_t(k)] = r.dSum[k] / r.dW;
   }
 }
 
@@ -799,10 +813,20 @@ int pixelNeighbours(const FrameSetup& f, int pixel, int step, int nb[4]) {
   return ok ? k : 0;
 }
 
+// A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray at their mean
+// depth, their mean alpha as the sample's weight and their mean directed occupancy.
+struct GeometryPixel {
+  int pixel;
+  float w, t, x[3], D[16];
+};
+
 // One step's waiting rays of a tile: interpolated where their neighbours all hit and agree within
-// fastPixelTolerance (alpha, premultiplied colour, albedo, illumination) and fastPixelDepth (depth);
-// the rest go into *march. Returns the pixels interpolated.
-int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& waiting, FrameBuffers& buf, std::vector<RayState>* march) {
+// fastPixelTolerance (alpha, premultiplied colour, albedo, illumination) and fastPixelDepth (depth,
+// proxy, chord); where only the colours disagree and fastPixelShade is on, the pixel takes the
+// neighbours' geometry and goes into *shade (SELF at its own surface point, no PairOF); the rest go
+// into *march. Returns the pixels interpolated.
+int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& waiting, FrameBuffers& buf, std::vector<RayState>* march,
+                        std::vector<GeometryPixel>* shade) {
   const float tol = f.pixelTolerance / float(step), dtol = f.p.fastPixelDepth;
   int64_t n = 0;
   size_t keep = 0;
@@ -829,6 +853,8 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
       bg = bg && std::abs(buf.chord[size_t(r.pixel)] - cMean) <= dtol * f.a.cfg.scale;
     }
+    bool colours = ok;  // the colour tests (ok: the geometric ones)
+    float tShade = 0;   // where the pixel is shaded at its neighbours' geometry: its ray parameter
     if (ok) {
       float lo[9], hi[9];
       for (int j = 0; j < k; ++j) {
@@ -842,8 +868,8 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
           hi[c] = j ? std::max(hi[c], val[c]) : val[c];
         }
       }
-      for (int c = 0; c < 8 && ok; ++c) ok = hi[c] - lo[c] <= tol;
-      ok = ok && hi[8] - lo[8] <= dtol;
+      for (int c = 0; c < 7 && colours; ++c) colours = hi[c] - lo[c] <= tol;
+      ok = hi[7] - lo[7] <= tol;
       // The proxy through this pixel where its neighbours' proxy depths put it (a gap between fingers,
       // a fingertip or a fold narrower than the step shows here, not in the neighbours' colours).
       // Where none of them sees the proxy (the field's fringe around it), this pixel must not either.
@@ -857,18 +883,38 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       float cMean = 0;
       for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
       ok = ok && std::abs(buf.chord[size_t(r.pixel)] - cMean) <= dtol * f.a.cfg.scale;
+      if (ok && colours) {
+        ok = hi[8] - lo[8] <= dtol;  // interpolated: the neighbours' depths agree
+      } else if (ok) {
+        // Shaded at the neighbours' geometry: each neighbour's field depth sits at the same offset from
+        // the proxy it sees (within fastPixelShadeOffset; a slanted surface may differ in depth, not in
+        // offset), and this pixel's point is its own proxy hit at their mean offset. It needs their
+        // directed occupancy (a neighbour whose weight all went below the shading threshold has none).
+        ok = f.shadeGeometry && std::isfinite(tp) && !miss;
+        float oLo = 0, oHi = 0, oMean = 0;
+        for (int j = 0; j < k && ok; ++j) {
+          const size_t q = size_t(nb[j]);
+          const float o = buf.depth[q] * f.a.cfg.scale - buf.proxy[q].t;
+          ok = std::isfinite(o) && !std::isnan(buf.surfD[16 * q]);
+          oLo = j ? std::min(oLo, o) : o;
+          oHi = j ? std::max(oHi, o) : o;
+          oMean += o / float(k);
+        }
+        ok = ok && oHi - oLo <= f.p.fastPixelShadeOffset * f.a.cfg.scale;
+        tShade = tp + oMean;
+      }
     }
     if (!ok && !bg) {
       march->push_back(r);
       continue;
     }
-    ++n;
     const size_t px = size_t(r.pixel);
     const float share = 1.f / float(k);
     float A = 0, wt = 0;
     for (int j = 0; j < k; ++j) {
       const size_t q = size_t(nb[j]);
-      for (int c = 0; c < 7; ++c) buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
+      if (colours || bg)
+        for (int c = 0; c < 7; ++c) buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
       A += share * buf.alpha[q];
       if (buf.alpha[q] > 0) wt += share * buf.alpha[q] * buf.depth[q];
       if (f.p.perBoneOccupancy)
@@ -876,10 +922,56 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
     }
     buf.alpha[px] = A;
     buf.depth[px] = A > 0 ? wt / A : std::numeric_limits<float>::infinity();
-    buf.resolved[px] = buf.interpolated[px] = 1;
+    buf.resolved[px] = 1;
+    // The directed occupancy (NaN when a neighbour has none): the mean of the neighbours'.
+    for (int c = 0; c < 16; ++c) {
+      float d = 0;
+      for (int j = 0; j < k; ++j) d += share * buf.surfD[16 * size_t(nb[j]) + size_t(c)];
+      buf.surfD[16 * px + size_t(c)] = d;
+    }
+    if (colours || bg) {
+      ++n;
+      buf.interpolated[px] = 1;
+      continue;
+    }
+    GeometryPixel g;
+    g.pixel = r.pixel;
+    g.w = A;
+    g.t = tShade;
+    buf.depth[px] = tShade / f.a.cfg.scale;
+    const Vec3f x = r.o + g.t * r.d - f.p.Th;
+    std::copy(x.data(), x.data() + 3, g.x);
+    std::copy(&buf.surfD[16 * px], &buf.surfD[16 * px] + 16, g.D);
+    buf.interpolated[px] = 2;
+    shade->push_back(g);
   }
   waiting.resize(keep);
   return n;
+}
+
+// SELF on the pixels shaded at their neighbours' geometry, one sample each, into the tile's list.
+void shadeGeometryPixels(const FrameSetup& f, ThreadScratch& S, const std::vector<GeometryPixel>& px, std::vector<Shaded>& out) {
+  const int m = int(px.size());
+  if (m == 0) return;
+  const auto t0 = Clock::now();
+  S.shadeX.resize(size_t(3 * m));
+  S.shadeD.resize(size_t(16 * m));
+  for (int i = 0; i < m; ++i) {
+    std::copy(px[size_t(i)].x, px[size_t(i)].x + 3, &S.shadeX[size_t(3 * i)]);
+    std::copy(px[size_t(i)].D, px[size_t(i)].D + 16, &S.shadeD[size_t(16 * i)]);
+  }
+  S.alb.resize(size_t(3 * m));
+  S.ill.resize(size_t(m));
+  double macs = 0;
+  kern::shadeBatch(f.a.self, f.fs.self, f.fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
+  for (int i = 0; i < m; ++i)
+    out.push_back({px[size_t(i)].pixel, px[size_t(i)].w, px[size_t(i)].t, S.ill[size_t(i)],
+                   {S.alb[size_t(3 * i)], S.alb[size_t(3 * i + 1)], S.alb[size_t(3 * i + 2)]}});
+  S.st.shading.ms += msSince(t0);
+  S.st.shading.macs += macs;
+  S.st.shading.samples += m;
+  S.st.shaded += m;
+  S.st.geometryShadedPixels += m;
 }
 
 // The film's last step for interpolated pixels: each is the mean of its neighbours' final values,
@@ -887,7 +979,7 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
 void developInterpolated(const FrameSetup& f, const FrameBuffers& b, NeuralFrame& fr) {
   for (int step = f.pixelTop / 2; step >= 1; step /= 2)
     for (int px = 0; px < f.W * f.H; ++px) {
-      if (!b.interpolated[size_t(px)] || pixelStep(f, px) != step) continue;
+      if (b.interpolated[size_t(px)] != 1 || pixelStep(f, px) != step) continue;
       int nb[4];
       const int k = pixelNeighbours(f, px, step, nb);
       const float share = 1.f / float(k);
@@ -1085,7 +1177,12 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       for (int tile = range.begin(); tile < range.end(); ++tile) {
         if (stop()) return;
         std::vector<RayState> rays;
-        S.st.interpolatedPixels += interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays);
+        std::vector<GeometryPixel> shade;
+        S.st.interpolatedPixels += interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays, &shade);
+        std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
+        const size_t from = out.size();
+        shadeGeometryPixels(f, S, shade, out);
+        sumShaded(out, from, buf);
         march(S, tile, rays, nullptr);
       }
     });
@@ -1105,6 +1202,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
     st.pairEvals += s.st.pairEvals;
     st.shaded += s.st.shaded;
     st.interpolatedPixels += s.st.interpolatedPixels;
+    st.geometryShadedPixels += s.st.geometryShadedPixels;
   }
   if (cancelled || (p.cancelled && p.cancelled())) {
     st.cancelled = true;

@@ -93,6 +93,16 @@ struct NeuralRenderParams {
   // through the shell is theirs (negative: off). The README demo marched 3,000 such rays of 7,900
   // (12 % fewer pair evaluations, the same PSNR against reference).
   float fastPixelBackground = 1e-3f;
+  // ... and a pixel whose neighbours pass the geometric tests (alpha, proxy, chord) but whose colours
+  // differ by more than the tolerance (texture, a shading edge) takes their geometry: their mean alpha
+  // and directed occupancy, and the point on its own ray where its proxy hit plus their mean offset of
+  // the field's depth from their proxy hits puts the surface - when those offsets agree within
+  // fastPixelShadeOffset (metres; 5 mm let a pixel in a fold take its neighbours' alpha, 0.36 off).
+  // SELF shades that one point instead of PairOF marching the ray: 15-18 % fewer samples on 128x128
+  // frames of the default avatar, 1-2 dB rgb against marching those pixels (the albedo of one point
+  // against the ray's few shaded samples; test FastSampling.GeometryShadedPixelsStayNearTheirOwnRays).
+  bool fastPixelShade = true;
+  float fastPixelShadeOffset = 0.002f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
@@ -130,6 +140,7 @@ struct NeuralRenderStats {
   double setupMs = 0, firstPassMs = 0, proxyMs = 0, finerPassesMs = 0, filmMs = 0;
   int64_t validRays = 0, samples = 0, inBox = 0, pairEvals = 0, shaded = 0;
   int64_t interpolatedPixels = 0;  // fast mode's image-space interpolation: valid rays not marched
+  int64_t geometryShadedPixels = 0;  // ... and pixels shaded at their neighbours' geometry (not marched)
   Vec3f albedoMean = Vec3f::Zero();  // foreground alpha-weighted mean albedo before edits
   Vec3f albedoDelta = Vec3f::Zero(); // shift applied
   bool cancelled = false;
@@ -141,7 +152,9 @@ struct NeuralFrame {
   NeuralRenderStats stats;
   std::vector<float> rgb, albedo, alpha, illum;  // plain buffers (H*W*3 / H*W) for tests and metrics
   std::vector<uint8_t> rayMask;
-  std::vector<uint8_t> interpolated;  // 1 where image-space interpolation filled the pixel (empty when off)
+  // 1 where image-space interpolation filled the pixel, 2 where it was shaded at its neighbours'
+  // geometry (fastPixelShade); empty when off.
+  std::vector<uint8_t> interpolated;
 };
 
 NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRenderParams& p);

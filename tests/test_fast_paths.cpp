@@ -336,7 +336,7 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   for (int v = 0; v < H; ++v)
     for (int u = 0; u < W; ++u) {
       const size_t px = size_t(v) * size_t(W) + size_t(u);
-      if (!fr.interpolated[px]) continue;
+      if (fr.interpolated[px] != 1) continue;
       ++n;
       int h = 4;
       while (h > 1 && ((u | v) & (h - 1))) h >>= 1;
@@ -382,6 +382,71 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   NeuralRenderParams q = p;
   q.fastPixelLevels = 0;
   EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip), encodeExr(marched.image, ExrCompression::Zip));
+}
+
+// Shading at the neighbours' geometry (NeuralRenderParams::fastPixelShade), judged on the trained default
+// avatar (the demo pose and four held-out blends of the prior's key poses, at 64x64 and 128x128) against
+// marching those pixels' rays: their alpha stays within 0.05 (the offset test keeps folds out), their
+// colour within 0.2 and 0.02 rms (one SELF point for the ray's few shaded samples: measured 0.011-0.017
+// rms, mostly albedo), the frame within 2.5 dB of interpolation alone and at least 44 dB rgb / 49 dB
+// alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5), with fewer samples.
+TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
+  const Avatar& a = defaultAvatar();
+  const auto keys = priorKeyPoses();
+  int64_t shaded = 0, samples = 0, samplesOff = 0;
+  for (int size : {64, 128})
+    for (int pose = 0; pose < 5; ++pose) {
+      FrameInput in = demoInput();
+      if (pose > 0) {
+        const int k = pose - 1;
+        in.seed = uint64_t(11 + k);
+        const float w = 0.3f + 0.15f * float(k);
+        for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
+        in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
+      }
+      const FrameState fs = buildFrame(a, in);
+      NeuralRenderParams p;
+      p.sampling = Sampling::Fast;
+      autoFrame(fs, size, 5.f, &p.cam, &p.Th);
+      ASSERT_TRUE(p.fastPixelShade) << "on by default";
+      const NeuralFrame fr = renderNeural(a, fs, p);
+      NeuralRenderParams q = p;
+      q.fastPixelShade = false;
+      const NeuralFrame off = renderNeural(a, fs, q);
+      q.fastPixelTolerance = 0;
+      const NeuralFrame marched = renderNeural(a, fs, q);
+      double e2 = 0, emax = 0, eamax = 0;
+      int64_t n = 0;
+      for (size_t px = 0; px < fr.alpha.size(); ++px) {
+        if (fr.interpolated[px] != 2) continue;
+        ++n;
+        for (int c = 0; c < 3; ++c) {
+          const double d = fr.rgb[3 * px + size_t(c)] - marched.rgb[3 * px + size_t(c)];
+          e2 += d * d;
+          emax = std::max(emax, std::abs(d));
+        }
+        eamax = std::max(eamax, double(std::abs(fr.alpha[px] - marched.alpha[px])));
+      }
+      const double rms = std::sqrt(e2 / double(std::max<int64_t>(1, 3 * n)));
+      const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha), prgbOff = psnr(off.rgb, marched.rgb);
+      std::printf("%dx%d pose %d: %lld pixels shaded at their neighbours' geometry, against their own rays rms rgb %.4f (max %.4f), max alpha %.4f; "
+                  "frame against marching every ray: rgb %.2f dB (interpolation alone %.2f), alpha %.2f dB; samples %lld (interpolation alone %lld, marched %lld)\n",
+                  size, size, pose, (long long)n, rms, emax, eamax, prgb, prgbOff, pa, (long long)fr.stats.samples, (long long)off.stats.samples,
+                  (long long)marched.stats.samples);
+      EXPECT_EQ(n, fr.stats.geometryShadedPixels);
+      EXPECT_LT(eamax, 0.05);
+      EXPECT_LT(emax, 0.2);
+      EXPECT_LT(rms, 0.02);
+      EXPECT_GE(prgb, 44.0);
+      EXPECT_GE(prgb, prgbOff - 2.5);
+      EXPECT_GE(pa, 49.0);
+      EXPECT_EQ(off.stats.geometryShadedPixels, 0);
+      shaded += n;
+      samples += fr.stats.samples;
+      samplesOff += off.stats.samples;
+    }
+  EXPECT_GT(shaded, 2000) << "textured interiors are shaded at their neighbours' geometry";
+  EXPECT_LT(samples, samplesOff * 0.92);
 }
 
 // Shade merging moves only colour weight: alpha is the same bits, a pixel's colour moves by at most the
