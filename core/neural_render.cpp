@@ -71,6 +71,7 @@ struct RayState {
   // (stashed, composited after the back-fill) and every sample from there on.
   bool coarse = false;
   int wantedSeen = 0;     // wanted samples passed during the coarse phase
+  int quiet = 0;          // dense samples in a row at or below the trigger (back to coarse at fastRecoarsen)
   int lastCoarse = -1;    // index of the last composited coarse sample
   int backFrom = 0, backTo = 0;  // back-fill range still to take
   bool stash = false, triggered = false;  // triggered: this round's later samples of the ray are discarded
@@ -484,7 +485,8 @@ class TileMarch {
   TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays, std::vector<Shaded>& out, std::vector<SampleRecord>* records)
       : f_(f), p_(f.p), S_(S), rays_(rays), out_(out), records_(records),
         wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)),
-        interp_(f.interpStride) {}
+        interp_(f.interpStride),
+        recoarsen_(f.p.sampling == Sampling::Fast && stride_ > 1 && interp_ <= 1 ? std::max(0, f.p.fastRecoarsen) : 0) {}
 
   void run() {
     for (;;) {
@@ -663,6 +665,7 @@ class TileMarch {
   // field changes too much in. Later samples of this round for the ray are discarded.
   void stashForBackFill(RayState& r, int idx, float alpha, const float* so, const float* xj, float t, int backFrom) {
     r.triggered = r.stash = true;
+    r.quiet = 0;
     r.stashIdx = idx;
     r.stashAlpha = alpha;
     r.stashT = t;
@@ -700,7 +703,19 @@ class TileMarch {
         }
         r.lastCoarse = idx;
       }
+      const bool dense = !r.coarse;
       compose(r, alpha, so, xj, S_.sampleT[size_t(j)], idx);
+      if (dense && recoarsen_ > 0 && !r.done && !r.stash) {
+        // Out of the field again (past a finger, or into the gap before the next part): coarse until
+        // the next trigger, whose back-fill starts after this sample.
+        r.quiet = alpha <= p_.coarseTrigger ? r.quiet + 1 : 0;
+        if (r.quiet >= recoarsen_) {
+          r.coarse = true;
+          r.quiet = 0;
+          r.wantedSeen = 1;  // the next coarse sample is stride - 1 wanted samples on
+          r.lastCoarse = idx;
+        }
+      }
     }
     for (RayState& r : rays_) {
       if (r.stash && !r.triggered) flush(r);  // nothing after the back-fill this round
@@ -749,6 +764,7 @@ class TileMarch {
   std::vector<Shaded>& out_;
   std::vector<SampleRecord>* records_;
   const int wave_, stride_, interp_;
+  const int recoarsen_;  // fast mode: quiet dense samples in a row before a ray is coarse again (0 = never)
 };
 
 // A marched ray's pixel outputs.

@@ -66,6 +66,10 @@ struct NeuralRenderParams {
   // samples.
   int coarseStride = 3;
   float coarseTrigger = 1e-6f;
+  // ... and a ray whose fastRecoarsen dense samples in a row are at or below the trigger again (it has
+  // left the field: past a finger's fringe, or into the gap before the next part) goes back to the
+  // coarse phase (0 = off; off with interpolation stride > 1).
+  int fastRecoarsen = 2;
   // Fast mode, interpolated dense phase: after the trigger, every fastInterpStride-th grid sample is
   // evaluated; the ones between two evaluated samples are interpolated linearly where alpha changes by
   // at most fastInterpAlpha between them, and evaluated otherwise. 0 = the avatar's calibrated stride
