@@ -2,7 +2,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <sstream>
+
+#include "core/error.h"
 
 namespace hvr::api {
 
@@ -74,10 +77,61 @@ RenderEdit toRenderEdit(const pb::Edit& e) {
   return r;
 }
 
+Image pngView(const Image& src, const std::string& layer) {
+  if (layer.empty() || layer == "rgba") return src;
+  const Channel* a = src.find("A");
+  if (!a) fail("PNG ", layer, ": the frame has no A channel");
+  auto need = [&](const char* name) {
+    const Channel* c = src.find(name);
+    if (!c) fail("PNG ", layer, ": the frame has no ", name, " channel");
+    return c;
+  };
+  Image v;
+  v.width = src.width;
+  v.height = src.height;
+  const size_t n = size_t(src.width) * size_t(src.height);
+  auto add = [&](const char* name, std::vector<float> data) {
+    Channel c;
+    c.name = name;
+    c.data = std::move(data);
+    v.channels.push_back(std::move(c));
+  };
+  std::vector<float> r(n), g(n), b(n);
+  if (layer == "albedo" || layer == "normal") {
+    const bool nrm = layer == "normal";
+    const Channel *x = need(nrm ? "N.X" : "albedo.R"), *y = need(nrm ? "N.Y" : "albedo.G"), *z = need(nrm ? "N.Z" : "albedo.B");
+    for (size_t i = 0; i < n; ++i) {
+      r[i] = nrm ? 0.5f * (x->data[i] + 1) : x->data[i];  // normals: (n + 1) / 2, the usual normal-map colours
+      g[i] = nrm ? 0.5f * (y->data[i] + 1) : y->data[i];
+      b[i] = nrm ? 0.5f * (z->data[i] + 1) : z->data[i];
+    }
+  } else if (layer == "illum") {
+    const Channel* y = need("illum.Y");
+    for (size_t i = 0; i < n; ++i) r[i] = g[i] = b[i] = y->data[i];
+  } else if (layer == "depth") {
+    // Near bright, far dark over the foreground's own depth range (1 .. 0.15); background transparent.
+    const Channel* z = need("Z");
+    float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+    for (size_t i = 0; i < n; ++i)
+      if (a->data[i] > 0 && std::isfinite(z->data[i])) lo = std::min(lo, z->data[i]), hi = std::max(hi, z->data[i]);
+    for (size_t i = 0; i < n; ++i) {
+      const float t = hi > lo ? (z->data[i] - lo) / (hi - lo) : 0.f;
+      r[i] = g[i] = b[i] = std::isfinite(z->data[i]) ? 1.f - 0.85f * std::clamp(t, 0.f, 1.f) : 0.f;
+    }
+  } else {
+    fail("PNG: layer ", layer, " has no 8-bit view (rgba, albedo, illum, depth, normal)");
+  }
+  add("R", std::move(r));
+  add("G", std::move(g));
+  add("B", std::move(b));
+  add("A", a->data);
+  return v;
+}
+
 std::vector<uint8_t> encodeOutput(const Image& src, const hvr::v1::Output& out, std::vector<std::string>* channels) {
   if (out.encoding() == hvr::v1::ENCODING_PNG) {
     channels->assign({"R", "G", "B", "A"});
-    return encodePng(src);  // in memory
+    return encodePng(pngView(src, out.layers_size() ? out.layers(0) : std::string()));  // in memory
   }
   Image img;
   img.width = src.width;

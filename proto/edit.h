@@ -24,9 +24,13 @@ bool finiteAll(const google::protobuf::RepeatedField<float>& r);
 std::string validateEdit(const hvr::v1::Edit& e, const std::string& field);
 RenderEdit toRenderEdit(const hvr::v1::Edit& e);
 
-// A rendered frame as a request's Output asks for it: PNG (8-bit RGBA) or EXR with the chosen
+// A rendered frame as a request's Output asks for it: PNG (pngView of its one layer, rgba when none) or EXR with the chosen
 // compression, layers (rgba albedo illum depth normal occupancy; none = all) and half floats (depth
 // stays float). *channels gets the channel names written. Shared by the server and local batch jobs.
+// The 8-bit view of one layer that a PNG shows (R, G, B, A): rgba as it is; albedo; illum as grey; depth
+// as grey, near bright (1) to far dark (0.15) over the foreground's range; normal as (n + 1) / 2; A is
+// the frame's alpha throughout. Throws hvr::Error for another layer.
+Image pngView(const Image& src, const std::string& layer);
 std::vector<uint8_t> encodeOutput(const Image& img, const hvr::v1::Output& out, std::vector<std::string>* channels);
 
 }  // namespace hvr::api

@@ -19,6 +19,7 @@
 #include "core/error.h"
 #include "core/version.h"
 #include "server/http.h"
+#include "server/web.h"
 #include "server/service.h"
 
 namespace {
@@ -177,11 +178,19 @@ int main(int argc, char** argv) {
     healthServer->GetHealthCheckService()->SetServingStatus(true);
     healthPort = hport;
   }
+  std::unique_ptr<hvr::server::WebBridge> web;
   std::unique_ptr<hvr::server::HttpSidePort> http;
   if (!httpListen.empty()) {
     try {
-      http = std::make_unique<hvr::server::HttpSidePort>(
-          httpListen, hvr::server::HttpSidePort::Handlers{[&service] { return service.prometheus(); }, [&service] { return !service.draining(); }});
+      // The viewer's endpoints call this server's own service through an in-process channel.
+      web = std::make_unique<hvr::server::WebBridge>(server->InProcessChannel(grpc::ChannelArguments()), opt.defaultDeadlineS);
+      hvr::server::HttpSidePort::Handlers h;
+      h.metrics = [&service] { return service.prometheus(); };
+      h.ready = [&service] { return !service.draining(); };
+      h.render = [w = web.get()](const std::string& body, const std::string& auth) { return w->render(body, auth); };
+      h.avatars = [w = web.get()](const std::string& auth) { return w->avatars(auth); };
+      h.page = hvr::server::WebBridge::page();
+      http = std::make_unique<hvr::server::HttpSidePort>(httpListen, std::move(h));
     } catch (const std::exception& e) {
       std::fprintf(stderr, "hvr-server: %s\n", e.what());
       return 1;
@@ -192,7 +201,9 @@ int main(int argc, char** argv) {
                tlsCert.empty() ? "" : tlsClientCa.empty() ? ", TLS" : ", mTLS", opt.maxConcurrent, opt.maxQueued, opt.maxStreams, maxThreads,
                reflection ? ", reflection on" : "");
   if (healthServer) std::fprintf(stderr, "hvr-server: health only, plaintext, on %s (health port %d)\n", healthListen.c_str(), healthPort);
-  if (http) std::fprintf(stderr, "hvr-server: HTTP /metrics /healthz /readyz on %s (http port %d)\n", httpListen.c_str(), http->port());
+  if (http)
+    std::fprintf(stderr, "hvr-server: HTTP /metrics /healthz /readyz and the viewer on %s (http port %d): http://%s/\n", httpListen.c_str(), http->port(),
+                 (httpListen.substr(0, httpListen.rfind(':')) + ":" + std::to_string(http->port())).c_str());
   std::fflush(stderr);
   while (true) {
     unsigned char b = 0;
@@ -237,6 +248,7 @@ int main(int argc, char** argv) {
   }
   server->Wait();
   http.reset();
+  web.reset();
   if (healthServer) healthServer->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
   std::fprintf(stderr, "hvr-server: stopped\n");
   return 0;

@@ -74,6 +74,8 @@ add_test(NAME service.reliability_short
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_reliability.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
 set_tests_properties(service.reliability_short PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+add_test(NAME viewer.browser COMMAND bash ${PROJECT_SOURCE_DIR}/tests/viewer/run.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
+set_tests_properties(viewer.browser PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
 add_test(NAME service.python_package
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_package.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)

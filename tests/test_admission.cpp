@@ -3,10 +3,12 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <limits>
 #include <mutex>
 #include <thread>
 #include <vector>
 
+#include "core/error.h"
 #include "proto/edit.h"
 #include "server/admission.h"
 
@@ -97,4 +99,49 @@ TEST(Echo, EscapesControlBytesAndTruncates) {
   const std::string e = hvr::api::echo(big);
   EXPECT_LT(e.size(), 240u);
   EXPECT_NE(e.find("(10485760 bytes)"), std::string::npos) << e;
+}
+
+// The 8-bit view a PNG shows of each layer (api::pngView): analytic values on a 3-pixel frame - a near
+// and a far foreground pixel and background.
+TEST(PngView, EachLayerMapsAsDocumented) {
+  hvr::Image img;
+  img.width = 3;
+  img.height = 1;
+  auto add = [&](const char* name, std::vector<float> v) {
+    hvr::Channel c;
+    c.name = name;
+    c.data = std::move(v);
+    img.channels.push_back(std::move(c));
+  };
+  const float inf = std::numeric_limits<float>::infinity();
+  add("R", {0.1f, 0.2f, 0});
+  add("G", {0.3f, 0.4f, 0});
+  add("B", {0.5f, 0.6f, 0});
+  add("A", {1, 0.5f, 0});
+  add("Z", {0.4f, 0.6f, inf});
+  add("N.X", {-1, 0, 0});
+  add("N.Y", {0, 1, 0});
+  add("N.Z", {-1, -0.5f, 0});
+  add("albedo.R", {0.7f, 0.1f, 0});
+  add("albedo.G", {0.6f, 0.2f, 0});
+  add("albedo.B", {0.5f, 0.3f, 0});
+  add("illum.Y", {0.8f, 1.5f, 0});
+  auto at = [](const hvr::Image& v, const char* ch, int i) { return v.find(ch)->data[size_t(i)]; };
+  const hvr::Image depth = hvr::api::pngView(img, "depth");
+  EXPECT_FLOAT_EQ(at(depth, "R", 0), 1.f);    // nearest foreground: bright
+  EXPECT_FLOAT_EQ(at(depth, "G", 1), 0.15f);  // farthest foreground
+  EXPECT_FLOAT_EQ(at(depth, "B", 2), 0.f);    // background (+inf)
+  EXPECT_FLOAT_EQ(at(depth, "A", 1), 0.5f);   // alpha throughout
+  const hvr::Image n = hvr::api::pngView(img, "normal");
+  EXPECT_FLOAT_EQ(at(n, "R", 0), 0.f);
+  EXPECT_FLOAT_EQ(at(n, "G", 1), 1.f);
+  EXPECT_FLOAT_EQ(at(n, "B", 1), 0.25f);
+  const hvr::Image il = hvr::api::pngView(img, "illum");
+  EXPECT_FLOAT_EQ(at(il, "R", 1), 1.5f);  // (the PNG encoder clamps to 1)
+  EXPECT_FLOAT_EQ(at(il, "B", 0), 0.8f);
+  const hvr::Image al = hvr::api::pngView(img, "albedo");
+  EXPECT_FLOAT_EQ(at(al, "G", 0), 0.6f);
+  EXPECT_FLOAT_EQ(at(al, "B", 1), 0.3f);
+  EXPECT_FLOAT_EQ(at(hvr::api::pngView(img, "rgba"), "G", 1), 0.4f);
+  EXPECT_THROW(hvr::api::pngView(img, "occupancy"), hvr::Error);
 }

@@ -29,6 +29,12 @@ want=("${packages[@]}")
 for p in "${want[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || need+=("$p")
 done
+# The viewer's browser test (tests/viewer): Chromium, and node + npm unless some node is installed.
+if [ "$mode" = test ]; then
+  command -v chromium >/dev/null || need+=(chromium)
+  command -v node >/dev/null || need+=(nodejs)
+  command -v npm >/dev/null || need+=(npm)
+fi
 if [ "${#need[@]}" -gt 0 ]; then
   echo "hvr setup: installing ${need[*]}"
   sudo_cmd=""; [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
@@ -58,6 +64,12 @@ case "$mode" in
       --pose assets/poses/demo.pose.json --out out/demo_mesh.exr --png out/demo_mesh.png
     ;;
   test)
+    # puppeteer-core (drives Chromium in the viewer test) from the npm registry, once per build dir;
+    # without it the test skips and says why.
+    if [ ! -d "$build/viewer-test/node_modules/puppeteer-core" ]; then
+      npm install --prefix "$build/viewer-test" --no-audit --no-fund --silent puppeteer-core@22.15.0 >/dev/null 2>&1 ||
+        echo "hvr setup: npm could not install puppeteer-core; the viewer browser test will skip"
+    fi
     cd "$build" && ctest --output-on-failure -j "$jobs"
     ;;
   *) echo "usage: tools/setup.sh [build|demo|test]" >&2; exit 2 ;;

@@ -1,7 +1,10 @@
 #!/usr/bin/python3
 """The HTTP side port of hvr-server (--http): /healthz, /readyz (503 while draining), and /metrics in
 the Prometheus text format whose counters follow the calls made (one OK render, one NOT_FOUND, the
-samples the render reported, the avatars served).
+samples the render reported, the avatars served); the viewer page at / and its endpoints: POST
+/v1/render gives the bytes gRPC's Render gives for the same request (a PNG of one layer), its errors
+carry the service's code and message with the HTTP status they map to, and its calls are the
+service's (counted in /metrics); GET /v1/avatars.
 
 Usage: test_http.py SRC BIN AVATAR"""
 import os
@@ -11,8 +14,11 @@ import signal
 import sys
 import tempfile
 import time
+import json
 import urllib.error
 import urllib.request
+
+from google.protobuf import json_format
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
@@ -33,6 +39,16 @@ def get(port, path):
             return r.status, r.read().decode()
     except urllib.error.HTTPError as e:
         return e.code, e.read().decode()
+
+
+def post(port, path, body):
+    q = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=body if isinstance(body, bytes) else json.dumps(body).encode(),
+                               method="POST", headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(q, timeout=120) as r:
+            return r.status, dict(r.headers), r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, dict(e.headers), e.read()
 
 
 def metric(text, name):
@@ -77,6 +93,34 @@ try:
     check(metric(text, "hvr_samples_total") == header.samples, f"samples as the header reports them ({header.samples})")
     check(metric(text, "hvr_avatars") == 1 and metric(text, "hvr_ready") == 1 and metric(text, "hvr_frames_in_flight") == 0, "gauges")
     check("# TYPE hvr_render_seconds histogram" in text, "typed for Prometheus")
+    # The viewer and its endpoints.
+    status, text = get(port, "/")
+    check(status == 200 and "<title>hvr viewer</title>" in text and "v1/render" in text, "/ serves the viewer page")
+    status, text = get(port, "/v1/avatars")
+    check(status == 200 and [a["name"] for a in json.loads(text)["avatars"]] == ["synth"], f"/v1/avatars lists the served avatar ({text[:80]})")
+    q.options.output.encoding = hvr_pb2.ENCODING_PNG
+    q.options.output.layers.append("depth")
+    want = b"".join(c.data for c in stub.Render(q, timeout=120))
+    status, headers, body = post(port, "/v1/render", json_format.MessageToDict(q))
+    check(status == 200 and headers.get("Content-Type") == "image/png", f"POST /v1/render answers a PNG ({status} {headers.get('Content-Type')})")
+    check(body == want, f"the same bytes as gRPC Render of the same request ({len(body)} vs {len(want)} bytes)")
+    check(int(headers.get("x-hvr-samples", -1)) == header.samples and float(headers.get("x-hvr-render-ms", 0)) > 0, "render figures in the headers")
+    bad_cases = [
+        ({"avatar": "nope", "frame": {"size": 16}}, 404, "NOT_FOUND", "nope"),
+        ({"avatar": "synth", "sampeling": 1}, 400, "INVALID_ARGUMENT", "sampeling"),
+        (dict(json_format.MessageToDict(q), options={"output": {"encoding": "ENCODING_PNG", "layers": ["occupancy"]}}), 400, "INVALID_ARGUMENT",
+         "occupancy"),
+        (dict(json_format.MessageToDict(q), options={"output": {"encoding": "ENCODING_PNG", "layers": ["rgba", "depth"]}}), 400,
+         "INVALID_ARGUMENT", "one"),
+    ]
+    for req, code, name, word in bad_cases:
+        status, headers, body = post(port, "/v1/render", req)
+        e = json.loads(body) if headers.get("Content-Type") == "application/json" else {}
+        check(status == code and e.get("code") == name and word in e.get("message", ""), f"{word}: {status} {e}")
+    status, _, _ = post(port, "/v1/render", b"{" + b" " * (70 << 10) + b"}")
+    check(status == 413, f"a body over 64 KiB is refused ({status})")
+    text = get(port, "/metrics")[1]
+    check(metric(text, 'hvr_calls_total{rpc="Render",code="OK"}') == 3, "the viewer's render is a Render call of the service (counted)")
     p.send_signal(signal.SIGTERM)
     time.sleep(0.5)
     check(get(port, "/readyz")[0] == 503, "/readyz answers 503 while draining")
