@@ -9,6 +9,7 @@
 #include <filesystem>
 #include <random>
 #include <thread>
+#include <type_traits>
 
 #include <nlohmann/json.hpp>
 
@@ -487,17 +488,19 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   return Status::OK;
 }
 
-template <typename W>
-bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk) {
+namespace {
+
+// Streams bytes as Chunk messages of at most `chunk` bytes (0 = 1 MiB; at least one chunk, also for no
+// bytes): the header on the first, offsets, `last` on the last; a frame's chunks carry its index.
+template <typename Chunk, typename W, typename Header, typename Bytes>
+bool writeChunks(W* w, const Header& h, const Bytes& bytes, uint32_t chunk) {
   if (chunk == 0) chunk = 1u << 20;
   size_t off = 0;
-  bool first = true;
   do {
-    pb::FrameChunk c;
-    if (first) *c.mutable_header() = h;
-    first = false;
+    Chunk c;
+    if (off == 0) *c.mutable_header() = h;
+    if constexpr (std::is_same_v<Chunk, pb::FrameChunk>) c.set_index(h.index());
     const size_t n = std::min<size_t>(chunk, bytes.size() - off);
-    c.set_index(h.index());
     c.set_offset(off);
     c.set_data(bytes.data() + off, n);
     off += n;
@@ -505,6 +508,13 @@ bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vect
     if (!w->Write(c)) return false;
   } while (off < bytes.size());
   return true;
+}
+
+}  // namespace
+
+template <typename W>
+bool HandRendererService::stream(W* w, const pb::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk) {
+  return writeChunks<pb::FrameChunk>(w, h, bytes, chunk);
 }
 
 Status HandRendererService::ListAvatars(grpc::ServerContext* ctx, const pb::ListAvatarsRequest*, pb::ListAvatarsResponse* r) {
@@ -951,18 +961,7 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     h.set_mesh_ms(meshMs);
     h.set_closed(isClosedManifold(m));
     call.fields.push_back({"triangles", std::to_string(m.F.rows())});
-    const size_t chunk = q->chunk_bytes() ? q->chunk_bytes() : (1u << 20);
-    size_t off = 0;
-    do {
-      pb::MeshChunk c;
-      if (off == 0) *c.mutable_header() = h;
-      const size_t n = std::min(chunk, bytes.size() - off);
-      c.set_offset(off);
-      c.set_data(bytes.data() + off, n);
-      off += n;
-      c.set_last(off == bytes.size());
-      if (!w->Write(c)) return Status(StatusCode::CANCELLED, "client went away");
-    } while (off < bytes.size());
+    if (!writeChunks<pb::MeshChunk>(w, h, bytes, q->chunk_bytes())) return Status(StatusCode::CANCELLED, "client went away");
     return Status::OK;
   });
   log(call, s);
