@@ -107,6 +107,25 @@ HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64
   }
 }
 
+// The full 6 x 64 tiles' epilogue on one row's 4 vectors, in place, its choices fixed at compile time
+// (Flags: bit 0 bias, 1 addend, 2 accumulate, 4-5 activation; bit 3, bf16 output, is the caller's
+// store). Shared by tileFull and tileFullF32, which store the row right after (the accumulators stay in
+// registers).
+template <int Flags, bool Bf16Kernel>
+HVR_AVX512F inline void finishFullRow(__m512 (&y)[4], int64_t i, int64_t n0, const float* Y, int64_t ldy, const GemmEpilogue& e) {
+  constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4;
+  constexpr int kAct = (Flags >> 4) & 3;  // 0 none, 1 relu, 2 softplus
+  const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+  for (int v = 0; v < 4; ++v) {
+    __m512 x = _mm512_add_ps(y[v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
+    if constexpr (kAdd) x = _mm512_add_ps(x, _mm512_loadu_ps(add + 16 * v));
+    if constexpr (kAcc) x = _mm512_add_ps(x, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
+    if constexpr (kAct == 1) x = _mm512_max_ps(x, _mm512_setzero_ps());
+    else if constexpr (kAct == 2) x = Bf16Kernel ? simd::softplus100x16Deg2Sparse(x) : simd::softplus100x16Sparse(x);
+    y[v] = x;
+  }
+}
+
 // One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
 template <int MR, int NV>
 HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, int64_t N,
@@ -139,8 +158,7 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
 template <int Flags>
 HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, float* Y,
                              int64_t ldy, const GemmEpilogue& e) {
-  constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4, kBf16 = Flags & 8;
-  constexpr int kAct = (Flags >> 4) & 3;  // 0 none, 1 relu, 2 softplus
+  constexpr bool kBf16 = Flags & 8;
   __m512 acc[kMR][4];
   for (int r = 0; r < kMR; ++r)
     for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -154,16 +172,10 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
   }
   for (int r = 0; r < kMR; ++r) {
     const int64_t i = m0 + r;
-    const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
-    for (int v = 0; v < 4; ++v) {
-      __m512 y = _mm512_add_ps(acc[r][v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
-      if constexpr (kAdd) y = _mm512_add_ps(y, _mm512_loadu_ps(add + 16 * v));
-      if constexpr (kAcc) y = _mm512_add_ps(y, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
-      if constexpr (kAct == 1) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if constexpr (kAct == 2) y = simd::softplus100x16Deg2Sparse(y);
-      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(y));
-      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, y);
-    }
+    finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
+    for (int v = 0; v < 4; ++v)
+      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
   }
 }
 
@@ -217,12 +229,10 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
     for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
 }
 
-// The f32 twin of tileFull (f32 output only, as tileF32).
+// The f32 twin of tileFull (f32 output only, as tileF32; the same epilogue).
 template <int Flags>
 HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K, int64_t m0, int64_t n0, float* Y,
                              int64_t ldy, const GemmEpilogue& e) {
-  constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4;
-  constexpr int kAct = (Flags >> 4) & 3;
   __m512 acc[kMR][4];
   for (int r = 0; r < kMR; ++r)
     for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -236,15 +246,8 @@ HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_
   }
   for (int r = 0; r < kMR; ++r) {
     const int64_t i = m0 + r;
-    const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
-    for (int v = 0; v < 4; ++v) {
-      __m512 y = _mm512_add_ps(acc[r][v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
-      if constexpr (kAdd) y = _mm512_add_ps(y, _mm512_loadu_ps(add + 16 * v));
-      if constexpr (kAcc) y = _mm512_add_ps(y, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
-      if constexpr (kAct == 1) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if constexpr (kAct == 2) y = simd::softplus100x16Sparse(y);
-      _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, y);
-    }
+    finishFullRow<Flags, false>(acc[r], i, n0, Y, ldy, e);
+    for (int v = 0; v < 4; ++v) _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
   }
 }
 
