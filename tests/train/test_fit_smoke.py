@@ -136,7 +136,7 @@ info = sh(hvr, "info", final)
 check("hvr.avatar/1" in info, "hvr info reads the exported avatar")
 exr = os.path.join(tmp, "render.exr")
 r = subprocess.run([hvr, "render", "--avatar", final, "--size", "32", "--sampling", "fast", "--out", exr], capture_output=True, text=True)
-shaded = re.search(r"(\d+) shaded", r.stdout + r.stderr)
+shaded = re.search(r"(\d+) shaded$", r.stdout + r.stderr, re.M)  # the stats line ends with the shaded samples
 stats = sh("iinfo", "-v", "--stats", exr)
 names = [c.split(" (")[0] for c in re.search(r"channel list: (.*)", stats).group(1).split(", ")]
 nans = next(ln.split(":")[1].split() for ln in stats.splitlines() if "NanCount" in ln)
