@@ -44,6 +44,18 @@ FrameInput demoInput() {
   return in;
 }
 
+// Held-out pose k (0..3) of the default avatar: a blend of the prior's key poses k and 7 - k that is
+// not a calibration pose itself, with its own root and part-sample seed.
+FrameInput heldOutInput(int k) {
+  const auto keys = priorKeyPoses();
+  FrameInput in;
+  in.seed = uint64_t(11 + k);
+  const float w = 0.3f + 0.15f * float(k);
+  for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
+  in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
+  return in;
+}
+
 double psnr(const std::vector<float>& a, const std::vector<float>& b) {
   double se = 0;
   for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
@@ -277,16 +289,10 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   const Avatar& a = defaultAvatar();
   ASSERT_TRUE(a.cfg.shell.valid) << "the committed default avatar carries hvr calibrate's margins";
   // Held-out poses: blends of the prior's key poses that are not the calibration poses themselves.
-  const auto keys = priorKeyPoses();
   double worstRgb = 1e9, worstAlpha = 1e9;
   int64_t fastSamples = 0, refSamples = 0;
   for (int k = 0; k < 4; ++k) {
-    FrameInput in;
-    in.seed = uint64_t(11 + k);
-    const float w = 0.3f + 0.15f * float(k);
-    for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
-    in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
-    const FrameState fs = buildFrame(a, in);
+    const FrameState fs = buildFrame(a, heldOutInput(k));
     NeuralRenderParams p;
     autoFrame(fs, 64, 5.f, &p.cam, &p.Th);
     const NeuralFrame ref = renderNeural(a, fs, p);
@@ -392,19 +398,10 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
 // alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5), with fewer samples.
 TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
   const Avatar& a = defaultAvatar();
-  const auto keys = priorKeyPoses();
   int64_t shaded = 0, samples = 0, samplesOff = 0;
   for (int size : {64, 128})
     for (int pose = 0; pose < 5; ++pose) {
-      FrameInput in = demoInput();
-      if (pose > 0) {
-        const int k = pose - 1;
-        in.seed = uint64_t(11 + k);
-        const float w = 0.3f + 0.15f * float(k);
-        for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
-        in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
-      }
-      const FrameState fs = buildFrame(a, in);
+      const FrameState fs = buildFrame(a, pose == 0 ? demoInput() : heldOutInput(pose - 1));
       NeuralRenderParams p;
       p.sampling = Sampling::Fast;
       autoFrame(fs, size, 5.f, &p.cam, &p.Th);
