@@ -829,8 +829,9 @@ int pixelNeighbours(const FrameSetup& f, int pixel, int step, int nb[4]) {
   return ok ? k : 0;
 }
 
-// A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray at their mean
-// depth, their mean alpha as the sample's weight and their mean directed occupancy.
+// A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray (its proxy hit
+// moved by their mean field-to-proxy offset), their mean alpha as the sample's weight and their mean
+// directed occupancy.
 struct GeometryPixel {
   int pixel;
   float w, t, x[3], D[16];
