@@ -214,8 +214,8 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
   b.pngPreview = boolean(job, "png_preview", where, false);
   if (b.encoding == "png" && (b.half || b.pngPreview))
     fail(where, ": \"encoding\": \"png\" writes 8-bit RGBA; \"half\" and \"png_preview\" apply to EXR output");
-  if (b.encoding == "png" && (b.layers.size() > 1 || (b.layers.size() == 1 && b.layers[0] == "occupancy")))
-    fail(where, ": \"encoding\": \"png\" shows one layer (rgba, albedo, illum, depth or normal); \"layers\" has ", shown(job["layers"]));
+  if (b.encoding == "png")
+    if (const std::string e = api::pngLayersError(b.layers); !e.empty()) fail(where, ": \"encoding\": \"png\" shows one layer: \"layers\" ", e);
 
   // Items: poses x cameras, or the frames of an InterHand2.6M capture.
   const float scale = 10.f;  // metres -> the network's decimetres (every avatar's cfg.scale)

@@ -77,6 +77,12 @@ RenderEdit toRenderEdit(const pb::Edit& e) {
   return r;
 }
 
+std::string pngLayersError(const std::vector<std::string>& layers) {
+  if (layers.size() > 1) return "has " + std::to_string(layers.size()) + " layers; a PNG shows one (rgba, albedo, illum, depth or normal)";
+  if (layers.size() == 1 && layers[0] == "occupancy") return "is occupancy, which has 16 channels; a PNG shows rgba, albedo, illum, depth or normal";
+  return "";
+}
+
 Image pngView(const Image& src, const std::string& layer) {
   if (layer.empty() || layer == "rgba") return src;
   const Channel* a = src.find("A");

@@ -27,6 +27,11 @@ RenderEdit toRenderEdit(const hvr::v1::Edit& e);
 // A rendered frame as a request's Output asks for it: PNG (pngView of its one layer, rgba when none) or EXR with the chosen
 // compression, layers (rgba albedo illum depth normal occupancy; none = all) and half floats (depth
 // stays float). *channels gets the channel names written. Shared by the server and local batch jobs.
+// Empty when `layers` suit a PNG (at most one, and not occupancy), else what is wrong with them, e.g.
+// "has 2 layers; a PNG shows one (rgba, albedo, illum, depth or normal)". The server and batch jobs check
+// requests with it before rendering.
+std::string pngLayersError(const std::vector<std::string>& layers);
+
 // The 8-bit view of one layer that a PNG shows (R, G, B, A): rgba as it is; albedo; illum as grey; depth
 // as grey, near bright (1) to far dark (0.15) over the foreground's range; normal as (n + 1) / 2; A is
 // the frame's alpha throughout. Throws hvr::Error for another layer.

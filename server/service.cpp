@@ -301,13 +301,9 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   for (const std::string& l : o.output().layers())
     if (l != "rgba" && l != "albedo" && l != "illum" && l != "depth" && l != "normal" && l != "occupancy")
       return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers has " + api::echo(l, 40) + ", allowed rgba, albedo, illum, depth, normal, occupancy");
-  if (o.output().encoding() == pb::ENCODING_PNG) {
-    if (o.output().layers_size() > 1)
-      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers has " + std::to_string(o.output().layers_size()) +
-                                                      " layers; a PNG shows one (rgba, albedo, illum, depth or normal)");
-    if (o.output().layers_size() == 1 && o.output().layers(0) == "occupancy")
-      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers is occupancy, which has 16 channels; a PNG shows rgba, albedo, illum, depth or normal");
-  }
+  if (o.output().encoding() == pb::ENCODING_PNG)
+    if (std::string e = api::pngLayersError({o.output().layers().begin(), o.output().layers().end()}); !e.empty())
+      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers " + e);
   if (f.has_camera()) {
     const pb::Camera& c = f.camera();
     if (c.width() == 0 || c.height() == 0)
