@@ -5,6 +5,8 @@
 
 #include <chrono>
 
+#include <nlohmann/json.hpp>
+
 #include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/edit.h"
 
@@ -38,19 +40,6 @@ int httpStatus(grpc::StatusCode c) {
   }
 }
 
-std::string jsonString(const std::string& s) {
-  std::string o = "\"";
-  for (unsigned char c : s) {
-    if (c == '"' || c == '\\') o += '\\', o += char(c);
-    else if (c < 0x20) {
-      char buf[8];
-      std::snprintf(buf, sizeof buf, "\\u%04x", c);
-      o += buf;
-    } else o += char(c);
-  }
-  return o + "\"";
-}
-
 HttpReply error(grpc::StatusCode code, const std::string& message) {
   static const char* names[] = {"OK", "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND", "ALREADY_EXISTS",
                                 "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED", "OUT_OF_RANGE",
@@ -59,7 +48,8 @@ HttpReply error(grpc::StatusCode code, const std::string& message) {
   HttpReply r;
   r.status = httpStatus(code);
   r.contentType = "application/json";
-  r.body = "{\"code\":" + jsonString(c >= 0 && c <= 16 ? names[c] : "UNKNOWN") + ",\"message\":" + jsonString(message) + "}";
+  // (invalid UTF-8 in a message is replaced, not thrown on)
+  r.body = nlohmann::json{{"code", c >= 0 && c <= 16 ? names[c] : "UNKNOWN"}, {"message", message}}.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
   return r;
 }
 
