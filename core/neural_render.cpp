@@ -99,6 +99,22 @@ struct ThreadScratch {
   NeuralRenderStats st;
 };
 
+// SELF on the m samples in S.shadeX / S.shadeD: each one's illumination and albedo into dst[0..m) and
+// the work into the thread's shading stats (its time is the caller's to count).
+void shadeScratch(const Avatar& a, const FrameState& fs, ThreadScratch& S, int m, Shaded* dst) {
+  S.alb.resize(size_t(3 * m));
+  S.ill.resize(size_t(m));
+  double macs = 0;
+  kern::shadeBatch(a.self, fs.self, fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
+  for (int i = 0; i < m; ++i) {
+    dst[i].s = S.ill[size_t(i)];
+    for (int c = 0; c < 3; ++c) dst[i].a[c] = S.alb[size_t(3 * i + c)];
+  }
+  S.st.shading.macs += macs;
+  S.st.shading.samples += m;
+  S.st.shaded += m;
+}
+
 inline float linspace01(int i, int n) {
   // torch.linspace(0, 1, n) in float32: the first half from the start, the second from the end.
   const float step = 1.f / float(n - 1);
@@ -408,7 +424,7 @@ struct FrameBuffers {
   std::vector<uint8_t> resolved, interpolated, hasRay;
   std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (hasRay; after the first pass)
   std::vector<float> chord;         // each ray's length inside the shell (its sample intervals)
-  std::vector<float> surfD;         // each resolved pixel's weighted directed occupancy (16; NaN: none)
+  std::vector<float> surfD;         // shadeGeometry: each resolved pixel's weighted directed occupancy (16; NaN: none)
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -427,7 +443,7 @@ struct FrameBuffers {
       interpolated.assign(np, 0);
       hasRay.assign(np, 0);
       chord.assign(np, 0.f);
-      surfD.assign(16 * np, std::numeric_limits<float>::quiet_NaN());
+      if (f.shadeGeometry) surfD.assign(16 * np, std::numeric_limits<float>::quiet_NaN());
       proxy.resize(np);
     }
   }
@@ -728,15 +744,8 @@ class TileMarch {
   void shade() {
     const int m = int(S_.shadeX.size() / 3);
     if (m == 0) return;
-    S_.alb.resize(size_t(3 * m));
-    S_.ill.resize(size_t(m));
-    double macs = 0;
-    kern::shadeBatch(f_.a.self, f_.fs.self, f_.fs.grid, S_.shadeX.data(), S_.shadeD.data(), m, S_.alb.data(), S_.ill.data(), S_.self, &macs);
     Shaded* dst = out_.data() + (out_.size() - size_t(m));
-    for (int i = 0; i < m; ++i) {
-      dst[i].s = S_.ill[size_t(i)];
-      for (int c = 0; c < 3; ++c) dst[i].a[c] = S_.alb[size_t(3 * i + c)];
-    }
+    shadeScratch(f_.a, f_.fs, S_, m, dst);
     if (records_)
       for (int i = 0; i < m; ++i) {
         SampleRecord r{};
@@ -752,9 +761,6 @@ class TileMarch {
         for (float& v : r.idw) v /= sum;
         records_->push_back(r);
       }
-    S_.st.shading.macs += macs;
-    S_.st.shading.samples += m;
-    S_.st.shaded += m;
   }
 
   const FrameSetup& f_;
@@ -774,7 +780,7 @@ void writeRays(const FrameSetup& f, const std::vector<RayState>& rays, FrameBuff
     buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / f.a.cfg.scale : std::numeric_limits<float>::infinity();
     if (f.p.perBoneOccupancy)
       for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
-    if (f.pixelInterp && r.dW > 0)
+    if (f.shadeGeometry && r.dW > 0)
       for (int k = 0; k < 16; ++k) buf.surfD[16 * size_t(r.pixel) + size_t(k)] = r.dSum[k] / r.dW;
   }
 }
@@ -941,7 +947,7 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
     buf.depth[px] = A > 0 ? wt / A : std::numeric_limits<float>::infinity();
     buf.resolved[px] = 1;
     // The directed occupancy (NaN when a neighbour has none): the mean of the neighbours'.
-    for (int c = 0; c < 16; ++c) {
+    for (int c = 0; c < 16 && f.shadeGeometry; ++c) {
       float d = 0;
       for (int j = 0; j < k; ++j) d += share * buf.surfD[16 * size_t(nb[j]) + size_t(c)];
       buf.surfD[16 * px + size_t(c)] = d;
@@ -977,17 +983,10 @@ void shadeGeometryPixels(const FrameSetup& f, ThreadScratch& S, const std::vecto
     std::copy(px[size_t(i)].x, px[size_t(i)].x + 3, &S.shadeX[size_t(3 * i)]);
     std::copy(px[size_t(i)].D, px[size_t(i)].D + 16, &S.shadeD[size_t(16 * i)]);
   }
-  S.alb.resize(size_t(3 * m));
-  S.ill.resize(size_t(m));
-  double macs = 0;
-  kern::shadeBatch(f.a.self, f.fs.self, f.fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
-  for (int i = 0; i < m; ++i)
-    out.push_back({px[size_t(i)].pixel, px[size_t(i)].w, px[size_t(i)].t, S.ill[size_t(i)],
-                   {S.alb[size_t(3 * i)], S.alb[size_t(3 * i + 1)], S.alb[size_t(3 * i + 2)]}});
+  const size_t from = out.size();
+  for (const GeometryPixel& g : px) out.push_back({g.pixel, g.w, g.t, 0.f, {0, 0, 0}});
+  shadeScratch(f.a, f.fs, S, m, out.data() + from);
   S.st.shading.ms += msSince(t0);
-  S.st.shading.macs += macs;
-  S.st.shading.samples += m;
-  S.st.shaded += m;
   S.st.geometryShadedPixels += m;
 }
 
