@@ -47,9 +47,12 @@ target_link_libraries(hvr_tests_import PRIVATE hvr_core GTest::gtest_main TBB::t
 target_compile_definitions(hvr_tests_import PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 add_test(NAME fixture.import
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/fixtures/make_import_fixtures.py ${HVR_FIXTURES}/import 18514)
-set_tests_properties(fixture.import PROPERTIES FIXTURES_SETUP import TIMEOUT 300)
+# OfficialImport reads the avatar fixture's latest.tar too. gtest_discover_tests cannot pass a list
+# ("import;avatar" became FIXTURES_REQUIRED import plus a stray property), so the import fixture
+# requires the avatar fixture and every test needing import gets both, in order.
+set_tests_properties(fixture.import PROPERTIES FIXTURES_SETUP import FIXTURES_REQUIRED avatar TIMEOUT 300)
 gtest_discover_tests(hvr_tests_import WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
-  PROPERTIES FIXTURES_REQUIRED "import;avatar")
+  PROPERTIES FIXTURES_REQUIRED import)
 
 # Fuzz smoke test (when clang is present): builds the libFuzzer targets and fuzzes each for a short time.
 find_program(HVR_CLANGXX clang++)
