@@ -36,17 +36,15 @@ find_package(TBB CONFIG REQUIRED)
 find_package(embree 3 CONFIG REQUIRED)
 find_package(OpenEXR CONFIG REQUIRED)
 find_package(Imath CONFIG REQUIRED)
-find_package(OpenImageIO CONFIG REQUIRED)
+# 8-bit images (PNG previews, training images): libpng and TurboJPEG, not OpenImageIO, whose runtime
+# (LLVM, GDAL, OpenVDB, Mesa...) would make the container image five times larger (docs/deploy.md).
+find_package(PNG REQUIRED)
+find_library(TURBOJPEG_LIBRARY turbojpeg REQUIRED)
+find_path(TURBOJPEG_INCLUDE_DIR turbojpeg.h REQUIRED)
 find_package(nlohmann_json CONFIG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 find_package(ZLIB REQUIRED)
 find_package(OpenSSL REQUIRED)  # SHA-256 digests of the safetensors files hvr writes (core/safetensors.cpp)
-# Debian's OpenImageIO config lists /usr/include/opencv4 even when OpenCV headers are absent.
-get_target_property(_oiio_inc OpenImageIO::OpenImageIO INTERFACE_INCLUDE_DIRECTORIES)
-if(_oiio_inc)
-  list(FILTER _oiio_inc EXCLUDE REGEX "opencv4")
-  set_target_properties(OpenImageIO::OpenImageIO PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_oiio_inc}")
-endif()
 
 add_subdirectory(kernels)
 add_subdirectory(core)

@@ -44,6 +44,7 @@ target_include_directories(hvr_core PRIVATE ${OPENVDB_INCLUDE_DIR})
 target_link_libraries(hvr_core PRIVATE ${OPENVDB_LIBRARY})
 target_link_libraries(hvr_core
   PUBLIC hvr_kernels Eigen3::Eigen TBB::tbb nlohmann_json::nlohmann_json
-  PRIVATE embree OpenEXR::OpenEXR Imath::Imath OpenImageIO::OpenImageIO ZLIB::ZLIB OpenSSL::Crypto)
+  PRIVATE embree OpenEXR::OpenEXR Imath::Imath PNG::PNG ${TURBOJPEG_LIBRARY} ZLIB::ZLIB OpenSSL::Crypto)
+target_include_directories(hvr_core PRIVATE ${TURBOJPEG_INCLUDE_DIR})
 # The shipped assets of this source tree (core/default_assets: the default avatar, hands and poses).
 set_source_files_properties(default_assets.cpp PROPERTIES COMPILE_DEFINITIONS HVR_SOURCE_ASSETS_DIR="${PROJECT_SOURCE_DIR}/assets")

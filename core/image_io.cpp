@@ -12,8 +12,9 @@
 #include <ImfStringAttribute.h>
 #include <half.h>
 
-#include <OpenImageIO/filesystem.h>
-#include <OpenImageIO/imageio.h>
+#include <png.h>
+#include <turbojpeg.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstring>
@@ -139,15 +140,7 @@ std::vector<uint8_t> encodePng(const Image& img) {
     px[4 * i + 2] = q(b->data[i]);
     px[4 * i + 3] = q(a->data[i]);
   }
-  // In memory through an I/O proxy: no temporary file, so an unwritable TMPDIR cannot fail a render.
-  std::vector<unsigned char> buf;
-  OIIO::Filesystem::IOVecOutput proxy(buf);
-  auto out = OIIO::ImageOutput::create("png", &proxy);
-  if (!out) fail("PNG: no encoder: ", OIIO::geterror());
-  OIIO::ImageSpec spec(img.width, img.height, 4, OIIO::TypeDesc::UINT8);
-  if (!out->open("preview.png", spec) || !out->write_image(OIIO::TypeDesc::UINT8, px.data()) || !out->close())
-    fail("PNG: cannot encode: ", out->geterror());
-  return std::vector<uint8_t>(buf.begin(), buf.end());
+  return encodePng8(img.width, img.height, 4, px.data());
 }
 
 void writePng(const std::string& path, const Image& img) {
@@ -155,31 +148,135 @@ void writePng(const std::string& path, const Image& img) {
   writeFileAtomic(path, bytes.data(), bytes.size());
 }
 
+// 8-bit images go through libpng's simplified API and TurboJPEG: both report errors as return codes
+// (no setjmp), both read from and write to memory, and neither drags in the codecs, LLVM and GDAL
+// that OpenImageIO's runtime brings (the container image, docs/deploy.md).
+std::vector<uint8_t> encodePng8(int width, int height, int channels, const uint8_t* px) {
+  if (width < 1 || height < 1 || channels < 1 || channels > 4) fail("PNG: cannot encode ", width, "x", height, "x", channels);
+  png_image im;
+  std::memset(&im, 0, sizeof im);
+  im.version = PNG_IMAGE_VERSION;
+  im.width = png_uint_32(width);
+  im.height = png_uint_32(height);
+  im.format = channels == 1 ? PNG_FORMAT_GRAY : channels == 2 ? PNG_FORMAT_GA : channels == 3 ? PNG_FORMAT_RGB : PNG_FORMAT_RGBA;
+  png_alloc_size_t size = 0;
+  if (!png_image_write_to_memory(&im, nullptr, &size, 0, px, 0, nullptr))
+    fail("PNG: cannot encode: ", im.message);
+  std::vector<uint8_t> buf(size);
+  if (!png_image_write_to_memory(&im, buf.data(), &size, 0, px, 0, nullptr)) fail("PNG: cannot encode: ", im.message);
+  buf.resize(size);
+  return buf;
+}
+
+static std::vector<uint8_t> encodeJpeg8(int width, int height, int channels, const uint8_t* px) {
+  if (channels != 1 && channels != 3) fail("JPEG: ", channels, " channels; JPEG holds 1 or 3");
+  tjhandle tj = tjInitCompress();
+  if (!tj) fail("JPEG: no encoder: ", tjGetErrorStr2(nullptr));
+  unsigned char* out = nullptr;
+  unsigned long size = 0;
+  const int rc = tjCompress2(tj, px, width, 0, height, channels == 1 ? TJPF_GRAY : TJPF_RGB, &out, &size,
+                             channels == 1 ? TJSAMP_GRAY : TJSAMP_444, 95, TJFLAG_ACCURATEDCT);
+  std::string err = rc != 0 ? tjGetErrorStr2(tj) : "";
+  std::vector<uint8_t> buf;
+  if (rc == 0) buf.assign(out, out + size);
+  tjFree(out);
+  tjDestroy(tj);
+  if (rc != 0) fail("JPEG: cannot encode: ", err);
+  return buf;
+}
+
 void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px) {
   const size_t dot = path.rfind('.');
-  std::string tmp = path + ".tmp" + (dot == std::string::npos ? std::string(".png") : path.substr(dot));
-  auto out = OIIO::ImageOutput::create(tmp);
-  if (!out) fail("image: cannot create '", tmp, "': ", OIIO::geterror());
-  OIIO::ImageSpec spec(width, height, channels, OIIO::TypeDesc::UINT8);
-  if (!out->open(tmp, spec) || !out->write_image(OIIO::TypeDesc::UINT8, px) || !out->close())
-    fail("image: cannot write '", tmp, "': ", out->geterror());
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) fail("image: cannot rename '", tmp, "' to '", path, "'");
+  std::string ext = dot == std::string::npos ? "" : path.substr(dot + 1);
+  for (char& c : ext) c = char(std::tolower(static_cast<unsigned char>(c)));
+  std::vector<uint8_t> bytes;
+  if (ext == "png") bytes = encodePng8(width, height, channels, px);
+  else if (ext == "jpg" || ext == "jpeg") bytes = encodeJpeg8(width, height, channels, px);
+  else fail("image '", path, "': hvr writes .png and .jpg images, not '.", ext, "'");
+  writeFileAtomic(path, bytes.data(), bytes.size());
+}
+
+static void checkImageSize(const std::string& path, long w, long h, int channels, int maxSide) {
+  if (w < 1 || h < 1 || w > maxSide || h > maxSide || channels < 1 || channels > 4)
+    fail("image '", path, "': ", w, "x", h, "x", channels, " outside 1..", maxSide, " pixels per side and 1..4 channels");
+}
+
+static Image8 decodePng(const std::string& path, const std::vector<uint8_t>& b, int maxSide) {
+  png_image im;
+  std::memset(&im, 0, sizeof im);
+  im.version = PNG_IMAGE_VERSION;
+  if (!png_image_begin_read_from_memory(&im, b.data(), b.size())) fail("image '", path, "': PNG: ", im.message);
+  const bool color = im.format & PNG_FORMAT_FLAG_COLOR, alpha = im.format & PNG_FORMAT_FLAG_ALPHA;
+  const bool wide = im.format & PNG_FORMAT_FLAG_LINEAR;  // a 16-bit file: read 16 bits, keep the top 8 (no gamma)
+  Image8 out;
+  out.channels = (color ? 3 : 1) + (alpha ? 1 : 0);
+  if (long(im.width) > maxSide || long(im.height) > maxSide) {
+    const long w = long(im.width), h = long(im.height);
+    png_image_free(&im);
+    checkImageSize(path, w, h, out.channels, maxSide);
+  }
+  out.width = int(im.width);
+  out.height = int(im.height);
+  const size_t n = size_t(out.width) * size_t(out.height) * size_t(out.channels);
+  im.format = (color ? PNG_FORMAT_FLAG_COLOR : 0) | (alpha ? PNG_FORMAT_FLAG_ALPHA : 0) | (wide ? PNG_FORMAT_FLAG_LINEAR : 0);
+  if (wide) {
+    // The simplified API treats 16-bit data as linear and would sRGB-encode it into 8 bits; hvr keeps
+    // code values (as OpenImageIO did): the 16-bit value scaled to 8 bits.
+    std::vector<uint16_t> w16(n);
+    if (!png_image_finish_read(&im, nullptr, w16.data(), 0, nullptr)) fail("image '", path, "': PNG: ", im.message);
+    out.px.resize(n);
+    const size_t ch = size_t(out.channels);
+    for (size_t i = 0; i < n; i += ch) {
+      // Linear formats come with associated alpha: undo it, so colour is the file's colour.
+      const uint32_t a = alpha ? w16[i + ch - 1] : 65535u;
+      for (size_t c = 0; c < ch; ++c) {
+        uint32_t v = w16[i + c];
+        if (alpha && c + 1 < ch) v = a == 0 ? 0 : std::min<uint32_t>(65535u, (v * 65535u + a / 2) / a);
+        out.px[i + c] = uint8_t((v * 255u + 32767u) / 65535u);
+      }
+    }
+  } else {
+    out.px.resize(n);
+    if (!png_image_finish_read(&im, nullptr, out.px.data(), 0, nullptr)) fail("image '", path, "': PNG: ", im.message);
+  }
+  return out;
+}
+
+static Image8 decodeJpeg(const std::string& path, const std::vector<uint8_t>& b, int maxSide) {
+  tjhandle tj = tjInitDecompress();
+  if (!tj) fail("JPEG: no decoder: ", tjGetErrorStr2(nullptr));
+  int w = 0, h = 0, subsamp = 0, space = 0;
+  Image8 out;
+  std::string err;
+  if (tjDecompressHeader3(tj, b.data(), (unsigned long)b.size(), &w, &h, &subsamp, &space) != 0) {
+    err = std::string("JPEG: ") + tjGetErrorStr2(tj);
+  } else if (w < 1 || h < 1 || w > maxSide || h > maxSide) {
+    tjDestroy(tj);
+    checkImageSize(path, w, h, 3, maxSide);
+  } else {
+    out.width = w;
+    out.height = h;
+    out.channels = space == TJCS_GRAY ? 1 : 3;
+    out.px.resize(size_t(w) * size_t(h) * size_t(out.channels));
+    if (tjDecompress2(tj, b.data(), (unsigned long)b.size(), out.px.data(), w, 0, h, out.channels == 1 ? TJPF_GRAY : TJPF_RGB,
+                      TJFLAG_ACCURATEDCT | TJFLAG_STOPONWARNING | TJFLAG_LIMITSCANS) != 0)
+      err = std::string("JPEG: ") + tjGetErrorStr2(tj);
+  }
+  tjDestroy(tj);
+  if (!err.empty()) fail("image '", path, "': ", err);
+  return out;
 }
 
 Image8 readImage8(const std::string& path, int maxSide) {
-  auto in = OIIO::ImageInput::open(path);
-  if (!in) fail("image: cannot open '", path, "': ", OIIO::geterror());
-  const OIIO::ImageSpec& spec = in->spec();
-  if (spec.width < 1 || spec.height < 1 || spec.width > maxSide || spec.height > maxSide || spec.nchannels < 1 || spec.nchannels > 4)
-    fail("image '", path, "': ", spec.width, "x", spec.height, "x", spec.nchannels, " outside 1..", maxSide, " pixels per side and 1..4 channels");
-  Image8 im;
-  im.width = spec.width;
-  im.height = spec.height;
-  im.channels = spec.nchannels;
-  im.px.resize(size_t(im.width) * size_t(im.height) * size_t(im.channels));
-  if (!in->read_image(0, 0, 0, im.channels, OIIO::TypeDesc::UINT8, im.px.data())) fail("image '", path, "': ", in->geterror());
-  in->close();
-  return im;
+  // A PNG or JPEG of maxSide x maxSide x 4 is well below this; the limit only stops a hostile file early.
+  const std::vector<uint8_t> b = readFileBytes(path, size_t(1) << 30);
+  auto starts = [&](std::initializer_list<uint8_t> magic) {
+    return b.size() >= magic.size() && std::equal(magic.begin(), magic.end(), b.begin());
+  };
+  if (starts({0x89, 'P', 'N', 'G', 0x0d, 0x0a, 0x1a, 0x0a})) return decodePng(path, b, maxSide);
+  if (starts({0xff, 0xd8, 0xff})) return decodeJpeg(path, b, maxSide);
+  fail("image '", path, "': not a PNG or JPEG file (hvr reads 8- and 16-bit PNG and JPEG; convert other formats first, "
+       "e.g. `oiiotool in.tif -d uint8 -o in.png`)");
 }
 
 // OpenEXR 3.1 allocates an attribute's declared size before reading it (a 60-byte file can ask for

@@ -49,14 +49,18 @@ void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrC
 // 8-bit RGBA PNG of R, G, B, A (clamped to [0, 1]), encoded in memory; writePng writes it atomically.
 std::vector<uint8_t> encodePng(const Image& img);
 void writePng(const std::string& path, const Image& img);
-// 8-bit image in any format OpenImageIO writes (by extension; PNG, JPEG, ...), interleaved, atomic.
+// 8-bit PNG (1-4 channels) of interleaved rows, encoded in memory.
+std::vector<uint8_t> encodePng8(int width, int height, int channels, const uint8_t* px);
+// 8-bit image as PNG (.png, 1-4 channels) or JPEG (.jpg/.jpeg, 1 or 3 channels, quality 95) by the
+// path's extension, interleaved rows, written atomically.
 void writeImage8(const std::string& path, int width, int height, int channels, const uint8_t* px);
 struct Image8 {
   int width = 0, height = 0, channels = 0;
   std::vector<uint8_t> px;  // interleaved rows
   uint8_t at(int x, int y, int c) const { return px[(size_t(y) * size_t(width) + size_t(x)) * size_t(channels) + size_t(c < channels ? c : channels - 1)]; }
 };
-// Reads an 8-bit (or converted to 8-bit) image; refuses sides above maxSide and more than 4 channels.
+// Reads a PNG (8 or 16 bits, kept as code values scaled to 8 bits) or JPEG (grey or colour) by its
+// magic bytes; refuses other formats, sides above maxSide and more than 4 channels.
 Image8 readImage8(const std::string& path, int maxSide = 8192);
 // Reads every channel of an EXR file as floats (tests, tools).
 Image readExr(const std::string& path);

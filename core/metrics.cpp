@@ -1,6 +1,5 @@
 #include "core/metrics.h"
 
-#include <OpenImageIO/imageio.h>
 
 #include <algorithm>
 #include <cmath>
@@ -90,17 +89,13 @@ RgbImage readRgb(const std::string& path) {
     }
     return out;
   }
-  auto in = OIIO::ImageInput::open(path);
-  if (!in) fail("cannot read image '", path, "': ", OIIO::geterror());
-  const OIIO::ImageSpec& spec = in->spec();
-  if (spec.nchannels < 3) fail(path, ": ", spec.nchannels, " channels, expected RGB");
-  std::vector<float> px(size_t(spec.width) * spec.height * size_t(spec.nchannels));
-  if (!in->read_image(0, 0, 0, spec.nchannels, OIIO::TypeDesc::FLOAT, px.data())) fail(path, ": ", in->geterror());
-  out.width = spec.width;
-  out.height = spec.height;
-  out.rgb.resize(size_t(spec.width) * spec.height * 3);
-  for (size_t i = 0; i < size_t(spec.width) * spec.height; ++i)
-    for (int c = 0; c < 3; ++c) out.rgb[3 * i + size_t(c)] = px[i * size_t(spec.nchannels) + size_t(c)];
+  const Image8 im = readImage8(path);
+  if (im.channels < 3) fail(path, ": ", im.channels, " channels, expected RGB");
+  out.width = im.width;
+  out.height = im.height;
+  out.rgb.resize(size_t(im.width) * im.height * 3);
+  for (size_t i = 0; i < size_t(im.width) * im.height; ++i)
+    for (int c = 0; c < 3; ++c) out.rgb[3 * i + size_t(c)] = float(im.px[i * size_t(im.channels) + size_t(c)]) / 255.f;
   return out;
 }
 

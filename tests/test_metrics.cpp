@@ -1,8 +1,15 @@
 #include <gtest/gtest.h>
 
+#include <png.h>
+#include <unistd.h>
+
 #include <cmath>
+#include <cstring>
+#include <filesystem>
 #include <random>
 
+#include "core/error.h"
+#include "core/image_io.h"
 #include "core/metrics.h"
 
 using namespace hvr;
@@ -62,4 +69,74 @@ TEST(Metrics, SsimMatchesTheDirectWindowedReference) {
   EXPECT_NEAR(ssim(a, a), 1.0, 1e-12);
   EXPECT_LT(ssim(a, b), 0.95);
   EXPECT_THROW(ssim(a, randomImage(10, 10, 3)), std::exception);
+}
+
+// The 8-bit codecs (libpng, TurboJPEG) that hvr eval / prepare / synth read and write: PNG round trips
+// exactly for 1-4 channels, a 16-bit PNG keeps its code values scaled to 8 bits (round(v * 255 / 65535),
+// no gamma), JPEG (quality 95) of a smooth gradient stays within 3 code values, readRgb scales by 1/255,
+// and what is not PNG or JPEG is refused by name.
+TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
+  const auto dir = std::filesystem::temp_directory_path() / ("hvr_codecs_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  const int W = 37, H = 23;
+  for (int ch = 1; ch <= 4; ++ch) {
+    std::vector<uint8_t> px(size_t(W) * H * ch);
+    for (size_t i = 0; i < px.size(); ++i) px[i] = uint8_t((i * 37 + i / 7) % 256);
+    const std::string p = (dir / ("c" + std::to_string(ch) + ".png")).string();
+    writeImage8(p, W, H, ch, px.data());
+    const Image8 back = readImage8(p);
+    EXPECT_EQ(back.width, W);
+    EXPECT_EQ(back.height, H);
+    ASSERT_EQ(back.channels, ch);
+    EXPECT_EQ(back.px, px) << ch << " channels";
+  }
+  {  // 16 bits per channel, written through libpng's linear format (no alpha: no association)
+    std::vector<uint16_t> w16(size_t(W) * H * 3);
+    for (size_t i = 0; i < w16.size(); ++i) w16[i] = uint16_t((i * 2749u) % 65536u);
+    png_image im;
+    std::memset(&im, 0, sizeof im);
+    im.version = PNG_IMAGE_VERSION;
+    im.width = W;
+    im.height = H;
+    im.format = PNG_FORMAT_LINEAR_RGB;
+    const std::string p = (dir / "w16.png").string();
+    ASSERT_TRUE(png_image_write_to_file(&im, p.c_str(), 0, w16.data(), 0, nullptr)) << im.message;
+    const Image8 back = readImage8(p);
+    ASSERT_EQ(back.channels, 3);
+    int worst = 0;
+    for (size_t i = 0; i < w16.size(); ++i)
+      worst = std::max(worst, std::abs(int(back.px[i]) - int(std::lround(w16[i] * 255.0 / 65535.0))));
+    EXPECT_LE(worst, 0);
+  }
+  {
+    std::vector<uint8_t> px(size_t(W) * H * 3);
+    for (int y = 0; y < H; ++y)
+      for (int x = 0; x < W; ++x)
+        for (int c = 0; c < 3; ++c) px[(size_t(y) * W + x) * 3 + c] = uint8_t(40 + 3 * x + 2 * y + 20 * c);
+    const std::string p = (dir / "g.jpg").string();
+    writeImage8(p, W, H, 3, px.data());
+    const Image8 back = readImage8(p);
+    ASSERT_EQ(back.channels, 3);
+    int worst = 0;
+    for (size_t i = 0; i < px.size(); ++i) worst = std::max(worst, std::abs(int(back.px[i]) - int(px[i])));
+    EXPECT_LE(worst, 3);
+    const RgbImage f = readRgb(p);
+    ASSERT_EQ(f.rgb.size(), px.size());
+    EXPECT_FLOAT_EQ(f.rgb[5], back.px[5] / 255.f);
+  }
+  const std::string tif = (dir / "x.tif").string();
+  {
+    std::FILE* f = std::fopen(tif.c_str(), "wb");
+    std::fputs("II*\0 not really", f);
+    std::fclose(f);
+  }
+  try {
+    readImage8(tif);
+    ADD_FAILURE() << "a TIFF was read";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("not a PNG or JPEG"), std::string::npos) << e.what();
+  }
+  std::vector<uint8_t> one(3, 7);
+  EXPECT_THROW(writeImage8((dir / "x.bmp").string(), 1, 1, 3, one.data()), Error);
+  std::filesystem::remove_all(dir);
 }

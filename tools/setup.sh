@@ -16,7 +16,7 @@ jobs="${HVR_JOBS:-$(nproc)}"
 packages=(
   build-essential cmake pkg-config zlib1g-dev libssl-dev
   libembree-dev libtbb-dev libeigen3-dev
-  libopenimageio-dev openimageio-tools libopenexr-dev libimath-dev
+  libopenexr-dev libimath-dev libpng-dev libturbojpeg0-dev openimageio-tools
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   nlohmann-json3-dev libcli11-dev libtinygltf-dev
   libgtest-dev libgmock-dev libbenchmark-dev libdnnl-dev libcpp-httplib-dev libopenvdb-dev

@@ -1,5 +1,5 @@
 // libFuzzer target: images read by hvr eval / prepare: EXR through OpenEXR, PNG/JPEG through
-// OpenImageIO, then hvr's own size and channel checks.
+// libpng / TurboJPEG, then hvr's own size and channel checks.
 #include <cstddef>
 #include <cstdint>
 
