@@ -247,6 +247,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
       it.width = f.params.cam.width;
       it.height = f.params.cam.height;
       it.transl = f.params.Th / scale;
+      it.translOrigin = TranslOrigin::MiddleMcp;  // the annotation's Th places the network origin
       it.box = std::make_pair(Vec3f(f.params.rayBox->first / scale), Vec3f(f.params.rayBox->second / scale));
       it.source = f.fileName;
       it.side = f.side;  // a left hand renders mirrored from a right avatar (and the other way round)
@@ -285,6 +286,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
         for (int i = 0; i < 45; ++i) it.pose45[i] = poses[p].hand[size_t(i)];
         it.root = poses[p].global_orient;
         it.transl = poses[p].transl;
+        it.translOrigin = poses[p].translOrigin;
         it.side = poses[p].side;
         if (cameras[c]) {
           const Camera& cm = *cameras[c];

@@ -259,6 +259,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pose.hand[size_t(i)];
   r.frame.root = pose.global_orient;
   r.side = pose.side;
+  p.translOrigin = pose.translOrigin;
   const float scale = av.cfg.scale;
   if (!a.camera.empty()) {
     Camera c = Camera::load(a.camera);
@@ -285,7 +286,7 @@ int runNeuralRender(const RenderArgs& a) {
   FrameState fs = buildFrame(av, hs.stateInput());
   const double tFrame = msSince(t0);
   if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
-  else hs.intoAvatarWorld(&req.params);
+  else hs.intoAvatarWorld(&req.params, fs);
   // A bar per tile on a terminal (a long render shows it is alive); nothing in logs for one frame.
   std::optional<hvr::client::Progress> bar;
   if (isatty(STDERR_FILENO) == 1)
@@ -513,7 +514,8 @@ int runMesh(const MeshArgs& m) {
     mirrorMesh(&mesh);
     proxy.col(0) *= -1.f;
   }
-  const Vec3f transl = HandPose::load(ra.pose).transl;  // the pose's translation (metres)
+  const HandPose pose = HandPose::load(ra.pose);
+  const Vec3f transl = hs.meshTranslation(fs, pose.transl, pose.translOrigin);  // the network frame's origin in the world (metres)
   mesh.V.rowwise() += transl.transpose();
   proxy.rowwise() += transl.transpose();
   std::vector<float> d = distancesToMesh(mesh, proxy, fs.sealedFaces);

@@ -67,6 +67,7 @@ void fillPose(const HandPose& p, pb::Pose* out) {
   for (float v : p.hand) out->add_hand_pose(v);
   for (int i = 0; i < 3; ++i) out->add_global_orient(p.global_orient[i]);
   for (int i = 0; i < 3; ++i) out->add_transl(p.transl[i]);
+  if (p.translOrigin != TranslOrigin::Mano) out->set_transl_origin(translOriginName(p.translOrigin));
   if (p.side == Side::Left) out->set_side("left");
 }
 
@@ -560,6 +561,7 @@ int runBatch(const BatchOptions& o) {
     for (int i = 0; i < 45; ++i) fr->mutable_pose()->add_hand_pose(it.pose45[i]);
     for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_global_orient(it.root[i]);
     for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_transl(it.transl[i]);
+    if (it.translOrigin != TranslOrigin::Mano) fr->mutable_pose()->set_transl_origin(translOriginName(it.translOrigin));
     if (it.side == Side::Left) fr->mutable_pose()->set_side("left");
     if (it.camera) {
       auto* c = fr->mutable_camera();
@@ -608,6 +610,7 @@ int runBatch(const BatchOptions& o) {
       np.precision = precisionReq;
       np.perBoneOccupancy = occupancy;
       if (job.samples) np.fastSamples = job.samples;
+      np.translOrigin = it.translOrigin;
       if (it.camera) {
         np.cam.K = it.K;
         np.cam.R = it.R;
@@ -619,7 +622,7 @@ int runBatch(const BatchOptions& o) {
         autoFrame(*fs, job.size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
       }
       if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
-      if (it.camera) hs.intoAvatarWorld(&np);
+      if (it.camera) hs.intoAvatarWorld(&np, *fs);
       pb::Edit e;
       fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
       np.edit = api::toRenderEdit(e);

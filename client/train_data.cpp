@@ -206,7 +206,7 @@ bool TrainDataCommands::run(int* rc) {
         in.seed = uint64_t(f.imageId);
         const FrameState st = buildFrame(avatar, in);
         NeuralRenderParams p = f.params;
-        hs.intoAvatarWorld(&p);
+        hs.intoAvatarWorld(&p, st);  // (InterHand's Th: the network origin, translOrigin MiddleMcp)
         std::vector<SampleRecord> rec;
         p.samples = &rec;
         p.shadeThreshold = shadeThreshold_;

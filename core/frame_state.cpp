@@ -128,6 +128,7 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   const Vec3f centre = o.transforms[size_t(c.centerJoint)].topRightCorner<3, 1>();
   fs.posed.resize(V + 1, 3);
   for (int v = 0; v < V; ++v) fs.posed.row(v) = ((Vec3f(o.vertices.row(v)) - centre) * c.scale + a.transl).transpose();
+  fs.manoOrigin = -centre * c.scale + a.transl;
   // 10. seal vertex = mean of the wrist loop.
   auto sealVertex = [&](MatX3f& M) {
     Vec3f seal = Vec3f::Zero();

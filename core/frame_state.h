@@ -49,6 +49,10 @@ struct FrameState {
   MatX3f posed;    // (V+1,3) network frame (dm), seal vertex last
   MatX3i sealedFaces;
   Eigen::Matrix<float, 21, 3, Eigen::RowMajor> joints;  // 16 + distal (index, middle, pinky, ring, thumb)
+  // Where the MANO layer's origin (its output's 0, before smplx's transl) lies in the network frame (dm):
+  // -scale * posed centre joint + the module translation. A pose whose transl is smplx's (TranslOrigin::Mano)
+  // is placed by Th = scale * transl - manoOrigin (HandSide::intoAvatarWorld).
+  Vec3f manoOrigin = Vec3f::Zero();
   std::array<float, 48> fullPose{};
   std::array<Mat4f, 16> boneTrans;  // B_k = inverse([G_k | J_k])
   std::array<Vec3f, 16> boxCenter, boxSize;

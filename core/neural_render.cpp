@@ -217,12 +217,13 @@ void setFrameCamera(const NeuralCamera& cam, float scale, Image* img) {
   img->attributes["camera"] = c.toJson();
 }
 
-// hvr/pose: a pose object (docs/formats.md) of what ran, the hand translation in metres.
-nlohmann::json poseJson(const FrameInput& in, const Vec3f& Th, float scale) {
-  const Vec3f transl = Th / scale;
+// hvr/pose: a pose object (docs/formats.md) of what ran, the hand translation in metres as `origin`
+// reads it (a pose file with this header's pose and camera renders the same frame).
+nlohmann::json poseJson(const FrameInput& in, const Vec3f& transl, TranslOrigin origin) {
   nlohmann::json pose = {{"hand_pose", std::vector<float>(in.pose45.data(), in.pose45.data() + 45)},
                          {"global_orient", {in.root.x(), in.root.y(), in.root.z()}},
-                         {"transl", {transl.x(), transl.y(), transl.z()}}};
+                         {"transl", {transl.x(), transl.y(), transl.z()}},
+                         {"transl_origin", translOriginName(origin)}};
   if (in.poseHasOffset) pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
   return pose;
 }
@@ -1083,7 +1084,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   // jobs write the same header.
   img.attributes["avatar"] = f.a.cfg.name;
   img.attributes["seed"] = f.fs.injected ? "injected part samples" : std::to_string(f.fs.input.seed);
-  img.attributes["pose"] = poseJson(f.fs.input, p.Th, f.a.cfg.scale).dump();
+  const Vec3f transl = (p.Th + (p.translOrigin == TranslOrigin::Mano ? f.fs.manoOrigin : Vec3f::Zero())) / f.a.cfg.scale;
+  img.attributes["pose"] = poseJson(f.fs.input, transl, p.translOrigin).dump();
   {
     const RenderEdit& e = p.edit;
     nlohmann::json edit = {{"light_scale", e.lightScale}, {"albedo_clamp", e.albedoClamp}};
@@ -1282,7 +1284,15 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
       for (float& v : c.data) v = -v;
   }
   setFrameCamera(req.cam, scale, &img);
-  nlohmann::json pose = poseJson(reqIn, req.Th, scale);
+  // The avatar world's transl (renderNeural's header, either origin) is the request's mirrored: x -> -x.
+  Vec3f transl = req.Th / scale;
+  TranslOrigin origin = req.translOrigin;
+  if (auto it = img.attributes.find("pose"); it != img.attributes.end()) {
+    const nlohmann::json rendered = nlohmann::json::parse(it->second);
+    const auto& t = rendered.at("transl");
+    transl = Vec3f(-t.at(0).get<float>(), t.at(1).get<float>(), t.at(2).get<float>());
+  }
+  nlohmann::json pose = poseJson(reqIn, transl, origin);
   pose["side"] = sideName(side);
   img.attributes["pose"] = pose.dump();
   img.attributes["mirrored"] = "rendered from the mirror image (the avatar is a " + std::string(side == Side::Left ? "right" : "left") + " hand)";

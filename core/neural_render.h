@@ -8,6 +8,7 @@
 
 #include "core/frame_state.h"
 #include "core/image_io.h"
+#include "core/pose.h"
 #include "kernels/gemm.h"
 
 namespace hvr {
@@ -49,6 +50,9 @@ struct SampleRecord {
 struct NeuralRenderParams {
   NeuralCamera cam;
   Vec3f Th = Vec3f::Zero();               // network frame -> world translation (dm): X_world = X_N + Th
+  // How the header writes Th back as a pose's transl (metres): Mano, (Th + manoOrigin) / scale (what a
+  // smplx-style pose needs to land here); MiddleMcp, Th / scale. The renderer itself only uses Th.
+  TranslOrigin translOrigin = TranslOrigin::MiddleMcp;
   std::optional<std::pair<Vec3f, Vec3f>> rayBox;  // world-frame ray box (after +Th, before the test padding)
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;                   // fast mode: grid samples per ray over the ray box
@@ -186,8 +190,21 @@ struct HandSide {
   float scale;
   bool mirror;       // the other hand than the avatar's: rendered in the mirrored world, flipped back
   FrameInput stateInput() const { return mirror ? mirrorInput(input) : input; }
-  void intoAvatarWorld(NeuralRenderParams* p) const {
+  // p->Th as scale x the request's transl in the real world -> the avatar world's Th for state s (built
+  // from stateInput()): mirrored for the other hand, then, for smplx's transl (p->translOrigin Mano),
+  // moved from the MANO layer's origin to the network origin (Th -= s.manoOrigin, in the avatar world,
+  // where s is the state that renders).
+  // thIsTransl false: p->Th already places the network origin (a framing's), only mirrored.
+  void intoAvatarWorld(NeuralRenderParams* p, const FrameState& s, bool thIsTransl = true) const {
     if (mirror) *p = mirrorParams(*p);
+    if (thIsTransl && p->translOrigin == TranslOrigin::Mano) p->Th -= s.manoOrigin;
+  }
+  // Where the network frame's origin lies in the real world (metres) for a pose's transl: add it to a
+  // mesh in network-frame metres (X_N / scale, mirrored back for the other hand).
+  Vec3f meshTranslation(const FrameState& s, const Vec3f& transl, TranslOrigin origin) const {
+    Vec3f off = origin == TranslOrigin::Mano ? Vec3f(-s.manoOrigin / scale) : Vec3f::Zero();
+    if (mirror) off.x() = -off.x();
+    return transl + off;
   }
   // p: the parameters the frame was rendered with (the avatar's world).
   void finish(NeuralFrame* fr, const NeuralRenderParams& p) const {

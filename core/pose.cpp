@@ -120,9 +120,13 @@ HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
       if (c == "right") p.side = Side::Right;
       else if (c == "left") p.side = Side::Left;
       else fail(what, ": field 'side' is ", v.dump().substr(0, 40), ", expected \"right\" or \"left\"");
+    } else if (k == "transl_origin") {
+      if (!v.is_string() || !parseTranslOrigin(v.get<std::string>(), &p.translOrigin))
+        fail(what, ": field 'transl_origin' is ", v.dump().substr(0, 40), ", expected \"mano\" (smplx: transl moves the MANO layer's output) or "
+             "\"middle_mcp\" (transl is where the posed middle-finger MCP joint goes)");
     } else if (k == "comment" || k == "name") {
     } else {
-      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention or flat_hand_mean, global_orient, transl, betas, side; comment and name are free text)");
+      fail(what, ": unknown field '", k, "' (expected hand_pose, pca, convention or flat_hand_mean, global_orient, transl, transl_origin, betas, side; comment and name are free text)");
     }
   }
   if (p.hand.empty() && p.pca.empty()) p.hand.assign(45, 0.f);
@@ -149,6 +153,15 @@ HandPose HandPose::load(const std::string& path) {
   return fromJson(ss.str(), path);
 }
 
+const char* translOriginName(TranslOrigin o) { return o == TranslOrigin::MiddleMcp ? "middle_mcp" : "mano"; }
+
+bool parseTranslOrigin(const std::string& s, TranslOrigin* out) {
+  if (s.empty() || s == "mano") *out = TranslOrigin::Mano;
+  else if (s == "middle_mcp") *out = TranslOrigin::MiddleMcp;
+  else return false;
+  return true;
+}
+
 MatX3f posedHandMesh(const HandModel& m, const HandPose& p, MatX3i* faces, bool* mirrored) {
   const bool mirror = p.side != m.side;
   // The mirrored pose in the model's own terms: its hands_mean and PCA basis are the other hand's
@@ -161,7 +174,12 @@ MatX3f posedHandMesh(const HandModel& m, const HandPose& p, MatX3i* faces, bool*
     q.transl.x() = -p.transl.x();
     q.side = m.side;
   }
-  MatX3f V = forwardHand(m, q.fullPose(m), q.betaVector(m), q.transl).vertices;
+  HandOutput o = forwardHand(m, q.fullPose(m), q.betaVector(m), q.transl);
+  if (q.translOrigin == TranslOrigin::MiddleMcp) {  // the posed middle MCP (joint 4) at transl
+    const Vec3f j4 = o.transforms[4].topRightCorner<3, 1>();
+    o.vertices.rowwise() -= (j4 - q.transl).transpose();
+  }
+  MatX3f V = std::move(o.vertices);
   *faces = m.faces;
   sealMesh(m.seal_loop, &V, faces);
   if (mirror) {

@@ -256,6 +256,9 @@ Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions&
   for (int i = 0; i < p.transl_size(); ++i)
     if (std::abs(p.transl(i)) > kMaxTranslationM)
       return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".pose.transl[" + std::to_string(i) + "]").c_str(), p.transl(i), -kMaxTranslationM, kMaxTranslationM));
+  if (!parseTranslOrigin(p.transl_origin(), &rf->params.translOrigin))
+    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.transl_origin is " + api::echo(p.transl_origin(), 40) +
+                                                    ", expected \"mano\" (the default: smplx's transl) or \"middle_mcp\"");
   if (p.side() == "left") rf->side = Side::Left;
   else if (p.side().empty() || p.side() == "right") rf->side = Side::Right;
   else return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.side is " + api::echo(p.side(), 40) + ", expected \"right\" or \"left\"");
@@ -439,7 +442,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
       return fromException("frame");
     }
   } else {
-    hs.intoAvatarWorld(&rf.params);
+    hs.intoAvatarWorld(&rf.params, *fs, rf.thIsTransl);
   }
   rf.params.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
   NeuralFrame fr;
@@ -891,6 +894,7 @@ Status HandRendererService::shareFraming(const Avatar& av, int framing, std::vec
       rf.autoFrame = false;  // a fixed camera now, in the real world (renderFrame mirrors it for the other hand)
       rf.params.cam = cam;
       rf.params.Th = Th;
+      rf.thIsTransl = false;  // the framing's Th places the network origin (no smplx conversion)
     }
   return Status::OK;
 }
@@ -940,7 +944,8 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     ticket.reset();
     if (hs.mirror) mirrorMesh(&m);
     const pb::Pose& p = q->pose();
-    if (p.transl_size() == 3) m.V.rowwise() += Eigen::RowVector3f(p.transl(0), p.transl(1), p.transl(2));
+    const Vec3f transl = p.transl_size() == 3 ? Vec3f(p.transl(0), p.transl(1), p.transl(2)) : Vec3f::Zero();
+    m.V.rowwise() += hs.meshTranslation(*fs, transl, rf.params.translOrigin).transpose();
     std::string bytes;
     try {
       bytes = q->format() == pb::MESH_FORMAT_PLY ? encodePly(m) : q->format() == pb::MESH_FORMAT_OBJ ? encodeObj(m) : encodeGlb(m);

@@ -37,7 +37,13 @@ set_tests_properties(fixture.hd_hand PROPERTIES FIXTURES_SETUP hd_hand)
 add_test(NAME fixture.avatar
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/fixtures/make_avatar_fixture.py
           ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors ${HVR_FIXTURES}/avatar)
-set_tests_properties(fixture.avatar PROPERTIES FIXTURES_SETUP avatar FIXTURES_REQUIRED hd_hand TIMEOUT 900)
+add_test(NAME fixture.mano_layer
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/fixtures/make_mano_layer_fixture.py
+          ${PROJECT_SOURCE_DIR}/assets/hands/webxr_right.hand.safetensors ${HVR_FIXTURES}/mano_layer.json)
+set_tests_properties(fixture.mano_layer PROPERTIES FIXTURES_SETUP mano_layer)
+# (The avatar fixture requires the MANO-layer fixture so that hvr_tests_torch, whose tests can take one
+# fixture name through gtest_discover_tests, gets both.)
+set_tests_properties(fixture.avatar PROPERTIES FIXTURES_SETUP avatar FIXTURES_REQUIRED "hd_hand;mano_layer" TIMEOUT 900)
 gtest_discover_tests(hvr_tests_torch WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
   PROPERTIES FIXTURES_REQUIRED avatar)
 

@@ -722,3 +722,50 @@ TEST(Validation, FarTranslationsAreRefusedByName) {
   far.cam.R(0, 0) = 2.f;
   EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera R is not a finite rotation"), std::string::npos);
 }
+
+// A pose's transl on the neural path, both origins, both hands: with "mano" (smplx's transl) the
+// avatar's posed joints land where its own MANO layer (forwardShaped on the state's shaped template,
+// the pose it rendered) plus transl puts them - mirrored for a left hand from this right avatar - and
+// with "middle_mcp" the posed middle MCP lands at transl; within 1e-5 m. A rendered frame's header gives
+// back the transl and origin it was asked for (a header's pose and camera re-render the frame).
+TEST(TranslOrigin, NeuralHandLandsWhereTheManoLayerPutsIt) {
+  const Avatar& a = defaultAvatar();
+  const float s = a.cfg.scale;
+  for (int k = 0; k < 4; ++k)
+    for (Side side : {Side::Right, Side::Left})
+      for (TranslOrigin origin : {TranslOrigin::Mano, TranslOrigin::MiddleMcp}) {
+        const FrameInput in = heldOutInput(k);
+        const Vec3f t(0.03f * float(k) - 0.05f, 0.02f, 0.4f + 0.05f * float(k));
+        const HandSide hs(a, in, side);
+        const FrameState fs = buildFrame(a, hs.stateInput());
+        NeuralRenderParams p;
+        p.Th = t * s;
+        p.translOrigin = origin;
+        hs.intoAvatarWorld(&p, fs);
+        Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
+        for (int j = 0; j < 16; ++j) P.row(j) << fs.fullPose[size_t(3 * j)], fs.fullPose[size_t(3 * j + 1)], fs.fullPose[size_t(3 * j + 2)];
+        const HandOutput mano = forwardShaped(a.hd, fs.shaped, P, Vec3f::Zero());
+        const Vec3f mcp = mano.joints.row(a.cfg.centerJoint).transpose();
+        for (int j = 0; j < 16; ++j) {
+          Vec3f world = (Vec3f(fs.joints.row(j).transpose()) + p.Th) / s;  // the avatar's world
+          Vec3f expect = Vec3f(mano.joints.row(j).transpose()) - (origin == TranslOrigin::MiddleMcp ? mcp : Vec3f::Zero());
+          if (hs.mirror) {
+            world.x() = -world.x();
+            expect.x() = -expect.x();
+          }
+          expect += t;
+          EXPECT_LE((world - expect).cwiseAbs().maxCoeff(), 1e-5f)
+              << "pose " << k << " " << sideName(side) << " " << translOriginName(origin) << " joint " << j;
+        }
+        if (k == 0) {  // the header: the request's transl and origin
+          p.cam.K << 40, 0, 8, 0, 40, 8, 0, 0, 1;
+          p.cam.width = p.cam.height = 16;
+          p.sampling = Sampling::Fast;
+          NeuralFrame fr = renderNeural(a, fs, p);
+          hs.finish(&fr, p);
+          const nlohmann::json pose = nlohmann::json::parse(fr.image.attributes.at("pose"));
+          for (int c = 0; c < 3; ++c) EXPECT_NEAR(pose.at("transl").at(size_t(c)).get<float>(), t[c], 1e-6f) << translOriginName(origin);
+          EXPECT_EQ(pose.at("transl_origin").get<std::string>(), translOriginName(origin));
+        }
+      }
+}

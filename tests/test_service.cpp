@@ -211,10 +211,21 @@ TEST(Service, ExportMeshMatchesInProcess) {
   in.seed = 3;
   MeshExportOptions opt;
   opt.resolution = 24;
-  const ExtractedMesh m = avatarMesh(av, buildFrame(av, in), opt);
+  const FrameState fs = buildFrame(av, in);
+  const ExtractedMesh m = avatarMesh(av, fs, opt);  // network-frame metres
   EXPECT_EQ(h.vertices(), uint32_t(m.V.rows()));
   EXPECT_EQ(h.closed(), isClosedManifold(m));
-  EXPECT_EQ(glb, encodeGlb(m));
+  // transl (0 here) as smplx's: the mesh in the MANO layer's coordinates, its origin moved from the
+  // network origin (the posed middle MCP) by -manoOrigin / scale.
+  ExtractedMesh placed = m;
+  placed.V.rowwise() += HandSide(av, in, Side::Right).meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano).transpose();
+  EXPECT_GT((placed.V - m.V).cwiseAbs().maxCoeff(), 0.01f);  // (the centre joint is centimetres from MANO's origin)
+  EXPECT_EQ(glb, encodeGlb(placed));
+  {  // "middle_mcp": the posed middle MCP at transl (0): the network frame as it is
+    pb::ExportMeshRequest mid = q;
+    mid.mutable_pose()->set_transl_origin("middle_mcp");
+    EXPECT_EQ(exportMesh(mid, &h), encodeGlb(m));
+  }
   // The left hand of the mirrored pose, as PLY.
   pb::ExportMeshRequest left = q;
   for (int j = 0; j < 15; ++j)
@@ -224,6 +235,10 @@ TEST(Service, ExportMeshMatchesInProcess) {
   left.set_format(pb::MESH_FORMAT_PLY);
   ExtractedMesh mirrored = m;
   mirrorMesh(&mirrored);
+  FrameInput leftIn = in;  // (its state is the right pose's: mirrorInput(leftIn) == in)
+  leftIn.pose45 = mirrorInput(in).pose45;
+  leftIn.root = mirrorInput(in).root;
+  mirrored.V.rowwise() += HandSide(av, leftIn, Side::Left).meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano).transpose();
   EXPECT_EQ(exportMesh(left, &h), encodePly(mirrored));
   for (auto [field, set] : std::vector<std::pair<std::string, std::function<void(pb::ExportMeshRequest&)>>>{
            {"request.resolution is 4, allowed 8 .. 256", [](pb::ExportMeshRequest& r) { r.set_resolution(4); }},

@@ -12,6 +12,7 @@
 #include "core/frame_state.h"
 #include "core/neural_render.h"
 #include "core/npy.h"
+#include "core/pose.h"
 #include <tbb/task_arena.h>
 
 using namespace hvr;
@@ -308,4 +309,43 @@ TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
   EXPECT_NE(cache.get(F.avatar, in).get(), a.get());
   EXPECT_EQ(cache.hits(), 1u);
   EXPECT_EQ(cache.misses(), 4u);
+}
+
+// Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and betas,
+// flat_hand_mean true and false, transl) against tools/handavatar/mano_layer.py, a PyTorch MANO layer
+// (float64) on the default hand (tests/fixtures/make_mano_layer_fixture.py): hvr's forward kinematics,
+// with transl as smplx's (the default "transl_origin": "mano"), puts the 16 joints and the vertices
+// where that layer does, within 1e-5 m (float32 against float64: the fixture's largest error is ~1e-6).
+TEST(ManoLayer, JointsAndVerticesMatchTheTorchLayerInBothConventions) {
+  const HandModel hand = HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors");
+  std::ifstream is(std::string(HVR_BINARY_DIR) + "/fixtures/mano_layer.json");
+  ASSERT_TRUE(is) << "fixture mano_layer.json missing (ctest runs fixture.mano_layer)";
+  const nlohmann::json fx = nlohmann::json::parse(is);
+  ASSERT_EQ(fx.at("poses").size(), 12u);
+  int mean = 0;
+  double worst = 0;
+  for (const auto& item : fx.at("poses")) {
+    const HandPose pose = HandPose::fromJson(item.at("pose").dump(), "fixture pose");
+    EXPECT_EQ(pose.translOrigin, TranslOrigin::Mano);
+    mean += pose.convention == PoseConvention::MeanRelative;
+    const HandOutput o = forwardHand(hand, pose.fullPose(hand), pose.betaVector(hand), pose.transl);
+    for (int k = 0; k < 16; ++k)
+      for (int c = 0; c < 3; ++c) {
+        const double e = std::abs(double(o.joints(k, c)) - item.at("joints").at(size_t(k)).at(size_t(c)).get<double>());
+        worst = std::max(worst, e);
+        EXPECT_LE(e, 1e-5) << "joint " << k << " axis " << c;
+      }
+    for (const auto& [v, xyz] : item.at("vertices").items())
+      for (int c = 0; c < 3; ++c) {
+        const double e = std::abs(double(o.vertices(std::stoi(v), c)) - xyz.at(size_t(c)).get<double>());
+        worst = std::max(worst, e);
+        EXPECT_LE(e, 1e-5) << "vertex " << v << " axis " << c;
+      }
+    // The mesh preview's path (posedHandMesh) is the same forward pass, sealed.
+    MatX3i faces;
+    const MatX3f V = posedHandMesh(hand, pose, &faces);
+    EXPECT_LE((V.topRows(hand.numVertices()) - o.vertices).cwiseAbs().maxCoeff(), 1e-6f);
+  }
+  EXPECT_EQ(mean, 6);  // both conventions were exercised
+  std::printf("worst joint / vertex error against the PyTorch MANO layer: %.2e m\n", worst);
 }

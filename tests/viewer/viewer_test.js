@@ -45,7 +45,8 @@ const fail = (msg) => { console.error("FAIL: " + msg); process.exit(1); };
     // The same request rendered locally by hvr render.
     const q = second.req, c = q.frame.camera, R = c.rotation;
     fs.writeFileSync(path.join(work, "pose.json"), JSON.stringify({ convention: "flat", global_orient: q.frame.pose.globalOrient,
-                                                                    hand_pose: q.frame.pose.handPose, transl: q.frame.pose.transl }));
+                                                                    hand_pose: q.frame.pose.handPose, transl: q.frame.pose.transl,
+                                                                    transl_origin: q.frame.pose.translOrigin }));
     fs.writeFileSync(path.join(work, "camera.json"), JSON.stringify({ fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy, width: c.width, height: c.height,
                                                                       R: [R.slice(0, 3), R.slice(3, 6), R.slice(6, 9)], t: c.translation }));
     const png = path.join(work, "direct.png");

@@ -54,9 +54,9 @@ def _raise(e):
 def _pose(p, out):
     """A pose object of docs/formats.md; as with `hvr render --server`, avatars take 45 flat-hand relative
     axis-angles (no PCA, convention "flat"), and betas are the avatar's own (ignored here)."""
-    unknown = set(p) - {"hand_pose", "global_orient", "transl", "betas", "convention", "pca", "side", "comment", "name"}
+    unknown = set(p) - {"hand_pose", "global_orient", "transl", "transl_origin", "betas", "convention", "pca", "side", "comment", "name"}
     if unknown:
-        raise ValueError(f"pose: unknown field(s) {sorted(unknown)} (hand_pose, global_orient, transl, betas, convention, side)")
+        raise ValueError(f"pose: unknown field(s) {sorted(unknown)} (hand_pose, global_orient, transl, transl_origin, betas, convention, side)")
     if p.get("convention", "flat") != "flat":
         raise ValueError('pose: avatars take flat-hand relative poses ("convention": "flat")')
     if "pca" in p:
@@ -64,6 +64,9 @@ def _pose(p, out):
     out.hand_pose.extend(p.get("hand_pose", [0.0] * 45))
     out.global_orient.extend(p.get("global_orient", []))
     out.transl.extend(p.get("transl", []))
+    if p.get("transl_origin", "mano") not in ("mano", "middle_mcp"):
+        raise ValueError(f"pose: transl_origin is {p['transl_origin']!r}, expected 'mano' (smplx) or 'middle_mcp'")
+    out.transl_origin = p.get("transl_origin", "mano")
     if p.get("side", "right") not in ("right", "left"):
         raise ValueError(f"pose: side is {p['side']!r}, expected 'right' or 'left'")
     out.side = p.get("side", "right")
