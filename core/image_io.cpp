@@ -25,6 +25,25 @@
 
 namespace hvr {
 
+const char* const kLinearRec709 = "linear, Rec.709 primaries, D65 white (PNG previews: sRGB)";
+
+bool isLinearColour(const Image& img) {
+  auto it = img.attributes.find("colour");
+  return it != img.attributes.end() && it->second.rfind("linear", 0) == 0;
+}
+
+float linearFromSrgb(float c) {
+  const float a = std::abs(c);
+  const float l = a <= 0.04045f ? a / 12.92f : a <= 1.f ? std::pow((a + 0.055f) / 1.055f, 2.4f) : 1.f + (a - 1.f) * 2.4f / 1.055f;
+  return std::copysign(l, c);
+}
+
+float srgbFromLinear(float l) {
+  const float a = std::abs(l);
+  const float c = a <= 0.0031308f ? a * 12.92f : a <= 1.f ? 1.055f * std::pow(a, 1.f / 2.4f) - 0.055f : 1.f + (a - 1.f) * 1.055f / 2.4f;
+  return std::copysign(c, l);
+}
+
 bool parseCompression(const std::string& s, ExrCompression* out) {
   if (s == "none") *out = ExrCompression::None;
   else if (s == "zip") *out = ExrCompression::Zip;
@@ -86,6 +105,7 @@ std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c) {
   h.insert("hvr/version", Imf::StringAttribute(versionString()));  // every EXR hvr writes
   for (auto& [k, v] : img.attributes)
     if (k != "version") h.insert("hvr/" + k, Imf::StringAttribute(v));
+  if (isLinearColour(img)) Imf::addChromaticities(h, Imf::Chromaticities());  // Rec.709 primaries, D65 white
   if (img.hasCamera) {
     Imf::addWorldToCamera(h, toImath(img.worldToCamera));
     Imf::addWorldToNDC(h, toImath(img.worldToNDC));
@@ -134,11 +154,15 @@ std::vector<uint8_t> encodePng(const Image& img) {
   const size_t n = size_t(img.width) * size_t(img.height);
   std::vector<uint8_t> px(n * 4);
   auto q = [](float v) { return uint8_t(std::lround(std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f) * 255.f)); };
+  const bool srgb = isLinearColour(img);  // linear light -> sRGB code values; data views as they are
+  const bool straighten = srgb && !img.attributes.count("alpha");
   for (size_t i = 0; i < n; ++i) {
-    px[4 * i + 0] = q(r->data[i]);
-    px[4 * i + 1] = q(g->data[i]);
-    px[4 * i + 2] = q(b->data[i]);
-    px[4 * i + 3] = q(a->data[i]);
+    const float al = a->data[i], inv = straighten && al > 0.f && std::isfinite(al) ? 1.f / al : 1.f;
+    auto qc = [&](float v) { return q(srgb && std::isfinite(v) ? srgbFromLinear(std::clamp(v * inv, 0.f, 1.f)) : v); };
+    px[4 * i + 0] = qc(r->data[i]);
+    px[4 * i + 1] = qc(g->data[i]);
+    px[4 * i + 2] = qc(b->data[i]);
+    px[4 * i + 3] = q(al);
   }
   return encodePng8(img.width, img.height, 4, px.data());
 }

@@ -31,6 +31,17 @@ void flipLeftRight(std::vector<T>* v, int width, int height, int stride) {
                   (*v)[(size_t(y) * size_t(width) + size_t(width - 1 - x)) * size_t(stride) + size_t(c)]);
 }
 
+// sRGB's transfer (IEC 61966-2-1): code value <-> linear light, both in [0, 1] (extended beyond by the
+// same curve mirrored for negatives, linear above 1 as the curve's continuation is not defined).
+float linearFromSrgb(float code);
+float srgbFromLinear(float linear);
+
+// The value of Image::attributes["colour"] for images whose R, G, B (and albedo) hold linear light with
+// Rec.709 / sRGB primaries (hvr's renders: the network's sRGB-coded output decoded). encodeExr writes the
+// matching OpenEXR chromaticities; encodePng sRGB-encodes such images' R, G, B.
+extern const char* const kLinearRec709;
+bool isLinearColour(const struct Image& img);
+
 struct Image {
   int width = 0, height = 0;
   std::vector<Channel> channels;
@@ -47,6 +58,9 @@ std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompressi
 void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Piz);  // atomic
 // RGBA preview from channels R,G,B,A (clipped to [0,1], 8 bits), atomic.
 // 8-bit RGBA PNG of R, G, B, A (clamped to [0, 1]), encoded in memory; writePng writes it atomically.
+// A linear-colour image (isLinearColour) is premultiplied by A, as EXR is (unless attributes["alpha"]
+// says the colours are an opaque composite): the PNG holds straight colours, sRGB-encoded,
+// encode(R / A); other images' values as they are.
 std::vector<uint8_t> encodePng(const Image& img);
 void writePng(const std::string& path, const Image& img);
 // 8-bit PNG (1-4 channels) of interleaved rows, encoded in memory.

@@ -231,7 +231,7 @@ nlohmann::json poseJson(const FrameInput& in, const Vec3f& transl, TranslOrigin 
 // The film: per-pixel buffers -> EXR layers (RGBA, albedo, illumination, depth, normals, optional
 // per-bone occupancy) and the camera attributes (metres, as the mesh preview writes them).
 void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vector<float>& nrm, const std::vector<float>* boneOcc,
-               const NeuralCamera& cam, float scale) {
+               const NeuralCamera& cam, float scale, const Vec3f& background) {
   const int W = cam.width, H = cam.height;
   const size_t np = size_t(W) * size_t(H);
   Image& img = fr.image;
@@ -241,13 +241,30 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
     Channel& c = img.add(name, type);
     for (size_t i = 0; i < np; ++i) c.data[i] = src[i * size_t(stride) + size_t(off)];
   };
-  layer("R", PixelType::Float, fr.rgb, 3, 0);
-  layer("G", PixelType::Float, fr.rgb, 3, 1);
-  layer("B", PixelType::Float, fr.rgb, 3, 2);
+  // The network's colours are sRGB code values (it was trained on 8-bit photographs / 255, and its
+  // buffers fr.rgb / fr.albedo stay so), composited over black: premultiplied. The EXR holds linear
+  // light premultiplied by alpha, as EXR readers expect: A x decode(c / A); the PNG preview (straight
+  // alpha) is encode(linear / A) = c / A (docs/formats.md, "Colour"). Over a coloured background (the
+  // conformance inputs' bgcolor) the frame is an opaque composite and each value is decoded on its own.
+  const bool premultiplied = background.isZero();
+  auto colour = [&](const char* name, const std::vector<float>& src, int off) {
+    Channel& c = img.add(name, PixelType::Float);
+    for (size_t i = 0; i < np; ++i) {
+      const float v = src[i * 3 + size_t(off)], a = fr.alpha[i];
+      c.data[i] = premultiplied && a > 0.f ? a * linearFromSrgb(v / a) : linearFromSrgb(v);
+    }
+  };
+  colour("R", fr.rgb, 0);
+  colour("G", fr.rgb, 1);
+  colour("B", fr.rgb, 2);
   layer("A", PixelType::Float, fr.alpha, 1, 0);
-  layer("albedo.R", PixelType::Float, fr.albedo, 3, 0);
-  layer("albedo.G", PixelType::Float, fr.albedo, 3, 1);
-  layer("albedo.B", PixelType::Float, fr.albedo, 3, 2);
+  colour("albedo.R", fr.albedo, 0);
+  colour("albedo.G", fr.albedo, 1);
+  colour("albedo.B", fr.albedo, 2);
+  img.attributes["colour"] = kLinearRec709;
+  if (!premultiplied)
+    img.attributes["alpha"] = "coverage only: R, G, B are composited over the background " + std::to_string(background.x()) + ", " +
+                              std::to_string(background.y()) + ", " + std::to_string(background.z()) + " (code values)";
   layer("illum.Y", PixelType::Float, fr.illum, 1, 0);
   layer("Z", PixelType::Float, depth, 1, 0);
   layer("N.X", PixelType::Half, nrm, 3, 0);
@@ -1078,7 +1095,7 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   t0 = Clock::now();
   const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha, b.proxy, b.hasRay);
   st.composite.ms += msSince(t0);
-  writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale);
+  writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale, p.background);
   Image& img = fr.image;
   // What ran, in the formats a request takes (docs/formats.md): local renders, the server and batch
   // jobs write the same header.

@@ -131,6 +131,12 @@ Image pngView(const Image& src, const std::string& layer) {
   add("G", std::move(g));
   add("B", std::move(b));
   add("A", a->data);
+  // Albedo is a colour (sRGB-encoded like rgba when the frame is linear); illum, depth and normal views
+  // are data, shown as they are.
+  if (layer == "albedo" && isLinearColour(src)) {
+    v.attributes["colour"] = src.attributes.at("colour");
+    if (src.attributes.count("alpha")) v.attributes["alpha"] = src.attributes.at("alpha");
+  }
   return v;
 }
 

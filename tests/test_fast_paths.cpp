@@ -5,7 +5,10 @@
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
 
+#include <unistd.h>
+
 #include <cmath>
+#include <filesystem>
 #include <cstring>
 #include <functional>
 #include <random>
@@ -19,6 +22,7 @@
 #include "core/error.h"
 #include "core/frame_state.h"
 #include "core/image_io.h"
+#include "core/metrics.h"
 #include "core/neural_render.h"
 #include "core/pose.h"
 #include "core/proxy_shell.h"
@@ -54,12 +58,6 @@ FrameInput heldOutInput(int k) {
   for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
   in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
   return in;
-}
-
-double psnr(const std::vector<float>& a, const std::vector<float>& b) {
-  double se = 0;
-  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
-  return 10 * std::log10(1.0 / std::max(se / double(a.size()), 1e-20));
 }
 
 }  // namespace
@@ -768,4 +766,52 @@ TEST(TranslOrigin, NeuralHandLandsWhereTheManoLayerPutsIt) {
           EXPECT_EQ(pose.at("transl_origin").get<std::string>(), translOriginName(origin));
         }
       }
+}
+
+// Colour conventions (docs/formats.md, "Colour"): the EXR holds linear light premultiplied by alpha,
+// R = A x linear(c / A) of the network's code value c (the renderer's buffers keep c); the PNG holds the
+// straight sRGB colour round(255 c / A); hvr eval's readRgb gives c back; sRGB's transfer at known points.
+TEST(Colour, LinearExrStraightSrgbPngAndTheNetworksValuesBack) {
+  EXPECT_NEAR(linearFromSrgb(0.5f), 0.2140411f, 1e-6f);
+  EXPECT_NEAR(linearFromSrgb(0.04045f), 0.04045f / 12.92f, 1e-7f);
+  EXPECT_NEAR(srgbFromLinear(0.0031308f), 0.04045f, 1e-5f);
+  for (int i = 0; i <= 1000; ++i) EXPECT_NEAR(srgbFromLinear(linearFromSrgb(i / 1000.f)), i / 1000.f, 2e-6f) << i;
+  const Avatar& a = defaultAvatar();
+  const FrameState fs = buildFrame(a, demoInput());
+  NeuralRenderParams p;
+  autoFrame(fs, 48, 5.f, &p.cam, &p.Th);
+  p.sampling = Sampling::Fast;
+  const NeuralFrame fr = renderNeural(a, fs, p);
+  const Image& img = fr.image;
+  ASSERT_TRUE(isLinearColour(img));
+  const Channel *R = img.find("R"), *A = img.find("A"), *alb = img.find("albedo.G");
+  int edge = 0;
+  for (size_t i = 0; i < fr.alpha.size(); ++i) {
+    const float al = fr.alpha[i], c = fr.rgb[3 * i];
+    const float want = al > 0 ? al * linearFromSrgb(c / al) : linearFromSrgb(c);
+    ASSERT_NEAR(R->data[i], want, 1e-6f) << i;
+    ASSERT_NEAR(alb->data[i], al > 0 ? al * linearFromSrgb(fr.albedo[3 * i + 1] / al) : 0.f, 1e-6f) << i;
+    ASSERT_EQ(A->data[i], al);
+    edge += al > 0.05f && al < 0.95f;
+  }
+  EXPECT_GT(edge, 10);  // partial-alpha pixels exercised
+  const auto dir = std::filesystem::temp_directory_path() / ("hvr_colour_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  writePng((dir / "f.png").string(), img);
+  writeExr((dir / "f.exr").string(), img);
+  const Image8 png = readImage8((dir / "f.png").string());
+  ASSERT_EQ(png.channels, 4);
+  int worst = 0;
+  for (size_t i = 0; i < fr.alpha.size(); ++i) {
+    const float al = fr.alpha[i];
+    if (al < 0.02f) continue;  // (a straight colour of almost nothing is noise)
+    const int want = int(std::lround(std::clamp(fr.rgb[3 * i] / al, 0.f, 1.f) * 255.f));
+    worst = std::max(worst, std::abs(int(png.px[4 * i]) - want));
+  }
+  EXPECT_LE(worst, 1);  // (rounding of the float round trip at .5)
+  const RgbImage back = readRgb((dir / "f.exr").string());
+  double maxErr = 0;
+  for (size_t i = 0; i < fr.rgb.size(); ++i) maxErr = std::max(maxErr, std::abs(double(back.rgb[i]) - fr.rgb[i]));
+  EXPECT_LE(maxErr, 1e-5);
+  std::filesystem::remove_all(dir);
 }
