@@ -840,7 +840,7 @@ int main(int argc, char** argv) {
   std::string seqPoses, seqOut = "out/sequence";
   auto* seq = app.add_subcommand("sequence", "render a list of poses on hvr-server (RenderSequence)");
   seq->add_option("--server", sa.server, "HOST:PORT")->required();
-  seq->add_option("--avatar", sa.avatar, "server avatar name")->required();
+  seq->add_option("--avatar", sa.avatar, "server avatar name (default: the server's only avatar)");
   seq->add_option("--poses", seqPoses, "JSON array of pose objects, or JSON lines")->required()->check(CLI::ExistingFile);
   seq->add_option("--camera", sa.camera, "camera JSON for every frame (default: automatic framing)");
   seq->add_option("--out-dir", seqOut, "output folder (frame_NNNNNN.exr)");
@@ -860,7 +860,7 @@ int main(int argc, char** argv) {
   int livePreview = 2;  // progressive by default: what reaches an interactive rate on 2 cores
   auto* live = app.add_subcommand("live", "stream poses (JSON lines on stdin) to hvr-server (RenderLive); newest pose wins");
   live->add_option("--server", la.server, "HOST:PORT")->required();
-  live->add_option("--avatar", la.avatar, "server avatar name")->required();
+  live->add_option("--avatar", la.avatar, "server avatar name (default: the server's only avatar)");
   live->add_option("--camera", la.camera, "camera JSON");
   live->add_option("--out-dir", liveOut, "output folder (pose_NNNNNN.exr)");
   live->add_option("--sampling", la.sampling, "reference or fast");
@@ -950,7 +950,7 @@ int main(int argc, char** argv) {
       if (*cmd && !args->camera.empty() && cmd->count("--size"))
         hvr::fail(kSizeWithCamera);
     if (*render && !ra.server.empty()) {
-      if (ra.avatar.empty()) hvr::fail("--server needs --avatar NAME");
+      if (ra.avatar.empty()) ra.avatar = hvr::client::soleRemoteAvatar(ra.server);  // (an error naming them when several)
       return hvr::client::remoteRender(toRemote(ra));
     }
     for (auto [sub, args] : {std::pair{seq, &sa}, {live, &la}}) {
@@ -959,6 +959,8 @@ int main(int argc, char** argv) {
         if (!args->appearance.empty() && sub->count(f)) hvr::fail(f, " conflicts with --appearance (the appearance holds the edit; give one or the other)");
       if (args->pngPreviews && args->encoding == "png") hvr::fail("--png-previews applies to EXR output (--encoding png already writes PNG frames)");
     }
+    for (auto [sub, args] : {std::pair{seq, &sa}, {live, &la}})
+      if (*sub && args->avatar.empty()) args->avatar = hvr::client::soleRemoteAvatar(args->server);
     if (*seq) return hvr::client::remoteSequence(toRemote(sa), seqPoses, seqOut);
     if (*live) {
       auto r = toRemote(la);

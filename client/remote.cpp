@@ -417,6 +417,20 @@ int listRemoteAvatars(const std::string& server) {
   return 0;
 }
 
+std::string soleRemoteAvatar(const std::string& server) {
+  auto stub = stubFor(server);
+  grpc::ClientContext ctx;
+  setDeadline(&ctx, 30);
+  pb::ListAvatarsRequest q;
+  pb::ListAvatarsResponse resp;
+  check(stub->ListAvatars(&ctx, q, &resp), "ListAvatars");
+  if (resp.avatars_size() == 1) return resp.avatars(0).name();
+  std::string names;
+  for (auto& a : resp.avatars()) names += (names.empty() ? "" : ", ") + a.name();
+  fail("--server without --avatar: ", server, " serves ", resp.avatars_size(), " avatars", names.empty() ? "" : " (" + names + ")",
+       "; name one with --avatar NAME");
+}
+
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
                       const RemoteRender& r) {
   auto stub = stubFor(server);

@@ -51,6 +51,9 @@ struct RemoteMesh {
 int remoteMesh(const RemoteMesh& m);
 // hvr avatars --server: ListAvatars.
 int listRemoteAvatars(const std::string& server);
+// The one avatar a server serves (for a command given --server without --avatar); an error naming them
+// when it serves several or none.
+std::string soleRemoteAvatar(const std::string& server);
 int appearanceCommand(const std::string& server, const std::string& verb, const std::string& avatar, const std::string& id,
                       const RemoteRender& edit);
 
