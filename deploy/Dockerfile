@@ -1,5 +1,7 @@
-# hvr container image: build with the same set-up script the README uses, ship only binaries,
-# runtime libraries and assets, run as a non-root user.
+# hvr container image: build with the same set-up script the README uses, ship only the binaries, their
+# shared libraries, the assets, CA certificates and a static BusyBox (tar, kill, sh for kubectl cp/exec);
+# no package manager; run as uid 10001.
+#   deploy/build-image.sh [TAG]                 # podman, offline-capable: base from debootstrap, then smoke tests
 #   docker build -f deploy/Dockerfile -t REGISTRY/hvr:TAG .
 ARG DEBIAN=debian:12
 FROM ${DEBIAN} AS build
@@ -9,15 +11,14 @@ COPY . /src
 RUN HVR_ISA=${HVR_ISA} HVR_NO_TESTS=1 HVR_BUILD_DIR=/build bash tools/setup.sh build \
  && strip /build/server/hvr-server /build/client/hvr
 
-FROM ${DEBIAN}-slim AS runtime
-RUN apt-get update \
- && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-      libembree3-3 libtbb12 libopenimageio2.4 libopenexr-3-1-30 libimath-3-1-29 \
-      libgrpc++1.51 libprotobuf32 zlib1g libssl3 libcpp-httplib0.11 libopenvdb10.0 ca-certificates \
- && rm -rf /var/lib/apt/lists/* \
- && useradd --system --uid 10001 --home /var/lib/hvr --create-home hvr
-COPY --from=build /build/server/hvr-server /build/client/hvr /usr/local/bin/
-COPY --from=build /src/assets /usr/share/hvr/assets
+# The runtime file system, collected in the build stage: ldd's closure of the two binaries at their
+# Debian paths (~170 MB, most of it Embree, OpenVDB and oneDNN), assets, CA certificates, passwd, BusyBox.
+RUN apt-get install -y -qq --no-install-recommends ca-certificates busybox-static >/dev/null \
+ && bash deploy/collect-runtime.sh /rootfs /build/server/hvr-server /build/client/hvr \
+ && cp -r /src/assets /rootfs/usr/share/hvr/assets
+
+FROM scratch AS runtime
+COPY --from=build /rootfs /
 USER 10001:10001
 EXPOSE 50051
 ENV HVR_THREADS=0
