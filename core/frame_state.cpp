@@ -182,7 +182,9 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   const int ns = c.nTight + c.nExtended;
   const int L = a.pairof.part.fcC.out();
   pf.z.resize(16, L);
-  for (int k = 0; k < 16; ++k) {
+  // The 16 parts are independent (own samples, own code row): one task each, the same numbers for any
+  // thread count. (Serial, this was 5.5 ms of a live frame's 16 ms of frame state on 2 threads.)
+  auto part = [&](int k) {
     RowMat& S = fs.partSamples[size_t(k)];
     if (in.partSamples) {
       S = (*in.partSamples)[size_t(k)];
@@ -200,7 +202,8 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
       }
     }
     pf.z.row(k) = kern::encodePart(a.pairof.part, S);
-  }
+  };
+  tbb::parallel_for(0, 16, part);
   kern::prepareLocalLatents(a.pairof, &pf);
   {
     const auto& p = a.pairof.part;
