@@ -404,13 +404,20 @@ int remoteMesh(const RemoteMesh& m) {
   return 0;
 }
 
-int listRemoteAvatars(const std::string& server) {
+namespace {
+pb::ListAvatarsResponse remoteAvatars(const std::string& server) {
   auto stub = stubFor(server);
   grpc::ClientContext ctx;
   setDeadline(&ctx, 30);
   pb::ListAvatarsRequest q;
   pb::ListAvatarsResponse resp;
   check(stub->ListAvatars(&ctx, q, &resp), "ListAvatars");
+  return resp;
+}
+}  // namespace
+
+int listRemoteAvatars(const std::string& server) {
+  const pb::ListAvatarsResponse resp = remoteAvatars(server);
   std::printf("%zu avatar(s) served by %s\n", size_t(resp.avatars_size()), server.c_str());
   for (auto& a : resp.avatars())
     std::printf("  %-24s %-5s %6u vertices  %s\n", a.name().c_str(), a.side().c_str(), a.vertices(), a.source().substr(0, 80).c_str());
@@ -418,12 +425,7 @@ int listRemoteAvatars(const std::string& server) {
 }
 
 std::string soleRemoteAvatar(const std::string& server) {
-  auto stub = stubFor(server);
-  grpc::ClientContext ctx;
-  setDeadline(&ctx, 30);
-  pb::ListAvatarsRequest q;
-  pb::ListAvatarsResponse resp;
-  check(stub->ListAvatars(&ctx, q, &resp), "ListAvatars");
+  const pb::ListAvatarsResponse resp = remoteAvatars(server);
   if (resp.avatars_size() == 1) return resp.avatars(0).name();
   std::string names;
   for (auto& a : resp.avatars()) names += (names.empty() ? "" : ", ") + a.name();
