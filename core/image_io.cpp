@@ -363,7 +363,19 @@ static void checkExrHeader(const std::string& path) {
   fail("EXR '", path, "': more than 4096 parts");
 }
 
+static Image readExrChecked(const std::string& path);
+
 Image readExr(const std::string& path) {
+  try {
+    return readExrChecked(path);
+  } catch (const Error&) {
+    throw;
+  } catch (const std::exception& e) {  // OpenEXR's own (Iex) exceptions: a damaged file, named as such
+    fail("EXR '", path, "': ", std::string(e.what()).substr(0, 300));
+  }
+}
+
+static Image readExrChecked(const std::string& path) {
   checkExrHeader(path);
   Imf::InputFile in(path.c_str());
   auto dw = in.header().dataWindow();
@@ -379,18 +391,24 @@ Image readExr(const std::string& path) {
   Imf::FrameBuffer fb;
   const size_t n = size_t(img.width) * size_t(img.height);
   for (auto it = in.header().channels().begin(); it != in.header().channels().end(); ++it) {
+    if (it.channel().xSampling != 1 || it.channel().ySampling != 1)
+      fail("EXR '", path, "': channel '", std::string(it.name()).substr(0, 40), "' is subsampled (", it.channel().xSampling, "x",
+           it.channel().ySampling, "); hvr reads full-resolution channels");
     Channel c;
     c.name = it.name();
     c.type = it.channel().type == Imf::UINT ? PixelType::UInt : (it.channel().type == Imf::HALF ? PixelType::Half : PixelType::Float);
     img.channels.push_back(std::move(c));
   }
+  // Slices addressed from the data window's origin: OpenEXR writes pixel (x, y) at base + x xStride + y
+  // yStride in absolute coordinates, so a window not at (0, 0) with a plain base pointer wrote outside the
+  // buffer (found by the image fuzzer: heap corruption behind OpenEXR's uninstrumented writes).
   for (auto& c : img.channels) {
     if (c.type == PixelType::UInt) {
       c.idata.assign(n, 0);
-      fb.insert(c.name, Imf::Slice(Imf::UINT, reinterpret_cast<char*>(c.idata.data()), 4, 4 * size_t(img.width)));
+      fb.insert(c.name, Imf::Slice::Make(Imf::UINT, c.idata.data(), dw, 4, 4 * size_t(img.width)));
     } else {
       c.data.assign(n, 0.f);
-      fb.insert(c.name, Imf::Slice(Imf::FLOAT, reinterpret_cast<char*>(c.data.data()), 4, 4 * size_t(img.width)));
+      fb.insert(c.name, Imf::Slice::Make(Imf::FLOAT, c.data.data(), dw, 4, 4 * size_t(img.width)));
     }
   }
   in.setFrameBuffer(fb);

@@ -16,7 +16,7 @@ add_executable(hvr_tests
   test_mesh_export.cpp
   test_fuzz_regressions.cpp
 )
-target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb PNG::PNG)  # PNG: a 16-bit test file
+target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb PNG::PNG OpenEXR::OpenEXR)  # PNG / OpenEXR: test files written directly
 target_compile_definitions(hvr_tests PRIVATE
   HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
   HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")

@@ -1,5 +1,9 @@
 #include <gtest/gtest.h>
 
+#include <ImfChannelList.h>
+#include <ImfFrameBuffer.h>
+#include <ImfHeader.h>
+#include <ImfOutputFile.h>
 #include <png.h>
 #include <unistd.h>
 
@@ -139,4 +143,31 @@ TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
   std::vector<uint8_t> one(3, 7);
   EXPECT_THROW(writeImage8((dir / "x.bmp").string(), 1, 1, 3, one.data()), Error);
   std::filesystem::remove_all(dir);
+}
+
+// An EXR whose data window does not start at (0, 0) (legal, and what the image fuzzer's corrupted heap
+// led to): readExr reads its pixels into the image, not past the end of its buffers (OpenEXR addresses
+// slices in absolute pixel coordinates).
+TEST(ImageCodecs, ExrWithAnOffsetDataWindowReadsItsPixels) {
+  const auto path = std::filesystem::temp_directory_path() / ("hvr_dw_" + std::to_string(::getpid()) + ".exr");
+  const int W = 5, H = 3;
+  const Imath::Box2i dw(Imath::V2i(3000, 2000), Imath::V2i(3000 + W - 1, 2000 + H - 1));
+  std::vector<float> px(size_t(W) * H);
+  for (size_t i = 0; i < px.size(); ++i) px[i] = 0.25f + float(i);
+  {
+    Imf::Header h(dw, dw);
+    h.channels().insert("R", Imf::Channel(Imf::FLOAT));
+    Imf::FrameBuffer fb;
+    fb.insert("R", Imf::Slice::Make(Imf::FLOAT, px.data(), dw, sizeof(float), sizeof(float) * W));
+    Imf::OutputFile out(path.c_str(), h);
+    out.setFrameBuffer(fb);
+    out.writePixels(H);
+  }
+  const Image img = readExr(path.string());
+  ASSERT_EQ(img.width, W);
+  ASSERT_EQ(img.height, H);
+  const Channel* r = img.find("R");
+  ASSERT_NE(r, nullptr);
+  EXPECT_EQ(r->data, px);
+  std::filesystem::remove(path);
 }
