@@ -322,6 +322,7 @@ static void checkExrHeader(const std::string& path) {
   for (int part = 0; part < 4096; ++part) {
     for (int attr = 0;; ++attr) {
       if (attr > 10000) fail("EXR '", path, "': more than 10000 header attributes");
+      const size_t nameStart = p;
       if (cstr("attribute name") == 0) break;  // end of this header
       const size_t typeStart = p;
       cstr("attribute type");
@@ -341,6 +342,22 @@ static void checkExrHeader(const std::string& path) {
       const std::string type(reinterpret_cast<const char*>(b.data()) + typeStart);
       for (auto& [t, sz] : fixed)
         if (type == t && n != sz) fail("EXR '", path, "': header attribute of type ", type, " declares ", n, " bytes, expected ", sz);
+      // OpenEXR sizes its line buffers from the data window (and tiles) when it opens the file, before hvr
+      // could check them: a window of 2^31 pixels asked for gigabytes (found by the image fuzzer).
+      const std::string name(reinterpret_cast<const char*>(b.data()) + nameStart);
+      if (name == "dataWindow" && type == "box2i") {
+        int32_t w[4];
+        std::memcpy(w, b.data() + p, 16);
+        const int64_t width = int64_t(w[2]) - w[0] + 1, height = int64_t(w[3]) - w[1] + 1;
+        if (width < 1 || height < 1 || width > kMaxImageSide || height > kMaxImageSide)
+          fail("EXR '", path, "': data window ", width, "x", height, " outside 1..", kMaxImageSide, " pixels per side");
+      }
+      if (type == "tiledesc") {
+        uint32_t t[2];
+        std::memcpy(t, b.data() + p, 8);
+        if (t[0] < 1 || t[1] < 1 || t[0] > uint32_t(kMaxImageSide) || t[1] > uint32_t(kMaxImageSide))
+          fail("EXR '", path, "': tiles of ", t[0], "x", t[1], " outside 1..", kMaxImageSide, " pixels per side");
+      }
       if (type == "chlist") {
         size_t q = p;
         const size_t end = p + size_t(n);
