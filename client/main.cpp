@@ -59,6 +59,7 @@ struct RenderArgs {
   int fastSamples = 64;
   int interpStride = 0;  // 0 = the avatar's calibrated stride
   float pixelTolerance = -1.f;  // -1 = the avatar's calibrated image-space tolerance, 0 = off
+  float boneMargin = -1.f;      // mm; -1 = the avatar's calibrated bone margin, 0 = off
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
   // remote
@@ -209,6 +210,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   p.fastSamples = a.fastSamples;
   p.fastInterpStride = a.interpStride;
   p.fastPixelTolerance = a.pixelTolerance;
+  p.fastBoneMargin = a.boneMargin < 0 ? -1.f : a.boneMargin / 100.f;  // mm -> dm
   if (!parsePrecision(a.precision, &p.precision)) fail("--precision is '", a.precision, "', expected f32, bf16 or auto");
   p.perBoneOccupancy = a.boneOccupancy;
   p.edit.lightScale = a.lightScale;
@@ -571,6 +573,7 @@ int runCalibrate(const CalibrateArgs& c) {
     bar.reset();
     m.interpStride = ic.stride;
     m.pixelTolerance = ic.pixelTolerance;
+    m.boneMargin = ic.boneMargin;
     m.how += "; " + ic.how;
     av.setShell(m);
   }
@@ -581,8 +584,9 @@ int runCalibrate(const CalibrateArgs& c) {
   std::printf("hvr calibrate: %s -> %s (%.1f s)\n  shell outside the proxy, largest per region (mm):", c.avatar.c_str(), out.c_str(), msSince(t0) / 1000);
   for (int r = 0; r < 17; ++r) std::printf("%s %s %.1f", r ? "," : "", names[r], 100.f * m.outside[size_t(r)]);
   std::printf("\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  dense-phase interpolation stride %d\n"
-              "  image-space pixel tolerance %g%s\n  %s\n",
-              100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.pixelTolerance, m.pixelTolerance > 0 ? "" : " (off)", m.how.c_str());
+              "  image-space pixel tolerance %g%s\n  bone margin %g mm%s\n  %s\n",
+              100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.pixelTolerance, m.pixelTolerance > 0 ? "" : " (off)", 100.f * m.boneMargin,
+              m.boneMargin > 0 ? "" : " (off)", m.how.c_str());
   return 0;
 }
 
@@ -633,9 +637,10 @@ int runInfo(const std::string& path) {
       float lo = 1e9f, hi = 0;
       for (float v : a.cfg.shell.outside) lo = std::min(lo, v), hi = std::max(hi, v);
       std::printf("  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), inside depth %.0f mm, interpolation stride %d%s, "
-                  "pixel tolerance %g%s\n",
+                  "pixel tolerance %g%s, bone margin %g mm%s\n",
                   100 * lo, 100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside, a.cfg.shell.interpStride,
-                  a.cfg.shell.interpStride > 1 ? "" : " (off)", a.cfg.shell.pixelTolerance, a.cfg.shell.pixelTolerance > 0 ? "" : " (off)");
+                  a.cfg.shell.interpStride > 1 ? "" : " (off)", a.cfg.shell.pixelTolerance, a.cfg.shell.pixelTolerance > 0 ? "" : " (off)",
+                  100 * a.cfg.shell.boneMargin, a.cfg.shell.boneMargin > 0 ? "" : " (off)");
     } else {
       std::printf("  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box intervals\n");
     }
@@ -668,7 +673,7 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
     refuse({"--png", "--compression"}, "does not apply with --server (the server encodes: --encoding png|piz|zip|none|dwaa, or an --out ending in .png)");
     refuse({"--threads"}, "does not apply with --server (the server's threads render)");
     refuse({"--mode", "--hand", "--hd-levels"}, "does not apply with --server (servers render neural avatars)");
-    refuse({"--reference-input", "--interp-stride", "--pixel-tolerance"}, "does not apply with --server (local renders only)");
+    refuse({"--reference-input", "--interp-stride", "--pixel-tolerance", "--bone-margin"}, "does not apply with --server (local renders only)");
     if (!ra.appearance.empty())
       refuse(edits, "conflicts with --appearance (the appearance holds the edit; give one or the other)");
     const bool png = ra.out.ends_with(".png");
@@ -686,10 +691,10 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
   if (neural) {
     refuse({"--hd-levels"}, "applies to --mode mesh (an avatar carries its own MANO-HD mesh)");
   } else {
-    refuse({"--sampling", "--samples", "--interp-stride", "--pixel-tolerance", "--precision", "--bone-occupancy", "--reference-input"}, "applies to --mode neural only");
+    refuse({"--sampling", "--samples", "--interp-stride", "--pixel-tolerance", "--bone-margin", "--precision", "--bone-occupancy", "--reference-input"}, "applies to --mode neural only");
     refuse(edits, "applies to --mode neural only");
   }
-  if (ra.sampling != "fast") refuse({"--samples", "--interp-stride", "--pixel-tolerance"}, "applies to --sampling fast only");
+  if (ra.sampling != "fast") refuse({"--samples", "--interp-stride", "--pixel-tolerance", "--bone-margin"}, "applies to --sampling fast only");
 }
 
 // hvr avatars (local): the names hvr-server would serve from this folder, with what each file holds.
@@ -732,6 +737,8 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(0, 8));
   render->add_option("--pixel-tolerance", ra.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
       ->check(CLI::Range(-1.f, 1.f));
+  render->add_option("--bone-margin", ra.boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1000.f));
   render->add_option("--precision", ra.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
   render->add_option("--light-scale", ra.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
   render->add_option("--albedo-shift", ra.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
@@ -784,6 +791,8 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(0, 8));
   bench->add_option("--pixel-tolerance", ba.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
       ->check(CLI::Range(-1.f, 1.f));
+  bench->add_option("--bone-margin", ba.boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1000.f));
   bench->add_option("--precision", ba.precision, "fast-mode GEMM precision: f32, bf16 or auto");
   bench->add_option("--threads-list", threadList, "comma-separated thread counts");
   bench->add_option("--seed", ba.seed, "part sample seed");

@@ -216,6 +216,12 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
             fail(what, ": metadata 'shell_margins.pixel_tolerance' is ", v.dump().substr(0, 40), ", expected a number in [0, 1]");
           m.pixelTolerance = v.get<float>();
         }
+        if (j.contains("bone_margin_dm")) {
+          const auto& v = j["bone_margin_dm"];
+          if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= 10))
+            fail(what, ": metadata 'shell_margins.bone_margin_dm' is ", v.dump().substr(0, 40), ", expected a number in [0, 10] (0 = off)");
+          m.boneMargin = v.get<float>();
+        }
       }
       m.valid = true;
     }
@@ -319,6 +325,7 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     d[4] = L.linear("smpl_body.coap.decoder.lin4", 1, d[3].out());
     a.pairof.sigma = c.sigma;
     a.pairof.softBeta = c.softBeta;
+    a.pairof.bboxPadding = c.bboxPadding;
     // SELF.
     auto cd = L.floats("color_dict", {A, -1});
     const int64_t F = L.get("color_dict", {A, -1}).shape[1];
@@ -381,6 +388,7 @@ void Avatar::setShell(const ShellMargins& m) {
   j["how"] = m.how;
   j["interp_stride"] = m.interpStride;
   j["pixel_tolerance"] = std::round(double(m.pixelTolerance) * 1e6) / 1e6;  // 0.1, not 0.10000000149
+  j["bone_margin_dm"] = std::round(double(m.boneMargin) * 1e6) / 1e6;
   source.metadata["shell_margins"] = j.dump();
   source.tensors["hvr.shell_outside_dm"] = Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
 }

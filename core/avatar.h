@@ -25,6 +25,7 @@ struct ShellMargins {
   std::string how;                  // how they were found (poses, points, thresholds)
   int interpStride = 1;             // fast sampling's dense-phase interpolation stride (calibrateInterpolation)
   float pixelTolerance = 0;         // fast sampling's image-space interpolation tolerance (the same; 0 = off)
+  float boneMargin = 0;             // dm: fast sampling's bone margin (kern::pairofBatch; the same; 0 = off)
 };
 
 // Largest value per region (0..15 dominant bone, 16 wrist cap) of a per-vertex array.

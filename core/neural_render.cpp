@@ -392,6 +392,7 @@ struct FrameSetup {
   int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
   float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
   bool shadeGeometry = false;  // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
+  float boneMargin = 0;        // fast mode's bone margin, dm (0 = off; off with training records)
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
     const AvatarConfig& cfg = a.cfg;
     W = p.cam.width;
@@ -427,8 +428,10 @@ struct FrameSetup {
       mergeEps = p.fastShadeMerge;
       mergeBudget = p.fastShadeMergeBudget;
     }
-    if (p.sampling == Sampling::Fast && !p.samples)
+    if (p.sampling == Sampling::Fast && !p.samples) {
       interpStride = p.fastInterpStride > 0 ? p.fastInterpStride : shell ? std::max(1, cfg.shell.interpStride) : 1;
+      boneMargin = p.fastBoneMargin >= 0 ? p.fastBoneMargin : shell ? cfg.shell.boneMargin : 0.f;
+    }
   }
 };
 
@@ -601,7 +604,8 @@ class TileMarch {
     kern::PairOFStats ps;
     for (int b = 0; b < n; b += kMaxBatch) {
       const int m = std::min(kMaxBatch, n - b);
-      kern::pairofBatch(f_.a.pairof, f_.fs.pairof, &S_.x[size_t(3 * b)], m, &S_.occ[size_t(b)], &S_.soft[size_t(16 * b)], nullptr, S_.pof, &ps);
+      kern::pairofBatch(f_.a.pairof, f_.fs.pairof, &S_.x[size_t(3 * b)], m, &S_.occ[size_t(b)], &S_.soft[size_t(16 * b)], nullptr, S_.pof, &ps,
+                        f_.boneMargin);
     }
     S_.st.pairof.ms += msSince(t0);
     S_.st.pairof.samples += n;
@@ -1118,7 +1122,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   img.attributes["sampling"] = p.sampling != Sampling::Fast ? "reference"
                                : !f.shell                   ? "fast (bone-box intervals)"
                                : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) + ", pixel tolerance " +
-                                     (f.pixelInterp ? formatG(f.pixelTolerance) : std::string("off")) + ")";
+                                     (f.pixelInterp ? formatG(f.pixelTolerance) : std::string("off")) + ", bone margin " +
+                                     (f.boneMargin > 0 ? formatG(100 * f.boneMargin) + " mm" : std::string("off")) + ")";
 }
 
 }  // namespace
@@ -1316,7 +1321,7 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
 }
 
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
-                                         const std::function<void(int, int)>& progress, double pixelGateDb) {
+                                         const std::function<void(int, int)>& progress, double pixelGateDb, double marginLossDb) {
   if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
   maxStride = std::clamp(maxStride, 1, 8);
   poses = std::clamp(poses, 1, 64);
@@ -1326,7 +1331,7 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   std::vector<double> worstRgb(size_t(maxStride + 1), 1e9), worstAlpha(size_t(maxStride + 1), 1e9);
   std::vector<double> tolRgb(nTol, 1e9), tolAlpha(nTol, 1e9);
   int64_t samples[9] = {}, tolSamples[nTol] = {};
-  const int total = poses * (maxStride + 1 + nTol);
+  const int total = poses * (maxStride + 1 + nTol + 6);
   int done = 0;
   std::vector<FrameState> states;
   std::vector<NeuralRenderParams> params;
@@ -1373,6 +1378,29 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     }
   }
   for (int t = 0; t < nTol && tolRgb[size_t(t)] >= pixelGateDb && tolAlpha[size_t(t)] >= pixelGateDb; ++t) c.pixelTolerance = kTolerances[t];
+  // Then the bone margin with both, largest first: each frame against itself without one.
+  static constexpr float kMargins[] = {0.4f, 0.3f, 0.25f, 0.2f, 0.15f};
+  constexpr int nMar = int(std::size(kMargins));
+  std::vector<double> marLoss(nMar, 0.0);
+  int64_t marSamples[nMar + 1] = {};
+  for (int k = 0; k < poses; ++k) {
+    NeuralRenderParams p = params[size_t(k)];
+    p.fastInterpStride = c.stride;
+    p.fastPixelTolerance = c.pixelTolerance;
+    p.fastBoneMargin = 0;
+    const NeuralFrame base = renderNeural(a, states[size_t(k)], p);
+    const double baseRgb = psnr(base.rgb, refs[size_t(k)].rgb), baseAlpha = psnr(base.alpha, refs[size_t(k)].alpha);
+    marSamples[nMar] += base.stats.pairEvals;
+    if (progress) progress(++done, total);
+    for (int m = 0; m < nMar; ++m) {
+      p.fastBoneMargin = kMargins[m];
+      const NeuralFrame fast = renderNeural(a, states[size_t(k)], p);
+      marLoss[size_t(m)] = std::max({marLoss[size_t(m)], baseRgb - psnr(fast.rgb, refs[size_t(k)].rgb), baseAlpha - psnr(fast.alpha, refs[size_t(k)].alpha)});
+      marSamples[m] += fast.stats.pairEvals;
+      if (progress) progress(++done, total);
+    }
+  }
+  for (int m = 0; m < nMar && marLoss[size_t(m)] <= marginLossDb; ++m) c.boneMargin = kMargins[m];
   std::string how = "interpolation stride " + std::to_string(c.stride) + " (the largest whose worst frame of " + std::to_string(poses) +
                     " poses at 64x64 holds " + std::to_string(int(gateDb)) + " dB against reference; worst rgb/alpha dB, samples by stride:";
   char buf[96];
@@ -1385,6 +1413,15 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   how += buf;
   for (int t = 0; t < nTol; ++t) {
     std::snprintf(buf, sizeof buf, " %g: %.1f/%.1f, %lld;", kTolerances[t], tolRgb[size_t(t)], tolAlpha[size_t(t)], (long long)tolSamples[t]);
+    how += buf;
+  }
+  how.back() = ')';
+  char mbuf[200];
+  std::snprintf(mbuf, sizeof mbuf, "; bone margin %g mm (the smallest costing no frame more than %g dB; worst loss dB, pair evaluations by margin: off %lld;",
+                100 * c.boneMargin, marginLossDb, (long long)marSamples[nMar]);
+  how += mbuf;
+  for (int m = 0; m < nMar; ++m) {
+    std::snprintf(buf, sizeof buf, " %g mm: %.2f, %lld;", 100 * kMargins[m], marLoss[size_t(m)], (long long)marSamples[m]);
     how += buf;
   }
   how.back() = ')';

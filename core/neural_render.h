@@ -111,6 +111,12 @@ struct NeuralRenderParams {
   // against the ray's few shaded samples; test FastSampling.GeometryShadedPixelsStayNearTheirOwnRays).
   bool fastPixelShade = true;
   float fastPixelShadeOffset = 0.002f;
+  // Fast mode, bone margin (dm; kern::pairofBatch): a bone takes part in PairOF at a sample only within
+  // its tight part box grown by this margin (as well as its padded box), so the pairs of bones whose
+  // part is far from the sample are not evaluated. -1 = the avatar's calibrated margin (hvr calibrate:
+  // the smallest that costs no frame more than 1 dB; without calibration off), 0 = off; always off for
+  // hvr prepare, whose records must reproduce the reference's soft occupancies.
+  float fastBoneMargin = -1.f;
   PrecisionRequest precision = PrecisionRequest::Auto;
   bool useShell = true;                   // fast mode: bound samples by the calibrated proxy shell when the avatar has one
   Vec3f background = Vec3f::Zero();       // 0..1
@@ -233,11 +239,14 @@ void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vec
 struct InterpCalibration {
   int stride = 1;
   float pixelTolerance = 0;  // image-space interpolation (0 = off)
+  float boneMargin = 0;      // dm (NeuralRenderParams::fastBoneMargin; 0 = off)
   std::string how;
 };
 // Then, with that stride, the largest image-space pixel tolerance (0.025, 0.05, 0.1, 0.2) whose worst
-// frame holds pixelGateDb (0 = none does).
+// frame holds pixelGateDb (0 = none does); then, with both, the smallest bone margin (4, 3, 2.5, 2, 1.5
+// cm) that costs no frame more than 1 dB in rgb or alpha against the same frame without one.
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses = 6, int maxStride = 4, double gateDb = 50.0,
-                                         const std::function<void(int done, int total)>& progress = {}, double pixelGateDb = 45.0);
+                                         const std::function<void(int done, int total)>& progress = {}, double pixelGateDb = 45.0,
+                                         double marginLossDb = 1.0);
 
 }  // namespace hvr

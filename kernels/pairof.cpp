@@ -59,7 +59,9 @@ void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t in
     for (int k = 0; k < kBones; ++k) part[k] = P[k];
 }
 
-uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q) {
+// Bit k: x inside bone k's padded box and, with a bone margin m > 0, also inside its tight part box
+// (the padded one / padding) grown by m on every side.
+uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, float margin, float padding) {
   uint16_t in = 0;
   const Eigen::Vector3f p(x[0], x[1], x[2]);
   for (int k = 0; k < kBones; ++k) {
@@ -69,7 +71,12 @@ uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q) {
     q[3 * k + 1] = l.y();
     q[3 * k + 2] = l.z();
     const Eigen::Vector3f d = (l - b.c).cwiseAbs();
-    if (d.x() < b.half.x() && d.y() < b.half.y() && d.z() < b.half.z()) in = uint16_t(in | (1u << k));
+    if (!(d.x() < b.half.x() && d.y() < b.half.y() && d.z() < b.half.z())) continue;
+    if (margin > 0) {
+      const Eigen::Vector3f near = b.half / padding + Eigen::Vector3f::Constant(margin);
+      if (!(d.x() < near.x() && d.y() < near.y() && d.z() < near.z())) continue;
+    }
+    in = uint16_t(in | (1u << k));
   }
   return in;
 }
@@ -150,7 +157,7 @@ void reluCopy(const float* x, float* y, size_t n) {
 }
 
 void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
-                 PairOFScratch& s, PairOFStats* stats) {
+                 PairOFScratch& s, PairOFStats* stats, float boneMargin) {
   s.in.resize(size_t(N));
   s.q.resize(size_t(N) * 48);
   s.featRow.assign(size_t(N) * kBones, -1);
@@ -158,7 +165,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   s.pairId.clear();
   int R = 0, inBox = 0;
   for (int i = 0; i < N; ++i) {
-    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48]);
+    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48], boneMargin, net.bboxPadding);
     s.in[size_t(i)] = in;
     if (!in) continue;  // item 1: outside every bone box, alpha = soft = 0 exactly
     ++inBox;
@@ -405,22 +412,22 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
 }  // namespace
 
 void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
-                 PairOFScratch& s, PairOFStats* stats) {
+                 PairOFScratch& s, PairOFStats* stats, float boneMargin) {
   s.inside.resize(size_t(N));
   // hvr's kernel path: chunks of 32 points (measured 24-32 best on the demo frame; 96 left L2 with the
   // fused layout's extra buffers). Its results do not depend on the chunking.
   const int chunk = hvrKernelActive() ? 32 : kChunkPoints;
   for (int b = 0; b < N; b += chunk) {
     pairofChunk(net, fr, x + 3 * size_t(b), std::min(chunk, N - b), occ + b, soft + size_t(kBones) * size_t(b),
-                part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats);
+                part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats, boneMargin);
     std::copy(s.in.begin(), s.in.end(), s.inside.begin() + b);
   }
 }
 
-void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part) {
+void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part, float boneMargin) {
   const GemmScope oracle({GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
   float q[48];
-  const uint16_t in = boxTests(fr, x, q);
+  const uint16_t in = boxTests(fr, x, q, boneMargin, net.bboxPadding);
   float val[30] = {}, sval[30] = {};
   if (!in) {
     *occ = 0;

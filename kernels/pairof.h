@@ -32,6 +32,7 @@ struct PairOFNet {
   std::array<Dense, 5> dec;                       // lin0..lin4, skip into lin2
   std::array<std::array<int, 2>, kPairs> pairs{};  // (a, b) bones of each kinematic pair
   float sigma = 0.05f, softBeta = 0.05f;
+  float bboxPadding = 2.f;  // BoneFrame::half is the tight part box's half size times this
   mutable std::shared_ptr<const Dense> decSkipScaled;  // hvr's kernel: lin2 / sqrt(2), made on first use
 };
 
@@ -84,12 +85,16 @@ constexpr int kChunkPoints = 96;
 
 // Evaluates N points x (frame N, 3 floats each): occ[N] (alpha), soft[N*16] (soft per-bone
 // occupancy after the bone mask) and optionally part[N*16] (hard per-bone occupancy).
+// boneMargin > 0 (dm; fast sampling only, an approximation): a bone counts as containing x only within
+// its tight part box grown by boneMargin as well as its padded box, so its pairs and its slot are not
+// evaluated (and its bone mask is 0) farther out, where a fitted field gives it almost nothing;
+// 0 = the reference's padded boxes alone (exact).
 void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft,
-                 float* part, PairOFScratch& s, PairOFStats* stats);
+                 float* part, PairOFScratch& s, PairOFStats* stats, float boneMargin = 0.f);
 
 // One point through the plain algorithm: every valid pair's two 67-d points through the full local
 // PointNet, both slots decoded, then the fusions. The test oracle for pairofBatch.
-void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part);
+void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part, float boneMargin = 0.f);
 
 // Masked soft-max over values v[0..n): sum v m e^{v/s} / (sum m e^{v/s} + 1e-5), m = v > 0.
 inline float maskedSoftmax(const float* v, int n, float sigma) {

@@ -23,7 +23,7 @@ target_compile_definitions(hvr_tests PRIVATE
 include(GoogleTest)
 gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60)
 # The dispatched kernels again with the ISA capped at AVX2 (oneDNN's AVX2 kernels, no native bf16).
-add_test(NAME Gemm.paths_capped_at_avx2 COMMAND hvr_tests --gtest_filter=Gemm.*:FastSampling.*)
+add_test(NAME Gemm.paths_capped_at_avx2 COMMAND hvr_tests --gtest_filter=Gemm.*:FastSampling.*:PairOF.*)
 set_tests_properties(Gemm.paths_capped_at_avx2 PROPERTIES ENVIRONMENT "HVR_ISA_MAX=avx2")
 
 # Tests against the PyTorch reference: a fixture generated at test time (Debian python3-torch).

@@ -292,8 +292,9 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   const InterpCalibration ic = calibrateInterpolation(a, 4, 3);
   m.interpStride = ic.stride;
   m.pixelTolerance = ic.pixelTolerance;
+  m.boneMargin = ic.boneMargin;  // every configuration below runs with it
   a.setShell(m);
-  std::printf("calibrated interpolation stride %d, pixel tolerance %g\n", m.interpStride, m.pixelTolerance);
+  std::printf("calibrated interpolation stride %d, pixel tolerance %g, bone margin %g mm\n", m.interpStride, m.pixelTolerance, 100 * m.boneMargin);
   EXPECT_GE(m.interpStride, 2) << "a smooth, loose field interpolates";
   EXPECT_GT(m.pixelTolerance, 0.f) << "and its image is smooth between neighbouring rays";
   struct Config {

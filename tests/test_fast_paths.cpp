@@ -283,6 +283,93 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   }
 }
 
+// The bone margin (kern::pairofBatch, fast sampling): the batched path with a margin equals the scalar
+// oracle with the same margin; a margin that contains every padded box changes no byte; a bone outside
+// its tight box grown by the margin contributes nothing, and fewer pairs are evaluated.
+TEST(PairOF, BoneMarginSkipsOnlyBonesFarFromTheirPart) {
+  const Avatar& a = defaultAvatar();
+  FrameInput in;
+  in.seed = 5;
+  const FrameState fs = buildFrame(a, in);
+  const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
+  std::vector<float> x;
+  for (Eigen::Index v = 0; v < fs.posed.rows(); v += 23)
+    for (float d : {-0.04f, 0.f, 0.03f, 0.1f, 0.2f})
+      for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
+  const int N = int(x.size() / 3);
+  auto batch = [&](float margin, kern::PairOFStats* st) {
+    std::vector<float> out(size_t(N) * 17);
+    kern::GemmScope g({kern::GemmBackend::Eigen, kern::Precision::F32});
+    kern::PairOFScratch scratch;
+    for (int b = 0; b < N; b += 512) {
+      const int m = std::min(512, N - b);
+      std::vector<float> soft(size_t(m) * 16);
+      kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], m, &out[size_t(b)], soft.data(), nullptr, scratch, st, margin);
+      std::copy(soft.begin(), soft.end(), out.begin() + N + 16 * b);
+    }
+    return out;
+  };
+  kern::PairOFStats full, wide, cut;
+  const std::vector<float> none = batch(0.f, &full), huge = batch(100.f, &wide), m25 = batch(0.25f, &cut);
+  EXPECT_EQ(none, huge) << "a margin beyond every padded box is the reference's test";
+  EXPECT_EQ(full.pairEvals, wide.pairEvals);
+  EXPECT_LT(cut.pairEvals, full.pairEvals * 9 / 10) << "25 mm must skip pairs on these points";
+  double err = 0;
+  int skippedBones = 0;
+  for (int i = 0; i < N; ++i) {
+    float o, so[16];
+    kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, nullptr, 0.25f);
+    err = std::max(err, double(std::abs(o - m25[size_t(i)])));
+    for (int k = 0; k < 16; ++k) {
+      err = std::max(err, double(std::abs(so[k] - m25[size_t(N + 16 * i + k)])));
+      // Outside the tight box + margin (but inside the padded one) a bone's soft occupancy is 0.
+      const kern::BoneFrame& b = fs.pairof.bones[size_t(k)];
+      const Eigen::Vector3f l = b.R.transpose() * (Eigen::Vector3f(x[size_t(3 * i)], x[size_t(3 * i + 1)], x[size_t(3 * i + 2)]) - b.J);
+      const Eigen::Vector3f d = (l - b.c).cwiseAbs(), nearHalf = b.half / a.cfg.bboxPadding + Eigen::Vector3f::Constant(0.25f);
+      const bool padded = (d.array() < b.half.array()).all(), nearPart = (d.array() < nearHalf.array()).all();
+      if (padded && !nearPart) {
+        ++skippedBones;
+        EXPECT_EQ(m25[size_t(N + 16 * i + k)], 0.f) << "point " << i << " bone " << k;
+      }
+    }
+  }
+  std::printf("%d points: pair evaluations %lld -> %lld with a 25 mm bone margin (%d skipped bone slots); batched vs scalar %.3g\n", N,
+              (long long)full.pairEvals, (long long)cut.pairEvals, skippedBones, err);
+  EXPECT_GT(skippedBones, 0);
+  EXPECT_LT(err, 2e-5);
+}
+
+// The committed default avatar's calibrated bone margin, judged on held-out poses at 128x128 (the live
+// size): against the same frames without it, no frame loses more than 1.5 dB in rgb or alpha (hvr
+// calibrate allows 1 dB at 64x64), and PairOF evaluates fewer pairs.
+TEST(FastSampling, CalibratedBoneMarginCostsLittleOnHeldOutPoses) {
+  const Avatar& a = defaultAvatar();
+  ASSERT_GT(a.cfg.shell.boneMargin, 0.f) << "the committed default avatar is calibrated with a bone margin";
+  int64_t with = 0, without = 0;
+  for (int k = 0; k < 3; ++k) {
+    const FrameState fs = buildFrame(a, heldOutInput(k));
+    NeuralRenderParams p;
+    autoFrame(fs, 128, 5.f, &p.cam, &p.Th);
+    const NeuralFrame ref = renderNeural(a, fs, p);
+    p.sampling = Sampling::Fast;
+    p.fastBoneMargin = 0;
+    const NeuralFrame off = renderNeural(a, fs, p);
+    p.fastBoneMargin = -1;
+    const NeuralFrame on = renderNeural(a, fs, p);
+    const double lossRgb = psnr(off.rgb, ref.rgb) - psnr(on.rgb, ref.rgb), lossAlpha = psnr(off.alpha, ref.alpha) - psnr(on.alpha, ref.alpha);
+    std::printf("held-out pose %d: bone margin %.0f mm costs rgb %.2f dB, alpha %.2f dB (now %.2f / %.2f dB against reference); pairs %lld -> %lld\n", k,
+                100 * a.cfg.shell.boneMargin, lossRgb, lossAlpha, psnr(on.rgb, ref.rgb), psnr(on.alpha, ref.alpha), (long long)off.stats.pairEvals,
+                (long long)on.stats.pairEvals);
+    EXPECT_LE(lossRgb, 1.5) << "pose " << k;
+    EXPECT_LE(lossAlpha, 1.5) << "pose " << k;
+    EXPECT_GE(psnr(on.alpha, ref.alpha), 40.0);
+    EXPECT_GE(psnr(on.rgb, ref.rgb), 40.0);
+    with += on.stats.pairEvals;
+    without += off.stats.pairEvals;
+  }
+  EXPECT_LT(with, without * 95 / 100);
+}
+
 TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   const Avatar& a = defaultAvatar();
   ASSERT_TRUE(a.cfg.shell.valid) << "the committed default avatar carries hvr calibrate's margins";
@@ -393,7 +480,10 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
 // marching those pixels' rays: their alpha stays within 0.05 (the offset test keeps folds out), their
 // colour within 0.2 and 0.02 rms (one SELF point for the ray's few shaded samples: measured 0.011-0.017
 // rms, mostly albedo), the frame within 2.5 dB of interpolation alone and at least 44 dB rgb / 49 dB
-// alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5), with fewer samples.
+// alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5), with fewer samples. At pixel
+// tolerance 0.1, where these bounds were measured: a smaller tolerance (the avatar's calibrated 0.05)
+// sends more pixels this way instead of interpolating them (1,021 instead of ~530 at 128x128, alpha
+// within 0.06, 3-4 dB below interpolation alone, better against reference: the calibration's gate).
 TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
   const Avatar& a = defaultAvatar();
   int64_t shaded = 0, samples = 0, samplesOff = 0;
@@ -402,6 +492,7 @@ TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
       const FrameState fs = buildFrame(a, pose == 0 ? demoInput() : heldOutInput(pose - 1));
       NeuralRenderParams p;
       p.sampling = Sampling::Fast;
+      p.fastPixelTolerance = 0.1f;
       autoFrame(fs, size, 5.f, &p.cam, &p.Th);
       ASSERT_TRUE(p.fastPixelShade) << "on by default";
       const NeuralFrame fr = renderNeural(a, fs, p);
