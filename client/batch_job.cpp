@@ -202,7 +202,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
   b.outDir = rel(text(job, "output_dir", where, "out/batch"));
   if (b.outDir.empty()) fail(where, ": \"output_dir\" is empty");
   b.deadline = number(job, "deadline", where, 600, 0.1, 86400);
-  b.encoding = oneOf(job, "encoding", where, "piz", {"piz", "zip", "none", "dwaa", "png"});
+  b.encoding = oneOf(job, "encoding", where, "zip", {"zip", "piz", "none", "dwaa", "png"});
   if (job.contains("layers"))
     for (const json& l : array(job, "layers", where, 6)) {
       static const std::vector<std::string> known = {"rgba", "albedo", "illum", "depth", "normal", "occupancy"};

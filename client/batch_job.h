@@ -49,7 +49,7 @@ struct BatchJob {
   uint64_t seed = 0;
   double deadline = 600;               // seconds per frame against a server
   // Output: EXR compression or PNG, the layers (empty = all), half floats, a PNG preview beside each EXR.
-  std::string encoding = "piz";
+  std::string encoding = "zip";
   std::vector<std::string> layers;
   bool half = false, pngPreview = false;
   std::string extension() const { return encoding == "png" ? ".png" : ".exr"; }

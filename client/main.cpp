@@ -50,7 +50,7 @@ using Clock = std::chrono::steady_clock;
 double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 struct RenderArgs {
-  std::string mode, hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "piz";
+  std::string mode, hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "zip";
   int size = 256, threads = 0, hdLevels = 2;
   uint64_t seed = 0;
   // neural
@@ -63,7 +63,7 @@ struct RenderArgs {
   float lightScale = 1.f, distance = 0.5f;
   bool albedoClamp = false, boneOccupancy = false;
   // remote
-  std::string server, appearance, encoding = "piz", framing = "union";
+  std::string server, appearance, encoding = "zip", framing = "union";
   std::vector<std::string> layers;
   bool half = false, pngPreviews = false;  // (pngPreviews: hvr sequence / live)
   double deadline = 300;
@@ -677,7 +677,7 @@ void checkRenderFlags(const CLI::App& cmd, RenderArgs& ra) {
     if (!ra.appearance.empty())
       refuse(edits, "conflicts with --appearance (the appearance holds the edit; give one or the other)");
     const bool png = ra.out.ends_with(".png");
-    if (!given("--encoding")) ra.encoding = png ? "png" : "piz";
+    if (!given("--encoding")) ra.encoding = png ? "png" : "zip";
     else if ((ra.encoding == "png") != png)
       hvr::fail("--encoding ", ra.encoding, " conflicts with --out ", ra.out, " (", png ? "a .png name needs --encoding png" : "PNG bytes need an --out ending in .png", ")");
   } else {
@@ -749,7 +749,7 @@ int main(int argc, char** argv) {
   render->add_option("--reference-input", ra.referenceInput, "network-level inputs in the conformance input.json format");
   render->add_option("--server", ra.server, "render on hvr-server HOST:PORT (--avatar is then the server's avatar name)");
   render->add_option("--appearance", ra.appearance, "server appearance id (instead of inline edit flags)");
-  render->add_option("--encoding", ra.encoding, "remote output: piz, zip, none, dwaa or png");
+  render->add_option("--encoding", ra.encoding, "remote output: zip, piz, none, dwaa or png");
   render->add_option("--layers", ra.layers, "remote output layers: rgba albedo illum depth normal occupancy");
   render->add_flag("--half", ra.half, "remote output: half-float layers");
   render->add_option("--deadline", ra.deadline, "remote: seconds before the call is abandoned")->check(CLI::Range(0.1, 86400.0));
@@ -760,7 +760,7 @@ int main(int argc, char** argv) {
   render->add_option("--hd-levels", ra.hdLevels, "MANO-HD subdivision levels")->check(CLI::Range(0, 3));
   render->add_option("--out", ra.out, "output EXR");
   render->add_option("--png", ra.png, "optional 8-bit PNG preview");
-  render->add_option("--compression", ra.compression, "EXR compression: none, zip, piz, dwaa");
+  render->add_option("--compression", ra.compression, "EXR compression: zip, piz, none, dwaa");
   render->add_option("--seed", ra.seed, "seed of the part surface samples (neural) or ambient-occlusion rays (mesh)");
   render->add_option("--threads", ra.threads, "worker threads (0 = all cores)");
 
@@ -860,7 +860,7 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"union", "first", "each"}))
       ->capture_default_str();
   seq->add_option("--seed", sa.seed, "part sample seed");
-  seq->add_option("--encoding", sa.encoding, "piz, zip, none, dwaa or png");
+  seq->add_option("--encoding", sa.encoding, "zip, piz, none, dwaa or png");
   seq->add_option("--deadline", sa.deadline, "seconds");
 
   RenderArgs la;
@@ -923,7 +923,7 @@ int main(int argc, char** argv) {
     sub->add_flag("--half", args->half, "half-float layers");
     sub->add_flag("--png-previews", args->pngPreviews, "an 8-bit sRGB PNG beside each EXR");
   }
-  live->add_option("--encoding", la.encoding, "piz, zip, none, dwaa or png");
+  live->add_option("--encoding", la.encoding, "zip, piz, none, dwaa or png");
   // Transport security of every command that talks to hvr-server.
   hvr::client::ClientSecurity sec;
   for (CLI::App* sub : {render, seq, live, appc, batch, avatarsCmd, meshCmd}) {

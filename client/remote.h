@@ -20,7 +20,7 @@ struct ClientSecurity {
 void setClientSecurity(const ClientSecurity& s);
 
 struct RemoteRender {
-  std::string server, avatar, pose, camera, out, sampling = "fast", appearance, encoding = "piz", precision = "auto";
+  std::string server, avatar, pose, camera, out, sampling = "fast", appearance, encoding = "zip", precision = "auto";
   int size = 256, samples = 0;
   float distance = 0.5f, lightScale = 1.f;
   uint64_t seed = 0;

@@ -8,6 +8,7 @@
 #include <ImfInputFile.h>
 #include <ImfMatrixAttribute.h>
 #include <ImfOutputFile.h>
+#include <ImfThreading.h>
 #include <ImfStandardAttributes.h>
 #include <ImfStringAttribute.h>
 #include <half.h>
@@ -16,6 +17,7 @@
 #include <turbojpeg.h>
 
 #include <algorithm>
+#include <thread>
 #include <cmath>
 #include <cstring>
 
@@ -93,7 +95,16 @@ Imath::M44f toImath(const Mat4f& m) {
 }
 }  // namespace
 
-std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c) {
+int exrThreads() {
+  static const int n = [] {
+    const int t = int(std::clamp(std::thread::hardware_concurrency(), 1u, 4u));
+    if (t > 1) Imf::setGlobalThreadCount(t);
+    return t;
+  }();
+  return n;
+}
+
+std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c, int threads) {
   if (img.width <= 0 || img.height <= 0) fail("EXR: empty image ", img.width, "x", img.height);
   Imf::Header h(img.width, img.height);
   switch (c) {
@@ -135,7 +146,10 @@ std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c) {
   }
   MemOStream os;
   {
-    Imf::OutputFile out(os, h, 1);
+    // Line blocks compressed by OpenEXR's own pool, written in order: the same bytes for any count
+    // (test ImageCodecs.ExrBytesDoNotDependOnTheEncodingThreads). 128x128 live frames: ZIP 5.2 -> 3.5 ms,
+    // PIZ 10.1 -> 7.0 ms with 2 threads.
+    Imf::OutputFile out(os, h, threads > 0 ? std::min(threads, exrThreads()) : exrThreads());
     out.setFrameBuffer(fb);
     out.writePixels(img.height);
   }

@@ -54,8 +54,12 @@ struct Image {
   const Channel* find(const std::string& name) const;
 };
 
-std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompression::Piz);
-void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Piz);  // atomic
+// EXR bytes. ZIP is hvr's default: its frames are mostly flat background, where ZIP is smaller and
+// faster than PIZ (the README demo frame 371 vs 473 KB; 128x128 live frames 157 vs 190 KB, 5.2 vs 10.1
+// ms on one thread). Line blocks are compressed on OpenEXR's thread pool (min(cores, 4) threads;
+// `threads` > 0 caps the blocks in flight) and written in order, so the bytes do not depend on it.
+std::vector<uint8_t> encodeExr(const Image& img, ExrCompression c = ExrCompression::Zip, int threads = 0);
+void writeExr(const std::string& path, const Image& img, ExrCompression c = ExrCompression::Zip);  // atomic
 // RGBA preview from channels R,G,B,A (clipped to [0,1], 8 bits), atomic.
 // 8-bit RGBA PNG of R, G, B, A (clamped to [0, 1]), encoded in memory; writePng writes it atomically.
 // A linear-colour image (isLinearColour) is premultiplied by A, as EXR is (unless attributes["alpha"]

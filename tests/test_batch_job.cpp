@@ -64,7 +64,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
   const BatchJob d = parseBatchJob(R"({"avatar": "a.avatar.safetensors", "poses": [)" + kPose + "]}", "job.json", "/jobs");
   EXPECT_EQ(d.avatar, "/jobs/a.avatar.safetensors");
   EXPECT_EQ(d.sampling, "fast");
-  EXPECT_EQ(d.encoding, "piz");
+  EXPECT_EQ(d.encoding, "zip");  // hvr's default EXR compression (core/image_io.h)
   EXPECT_EQ(d.outDir, "/jobs/out/batch");
   EXPECT_EQ(d.appearances.size(), 1u);  // {} = no edit
 }

@@ -4,6 +4,7 @@
 #include <ImfFrameBuffer.h>
 #include <ImfHeader.h>
 #include <ImfOutputFile.h>
+#include <half.h>
 #include <png.h>
 #include <unistd.h>
 
@@ -148,6 +149,36 @@ TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
 // An EXR whose data window does not start at (0, 0) (legal, and what the image fuzzer's corrupted heap
 // led to): readExr reads its pixels into the image, not past the end of its buffers (OpenEXR addresses
 // slices in absolute pixel coordinates).
+// encodeExr compresses line blocks on OpenEXR's thread pool and writes them in order: the same bytes
+// for one block in flight or many, for every compression; and they read back exactly.
+TEST(ImageCodecs, ExrBytesDoNotDependOnTheEncodingThreads) {
+  Image img;
+  img.width = 96;
+  img.height = 80;
+  const size_t n = size_t(img.width) * size_t(img.height);
+  for (const char* name : {"A", "B", "G", "R", "Z"}) {
+    Channel& c = img.add(name, name[0] == 'Z' ? PixelType::Float : PixelType::Half);
+    for (size_t i = 0; i < n; ++i) {
+      const float x = float(i % size_t(img.width)), y = float(i / size_t(img.width));
+      const bool fg = (x - 48) * (x - 48) + (y - 40) * (y - 40) < 900;  // a disc on a flat background, like a frame
+      c.data[i] = fg ? 0.25f + 0.5f * std::sin(0.1f * x + 0.07f * y + float(name[0])) * std::cos(0.13f * y) : 0.f;
+    }
+  }
+  for (ExrCompression comp : {ExrCompression::Zip, ExrCompression::Piz, ExrCompression::None, ExrCompression::Dwaa}) {
+    const std::vector<uint8_t> one = encodeExr(img, comp, 1), pool = encodeExr(img, comp);
+    EXPECT_EQ(one, pool) << int(comp);
+    EXPECT_EQ(encodeExr(img, comp), pool) << int(comp);
+  }
+  const std::string path = ::testing::TempDir() + "/threads.exr";
+  writeExr(path, img);
+  const Image back = readExr(path);
+  for (const Channel& c : img.channels) {
+    const Channel* b = back.find(c.name);
+    ASSERT_NE(b, nullptr) << c.name;
+    for (size_t i = 0; i < n; ++i) ASSERT_EQ(b->data[i], c.type == PixelType::Half ? float(half(c.data[i])) : c.data[i]) << c.name << " " << i;
+  }
+}
+
 TEST(ImageCodecs, ExrWithAnOffsetDataWindowReadsItsPixels) {
   const auto path = std::filesystem::temp_directory_path() / ("hvr_dw_" + std::to_string(::getpid()) + ".exr");
   const int W = 5, H = 3;
