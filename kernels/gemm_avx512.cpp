@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cstring>
 #include <utility>
 #include <immintrin.h>
 
@@ -179,6 +180,78 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
   }
 }
 
+// Direct sources: every source already bfloat16 with an even width, so the tiles read the pairs straight
+// from the sources' rows (gathered through their row index, rectified in the register: ReLU as a signed
+// 16-bit max is exact on bfloat16 bit patterns) instead of from a converted copy. The same values in the
+// same order as convertRows + tile: the same bytes.
+constexpr int kMaxSources = 4;
+struct DirectSrc {
+  const uint16_t* p[kMR];
+  int64_t KP;
+  bool relu;
+};
+
+template <int MR, int NV, bool Relu>
+HVR_AVX512BF16 inline void kLoopDirect(__m512 (&acc)[MR][NV], const DirectSrc& d, const uint16_t*& W, int64_t wStride) {
+  const __m512i zero = _mm512_setzero_si512();
+  for (int64_t kp = 0; kp < d.KP; ++kp) {
+    __m512bh w[NV];
+    for (int v = 0; v < NV; ++v) w[v] = (__m512bh)_mm512_loadu_si512(W + kp * wStride + 32 * v);
+    for (int r = 0; r < MR; ++r) {
+      int32_t x;
+      std::memcpy(&x, d.p[r] + 2 * kp, sizeof x);
+      __m512i a = _mm512_set1_epi32(x);
+      if constexpr (Relu) a = _mm512_max_epi16(a, zero);
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], (__m512bh)a, w[v]);
+    }
+  }
+  W += d.KP * wStride;
+}
+
+template <int MR, int NV>
+HVR_AVX512BF16 inline void kDirect(__m512 (&acc)[MR][NV], const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride) {
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  for (int s = 0; s < nsrc; ++s)
+    if (ds[s].relu) kLoopDirect<MR, NV, true>(acc, ds[s], W, wStride);
+    else kLoopDirect<MR, NV, false>(acc, ds[s], W, wStride);
+}
+
+template <int MR, int NV>
+HVR_AVX512BF16 void tileDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride, int64_t m0, int64_t n0, int64_t N, float* Y,
+                               int64_t ldy, const GemmEpilogue& e) {
+  __m512 acc[MR][NV];
+  kDirect<MR, NV>(acc, ds, nsrc, W, wStride);
+  __mmask16 mk[NV];
+  finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) {
+      const int64_t i = m0 + r, n = n0 + 16 * v;
+      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
+    }
+}
+
+template <int Flags>
+HVR_AVX512BF16 void tileFullDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride, int64_t m0, int64_t n0, float* Y, int64_t ldy,
+                                   const GemmEpilogue& e) {
+  constexpr bool kBf16 = Flags & 8;
+  __m512 acc[kMR][4];
+  kDirect<kMR, 4>(acc, ds, nsrc, W, wStride);
+  for (int r = 0; r < kMR; ++r) {
+    const int64_t i = m0 + r;
+    finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
+    for (int v = 0; v < 4; ++v)
+      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
+  }
+}
+
+template <int... F>
+constexpr auto fullTableDirect(std::integer_sequence<int, F...>) {
+  return std::array<decltype(&tileFullDirect<0>), sizeof...(F)>{&tileFullDirect<F>...};
+}
+
 template <int... F>
 constexpr auto fullTable(std::integer_sequence<int, F...>) {
   return std::array<decltype(&tileFull<0>), sizeof...(F)>{&tileFull<F>...};
@@ -269,6 +342,10 @@ template <int MR, int NV>
 struct TileF32 {
   static constexpr auto fn = &tileF32<MR, NV>;
 };
+template <int MR, int NV>
+struct TileDirect {
+  static constexpr auto fn = &tileDirect<MR, NV>;
+};
 template <template <int, int> class T, int... I>
 constexpr auto tileTable(std::integer_sequence<int, I...>) {
   return std::array<decltype(T<1, 1>::fn), sizeof...(I)>{T<I / 4 + 1, I % 4 + 1>::fn...};
@@ -310,8 +387,30 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
   int64_t K = 0;
   for (int s = 0; s < nsrc; ++s) K += src[s].K;
   const int64_t KP = (K + 1) / 2, lda = (K + 31) / 32 * 16, wStride = W.Npad * 2;
-  alignas(64) uint32_t A[kMR * (kMaxK / 2)];
   const uint16_t* Wb = W.w.data() + (r0 / 2) * wStride;
+  bool direct = nsrc <= kMaxSources;
+  for (int s = 0; s < nsrc; ++s) direct = direct && src[s].Xb && src[s].K % 2 == 0;
+  if (direct) {
+    static constexpr auto kFullD = fullTableDirect(std::make_integer_sequence<int, 64>{});
+    const auto full = kFullD[size_t(fullFlags(e))];
+    DirectSrc ds[kMaxSources];
+    for (int64_t m0 = 0; m0 < M; m0 += kMR) {
+      const int mr = int(std::min<int64_t>(kMR, M - m0));
+      for (int s = 0; s < nsrc; ++s) {
+        const GemmSource& g = src[s];
+        ds[s].KP = g.K / 2;
+        ds[s].relu = g.relu;
+        for (int r = 0; r < mr; ++r) ds[s].p[r] = g.Xb + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
+      }
+      for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
+        const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
+        if (mr == kMR && n0 + 64 <= W.N) full(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, Y, ldy, e);
+        else pickTile<TileDirect>(mr, nv)(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, W.N, Y, ldy, e);
+      }
+    }
+    return;
+  }
+  alignas(64) uint32_t A[kMR * (kMaxK / 2)];
   static constexpr auto kFull = fullTable(std::make_integer_sequence<int, 64>{});
   const auto full = kFull[size_t(fullFlags(e))];
   for (int64_t m0 = 0; m0 < M; m0 += kMR) {
@@ -322,6 +421,16 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
       if (mr == kMR && n0 + 64 <= W.N) full(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, Y, ldy, e);
       else pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
     }
+  }
+}
+
+HVR_AVX512BF16 void toBf16Avx512(const float* x, int64_t n, uint16_t* y) {
+  for (int64_t k = 0; k < n; k += 32) {
+    const int64_t rem = n - k;
+    const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
+    const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
+    const __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_maskz_loadu_ps(k1, x + k + 16), _mm512_maskz_loadu_ps(k0, x + k));
+    _mm512_mask_storeu_epi16(y + k, rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1ull << rem) - 1), v);
   }
 }
 

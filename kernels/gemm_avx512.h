@@ -41,6 +41,8 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
 // the a value), a = rows[m] (or m), b = rows[M + m] (or M + m).
 // The bf16 kernel's softplus (kernels/softplus_avx512.h, softplus100x16Deg2) on n values, for its test.
 void softplus100Deg2Avx512(float* x, int64_t n);
+// y[i] = bf16(x[i]), rounded as gemmBf16Avx512 rounds its f32 sources (vcvtne2ps2bf16).
+void toBf16Avx512(const float* x, int64_t n, uint16_t* y);
 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C, uint16_t* P);
 
 }  // namespace hvr::kern::detail

@@ -218,14 +218,18 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     // through a row index.
     uint16_t* T0 = grow(s.hT0, size_t(R) * C);
     uint16_t* F0 = grow(s.hF0, size_t(R) * C);
+    // X0 rounded once (both of its products would round it the same way): every source below is then
+    // bfloat16, which the kernel reads in place.
+    uint16_t* X0b = grow(s.hX0, size_t(R) * H);
+    detail::toBf16Avx512(X0, int64_t(R) * H, X0b);
     GemmEpilogue e;
     e.bias = b0.fc0.b.data();
     e.act = Act::Relu;
     e.outBf16 = T0;
     e.ldOut = C;
-    const GemmSource x0r{X0, H, H, true, nullptr, nullptr};
+    const GemmSource x0r{nullptr, H, H, true, nullptr, X0b};
     gemmEx(&x0r, 1, R, b0.fc0, 0, nullptr, 0, e);
-    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0}, {X0, H, H, false, nullptr, nullptr}};
+    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0}, {nullptr, H, H, false, nullptr, X0b}};
     e = GemmEpilogue{};
     e.bias = b0.fc1.b.data();
     e.outBf16 = F0;

@@ -239,6 +239,59 @@ TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
     }
 }
 
+// bfloat16 sources (PairOF's activations) are read in place by hvr's kernel - gathered through their row
+// index and rectified in the register - instead of through a converted copy: the same product, to the
+// bit, as the same values given in f32 (which the kernel rounds to bfloat16 first), for every epilogue.
+TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
+  if (!kern::isaHasAvx512Bf16()) GTEST_SKIP() << "hvr's bf16 kernel needs AVX512-BF16";
+  std::mt19937 g(12);
+  std::normal_distribution<float> n(0.f, 0.5f);
+  const int K1 = 64, K2 = 128, N = 136, M = 29, Rsrc = 37;
+  kern::RowMat W(N, K1 + K2), A(Rsrc, K1), B(M, K2), Add(M, N);
+  kern::RowVec b(N);
+  for (auto* m : {&W, &A, &B, &Add})
+    for (int i = 0; i < m->size(); ++i) m->data()[i] = n(g);
+  for (int i = 0; i < N; ++i) b[i] = n(g);
+  // The f32 values the bf16 sources hold, so both runs multiply the same numbers.
+  std::vector<uint16_t> Ab(size_t(A.size())), Bb(size_t(B.size()));
+  for (int i = 0; i < A.size(); ++i) Ab[size_t(i)] = kern::toBf16(A.data()[i]), A.data()[i] = kern::bf16ToFloat(Ab[size_t(i)]);
+  for (int i = 0; i < B.size(); ++i) Bb[size_t(i)] = kern::toBf16(B.data()[i]), B.data()[i] = kern::bf16ToFloat(Bb[size_t(i)]);
+  const kern::Dense L = kern::Dense::fromTorch(W.data(), N, K1 + K2, b.data());
+  std::vector<int32_t> rows(M);
+  for (int i = 0; i < M; ++i) rows[size_t(i)] = (i * 5 + 2) % Rsrc;
+  const kern::GemmScope scope({kern::GemmBackend::Hvr, kern::Precision::BF16});
+  for (int variant = 0; variant < 4; ++variant) {
+    kern::GemmEpilogue e;
+    e.bias = b.data();
+    e.act = variant == 1 ? kern::Act::Softplus100 : variant == 2 ? kern::Act::Relu : kern::Act::None;
+    if (variant == 3) {
+      e.addend = Add.data();
+      e.ldAdd = N;
+      e.addPeriod = M;
+    }
+    const bool relu = variant != 2;
+    const kern::GemmSource f32[2] = {{A.data(), K1, K1, relu, rows.data(), nullptr}, {B.data(), K2, K2, false, nullptr, nullptr}};
+    const kern::GemmSource bf[2] = {{nullptr, K1, K1, relu, rows.data(), Ab.data()}, {nullptr, K2, K2, false, nullptr, Bb.data()}};
+    kern::RowMat Yf(M, N), Yb(M, N);
+    std::vector<uint16_t> Of(size_t(M) * N), Ob(size_t(M) * N);
+    kern::gemmEx(f32, 2, M, L, 0, Yf.data(), N, e);
+    kern::gemmEx(bf, 2, M, L, 0, Yb.data(), N, e);
+    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N)) << "variant " << variant;
+    kern::GemmEpilogue eb = e;  // bf16 outputs too
+    eb.outBf16 = Of.data();
+    eb.ldOut = N;
+    kern::gemmEx(f32, 2, M, L, 0, nullptr, 0, eb);
+    eb.outBf16 = Ob.data();
+    kern::gemmEx(bf, 2, M, L, 0, nullptr, 0, eb);
+    EXPECT_EQ(Of, Ob) << "variant " << variant;
+    // One source, a sub-block of W's rows (r0 > 0).
+    const kern::GemmSource f1{B.data(), K2, K2, true, nullptr, nullptr}, b1{nullptr, K2, K2, true, nullptr, Bb.data()};
+    kern::gemmEx(&f1, 1, M, L, K1, Yf.data(), N, e);
+    kern::gemmEx(&b1, 1, M, L, K1, Yb.data(), N, e);
+    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N)) << "variant " << variant << ", r0 " << K1;
+  }
+}
+
 TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   const Avatar& a = defaultAvatar();
   FrameInput in;
