@@ -43,6 +43,7 @@ constexpr int kWave = 8;         // samples per ray evaluated together (early te
 constexpr int kWaveFast = 1;     // fast mode: rays end a sample or two into the surface, and a coarse
                                  // sample that triggers the refinement discards the ones after it
 constexpr int kMaxBatch = 4096;  // points per PairOF batch
+constexpr int kShadeBatch = 256;  // shading requests gathered before SELF runs (TileMarch::run)
 
 struct Shaded {
   int32_t pixel;
@@ -525,7 +526,13 @@ class TileMarch {
         interp_(f.interpStride),
         recoarsen_(f.p.sampling == Sampling::Fast && stride_ > 1 && interp_ <= 1 ? std::max(0, f.p.fastRecoarsen) : 0) {}
 
+  // SELF runs on the shading requests of several rounds at once (at least kShadeBatch, and the rest at
+  // the end): a round composites a few samples per ray, and a product over a handful of rows streams all
+  // of SELF's weights (about 0.9 MB in bf16) for them. Nothing in the march reads the shaded colours, and
+  // every kernel path computes a row independently of the rows beside it.
   void run() {
+    S_.shadeX.clear();
+    S_.shadeD.clear();
     for (;;) {
       auto t0 = Clock::now();
       const bool pending = schedule();
@@ -535,10 +542,15 @@ class TileMarch {
       t0 = Clock::now();
       composite(n);
       S_.st.composite.ms += msSince(t0);
-      t0 = Clock::now();
-      shade();
-      S_.st.shading.ms += msSince(t0);
+      if (S_.shadeX.size() / 3 >= size_t(kShadeBatch)) {
+        t0 = Clock::now();
+        shade();
+        S_.st.shading.ms += msSince(t0);
+      }
     }
+    const auto t0 = Clock::now();
+    shade();
+    S_.st.shading.ms += msSince(t0);
   }
 
  private:
@@ -717,8 +729,6 @@ class TileMarch {
   // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and the
   // ray's skipped samples before it are scheduled (the back-fill) for the next round.
   void composite(int n) {
-    S_.shadeX.clear();
-    S_.shadeD.clear();
     for (int j = 0; j < n; ++j) {
       RayState& r = rays_[size_t(S_.sampleRay[size_t(j)])];
       if (r.done || r.triggered) continue;
@@ -766,7 +776,7 @@ class TileMarch {
   void shade() {
     const int m = int(S_.shadeX.size() / 3);
     if (m == 0) return;
-    Shaded* dst = out_.data() + (out_.size() - size_t(m));
+    Shaded* dst = out_.data() + (out_.size() - size_t(m));  // the requests are the last m entries, in order
     shadeScratch(f_.a, f_.fs, S_, m, dst);
     if (records_)
       for (int i = 0; i < m; ++i) {
@@ -783,6 +793,8 @@ class TileMarch {
         for (float& v : r.idw) v /= sum;
         records_->push_back(r);
       }
+    S_.shadeX.clear();
+    S_.shadeD.clear();
   }
 
   const FrameSetup& f_;
