@@ -11,6 +11,11 @@ secs="${1:-60}"
 command -v clang++ >/dev/null || { echo "tools/fuzz.sh: clang++ is needed (apt-get install clang)"; exit 2; }
 [ -n "${HVR_NO_SETUP:-}" ] || bash tools/setup.sh build >/dev/null
 build="${HVR_FUZZ_BUILD_DIR:-build-fuzz}"
+# One run per build folder: two at once raced on its seeds (one regenerated the torch fixtures under the
+# other, which died) and on its corpora. A second run waits; HVR_FUZZ_BUILD_DIR gives it its own folder.
+mkdir -p "$build"
+exec 9>"$build/.fuzz.lock"
+flock -n 9 || { echo "tools/fuzz.sh: another run holds $build; waiting (HVR_FUZZ_BUILD_DIR=DIR runs beside it)"; flock 9; }
 CC=clang CXX=clang++ cmake -S . -B "$build" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DHVR_FUZZ=ON -DHVR_BUILD_TESTS=OFF \
   -DHVR_SANITIZE=address,undefined >/dev/null
 shift || true
