@@ -34,6 +34,14 @@ bool isLinearColour(const Image& img) {
   return it != img.attributes.end() && it->second.rfind("linear", 0) == 0;
 }
 
+bool premultipliedColour(const Image& img) { return isLinearColour(img) && !img.attributes.count("alpha"); }
+
+float straightCodeFromLinear(float v, float a, bool premultiplied) {
+  if (!std::isfinite(v)) return 0.f;
+  const float inv = premultiplied && a > 0.f && std::isfinite(a) ? 1.f / a : 1.f;
+  return srgbFromLinear(std::clamp(v * inv, 0.f, 1.f));
+}
+
 float linearFromSrgb(float c) {
   const float a = std::abs(c);
   const float l = a <= 0.04045f ? a / 12.92f : a <= 1.f ? std::pow((a + 0.055f) / 1.055f, 2.4f) : 1.f + (a - 1.f) * 2.4f / 1.055f;
@@ -168,11 +176,11 @@ std::vector<uint8_t> encodePng(const Image& img) {
   const size_t n = size_t(img.width) * size_t(img.height);
   std::vector<uint8_t> px(n * 4);
   auto q = [](float v) { return uint8_t(std::lround(std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f) * 255.f)); };
-  const bool srgb = isLinearColour(img);  // linear light -> sRGB code values; data views as they are
-  const bool straighten = srgb && !img.attributes.count("alpha");
+  const bool srgb = isLinearColour(img);  // linear light -> straight sRGB code values; data views as they are
+  const bool straighten = premultipliedColour(img);
   for (size_t i = 0; i < n; ++i) {
-    const float al = a->data[i], inv = straighten && al > 0.f && std::isfinite(al) ? 1.f / al : 1.f;
-    auto qc = [&](float v) { return q(srgb && std::isfinite(v) ? srgbFromLinear(std::clamp(v * inv, 0.f, 1.f)) : v); };
+    const float al = a->data[i];
+    auto qc = [&](float v) { return q(srgb ? straightCodeFromLinear(v, al, straighten) : v); };
     px[4 * i + 0] = qc(r->data[i]);
     px[4 * i + 1] = qc(g->data[i]);
     px[4 * i + 2] = qc(b->data[i]);

@@ -42,6 +42,23 @@ float srgbFromLinear(float linear);
 extern const char* const kLinearRec709;
 bool isLinearColour(const struct Image& img);
 
+// hvr's colour rule, in one place (docs/formats.md "Colour"). The network's colours c are sRGB code
+// values composited over black, i.e. premultiplied by alpha a; an image carries linear light,
+// premultiplied too (a decode(c / a)), unless Image::attributes["alpha"] says it is an opaque composite
+// over a coloured background, where each value is converted on its own (decode(c)).
+// premultipliedColour: the image is linear and premultiplied (not an opaque composite).
+bool premultipliedColour(const struct Image& img);
+// code -> linear (the film), linear -> code (evaluation against 8-bit ground truth), and linear ->
+// straight code clamped to [0, 1] (the PNG preview: encode(v / a)). a <= 0 (or an opaque composite,
+// premultiplied false) converts the value on its own.
+inline float linearFromCode(float c, float a, bool premultiplied) {
+  return premultiplied && a > 0.f ? a * linearFromSrgb(c / a) : linearFromSrgb(c);
+}
+inline float codeFromLinear(float v, float a, bool premultiplied) {
+  return premultiplied && a > 0.f ? a * srgbFromLinear(v / a) : srgbFromLinear(v);
+}
+float straightCodeFromLinear(float v, float a, bool premultiplied);
+
 struct Image {
   int width = 0, height = 0;
   std::vector<Channel> channels;

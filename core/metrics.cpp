@@ -84,11 +84,11 @@ RgbImage readRgb(const std::string& path) {
     out.rgb.resize(size_t(img.width) * img.height * 3);
     // A linear render is compared in the code values the ground truth holds (the reference evaluation's):
     // the network's premultiplied code values, A x encode(R / A) (or encode(R) for an opaque composite).
-    const bool srgb = isLinearColour(img);
-    const Channel* a = srgb && !img.attributes.count("alpha") ? img.find("A") : nullptr;
+    const bool srgb = isLinearColour(img), pre = premultipliedColour(img);
+    const Channel* a = pre ? img.find("A") : nullptr;
     for (size_t i = 0; i < r->data.size(); ++i) {
       const float al = a ? a->data[i] : 1.f;
-      auto v = [&](float x) { return !srgb ? x : al > 0.f ? al * srgbFromLinear(x / al) : srgbFromLinear(x); };
+      auto v = [&](float x) { return srgb ? codeFromLinear(x, al, a != nullptr) : x; };
       out.rgb[3 * i] = v(r->data[i]);
       out.rgb[3 * i + 1] = v(g->data[i]);
       out.rgb[3 * i + 2] = v(b->data[i]);

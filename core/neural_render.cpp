@@ -251,8 +251,7 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
   auto colour = [&](const char* name, const std::vector<float>& src, int off) {
     Channel& c = img.add(name, PixelType::Float);
     for (size_t i = 0; i < np; ++i) {
-      const float v = src[i * 3 + size_t(off)], a = fr.alpha[i];
-      c.data[i] = premultiplied && a > 0.f ? a * linearFromSrgb(v / a) : linearFromSrgb(v);
+      c.data[i] = linearFromCode(src[i * 3 + size_t(off)], fr.alpha[i], premultiplied);
     }
   };
   colour("R", fr.rgb, 0);
