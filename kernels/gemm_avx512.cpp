@@ -127,6 +127,32 @@ HVR_AVX512F inline void finishFullRow(__m512 (&y)[4], int64_t i, int64_t n0, con
   }
 }
 
+// A bf16 tile's accumulators through the epilogue and out (f32, or bf16 where asked): the runtime
+// epilogue for edge tiles, and the one fixed at compile time for full 6 x 64 tiles, each row finished and
+// stored before the next so the accumulators stay in registers.
+template <int MR, int NV>
+HVR_AVX512BF16 inline void finishStore(__m512 (&acc)[MR][NV], int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy, const GemmEpilogue& e) {
+  __mmask16 mk[NV];
+  finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
+  for (int r = 0; r < MR; ++r)
+    for (int v = 0; v < NV; ++v) {
+      const int64_t i = m0 + r, n = n0 + 16 * v;
+      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
+    }
+}
+template <int Flags>
+HVR_AVX512BF16 inline void finishStoreFull(__m512 (&acc)[kMR][4], int64_t m0, int64_t n0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+  constexpr bool kBf16 = Flags & 8;
+  for (int r = 0; r < kMR; ++r) {
+    const int64_t i = m0 + r;
+    finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
+    for (int v = 0; v < 4; ++v)
+      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
+  }
+}
+
 // One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
 template <int MR, int NV>
 HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, int64_t N,
@@ -142,14 +168,7 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
       for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
     }
   }
-  __mmask16 mk[NV];
-  finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
-  for (int r = 0; r < MR; ++r)
-    for (int v = 0; v < NV; ++v) {
-      const int64_t i = m0 + r, n = n0 + 16 * v;
-      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
-    }
+  finishStore<MR, NV>(acc, m0, n0, N, Y, ldy, e);
 }
 
 // The full 6 x 64 tile with the epilogue's choices fixed at compile time (bit 0 bias, 1 addend, 2
@@ -159,7 +178,6 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
 template <int Flags>
 HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, float* Y,
                              int64_t ldy, const GemmEpilogue& e) {
-  constexpr bool kBf16 = Flags & 8;
   __m512 acc[kMR][4];
   for (int r = 0; r < kMR; ++r)
     for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -171,13 +189,7 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
       for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
     }
   }
-  for (int r = 0; r < kMR; ++r) {
-    const int64_t i = m0 + r;
-    finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
-    for (int v = 0; v < 4; ++v)
-      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
-  }
+  finishStoreFull<Flags>(acc, m0, n0, Y, ldy, e);
 }
 
 // Direct sources: every source already bfloat16 with an even width, so the tiles read the pairs straight
@@ -222,29 +234,15 @@ HVR_AVX512BF16 void tileDirect(const DirectSrc* ds, int nsrc, const uint16_t* W,
                                int64_t ldy, const GemmEpilogue& e) {
   __m512 acc[MR][NV];
   kDirect<MR, NV>(acc, ds, nsrc, W, wStride);
-  __mmask16 mk[NV];
-  finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
-  for (int r = 0; r < MR; ++r)
-    for (int v = 0; v < NV; ++v) {
-      const int64_t i = m0 + r, n = n0 + 16 * v;
-      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
-    }
+  finishStore<MR, NV>(acc, m0, n0, N, Y, ldy, e);
 }
 
 template <int Flags>
 HVR_AVX512BF16 void tileFullDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride, int64_t m0, int64_t n0, float* Y, int64_t ldy,
                                    const GemmEpilogue& e) {
-  constexpr bool kBf16 = Flags & 8;
   __m512 acc[kMR][4];
   kDirect<kMR, 4>(acc, ds, nsrc, W, wStride);
-  for (int r = 0; r < kMR; ++r) {
-    const int64_t i = m0 + r;
-    finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
-    for (int v = 0; v < 4; ++v)
-      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
-  }
+  finishStoreFull<Flags>(acc, m0, n0, Y, ldy, e);
 }
 
 template <int... F>

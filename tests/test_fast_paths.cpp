@@ -292,17 +292,24 @@ TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
   }
 }
 
+// Points around the posed proxy of the default avatar (seed `seed`): every `every`-th vertex pushed
+// along its outward normal by each offset (network units).
+std::vector<float> pointsAroundProxy(const FrameState& fs, int every, std::initializer_list<float> offsets) {
+  const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
+  std::vector<float> x;
+  for (Eigen::Index v = 0; v < fs.posed.rows(); v += every)
+    for (float d : offsets)
+      for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
+  return x;
+}
+
 TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   const Avatar& a = defaultAvatar();
   FrameInput in;
   in.seed = 3;
   const FrameState fs = buildFrame(a, in);
   // Points around the surface: every 37th proxy vertex pushed 0..6 mm along its normal either way.
-  const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
-  std::vector<float> x;
-  for (Eigen::Index v = 0; v < fs.posed.rows(); v += 37)
-    for (float d : {-0.06f, -0.02f, 0.f, 0.02f, 0.06f})
-      for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
+  const std::vector<float> x = pointsAroundProxy(fs, 37, {-0.06f, -0.02f, 0.f, 0.02f, 0.06f});
   const int N = int(x.size() / 3);
   for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32}, {kern::GemmBackend::Dnnl, kern::Precision::BF16},
                                 {kern::GemmBackend::Hvr, kern::Precision::BF16}, {kern::GemmBackend::Hvr, kern::Precision::F32}}) {
@@ -344,11 +351,7 @@ TEST(PairOF, BoneMarginSkipsOnlyBonesFarFromTheirPart) {
   FrameInput in;
   in.seed = 5;
   const FrameState fs = buildFrame(a, in);
-  const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
-  std::vector<float> x;
-  for (Eigen::Index v = 0; v < fs.posed.rows(); v += 23)
-    for (float d : {-0.04f, 0.f, 0.03f, 0.1f, 0.2f})
-      for (int c = 0; c < 3; ++c) x.push_back(fs.posed(v, c) + d * Nv(v, c));
+  const std::vector<float> x = pointsAroundProxy(fs, 23, {-0.04f, 0.f, 0.03f, 0.1f, 0.2f});
   const int N = int(x.size() / 3);
   auto batch = [&](float margin, kern::PairOFStats* st) {
     std::vector<float> out(size_t(N) * 17);
