@@ -60,6 +60,19 @@ FrameInput heldOutInput(int k) {
   return in;
 }
 
+// Held-out pose k framed automatically at size x size, and its reference-mode frame.
+struct HeldOutFrame {
+  FrameState fs;
+  NeuralRenderParams p;
+  NeuralFrame ref;
+};
+HeldOutFrame heldOutReference(const Avatar& a, int k, int size) {
+  HeldOutFrame h{buildFrame(a, heldOutInput(k)), {}, {}};
+  autoFrame(h.fs, size, 5.f, &h.p.cam, &h.p.Th);
+  h.ref = renderNeural(a, h.fs, h.p);
+  return h;
+}
+
 }  // namespace
 
 // The vectorised softplus(beta = 100) against log1p(exp(100 x)) / 100 in double (PyTorch's threshold:
@@ -403,10 +416,7 @@ TEST(FastSampling, CalibratedBoneMarginCostsLittleOnHeldOutPoses) {
   ASSERT_GT(a.cfg.shell.boneMargin, 0.f) << "the committed default avatar is calibrated with a bone margin";
   int64_t with = 0, without = 0;
   for (int k = 0; k < 3; ++k) {
-    const FrameState fs = buildFrame(a, heldOutInput(k));
-    NeuralRenderParams p;
-    autoFrame(fs, 128, 5.f, &p.cam, &p.Th);
-    const NeuralFrame ref = renderNeural(a, fs, p);
+    auto [fs, p, ref] = heldOutReference(a, k, 128);
     p.sampling = Sampling::Fast;
     p.fastBoneMargin = 0;
     const NeuralFrame off = renderNeural(a, fs, p);
@@ -433,10 +443,7 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   double worstRgb = 1e9, worstAlpha = 1e9;
   int64_t fastSamples = 0, refSamples = 0;
   for (int k = 0; k < 4; ++k) {
-    const FrameState fs = buildFrame(a, heldOutInput(k));
-    NeuralRenderParams p;
-    autoFrame(fs, 64, 5.f, &p.cam, &p.Th);
-    const NeuralFrame ref = renderNeural(a, fs, p);
+    auto [fs, p, ref] = heldOutReference(a, k, 64);
     for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
       p.sampling = Sampling::Fast;
       p.precision = pr;
