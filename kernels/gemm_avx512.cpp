@@ -131,7 +131,7 @@ HVR_AVX512F inline void finishFullRow(__m512 (&y)[4], int64_t i, int64_t n0, con
 // epilogue for edge tiles, and the one fixed at compile time for full 6 x 64 tiles, each row finished and
 // stored before the next so the accumulators stay in registers.
 template <int MR, int NV>
-HVR_AVX512BF16 inline void finishStore(__m512 (&acc)[MR][NV], int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStore(__m512 (&acc)[MR][NV], int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy, const GemmEpilogue& e) {
   __mmask16 mk[NV];
   finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
@@ -142,7 +142,7 @@ HVR_AVX512BF16 inline void finishStore(__m512 (&acc)[MR][NV], int64_t m0, int64_
     }
 }
 template <int Flags>
-HVR_AVX512BF16 inline void finishStoreFull(__m512 (&acc)[kMR][4], int64_t m0, int64_t n0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStoreFull(__m512 (&acc)[kMR][4], int64_t m0, int64_t n0, float* Y, int64_t ldy, const GemmEpilogue& e) {
   constexpr bool kBf16 = Flags & 8;
   for (int r = 0; r < kMR; ++r) {
     const int64_t i = m0 + r;
@@ -204,7 +204,7 @@ struct DirectSrc {
 };
 
 template <int MR, int NV, bool Relu>
-HVR_AVX512BF16 inline void kLoopDirect(__m512 (&acc)[MR][NV], const DirectSrc& d, const uint16_t*& W, int64_t wStride) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void kLoopDirect(__m512 (&acc)[MR][NV], const DirectSrc& d, const uint16_t*& W, int64_t wStride) {
   const __m512i zero = _mm512_setzero_si512();
   for (int64_t kp = 0; kp < d.KP; ++kp) {
     __m512bh w[NV];
@@ -221,7 +221,7 @@ HVR_AVX512BF16 inline void kLoopDirect(__m512 (&acc)[MR][NV], const DirectSrc& d
 }
 
 template <int MR, int NV>
-HVR_AVX512BF16 inline void kDirect(__m512 (&acc)[MR][NV], const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void kDirect(__m512 (&acc)[MR][NV], const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride) {
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
   for (int s = 0; s < nsrc; ++s)
