@@ -43,6 +43,19 @@ constexpr int kMR = 6;        // rows per tile: 6 x 4 accumulators + 4 weight ve
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 #pragma GCC diagnostic ignored "-Wuninitialized"
 
+// Up to 32 f32 values from x (rem of them; the rest 0), rectified when asked, as bf16 (round to nearest
+// even): the conversion of every f32 source of the bf16 kernel.
+HVR_AVX512BF16 inline __m512i bf16x32(const float* x, int64_t rem, bool relu) {
+  const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
+  const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
+  __m512 lo = _mm512_maskz_loadu_ps(k0, x), hi = _mm512_maskz_loadu_ps(k1, x + 16);
+  if (relu) {
+    lo = _mm512_max_ps(lo, _mm512_setzero_ps());
+    hi = _mm512_max_ps(hi, _mm512_setzero_ps());
+  }
+  return (__m512i)_mm512_cvtne2ps_pbh(hi, lo);
+}
+
 // Tile rows of the sources -> bf16 pairs (round to nearest even; zero-padded to a multiple of 32 columns).
 HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int rows, uint32_t* A, int64_t lda) {
   for (int r = 0; r < rows; ++r) {
@@ -64,17 +77,7 @@ HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int
         continue;
       }
       const float* x = g.X + row * g.ldx;
-      for (int64_t k = 0; k < K; k += 32) {
-        const int64_t rem = K - k;
-        const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
-        const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
-        __m512 lo = _mm512_maskz_loadu_ps(k0, x + k), hi = _mm512_maskz_loadu_ps(k1, x + k + 16);
-        if (g.relu) {
-          lo = _mm512_max_ps(lo, _mm512_setzero_ps());
-          hi = _mm512_max_ps(hi, _mm512_setzero_ps());
-        }
-        _mm512_storeu_si512(a + k, (__m512i)_mm512_cvtne2ps_pbh(hi, lo));
-      }
+      for (int64_t k = 0; k < K; k += 32) _mm512_storeu_si512(a + k, bf16x32(x + k, K - k, g.relu));
       a += K;
     }
   }
@@ -425,10 +428,7 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
 HVR_AVX512BF16 void toBf16Avx512(const float* x, int64_t n, uint16_t* y) {
   for (int64_t k = 0; k < n; k += 32) {
     const int64_t rem = n - k;
-    const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
-    const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
-    const __m512i v = (__m512i)_mm512_cvtne2ps_pbh(_mm512_maskz_loadu_ps(k1, x + k + 16), _mm512_maskz_loadu_ps(k0, x + k));
-    _mm512_mask_storeu_epi16(y + k, rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1ull << rem) - 1), v);
+    _mm512_mask_storeu_epi16(y + k, rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1ull << rem) - 1), bf16x32(x + k, rem, false));
   }
 }
 
