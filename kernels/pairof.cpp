@@ -59,9 +59,19 @@ void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t in
     for (int k = 0; k < kBones; ++k) part[k] = P[k];
 }
 
-// Bit k: x inside bone k's padded box and, with a bone margin m > 0, also inside its tight part box
-// (the padded one / padding) grown by m on every side.
-uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, float margin, float padding) {
+// Per bone, half the size of its tight part box (the padded one / padding) grown by a bone margin m on
+// every side; with m <= 0 the padded box itself (no margin test).
+std::array<Eigen::Vector3f, kBones> nearBoxes(const PairOFFrame& fr, float margin, float padding) {
+  std::array<Eigen::Vector3f, kBones> near;
+  for (int k = 0; k < kBones; ++k) {
+    const Eigen::Vector3f& h = fr.bones[size_t(k)].half;
+    near[size_t(k)] = margin > 0 ? Eigen::Vector3f(h / padding + Eigen::Vector3f::Constant(margin)) : h;
+  }
+  return near;
+}
+
+// Bit k: x inside bone k's padded box and inside near[k] (nearBoxes).
+uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, const std::array<Eigen::Vector3f, kBones>& near) {
   uint16_t in = 0;
   const Eigen::Vector3f p(x[0], x[1], x[2]);
   for (int k = 0; k < kBones; ++k) {
@@ -71,12 +81,9 @@ uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, float margin,
     q[3 * k + 1] = l.y();
     q[3 * k + 2] = l.z();
     const Eigen::Vector3f d = (l - b.c).cwiseAbs();
-    if (!(d.x() < b.half.x() && d.y() < b.half.y() && d.z() < b.half.z())) continue;
-    if (margin > 0) {
-      const Eigen::Vector3f near = b.half / padding + Eigen::Vector3f::Constant(margin);
-      if (!(d.x() < near.x() && d.y() < near.y() && d.z() < near.z())) continue;
-    }
-    in = uint16_t(in | (1u << k));
+    const Eigen::Vector3f& n = near[size_t(k)];
+    if (d.x() < b.half.x() && d.y() < b.half.y() && d.z() < b.half.z() && d.x() < n.x() && d.y() < n.y() && d.z() < n.z())
+      in = uint16_t(in | (1u << k));
   }
   return in;
 }
@@ -164,8 +171,9 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   s.pairPoint.clear();
   s.pairId.clear();
   int R = 0, inBox = 0;
+  const auto near = nearBoxes(fr, boneMargin, net.bboxPadding);
   for (int i = 0; i < N; ++i) {
-    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48], boneMargin, net.bboxPadding);
+    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48], near);
     s.in[size_t(i)] = in;
     if (!in) continue;  // item 1: outside every bone box, alpha = soft = 0 exactly
     ++inBox;
@@ -431,7 +439,7 @@ void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
 void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part, float boneMargin) {
   const GemmScope oracle({GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
   float q[48];
-  const uint16_t in = boxTests(fr, x, q, boneMargin, net.bboxPadding);
+  const uint16_t in = boxTests(fr, x, q, nearBoxes(fr, boneMargin, net.bboxPadding));
   float val[30] = {}, sval[30] = {};
   if (!in) {
     *occ = 0;
