@@ -210,18 +210,16 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
             fail(what, ": metadata 'shell_margins.interp_stride' is ", v.dump().substr(0, 40), ", expected an integer in [1, 8]");
           m.interpStride = v.get<int>();
         }
-        if (j.contains("pixel_tolerance")) {
-          const auto& v = j["pixel_tolerance"];
-          if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= 1))
-            fail(what, ": metadata 'shell_margins.pixel_tolerance' is ", v.dump().substr(0, 40), ", expected a number in [0, 1]");
-          m.pixelTolerance = v.get<float>();
-        }
-        if (j.contains("bone_margin_dm")) {
-          const auto& v = j["bone_margin_dm"];
-          if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= 10))
-            fail(what, ": metadata 'shell_margins.bone_margin_dm' is ", v.dump().substr(0, 40), ", expected a number in [0, 10] (0 = off)");
-          m.boneMargin = v.get<float>();
-        }
+        // An optional number in [0, hi]; absent keeps the default (off).
+        auto number = [&](const char* key, double hi, const char* note, float* out) {
+          if (!j.contains(key)) return;
+          const auto& v = j[key];
+          if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= hi))
+            fail(what, ": metadata 'shell_margins.", key, "' is ", v.dump().substr(0, 40), ", expected a number in [0, ", hi, "]", note);
+          *out = v.get<float>();
+        };
+        number("pixel_tolerance", 1, "", &m.pixelTolerance);
+        number("bone_margin_dm", 10, " (0 = off)", &m.boneMargin);
       }
       m.valid = true;
     }

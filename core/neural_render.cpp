@@ -1338,11 +1338,13 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   poses = std::clamp(poses, 1, 64);
   static constexpr float kTolerances[] = {0.025f, 0.05f, 0.1f, 0.2f};
   constexpr int nTol = int(std::size(kTolerances));
+  static constexpr float kMargins[] = {0.4f, 0.3f, 0.25f, 0.2f, 0.15f};  // dm, largest first
+  constexpr int nMar = int(std::size(kMargins));
   const auto keys = priorKeyPoses();
   std::vector<double> worstRgb(size_t(maxStride + 1), 1e9), worstAlpha(size_t(maxStride + 1), 1e9);
   std::vector<double> tolRgb(nTol, 1e9), tolAlpha(nTol, 1e9);
   int64_t samples[9] = {}, tolSamples[nTol] = {};
-  const int total = poses * (maxStride + 1 + nTol + 6);
+  const int total = poses * (maxStride + 1 + nTol + nMar + 1);
   int done = 0;
   std::vector<FrameState> states;
   std::vector<NeuralRenderParams> params;
@@ -1362,6 +1364,7 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     if (progress) progress(++done, total);
     p.sampling = Sampling::Fast;
     p.fastPixelTolerance = 0;  // the stride first, on its own
+    p.fastBoneMargin = 0;      // stride and tolerance without a margin, whatever the avatar carries
     for (int s = 1; s <= maxStride; ++s) {
       p.fastInterpStride = s;
       const NeuralFrame fast = renderNeural(a, states.back(), p);
@@ -1390,15 +1393,12 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   }
   for (int t = 0; t < nTol && tolRgb[size_t(t)] >= pixelGateDb && tolAlpha[size_t(t)] >= pixelGateDb; ++t) c.pixelTolerance = kTolerances[t];
   // Then the bone margin with both, largest first: each frame against itself without one.
-  static constexpr float kMargins[] = {0.4f, 0.3f, 0.25f, 0.2f, 0.15f};
-  constexpr int nMar = int(std::size(kMargins));
   std::vector<double> marLoss(nMar, 0.0);
   int64_t marSamples[nMar + 1] = {};
   for (int k = 0; k < poses; ++k) {
     NeuralRenderParams p = params[size_t(k)];
     p.fastInterpStride = c.stride;
     p.fastPixelTolerance = c.pixelTolerance;
-    p.fastBoneMargin = 0;
     const NeuralFrame base = renderNeural(a, states[size_t(k)], p);
     const double baseRgb = psnr(base.rgb, refs[size_t(k)].rgb), baseAlpha = psnr(base.alpha, refs[size_t(k)].alpha);
     marSamples[nMar] += base.stats.pairEvals;
