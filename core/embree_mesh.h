@@ -45,7 +45,8 @@ class EmbreeMesh {
     device_ = sharedEmbreeDevice();
     rtcRetainDevice(device_);
     scene_ = rtcNewScene(device_);
-    if (refittable) rtcSetSceneFlags(scene_, RTC_SCENE_FLAG_DYNAMIC);
+    // The context filter: ProxyShell::intervals collects every crossing of a ray in one traversal.
+    rtcSetSceneFlags(scene_, RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION | (refittable ? RTC_SCENE_FLAG_DYNAMIC : RTC_SCENE_FLAG_NONE));
     rtcSetSceneBuildQuality(scene_, RTC_BUILD_QUALITY_LOW);  // Morton build: a per-frame scene traced by a few thousand rays
     geom_ = rtcNewGeometry(device_, RTC_GEOMETRY_TYPE_TRIANGLE);
     if (refittable) rtcSetGeometryBuildQuality(geom_, RTC_BUILD_QUALITY_REFIT);

@@ -78,32 +78,61 @@ std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const Sh
   return shell;
 }
 
+namespace {
+
+// Every candidate hit of one traversal, rejected so that the traversal goes on: the shell's crossings
+// along a ray in one query instead of one closest-hit query per crossing.
+struct HitCollector {
+  RTCIntersectContext ctx;  // first member: the filter gets a pointer to it
+  static constexpr int kCap = 64;
+  int n = 0;
+  float tMin = std::numeric_limits<float>::infinity();
+  std::pair<float, unsigned> hit[kCap];  // (t, primitive)
+};
+
+void collectHits(const RTCFilterFunctionNArguments* args) {
+  auto* c = reinterpret_cast<HitCollector*>(args->context);
+  for (unsigned i = 0; i < args->N; ++i) {
+    if (args->valid[i] != -1) continue;
+    const float t = RTCRayN_tfar(args->ray, args->N, i);
+    if (c->n < HitCollector::kCap) c->hit[c->n] = {t, RTCHitN_primID(args->hit, args->N, i)};
+    ++c->n;
+    c->tMin = std::min(c->tMin, t);
+    args->valid[i] = 0;
+  }
+}
+
+}  // namespace
+
 int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const {
   // Every crossing of the inflated shell along the ray (the camera is outside it), entering or leaving
-  // by the inflated face's orientation.
+  // by the inflated face's orientation, in ascending t; a crossing at the same t as the one before it
+  // (an edge shared by two faces) counts once.
   constexpr int kMaxHits = 32;
   float ht[kMaxHits];
   int hs[kMaxHits];
   int n = 0, sum = 0;
-  RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
-  float tn = 0.f;
-  bool overflow = false;
-  for (;;) {
-    RTCRayHit rh = makeRayHit(o, d, tn);
-    rtcIntersect1(mesh_->scene(), &ctx, &rh);
-    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) break;
+  HitCollector hc;
+  rtcInitIntersectContext(&hc.ctx);
+  hc.ctx.filter = collectHits;
+  RTCRayHit rh = makeRayHit(o, d, 0.f);
+  rtcIntersect1(mesh_->scene(), &hc.ctx, &rh);
+  const int got = std::min(hc.n, HitCollector::kCap);
+  std::sort(hc.hit, hc.hit + got);  // by t, then primitive (deterministic at ties)
+  bool overflow = hc.n > HitCollector::kCap;
+  for (int i = 0; i < got && !overflow; ++i) {
+    if (n > 0 && !(hc.hit[i].first > ht[n - 1])) continue;
     if (n == kMaxHits) {
       overflow = true;
       break;
     }
-    ht[n] = rh.ray.tfar;
-    hs[n] = faceN_.row(rh.hit.primID).dot(d.transpose()) < 0 ? +1 : -1;  // entering : leaving
+    ht[n] = hc.hit[i].first;
+    hs[n] = faceN_.row(hc.hit[i].second).dot(d.transpose()) < 0 ? +1 : -1;  // entering : leaving
     sum += hs[n];
     ++n;
-    tn = std::nextafter(rh.ray.tfar, std::numeric_limits<float>::infinity());
   }
-  if (n == 0) return 0;
+  if (overflow) ht[0] = hc.tMin;
+  if (n == 0 && !overflow) return 0;
   // Crossings that alternate in, out, in, out... bound the intervals inside and the gaps between them
   // can be skipped. A folded shell (inflation in concave regions) can cross in, in, out, out, where the
   // gaps are not trustworthy: one interval from the first crossing to the last. Unpaired crossings
