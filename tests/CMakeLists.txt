@@ -21,7 +21,21 @@ target_compile_definitions(hvr_tests PRIVATE
   HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
   HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 include(GoogleTest)
-gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60)
+# ctest labels (README, "Tests"): unit = in-process tests of a few seconds at most, no fixtures;
+# integration = the PyTorch/import/service suites, fixtures, CLI, docs and deploy scripts; slow = the
+# ones that take 5 s or more on the 2-core box. `ctest -L unit` is the quick run while working.
+set(HVR_SLOW_UNIT_TESTS
+  Conformance.FastSamplingWithCalibratedShellAgainstReference
+  Conformance.SeededSamplesAsCloseAsTheOriginalToItself
+  Conformance.ReferenceFrameWithInjectedSamples
+  FastSampling.CalibratedBoneMarginCostsLittleOnHeldOutPoses
+  FastSampling.CalibratedShellMatchesReferenceOnTheDefaultAvatar
+  FastSampling.GeometryShadedPixelsStayNearTheirOwnRays)
+list(JOIN HVR_SLOW_UNIT_TESTS ":" HVR_SLOW_FILTER)
+gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
+  TEST_FILTER "-${HVR_SLOW_FILTER}" PROPERTIES LABELS unit)
+gtest_discover_tests(hvr_tests WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
+  TEST_FILTER "${HVR_SLOW_FILTER}" PROPERTIES LABELS slow)
 # The dispatched kernels again with the ISA capped at AVX2 (oneDNN's AVX2 kernels, no native bf16).
 add_test(NAME Gemm.paths_capped_at_avx2 COMMAND hvr_tests --gtest_filter=Gemm.*:FastSampling.*:PairOF.*)
 set_tests_properties(Gemm.paths_capped_at_avx2 PROPERTIES ENVIRONMENT "HVR_ISA_MAX=avx2")
@@ -45,7 +59,7 @@ set_tests_properties(fixture.mano_layer PROPERTIES FIXTURES_SETUP mano_layer)
 # fixture name through gtest_discover_tests, gets both.)
 set_tests_properties(fixture.avatar PROPERTIES FIXTURES_SETUP avatar FIXTURES_REQUIRED "hd_hand;mano_layer" TIMEOUT 900)
 gtest_discover_tests(hvr_tests_torch WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
-  PROPERTIES FIXTURES_REQUIRED avatar)
+  PROPERTIES FIXTURES_REQUIRED avatar LABELS integration)
 
 # Import tests: torch / numpy / scipy fixtures written at test time.
 add_executable(hvr_tests_import test_import.cpp)
@@ -58,7 +72,7 @@ add_test(NAME fixture.import
 # requires the avatar fixture and every test needing import gets both, in order.
 set_tests_properties(fixture.import PROPERTIES FIXTURES_SETUP import FIXTURES_REQUIRED avatar TIMEOUT 300)
 gtest_discover_tests(hvr_tests_import WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60
-  PROPERTIES FIXTURES_REQUIRED import)
+  PROPERTIES FIXTURES_REQUIRED import LABELS integration)
 
 # Fuzz smoke test (when clang is present): builds the libFuzzer targets and fuzzes each for a short time.
 find_program(HVR_CLANGXX clang++)
@@ -72,7 +86,7 @@ endif()
 add_executable(hvr_tests_service test_service.cpp test_admission.cpp test_batch_job.cpp)
 target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib hvr_client_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
-gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar)
+gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar LABELS integration)
 add_test(NAME service.python_client
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_client.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/avatar/avatar.safetensors)
@@ -121,3 +135,12 @@ add_test(NAME train.fit_smoke
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_fit_smoke.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
 set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 1800)
+
+# Labels of the tests added above (the discovered gtest suites carry theirs).
+set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.import service.python_client service.python_package
+                     service.http_side_port cli.defaults cli.flags docs.json_examples deploy.manifests PROPERTIES LABELS integration)
+set_tests_properties(Gemm.paths_capped_at_avx2 service.reliability_short service.batch_two_servers_three_shards viewer.browser
+                     deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke PROPERTIES LABELS slow)
+if(TEST fuzz.smoke)
+  set_tests_properties(fuzz.smoke PROPERTIES LABELS slow)
+endif()
