@@ -22,7 +22,9 @@ Image renderDemo(int size) {
 }
 }  // namespace
 
-// Golden image: tests/golden/mesh_demo_128.exr, written by this test with HVR_UPDATE_GOLDEN=1.
+// Golden image: tests/golden/mesh_demo_128.exr, written by this test with HVR_UPDATE_GOLDEN=1 - and then
+// the test fails (it never compares the image it just wrote with itself): review the new golden, commit
+// it, and rerun without the variable.
 // Tolerance: at most 0.5% of pixels may change coverage (silhouette rasterisation across ISAs), and
 // over pixels covered in both, RGB RMSE <= 0.01 and depth within 1e-4 m for 99% of them.
 TEST(MeshRender, DemoMatchesGolden) {
@@ -32,6 +34,7 @@ TEST(MeshRender, DemoMatchesGolden) {
   if (std::getenv("HVR_UPDATE_GOLDEN")) {
     std::filesystem::create_directories(std::filesystem::path(golden).parent_path());
     writeExr(golden, img, ExrCompression::Zip);
+    FAIL() << "HVR_UPDATE_GOLDEN: wrote " << golden << "; review and commit it, then rerun without HVR_UPDATE_GOLDEN";
   }
   ASSERT_TRUE(std::filesystem::exists(golden)) << golden;
   Image ref = readExr(golden);
