@@ -9,11 +9,15 @@
 
 #include "core/avatar.h"
 #include "core/frame_state.h"
+#include "core/metrics.h"
 #include "core/neural_render.h"
 #include "core/npy.h"
 #include "core/proxy_shell.h"
+#include "tests/common.h"
 
 using namespace hvr;
+using hvr::test::maxAbs;
+using hvr::test::relErr;
 
 namespace {
 
@@ -67,17 +71,6 @@ Case* loadCase() {
   Case* C = loadCase();                                                                                  \
   if (!C) GTEST_SKIP() << "conformance data not found at " << caseDir() << " (set HVR_CONFORMANCE_DIR)"; \
   (void)C
-
-// max |a - b| / (max |b| + tiny) over a tensor
-template <typename A>
-double relErr(const A& a, const std::vector<float>& b) {
-  double m = 0, s = 0;
-  for (size_t i = 0; i < b.size(); ++i) {
-    m = std::max(m, std::abs(double(a[i]) - double(b[i])));
-    s = std::max(s, std::abs(double(b[i])));
-  }
-  return m / std::max(s, 1e-30);
-}
 
 }  // namespace
 
@@ -177,16 +170,6 @@ NeuralRenderParams referenceParams(const Case& c) {
   p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
   p.sampling = Sampling::Reference;
   return p;
-}
-double psnr(const std::vector<float>& a, const std::vector<float>& b) {
-  double se = 0;
-  for (size_t i = 0; i < a.size(); ++i) se += (double(a[i]) - b[i]) * (double(a[i]) - b[i]);
-  return 10.0 * std::log10(1.0 / std::max(se / double(a.size()), 1e-20));
-}
-double maxAbs(const std::vector<float>& a, const std::vector<float>& b) {
-  double m = 0;
-  for (size_t i = 0; i < a.size(); ++i) m = std::max(m, std::abs(double(a[i]) - b[i]));
-  return m;
 }
 }  // namespace
 

@@ -10,12 +10,16 @@
 #include "core/avatar.h"
 #include "core/frame_cache.h"
 #include "core/frame_state.h"
+#include "core/metrics.h"
 #include "core/neural_render.h"
 #include "core/npy.h"
 #include "core/pose.h"
+#include "tests/common.h"
 #include <tbb/task_arena.h>
 
 using namespace hvr;
+using hvr::test::maxAbs;
+using hvr::test::relErr;
 
 namespace {
 
@@ -51,15 +55,6 @@ Fixture& fixture() {
   f->in.root = Vec3f(root[0], root[1], root[2]);
   f->in.partSamples = &f->samples;
   return *f;
-}
-
-double relErr(const float* a, const std::vector<float>& b) {
-  double m = 0, s = 0;
-  for (size_t i = 0; i < b.size(); ++i) {
-    m = std::max(m, std::abs(double(a[i]) - double(b[i])));
-    s = std::max(s, std::abs(double(b[i])));
-  }
-  return m / std::max(s, 1e-30);
 }
 
 NeuralRenderParams params(const Fixture& f) {
@@ -122,11 +117,6 @@ TEST(TorchReference, SmallReferenceFrameWithin1e3) {
   Fixture& F = fixture();
   FrameState fs = buildFrame(F.avatar, F.in);
   NeuralFrame fr = renderNeural(F.avatar, fs, params(F));
-  auto maxAbs = [](const std::vector<float>& a, const std::vector<float>& b) {
-    double m = 0;
-    for (size_t i = 0; i < a.size(); ++i) m = std::max(m, std::abs(double(a[i]) - b[i]));
-    return m;
-  };
   auto mask = F.refs.get("ray_mask").toInt64();
   size_t mm = 0;
   for (size_t i = 0; i < mask.size(); ++i) mm += bool(mask[i]) != bool(fr.rayMask[i]);
@@ -281,12 +271,10 @@ TEST(NeuralRender, FastModeQualityAgainstReference) {
   p.fastClose = false;
   p.coarseStride = 2;
   NeuralFrame fast = renderNeural(F.avatar, fs, p);
-  double se = 0;
-  for (size_t i = 0; i < ref.rgb.size(); ++i) se += (double(ref.rgb[i]) - fast.rgb[i]) * (double(ref.rgb[i]) - fast.rgb[i]);
-  const double psnr = 10 * std::log10(1.0 / std::max(se / double(ref.rgb.size()), 1e-20));
-  std::printf("fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", psnr, (long long)fast.stats.samples,
+  const double db = psnr(fast.rgb, ref.rgb);
+  std::printf("fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", db, (long long)fast.stats.samples,
               (long long)ref.stats.samples);
-  EXPECT_GT(psnr, 70.0) << "early termination at T < 1e-4 bounds the per-pixel error";
+  EXPECT_GT(db, 70.0) << "early termination at T < 1e-4 bounds the per-pixel error";
 }
 
 TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
