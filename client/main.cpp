@@ -36,6 +36,7 @@
 #include "core/metrics.h"
 #include "core/official_import.h"
 #include "core/pose.h"
+#include "core/timing.h"
 #include "core/version.h"
 #include "core/proxy_shell.h"
 #include "core/safetensors.h"
@@ -47,7 +48,7 @@ namespace {
 bool parseSamplingOk(const std::string& s) { return s == "reference" || s == "fast"; }
 
 using Clock = std::chrono::steady_clock;
-double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+using hvr::msSince;
 
 struct RenderArgs {
   std::string mode, hand, avatar, pose, camera, out = "out/frame.exr", png, compression = "zip";
@@ -98,10 +99,7 @@ hvr::client::RemoteRender toRemote(const RenderArgs& a) {
   return r;
 }
 
-void ensureParent(const std::string& path) {
-  auto p = std::filesystem::path(path).parent_path();
-  if (!p.empty()) std::filesystem::create_directories(p);
-}
+using hvr::client::ensureParent;
 
 // The EXR (atomic) and the optional PNG preview of a local render.
 void writeOutputs(const RenderArgs& a, const hvr::Image& img) {

@@ -192,12 +192,12 @@ void check(const grpc::Status& s, const std::string& what) {
   if (!s.ok()) fail(what, " failed: ", codeName(s.error_code()), ": ", s.error_message());
 }
 
+}  // namespace
+
 void ensureParent(const std::string& path) {
   auto p = std::filesystem::path(path).parent_path();
   if (!p.empty()) std::filesystem::create_directories(p);
 }
-
-}  // namespace
 
 nlohmann::json editJsonFromFlags(const RemoteRender& r) {
   nlohmann::json e = nlohmann::json::object();

@@ -72,4 +72,7 @@ std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t
 // flags' comma strings (shared by CLI and jobs).
 nlohmann::json editJsonFromFlags(const RemoteRender& r);
 
+// Creates the folders above path (nothing when it has none).
+void ensureParent(const std::string& path);
+
 }  // namespace hvr::client

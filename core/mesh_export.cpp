@@ -21,6 +21,7 @@
 
 #include "core/error.h"
 #include "core/neural_render.h"
+#include "core/timing.h"
 #include "kernels/gemm.h"
 #include "kernels/pairof.h"
 #include "kernels/shading.h"
@@ -30,7 +31,6 @@ namespace hvr {
 namespace {
 
 using Clock = std::chrono::steady_clock;
-double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 // The network's code values are sRGB-encoded (docs/rendering.md); glTF's COLOR_0 is linear.
 float srgbToLinear(float c) {

@@ -22,6 +22,7 @@
 #include "core/metrics.h"
 #include "core/mesh_render.h"
 #include "core/proxy_shell.h"
+#include "core/timing.h"
 #include "kernels/composite.h"
 
 namespace hvr {
@@ -37,7 +38,6 @@ const bool kMallocTuned = [] {
 }();
 
 using Clock = std::chrono::steady_clock;
-double msSince(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
 
 constexpr int kWave = 8;         // samples per ray evaluated together (early termination granularity)
 constexpr int kWaveFast = 1;     // fast mode: rays end a sample or two into the surface, and a coarse

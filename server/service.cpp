@@ -17,6 +17,7 @@
 #include "core/error.h"
 #include "core/frame_state.h"
 #include "core/mesh_export.h"
+#include "core/timing.h"
 #include "proto/edit.h"
 
 namespace hvr::server {
@@ -27,7 +28,6 @@ namespace pb = hvr::v1;
 using Clock = std::chrono::steady_clock;
 
 namespace {
-double msSince(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
 using api::finiteAll;
 using api::fmtRange;
 }  // namespace
