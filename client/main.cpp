@@ -8,6 +8,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <limits>
 #include <optional>
 #include <nlohmann/json.hpp>
 #include <sstream>
@@ -216,16 +217,7 @@ NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   if (!a.albedoTarget.empty()) p.edit.albedoTargetMean = parseRgb(a.albedoTarget, "--albedo-target");
   if (p.edit.albedoShift && p.edit.albedoTargetMean) fail("give either --albedo-shift or --albedo-target, not both");
   p.edit.albedoClamp = a.albedoClamp;
-  if (!a.shadowBones.empty()) {
-    std::stringstream ss(a.shadowBones);
-    std::string item;
-    while (std::getline(ss, item, ',')) {
-      int b = -1;
-      try { b = std::stoi(item); } catch (...) {}
-      if (b < 0 || b > 15) fail("--shadow-bones entry '", item, "' is not a bone id in 0..15");
-      p.edit.shadowMask = uint16_t(p.edit.shadowMask | (1u << b));
-    }
-  }
+  for (int b : hvr::client::parseIntList(a.shadowBones, "--shadow-bones", 0, 15)) p.edit.shadowMask = uint16_t(p.edit.shadowMask | (1u << b));
   if (!a.referenceInput.empty()) {
     std::ifstream f(a.referenceInput);
     if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
@@ -334,17 +326,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
   if (a.avatar.empty()) a.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
   if (a.pose.empty() && a.referenceInput.empty()) a.pose = hvr::defaultAsset(hvr::kDefaultPoseRel);
   Avatar av = Avatar::load(a.avatar);
-  std::vector<int> threads;
-  {
-    std::stringstream ss(threadList);
-    std::string item;
-    while (std::getline(ss, item, ',')) {
-      int t = 0;
-      try { t = std::stoi(item); } catch (...) {}
-      if (t < 1 || t > 256) fail("--threads-list entry '", item, "' is not a thread count in 1..256");
-      threads.push_back(t);
-    }
-  }
+  const std::vector<int> threads = hvr::client::parseIntList(threadList, "--threads-list", 1, 256);
   // What the GEMMs can do here: the best of the network's layer shapes (batch 512), per precision, with
   // every thread of the arena running its own GEMM as the renderer does.
   auto peak = [&](kern::Precision prec, int nt) {
@@ -1099,14 +1081,8 @@ int main(int argc, char** argv) {
       o.name = manoName;
       o.forceSide = manoSide;
       if (!manoTips.empty()) {
-        std::stringstream ss(manoTips);
-        std::string item;
-        int n = 0;
-        while (std::getline(ss, item, ',')) {
-          if (n >= 5) hvr::fail("--tips needs exactly 5 vertex ids");
-          try { o.tipIds[size_t(n++)] = std::stoi(item); } catch (...) { hvr::fail("--tips entry '", item, "' is not an integer"); }
-        }
-        if (n != 5) hvr::fail("--tips needs exactly 5 vertex ids, got ", n);
+        const std::vector<int> tips = hvr::client::parseIntList(manoTips, "--tips", 0, std::numeric_limits<int>::max(), 5);
+        std::copy(tips.begin(), tips.end(), o.tipIds.begin());
       }
       hvr::HandModel m = hvr::importManoPickle(manoIn, o);
       if (manoHd) m = hvr::buildManoHD(m, 2);

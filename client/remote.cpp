@@ -35,6 +35,25 @@ namespace hvr::client {
 namespace pb = hvr::v1;
 using Clock = std::chrono::steady_clock;
 
+std::vector<int> parseIntList(const std::string& s, const char* flag, int lo, int hi, size_t n) {
+  std::vector<int> v;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, ',')) {
+    int x = 0;
+    size_t k = 0;
+    try {
+      x = std::stoi(item, &k);
+    } catch (...) {
+      k = 0;
+    }
+    if (k == 0 || k != item.size() || x < lo || x > hi) fail(flag, " entry '", item, "' is not an integer in ", lo, "..", hi);
+    v.push_back(x);
+  }
+  if (n > 0 && v.size() != n) fail(flag, " needs exactly ", n, " comma-separated integers, got ", v.size());
+  return v;
+}
+
 std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t n) {
   if (s.empty()) return {};
   std::vector<float> v;

@@ -67,6 +67,8 @@ int runBatch(const BatchOptions& o);
 
 // "a,b,c" -> n finite floats; errors name the flag.
 std::vector<float> parseFloatList(const std::string& s, const char* flag, size_t n);
+// Comma-separated integers in [lo, hi] (exactly n of them when n > 0); errors name the flag and the entry.
+std::vector<int> parseIntList(const std::string& s, const char* flag, int lo, int hi, size_t n = 0);
 
 // Edit JSON {"light_scale", "albedo_shift", "albedo_target", "albedo_clamp", "shadow_bones"} -> the
 // flags' comma strings (shared by CLI and jobs).
