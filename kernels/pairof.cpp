@@ -59,18 +59,19 @@ void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t in
     for (int k = 0; k < kBones; ++k) part[k] = P[k];
 }
 
-// Per bone, half the size of its tight part box (the padded one / padding) grown by a bone margin m on
-// every side; with m <= 0 the padded box itself (no margin test).
+// Per bone, the half size of the box a sample must lie in: the padded box, and with a bone margin m > 0
+// also the tight part box (the padded one / padding) grown by m on every side - their intersection, as
+// both are centred on the same point.
 std::array<Eigen::Vector3f, kBones> nearBoxes(const PairOFFrame& fr, float margin, float padding) {
   std::array<Eigen::Vector3f, kBones> near;
   for (int k = 0; k < kBones; ++k) {
     const Eigen::Vector3f& h = fr.bones[size_t(k)].half;
-    near[size_t(k)] = margin > 0 ? Eigen::Vector3f(h / padding + Eigen::Vector3f::Constant(margin)) : h;
+    near[size_t(k)] = margin > 0 ? Eigen::Vector3f(h.cwiseMin(h / padding + Eigen::Vector3f::Constant(margin))) : h;
   }
   return near;
 }
 
-// Bit k: x inside bone k's padded box and inside near[k] (nearBoxes).
+// Bit k: x inside near[k] (nearBoxes) about bone k's box centre.
 uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, const std::array<Eigen::Vector3f, kBones>& near) {
   uint16_t in = 0;
   const Eigen::Vector3f p(x[0], x[1], x[2]);
@@ -82,8 +83,7 @@ uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, const std::ar
     q[3 * k + 2] = l.z();
     const Eigen::Vector3f d = (l - b.c).cwiseAbs();
     const Eigen::Vector3f& n = near[size_t(k)];
-    if (d.x() < b.half.x() && d.y() < b.half.y() && d.z() < b.half.z() && d.x() < n.x() && d.y() < n.y() && d.z() < n.z())
-      in = uint16_t(in | (1u << k));
+    if (d.x() < n.x() && d.y() < n.y() && d.z() < n.z()) in = uint16_t(in | (1u << k));
   }
   return in;
 }

@@ -72,7 +72,7 @@ struct PairOFScratch {
   std::vector<int32_t> pairPoint, pairId;
   std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
   std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points
-  std::vector<uint16_t> hX0, hT0, hF0, hP, hU, hY, hYn, hFe, hE0, hE1, hE2;  // hvr kernel path: bfloat16 activations  // layer buffers (only grow)
+  std::vector<uint16_t> hX0, hT0, hF0, hP, hU, hY, hYn, hFe, hE0, hE1, hE2;  // hvr kernel path: bfloat16 activations (only grow)
   std::vector<float> val, sval;  // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;  // decoded slots: 2 * pair row + slot
   std::vector<int32_t> slotPair; // hvr kernel path: the pair row of each slot
