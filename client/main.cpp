@@ -21,6 +21,7 @@
 #include "client/progress.h"
 #include "client/remote.h"
 #include "client/train_data.h"
+#include "proto/request.h"
 #include "core/avatar.h"
 #include "core/mesh_export.h"
 #include "core/default_assets.h"
@@ -192,77 +193,52 @@ hvr::Vec3f parseRgb(const std::string& s, const char* flag) {
   return {v[0], v[1], v[2]};
 }
 
-// The request of a neural render, resolved from the CLI flags (reference units: network frame in dm).
-struct NeuralRequest {
-  hvr::FrameInput frame;
-  hvr::NeuralRenderParams params;
-  hvr::Side side = hvr::Side::Right;  // the pose's hand
-};
-
-NeuralRequest resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
+// The request of a neural render from the CLI flags: the pose and camera JSON become the hvr.v1 request
+// `hvr render --server` sends, resolved by the server's own path (proto/request.h), so a local render is
+// the server's render by construction; then the local-only A/B knobs. --reference-input (the original
+// code's input.json, already in its network units) replaces the frame; the options resolve as always.
+hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   using namespace hvr;
-  NeuralRequest r;
-  r.frame.seed = a.seed;
-  NeuralRenderParams& p = r.params;
   if (!parseSamplingOk(a.sampling)) fail("--sampling is '", a.sampling, "', expected reference or fast");
-  p.sampling = a.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
-  p.fastSamples = a.fastSamples;
+  hvr::client::RemoteRender rr = toRemote(a);
+  if (!a.referenceInput.empty()) rr.pose.clear(), rr.camera.clear();
+  api::ResolvedFrame r = hvr::client::resolveLocal(rr, av);
+  NeuralRenderParams& p = r.params;
   p.fastInterpStride = a.interpStride;
   p.fastPixelTolerance = a.pixelTolerance;
   p.fastBoneMargin = a.boneMargin < 0 ? -1.f : a.boneMargin / 100.f;  // mm -> dm
-  if (!parsePrecision(a.precision, &p.precision)) fail("--precision is '", a.precision, "', expected f32, bf16 or auto");
-  p.perBoneOccupancy = a.boneOccupancy;
-  p.edit.lightScale = a.lightScale;
-  if (!a.albedoShift.empty()) p.edit.albedoShift = parseRgb(a.albedoShift, "--albedo-shift");
-  if (!a.albedoTarget.empty()) p.edit.albedoTargetMean = parseRgb(a.albedoTarget, "--albedo-target");
-  if (p.edit.albedoShift && p.edit.albedoTargetMean) fail("give either --albedo-shift or --albedo-target, not both");
-  p.edit.albedoClamp = a.albedoClamp;
-  for (int b : hvr::client::parseIntList(a.shadowBones, "--shadow-bones", 0, 15)) p.edit.shadowMask = uint16_t(p.edit.shadowMask | (1u << b));
-  if (!a.referenceInput.empty()) {
-    std::ifstream f(a.referenceInput);
-    if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
-    nlohmann::json j;
-    try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { fail(a.referenceInput, ": not valid JSON: ", e.what()); }
-    auto vec = [&](const char* k, size_t n) {
-      if (!j.contains(k) || !j[k].is_array() || j[k].size() != n) fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");
-      return j[k].get<std::vector<float>>();
-    };
-    auto pv = vec("dst_posevec_float32", 45);
-    for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pv[size_t(i)];
-    r.frame.poseHasOffset = true;
-    auto root = vec("root_rotation_axis_angle_cam", 3);
-    r.frame.root = Vec3f(root[0], root[1], root[2]);
-    auto th = vec("Th", 3);
-    p.Th = Vec3f(th[0], th[1], th[2]);
+  if (a.referenceInput.empty()) return r;
+  std::ifstream f(a.referenceInput);
+  if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
+  nlohmann::json j;
+  try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { fail(a.referenceInput, ": not valid JSON: ", e.what()); }
+  auto vec = [&](const char* k, size_t n) {
+    if (!j.contains(k) || !j[k].is_array() || j[k].size() != n) fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");
+    return j[k].get<std::vector<float>>();
+  };
+  auto pv = vec("dst_posevec_float32", 45);
+  for (int i = 0; i < 45; ++i) r.input.pose45[i] = pv[size_t(i)];
+  r.input.poseHasOffset = true;
+  auto root = vec("root_rotation_axis_angle_cam", 3);
+  r.input.root = Vec3f(root[0], root[1], root[2]);
+  r.side = av.cfg.side;
+  r.autoFrame = false;
+  r.thIsTransl = false;  // Th places the network origin (the reference's own units)
+  p.translOrigin = TranslOrigin::MiddleMcp;
+  auto th = vec("Th", 3);
+  p.Th = Vec3f(th[0], th[1], th[2]);
+  p.cam = NeuralCamera{};
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 3; ++k) p.cam.K(i, k) = j.at("K").at(size_t(i)).at(size_t(k)).get<float>();
+  if (j.contains("R"))
     for (int i = 0; i < 3; ++i)
-      for (int k = 0; k < 3; ++k) p.cam.K(i, k) = j.at("K").at(size_t(i)).at(size_t(k)).get<float>();
-    if (j.contains("R"))
-      for (int i = 0; i < 3; ++i)
-        for (int k = 0; k < 3; ++k) p.cam.R(i, k) = j["R"][size_t(i)][size_t(k)].get<float>();
-    if (j.contains("T")) { auto T = vec("T", 3); p.cam.T = Vec3f(T[0], T[1], T[2]); }
-    p.cam.width = j.value("image_width", 256);
-    p.cam.height = j.value("image_height", 256);
-    auto bmin = vec("ray_box_min", 3), bmax = vec("ray_box_max", 3);
-    p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
-    if (j.contains("bgcolor_0_255")) { auto bg = vec("bgcolor_0_255", 3); p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f; }
-    return r;
-  }
-  HandPose pose = a.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(a.pose);
-  pose.checkForAvatar(a.pose);
-  for (int i = 0; i < 45; ++i) r.frame.pose45[i] = pose.hand[size_t(i)];
-  r.frame.root = pose.global_orient;
-  r.side = pose.side;
-  p.translOrigin = pose.translOrigin;
-  const float scale = av.cfg.scale;
-  if (!a.camera.empty()) {
-    Camera c = Camera::load(a.camera);
-    p.cam.K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
-    p.cam.R = c.R;
-    p.cam.T = c.t * scale;
-    p.cam.width = c.width;
-    p.cam.height = c.height;
-    p.Th = pose.transl * scale;
-  }
+      for (int k = 0; k < 3; ++k) p.cam.R(i, k) = j["R"][size_t(i)][size_t(k)].get<float>();
+  if (j.contains("T")) { auto T = vec("T", 3); p.cam.T = Vec3f(T[0], T[1], T[2]); }
+  p.cam.width = j.value("image_width", 256);
+  p.cam.height = j.value("image_height", 256);
+  auto bmin = vec("ray_box_min", 3), bmax = vec("ray_box_max", 3);
+  p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
+  if (j.contains("bgcolor_0_255")) { auto bg = vec("bgcolor_0_255", 3); p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f; }
   return r;
 }
 
@@ -272,14 +248,11 @@ int runNeuralRender(const RenderArgs& a) {
   auto t0 = Clock::now();
   Avatar av = Avatar::load(a.avatar);
   const double tLoad = msSince(t0);
-  NeuralRequest req = resolveNeural(a, av);
-  // The other hand than the avatar's: rendered in the mirrored world, flipped back (docs/rendering.md).
-  const HandSide hs(av, req.frame, req.side);
+  api::ResolvedFrame req = resolveNeural(a, av);
   t0 = Clock::now();
-  FrameState fs = buildFrame(av, hs.stateInput());
+  const auto fs = api::frameStateFor(av, req, nullptr);  // (the other hand: built mirrored, flipped back at the end)
   const double tFrame = msSince(t0);
-  if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
-  else hs.intoAvatarWorld(&req.params, fs);
+  api::placeCamera(av, *fs, &req);
   // A bar per tile on a terminal (a long render shows it is alive); nothing in logs for one frame.
   std::optional<hvr::client::Progress> bar;
   if (isatty(STDERR_FILENO) == 1)
@@ -287,11 +260,9 @@ int runNeuralRender(const RenderArgs& a) {
       if (!bar) bar.emplace("hvr render: tiles", size_t(total));
       bar->update(size_t(done));
     };
-  NeuralFrame fr = renderNeural(av, fs, req.params);
-  hs.finish(&fr, req.params);
+  NeuralFrame fr = api::renderPlaced(av, *fs, req);
   bar.reset();
   Image& img = fr.image;
-  img.attributes["mode"] = "neural";  // (avatar, seed, pose, camera, edit: renderNeural, as on the server)
   writeOutputs(a, img);
   const auto& st = fr.stats;
   std::printf("hvr render: neural %s %dx%d sampling %s -> %s%s%s\n  load %.0f ms, frame state %.0f ms, render %.0f ms wall (%s%s); "
@@ -364,11 +335,11 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       run["threads"] = nt;
       const double pf32 = peak(kern::Precision::F32, nt), pbf16 = kern::nativeBf16() ? peak(kern::Precision::BF16, nt) : 0.0;
       run["gemm_peak_gflops"] = {{"f32", pf32}, {"bf16", pbf16}};
-      NeuralRequest req = resolveNeural(a, av);
+      api::ResolvedFrame req = resolveNeural(a, av);
       auto t0 = Clock::now();
-      FrameState fs = buildFrame(av, req.frame);
+      FrameState fs = buildFrame(av, HandSide(av, req.input, req.side).stateInput());  // (the other hand: timed in its mirrored world)
       const double tFrame = msSince(t0);
-      if (a.referenceInput.empty() && a.camera.empty()) autoFrame(fs, a.size, a.distance * av.cfg.scale, &req.params.cam, &req.params.Th);
+      api::placeCamera(av, fs, &req);
       const auto& ft = fs.timings;
       run["width"] = req.params.cam.width;
       run["height"] = req.params.cam.height;
@@ -482,8 +453,8 @@ int runMesh(const MeshArgs& m) {
   RenderArgs ra;
   ra.pose = m.pose.empty() ? defaultAsset(kDefaultPoseRel) : m.pose;
   ra.seed = m.seed;
-  NeuralRequest req = resolveNeural(ra, av);
-  const HandSide hs(av, req.frame, req.side);
+  const api::ResolvedFrame req = resolveNeural(ra, av);
+  const HandSide hs(av, req.input, req.side);
   const bool mirror = hs.mirror;
   const FrameState fs = buildFrame(av, hs.stateInput());
   MeshExportOptions opt;

@@ -29,6 +29,7 @@
 #include "core/pose.h"
 #include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/edit.h"
+#include "proto/request.h"
 
 namespace hvr::client {
 
@@ -249,6 +250,16 @@ void setClientSecurity(const ClientSecurity& c) {
     if (t.empty()) fail("--token-file '", c.tokenFile, "': the first line is empty, expected the token");
     s.token = t;
   }
+}
+
+api::ResolvedFrame resolveLocal(const RemoteRender& r, const Avatar& av) {
+  const HandPose pose = r.pose.empty() ? HandPose::fromJson("{}") : HandPose::load(r.pose);
+  const pb::Frame f = makeFrame(pose, r.camera, r.size, r.distance);
+  const pb::RenderOptions o = makeOptions(r);
+  api::ResolvedFrame rf;
+  const grpc::Status s = api::resolveFrame(f, o, r.avatar, av, api::RequestLimits{kMaxImageSide}, "request", nullptr, &rf);
+  if (!s.ok()) fail(s.error_message());
+  return rf;
 }
 
 int remoteRender(const RemoteRender& r) {
@@ -511,8 +522,6 @@ int runBatch(const BatchOptions& o) {
   const std::vector<nlohmann::json>& apps = job.appearances;
   const std::vector<std::string>& servers = job.servers;
   const std::string& outDir = job.outDir;
-  PrecisionRequest precisionReq{};
-  parsePrecision(job.precision, &precisionReq);
   const pb::Output output = batchOutput(job);
   const bool occupancy = std::find(job.layers.begin(), job.layers.end(), "occupancy") != job.layers.end();
   // Shard.
@@ -634,36 +643,11 @@ int runBatch(const BatchOptions& o) {
         std::this_thread::sleep_for(std::chrono::milliseconds(std::min(2000, 20 << std::min(attempt, 7))));
       }
     } else {
-      FrameInput in;
-      in.pose45 = it.pose45;
-      in.root = it.root;
-      in.seed = job.seed;
-      const HandSide hs(*local, in, it.side);  // the other hand: rendered mirrored, flipped back
-      auto fs = cache->get(*local, hs.stateInput());
-      NeuralRenderParams np;
-      np.sampling = job.sampling == "fast" ? Sampling::Fast : Sampling::Reference;
-      np.precision = precisionReq;
-      np.perBoneOccupancy = occupancy;
-      if (job.samples) np.fastSamples = job.samples;
-      np.translOrigin = it.translOrigin;
-      if (it.camera) {
-        np.cam.K = it.K;
-        np.cam.R = it.R;
-        np.cam.T = it.t * local->cfg.scale;
-        np.cam.width = it.width;
-        np.cam.height = it.height;
-        np.Th = it.transl * local->cfg.scale;
-      } else {
-        autoFrame(*fs, job.size, 0.5f * local->cfg.scale, &np.cam, &np.Th);
-      }
-      if (it.box) np.rayBox = std::make_pair(Vec3f(it.box->first * local->cfg.scale), Vec3f(it.box->second * local->cfg.scale));
-      if (it.camera) hs.intoAvatarWorld(&np, *fs);
-      pb::Edit e;
-      fillEdit(apps[f.appearance], &e);  // (checked when the job was parsed)
-      np.edit = api::toRenderEdit(e);
-      NeuralFrame out = renderNeural(*local, *fs, np);
-      hs.finish(&out, np);
-      out.image.attributes["mode"] = "neural";
+      // The request a server would get, resolved and rendered by the server's own path.
+      api::ResolvedFrame rf;
+      check(api::resolveFrame(q.frame(), q.options(), q.avatar(), *local, api::RequestLimits{kMaxImageSide}, "frame " + std::to_string(f.index), nullptr, &rf),
+            "frame " + std::to_string(f.index));
+      const NeuralFrame out = api::renderFrame(*local, rf, cache.get());
       std::vector<std::string> chans;
       bytes = api::encodeOutput(out.image, output, &chans);
     }

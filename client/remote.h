@@ -7,6 +7,13 @@
 
 #include <nlohmann/json.hpp>
 
+namespace hvr {
+class Avatar;
+namespace api {
+struct ResolvedFrame;
+}
+}  // namespace hvr
+
 namespace hvr::client {
 
 // Transport security for every connection to hvr-server (flags --tls-ca, --tls-cert, --tls-key,
@@ -35,6 +42,9 @@ struct RemoteRender {
 };
 
 int remoteRender(const RemoteRender& r);
+// The request remoteRender would send (pose, camera, options from the flags), resolved for a local
+// render exactly as hvr-server resolves it (proto/request.h); errors are the server's messages.
+api::ResolvedFrame resolveLocal(const RemoteRender& r, const Avatar& av);
 // poses: a JSON array of pose objects, or JSON lines.
 int remoteSequence(const RemoteRender& r, const std::string& posesFile, const std::string& outDir);
 // Pose JSON lines on stdin -> frames in outDir (frame_<pose id>.exr); prints skipped poses.

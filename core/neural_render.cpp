@@ -24,6 +24,7 @@
 #include "core/proxy_shell.h"
 #include "core/timing.h"
 #include "kernels/composite.h"
+#include "kernels/shading.h"
 
 namespace hvr {
 
@@ -787,9 +788,7 @@ class TileMarch {
         std::memcpy(r.D, &S_.shadeD[size_t(16 * i)], sizeof r.D);
         float d2[4];
         f_.fs.grid.query4(r.x, r.knn, d2);
-        float sum = 0;
-        for (int k = 0; k < 4; ++k) sum += (r.idw[k] = 1.f / std::max(std::sqrt(d2[k]), 1e-4f));
-        for (float& v : r.idw) v /= sum;
+        kern::idwWeights(d2, r.idw);  // (what SELF blended them with)
         records_->push_back(r);
       }
     S_.shadeX.clear();

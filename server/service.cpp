@@ -240,118 +240,15 @@ Clock::time_point HandRendererService::callDeadline(grpc::ServerContext* ctx, do
 
 Status HandRendererService::resolve(const pb::Frame& f, const pb::RenderOptions& o, const std::string& avatarName, const Avatar& av,
                                     const Tenant& tenant, const std::string& field, ResolvedFrame* rf) {
-  const pb::Pose& p = f.pose();
-  if (p.hand_pose_size() != 45)
-    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.hand_pose has " + std::to_string(p.hand_pose_size()) + " values, expected 45");
-  if (p.global_orient_size() != 0 && p.global_orient_size() != 3)
-    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.global_orient has " + std::to_string(p.global_orient_size()) + " values, expected 3");
-  if (p.transl_size() != 0 && p.transl_size() != 3)
-    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.transl has " + std::to_string(p.transl_size()) + " values, expected 3");
-  for (int i = 0; i < 45; ++i)
-    if (!std::isfinite(p.hand_pose(i)) || std::abs(p.hand_pose(i)) > 100)
-      return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.hand_pose[" + std::to_string(i) + "] is " + std::to_string(p.hand_pose(i)) +
-                                                      ", expected a finite angle in radians (|x| <= 100)");
-  if (!finiteAll(p.global_orient()) || !finiteAll(p.transl()))
-    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.global_orient and .transl must be finite");
-  for (int i = 0; i < p.transl_size(); ++i)
-    if (std::abs(p.transl(i)) > kMaxTranslationM)
-      return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".pose.transl[" + std::to_string(i) + "]").c_str(), p.transl(i), -kMaxTranslationM, kMaxTranslationM));
-  if (!parseTranslOrigin(p.transl_origin(), &rf->params.translOrigin))
-    return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.transl_origin is " + api::echo(p.transl_origin(), 40) +
-                                                    ", expected \"mano\" (the default: smplx's transl) or \"middle_mcp\"");
-  if (p.side() == "left") rf->side = Side::Left;
-  else if (p.side().empty() || p.side() == "right") rf->side = Side::Right;
-  else return Status(StatusCode::INVALID_ARGUMENT, field + ".pose.side is " + api::echo(p.side(), 40) + ", expected \"right\" or \"left\"");
-  for (int i = 0; i < 45; ++i) rf->input.pose45[i] = p.hand_pose(i);
-  if (p.global_orient_size() == 3) rf->input.root = Vec3f(p.global_orient(0), p.global_orient(1), p.global_orient(2));
-  rf->input.seed = o.seed();
-  NeuralRenderParams& np = rf->params;
-  if (!pb::Sampling_IsValid(o.sampling()))
-    return Status(StatusCode::INVALID_ARGUMENT, "options.sampling is " + std::to_string(int(o.sampling())) +
-                                                    ", expected SAMPLING_REFERENCE (0) or SAMPLING_FAST (1)");
-  if (!pb::Encoding_IsValid(o.output().encoding()))
-    return Status(StatusCode::INVALID_ARGUMENT, "options.output.encoding is " + std::to_string(int(o.output().encoding())) +
-                                                    ", expected ENCODING_EXR_PIZ (0), _ZIP (1), _NONE (2), _DWAA (3) or ENCODING_PNG (4)");
-  np.sampling = o.sampling() == pb::SAMPLING_FAST ? Sampling::Fast : Sampling::Reference;
-  if (o.samples() != 0 && (o.samples() < 2 || o.samples() > 1024))
-    return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.samples", o.samples(), 2, 1024));
-  if (o.samples()) np.fastSamples = int(o.samples());
-  switch (o.precision()) {
-    case pb::PRECISION_AUTO: np.precision = PrecisionRequest::Auto; break;
-    case pb::PRECISION_F32: np.precision = PrecisionRequest::F32; break;
-    case pb::PRECISION_BF16: np.precision = PrecisionRequest::BF16; break;
-    default:
-      return Status(StatusCode::INVALID_ARGUMENT, "options.precision is " + std::to_string(int(o.precision())) +
-                                                      ", expected PRECISION_AUTO (0), PRECISION_F32 (1) or PRECISION_BF16 (2)");
-  }
-  if (np.sampling == Sampling::Reference && np.precision == PrecisionRequest::BF16)
-    return Status(StatusCode::INVALID_ARGUMENT, "options.precision is PRECISION_BF16 but reference sampling always runs f32; use SAMPLING_FAST or PRECISION_AUTO");
-  np.perBoneOccupancy = o.bone_occupancy();
-  if (o.has_edit()) {
-    std::string e = api::validateEdit(o.edit(), "options.edit");
-    if (!e.empty()) return Status(StatusCode::INVALID_ARGUMENT, e);
-    np.edit = api::toRenderEdit(o.edit());
-  } else if (!o.appearance_id().empty()) {
+  // The caller's stored appearances (owner-scoped when authentication is on).
+  auto appearances = [&](const std::string& id, pb::Appearance* out) {
     std::lock_guard<std::mutex> lock(appMu_);
     const pb::Appearance* app = nullptr;
-    if (Status e = findAppearance(o.appearance_id(), tenant, &app); !e.ok()) return e;
-    if (app->avatar() != avatarName)
-      return Status(StatusCode::INVALID_ARGUMENT, "options.appearance_id " + api::echo(o.appearance_id()) + " belongs to avatar " + api::echo(app->avatar()));
-    np.edit = api::toRenderEdit(app->edit());
-  }
-  if (o.output().chunk_bytes() > (3u << 20))
-    return Status(StatusCode::INVALID_ARGUMENT, fmtRange("options.output.chunk_bytes", o.output().chunk_bytes(), 0, 3 << 20));
-  for (const std::string& l : o.output().layers())
-    if (l != "rgba" && l != "albedo" && l != "illum" && l != "depth" && l != "normal" && l != "occupancy")
-      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers has " + api::echo(l, 40) + ", allowed rgba, albedo, illum, depth, normal, occupancy");
-  if (o.output().encoding() == pb::ENCODING_PNG)
-    if (std::string e = api::pngLayersError({o.output().layers().begin(), o.output().layers().end()}); !e.empty())
-      return Status(StatusCode::INVALID_ARGUMENT, "options.output.layers " + e);
-  if (f.has_camera()) {
-    const pb::Camera& c = f.camera();
-    if (c.width() == 0 || c.height() == 0)
-      return Status(StatusCode::INVALID_ARGUMENT, field + ".camera.width/height are " + std::to_string(c.width()) + "x" + std::to_string(c.height()) +
-                                                      ", allowed 1 .. " + std::to_string(opt_.maxImageSide));
-    if (int64_t(c.width()) > opt_.maxImageSide || int64_t(c.height()) > opt_.maxImageSide)
-      return Status(StatusCode::RESOURCE_EXHAUSTED, field + ".camera is " + std::to_string(c.width()) + "x" + std::to_string(c.height()) +
-                                                        ", larger than the server's max image side " + std::to_string(opt_.maxImageSide));
-    if (!(c.fx() > 0) || !(c.fy() > 0) || !std::isfinite(c.fx()) || !std::isfinite(c.fy()) || !std::isfinite(c.cx()) || !std::isfinite(c.cy()))
-      return Status(StatusCode::INVALID_ARGUMENT, field + ".camera: fx, fy must be finite and > 0, cx, cy finite");
-    if ((c.rotation_size() != 0 && c.rotation_size() != 9) || (c.translation_size() != 0 && c.translation_size() != 3))
-      return Status(StatusCode::INVALID_ARGUMENT, field + ".camera.rotation needs 9 values and .translation 3 (or none)");
-    if (!finiteAll(c.rotation()) || !finiteAll(c.translation())) return Status(StatusCode::INVALID_ARGUMENT, field + ".camera values must be finite");
-    for (int i = 0; i < c.translation_size(); ++i)
-      if (std::abs(c.translation(i)) > kMaxTranslationM)
-        return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".camera.translation[" + std::to_string(i) + "]").c_str(), c.translation(i),
-                                                             -kMaxTranslationM, kMaxTranslationM));
-    np.cam.K << c.fx(), 0, c.cx(), 0, c.fy(), c.cy(), 0, 0, 1;
-    np.cam.width = int(c.width());
-    np.cam.height = int(c.height());
-    if (c.rotation_size() == 9)
-      for (int i = 0; i < 9; ++i) np.cam.R(i / 3, i % 3) = c.rotation(i);
-    Mat3f R = np.cam.R;
-    if ((R * R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff() > 1e-3f || R.determinant() < 0)
-      return Status(StatusCode::INVALID_ARGUMENT, field + ".camera.rotation is not a rotation matrix");
-    if (c.translation_size() == 3) np.cam.T = Vec3f(c.translation(0), c.translation(1), c.translation(2)) * av.cfg.scale;
-    if (p.transl_size() == 3) np.Th = Vec3f(p.transl(0), p.transl(1), p.transl(2)) * av.cfg.scale;
-    rf->autoFrame = false;
-    if (f.ray_box_size() != 0) {
-      if (f.ray_box_size() != 6 || !finiteAll(f.ray_box()))
-        return Status(StatusCode::INVALID_ARGUMENT, field + ".ray_box has " + std::to_string(f.ray_box_size()) + " values, expected 6 finite (min xyz, max xyz)");
-      const Vec3f lo(f.ray_box(0), f.ray_box(1), f.ray_box(2)), hi(f.ray_box(3), f.ray_box(4), f.ray_box(5));
-      if (!(lo.array() < hi.array()).all()) return Status(StatusCode::INVALID_ARGUMENT, field + ".ray_box min must be below max on every axis");
-      np.rayBox = std::make_pair(Vec3f(lo * av.cfg.scale), Vec3f(hi * av.cfg.scale));
-    }
-  } else {
-    rf->size = f.size() ? int(f.size()) : 256;
-    if (int64_t(f.size()) > opt_.maxImageSide)
-      return Status(StatusCode::RESOURCE_EXHAUSTED, field + ".size is " + std::to_string(f.size()) + ", larger than the server's max image side " +
-                                                        std::to_string(opt_.maxImageSide));
-    if (rf->size < 8) return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".size").c_str(), rf->size, 8, opt_.maxImageSide));
-    rf->distance = f.distance() == 0 ? 0.5f : f.distance();
-    if (!(rf->distance >= 0.05f && rf->distance <= 100.f)) return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".distance").c_str(), rf->distance, 0.05, 100));
-  }
-  return Status::OK;
+    if (Status e = findAppearance(id, tenant, &app); !e.ok()) return e;
+    *out = *app;
+    return Status::OK;
+  };
+  return api::resolveFrame(f, o, avatarName, av, api::RequestLimits{opt_.maxImageSide}, field, appearances, rf);
 }
 
 Status HandRendererService::validate(const pb::RenderRequest& q, ResolvedFrame* out) {
@@ -426,30 +323,24 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   h->set_queue_ms(ticket->queueMs());
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
-  // The other hand than the avatar's renders in the mirrored world and is flipped back.
-  const HandSide hs(av, rf.input, rf.side);
   std::shared_ptr<const FrameState> fs;
   try {
-    fs = cache_.get(av, hs.stateInput());
+    fs = api::frameStateFor(av, rf, &cache_);
   } catch (...) {
     return fromException("pose");
   }
   const double frameMs = msSince(t0);
-  if (rf.autoFrame) {
-    try {
-      autoFrame(*fs, rf.size, rf.distance * av.cfg.scale, &rf.params.cam, &rf.params.Th);
-    } catch (...) {
-      return fromException("frame");
-    }
-  } else {
-    hs.intoAvatarWorld(&rf.params, *fs, rf.thIsTransl);
+  try {
+    api::placeCamera(av, *fs, &rf);
+  } catch (...) {
+    return fromException("frame");
   }
   rf.params.cancelled = [ctx, callEnd] { return ctx->IsCancelled() || Clock::now() > callEnd; };
   NeuralFrame fr;
   t0 = Clock::now();
   try {
     tbb::task_arena arena(opt_.threadsPerRender > 0 ? opt_.threadsPerRender : tbb::task_arena::automatic);
-    arena.execute([&] { fr = renderNeural(av, *fs, rf.params); });
+    arena.execute([&] { fr = api::renderPlaced(av, *fs, rf); });
   } catch (...) {
     return fromException("render");
   }
@@ -457,10 +348,8 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
     if (ctx->IsCancelled()) return Status(StatusCode::CANCELLED, "render cancelled by the client");
     return Status(StatusCode::DEADLINE_EXCEEDED, "render stopped at the deadline");
   }
-  hs.finish(&fr, rf.params);
   const double renderMs = msSince(t0);
   metrics_.frame(renderMs / 1000, fr.stats.samples);
-  fr.image.attributes["mode"] = "neural";
   if (!o.appearance_id().empty()) {  // the rest of the header is renderNeural's, as for local renders
     nlohmann::json edit = nlohmann::json::parse(fr.image.attributes["edit"]);
     edit["appearance_id"] = o.appearance_id();

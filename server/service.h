@@ -18,6 +18,7 @@
 #include "core/image_io.h"
 #include "core/mesh_export.h"
 #include "core/neural_render.h"
+#include "proto/request.h"
 #include "server/admission.h"
 #include "server/auth.h"
 #include "server/metrics.h"
@@ -63,16 +64,8 @@ class AvatarRegistry {
   std::map<std::string, std::pair<uintmax_t, int64_t>> stamps_;  // file size and mtime of each loaded file
 };
 
-// Resolved, validated request (everything the core needs).
-struct ResolvedFrame {
-  FrameInput input;
-  Side side = Side::Right;  // the pose's hand (the other one than the avatar's renders mirrored)
-  NeuralRenderParams params;
-  bool autoFrame = true;
-  bool thIsTransl = true;  // params.Th is scale x the pose's transl (else a framing's network-origin Th)
-  int size = 256;
-  float distance = 0.5f;
-};
+// A validated request (proto/request.h: the one resolution path of server and client).
+using api::ResolvedFrame;
 
 class HandRendererService final : public hvr::v1::HandRenderer::Service {
  public:

@@ -16,6 +16,8 @@
 #include "core/image_io.h"
 #include "core/mesh_export.h"
 #include <Imath/half.h>
+#include "proto/edit.h"
+#include "proto/request.h"
 #include "server/service.h"
 
 using namespace hvr;
@@ -164,6 +166,40 @@ TEST(Service, ListGetAndRenderMatchesInProcess) {
   }
   // Twice: the same bytes.
   EXPECT_EQ(render(s, q).frames.at(0), r.frames[0]);
+}
+
+// Local renders (hvr render, local batch jobs) run the server's own resolution and stages
+// (proto/request.h): the same request gives the same bytes as Render, for an automatic framing, a
+// given camera, a left hand and an edit.
+TEST(Service, SharedRequestPathGivesRendersBytes) {
+  Server s({});
+  Avatar av = Avatar::load(fixtureAvatar());
+  av.cfg.name = "synth";  // the name it is served by (its file's), which the EXR header records
+  FrameCache cache(4);
+  std::vector<pb::RenderRequest> qs(4, request(20));
+  pb::Camera* c = qs[1].mutable_frame()->mutable_camera();
+  c->set_fx(40), c->set_fy(40), c->set_cx(10), c->set_cy(10), c->set_width(20), c->set_height(20);
+  for (float v : {0.f, 0.f, 0.5f}) c->add_translation(v);
+  for (float v : {0.f, 0.f, 0.f}) qs[1].mutable_frame()->mutable_pose()->add_transl(v);
+  qs[2].mutable_frame()->mutable_pose()->set_side("left");
+  qs[3].mutable_options()->mutable_edit()->set_light_scale(1.5f);
+  qs[3].mutable_options()->mutable_edit()->add_shadow_bones(1);
+  for (size_t i = 0; i < qs.size(); ++i) {
+    Got r = render(s, qs[i]);
+    ASSERT_TRUE(r.status.ok()) << i << ": " << r.status.error_message();
+    api::ResolvedFrame rf;
+    const grpc::Status st = api::resolveFrame(qs[i].frame(), qs[i].options(), "synth", av, {}, "frame", nullptr, &rf);
+    ASSERT_TRUE(st.ok()) << st.error_message();
+    const NeuralFrame fr = api::renderFrame(av, rf, &cache);
+    std::vector<std::string> chans;
+    EXPECT_EQ(api::encodeOutput(fr.image, qs[i].options().output(), &chans), r.frames.at(0)) << "request " << i;
+  }
+  // Without a server's store an appearance id is refused, naming where appearances live.
+  pb::RenderRequest q = request(20);
+  q.mutable_options()->set_appearance_id("app-1");
+  api::ResolvedFrame rf;
+  expectCode(api::resolveFrame(q.frame(), q.options(), "synth", av, {}, "frame", nullptr, &rf), grpc::StatusCode::INVALID_ARGUMENT,
+             "options.appearance_id \"app-1\": appearances are stored on hvr-server");
 }
 
 // ExportMesh: the in-process mesh's bytes, in chunks; a left hand is the mirror image of the right hand
