@@ -175,7 +175,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
   const std::filesystem::path base(baseDir);
   auto rel = [&](const std::string& p) { return std::filesystem::path(p).is_absolute() || base.empty() ? p : (base / p).string(); };
   checkFields(job, {"avatar", "servers", "poses", "poses_file", "cameras", "interhand", "appearances", "sampling", "precision", "samples", "seed",
-                    "size", "output_dir", "deadline", "encoding", "layers", "half", "png_preview"},
+                    "size", "framing", "output_dir", "deadline", "encoding", "layers", "half", "png_preview"},
               where);
   BatchJob b;
   if (!job.contains("avatar")) fail(where, ": missing field 'avatar' (a server avatar name, or a file path for local rendering)");
@@ -199,6 +199,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where, cons
     b.seed = v.get<uint64_t>();
   }
   b.size = int(integer(job, "size", where, 256, 8, kMaxImageSide));
+  b.framing = oneOf(job, "framing", where, "union", {"union", "first", "each"});
   b.outDir = rel(text(job, "output_dir", where, "out/batch"));
   if (b.outDir.empty()) fail(where, ": \"output_dir\" is empty");
   b.deadline = number(job, "deadline", where, 600, 0.1, 86400);

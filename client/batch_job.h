@@ -46,6 +46,9 @@ struct BatchJob {
   std::string outDir = "out/batch";    // resolved against the job file's folder
   std::string sampling = "fast", precision = "auto";
   int samples = 0, size = 256;
+  // Automatic framing of the frames without a camera: one camera for all of the job's poses (union, the
+  // default: the frames line up as a video's), the first pose's, or each frame anew (each).
+  std::string framing = "union";
   uint64_t seed = 0;
   double deadline = 600;               // seconds per frame against a server
   // Output: EXR compression or PNG, the layers (empty = all), half floats, a PNG preview beside each EXR.

@@ -510,6 +510,92 @@ struct JobFrame {
 
 uint32_t crcOf(const std::vector<uint8_t>& b) { return uint32_t(crc32(0, b.data(), uInt(b.size()))); }
 
+// A job item's frame as every server (and the local renderer) gets it.
+pb::Frame itemFrame(const BatchItem& it, int size) {
+  pb::Frame fr;
+  for (int i = 0; i < 45; ++i) fr.mutable_pose()->add_hand_pose(it.pose45[i]);
+  for (int i = 0; i < 3; ++i) fr.mutable_pose()->add_global_orient(it.root[i]);
+  for (int i = 0; i < 3; ++i) fr.mutable_pose()->add_transl(it.transl[i]);
+  if (it.translOrigin != TranslOrigin::Mano) fr.mutable_pose()->set_transl_origin(translOriginName(it.translOrigin));
+  if (it.side == Side::Left) fr.mutable_pose()->set_side("left");
+  if (it.camera) {
+    auto* c = fr.mutable_camera();
+    c->set_fx(it.K(0, 0)); c->set_fy(it.K(1, 1)); c->set_cx(it.K(0, 2)); c->set_cy(it.K(1, 2));
+    c->set_width(uint32_t(it.width)); c->set_height(uint32_t(it.height));
+    for (int i = 0; i < 9; ++i) c->add_rotation(it.R(i / 3, i % 3));
+    for (int i = 0; i < 3; ++i) c->add_translation(it.t[i]);
+  }
+  if (it.box) {
+    for (int i = 0; i < 3; ++i) fr.add_ray_box(it.box->first[i]);
+    for (int i = 0; i < 3; ++i) fr.add_ray_box(it.box->second[i]);
+  }
+  fr.set_size(uint32_t(size));
+  return fr;
+}
+
+// A call to the job's servers, round-robin from `first`; a busy or draining server is retried on the
+// next one with exponential backoff.
+template <typename Call>
+void withRetry(const std::vector<std::string>& servers, size_t first, const std::string& what, Call&& call) {
+  for (int attempt = 0;; ++attempt) {
+    const size_t si = (first + size_t(attempt)) % servers.size();
+    const grpc::Status st = call(si);
+    if (st.ok()) return;
+    const bool retry = st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED || st.error_code() == grpc::StatusCode::UNAVAILABLE;
+    if (!retry || attempt >= 60) check(st, what + " on " + servers[si]);
+    std::this_thread::sleep_for(std::chrono::milliseconds(std::min(2000, 20 << std::min(attempt, 7))));
+  }
+}
+
+constexpr int kFramingChunk = 256;  // poses per GetFraming call (and per local step): under any server's max frames
+
+// The job's one automatic framing for its frames without a camera (docs/batch.md, "framing"): over all
+// of the job's such poses, whatever the shard, so that every shard and every resumed run frames alike.
+// Against servers GetFraming computes it, kFramingChunk poses a call, the calls' bounds merged; locally
+// the same functions run in process. None for "each" or when every frame has a camera.
+std::optional<pb::SharedFraming> jobFraming(const BatchJob& job, const Avatar* local, FrameCache* cache,
+                                            const std::vector<std::unique_ptr<pb::HandRenderer::Stub>>& stubs, bool quiet) {
+  if (job.framing == "each") return std::nullopt;
+  std::vector<const BatchItem*> autos;
+  for (const BatchItem& it : job.items)
+    if (!it.camera) {
+      autos.push_back(&it);
+      if (job.framing == "first") break;
+    }
+  if (autos.empty()) return std::nullopt;
+  if (!quiet && autos.size() > size_t(kFramingChunk))
+    std::fprintf(stderr, "hvr batch: framing %zu poses together (\"framing\": \"%s\"; a frame state each)\n", autos.size(), job.framing.c_str());
+  const pb::Framing mode = job.framing == "first" ? pb::FRAMING_FIRST : pb::FRAMING_UNION;
+  std::optional<pb::SharedFraming> all;
+  for (size_t b = 0; b < autos.size(); b += size_t(kFramingChunk)) {
+    const size_t e = std::min(autos.size(), b + size_t(kFramingChunk));
+    const std::string what = "framing of poses " + autos[b]->source + " .. " + autos[e - 1]->source;
+    pb::SharedFraming part;
+    if (local) {
+      std::vector<api::ResolvedFrame> rfs(e - b);
+      for (size_t i = b; i < e; ++i)
+        check(api::resolveFrame(itemFrame(*autos[i], job.size), pb::RenderOptions{}, job.avatar, *local, api::RequestLimits{kMaxImageSide},
+                                autos[i]->source, nullptr, &rfs[i - b]),
+              what);
+      bool any = false;
+      check(api::sharedFraming(*local, rfs, mode, cache, "poses", &part, &any), what);
+    } else {
+      pb::GetFramingRequest q;
+      q.set_avatar(job.avatar);
+      q.set_framing(mode);
+      for (size_t i = b; i < e; ++i) *q.add_frames() = itemFrame(*autos[i], job.size);
+      withRetry(job.servers, b / size_t(kFramingChunk), "GetFraming (" + what + ")", [&](size_t si) {
+        grpc::ClientContext ctx;
+        setDeadline(&ctx, job.deadline);
+        return stubs[si]->GetFraming(&ctx, q, &part);
+      });
+    }
+    if (!all) all = part;
+    else api::mergeFramings(part, &*all);
+  }
+  return all;
+}
+
 }  // namespace
 
 int runBatch(const BatchOptions& o) {
@@ -584,6 +670,7 @@ int runBatch(const BatchOptions& o) {
   } else {
     for (auto& s : servers) stubs.push_back(stubFor(s));
   }
+  const std::optional<pb::SharedFraming> framing = todo.empty() ? std::nullopt : jobFraming(job, local.get(), cache.get(), stubs, o.quiet);
   const auto t0 = Clock::now();
   size_t rendered = 0;
   std::optional<Progress> bar;
@@ -601,47 +688,23 @@ int runBatch(const BatchOptions& o) {
     const BatchItem& it = items[f.pose];
     pb::RenderRequest q;
     q.set_avatar(job.avatar);
-    pb::Frame* fr = q.mutable_frame();
-    for (int i = 0; i < 45; ++i) fr->mutable_pose()->add_hand_pose(it.pose45[i]);
-    for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_global_orient(it.root[i]);
-    for (int i = 0; i < 3; ++i) fr->mutable_pose()->add_transl(it.transl[i]);
-    if (it.translOrigin != TranslOrigin::Mano) fr->mutable_pose()->set_transl_origin(translOriginName(it.translOrigin));
-    if (it.side == Side::Left) fr->mutable_pose()->set_side("left");
-    if (it.camera) {
-      auto* c = fr->mutable_camera();
-      c->set_fx(it.K(0, 0)); c->set_fy(it.K(1, 1)); c->set_cx(it.K(0, 2)); c->set_cy(it.K(1, 2));
-      c->set_width(uint32_t(it.width)); c->set_height(uint32_t(it.height));
-      for (int i = 0; i < 9; ++i) c->add_rotation(it.R(i / 3, i % 3));
-      for (int i = 0; i < 3; ++i) c->add_translation(it.t[i]);
-    }
-    if (it.box) {
-      for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->first[i]);
-      for (int i = 0; i < 3; ++i) fr->add_ray_box(it.box->second[i]);
-    }
-    fr->set_size(uint32_t(job.size));
+    *q.mutable_frame() = itemFrame(it, job.size);
+    if (framing) api::applyFraming(*framing, q.mutable_frame());
     *q.mutable_options() = makeOptions(rr);
     *q.mutable_options()->mutable_output() = output;
     fillEdit(apps[f.appearance], q.mutable_options()->mutable_edit());
     std::vector<uint8_t> bytes;
     if (!stubs.empty()) {
-      // Client-side round-robin (offset by the shard); a busy or draining server is retried on the
-      // next one with exponential backoff.
-      grpc::Status st;
-      for (int attempt = 0;; ++attempt) {
-        const size_t si = (k + size_t(shard) + size_t(attempt)) % stubs.size();
+      // Client-side round-robin (offset by the shard).
+      withRetry(servers, k + size_t(shard), "Render of frame " + std::to_string(f.index), [&](size_t si) {
         grpc::ClientContext ctx;
         setDeadline(&ctx, job.deadline);
         auto rd = stubs[si]->Render(&ctx, q);
         auto frames = receive(rd.get());
-        st = rd->Finish();
-        if (st.ok()) {
-          bytes = std::move(frames.at(0).bytes);
-          break;
-        }
-        const bool retry = st.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED || st.error_code() == grpc::StatusCode::UNAVAILABLE;
-        if (!retry || attempt >= 60) check(st, "Render of frame " + std::to_string(f.index) + " on " + servers[si]);
-        std::this_thread::sleep_for(std::chrono::milliseconds(std::min(2000, 20 << std::min(attempt, 7))));
-      }
+        grpc::Status st = rd->Finish();
+        if (st.ok()) bytes = std::move(frames.at(0).bytes);
+        return st;
+      });
     } else {
       // The request a server would get, resolved and rendered by the server's own path.
       api::ResolvedFrame rf;

@@ -330,16 +330,26 @@ void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam
 void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vector<bool>& mirrored, int size, float distance, NeuralCamera* cam,
                     Vec3f* Th) {
   if (states.empty() || states.size() != mirrored.size()) fail("auto framing: no poses");
+  FramingBounds b(distance);
+  for (size_t i = 0; i < states.size(); ++i) b.add(*states[i], mirrored[i]);
+  b.frame(size, cam, Th);
+}
+
+void FramingBounds::add(const FrameState& fs, bool mirrored) {
+  const Vec3f Th(0, 0, distance);
+  for (Eigen::Index v = 0; v < fs.posed.rows(); ++v) {
+    Vec3f p = Vec3f(fs.posed.row(v)) + Th;
+    if (mirrored) p.x() = -p.x();
+    if (!(p.z() > 1e-3f)) fail("auto framing: the hand reaches behind the camera; give a larger distance");
+    x0 = std::min(x0, p.x() / p.z()); x1 = std::max(x1, p.x() / p.z());
+    y0 = std::min(y0, p.y() / p.z()); y1 = std::max(y1, p.y() / p.z());
+  }
+  empty = false;
+}
+
+void FramingBounds::frame(int size, NeuralCamera* cam, Vec3f* Th) const {
+  if (empty) fail("auto framing: no poses");
   *Th = Vec3f(0, 0, distance);
-  float x0 = 1e30f, x1 = -1e30f, y0 = 1e30f, y1 = -1e30f;
-  for (size_t i = 0; i < states.size(); ++i)
-    for (Eigen::Index v = 0; v < states[i]->posed.rows(); ++v) {
-      Vec3f p = Vec3f(states[i]->posed.row(v)) + *Th;
-      if (mirrored[i]) p.x() = -p.x();
-      if (!(p.z() > 1e-3f)) fail("auto framing: the hand reaches behind the camera; give a larger distance");
-      x0 = std::min(x0, p.x() / p.z()); x1 = std::max(x1, p.x() / p.z());
-      y0 = std::min(y0, p.y() / p.z()); y1 = std::max(y1, p.y() / p.z());
-    }
   const float side = std::max(x1 - x0, y1 - y0), f = float(size) / (1.3f * side);
   cam->K << f, 0, float(size) / 2 - f * 0.5f * (x0 + x1), 0, f, float(size) / 2 - f * 0.5f * (y0 + y1), 0, 0, 1;
   cam->R.setIdentity();

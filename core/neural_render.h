@@ -231,6 +231,16 @@ void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam
 // so the camera is the real world's: give it to the frames as a fixed camera, mirrorParams does the rest).
 void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vector<bool>& mirrored, int size, float distance, NeuralCamera* cam,
                     Vec3f* Th);
+// The same, one pose at a time (no state kept: a union over many poses needs one state at a time):
+// add() each pose, then frame().
+struct FramingBounds {
+  float distance;  // dm, as autoFrame's
+  float x0 = 1e30f, x1 = -1e30f, y0 = 1e30f, y1 = -1e30f;  // the posed proxies' extent on the image plane z = 1
+  bool empty = true;
+  explicit FramingBounds(float distance) : distance(distance) {}
+  void add(const FrameState& fs, bool mirrored);
+  void frame(int size, NeuralCamera* cam, Vec3f* Th) const;
+};
 
 // Fast sampling's interpolation stride for an avatar with shell margins: renders `poses` blends of the
 // pose prior's key poses at 64x64 in reference and fast mode for strides 1..maxStride and returns the

@@ -1,8 +1,10 @@
 #include "proto/request.h"
 
 #include <cmath>
+#include <optional>
 
 #include "core/camera.h"
+#include "core/error.h"
 #include "core/pose.h"
 #include "proto/edit.h"
 
@@ -110,6 +112,16 @@ Status resolveFrame(const pb::Frame& f, const pb::RenderOptions& o, const std::s
       return Status(StatusCode::INVALID_ARGUMENT, field + ".camera.rotation is not a rotation matrix");
     if (c.translation_size() == 3) np.cam.T = Vec3f(c.translation(0), c.translation(1), c.translation(2)) * av.cfg.scale;
     if (p.transl_size() == 3) np.Th = Vec3f(p.transl(0), p.transl(1), p.transl(2)) * av.cfg.scale;
+    if (f.network_origin_size() != 0) {
+      if (f.network_origin_size() != 3 || !finiteAll(f.network_origin()))
+        return Status(StatusCode::INVALID_ARGUMENT, field + ".network_origin has " + std::to_string(f.network_origin_size()) + " values, expected 3 finite (metres)");
+      for (int i = 0; i < 3; ++i)
+        if (std::abs(f.network_origin(i)) > kMaxTranslationM)
+          return Status(StatusCode::INVALID_ARGUMENT, fmtRange((field + ".network_origin[" + std::to_string(i) + "]").c_str(), f.network_origin(i),
+                                                               -kMaxTranslationM, kMaxTranslationM));
+      np.Th = Vec3f(f.network_origin(0), f.network_origin(1), f.network_origin(2)) * av.cfg.scale;
+      rf->thIsTransl = false;  // the network origin itself (no smplx transl conversion)
+    }
     rf->autoFrame = false;
     if (f.ray_box_size() != 0) {
       if (f.ray_box_size() != 6 || !finiteAll(f.ray_box()))
@@ -119,6 +131,8 @@ Status resolveFrame(const pb::Frame& f, const pb::RenderOptions& o, const std::s
       np.rayBox = std::make_pair(Vec3f(lo * av.cfg.scale), Vec3f(hi * av.cfg.scale));
     }
   } else {
+    if (f.network_origin_size() != 0)
+      return Status(StatusCode::INVALID_ARGUMENT, field + ".network_origin needs a camera (it places the hand for that camera)");
     rf->size = f.size() ? int(f.size()) : 256;
     if (int64_t(f.size()) > limits.maxImageSide)
       return Status(StatusCode::RESOURCE_EXHAUSTED, field + ".size is " + std::to_string(f.size()) + ", larger than the server's max image side " +
@@ -152,6 +166,88 @@ NeuralFrame renderPlaced(const Avatar& av, const FrameState& fs, const ResolvedF
   hs.finish(&fr, rf.params);
   fr.image.attributes["mode"] = "neural";  // (avatar, seed, pose, camera, edit: renderNeural's)
   return fr;
+}
+
+namespace {
+
+void writeFraming(const NeuralCamera& cam, const FramingBounds& b, float distanceM, pb::SharedFraming* out) {
+  pb::Camera* c = out->mutable_camera();
+  c->set_fx(cam.K(0, 0));
+  c->set_fy(cam.K(1, 1));
+  c->set_cx(cam.K(0, 2));
+  c->set_cy(cam.K(1, 2));
+  c->set_width(uint32_t(cam.width));
+  c->set_height(uint32_t(cam.height));
+  for (float v : {0.f, 0.f, distanceM}) out->add_network_origin(v);
+  for (float v : {b.x0, b.x1, b.y0, b.y1}) out->add_bounds(v);
+}
+
+}  // namespace
+
+Status sharedFraming(const Avatar& av, const std::vector<ResolvedFrame>& rfs, pb::Framing framing, FrameCache* cache, const std::string& field,
+                     pb::SharedFraming* out, bool* any) {
+  *any = false;
+  if (framing == pb::FRAMING_EACH) return Status(StatusCode::INVALID_ARGUMENT, "framing FRAMING_EACH frames every frame anew: nothing to share");
+  if (!pb::Framing_IsValid(framing))
+    return Status(StatusCode::INVALID_ARGUMENT, "framing is " + std::to_string(int(framing)) + ", expected FRAMING_UNION (0) or FRAMING_FIRST (1)");
+  const ResolvedFrame* ref = nullptr;
+  std::optional<FramingBounds> bounds;
+  for (size_t i = 0; i < rfs.size(); ++i) {
+    const ResolvedFrame& rf = rfs[i];
+    if (!rf.autoFrame) continue;
+    if (!ref) {
+      ref = &rf;
+      bounds.emplace(rf.distance * av.cfg.scale);
+    } else if (rf.size != ref->size || rf.distance != ref->distance) {
+      return Status(StatusCode::INVALID_ARGUMENT, field + "[" + std::to_string(i) + "] asks for automatic framing at size " + std::to_string(rf.size) +
+                                                      ", distance " + std::to_string(rf.distance) + " m, but the first such frame has size " +
+                                                      std::to_string(ref->size) + ", distance " + std::to_string(ref->distance) +
+                                                      " m; one framing needs one size and distance (or framing FRAMING_EACH)");
+    }
+    if (framing == pb::FRAMING_FIRST && &rf != ref) continue;
+    try {
+      bounds->add(*frameStateFor(av, rf, cache), HandSide(av, rf.input, rf.side).mirror);  // (one state at a time)
+    } catch (const hvr::Error& e) {
+      return Status(StatusCode::INVALID_ARGUMENT, field + "[" + std::to_string(i) + "]: " + e.what());
+    }
+  }
+  if (!ref) return Status::OK;
+  NeuralCamera cam;
+  Vec3f Th;
+  bounds->frame(ref->size, &cam, &Th);
+  // The framing is a camera at the origin looking down +z (no rotation, no translation) and the network
+  // origin at (0, 0, distance): written so that resolving it gives these bits again (the metres value
+  // the frames asked for, scaled as automatic framing scales it).
+  if (!cam.R.isIdentity() || !cam.T.isZero() || Th != Vec3f(0, 0, ref->distance * av.cfg.scale))
+    return Status(StatusCode::INTERNAL, "framing: automatic framing moved the camera; the shared framing cannot express it");
+  writeFraming(cam, *bounds, ref->distance, out);
+  *any = true;
+  return Status::OK;
+}
+
+void mergeFramings(const pb::SharedFraming& a, pb::SharedFraming* into) {
+  if (a.bounds_size() != 4 || into->bounds_size() != 4 || a.network_origin_size() != 3 || into->network_origin_size() != 3)
+    fail("framing: bounds and network origin missing (expected 4 and 3 values)");
+  if (a.camera().width() != into->camera().width() || a.network_origin(2) != into->network_origin(2))
+    fail("framing: framings of different size or distance cannot be merged");
+  FramingBounds b(0.f);
+  b.x0 = std::min(a.bounds(0), into->bounds(0));
+  b.x1 = std::max(a.bounds(1), into->bounds(1));
+  b.y0 = std::min(a.bounds(2), into->bounds(2));
+  b.y1 = std::max(a.bounds(3), into->bounds(3));
+  b.empty = false;
+  NeuralCamera cam;
+  Vec3f Th;
+  b.frame(int(a.camera().width()), &cam, &Th);
+  const float distance = a.network_origin(2);
+  into->Clear();
+  writeFraming(cam, b, distance, into);
+}
+
+void applyFraming(const pb::SharedFraming& s, pb::Frame* f) {
+  if (f->has_camera()) return;
+  *f->mutable_camera() = s.camera();
+  *f->mutable_network_origin() = s.network_origin();
 }
 
 NeuralFrame renderFrame(const Avatar& av, ResolvedFrame rf, FrameCache* cache) {

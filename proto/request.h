@@ -9,6 +9,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "core/avatar.h"
 #include "core/frame_cache.h"
@@ -55,5 +56,19 @@ NeuralFrame renderPlaced(const Avatar& av, const FrameState& fs, const ResolvedF
 
 // All three at once.
 NeuralFrame renderFrame(const Avatar& av, ResolvedFrame rf, FrameCache* cache);
+
+// One automatic framing for several frames (RenderSequence's framing, GetFraming, batch jobs): the
+// camera and network origin that frame all of rfs's automatically framed frames at once
+// (FRAMING_UNION: every such pose, left hands in the world they are shown in; FRAMING_FIRST: the first
+// one's own). *any = false when no frame is automatically framed (then *out is left empty). Errors
+// name the frame (field + "[i]") whose size or distance differs from the first such frame's.
+grpc::Status sharedFraming(const Avatar& av, const std::vector<ResolvedFrame>& rfs, hvr::v1::Framing framing, FrameCache* cache,
+                           const std::string& field, hvr::v1::SharedFraming* out, bool* any);
+// Frame f, when automatically framed, given framing s (a frame with a camera stays as it is). Resolved
+// again, it renders exactly as sharedFraming's frames: the same camera bits and network origin.
+void applyFraming(const hvr::v1::SharedFraming& s, hvr::v1::Frame* f);
+// *into becomes the union framing of its frames and a's (both framed at one size and distance), bit for
+// bit what framing all of them at once gives. Throws hvr::Error for framings that do not fit together.
+void mergeFramings(const hvr::v1::SharedFraming& a, hvr::v1::SharedFraming* into);
 
 }  // namespace hvr::api

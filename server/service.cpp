@@ -495,7 +495,19 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::R
     if (!pb::Framing_IsValid(q->framing()))
       return Status(StatusCode::INVALID_ARGUMENT, "framing is " + std::to_string(int(q->framing())) +
                                                       ", expected FRAMING_UNION (0), FRAMING_FIRST (1) or FRAMING_EACH (2)");
-    if (Status e = shareFraming(*av, q->framing(), &rfs); !e.ok()) return e;
+    if (q->framing() != pb::FRAMING_EACH) {
+      // One camera for the automatically framed frames: each is resolved again with it, as a client
+      // that got it from GetFraming would send it.
+      pb::SharedFraming sf;
+      bool any = false;
+      if (Status e = api::sharedFraming(*av, rfs, q->framing(), &cache_, "frames", &sf, &any); !e.ok()) return e;
+      for (int i = 0; any && i < q->frames_size(); ++i) {
+        if (!rfs[size_t(i)].autoFrame) continue;
+        pb::Frame f = q->frames(i);
+        api::applyFraming(sf, &f);
+        if (Status e = resolve(f, q->options(), q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
+      }
+    }
     for (int i = 0; i < q->frames_size(); ++i) {
       pb::FrameHeader h;
       std::vector<uint8_t> bytes;
@@ -745,47 +757,39 @@ Status HandRendererService::DeleteAppearance(grpc::ServerContext* ctx, const pb:
   }));
 }
 
-Status HandRendererService::shareFraming(const Avatar& av, int framing, std::vector<ResolvedFrame>* rfs) {
-  if (framing == pb::FRAMING_EACH) return Status::OK;
-  const ResolvedFrame* ref = nullptr;
-  std::vector<std::shared_ptr<const FrameState>> held;
-  std::vector<const FrameState*> states;
-  std::vector<bool> mirrored;
-  for (size_t i = 0; i < rfs->size(); ++i) {
-    const ResolvedFrame& rf = (*rfs)[i];
-    if (!rf.autoFrame) continue;
-    if (!ref) ref = &rf;
-    else if (rf.size != ref->size || rf.distance != ref->distance)
-      return Status(StatusCode::INVALID_ARGUMENT, "frames[" + std::to_string(i) + "] asks for automatic framing at size " + std::to_string(rf.size) +
-                                                      ", distance " + std::to_string(rf.distance) + " m, but the sequence's first such frame has size " +
-                                                      std::to_string(ref->size) + ", distance " + std::to_string(ref->distance) +
-                                                      " m; one framing needs one size and distance (or framing FRAMING_EACH)");
-    if (framing == pb::FRAMING_FIRST && states.size() == 1) continue;
-    const HandSide hs(av, rf.input, rf.side);
-    try {
-      held.push_back(cache_.get(av, hs.stateInput()));
-    } catch (...) {
-      return fromException("pose");
+Status HandRendererService::GetFraming(grpc::ServerContext* ctx, const pb::GetFramingRequest* q, pb::SharedFraming* out) {
+  Call call{++requestId_, "GetFraming", ctx->peer(), q->avatar()};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  call.fields.push_back({"frames", std::to_string(q->frames_size())});
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
+    if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    auto av = reg_->get(q->avatar());
+    if (!av) return notFound(q->avatar());
+    if (q->frames_size() == 0) return Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames");
+    if (q->frames_size() > opt_.maxFrames)
+      return Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(q->frames_size()) +
+                                                        " entries, more than the server's max frames per sequence " + std::to_string(opt_.maxFrames));
+    std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
+    const pb::RenderOptions o;  // (the frames' poses and framing only)
+    for (int i = 0; i < q->frames_size(); ++i)
+      if (Status e = resolve(q->frames(i), o, q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
+    // Every pose's frame state: work like a render's, so it waits for a render slot.
+    std::unique_ptr<AdmissionQueue::Ticket> ticket;
+    const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
+    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
+    if (Status e = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !e.ok()) {
+      if (e.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
+      return e;
     }
-    states.push_back(held.back().get());
-    mirrored.push_back(hs.mirror);
-  }
-  if (!ref) return Status::OK;
-  NeuralCamera cam;
-  Vec3f Th;
-  try {
-    autoFrameUnion(states, mirrored, ref->size, ref->distance * av.cfg.scale, &cam, &Th);
-  } catch (...) {
-    return fromException("framing");
-  }
-  for (ResolvedFrame& rf : *rfs)
-    if (rf.autoFrame) {
-      rf.autoFrame = false;  // a fixed camera now, in the real world (renderFrame mirrors it for the other hand)
-      rf.params.cam = cam;
-      rf.params.Th = Th;
-      rf.thIsTransl = false;  // the framing's Th places the network origin (no smplx conversion)
-    }
-  return Status::OK;
+    bool any = false;
+    if (Status e = api::sharedFraming(*av, rfs, q->framing(), &cache_, "frames", out, &any); !e.ok()) return e;
+    if (!any) return Status(StatusCode::INVALID_ARGUMENT, "frames: every frame has a camera; nothing to frame");
+    return Status::OK;
+  });
+  log(call, s);
+  return s;
 }
 
 Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::ExportMeshRequest* q, grpc::ServerWriter<pb::MeshChunk>* w) {

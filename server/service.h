@@ -83,6 +83,7 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status ListAppearances(grpc::ServerContext*, const hvr::v1::ListAppearancesRequest*, hvr::v1::ListAppearancesResponse*) override;
   grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*, hvr::v1::DeleteAppearanceResponse*) override;
   grpc::Status ExportMesh(grpc::ServerContext*, const hvr::v1::ExportMeshRequest*, grpc::ServerWriter<hvr::v1::MeshChunk>*) override;
+  grpc::Status GetFraming(grpc::ServerContext*, const hvr::v1::GetFramingRequest*, hvr::v1::SharedFraming*) override;
 
   AvatarRegistry& registry() { return *reg_; }
   // Validates a Render request and converts it to render parameters exactly as Render does, for the
@@ -122,9 +123,6 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk);
   grpc::Status notFound(const std::string& avatar) const;
-  // RenderSequence's framing: the auto-framed frames get one camera (union of their poses, or the
-  // first's) as a fixed camera; FRAMING_EACH leaves them to frame themselves.
-  grpc::Status shareFraming(const Avatar& av, int framing, std::vector<ResolvedFrame>* rfs);
   grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
   void log(const Call& c, const grpc::Status& s);

@@ -35,7 +35,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
       job(R"(, "cameras": [{"fx": 480, "fy": 480, "cx": 128, "cy": 128, "width": 256, "height": 256}, {"fx": 300, "fy": 300, "cx": 64, "cy": 64, "width": 128, "height": 128}],
              "appearances": [{}, {"light_scale": 1.5}, {"shadow_bones": [13, 14, 15]}], "sampling": "reference", "samples": 32, "seed": 7,
              "size": 128, "output_dir": "out/job", "deadline": 60, "precision": "f32", "encoding": "zip", "layers": ["rgba", "depth"],
-             "half": true, "png_preview": true)"),
+             "half": true, "png_preview": true, "framing": "first")"),
       "job.json", "/jobs");
   EXPECT_EQ(b.avatar, "synth");  // a server's name, not resolved as a path
   ASSERT_EQ(b.items.size(), 2u);  // 1 pose x 2 cameras
@@ -56,6 +56,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
   EXPECT_EQ(b.layers, (std::vector<std::string>{"rgba", "depth"}));
   EXPECT_TRUE(b.half);
   EXPECT_TRUE(b.pngPreview);
+  EXPECT_EQ(b.framing, "first");
   const auto out = batchOutput(b);
   EXPECT_EQ(out.encoding(), hvr::v1::ENCODING_EXR_ZIP);
   EXPECT_EQ(out.layers_size(), 2);
@@ -67,6 +68,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
   EXPECT_EQ(d.encoding, "zip");  // hvr's default EXR compression (core/image_io.h)
   EXPECT_EQ(d.outDir, "/jobs/out/batch");
   EXPECT_EQ(d.appearances.size(), 1u);  // {} = no edit
+  EXPECT_EQ(d.framing, "union");        // one camera for the job's poses, as sequences
 }
 
 TEST(BatchJob, PosesFileSourcesNameTheFileAndTheIndex) {
@@ -96,6 +98,7 @@ TEST(BatchJob, DamagedJobsAreErrorsNamingTheField) {
       {job(R"(, "sampeling": "fast")"), "did you mean 'sampling'"},
       {job(R"(, "sampling": "slow")"), "\"sampling\" is \"slow\", expected one of fast, reference"},
       {job(R"(, "sampling": 1)"), "\"sampling\" is 1, expected a string"},
+      {job(R"(, "framing": "zoom")"), "\"framing\" is \"zoom\", expected one of union, first, each"},
       {job(R"(, "size": "big")"), "\"size\" is \"big\", expected an integer in [8, 8192]"},
       {job(R"(, "size": 1e9)"), "\"size\""},
       {job(R"(, "size": 100000)"), "\"size\" is 100000"},

@@ -558,6 +558,69 @@ TEST(Service, SequenceFramingIsSharedByDefault) {
   expectCode(drain(rd).status, grpc::StatusCode::INVALID_ARGUMENT, "frames[1] asks for automatic framing at size 32");
 }
 
+// GetFraming: the camera and network origin of a sequence's shared framing, for clients that render
+// frame by frame (batch jobs): each frame sent with it renders the sequence's bytes; framings of two
+// sets merge into the framing of both, bit for bit; bad requests name the field.
+TEST(Service, GetFramingGivesTheSequencesFrames) {
+  Server s({});
+  pb::RenderSequenceRequest sq;
+  sq.set_avatar("synth");
+  for (int i = 0; i < 3; ++i) {
+    *sq.add_frames() = request(16).frame();
+    sq.mutable_frames(i)->mutable_pose()->set_hand_pose(2, 0.6f * float(i));
+  }
+  sq.mutable_frames(2)->mutable_pose()->set_side("left");
+  *sq.mutable_options() = request(16).options();
+  grpc::ClientContext c0;
+  auto rd = s.stub->RenderSequence(&c0, sq);
+  Got seq = drain(rd);
+  ASSERT_TRUE(seq.status.ok()) << seq.status.error_message();
+  auto framing = [&](int from, int to, pb::SharedFraming* out) {
+    pb::GetFramingRequest q;
+    q.set_avatar("synth");
+    for (int i = from; i < to; ++i) *q.add_frames() = sq.frames(i);
+    grpc::ClientContext ctx;
+    return s.stub->GetFraming(&ctx, q, out);
+  };
+  pb::SharedFraming all, a, b;
+  ASSERT_TRUE(framing(0, 3, &all).ok());
+  ASSERT_EQ(all.bounds_size(), 4);
+  EXPECT_EQ(all.camera().width(), 16u);
+  EXPECT_EQ(all.network_origin(2), 0.5f);
+  for (int i = 0; i < 3; ++i) {
+    pb::RenderRequest q;
+    q.set_avatar("synth");
+    *q.mutable_frame() = sq.frames(i);
+    api::applyFraming(all, q.mutable_frame());
+    *q.mutable_options() = sq.options();
+    Got r = render(s, q);
+    ASSERT_TRUE(r.status.ok()) << r.status.error_message();
+    EXPECT_EQ(r.frames.at(0), seq.frames.at(size_t(i))) << "frame " << i;
+  }
+  ASSERT_TRUE(framing(0, 2, &a).ok());
+  ASSERT_TRUE(framing(2, 3, &b).ok());
+  api::mergeFramings(b, &a);
+  EXPECT_EQ(a.SerializeAsString(), all.SerializeAsString()) << a.ShortDebugString() << " vs " << all.ShortDebugString();
+  // Errors.
+  pb::GetFramingRequest q;
+  q.set_avatar("synth");
+  *q.add_frames() = sq.frames(0);
+  q.set_framing(pb::FRAMING_EACH);
+  pb::SharedFraming out;
+  grpc::ClientContext c1;
+  expectCode(s.stub->GetFraming(&c1, q, &out), grpc::StatusCode::INVALID_ARGUMENT, "FRAMING_EACH frames every frame anew");
+  q.set_framing(pb::FRAMING_UNION);
+  api::applyFraming(all, q.mutable_frames(0));
+  grpc::ClientContext c2;
+  expectCode(s.stub->GetFraming(&c2, q, &out), grpc::StatusCode::INVALID_ARGUMENT, "every frame has a camera");
+  pb::RenderRequest bad = request(16);
+  for (float v : {0.f, 0.f, 0.5f}) bad.mutable_frame()->add_network_origin(v);
+  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.network_origin needs a camera");
+  bad.mutable_frame()->mutable_network_origin()->RemoveLast();
+  *bad.mutable_frame()->mutable_camera() = all.camera();
+  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.network_origin has 2 values, expected 3 finite");
+}
+
 TEST(Service, LargeFrameStreamsInChunks) {
   Server s({});
   auto q = request();

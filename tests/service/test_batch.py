@@ -86,13 +86,36 @@ try:
     check(r.returncode != 0 and "shadow_bones has 40, allowed 0 .. 15" in r.stderr, "a local job validates edits like the server: " + r.stderr.strip()[-120:])
     lines = manifest_lines(os.path.join(work, "out3"))
     check(sorted(l["frame"] for l in lines) == [0, 1, 2], "JOB_COMPLETION_INDEX/COUNT shards cover the job once")
-    # The same frame rendered locally and on a server decodes to the same pixels.
-    remote = os.path.join(out1, "frame_000002.exr")
-    job2 = dict(local, poses=[poses[1]], size=20, output_dir="out4")
+    # The same job rendered locally and on the servers decodes to the same pixels, frame by frame: one
+    # automatic framing for the whole job (the union of its poses, whatever the shard), so every frame
+    # has the same camera.
+    def camera_of(path):
+        r = subprocess.run([hvr, "info", path], capture_output=True, text=True)
+        cams = [l for l in r.stdout.splitlines() if l.strip().startswith("hvr/camera")]
+        return cams[0] if cams else r.stdout
+    job2 = dict(local, poses=poses, appearances=job["appearances"], size=20, output_dir="out4")
     json.dump(job2, open(lpath, "w"))
     subprocess.run([hvr, "batch", lpath, "--quiet"], check=True)
-    d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", remote, os.path.join(work, "out4", "frame_000000.exr")], capture_output=True, text=True)
-    check(d.returncode == 0, "remote and local renders of frame 2 are identical (idiff): " + d.stdout.strip().splitlines()[-1])
+    same = []
+    for i in range(8):
+        d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", os.path.join(out1, f"frame_{i:06d}.exr"), os.path.join(work, "out4", f"frame_{i:06d}.exr")],
+                           capture_output=True, text=True)
+        same.append(d.returncode == 0)
+    check(all(same), f"remote (3 shards on 2 servers) and local renders of the job are identical frame by frame (idiff): {same}")
+    cams = {camera_of(os.path.join(out1, f"frame_{i:06d}.exr")) for i in range(8)}
+    check(len(cams) == 1 and "fx" in next(iter(cams)), f"the job's frames share one camera (union framing across shards): {cams}")
+    # "framing": "each" frames every pose anew: frame 2 (pose 1) as a job of pose 1 alone.
+    job3 = dict(job, framing="each", output_dir="out7")
+    json.dump(job3, open(jpath, "w"))
+    subprocess.run([hvr, "batch", jpath, "--quiet"], check=True)
+    job4 = dict(local, poses=[poses[1]], size=20, output_dir="out8")
+    json.dump(job4, open(lpath, "w"))
+    subprocess.run([hvr, "batch", lpath, "--quiet"], check=True)
+    d = subprocess.run(["idiff", "-fail", "0", "-warn", "0", os.path.join(work, "out7", "frame_000002.exr"), os.path.join(work, "out8", "frame_000000.exr")],
+                       capture_output=True, text=True)
+    check(d.returncode == 0, "framing each: frame 2 is pose 1's own framing (idiff): " + d.stdout.strip().splitlines()[-1])
+    check(camera_of(os.path.join(work, "out7", "frame_000000.exr")) != camera_of(os.path.join(work, "out7", "frame_000002.exr")),
+          "framing each: poses get their own cameras")
     # InterHand2.6M input (synthetic JSON in that schema, the synthetic MANO-shaped pickle imported).
     mano_pkl = sys.argv[3] if len(sys.argv) > 3 else ""
     if mano_pkl:
