@@ -2,7 +2,9 @@
 
 #include <chrono>
 #include <cstdio>
+#include <algorithm>
 #include <filesystem>
+#include <unistd.h>
 #include <sstream>
 
 #include "client/progress.h"
@@ -46,6 +48,78 @@ std::vector<InterHandFrame> framesOf(const std::string& root, const std::string&
   return frames;
 }
 
+// The reference's mask rule (section 10.3): silhouette pixels (alpha >= 0.5) whose channel-mean
+// intensity lies in (10, 200); of those, the largest 8-connected region, its holes filled (what filling
+// the largest external contour gives).
+std::vector<uint8_t> handMask(const std::vector<float>& alpha, const Image8& img) {
+  const int W = img.width, H = img.height;
+  const size_t N = size_t(W) * size_t(H);
+  std::vector<uint8_t> m(N, 0);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const size_t k = size_t(y) * size_t(W) + size_t(x);
+      const float mean = (float(img.at(x, y, 0)) + float(img.at(x, y, 1)) + float(img.at(x, y, 2))) / 3.f;
+      m[k] = alpha[k] >= 0.5f && mean > 10.f && mean < 200.f;
+    }
+  // Connected regions (8-neighbourhood) of m, by flood fill; `of` = which value, `conn8` = diagonal steps.
+  auto regions = [&](uint8_t of, bool conn8, std::vector<int>* label) {
+    label->assign(N, -1);
+    std::vector<size_t> sizes, stack;
+    for (size_t s = 0; s < N; ++s) {
+      if (m[s] != of || (*label)[s] >= 0) continue;
+      const int id = int(sizes.size());
+      size_t count = 0;
+      stack.assign(1, s);
+      (*label)[s] = id;
+      while (!stack.empty()) {
+        const size_t k = stack.back();
+        stack.pop_back();
+        ++count;
+        const int x = int(k % size_t(W)), y = int(k / size_t(W));
+        for (int dy = -1; dy <= 1; ++dy)
+          for (int dx = -1; dx <= 1; ++dx) {
+            if ((dx == 0 && dy == 0) || (!conn8 && dx != 0 && dy != 0)) continue;
+            const int u = x + dx, v = y + dy;
+            if (u < 0 || v < 0 || u >= W || v >= H) continue;
+            const size_t q = size_t(v) * size_t(W) + size_t(u);
+            if (m[q] == of && (*label)[q] < 0) {
+              (*label)[q] = id;
+              stack.push_back(q);
+            }
+          }
+      }
+      sizes.push_back(count);
+    }
+    return sizes;
+  };
+  std::vector<int> fg;
+  const std::vector<size_t> sizes = regions(1, true, &fg);
+  if (sizes.empty()) return m;
+  const int best = int(std::max_element(sizes.begin(), sizes.end()) - sizes.begin());
+  for (size_t k = 0; k < N; ++k) m[k] = fg[k] == best;
+  // Holes: background regions (4-connected) that do not touch the border.
+  std::vector<int> bg;
+  const std::vector<size_t> bgSizes = regions(0, false, &bg);
+  std::vector<bool> border(bgSizes.size(), false);
+  for (int x = 0; x < W; ++x)
+    for (int y : {0, H - 1})
+      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0) border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
+  for (int y = 0; y < H; ++y)
+    for (int x : {0, W - 1})
+      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0) border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
+  for (size_t k = 0; k < N; ++k)
+    if (bg[k] >= 0 && !border[size_t(bg[k])]) m[k] = 1;
+  return m;
+}
+
+// writeImage8 through a temporary file beside the target, renamed over it (a killed run leaves no torn mask).
+void writeImage8Atomic(const std::string& path, int W, int H, int channels, const uint8_t* px) {
+  const fs::path p(path);
+  const std::string tmp = (p.parent_path() / (".tmp-" + p.stem().string() + "-" + std::to_string(::getpid()) + p.extension().string())).string();
+  writeImage8(tmp, W, H, channels, px);
+  fs::rename(tmp, path);
+}
+
 void ensureDir(const std::string& file) {
   const fs::path p = fs::path(file).parent_path();
   if (!p.empty()) fs::create_directories(p);
@@ -78,6 +152,11 @@ void TrainDataCommands::add(CLI::App& app) {
   synth_->add_option("--base", base_, "the base hand the annotations refer to (hands_mean, Th, ray box)")->required();
   synth_->add_option("--splits", splits_, "comma-separated splits");
   synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")->check(CLI::Range(1, 4));
+  masks_ = app.add_subcommand("masks", "hand masks (masks_removeblack/) of an InterHand-layout capture from its MANO fits, as the reference makes them");
+  masks_->add_option("root", root_, "dataset root (annotations/<split>/..., images/<split>/<file_name>)")->required();
+  masks_->add_option("--base", base_, "your MANO_RIGHT imported with hvr import mano (left hands are its mirror image)")->required();
+  masks_->add_option("--splits", splits_, "comma-separated splits");
+  masks_->add_option("--hands", hands_, "annotations' hand_type: right, left or both")->check(CLI::IsMember({"right", "left", "both"}));
   inside_ = app.add_subcommand("inside", "label points inside/outside closed meshes (PairOF pre-training ground truth)");
   inside_->add_option("input", root_, "safetensors: faces (F,3) int32 and, per item i, v_<i> (V,3) and p_<i> (N,3)")->required();
   inside_->add_option("-o,--out", out_, "safetensors with inside_<i> (N) uint8")->required();
@@ -126,6 +205,59 @@ bool TrainDataCommands::run(int* rc) {
     if (out.tensors.empty()) fail(root_, ": no items (expected v_0, p_0, ...)");
     writeSafetensors(out_, out);
     std::printf("hvr inside: %zu meshes, %zu points -> %s\n", out.tensors.size(), total, out_.c_str());
+    *rc = 0;
+    return true;
+  }
+  if (masks_ && *masks_) {
+    // Section 10.3 of the reference: the posed original MANO (betas, pose, Th) filled in the full camera,
+    // pixels whose mean intensity lies in (10, 200), the largest region with its holes filled; a 3-channel
+    // 0/255 image at masks_removeblack/<split>/<file_name>, written atomically.
+    const HandModel base = HandModel::load(base_);
+    if (base.side != Side::Right) fail("--base is a ", sideName(base.side), " hand; give the right MANO (left hands are rendered as its mirror image)");
+    std::vector<uint8_t> bones = argmaxBones(base.weights);
+    for (const std::string& split : splitList(splits_)) {
+      InterHandOptions o;
+      o.annotations = root_ + "/annotations/" + split;
+      o.split = split;
+      o.keepHands(hands_);
+      o.keepMesh = true;
+      const auto frames = loadInterHand(o, base);
+      if (frames.empty()) fail(o.annotations, ": no ", hands_ == "both" ? "" : hands_ + "-hand ", "frames with MANO parameters");
+      Progress bar("hvr masks " + split + ": frames", frames.size());
+      size_t empty = 0;
+      for (size_t i = 0; i < frames.size(); ++i) {
+        const InterHandFrame& f = frames[i];
+        const Image8 img = readImage8(root_ + "/images/" + split + "/" + f.fileName);
+        if (img.width != f.imageWidth || img.height != f.imageHeight)
+          fail(root_, "/images/", split, "/", f.fileName, ": ", img.width, "x", img.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
+        Camera cam;
+        cam.fx = f.imageK(0, 0);
+        cam.fy = f.imageK(1, 1);
+        cam.cx = f.imageK(0, 2);
+        cam.cy = f.imageK(1, 2);
+        cam.width = f.imageWidth;
+        cam.height = f.imageHeight;
+        MeshRenderOptions ro;
+        ro.aoSamples = 0;
+        bones.resize(size_t(f.mesh.rows()), 0);
+        const Image sil = renderMesh(f.mesh, f.meshFaces, bones, cam, ro);
+        const std::vector<uint8_t> m = handMask(sil.find("A")->data, img);
+        std::vector<uint8_t> px(m.size() * 3);
+        size_t n = 0;
+        for (size_t k = 0; k < m.size(); ++k) {
+          px[3 * k] = px[3 * k + 1] = px[3 * k + 2] = m[k] ? 255 : 0;
+          n += m[k];
+        }
+        empty += n == 0;
+        const std::string path = root_ + "/masks_removeblack/" + split + "/" + f.fileName;
+        ensureDir(path);
+        writeImage8Atomic(path, img.width, img.height, 3, px.data());
+        bar.update(i + 1);
+      }
+      bar.finish();
+      std::printf("hvr masks: %s: %zu masks -> %s/masks_removeblack/%s%s\n", split.c_str(), frames.size(), root_.c_str(), split.c_str(),
+                  empty ? (" (" + std::to_string(empty) + " empty: the hand's pixels are outside (10, 200) or off the image)").c_str() : "");
+    }
     *rc = 0;
     return true;
   }

@@ -1,5 +1,5 @@
 // Training-data commands of the hvr CLI: `hvr inside` (mesh inside tests for PairOF labels), `hvr synth` (ground-truth frames for InterHand-layout
-// annotations) and `hvr prepare` (crops + the shaded samples of an avatar with fixed geometry, the
+// annotations), `hvr masks` (hand masks of a real capture from its MANO fits) and `hvr prepare` (crops + the shaded samples of an avatar with fixed geometry, the
 // input of tools/train/fit_avatar.py).
 #pragma once
 #include <CLI/CLI.hpp>
@@ -13,7 +13,7 @@ class TrainDataCommands {
   bool run(int* rc);
 
  private:
-  CLI::App *synth_ = nullptr, *prepare_ = nullptr, *inside_ = nullptr;
+  CLI::App *synth_ = nullptr, *prepare_ = nullptr, *inside_ = nullptr, *masks_ = nullptr;
   std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val", hands_ = "right";
   int size_ = 256, supersample_ = 2, every_ = 1;
   float shadeThreshold_ = 1e-4f;

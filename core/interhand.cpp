@@ -139,6 +139,10 @@ std::vector<InterHandFrame> interHandFramesUnchecked(const InterHandOptions& o, 
     f.cropScale = s;
     f.cropCenter = Eigen::Vector2f(cx, cy);
     f.params.sampling = Sampling::Reference;
+    if (o.keepMesh) {
+      f.mesh = ((V.rowwise() + f.params.Th.transpose()) / o.scale).eval();
+      f.meshFaces = F;
+    }
     if (!f.input.pose45.allFinite() || !f.input.root.allFinite() || !f.params.Th.allFinite() || !f.params.cam.K.allFinite() ||
         !f.params.rayBox->first.allFinite() || !f.params.rayBox->second.allFinite())
       fail(file, ": non-finite or out-of-range MANO, camera or joint values");

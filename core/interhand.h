@@ -31,6 +31,7 @@ struct InterHandOptions {
   }
   int size = 256;
   float scale = 10.f;       // network units per metre (the avatar's scale)
+  bool keepMesh = false;    // each frame keeps the original MANO mesh it was placed by (InterHandFrame::mesh)
 };
 
 struct InterHandFrame {
@@ -44,6 +45,10 @@ struct InterHandFrame {
   int imageWidth = 0, imageHeight = 0;
   float cropScale = 1.f;
   Eigen::Vector2f cropCenter = Eigen::Vector2f::Zero();
+  // With keepMesh: the original MANO posed with the frame's betas and pose (a left hand as the right
+  // model's mirror image), sealed, in the camera frame in metres, and its faces.
+  MatX3f mesh;
+  MatX3i meshFaces;
 };
 
 std::vector<InterHandFrame> loadInterHand(const InterHandOptions& opt, const HandModel& mano);

@@ -135,12 +135,16 @@ add_test(NAME train.fit_smoke
   COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_fit_smoke.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
           ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
 set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 1800)
+# docs/real-data.md step by step on stand-ins built at test time: import mano, masks, fit, evaluate, both hands in a batch.
+add_test(NAME train.real_data_walkthrough
+  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_real_data.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
+set_tests_properties(train.real_data_walkthrough PROPERTIES TIMEOUT 1200)
 
 # Labels of the tests added above (the discovered gtest suites carry theirs).
 set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.import service.python_client service.python_package
                      service.http_side_port cli.defaults cli.flags docs.json_examples deploy.manifests PROPERTIES LABELS integration)
 set_tests_properties(Gemm.paths_capped_at_avx2 service.reliability_short service.batch_two_servers_three_shards viewer.browser
-                     deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke PROPERTIES LABELS slow)
+                     deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke train.real_data_walkthrough PROPERTIES LABELS slow)
 if(TEST fuzz.smoke)
   set_tests_properties(fuzz.smoke PROPERTIES LABELS slow)
 endif()
