@@ -7,6 +7,7 @@
 #include <unistd.h>
 #include <sstream>
 
+#include "client/commands.h"
 #include "client/progress.h"
 #include "core/avatar.h"
 #include "core/error.h"
@@ -395,5 +396,24 @@ bool TrainDataCommands::run(int* rc) {
   }
   return false;
 }
+
+namespace {
+
+class TrainDataCommand final : public Command {
+ public:
+  void add(CLI::App& app) override { t_.add(app); }
+  std::optional<int> run() override {
+    int rc = 0;
+    if (t_.run(&rc)) return rc;
+    return std::nullopt;
+  }
+
+ private:
+  TrainDataCommands t_;
+};
+
+}  // namespace
+
+std::unique_ptr<Command> makeTrainDataCommands() { return std::make_unique<TrainDataCommand>(); }
 
 }  // namespace hvr::client
