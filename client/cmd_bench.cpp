@@ -199,12 +199,7 @@ class BenchCommand final : public Command {
     bench_->add_option("--reference-input", ba_.referenceInput, "network-level inputs (conformance input.json format)");
     bench_->add_option("--size", ba_.size, "image side when framing automatically")->check(CLI::Range(8, hvr::kMaxImageSide));
     bench_->add_option("--samples", ba_.fastSamples, "fast-mode samples per ray")->check(CLI::Range(2, 1024));
-    bench_->add_option("--interp-stride", ba_.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
-        ->check(CLI::Range(0, 8));
-    bench_->add_option("--pixel-tolerance", ba_.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
-        ->check(CLI::Range(-1.f, 1.f));
-    bench_->add_option("--bone-margin", ba_.boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
-        ->check(CLI::Range(-1.f, 1000.f));
+    addFastSamplingOptions(bench_, &ba_);
     bench_->add_option("--precision", ba_.precision, "fast-mode GEMM precision: f32, bf16 or auto");
     bench_->add_option("--threads-list", threadList_, "comma-separated thread counts");
     bench_->add_option("--seed", ba_.seed, "part sample seed");

@@ -154,12 +154,7 @@ class RenderCommand final : public Command {
     render->add_option("--avatar", ra_.avatar, "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural; default: the shipped default avatar");
     render->add_option("--sampling", ra_.sampling, "reference (the reference ray box, 64 uniform samples) or fast (calibrated proxy shell, coarse-then-refine)");
     render->add_option("--samples", ra_.fastSamples, "samples per ray in fast mode")->check(CLI::Range(2, 1024));
-    render->add_option("--interp-stride", ra_.interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
-        ->check(CLI::Range(0, 8));
-    render->add_option("--pixel-tolerance", ra_.pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
-        ->check(CLI::Range(-1.f, 1.f));
-    render->add_option("--bone-margin", ra_.boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
-        ->check(CLI::Range(-1.f, 1000.f));
+    addFastSamplingOptions(render, &ra_);
     render->add_option("--precision", ra_.precision, "GEMM precision: f32, bf16 or auto (bf16 in fast mode where the CPU has it; reference is always f32)");
     render->add_option("--light-scale", ra_.lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
     render->add_option("--albedo-shift", ra_.albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");

@@ -70,6 +70,8 @@ bool parseSamplingOk(const std::string& s);
 inline constexpr const char* kSizeWithCamera = "--size applies to automatic framing only (the --camera JSON sets the image size and pose)";
 // The neural request of the flags, resolved as hvr-server resolves it (client/render_args.cpp).
 api::ResolvedFrame resolveNeural(const RenderArgs& a, const Avatar& av);
+// hvr render / hvr bench: the fast-sampling A/B overrides (--interp-stride, --pixel-tolerance, --bone-margin).
+void addFastSamplingOptions(CLI::App* sub, RenderArgs* a);
 // hvr sequence / hvr live: the edit and output options they share, and their flag checks (conflicts
 // named; the server's only avatar when --avatar is not given).
 void addStreamOutputOptions(CLI::App* sub, RenderArgs* args);

@@ -91,6 +91,15 @@ hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av
   return r;
 }
 
+void addFastSamplingOptions(CLI::App* sub, RenderArgs* a) {
+  sub->add_option("--interp-stride", a->interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
+      ->check(CLI::Range(0, 8));
+  sub->add_option("--pixel-tolerance", a->pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1.f));
+  sub->add_option("--bone-margin", a->boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
+      ->check(CLI::Range(-1.f, 1000.f));
+}
+
 // What a frame looks like and what is written, for streams as for `hvr render`: the texture edit
 // (inline or a stored appearance), the layers, half floats, PNG previews (hvr sequence and hvr live).
 void addStreamOutputOptions(CLI::App* sub, RenderArgs* args) {

@@ -231,13 +231,7 @@ bool TrainDataCommands::run(int* rc) {
         const Image8 img = readImage8(root_ + "/images/" + split + "/" + f.fileName);
         if (img.width != f.imageWidth || img.height != f.imageHeight)
           fail(root_, "/images/", split, "/", f.fileName, ": ", img.width, "x", img.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
-        Camera cam;
-        cam.fx = f.imageK(0, 0);
-        cam.fy = f.imageK(1, 1);
-        cam.cx = f.imageK(0, 2);
-        cam.cy = f.imageK(1, 2);
-        cam.width = f.imageWidth;
-        cam.height = f.imageHeight;
+        const Camera cam = f.imageCamera();
         MeshRenderOptions ro;
         ro.aoSamples = 0;
         bones.resize(size_t(f.mesh.rows()), 0);

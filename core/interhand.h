@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "core/camera.h"
 #include "core/frame_state.h"
 #include "core/hand_model.h"
 #include "core/neural_render.h"
@@ -49,6 +50,17 @@ struct InterHandFrame {
   // model's mirror image), sealed, in the camera frame in metres, and its faces.
   MatX3f mesh;
   MatX3i meshFaces;
+  // The full image's camera (imageK, the image size; at the camera frame's origin).
+  Camera imageCamera() const {
+    Camera c;
+    c.fx = imageK(0, 0);
+    c.fy = imageK(1, 1);
+    c.cx = imageK(0, 2);
+    c.cy = imageK(1, 2);
+    c.width = imageWidth;
+    c.height = imageHeight;
+    return c;
+  }
 };
 
 std::vector<InterHandFrame> loadInterHand(const InterHandOptions& opt, const HandModel& mano);

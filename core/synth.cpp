@@ -89,13 +89,7 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   const std::vector<float> ao = vertexAmbientOcclusion(V, F, o.aoSamples, o.aoDistance, 0);
   std::vector<uint8_t> bones = argmaxBones(hd.weights);
   bones.resize(size_t(V.rows()), 0);
-  Camera cam;
-  cam.fx = f.imageK(0, 0);
-  cam.fy = f.imageK(1, 1);
-  cam.cx = f.imageK(0, 2);
-  cam.cy = f.imageK(1, 2);
-  cam.width = f.imageWidth;
-  cam.height = f.imageHeight;
+  const Camera cam = f.imageCamera();
   MeshRenderOptions ro;
   ro.vertexAlbedo = &A;
   ro.vertexAO = &ao;

@@ -288,6 +288,22 @@ Status HandRendererService::validateMesh(const pb::ExportMeshRequest& q, const T
   });
 }
 
+Status HandRendererService::acquireSlot(grpc::ServerContext* ctx, const Tenant& tenant, Clock::time_point callEnd,
+                                        std::unique_ptr<AdmissionQueue::Ticket>* ticket) {
+  const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
+  Status s = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, ticket);
+  if (s.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
+  return s;
+}
+
+Status HandRendererService::frameCount(int n) const {
+  if (n == 0) return Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames");
+  if (n > opt_.maxFrames)
+    return Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(n) + " entries, more than the server's max frames per sequence " +
+                                                      std::to_string(opt_.maxFrames));
+  return Status::OK;
+}
+
 Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rfIn,
                                         const pb::RenderOptions& o, uint32_t index, Clock::time_point callEnd, pb::FrameHeader* h,
                                         std::vector<uint8_t>* bytes) {
@@ -315,11 +331,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   }
   // A slot for this frame only, in the tenant's (or, without authentication, the connection's) turn.
   std::unique_ptr<AdmissionQueue::Ticket> ticket;
-  const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
-  if (Status s = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !s.ok()) {
-    if (s.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
-    return s;
-  }
+  if (Status s = acquireSlot(ctx, tenant, callEnd, &ticket); !s.ok()) return s;
   h->set_queue_ms(ticket->queueMs());
   ResolvedFrame rf = rfIn;
   auto t0 = Clock::now();
@@ -485,10 +497,7 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx, const pb::R
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);  // the whole sequence, not each frame
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
-    if (q->frames_size() == 0) return Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames");
-    if (q->frames_size() > opt_.maxFrames)
-      return Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(q->frames_size()) +
-                                                        " entries, more than the server's max frames per sequence " + std::to_string(opt_.maxFrames));
+    if (Status e = frameCount(q->frames_size()); !e.ok()) return e;
     std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
     for (int i = 0; i < q->frames_size(); ++i)
       if (Status e = resolve(q->frames(i), q->options(), q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
@@ -767,22 +776,14 @@ Status HandRendererService::GetFraming(grpc::ServerContext* ctx, const pb::GetFr
     if (draining_) return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
-    if (q->frames_size() == 0) return Status(StatusCode::INVALID_ARGUMENT, "frames is empty, expected 1 .. " + std::to_string(opt_.maxFrames) + " frames");
-    if (q->frames_size() > opt_.maxFrames)
-      return Status(StatusCode::RESOURCE_EXHAUSTED, "frames has " + std::to_string(q->frames_size()) +
-                                                        " entries, more than the server's max frames per sequence " + std::to_string(opt_.maxFrames));
+    if (Status e = frameCount(q->frames_size()); !e.ok()) return e;
     std::vector<ResolvedFrame> rfs(size_t(q->frames_size()));
     const pb::RenderOptions o;  // (the frames' poses and framing only)
     for (int i = 0; i < q->frames_size(); ++i)
       if (Status e = resolve(q->frames(i), o, q->avatar(), *av, tenant, "frames[" + std::to_string(i) + "]", &rfs[size_t(i)]); !e.ok()) return e;
     // Every pose's frame state: work like a render's, so it waits for a render slot.
     std::unique_ptr<AdmissionQueue::Ticket> ticket;
-    const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
-    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
-    if (Status e = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !e.ok()) {
-      if (e.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
-      return e;
-    }
+    if (Status e = acquireSlot(ctx, tenant, callDeadline(ctx, opt_.defaultDeadlineS), &ticket); !e.ok()) return e;
     bool any = false;
     if (Status e = api::sharedFraming(*av, rfs, q->framing(), &cache_, "frames", out, &any); !e.ok()) return e;
     if (!any) return Status(StatusCode::INVALID_ARGUMENT, "frames: every frame has a camera; nothing to frame");
@@ -807,11 +808,7 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
     call.fields.push_back({"resolution", std::to_string(opt.resolution)});
     // A render slot for the grid's evaluation, in the tenant's (or connection's) turn.
     std::unique_ptr<AdmissionQueue::Ticket> ticket;
-    const std::string key = tenant.name.empty() ? clientKey(ctx) : "tenant:" + tenant.name;
-    if (Status e = queue_.acquire(key, [ctx] { return ctx->IsCancelled(); }, callEnd, &ticket); !e.ok()) {
-      if (e.error_code() == StatusCode::RESOURCE_EXHAUSTED) metrics_.rejected("queue");
-      return e;
-    }
+    if (Status e = acquireSlot(ctx, tenant, callEnd, &ticket); !e.ok()) return e;
     call.queueMs = ticket->queueMs();
     const HandSide hs(*av, rf.input, rf.side);
     std::shared_ptr<const FrameState> fs;

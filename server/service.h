@@ -116,6 +116,11 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rf,
                            const hvr::v1::RenderOptions& o, uint32_t index, Clock::time_point callEnd, hvr::v1::FrameHeader* header,
                            std::vector<uint8_t>* bytes);
+  // A render slot (the tenant's or, without authentication, the connection's fair-queue turn) until
+  // callEnd; RESOURCE_EXHAUSTED (counted) when the queue is full or the wait too long.
+  grpc::Status acquireSlot(grpc::ServerContext* ctx, const Tenant& tenant, Clock::time_point callEnd, std::unique_ptr<AdmissionQueue::Ticket>* ticket);
+  // RenderSequence's and GetFraming's frame count: 1 .. max frames.
+  grpc::Status frameCount(int n) const;
   // The streaming and Render handlers: the tenant, also recorded in the call's log line.
   grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call& call) const;
   // An appearance the tenant may use: NOT_FOUND, or PERMISSION_DENIED when another tenant owns it.

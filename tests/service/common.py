@@ -1,4 +1,4 @@
-"""Helpers for the service tests and tools/loadtest.py: Python gRPC stubs, an avatar folder, hvr-server
+"""Helpers for the script tests (service, training) and tools/loadtest.py: ok/FAIL checks, commands that must succeed, Python gRPC stubs, an avatar folder, hvr-server
 processes on free loopback ports, /proc readings."""
 import os
 import re
@@ -60,6 +60,15 @@ def stop(p):
         p.wait(timeout=30)
     except subprocess.TimeoutExpired:
         p.kill()
+
+
+def must(*cmd):
+    """Runs a command that has to succeed and returns its stdout; on failure prints its output and stops the test."""
+    r = subprocess.run(list(cmd), capture_output=True, text=True)
+    if r.returncode != 0:
+        print(r.stdout, r.stderr)
+        raise SystemExit(f"FAIL {' '.join(cmd)} -> rc {r.returncode}")
+    return r.stdout
 
 
 class Checks:

@@ -18,6 +18,8 @@ import torch
 
 src, bin_dir, hd_path = sys.argv[1:4]
 sys.path.insert(0, src)
+sys.path.insert(0, os.path.join(src, "tests", "service"))
+from common import Checks, must  # noqa: E402
 from tools.handavatar import st  # noqa: E402
 from tools.train import fit_avatar, pairof_pretrain as pp  # noqa: E402
 
@@ -26,21 +28,8 @@ os.environ["HVR_BIN"] = hvr
 base = os.path.join(src, "assets/hands/webxr_right.hand.safetensors")
 tmp = tempfile.mkdtemp(prefix="hvr_fit_smoke_")
 torch.set_num_threads(2)
-ok = True
-
-
-def check(cond, msg):
-    global ok
-    ok &= bool(cond)
-    print(("ok   " if cond else "FAIL ") + msg, flush=True)
-
-
-def sh(*cmd):
-    r = subprocess.run(list(cmd), capture_output=True, text=True)
-    if r.returncode != 0:
-        print(r.stdout, r.stderr)
-        raise SystemExit(f"FAIL {' '.join(cmd)} -> rc {r.returncode}")
-    return r.stdout
+check = Checks()
+sh = must
 
 
 root = os.path.join(tmp, "data")
@@ -156,5 +145,4 @@ check(os.path.exists(os.path.join(outdir, "avatar.safetensors")) and "stage wall
       "tools/train/fit.py runs all stages once and skips finished stages on a rerun")
 info = sh(hvr, "info", os.path.join(outdir, "avatar.safetensors"))
 check("fast sampling: calibrated proxy shell" in info, "the trained avatar leaves fit.py calibrated for fast sampling (hvr info)")
-print("PASS" if ok else "FAILED")
-sys.exit(0 if ok else 1)
+check.exit()

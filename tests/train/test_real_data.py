@@ -15,81 +15,41 @@ Usage: test_real_data.py SRC BIN"""
 import glob
 import json
 import os
-import pickle
 import re
 import subprocess
 import sys
 import tempfile
-import types
 
 import numpy as np
-import scipy.sparse
 from PIL import Image
 
 src, bin_dir = sys.argv[1:3]
 sys.path.insert(0, src)
+sys.path.insert(0, os.path.join(src, "tests", "service"))
+from common import Checks, must  # noqa: E402
 from tools.handavatar import st  # noqa: E402
 
 hvr = os.path.join(bin_dir, "client", "hvr")
 os.environ["HVR_BIN"] = hvr
 py = "/usr/bin/python3"
 tmp = tempfile.mkdtemp(prefix="hvr_real_data_")
-ok = True
-
-
-def check(cond, msg):
-    global ok
-    ok &= bool(cond)
-    print(("ok   " if cond else "FAIL ") + msg, flush=True)
-
-
-def sh(*cmd):
-    r = subprocess.run(list(cmd), capture_output=True, text=True)
-    if r.returncode != 0:
-        print(r.stdout, r.stderr)
-        raise SystemExit(f"FAIL {' '.join(cmd)} -> rc {r.returncode}")
-    return r.stdout + r.stderr
+check = Checks()
+sh = must
 
 
 def iou(a, b):
     return float((a & b).sum()) / max(1.0, float((a | b).sum()))
 
 
-# The stand-in MANO_RIGHT.pkl: the default hand's arrays in MANO's pickle layout (protocol 2,
-# chumpy.ch.Ch / chumpy.reordering.Select under their real names, a scipy CSC regressor).
+# The stand-in MANO_RIGHT.pkl: the default hand's arrays in MANO's pickle layout (tests/fixtures/mano_pickle.py).
+sys.path.insert(0, os.path.join(src, "tests", "fixtures"))
+from mano_pickle import mano_pickle  # noqa: E402
+
 default_hand = os.path.join(src, "assets/hands/webxr_right.hand.safetensors")
 h, _ = st.read(default_hand)
-chumpy, ch_mod, re_mod = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch"), types.ModuleType("chumpy.reordering")
-
-
-class Ch:
-    pass
-
-
-class Select:
-    pass
-
-
-Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
-Select.__module__, Select.__qualname__ = "chumpy.reordering", "Select"
-ch_mod.Ch, re_mod.Select = Ch, Select
-sys.modules.update({"chumpy": chumpy, "chumpy.ch": ch_mod, "chumpy.reordering": re_mod})
-V = h["v_template"].shape[0]
-inner = Ch()
-inner.__dict__.update({"x": np.asarray(h["shapedirs"], np.float64).reshape(-1).copy()})
-sel = Select()
-sel.__dict__.update({"a": inner, "idxs": np.arange(V * 30, dtype=np.int64), "preferred_shape": (V, 3, 10)})
-parents = np.asarray(h["parents"]).astype(np.int64)
-mano = {"v_template": np.asarray(h["v_template"], np.float64), "f": np.asarray(h["faces"]).astype(np.uint32),
-        "weights": np.asarray(h["weights"], np.float64),
-        "kintree_table": np.array([[4294967295 if p < 0 else p for p in parents], list(range(16))], dtype=np.int64),
-        "J_regressor": scipy.sparse.csc_matrix(np.asarray(h["J_regressor"], np.float64)),
-        "J": np.asarray(h["J_regressor"], np.float64) @ np.asarray(h["v_template"], np.float64),
-        "shapedirs": sel, "posedirs": np.asfortranarray(np.asarray(h["posedirs"], np.float64)),
-        "hands_components": np.asarray(h["hands_components"], np.float64), "hands_mean": np.asarray(h["hands_mean"], np.float64),
-        "hands_coeffs": np.zeros((16, 45)), "bs_style": "lbs", "bs_type": "lrotmin"}
 pkl = os.path.join(tmp, "MANO_RIGHT.pkl")
-open(pkl, "wb").write(pickle.dumps(mano, protocol=2))
+open(pkl, "wb").write(mano_pickle(h["v_template"], h["faces"], h["weights"], np.asarray(h["parents"]), h["J_regressor"], h["shapedirs"], h["posedirs"],
+                                  h["hands_components"], h["hands_mean"], np.zeros((16, 45))))
 
 # 1. Import.
 mano_hand = os.path.join(tmp, "mano_right.hand.safetensors")
@@ -196,5 +156,4 @@ for ln in lines:
         mask = mask[:, ::-1]
     worst = min(worst, iou(alpha, mask))
 check(worst >= 0.5, f"each frame's alpha covers its mask crop: IoU >= {worst:.3f} (>= 0.5)")
-print("PASS" if ok else "FAILED")
-sys.exit(0 if ok else 1)
+check.exit()
