@@ -1,6 +1,5 @@
 // hvr info: what an asset file is (avatar, hand model, EXR/PNG output, PyTorch checkpoint), checked.
 #include <algorithm>
-#include <chrono>
 #include <cstdio>
 
 #include "client/commands.h"
@@ -14,8 +13,6 @@
 
 namespace hvr::client {
 namespace {
-
-using Clock = std::chrono::steady_clock;
 
 int runTorchInfo(const std::string& path) {
   using namespace hvr;
