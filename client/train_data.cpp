@@ -153,6 +153,10 @@ void TrainDataCommands::add(CLI::App& app) {
   synth_->add_option("--base", base_, "the base hand the annotations refer to (hands_mean, Th, ray box)")->required();
   synth_->add_option("--splits", splits_, "comma-separated splits");
   synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")->check(CLI::Range(1, 4));
+  synth_->add_option("--key-light", keyWeight_,
+                     "share of the direct light from the key light fixed in the wrist frame (cast shadows; docs/training.md); "
+                     "0 = a light at the camera alone")
+      ->check(CLI::Range(0.0, 1.0));
   masks_ = app.add_subcommand("masks", "hand masks (masks_removeblack/) of an InterHand-layout capture from its MANO fits, as the reference makes them");
   masks_->add_option("root", root_, "dataset root (annotations/<split>/..., images/<split>/<file_name>)")->required();
   masks_->add_option("--base", base_, "your MANO_RIGHT imported with hvr import mano (left hands are its mirror image)")->required();
@@ -271,23 +275,37 @@ bool TrainDataCommands::run(int* rc) {
         f.imageK(1, 2) = f.imageK(1, 2) * float(ss) + 0.5f * float(ss - 1);
         f.imageWidth *= ss;
         f.imageHeight *= ss;
-        const Image img = renderSynthFrame(hd, albedo, f, SynthOptions{});
+        SynthOptions so;
+        so.keyWeight = keyWeight_;
+        const Image img = renderSynthFrame(hd, albedo, f, so);
         const int W = frames[i].imageWidth, H = frames[i].imageHeight;
         auto rgb = downsample(img, {"R", "G", "B"}, ss), alb = downsample(img, {"albedo.R", "albedo.G", "albedo.B"}, ss),
-             shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss), cov = downsample(img, {"A", "A", "A"}, ss);
+             shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss), cov = downsample(img, {"A", "A", "A"}, ss),
+             lit = img.find("shading_lit.Y") ? downsample(img, {"shading_lit.Y", "shading_lit.Y", "shading_lit.Y"}, ss) : shd,
+             shadow = img.find("shadow.Y") ? downsample(img, {"shadow.Y", "shadow.Y", "shadow.Y"}, ss) : std::vector<uint8_t>(shd.size(), 0);
         for (auto& v : cov) v = v >= 128 ? 255 : 0;
-        // Palm pixels (hit bone 0), for measuring edits on the palm.
-        std::vector<uint8_t> palm(size_t(W) * size_t(H) * 3, 0);
+        for (auto& v : shadow) v = v >= 128 ? 255 : 0;  // pixels at least half in the key light's cast shadow
+        // Palm pixels (hit bone 0), for measuring edits on the palm, and every pixel's bone (the most
+        // frequent of its sub-pixels' hit bones, 255 = background) for edits of other bones.
+        std::vector<uint8_t> palm(size_t(W) * size_t(H) * 3, 0), boneMap(size_t(W) * size_t(H) * 3, 255);
         if (const Channel* b = img.find("bone"))
           for (int y = 0; y < H; ++y)
             for (int x = 0; x < W; ++x) {
-              int n = 0;
+              int count[kNumJoints + 1] = {};
               for (int dy = 0; dy < ss; ++dy)
-                for (int dx = 0; dx < ss; ++dx) n += b->idata[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)] == 0;
-              const uint8_t v = 2 * n >= ss * ss ? 255 : 0;
-              for (int c = 0; c < 3; ++c) palm[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = v;
+                for (int dx = 0; dx < ss; ++dx) {
+                  const uint32_t k = b->idata[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
+                  ++count[k < uint32_t(kNumJoints) ? k : kNumJoints];
+                }
+              const uint8_t v = 2 * count[0] >= ss * ss ? 255 : 0;
+              const int best = int(std::max_element(count, count + kNumJoints + 1) - count);
+              for (int c = 0; c < 3; ++c) {
+                palm[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = v;
+                boneMap[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = best == kNumJoints ? 255 : uint8_t(best);
+              }
             }
-        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}, {"palm", &palm}}) {
+        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}, {"palm", &palm},
+                                {"shading_lit", &lit}, {"shadow", &shadow}, {"bone", &boneMap}}) {
           const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
           ensureDir(path);
           writeImage8(path, W, H, 3, px->data());
@@ -325,9 +343,23 @@ bool TrainDataCommands::run(int* rc) {
         std::vector<float> m = crop(mask, 1);
         for (float& v : m) v = v * 255.f > 150.f ? 1.f : 0.f;  // reference: bilinear, then > 150
         out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
-        for (const char* extra : {"albedo", "shading", "palm"}) {
+        for (const char* extra : {"albedo", "shading", "palm", "shading_lit", "shadow"}) {
           const std::string path = root_ + "/" + extra + "/" + rel;
           if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, crop(readImage8(path), 3).data());
+        }
+        // The bone map resampled by nearest neighbour (labels do not interpolate), one channel.
+        if (const std::string path = root_ + "/bone/" + rel; fs::exists(path)) {
+          const Image8 bm = readImage8(path);
+          std::vector<float> lab(size_t(S) * size_t(S), 255.f);
+          const float inv = 1.f / f.cropScale;
+          for (int y = 0; y < S; ++y)
+            for (int x = 0; x < S; ++x) {
+              const int sx = int(std::lround((float(x) - 0.5f * float(S)) * inv + f.cropCenter.x()));
+              const int sy = int(std::lround((float(y) - 0.5f * float(S)) * inv + f.cropCenter.y()));
+              if (sx >= 0 && sy >= 0 && sx < bm.width && sy < bm.height) lab[size_t(y) * size_t(S) + size_t(x)] = float(bm.at(sx, sy, 0));
+            }
+          if (hs.mirror) flipLeftRight(&lab, S, S, 1);
+          out.tensors["gt_bone"] = Tensor::fromFloat({S, S}, lab.data());
         }
         FrameInput in = hs.stateInput();
         in.seed = uint64_t(f.imageId);

@@ -4,6 +4,8 @@
 #pragma once
 #include <CLI/CLI.hpp>
 
+#include "core/synth.h"
+
 namespace hvr::client {
 
 class TrainDataCommands {
@@ -16,6 +18,7 @@ class TrainDataCommands {
   CLI::App *synth_ = nullptr, *prepare_ = nullptr, *inside_ = nullptr, *masks_ = nullptr;
   std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val", hands_ = "right";
   int size_ = 256, supersample_ = 2, every_ = 1;
+  float keyWeight_ = SynthOptions{}.keyWeight;
   float shadeThreshold_ = 1e-4f;
 };
 

@@ -153,14 +153,24 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
   img.add("Z", PixelType::Float);
   for (const char* c : {"N.X", "N.Y", "N.Z"}) img.add(c, PixelType::Half);
   img.add("bone", PixelType::UInt);
-  float *AR = nullptr, *AG = nullptr, *AB = nullptr, *SY = nullptr;
+  float *AR = nullptr, *AG = nullptr, *AB = nullptr, *SY = nullptr, *SH = nullptr, *SL = nullptr;
+  const bool key = synth && opt.keyLight != nullptr;
+  if (key && !opt.vertexAO) fail("mesh render: a key light needs the per-vertex ambient occlusion");
+  if (key && !(opt.keyWeight >= 0.f && opt.keyWeight <= 1.f)) fail("mesh render: key light weight must be in [0, 1], got ", opt.keyWeight);
   if (synth) {
     for (const char* c : {"albedo.R", "albedo.G", "albedo.B", "shading.Y"}) img.add(c, PixelType::Float);
+    if (key)
+      for (const char* c : {"shadow.Y", "shading_lit.Y"}) img.add(c, PixelType::Float);
     AR = img.channels[9].data.data();
     AG = img.channels[10].data.data();
     AB = img.channels[11].data.data();
     SY = img.channels[12].data.data();
+    if (key) {
+      SH = img.channels[13].data.data();
+      SL = img.channels[14].data.data();
+    }
   }
+  const Vec3f keyDir = key ? Vec3f(opt.keyLight->normalized()) : Vec3f::Zero();
   float* R = img.channels[0].data.data();
   float* G = img.channels[1].data.data();
   float* B = img.channels[2].data.data();
@@ -201,6 +211,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
             A[p] = 0.f; Z[p] = std::numeric_limits<float>::infinity(); BONE[p] = kNoBone;  // background: Z = +inf (OpenEXR)
             if (synth) {
               AR[p] = opt.background.x(); AG[p] = opt.background.y(); AB[p] = opt.background.z(); SY[p] = 0.f;
+              if (key) SH[p] = SL[p] = 0.f;
             }
             continue;
           }
@@ -215,10 +226,20 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           const float lambert = std::max(0.f, -n.dot(dn));
           const Vec3f alb = synth ? Vec3f((w0 * opt.vertexAlbedo->row(i0) + u * opt.vertexAlbedo->row(i1) + v * opt.vertexAlbedo->row(i2)).transpose())
                                   : opt.albedo;
-          float shade;
+          float shade, shadeLit = 0.f, shadow = 0.f;
           if (opt.vertexAO) {
             const auto& ao = *opt.vertexAO;
-            shade = (w0 * ao[size_t(i0)] + u * ao[size_t(i1)] + v * ao[size_t(i2)]) * (opt.ambient + (1.f - opt.ambient) * lambert);
+            const float a = w0 * ao[size_t(i0)] + u * ao[size_t(i1)] + v * ao[size_t(i2)];
+            if (key) {
+              const float keyLambert = std::max(0.f, n.dot(keyDir));
+              const bool lit = keyLambert > 0.f && !occluded(mesh.scene(), &ctx, hit + 1e-5f * n, keyDir, std::numeric_limits<float>::infinity());
+              shadow = keyLambert > 0.f && !lit ? 1.f : 0.f;
+              const float cam = (1.f - opt.keyWeight) * lambert;
+              shade = a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert * (lit ? 1.f : 0.f)));
+              shadeLit = a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert));
+            } else {
+              shade = a * (opt.ambient + (1.f - opt.ambient) * lambert);
+            }
           } else {
             // Ambient occlusion: cosine-weighted hemisphere, seeded by (seed, pixel).
             int unoccluded = 0;
@@ -232,6 +253,10 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           R[p] = alb.x() * shade; G[p] = alb.y() * shade; B[p] = alb.z() * shade;
           if (synth) {
             AR[p] = alb.x(); AG[p] = alb.y(); AB[p] = alb.z(); SY[p] = shade;
+            if (key) {
+              SH[p] = shadow;
+              SL[p] = shadeLit;
+            }
           }
           A[p] = 1.f;
           Z[p] = (cam.R * (hit) + cam.t).z();

@@ -14,11 +14,16 @@ struct MeshRenderOptions {
   Vec3f background = Vec3f::Zero();
   uint64_t seed = 0;
   // Synthetic-data mode (hvr synth): per-vertex albedo and ambient occlusion, interpolated at the hit.
-  // Shading = AO x (ambient + (1 - ambient) x Lambert of a light at the camera); adds the layers
-  // albedo.R/G/B and shading.Y, and R,G,B = albedo x shading.
+  // Shading = AO x (ambient + (1 - ambient) x direct), direct = the Lambert of a light at the camera, or
+  // with a key light (1 - keyWeight) x that + keyWeight x its Lambert x its visibility (an Embree shadow
+  // ray from the hit: cast shadows). Adds the layers albedo.R/G/B and shading.Y, and R,G,B = albedo x
+  // shading; with a key light also shadow.Y (1 where a surface facing the key light does not see it) and
+  // shading_lit.Y (the shading with every shadow ray unblocked).
   const MatX3f* vertexAlbedo = nullptr;
   const std::vector<float>* vertexAO = nullptr;
   float ambient = 0.2f;
+  const Vec3f* keyLight = nullptr;  // unit direction towards a distant light, in the mesh's frame
+  float keyWeight = 0.6f;
 };
 
 // Area-weighted vertex normals of a triangle mesh.

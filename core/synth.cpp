@@ -67,6 +67,19 @@ MatX3f proceduralAlbedo(const HandModel& hd) {
   return A;
 }
 
+Vec3f synthKeyLight(const HandModel& hd, const SynthOptions& o) {
+  const MatX3f J = hd.J_regressor * hd.v_template;
+  auto j = [&](int k) { return Vec3f(J.row(k).transpose()); };
+  Vec3f palm = (j(1) - j(0)).cross(j(7) - j(0)).normalized();  // as proceduralAlbedo
+  if (hd.side == Side::Left) palm = -palm;
+  const Vec3f along = (j(4) - j(0)).normalized();
+  Vec3f thumbward = j(1) - j(7);
+  thumbward = (thumbward - thumbward.dot(along) * along).normalized();
+  const Vec3f d = o.keyPalm * palm + o.keyThumbward * thumbward + o.keyAlong * along;
+  if (!(d.norm() > 0.f)) fail("synthetic key light: the direction mix (", o.keyPalm, ", ", o.keyThumbward, ", ", o.keyAlong, ") is zero");
+  return d.normalized();
+}
+
 Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f, const SynthOptions& o) {
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
   P.row(0) = f.input.root.transpose();
@@ -94,6 +107,12 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   ro.vertexAlbedo = &A;
   ro.vertexAO = &ao;
   ro.ambient = o.ambient;
+  // The key light turns with the root (G_0's rotation); the network-frame shift and scale keep directions.
+  const Vec3f key = ho.transforms[0].topLeftCorner<3, 3>() * synthKeyLight(hd, o);
+  if (o.keyWeight > 0.f) {
+    ro.keyLight = &key;
+    ro.keyWeight = o.keyWeight;
+  }
   return renderMesh(V, F, bones, cam, ro);
 }
 

@@ -22,10 +22,22 @@ struct SynthOptions {
   int aoSamples = 128;
   float aoDistance = 0.03f;  // metres
   float ambient = 0.2f;
+  // The key light, fixed in the wrist frame (it turns with the hand's root, so its cast shadows follow
+  // the pose, not the camera): its direction as a mix of the rest hand's palm normal, the direction
+  // across the palm towards the thumb side (little-finger MCP -> index MCP) and the direction along it
+  // (wrist -> middle MCP). From the palm side, over the thumb and the finger tips: the thumb and bent
+  // fingers cast shadows on the palm, each finger on its neighbour towards the little finger.
+  // keyWeight 0 = the camera light alone (the first synthetic video's shading).
+  float keyPalm = 0.35f, keyThumbward = 0.6f, keyAlong = 0.75f;
+  float keyWeight = 0.6f;
 };
 
+// The key light's direction in the rest hand's frame (unit; mirrored for a left hand).
+Vec3f synthKeyLight(const HandModel& hd, const SynthOptions& o);
+
 // The frame's hand (HD mesh, sealed) in its full camera: layers R,G,B,A (albedo x shading),
-// albedo.R/G/B, shading.Y (AO x camera light), Z, N.*, bone.
+// albedo.R/G/B, shading.Y (AO x (ambient + camera light + key light x its visibility)), shadow.Y (the
+// key light's cast shadows), shading_lit.Y (the shading without them), Z, N.*, bone.
 Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f, const SynthOptions& o);
 
 // The reference crop (section 10.2): bilinear resampling of the full image into size x size with

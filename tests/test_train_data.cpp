@@ -74,6 +74,56 @@ TEST(TrainData, AmbientOcclusionIsOneOnAConvexMeshAndLowerInACrevice) {
   EXPECT_LT(facing, 0.99f);
 }
 
+TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
+  // A floor (a 1 m quad at z = 0) and a 2 cm cube floating 5 cm above it; the key light
+  // comes from +x+z at 45 degrees, the camera looks straight down from 1 m. The cube's shadow on the
+  // floor is its projection along the light: x in [-7, -3] cm, |y| < 1 cm.
+  MatX3f V(4, 3);
+  MatX3i F(2, 3);
+  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f, 0.f;  // one flat quad: every vertex normal is +z
+  F << 0, 1, 2, 0, 2, 3;
+  box(Vec3f(0, 0, 0.05f), 0.01f, &V, &F);
+  const MatX3f albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
+  const std::vector<float> ao(size_t(V.rows()), 1.f);
+  const Vec3f key = Vec3f(1, 0, 1).normalized();
+  Camera cam;
+  cam.fx = cam.fy = 500.f;
+  cam.cx = cam.cy = 64.f;
+  cam.width = cam.height = 128;
+  cam.R = Vec3f(1, -1, -1).asDiagonal();
+  cam.t = Vec3f(0, 0, 1);
+  MeshRenderOptions ro;
+  ro.vertexAlbedo = &albedo;
+  ro.vertexAO = &ao;
+  ro.ambient = 0.2f;
+  ro.keyLight = &key;
+  ro.keyWeight = 0.6f;
+  const Image img = renderMesh(V, F, std::vector<uint8_t>(size_t(V.rows()), 0), cam, ro);
+  const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"), *shadow = img.find("shadow.Y");
+  ASSERT_TRUE(shade && lit && shadow);
+  auto at = [&](const Channel* c, float x, float y) {  // the pixel of floor point (x, y, 0)
+    const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
+    return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
+  };
+  // Floor, camera straight above: camera Lambert 1 (at the image centre; ~0.99 at 5 cm), key Lambert 1/sqrt(2).
+  for (float x : {-0.06f, -0.05f, -0.04f}) {
+    EXPECT_EQ(at(shadow, x, 0.f), 1.f) << x;
+    const float camL = 1.f / std::sqrt(1.f + x * x);  // cos of the view ray against the floor normal
+    EXPECT_NEAR(at(shade, x, 0.f), 0.2f + 0.8f * 0.4f * camL, 2e-3f) << x;
+    EXPECT_NEAR(at(lit, x, 0.f), 0.2f + 0.8f * (0.4f * camL + 0.6f / std::sqrt(2.f)), 2e-3f) << x;
+  }
+  for (float x : {0.04f, 0.06f, -0.05f}) {  // beside the shadow (and at y = 2 cm, beside it sideways)
+    const float y = x == -0.05f ? 0.02f : 0.f;
+    EXPECT_EQ(at(shadow, x, y), 0.f) << x;
+    EXPECT_EQ(at(shade, x, y), at(lit, x, y)) << x;
+  }
+  // Without the key light the layers are absent and the shading is the camera light's.
+  ro.keyLight = nullptr;
+  const Image plain = renderMesh(V, F, std::vector<uint8_t>(size_t(V.rows()), 0), cam, ro);
+  EXPECT_EQ(plain.find("shadow.Y"), nullptr);
+  EXPECT_NEAR(plain.find("shading.Y")->data[64 * 128 + 30], 0.2f + 0.8f * 1.f / std::sqrt(1.f + std::pow((30 - 64) / 500.f, 2.f)), 2e-3f);
+}
+
 TEST(TrainData, CropResamplesALinearRampExactly) {
   Image8 im;
   im.width = 200;

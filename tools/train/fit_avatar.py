@@ -56,6 +56,8 @@ class Frame:
         self.gt_albedo = torch.tensor(t["gt_albedo"]).view(-1, 3) if "gt_albedo" in t else None
         self.gt_shading = torch.tensor(t["gt_shading"]).view(-1, 3)[:, 0] if "gt_shading" in t else None
         self.gt_palm = torch.tensor(t["gt_palm"]).view(-1, 3)[:, 0] if "gt_palm" in t else None
+        self.gt_shading_lit = torch.tensor(t["gt_shading_lit"]).view(-1, 3)[:, 0] if "gt_shading_lit" in t else None
+        self.gt_shadow = torch.tensor(t["gt_shadow"]).view(-1, 3)[:, 0] > 0.5 if "gt_shadow" in t else None
         self.on = np.nonzero(t["mask"].reshape(-1) > 0)[0]
         self.off = np.nonzero((t["mask"].reshape(-1) == 0) & (t["ray_mask"].reshape(-1) > 0))[0]
 
@@ -191,9 +193,16 @@ def ssim(a, b):
 def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
     """Held-out metrics from the recorded samples (the C++ renderer's geometry, SELF in PyTorch):
     full-crop PSNR and SSIM on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the
-    GT mask, correlation of the illumination layer with the shading ground truth inside the mask, and the
-    shadow edit (directed occupancy of `shadow_bones` set to 0, as hvr's --shadow-bones) on the palm."""
-    ps, ss, pa, cs, edit_palm, edit_rest = [], [], [], [], [], []
+    GT mask, correlation of the illumination layer with the shading ground truth inside the mask (with and,
+    where the video has a key light, without its cast shadows), and the shadow edit (directed occupancy of
+    `shadow_bones` set to 0, as hvr's --shadow-bones) on the palm, on the palm's cast-shadow pixels and on
+    the pixels outside every cast shadow."""
+    ps, ss, pa, cs, cs_lit, edit_palm, edit_rest, edit_shadow, edit_lit = [], [], [], [], [], [], [], [], []
+
+    def corr(x, y):
+        a, b = x - x.mean(), y - y.mean()
+        return float((a * b).sum() / (a.norm() * b.norm() + 1e-12))
+
     rows = []
     q = lambda x: torch.round(x.clamp(0, 1) * 255) / 255  # noqa: E731
     with torch.no_grad():
@@ -209,8 +218,9 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
             if fr.gt_albedo is not None and m.any():
                 pa.append(-10 * math.log10(float(((albedo[m] - fr.gt_albedo[m]) ** 2).mean()) + 1e-12))
             if fr.gt_shading is not None and m.any():
-                a, b = illum[m] - illum[m].mean(), fr.gt_shading[m] - fr.gt_shading[m].mean()
-                cs.append(float((a * b).sum() / (a.norm() * b.norm() + 1e-12)))
+                cs.append(corr(illum[m], fr.gt_shading[m]))
+            if fr.gt_shading_lit is not None and m.any():
+                cs_lit.append(corr(illum[m], fr.gt_shading_lit[m]))
             _, _, illum_edit = composite(model, fr, pix, bg, shadow_bones)
             if fr.gt_palm is not None:
                 palm = (fr.gt_palm > 0.5) & m
@@ -219,6 +229,12 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
                     edit_palm.append(float((illum_edit[palm] - illum[palm]).mean()))
                 if rest.any():
                     edit_rest.append(float((illum_edit[rest] - illum[rest]).mean()))
+                if fr.gt_shadow is not None:
+                    shadowed, lit = palm & fr.gt_shadow, m & ~fr.gt_shadow
+                    if shadowed.sum() >= 20:  # frames with a cast shadow on the palm
+                        edit_shadow.append(float((illum_edit[shadowed] - illum[shadowed]).mean()))
+                    if lit.any():
+                        edit_lit.append(float((illum_edit[lit] - illum[lit]).mean()))
             if pictures is not None and i < 4:
                 rows.append(torch.cat([gt.view(S, S, 3), rgb.view(S, S, 3), albedo.view(S, S, 3), illum.view(S, S, 1).expand(S, S, 3),
                                        illum_edit.view(S, S, 1).expand(S, S, 3),
@@ -230,8 +246,12 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
         img = (torch.cat(rows, 0).clamp(0, 1) * 255).round().byte().numpy()
         Image.fromarray(img).save(pictures)
     f = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
-    return {"psnr": f(ps), "ssim": f(ss), "albedo_psnr": f(pa), "illum_corr": f(cs), "shadow_edit_palm": f(edit_palm),
-            "shadow_edit_rest": f(edit_rest)}
+    res = {"psnr": f(ps), "ssim": f(ss), "albedo_psnr": f(pa), "illum_corr": f(cs), "shadow_edit_palm": f(edit_palm),
+           "shadow_edit_rest": f(edit_rest)}
+    if cs_lit:
+        res.update({"illum_corr_lit": f(cs_lit), "shadow_edit_palm_shadowed": f(edit_shadow), "shadow_edit_unshadowed": f(edit_lit),
+                    "shadowed_palm_frames": float(len(edit_shadow))})
+    return res
 
 
 def main():
@@ -307,6 +327,10 @@ def main():
         print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}, albedo PSNR {res['albedo_psnr']:.2f} dB, "
               f"illumination/shading correlation {res['illum_corr']:.3f}; shadow edit (bones 13-15 masked): mean illumination change "
               f"palm {res['shadow_edit_palm']:+.4f}, elsewhere {res['shadow_edit_rest']:+.4f}")
+        if "illum_corr_lit" in res:
+            print(f"  key light: correlation with the shading without cast shadows {res['illum_corr_lit']:.3f}; shadow edit on the palm's "
+                  f"cast-shadow pixels {res['shadow_edit_palm_shadowed']:+.4f} ({res['shadowed_palm_frames']:.0f} frames), "
+                  f"outside every cast shadow {res['shadow_edit_unshadowed']:+.4f}")
         with open(args.out + ".eval.json", "w") as f:
             json.dump({"frames": len(val), **res}, f, indent=1)
     l1_first = float(np.mean(hist[:25])) if hist else float("nan")

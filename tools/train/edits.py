@@ -1,0 +1,160 @@
+#!/usr/bin/python3
+"""The paper's texture edits (Fig. V) measured through hvr's own renderer on the held-out frames of a
+synthetic video (docs/editing.md): light x1.5 and x0.8, an albedo mean shift, the thumb shadow edit
+(bones 13-15) and the middle/ring shadow edit (bones 5 and 11).
+
+  edits.py ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
+      [--split val] [--every 2] [--pictures docs/images/editing]
+
+Renders every held-out frame once per edit with `hvr batch` (the reference loader's crops and cameras,
+uncompressed EXR with the rgba, albedo and illum layers), then compares each edit with the unedited
+render on the ground-truth regions `hvr prepare` cached: the mask, the palm (bone 0), each pixel's bone
+and the key light's cast shadows (`hvr synth`'s shadow/ layer). Writes OUTDIR/edits.json and, with
+--pictures, PREFIX_light.png, PREFIX_albedo.png and PREFIX_shadow.png.
+"""
+import argparse
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", ".."))
+sys.path.insert(0, os.path.join(HERE, "..", "..", "clients", "python", "src"))
+from hvr_client.exr import read_exr  # noqa: E402
+from tools.handavatar import st  # noqa: E402
+from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+
+THUMB = [13, 14, 15]
+MIDDLE_RING = [5, 11]
+MIDDLE_RING_BONES = [4, 5, 6, 10, 11, 12]
+EDITS = [("none", {}), ("light x1.5", {"light_scale": 1.5}), ("light x0.8", {"light_scale": 0.8}),
+         ("albedo shift", {"albedo_shift": [0.08, -0.02, -0.06]}), ("thumb shadow", {"shadow_bones": THUMB}),
+         ("middle/ring shadow", {"shadow_bones": MIDDLE_RING})]
+
+
+def mean(x):
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root")
+    ap.add_argument("--avatar", required=True)
+    ap.add_argument("--base", required=True)
+    ap.add_argument("--cache", required=True, help="hvr prepare output of the split (frame_*.safetensors)")
+    ap.add_argument("-o", "--out", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--every", type=int, default=1, help="the --every given to hvr prepare")
+    ap.add_argument("--pictures", help="path prefix of the PNG figures (e.g. docs/images/editing)")
+    ap.add_argument("--min-shadow", type=int, default=20, help="cast-shadow pixels a region needs in a frame to count it")
+    args = ap.parse_args()
+    cached = sorted(glob.glob(os.path.join(args.cache, "frame_*.safetensors")))
+    if not cached:
+        sys.exit(f"edits.py: no frames in {args.cache}")
+    gt = []
+    for p in cached:
+        t, meta = st.read(p)
+        for k in ("gt_shadow", "gt_palm", "gt_bone"):
+            if k not in t:
+                sys.exit(f"edits.py: {p} has no {k}: prepare the cache from a video that `hvr synth` wrote with its key light")
+        m = (t["mask"] * t["ray_mask"]) > 0
+        g = {"mask": m, "shadow": t["gt_shadow"][..., 0] > 0.5, "palm": t["gt_palm"][..., 0] > 0.5, "bone": np.round(t["gt_bone"]).astype(int),
+             "rgb": t["rgb"] * m[..., None]}
+        if meta.get("mirrored") == "1":  # cached as its mirror image: back to the real crop
+            g = {k: v[:, ::-1] for k, v in g.items()}
+        gt.append(g)
+    job = {"avatar": os.path.abspath(args.avatar), "sampling": "fast", "size": int(gt[0]["mask"].shape[0]), "seed": 0,
+           "interhand": {"annotations": os.path.abspath(os.path.join(args.root, "annotations", args.split)), "split": args.split,
+                         "every": args.every, "mano": os.path.abspath(args.base)},
+           "appearances": [e for _, e in EDITS], "encoding": "none", "layers": ["rgba", "albedo", "illum"],
+           "output_dir": os.path.abspath(os.path.join(args.out, "render"))}
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "job.json"), "w") as f:
+        json.dump(job, f, indent=1)
+    subprocess.run([hvr_binary(), "batch", os.path.join(args.out, "job.json"), "--quiet"], check=True)
+    frames = {}
+    for path in glob.glob(os.path.join(job["output_dir"], "manifest-*.jsonl")):
+        for line in open(path):
+            r = json.loads(line)
+            frames[r["frame"]] = r
+    n, k = len(gt), len(EDITS)
+    if len(frames) != n * k:
+        sys.exit(f"edits.py: the batch rendered {len(frames)} frames, expected {n} x {k}")
+    # Frames are poses x cameras x appearances, the appearance fastest (docs/batch.md).
+    layers = [[None] * k for _ in range(n)]
+    for idx, r in frames.items():
+        ch, _ = read_exr(open(os.path.join(job["output_dir"], r["file"]), "rb").read())
+        rgb = np.stack([ch["R"], ch["G"], ch["B"]], -1).astype(np.float32)
+        alb = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1).astype(np.float32)
+        layers[idx // k][idx % k] = {"rgb": rgb, "albedo": alb, "illum": ch["illum.Y"].astype(np.float32), "alpha": ch["A"].astype(np.float32)}
+    res = {"frames": n, "edits": {}}
+    for e, (name, edit) in enumerate(EDITS[1:], 1):
+        d_illum = {"mask": [], "palm_shadowed": [], "unshadowed": [], "middle_ring_shadowed": []}
+        d_rgb_ratio, d_albedo = [], []
+        for i, g in enumerate(gt):
+            base, ed = layers[i][0], layers[i][e]
+            m = g["mask"] & (base["alpha"] > 0.5)
+            di = ed["illum"] - base["illum"]
+            d_illum["mask"].append(di[m].mean())
+            d_illum["unshadowed"].append(di[m & ~g["shadow"]].mean())
+            ps = m & g["shadow"] & g["palm"]
+            if ps.sum() >= args.min_shadow:
+                d_illum["palm_shadowed"].append(di[ps].mean())
+            mr = m & g["shadow"] & np.isin(g["bone"], MIDDLE_RING_BONES)
+            if mr.sum() >= args.min_shadow:
+                d_illum["middle_ring_shadowed"].append(di[mr].mean())
+            d_rgb_ratio.append(ed["rgb"][m].mean() / max(base["rgb"][m].mean(), 1e-9))
+            d_albedo.append((ed["albedo"][m] - base["albedo"][m]).mean(0))
+        res["edits"][name] = {"edit": edit, "illum_change": {key: mean(v) for key, v in d_illum.items()},
+                              "frames_with": {key: len(v) for key, v in d_illum.items()},
+                              "rgb_mean_ratio": mean(d_rgb_ratio), "albedo_mean_change": np.mean(d_albedo, 0).round(4).tolist()}
+    # How much of the key light's shadow the ground truth has there: GT shading lit - shaded, for scale.
+    with open(os.path.join(args.out, "edits.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    for name, r in res["edits"].items():
+        ic = r["illum_change"]
+        print(f"{name:20s} illumination change: mask {ic['mask']:+.4f}, palm cast shadow {ic['palm_shadowed']:+.4f} "
+              f"({r['frames_with']['palm_shadowed']} frames), middle/ring cast shadow {ic['middle_ring_shadowed']:+.4f} "
+              f"({r['frames_with']['middle_ring_shadowed']} frames), outside cast shadows {ic['unshadowed']:+.4f}; "
+              f"rgb mean x{r['rgb_mean_ratio']:.3f}; albedo mean change {r['albedo_mean_change']}")
+    if args.pictures:
+        pictures(args.pictures, gt, layers)
+
+
+def pictures(prefix, gt, layers):
+    from PIL import Image
+    os.makedirs(os.path.dirname(os.path.abspath(prefix)), exist_ok=True)
+    # The frames with the most cast shadow on the palm, and on the middle and ring fingers.
+    palm_order = np.argsort([-(g["shadow"] & g["palm"] & g["mask"]).sum() for g in gt])
+    mr_order = np.argsort([-(g["shadow"] & np.isin(g["bone"], MIDDLE_RING_BONES) & g["mask"]).sum() for g in gt])
+    srgb = lambda x: np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.clip(x, 0.0031308, None), 1 / 2.4) - 0.055)  # noqa: E731
+    to8 = lambda x: (np.clip(x, 0, 1) * 255).round().astype(np.uint8)  # noqa: E731
+    grey = lambda x: np.repeat(x[..., None], 3, -1)  # noqa: E731
+    diff = lambda d: np.stack([np.clip(d * 5, 0, 1), np.zeros_like(d), np.clip(-d * 5, 0, 1)], -1)  # noqa: E731  red = brighter, x5
+
+    def save(name, rows):
+        Image.fromarray(np.concatenate([np.concatenate(r, 1) for r in rows], 0)).save(f"{prefix}_{name}.png")
+
+    rows = []
+    for i in palm_order[:2]:
+        L = layers[i]
+        rows.append([to8(srgb(L[e]["rgb"])) for e in (0, 1, 2)])
+    save("light", rows)
+    rows = [[to8(srgb(layers[i][0]["rgb"])), to8(srgb(layers[i][3]["rgb"])), to8(srgb(layers[i][0]["albedo"])), to8(srgb(layers[i][3]["albedo"]))]
+            for i in palm_order[:2]]
+    save("albedo", rows)
+    rows = []
+    for i, e in ((palm_order[0], 4), (palm_order[1], 4), (mr_order[0], 5)):
+        g, L = gt[i], layers[i]
+        region = g["shadow"] & g["mask"]
+        rows.append([to8(srgb(g["rgb"])), to8(grey(region.astype(np.float32))), to8(srgb(L[0]["rgb"])), to8(grey(L[0]["illum"])),
+                     to8(grey(L[e]["illum"])), to8(diff(L[e]["illum"] - L[0]["illum"])), to8(srgb(L[e]["rgb"]))])
+    save("shadow", rows)
+
+
+if __name__ == "__main__":
+    main()
