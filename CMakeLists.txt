@@ -44,7 +44,7 @@ find_path(TURBOJPEG_INCLUDE_DIR turbojpeg.h REQUIRED)
 find_package(nlohmann_json CONFIG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 find_package(ZLIB REQUIRED)
-find_package(OpenSSL REQUIRED)  # SHA-256 digests of the safetensors files hvr writes (core/safetensors.cpp)
+find_package(OpenSSL REQUIRED)  # SHA-256 digests of the safetensors files hvr writes (core/formats/safetensors.cpp)
 
 add_subdirectory(kernels)
 add_subdirectory(core)

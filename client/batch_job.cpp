@@ -7,10 +7,10 @@
 #include <limits>
 #include <sstream>
 
-#include "core/camera.h"
-#include "core/error.h"
-#include "core/interhand.h"
-#include "core/neural_render.h"
+#include "core/geometry/camera.h"
+#include "core/base/error.h"
+#include "core/data/interhand.h"
+#include "core/render/neural_render.h"
 #include "proto/edit.h"
 
 namespace hvr::client {

@@ -11,8 +11,8 @@
 
 #include <nlohmann/json.hpp>
 
-#include "core/hand_model.h"
-#include "core/pose.h"
+#include "core/hand/hand_model.h"
+#include "core/hand/pose.h"
 #include "hvr/v1/hvr.pb.h"
 
 namespace hvr::client {

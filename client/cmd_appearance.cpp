@@ -1,6 +1,6 @@
 // hvr appearance create | list | get | delete: texture edits stored on hvr-server.
 #include "client/commands.h"
-#include "core/error.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 namespace {

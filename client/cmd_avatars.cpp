@@ -5,9 +5,9 @@
 #include <vector>
 
 #include "client/commands.h"
-#include "core/avatar.h"
-#include "core/default_assets.h"
-#include "core/error.h"
+#include "core/avatar/avatar.h"
+#include "core/base/default_assets.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 namespace {

@@ -2,7 +2,7 @@
 #include <string>
 
 #include "client/commands.h"
-#include "core/error.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 namespace {

@@ -12,14 +12,14 @@
 #include <nlohmann/json.hpp>
 
 #include "client/commands.h"
-#include "core/error.h"
-#include "core/camera.h"
-#include "core/avatar.h"
-#include "core/default_assets.h"
-#include "core/frame_state.h"
-#include "core/metrics.h"
-#include "core/neural_render.h"
-#include "core/timing.h"
+#include "core/base/error.h"
+#include "core/geometry/camera.h"
+#include "core/avatar/avatar.h"
+#include "core/base/default_assets.h"
+#include "core/render/frame_state.h"
+#include "core/image/metrics.h"
+#include "core/render/neural_render.h"
+#include "core/base/timing.h"
 #include "kernels/gemm.h"
 
 namespace hvr::client {

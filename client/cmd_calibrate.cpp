@@ -4,12 +4,12 @@
 #include <optional>
 
 #include "client/commands.h"
-#include "core/error.h"
+#include "core/base/error.h"
 #include "client/progress.h"
-#include "core/avatar.h"
-#include "core/neural_render.h"
-#include "core/proxy_shell.h"
-#include "core/timing.h"
+#include "core/avatar/avatar.h"
+#include "core/render/neural_render.h"
+#include "core/render/proxy_shell.h"
+#include "core/base/timing.h"
 
 namespace hvr::client {
 namespace {

@@ -5,9 +5,9 @@
 #include <vector>
 
 #include "client/commands.h"
-#include "core/error.h"
-#include "core/image_io.h"
-#include "core/metrics.h"
+#include "core/base/error.h"
+#include "core/image/image_io.h"
+#include "core/image/metrics.h"
 
 namespace hvr::client {
 namespace {

@@ -2,9 +2,9 @@
 #include <cstdio>
 
 #include "client/commands.h"
-#include "core/error.h"
-#include "core/hand_model.h"
-#include "core/mano_hd.h"
+#include "core/base/error.h"
+#include "core/hand/hand_model.h"
+#include "core/hand/mano_hd.h"
 
 namespace hvr::client {
 namespace {

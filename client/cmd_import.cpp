@@ -7,13 +7,13 @@
 #include <nlohmann/json.hpp>
 
 #include "client/commands.h"
-#include "core/error.h"
-#include "core/gltf_import.h"
-#include "core/hand_model.h"
-#include "core/mano_hd.h"
-#include "core/mano_import.h"
-#include "core/official_import.h"
-#include "core/safetensors.h"
+#include "core/base/error.h"
+#include "core/import/gltf_import.h"
+#include "core/hand/hand_model.h"
+#include "core/hand/mano_hd.h"
+#include "core/import/mano_import.h"
+#include "core/import/official_import.h"
+#include "core/formats/safetensors.h"
 
 namespace hvr::client {
 namespace {

@@ -3,13 +3,13 @@
 #include <cstdio>
 
 #include "client/commands.h"
-#include "core/avatar.h"
-#include "core/error.h"
-#include "core/hand_model.h"
-#include "core/image_io.h"
-#include "core/safetensors.h"
-#include "core/torch_checkpoint.h"
-#include "core/zip_reader.h"
+#include "core/avatar/avatar.h"
+#include "core/base/error.h"
+#include "core/hand/hand_model.h"
+#include "core/image/image_io.h"
+#include "core/formats/safetensors.h"
+#include "core/formats/torch_checkpoint.h"
+#include "core/formats/zip_reader.h"
 
 namespace hvr::client {
 namespace {

@@ -1,6 +1,6 @@
 // hvr live: poses streamed from stdin to hvr-server (RenderLive); the newest pose wins.
 #include "client/commands.h"
-#include "core/error.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 namespace {

@@ -4,14 +4,14 @@
 #include <cstdio>
 
 #include "client/commands.h"
-#include "core/error.h"
-#include "core/avatar.h"
-#include "core/default_assets.h"
-#include "core/frame_state.h"
-#include "core/mesh_export.h"
-#include "core/neural_render.h"
-#include "core/pose.h"
-#include "core/timing.h"
+#include "core/base/error.h"
+#include "core/avatar/avatar.h"
+#include "core/base/default_assets.h"
+#include "core/render/frame_state.h"
+#include "core/render/mesh_export.h"
+#include "core/render/neural_render.h"
+#include "core/hand/pose.h"
+#include "core/base/timing.h"
 
 namespace hvr::client {
 namespace {

@@ -1,6 +1,6 @@
 // hvr sequence: a list of poses rendered on hvr-server (RenderSequence), one framing for all by default.
 #include "client/commands.h"
-#include "core/error.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 namespace {

@@ -9,7 +9,7 @@
 
 #include "client/commands.h"
 #include "client/remote.h"
-#include "core/version.h"
+#include "core/base/version.h"
 
 int main(int argc, char** argv) {
   using namespace hvr::client;

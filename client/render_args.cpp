@@ -4,8 +4,8 @@
 #include <nlohmann/json.hpp>
 
 #include "client/commands.h"
-#include "core/avatar.h"
-#include "core/error.h"
+#include "core/avatar/avatar.h"
+#include "core/base/error.h"
 
 namespace hvr::client {
 

@@ -9,15 +9,15 @@
 
 #include "client/commands.h"
 #include "client/progress.h"
-#include "core/avatar.h"
-#include "core/error.h"
-#include "core/frame_state.h"
-#include "core/image_io.h"
-#include "core/interhand.h"
-#include "core/mesh_render.h"
-#include "core/neural_render.h"
-#include "core/safetensors.h"
-#include "core/synth.h"
+#include "core/avatar/avatar.h"
+#include "core/base/error.h"
+#include "core/render/frame_state.h"
+#include "core/image/image_io.h"
+#include "core/data/interhand.h"
+#include "core/render/mesh_render.h"
+#include "core/render/neural_render.h"
+#include "core/formats/safetensors.h"
+#include "core/data/synth.h"
 
 namespace hvr::client {
 

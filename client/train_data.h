@@ -4,7 +4,7 @@
 #pragma once
 #include <CLI/CLI.hpp>
 
-#include "core/synth.h"
+#include "core/data/synth.h"
 
 namespace hvr::client {
 

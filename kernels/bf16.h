@@ -1,4 +1,4 @@
-// bfloat16 <-> f32, shared by the kernels and the file readers (core/safetensors).
+// bfloat16 <-> f32, shared by the kernels and the file readers (core/formats/safetensors).
 #pragma once
 #include <bit>
 #include <cstdint>

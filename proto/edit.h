@@ -5,9 +5,9 @@
 #include <string_view>
 #include <vector>
 
-#include "core/image_io.h"
+#include "core/image/image_io.h"
 
-#include "core/neural_render.h"
+#include "core/render/neural_render.h"
 #include "hvr/v1/hvr.pb.h"
 
 namespace hvr::api {

@@ -3,9 +3,9 @@
 #include <cmath>
 #include <optional>
 
-#include "core/camera.h"
-#include "core/error.h"
-#include "core/pose.h"
+#include "core/geometry/camera.h"
+#include "core/base/error.h"
+#include "core/hand/pose.h"
 #include "proto/edit.h"
 
 namespace hvr::api {

@@ -11,10 +11,10 @@
 #include <string>
 #include <vector>
 
-#include "core/avatar.h"
-#include "core/frame_cache.h"
-#include "core/frame_state.h"
-#include "core/neural_render.h"
+#include "core/avatar/avatar.h"
+#include "core/render/frame_cache.h"
+#include "core/render/frame_state.h"
+#include "core/render/neural_render.h"
 #include "hvr/v1/hvr.pb.h"
 
 namespace hvr::api {

@@ -5,7 +5,7 @@
 #include <atomic>
 #include <thread>
 
-#include "core/error.h"
+#include "core/base/error.h"
 
 namespace hvr::server {
 

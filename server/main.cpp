@@ -14,10 +14,10 @@
 #include <cstdio>
 #include <thread>
 
-#include "core/default_assets.h"
-#include "core/camera.h"
-#include "core/error.h"
-#include "core/version.h"
+#include "core/base/default_assets.h"
+#include "core/geometry/camera.h"
+#include "core/base/error.h"
+#include "core/base/version.h"
 #include "server/http.h"
 #include "server/web.h"
 #include "server/service.h"

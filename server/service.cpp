@@ -13,11 +13,11 @@
 
 #include <nlohmann/json.hpp>
 
-#include "core/camera.h"
-#include "core/error.h"
-#include "core/frame_state.h"
-#include "core/mesh_export.h"
-#include "core/timing.h"
+#include "core/geometry/camera.h"
+#include "core/base/error.h"
+#include "core/render/frame_state.h"
+#include "core/render/mesh_export.h"
+#include "core/base/timing.h"
 #include "proto/edit.h"
 
 namespace hvr::server {

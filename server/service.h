@@ -13,11 +13,11 @@
 #include <string>
 #include <vector>
 
-#include "core/avatar.h"
-#include "core/frame_cache.h"
-#include "core/image_io.h"
-#include "core/mesh_export.h"
-#include "core/neural_render.h"
+#include "core/avatar/avatar.h"
+#include "core/render/frame_cache.h"
+#include "core/image/image_io.h"
+#include "core/render/mesh_export.h"
+#include "core/render/neural_render.h"
 #include "proto/request.h"
 #include "server/admission.h"
 #include "server/auth.h"

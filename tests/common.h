@@ -1,5 +1,5 @@
 // Numeric helpers shared by the test suites: errors between a computed tensor and its reference.
-// (PSNR is core/metrics.h's hvr::psnr, the one the renderer's own reports use.)
+// (PSNR is core/image/metrics.h's hvr::psnr, the one the renderer's own reports use.)
 #pragma once
 #include <algorithm>
 #include <cmath>

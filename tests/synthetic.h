@@ -3,7 +3,7 @@
 #pragma once
 #include <cstdint>
 
-#include "core/hand_model.h"
+#include "core/hand/hand_model.h"
 
 namespace hvr::test {
 

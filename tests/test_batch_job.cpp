@@ -6,7 +6,7 @@
 #include <string>
 
 #include "client/batch_job.h"
-#include "core/error.h"
+#include "core/base/error.h"
 
 using namespace hvr;
 using namespace hvr::client;
@@ -65,7 +65,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
   const BatchJob d = parseBatchJob(R"({"avatar": "a.avatar.safetensors", "poses": [)" + kPose + "]}", "job.json", "/jobs");
   EXPECT_EQ(d.avatar, "/jobs/a.avatar.safetensors");
   EXPECT_EQ(d.sampling, "fast");
-  EXPECT_EQ(d.encoding, "zip");  // hvr's default EXR compression (core/image_io.h)
+  EXPECT_EQ(d.encoding, "zip");  // hvr's default EXR compression (core/image/image_io.h)
   EXPECT_EQ(d.outDir, "/jobs/out/batch");
   EXPECT_EQ(d.appearances.size(), 1u);  // {} = no edit
   EXPECT_EQ(d.framing, "union");        // one camera for the job's poses, as sequences

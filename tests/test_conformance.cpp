@@ -7,12 +7,12 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
-#include "core/avatar.h"
-#include "core/frame_state.h"
-#include "core/metrics.h"
-#include "core/neural_render.h"
-#include "core/npy.h"
-#include "core/proxy_shell.h"
+#include "core/avatar/avatar.h"
+#include "core/render/frame_state.h"
+#include "core/image/metrics.h"
+#include "core/render/neural_render.h"
+#include "core/formats/npy.h"
+#include "core/render/proxy_shell.h"
 #include "tests/common.h"
 
 using namespace hvr;

@@ -2,9 +2,9 @@
 
 #include <random>
 
-#include "core/hand_model.h"
-#include "core/mano_hd.h"
-#include "core/mesh_render.h"
+#include "core/hand/hand_model.h"
+#include "core/hand/mano_hd.h"
+#include "core/render/mesh_render.h"
 
 using namespace hvr;
 

@@ -4,11 +4,11 @@
 
 #include <filesystem>
 
-#include "core/error.h"
-#include "core/image_io.h"
-#include "core/npy.h"
-#include "core/pickle.h"
-#include "core/safetensors.h"
+#include "core/base/error.h"
+#include "core/image/image_io.h"
+#include "core/formats/npy.h"
+#include "core/formats/pickle.h"
+#include "core/formats/safetensors.h"
 #include "tests/fuzz/interhand_input.h"
 
 using namespace hvr;

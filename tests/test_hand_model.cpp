@@ -5,9 +5,9 @@
 
 #include <nlohmann/json.hpp>
 
-#include "core/error.h"
-#include "core/hand_model.h"
-#include "core/pose.h"
+#include "core/base/error.h"
+#include "core/hand/hand_model.h"
+#include "core/hand/pose.h"
 #include "tests/synthetic.h"
 
 using namespace hvr;

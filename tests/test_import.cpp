@@ -5,16 +5,16 @@
 #include <cstring>
 #include <fstream>
 
-#include "core/avatar.h"
-#include "core/error.h"
-#include "core/frame_state.h"
-#include "core/image_io.h"
-#include "core/mano_import.h"
-#include "core/neural_render.h"
-#include "core/npy.h"
-#include "core/official_import.h"
-#include "core/safetensors.h"
-#include "core/torch_checkpoint.h"
+#include "core/avatar/avatar.h"
+#include "core/base/error.h"
+#include "core/render/frame_state.h"
+#include "core/image/image_io.h"
+#include "core/import/mano_import.h"
+#include "core/render/neural_render.h"
+#include "core/formats/npy.h"
+#include "core/import/official_import.h"
+#include "core/formats/safetensors.h"
+#include "core/formats/torch_checkpoint.h"
 
 using namespace hvr;
 

@@ -7,8 +7,8 @@
 #include <nlohmann/json.hpp>
 #include <sstream>
 
-#include "core/error.h"
-#include "core/interhand.h"
+#include "core/base/error.h"
+#include "core/data/interhand.h"
 #include "tests/synthetic.h"
 
 using namespace hvr;

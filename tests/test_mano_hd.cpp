@@ -3,7 +3,7 @@
 #include <map>
 #include <set>
 
-#include "core/mano_hd.h"
+#include "core/hand/mano_hd.h"
 #include "tests/synthetic.h"
 
 using namespace hvr;

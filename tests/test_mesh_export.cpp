@@ -1,4 +1,4 @@
-// Mesh export (core/mesh_export): the grid-and-extraction path on analytic fields, the default avatar's
+// Mesh export (core/render/mesh_export): the grid-and-extraction path on analytic fields, the default avatar's
 // occupancy surface against its posed proxy, and the encoders read back.
 #include <gtest/gtest.h>
 
@@ -6,12 +6,12 @@
 #include <cmath>
 #include <cstring>
 
-#include "core/tinygltf.h"
+#include "core/formats/tinygltf.h"
 
-#include "core/avatar.h"
-#include "core/frame_state.h"
-#include "core/mesh_export.h"
-#include "core/pose.h"
+#include "core/avatar/avatar.h"
+#include "core/render/frame_state.h"
+#include "core/render/mesh_export.h"
+#include "core/hand/pose.h"
 
 using namespace hvr;
 

@@ -4,10 +4,10 @@
 #include <cstdlib>
 #include <filesystem>
 
-#include "core/camera.h"
-#include "core/mano_hd.h"
-#include "core/mesh_render.h"
-#include "core/pose.h"
+#include "core/geometry/camera.h"
+#include "core/hand/mano_hd.h"
+#include "core/render/mesh_render.h"
+#include "core/hand/pose.h"
 
 using namespace hvr;
 

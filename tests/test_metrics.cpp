@@ -13,9 +13,9 @@
 #include <filesystem>
 #include <random>
 
-#include "core/error.h"
-#include "core/image_io.h"
-#include "core/metrics.h"
+#include "core/base/error.h"
+#include "core/image/image_io.h"
+#include "core/image/metrics.h"
 
 using namespace hvr;
 

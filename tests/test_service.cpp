@@ -12,9 +12,9 @@
 #include <sstream>
 #include <thread>
 
-#include "core/error.h"
-#include "core/image_io.h"
-#include "core/mesh_export.h"
+#include "core/base/error.h"
+#include "core/image/image_io.h"
+#include "core/render/mesh_export.h"
 #include <Imath/half.h>
 #include "proto/edit.h"
 #include "proto/request.h"

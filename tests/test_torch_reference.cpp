@@ -7,13 +7,13 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
-#include "core/avatar.h"
-#include "core/frame_cache.h"
-#include "core/frame_state.h"
-#include "core/metrics.h"
-#include "core/neural_render.h"
-#include "core/npy.h"
-#include "core/pose.h"
+#include "core/avatar/avatar.h"
+#include "core/render/frame_cache.h"
+#include "core/render/frame_state.h"
+#include "core/image/metrics.h"
+#include "core/render/neural_render.h"
+#include "core/formats/npy.h"
+#include "core/hand/pose.h"
 #include "tests/common.h"
 #include <tbb/task_arena.h>
 

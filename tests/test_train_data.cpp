@@ -5,9 +5,9 @@
 #include <cmath>
 #include <random>
 
-#include "core/mano_hd.h"
-#include "core/mesh_render.h"
-#include "core/synth.h"
+#include "core/hand/mano_hd.h"
+#include "core/render/mesh_render.h"
+#include "core/data/synth.h"
 
 using namespace hvr;
 

@@ -3,9 +3,9 @@
 #include <cstdint>
 #include <string>
 
-#include "core/camera.h"
-#include "core/error.h"
-#include "core/pose.h"
+#include "core/geometry/camera.h"
+#include "core/base/error.h"
+#include "core/hand/pose.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   const std::string text(reinterpret_cast<const char*>(data), size);

@@ -2,9 +2,9 @@
 #include <cstddef>
 #include <cstdint>
 
-#include "core/error.h"
-#include "core/mano_import.h"
-#include "core/pickle.h"
+#include "core/base/error.h"
+#include "core/import/mano_import.h"
+#include "core/formats/pickle.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   hvr::PickleOptions opt;

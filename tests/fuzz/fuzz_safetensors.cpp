@@ -3,10 +3,10 @@
 #include <cstddef>
 #include <cstdint>
 
-#include "core/avatar.h"
-#include "core/error.h"
-#include "core/hand_model.h"
-#include "core/safetensors.h"
+#include "core/avatar/avatar.h"
+#include "core/base/error.h"
+#include "core/hand/hand_model.h"
+#include "core/formats/safetensors.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   try {

@@ -2,9 +2,9 @@
 #include <cstddef>
 #include <cstdint>
 
-#include "core/error.h"
-#include "core/torch_checkpoint.h"
-#include "core/zip_reader.h"
+#include "core/base/error.h"
+#include "core/formats/torch_checkpoint.h"
+#include "core/formats/zip_reader.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   try {

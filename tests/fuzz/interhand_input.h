@@ -8,7 +8,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "core/interhand.h"
+#include "core/data/interhand.h"
 #include "tests/synthetic.h"
 
 namespace hvr::test {
