@@ -12,7 +12,8 @@ namespace {
 class HdCommand final : public Command {
  public:
   void add(CLI::App& app) override {
-    cmd_ = app.add_subcommand("hd", "build the MANO-HD version of a hand model (subdivision, smoothing, wrist loop)");
+    cmd_ = app.add_subcommand(
+        "hd", "build the MANO-HD version of a hand model (subdivision, smoothing, wrist loop)");
     cmd_->add_option("input", hdIn, "*.hand.safetensors")->required()->check(CLI::ExistingFile);
     cmd_->add_option("-o,--out", hdOut, "output *.hand.safetensors")->required();
     cmd_->add_option("--levels", hdLevels, "subdivision levels")->check(CLI::Range(0, 3));
@@ -22,8 +23,8 @@ class HdCommand final : public Command {
     hvr::HandModel hd = hvr::buildManoHD(hvr::HandModel::load(hdIn), hdLevels);
     ensureParent(hdOut);
     hd.save(hdOut);
-    std::printf("hvr hd: %s -> %s (%d vertices, %d faces, %zu-vertex wrist loop)\n", hdIn.c_str(), hdOut.c_str(), hd.numVertices(),
-                int(hd.faces.rows()), hd.seal_loop.size());
+    std::printf("hvr hd: %s -> %s (%d vertices, %d faces, %zu-vertex wrist loop)\n", hdIn.c_str(),
+                hdOut.c_str(), hd.numVertices(), int(hd.faces.rows()), hd.seal_loop.size());
     return 0;
   }
 

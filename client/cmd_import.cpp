@@ -8,12 +8,12 @@
 
 #include "client/commands.h"
 #include "core/base/error.h"
-#include "core/import/gltf_import.h"
+#include "core/formats/safetensors.h"
 #include "core/hand/hand_model.h"
 #include "core/hand/mano_hd.h"
+#include "core/import/gltf_import.h"
 #include "core/import/mano_import.h"
 #include "core/import/official_import.h"
-#include "core/formats/safetensors.h"
 
 namespace hvr::client {
 namespace {
@@ -23,29 +23,42 @@ class ImportCommand final : public Command {
   void add(CLI::App& app) override {
     imp_ = app.add_subcommand("import", "convert assets into hvr formats");
     imp_->require_subcommand(1);
-    gltf_ = imp_->add_subcommand("gltf", "skinned glTF/GLB hand (WebXR joint names) -> *.hand.safetensors");
+    gltf_ = imp_->add_subcommand("gltf",
+                                 "skinned glTF/GLB hand (WebXR joint names) -> *.hand.safetensors");
     gltf_->add_option("input", gltfIn, "GLB or glTF file")->required()->check(CLI::ExistingFile);
     gltf_->add_option("-o,--out", gltfOut, "output hand model")->required();
     gltf_->add_option("--name", gltfName, "model name");
     gltf_->add_option("--license", gltfLicense, "licence notice stored in the metadata");
 
-    off_ = imp_->add_subcommand("official", "checkpoints of the original PyTorch code (latest.tar, pairof.ckpt, lbs_weights.pth)");
+    off_ = imp_->add_subcommand(
+        "official",
+        "checkpoints of the original PyTorch code (latest.tar, pairof.ckpt, lbs_weights.pth)");
     off_->add_option("input", offIn, "latest.tar (the trainer's checkpoint)");
-    off_->add_option("--pairof", offPairof, "pairof.ckpt (PairOF pre-training weights) -> *.pairof.safetensors");
-    off_->add_option("--lbs-weights", offLbs, "lbs_weights.pth (a bare (V,16) tensor) -> MANO-HD *.hand.safetensors; needs --hand");
+    off_->add_option("--pairof", offPairof,
+                     "pairof.ckpt (PairOF pre-training weights) -> *.pairof.safetensors");
+    off_->add_option(
+        "--lbs-weights", offLbs,
+        "lbs_weights.pth (a bare (V,16) tensor) -> MANO-HD *.hand.safetensors; needs --hand");
     off_->add_option("--hand", offHand, "base hand model for --lbs-weights");
     off_->add_option("-o,--out", offOut, "output file")->required();
-    off_->add_option("--set", offSet, "metadata override KEY=VALUE (sigma, soft_beta, bbox_padding, scale, pose_offset, ...)");
+    off_->add_option(
+        "--set", offSet,
+        "metadata override KEY=VALUE (sigma, soft_beta, bbox_padding, scale, pose_offset, ...)");
     off_->add_option("--config", offConfig, "JSON object of metadata overrides");
-    off_->add_flag("--calibrate", offCalibrate, "then run hvr calibrate on the imported avatar (fast sampling's shell margins)");
+    off_->add_flag("--calibrate", offCalibrate,
+                   "then run hvr calibrate on the imported avatar (fast sampling's shell margins)");
 
-    mano_ = imp_->add_subcommand("mano", "the user's own MANO_RIGHT.pkl / MANO_LEFT.pkl -> *.hand.safetensors");
+    mano_ = imp_->add_subcommand(
+        "mano", "the user's own MANO_RIGHT.pkl / MANO_LEFT.pkl -> *.hand.safetensors");
     mano_->add_option("input", manoIn, "MANO pickle")->required()->check(CLI::ExistingFile);
     mano_->add_option("-o,--out", manoOut, "output hand model")->required();
     mano_->add_flag("--hd", manoHd, "write the MANO-HD (2 subdivisions) model");
     mano_->add_option("--name", manoName, "model name");
-    mano_->add_option("--tips", manoTips, "fingertip vertex ids thumb,index,middle,ring,pinky (default 744,333,444,555,672)");
-    mano_->add_option("--side", manoSide, "0 right, 1 left (default: from the file name)")->check(CLI::Range(0, 1));
+    mano_->add_option(
+        "--tips", manoTips,
+        "fingertip vertex ids thumb,index,middle,ring,pinky (default 744,333,444,555,672)");
+    mano_->add_option("--side", manoSide, "0 right, 1 left (default: from the file name)")
+        ->check(CLI::Range(0, 1));
   }
   std::optional<int> run() override {
     if (!*imp_) return std::nullopt;
@@ -56,8 +69,9 @@ class ImportCommand final : public Command {
       hvr::HandModel m = hvr::importGltfHand(gltfIn, o);
       ensureParent(gltfOut);
       m.save(gltfOut);
-      std::printf("hvr import gltf: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n", gltfIn.c_str(), gltfOut.c_str(),
-                  m.numVertices(), int(m.faces.rows()), m.numBetas(), hvr::sideName(m.side));
+      std::printf("hvr import gltf: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n",
+                  gltfIn.c_str(), gltfOut.c_str(), m.numVertices(), int(m.faces.rows()),
+                  m.numBetas(), hvr::sideName(m.side));
       return 0;
     }
     if (*off_) {
@@ -65,23 +79,33 @@ class ImportCommand final : public Command {
       if (!offPairof.empty()) {
         auto f = hvr::importPairofCheckpoint(offPairof);
         hvr::writeSafetensors(offOut, f);
-        std::printf("hvr import official: %s -> %s (%zu PairOF tensors)\n", offPairof.c_str(), offOut.c_str(), f.tensors.size());
+        std::printf("hvr import official: %s -> %s (%zu PairOF tensors)\n", offPairof.c_str(),
+                    offOut.c_str(), f.tensors.size());
         return 0;
       }
       if (!offLbs.empty()) {
-        if (offHand.empty()) hvr::fail("--lbs-weights needs --hand BASE.hand.safetensors (the hand the weights were optimised for)");
+        if (offHand.empty())
+          hvr::fail(
+              "--lbs-weights needs --hand BASE.hand.safetensors (the hand the weights were "
+              "optimised for)");
         auto hd = hvr::importLbsWeights(offLbs, hvr::HandModel::load(offHand));
         hd.save(offOut);
-        std::printf("hvr import official: %s + %s -> %s (%d vertices)\n", offLbs.c_str(), offHand.c_str(), offOut.c_str(), hd.numVertices());
+        std::printf("hvr import official: %s + %s -> %s (%d vertices)\n", offLbs.c_str(),
+                    offHand.c_str(), offOut.c_str(), hd.numVertices());
         return 0;
       }
-      if (offIn.empty()) hvr::fail("hvr import official needs latest.tar, --pairof or --lbs-weights");
+      if (offIn.empty())
+        hvr::fail("hvr import official needs latest.tar, --pairof or --lbs-weights");
       std::map<std::string, std::string> ov;
       if (!offConfig.empty()) {
         std::ifstream f(offConfig);
         if (!f) hvr::fail("cannot open --config '", offConfig, "'");
         nlohmann::json j;
-        try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { hvr::fail(offConfig, ": not valid JSON: ", e.what()); }
+        try {
+          j = nlohmann::json::parse(f);
+        } catch (const std::exception& e) {
+          hvr::fail(offConfig, ": not valid JSON: ", e.what());
+        }
         if (!j.is_object()) hvr::fail(offConfig, ": expected a JSON object of settings");
         for (auto& [k, v] : j.items()) ov[k] = v.is_string() ? v.get<std::string>() : v.dump();
       }
@@ -92,9 +116,13 @@ class ImportCommand final : public Command {
       }
       auto f = hvr::importOfficialAvatar(offIn, ov);
       hvr::writeSafetensors(offOut, f);
-      std::printf("hvr import official: %s -> %s (%zu tensors, name %s)\n", offIn.c_str(), offOut.c_str(), f.tensors.size(), f.meta("name").c_str());
+      std::printf("hvr import official: %s -> %s (%zu tensors, name %s)\n", offIn.c_str(),
+                  offOut.c_str(), f.tensors.size(), f.meta("name").c_str());
       if (offCalibrate) return runCalibrate(offOut, "");
-      std::printf("  fast sampling needs its shell margins: hvr calibrate %s (or import with --calibrate)\n", offOut.c_str());
+      std::printf(
+          "  fast sampling needs its shell margins: hvr calibrate %s (or import with "
+          "--calibrate)\n",
+          offOut.c_str());
       return 0;
     }
     if (*mano_) {
@@ -102,15 +130,17 @@ class ImportCommand final : public Command {
       o.name = manoName;
       o.forceSide = manoSide;
       if (!manoTips.empty()) {
-        const std::vector<int> tips = parseIntList(manoTips, "--tips", 0, std::numeric_limits<int>::max(), 5);
+        const std::vector<int> tips =
+            parseIntList(manoTips, "--tips", 0, std::numeric_limits<int>::max(), 5);
         std::copy(tips.begin(), tips.end(), o.tipIds.begin());
       }
       hvr::HandModel m = hvr::importManoPickle(manoIn, o);
       if (manoHd) m = hvr::buildManoHD(m, 2);
       ensureParent(manoOut);
       m.save(manoOut);
-      std::printf("hvr import mano: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n", manoIn.c_str(), manoOut.c_str(),
-                  m.numVertices(), int(m.faces.rows()), m.numBetas(), hvr::sideName(m.side));
+      std::printf("hvr import mano: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n",
+                  manoIn.c_str(), manoOut.c_str(), m.numVertices(), int(m.faces.rows()),
+                  m.numBetas(), hvr::sideName(m.side));
       return 0;
     }
     return 0;

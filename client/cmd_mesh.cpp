@@ -4,14 +4,14 @@
 #include <cstdio>
 
 #include "client/commands.h"
-#include "core/base/error.h"
 #include "core/avatar/avatar.h"
 #include "core/base/default_assets.h"
+#include "core/base/error.h"
+#include "core/base/timing.h"
+#include "core/hand/pose.h"
 #include "core/render/frame_state.h"
 #include "core/render/mesh_export.h"
 #include "core/render/neural_render.h"
-#include "core/hand/pose.h"
-#include "core/base/timing.h"
 
 namespace hvr::client {
 namespace {
@@ -52,7 +52,8 @@ int runMesh(const MeshArgs& m) {
     proxy.col(0) *= -1.f;
   }
   const HandPose pose = HandPose::load(ra.pose);
-  const Vec3f transl = hs.meshTranslation(fs, pose.transl, pose.translOrigin);  // the network frame's origin in the world (metres)
+  const Vec3f transl = hs.meshTranslation(
+      fs, pose.transl, pose.translOrigin);  // the network frame's origin in the world (metres)
   mesh.V.rowwise() += transl.transpose();
   proxy.rowwise() += transl.transpose();
   std::vector<float> d = distancesToMesh(mesh, proxy, fs.sealedFaces);
@@ -60,34 +61,51 @@ int runMesh(const MeshArgs& m) {
   for (float v : d) mean += v / double(std::max<size_t>(1, d.size()));
   std::vector<float> sorted = d;
   std::sort(sorted.begin(), sorted.end());
-  const float p95 = sorted.empty() ? 0.f : sorted[std::min(sorted.size() - 1, size_t(0.95 * double(sorted.size())))];
+  const float p95 = sorted.empty()
+                        ? 0.f
+                        : sorted[std::min(sorted.size() - 1, size_t(0.95 * double(sorted.size())))];
   ensureParent(m.out);
   writeMesh(mesh, m.out);
-  std::printf("hvr mesh: %s%s -> %s\n  grid %dx%dx%d (voxel %.2f mm, %lld occupancy evaluations), level %g: %lld vertices, %lld triangles, %s\n"
-              "  distance to the posed MANO-HD proxy: mean %.2f mm, 95th percentile %.2f mm, max %.2f mm\n"
-              "  occupancy %.0f ms, extraction %.0f ms, colour %.0f ms, total %.0f ms\n",
-              av.cfg.name.c_str(), mirror ? " (the other hand: mirrored)" : "", m.out.c_str(), mesh.grid[0], mesh.grid[1], mesh.grid[2], 1e3 * mesh.voxel,
-              (long long)mesh.evaluated, double(m.level), (long long)mesh.V.rows(), (long long)mesh.F.rows(),
-              isClosedManifold(mesh) ? "closed" : "NOT closed", 1e3 * mean, 1e3 * p95, sorted.empty() ? 0.0 : 1e3 * sorted.back(), mesh.fieldMs,
-              mesh.extractMs, mesh.colourMs, msSince(t0));
+  std::printf(
+      "hvr mesh: %s%s -> %s\n  grid %dx%dx%d (voxel %.2f mm, %lld occupancy evaluations), level "
+      "%g: %lld vertices, %lld triangles, %s\n"
+      "  distance to the posed MANO-HD proxy: mean %.2f mm, 95th percentile %.2f mm, max %.2f mm\n"
+      "  occupancy %.0f ms, extraction %.0f ms, colour %.0f ms, total %.0f ms\n",
+      av.cfg.name.c_str(), mirror ? " (the other hand: mirrored)" : "", m.out.c_str(), mesh.grid[0],
+      mesh.grid[1], mesh.grid[2], 1e3 * mesh.voxel, (long long)mesh.evaluated, double(m.level),
+      (long long)mesh.V.rows(), (long long)mesh.F.rows(),
+      isClosedManifold(mesh) ? "closed" : "NOT closed", 1e3 * mean, 1e3 * p95,
+      sorted.empty() ? 0.0 : 1e3 * sorted.back(), mesh.fieldMs, mesh.extractMs, mesh.colourMs,
+      msSince(t0));
   return 0;
 }
 
 class MeshCommand final : public Command {
  public:
   void add(CLI::App& app) override {
-    cmd_ = app.add_subcommand("mesh", "the posed avatar's occupancy surface as a mesh (glTF binary, PLY or OBJ) with M_albedo vertex colours");
-    cmd_->add_option("--avatar", m_.avatar, "avatar; default: the committed default avatar")->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
-    cmd_->add_option("--pose", m_.pose, "pose JSON ('side': 'left' mirrors); default: the README demo pose")
+    cmd_ = app.add_subcommand("mesh",
+                              "the posed avatar's occupancy surface as a mesh (glTF binary, PLY or "
+                              "OBJ) with M_albedo vertex colours");
+    cmd_->add_option("--avatar", m_.avatar, "avatar; default: the committed default avatar")
+        ->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
+    cmd_->add_option("--pose", m_.pose,
+                     "pose JSON ('side': 'left' mirrors); default: the README demo pose")
         ->default_str(hvr::defaultAsset(hvr::kDefaultPoseRel));
     cmd_->add_option("-o,--out", m_.out, "output mesh: *.glb, *.ply or *.obj")->required();
-    cmd_->add_option("--resolution", m_.resolution, "voxels along the longest axis of the bone boxes' bounds")->check(CLI::Range(8, 512))
+    cmd_->add_option("--resolution", m_.resolution,
+                     "voxels along the longest axis of the bone boxes' bounds")
+        ->check(CLI::Range(8, 512))
         ->capture_default_str();
-    cmd_->add_option("--level", m_.level, "occupancy iso-level")->check(CLI::Range(0.01f, 0.99f))->capture_default_str();
+    cmd_->add_option("--level", m_.level, "occupancy iso-level")
+        ->check(CLI::Range(0.01f, 0.99f))
+        ->capture_default_str();
     cmd_->add_flag("--no-colour", m_.noColour, "no per-vertex M_albedo colours");
     cmd_->add_option("--seed", m_.seed, "part sample seed")->capture_default_str();
-    cmd_->add_option("--server", m_.server, "HOST:PORT of hvr-server: ExportMesh there (--avatar is then a served name)");
-    cmd_->add_option("--deadline", m_.deadline, "remote: seconds")->check(CLI::Range(1.0, 86400.0))->capture_default_str();
+    cmd_->add_option("--server", m_.server,
+                     "HOST:PORT of hvr-server: ExportMesh there (--avatar is then a served name)");
+    cmd_->add_option("--deadline", m_.deadline, "remote: seconds")
+        ->check(CLI::Range(1.0, 86400.0))
+        ->capture_default_str();
   }
   std::vector<CLI::App*> remote() const override { return {cmd_}; }
   std::optional<int> run() override {

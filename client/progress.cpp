@@ -8,7 +8,11 @@
 namespace hvr::client {
 
 Progress::Progress(std::string what, size_t total)
-    : what_(std::move(what)), total_(total), tty_(isatty(STDERR_FILENO) == 1), t0_(std::chrono::steady_clock::now()), lastPrint_(t0_) {}
+    : what_(std::move(what)),
+      total_(total),
+      tty_(isatty(STDERR_FILENO) == 1),
+      t0_(std::chrono::steady_clock::now()),
+      lastPrint_(t0_) {}
 
 void Progress::print(bool inPlace, const std::string& extra) {
   const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0_).count();
@@ -22,8 +26,9 @@ void Progress::print(bool inPlace, const std::string& extra) {
     bar.append(w - fill, '.');
     bar.append("] ");
   }
-  std::fprintf(stderr, "%s%s: %s%zu/%zu, %.0f s elapsed, ETA %.0f s%s%s%s", inPlace ? "\r" : "", what_.c_str(), bar.c_str(), done_, total_, s,
-               eta, extra.empty() ? "" : ", ", extra.c_str(), inPlace ? "   " : "\n");
+  std::fprintf(stderr, "%s%s: %s%zu/%zu, %.0f s elapsed, ETA %.0f s%s%s%s", inPlace ? "\r" : "",
+               what_.c_str(), bar.c_str(), done_, total_, s, eta, extra.empty() ? "" : ", ",
+               extra.c_str(), inPlace ? "   " : "\n");
   std::fflush(stderr);
 }
 

@@ -1,6 +1,6 @@
 // Progress of long CLI work on stderr: on a terminal one line redrawn in place (a bar with rate and
-// ETA); otherwise (a log file, a pipe, a Kubernetes Job) plain lines, at most one per 10 % or 10 s, so
-// logs never fill with carriage returns.
+// ETA); otherwise (a log file, a pipe, a Kubernetes Job) plain lines, at most one per 10 % or 10 s,
+// so logs never fill with carriage returns.
 #pragma once
 #include <chrono>
 #include <cstddef>

@@ -1,4 +1,5 @@
-// What the render-like commands share: the flags as a remote request, and the neural request they resolve to.
+// What the render-like commands share: the flags as a remote request, and the neural request they
+// resolve to.
 #include <fstream>
 
 #include <nlohmann/json.hpp>
@@ -11,7 +12,9 @@ namespace hvr::client {
 
 bool parseSamplingOk(const std::string& s) { return s == "reference" || s == "fast"; }
 
-bool isNeural(const RenderArgs& ra) { return ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty()); }
+bool isNeural(const RenderArgs& ra) {
+  return ra.mode == "neural" || (ra.mode.empty() && ra.hand.empty());
+}
 
 RemoteRender toRemote(const RenderArgs& a) {
   RemoteRender r;
@@ -42,13 +45,15 @@ RemoteRender toRemote(const RenderArgs& a) {
   return r;
 }
 
-// The request of a neural render from the CLI flags: the pose and camera JSON become the hvr.v1 request
-// `hvr render --server` sends, resolved by the server's own path (proto/request.h), so a local render is
-// the server's render by construction; then the local-only A/B knobs. --reference-input (the original
-// code's input.json, already in its network units) replaces the frame; the options resolve as always.
+// The request of a neural render from the CLI flags: the pose and camera JSON become the hvr.v1
+// request `hvr render --server` sends, resolved by the server's own path (proto/request.h), so a
+// local render is the server's render by construction; then the local-only A/B knobs.
+// --reference-input (the original code's input.json, already in its network units) replaces the
+// frame; the options resolve as always.
 hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av) {
   using namespace hvr;
-  if (!parseSamplingOk(a.sampling)) fail("--sampling is '", a.sampling, "', expected reference or fast");
+  if (!parseSamplingOk(a.sampling))
+    fail("--sampling is '", a.sampling, "', expected reference or fast");
   RemoteRender rr = toRemote(a);
   if (!a.referenceInput.empty()) rr.pose.clear(), rr.camera.clear();
   api::ResolvedFrame r = resolveLocal(rr, av);
@@ -60,9 +65,14 @@ hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av
   std::ifstream f(a.referenceInput);
   if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
   nlohmann::json j;
-  try { j = nlohmann::json::parse(f); } catch (const std::exception& e) { fail(a.referenceInput, ": not valid JSON: ", e.what()); }
+  try {
+    j = nlohmann::json::parse(f);
+  } catch (const std::exception& e) {
+    fail(a.referenceInput, ": not valid JSON: ", e.what());
+  }
   auto vec = [&](const char* k, size_t n) {
-    if (!j.contains(k) || !j[k].is_array() || j[k].size() != n) fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");
+    if (!j.contains(k) || !j[k].is_array() || j[k].size() != n)
+      fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");
     return j[k].get<std::vector<float>>();
   };
   auto pv = vec("dst_posevec_float32", 45);
@@ -82,34 +92,53 @@ hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av
   if (j.contains("R"))
     for (int i = 0; i < 3; ++i)
       for (int k = 0; k < 3; ++k) p.cam.R(i, k) = j["R"][size_t(i)][size_t(k)].get<float>();
-  if (j.contains("T")) { auto T = vec("T", 3); p.cam.T = Vec3f(T[0], T[1], T[2]); }
+  if (j.contains("T")) {
+    auto T = vec("T", 3);
+    p.cam.T = Vec3f(T[0], T[1], T[2]);
+  }
   p.cam.width = j.value("image_width", 256);
   p.cam.height = j.value("image_height", 256);
   auto bmin = vec("ray_box_min", 3), bmax = vec("ray_box_max", 3);
   p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
-  if (j.contains("bgcolor_0_255")) { auto bg = vec("bgcolor_0_255", 3); p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f; }
+  if (j.contains("bgcolor_0_255")) {
+    auto bg = vec("bgcolor_0_255", 3);
+    p.background = Vec3f(bg[0], bg[1], bg[2]) / 255.f;
+  }
   return r;
 }
 
 void addFastSamplingOptions(CLI::App* sub, RenderArgs* a) {
-  sub->add_option("--interp-stride", a->interpStride, "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
+  sub->add_option(
+         "--interp-stride", a->interpStride,
+         "fast mode: dense-phase interpolation stride (0 = the avatar's calibrated one, 1 = off)")
       ->check(CLI::Range(0, 8));
-  sub->add_option("--pixel-tolerance", a->pixelTolerance, "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated one, 0 = off)")
+  sub->add_option("--pixel-tolerance", a->pixelTolerance,
+                  "fast mode: image-space interpolation tolerance (-1 = the avatar's calibrated "
+                  "one, 0 = off)")
       ->check(CLI::Range(-1.f, 1.f));
-  sub->add_option("--bone-margin", a->boneMargin, "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = the avatar's calibrated one, 0 = off)")
+  sub->add_option("--bone-margin", a->boneMargin,
+                  "fast mode: bone margin in mm (PairOF skips bones whose part is farther; -1 = "
+                  "the avatar's calibrated one, 0 = off)")
       ->check(CLI::Range(-1.f, 1000.f));
 }
 
 // What a frame looks like and what is written, for streams as for `hvr render`: the texture edit
-// (inline or a stored appearance), the layers, half floats, PNG previews (hvr sequence and hvr live).
+// (inline or a stored appearance), the layers, half floats, PNG previews (hvr sequence and hvr
+// live).
 void addStreamOutputOptions(CLI::App* sub, RenderArgs* args) {
-  sub->add_option("--appearance", args->appearance, "server appearance id (instead of inline edit flags)");
-  sub->add_option("--light-scale", args->lightScale, "texture edit: illumination x s")->check(CLI::Range(0.f, 100.f));
-  sub->add_option("--albedo-shift", args->albedoShift, "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
-  sub->add_option("--albedo-target", args->albedoTarget, "texture edit: target foreground mean albedo, e.g. 0.6,0.45,0.4");
+  sub->add_option("--appearance", args->appearance,
+                  "server appearance id (instead of inline edit flags)");
+  sub->add_option("--light-scale", args->lightScale, "texture edit: illumination x s")
+      ->check(CLI::Range(0.f, 100.f));
+  sub->add_option("--albedo-shift", args->albedoShift,
+                  "texture edit: RGB delta added to the albedo, e.g. 0.1,0,-0.05");
+  sub->add_option("--albedo-target", args->albedoTarget,
+                  "texture edit: target foreground mean albedo, e.g. 0.6,0.45,0.4");
   sub->add_flag("--albedo-clamp", args->albedoClamp, "clamp the edited albedo to [0, 1]");
-  sub->add_option("--shadow-bones", args->shadowBones, "texture edit: bones whose directed occupancy is set to 0, e.g. 13,14,15");
-  sub->add_option("--layers", args->layers, "output layers: rgba albedo illum depth normal occupancy");
+  sub->add_option("--shadow-bones", args->shadowBones,
+                  "texture edit: bones whose directed occupancy is set to 0, e.g. 13,14,15");
+  sub->add_option("--layers", args->layers,
+                  "output layers: rgba albedo illum depth normal occupancy");
   sub->add_flag("--half", args->half, "half-float layers");
   sub->add_flag("--png-previews", args->pngPreviews, "an 8-bit sRGB PNG beside each EXR");
 }
@@ -117,9 +146,13 @@ void addStreamOutputOptions(CLI::App* sub, RenderArgs* args) {
 // The stream flags' conflicts, and the server's only avatar when none is named.
 void checkStreamFlags(CLI::App* sub, RenderArgs* args) {
   if (!args->camera.empty() && sub->count("--size")) fail(kSizeWithCamera);
-  for (const char* f : {"--light-scale", "--albedo-shift", "--albedo-target", "--albedo-clamp", "--shadow-bones"})
-    if (!args->appearance.empty() && sub->count(f)) fail(f, " conflicts with --appearance (the appearance holds the edit; give one or the other)");
-  if (args->pngPreviews && args->encoding == "png") fail("--png-previews applies to EXR output (--encoding png already writes PNG frames)");
+  for (const char* f :
+       {"--light-scale", "--albedo-shift", "--albedo-target", "--albedo-clamp", "--shadow-bones"})
+    if (!args->appearance.empty() && sub->count(f))
+      fail(f,
+           " conflicts with --appearance (the appearance holds the edit; give one or the other)");
+  if (args->pngPreviews && args->encoding == "png")
+    fail("--png-previews applies to EXR output (--encoding png already writes PNG frames)");
   if (args->avatar.empty()) args->avatar = soleRemoteAvatar(args->server);
 }
 

@@ -1,23 +1,23 @@
 #include "client/train_data.h"
 
+#include <unistd.h>
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
-#include <algorithm>
 #include <filesystem>
-#include <unistd.h>
 #include <sstream>
 
 #include "client/commands.h"
 #include "client/progress.h"
 #include "core/avatar/avatar.h"
 #include "core/base/error.h"
-#include "core/render/frame_state.h"
-#include "core/image/image_io.h"
 #include "core/data/interhand.h"
+#include "core/data/synth.h"
+#include "core/formats/safetensors.h"
+#include "core/image/image_io.h"
+#include "core/render/frame_state.h"
 #include "core/render/mesh_render.h"
 #include "core/render/neural_render.h"
-#include "core/formats/safetensors.h"
-#include "core/data/synth.h"
 
 namespace hvr::client {
 
@@ -36,7 +36,8 @@ std::vector<std::string> splitList(const std::string& s) {
   return out;
 }
 
-std::vector<InterHandFrame> framesOf(const std::string& root, const std::string& split, const HandModel& base, int size, int every,
+std::vector<InterHandFrame> framesOf(const std::string& root, const std::string& split,
+                                     const HandModel& base, int size, int every,
                                      const std::string& hands = "right") {
   InterHandOptions o;
   o.annotations = root + "/annotations/" + split;
@@ -45,13 +46,15 @@ std::vector<InterHandFrame> framesOf(const std::string& root, const std::string&
   o.every = every;
   o.keepHands(hands);
   auto frames = loadInterHand(o, base);
-  if (frames.empty()) fail(o.annotations, ": no ", hands == "both" ? "" : hands + "-hand ", "frames with MANO parameters");
+  if (frames.empty())
+    fail(o.annotations, ": no ", hands == "both" ? "" : hands + "-hand ",
+         "frames with MANO parameters");
   return frames;
 }
 
 // The reference's mask rule (section 10.3): silhouette pixels (alpha >= 0.5) whose channel-mean
-// intensity lies in (10, 200); of those, the largest 8-connected region, its holes filled (what filling
-// the largest external contour gives).
+// intensity lies in (10, 200); of those, the largest 8-connected region, its holes filled (what
+// filling the largest external contour gives).
 std::vector<uint8_t> handMask(const std::vector<float>& alpha, const Image8& img) {
   const int W = img.width, H = img.height;
   const size_t N = size_t(W) * size_t(H);
@@ -59,10 +62,12 @@ std::vector<uint8_t> handMask(const std::vector<float>& alpha, const Image8& img
   for (int y = 0; y < H; ++y)
     for (int x = 0; x < W; ++x) {
       const size_t k = size_t(y) * size_t(W) + size_t(x);
-      const float mean = (float(img.at(x, y, 0)) + float(img.at(x, y, 1)) + float(img.at(x, y, 2))) / 3.f;
+      const float mean =
+          (float(img.at(x, y, 0)) + float(img.at(x, y, 1)) + float(img.at(x, y, 2))) / 3.f;
       m[k] = alpha[k] >= 0.5f && mean > 10.f && mean < 200.f;
     }
-  // Connected regions (8-neighbourhood) of m, by flood fill; `of` = which value, `conn8` = diagonal steps.
+  // Connected regions (8-neighbourhood) of m, by flood fill; `of` = which value, `conn8` = diagonal
+  // steps.
   auto regions = [&](uint8_t of, bool conn8, std::vector<int>* label) {
     label->assign(N, -1);
     std::vector<size_t> sizes, stack;
@@ -104,19 +109,24 @@ std::vector<uint8_t> handMask(const std::vector<float>& alpha, const Image8& img
   std::vector<bool> border(bgSizes.size(), false);
   for (int x = 0; x < W; ++x)
     for (int y : {0, H - 1})
-      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0) border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
+      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0)
+        border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
   for (int y = 0; y < H; ++y)
     for (int x : {0, W - 1})
-      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0) border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
+      if (bg[size_t(y) * size_t(W) + size_t(x)] >= 0)
+        border[size_t(bg[size_t(y) * size_t(W) + size_t(x)])] = true;
   for (size_t k = 0; k < N; ++k)
     if (bg[k] >= 0 && !border[size_t(bg[k])]) m[k] = 1;
   return m;
 }
 
-// writeImage8 through a temporary file beside the target, renamed over it (a killed run leaves no torn mask).
+// writeImage8 through a temporary file beside the target, renamed over it (a killed run leaves no
+// torn mask).
 void writeImage8Atomic(const std::string& path, int W, int H, int channels, const uint8_t* px) {
   const fs::path p(path);
-  const std::string tmp = (p.parent_path() / (".tmp-" + p.stem().string() + "-" + std::to_string(::getpid()) + p.extension().string())).string();
+  const std::string tmp = (p.parent_path() / (".tmp-" + p.stem().string() + "-" +
+                                              std::to_string(::getpid()) + p.extension().string()))
+                              .string();
   writeImage8(tmp, W, H, channels, px);
   fs::rename(tmp, path);
 }
@@ -137,8 +147,10 @@ std::vector<uint8_t> downsample(const Image& img, const std::array<const char*, 
       for (int x = 0; x < W; ++x) {
         float acc = 0;
         for (int dy = 0; dy < ss; ++dy)
-          for (int dx = 0; dx < ss; ++dx) acc += ch->data[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
-        out[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = uint8_t(std::lround(std::clamp(acc / float(ss * ss), 0.f, 1.f) * 255.f));
+          for (int dx = 0; dx < ss; ++dx)
+            acc += ch->data[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
+        out[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] =
+            uint8_t(std::lround(std::clamp(acc / float(ss * ss), 0.f, 1.f) * 255.f));
       }
   }
   return out;
@@ -147,36 +159,80 @@ std::vector<uint8_t> downsample(const Image& img, const std::array<const char*, 
 }  // namespace
 
 void TrainDataCommands::add(CLI::App& app) {
-  synth_ = app.add_subcommand("synth", "render ground truth (image, mask, albedo, shading) for InterHand-layout annotations of a hand model");
-  synth_->add_option("root", root_, "dataset root (annotations/<split>/InterHand2.6M_<split>_*.json; see tools/train/make_synthetic.py)")->required();
-  synth_->add_option("--hand", hand_, "MANO-HD hand model rendered (*.hand.safetensors, from hvr hd)")->required();
-  synth_->add_option("--base", base_, "the base hand the annotations refer to (hands_mean, Th, ray box)")->required();
+  synth_ = app.add_subcommand("synth",
+                              "render ground truth (image, mask, albedo, shading) for "
+                              "InterHand-layout annotations of a hand model");
+  synth_
+      ->add_option("root", root_,
+                   "dataset root (annotations/<split>/InterHand2.6M_<split>_*.json; see "
+                   "tools/train/make_synthetic.py)")
+      ->required();
+  synth_
+      ->add_option("--hand", hand_, "MANO-HD hand model rendered (*.hand.safetensors, from hvr hd)")
+      ->required();
+  synth_
+      ->add_option("--base", base_,
+                   "the base hand the annotations refer to (hands_mean, Th, ray box)")
+      ->required();
   synth_->add_option("--splits", splits_, "comma-separated splits");
-  synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")->check(CLI::Range(1, 4));
-  synth_->add_option("--key-light", keyWeight_,
-                     "share of the direct light from the key light fixed in the wrist frame (cast shadows; docs/training.md); "
-                     "0 = a light at the camera alone")
+  synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")
+      ->check(CLI::Range(1, 4));
+  synth_
+      ->add_option("--key-light", keyWeight_,
+                   "share of the direct light from the key light fixed in the wrist frame (cast "
+                   "shadows; docs/training.md); "
+                   "0 = a light at the camera alone")
       ->check(CLI::Range(0.0, 1.0));
-  masks_ = app.add_subcommand("masks", "hand masks (masks_removeblack/) of an InterHand-layout capture from its MANO fits, as the reference makes them");
-  masks_->add_option("root", root_, "dataset root (annotations/<split>/..., images/<split>/<file_name>)")->required();
-  masks_->add_option("--base", base_, "your MANO_RIGHT imported with hvr import mano (left hands are its mirror image)")->required();
+  masks_ = app.add_subcommand("masks",
+                              "hand masks (masks_removeblack/) of an InterHand-layout capture from "
+                              "its MANO fits, as the reference makes them");
+  masks_
+      ->add_option("root", root_,
+                   "dataset root (annotations/<split>/..., images/<split>/<file_name>)")
+      ->required();
+  masks_
+      ->add_option(
+          "--base", base_,
+          "your MANO_RIGHT imported with hvr import mano (left hands are its mirror image)")
+      ->required();
   masks_->add_option("--splits", splits_, "comma-separated splits");
-  masks_->add_option("--hands", hands_, "annotations' hand_type: right, left or both")->check(CLI::IsMember({"right", "left", "both"}));
-  inside_ = app.add_subcommand("inside", "label points inside/outside closed meshes (PairOF pre-training ground truth)");
-  inside_->add_option("input", root_, "safetensors: faces (F,3) int32 and, per item i, v_<i> (V,3) and p_<i> (N,3)")->required();
+  masks_->add_option("--hands", hands_, "annotations' hand_type: right, left or both")
+      ->check(CLI::IsMember({"right", "left", "both"}));
+  inside_ = app.add_subcommand(
+      "inside", "label points inside/outside closed meshes (PairOF pre-training ground truth)");
+  inside_
+      ->add_option("input", root_,
+                   "safetensors: faces (F,3) int32 and, per item i, v_<i> (V,3) and p_<i> (N,3)")
+      ->required();
   inside_->add_option("-o,--out", out_, "safetensors with inside_<i> (N) uint8")->required();
-  prepare_ = app.add_subcommand("prepare", "crop an InterHand-layout dataset and record an avatar's shaded samples (fixed geometry) for the trainer");
-  prepare_->add_option("root", root_, "dataset root (InterHand layout: annotations/, images/, masks_removeblack/)")->required();
-  prepare_->add_option("--avatar", avatar_, "avatar whose geometry (M_shape, PairOF) is used")->required();
-  prepare_->add_option("--base", base_, "the base (non-HD) hand model of the annotations: hands_mean, Th, ray box")->required();
-  prepare_->add_option("-o,--out", out_, "cache folder (<split>/frame_<n>.safetensors)")->required();
+  prepare_ = app.add_subcommand("prepare",
+                                "crop an InterHand-layout dataset and record an avatar's shaded "
+                                "samples (fixed geometry) for the trainer");
+  prepare_
+      ->add_option("root", root_,
+                   "dataset root (InterHand layout: annotations/, images/, masks_removeblack/)")
+      ->required();
+  prepare_->add_option("--avatar", avatar_, "avatar whose geometry (M_shape, PairOF) is used")
+      ->required();
+  prepare_
+      ->add_option("--base", base_,
+                   "the base (non-HD) hand model of the annotations: hands_mean, Th, ray box")
+      ->required();
+  prepare_->add_option("-o,--out", out_, "cache folder (<split>/frame_<n>.safetensors)")
+      ->required();
   prepare_->add_option("--splits", splits_, "comma-separated splits");
   prepare_->add_option("--size", size_, "crop size")->check(CLI::Range(16, 1024));
   prepare_->add_option("--every", every_, "keep every n-th frame")->check(CLI::Range(1, 1000000));
-  prepare_->add_option("--hands", hands_, "annotations' hand_type to use: right, left or both; a hand of the other side than the avatar's "
-                                          "is mirrored into it (crops flipped, pose and camera mirrored)")
+  prepare_
+      ->add_option("--hands", hands_,
+                   "annotations' hand_type to use: right, left or both; a hand of the other side "
+                   "than the avatar's "
+                   "is mirrored into it (crops flipped, pose and camera mirrored)")
       ->check(CLI::IsMember({"right", "left", "both"}));
-  prepare_->add_option("--shade-threshold", shadeThreshold_, "record samples whose compositing weight exceeds this")->check(CLI::Range(0.0, 0.1));
+  prepare_
+      ->add_option("--shade-threshold", shadeThreshold_,
+                   "record samples whose compositing weight exceeds this")
+      ->check(CLI::Range(0.0, 0.1));
 }
 
 bool TrainDataCommands::run(int* rc) {
@@ -196,7 +252,9 @@ bool TrainDataCommands::run(int* rc) {
       const Tensor& vt = in.get(vk, {-1, 3}, root_);
       auto vv = vt.toFloat();
       const MatX3f V = Eigen::Map<MatX3f>(vv.data(), vt.shape[0], 3);
-      if (F.minCoeff() < 0 || F.maxCoeff() >= V.rows()) fail(root_, ": faces index ", F.maxCoeff(), " outside the ", V.rows(), " vertices of '", vk, "'");
+      if (F.minCoeff() < 0 || F.maxCoeff() >= V.rows())
+        fail(root_, ": faces index ", F.maxCoeff(), " outside the ", V.rows(), " vertices of '", vk,
+             "'");
       const Tensor& pt = in.get(pk, {-1, 3}, root_);
       auto pv = pt.toFloat();
       const auto lab = insideMesh(V, F, pv.data(), size_t(pt.shape[0]));
@@ -209,16 +267,19 @@ bool TrainDataCommands::run(int* rc) {
     }
     if (out.tensors.empty()) fail(root_, ": no items (expected v_0, p_0, ...)");
     writeSafetensors(out_, out);
-    std::printf("hvr inside: %zu meshes, %zu points -> %s\n", out.tensors.size(), total, out_.c_str());
+    std::printf("hvr inside: %zu meshes, %zu points -> %s\n", out.tensors.size(), total,
+                out_.c_str());
     *rc = 0;
     return true;
   }
   if (masks_ && *masks_) {
-    // Section 10.3 of the reference: the posed original MANO (betas, pose, Th) filled in the full camera,
-    // pixels whose mean intensity lies in (10, 200), the largest region with its holes filled; a 3-channel
-    // 0/255 image at masks_removeblack/<split>/<file_name>, written atomically.
+    // Section 10.3 of the reference: the posed original MANO (betas, pose, Th) filled in the full
+    // camera, pixels whose mean intensity lies in (10, 200), the largest region with its holes
+    // filled; a 3-channel 0/255 image at masks_removeblack/<split>/<file_name>, written atomically.
     const HandModel base = HandModel::load(base_);
-    if (base.side != Side::Right) fail("--base is a ", sideName(base.side), " hand; give the right MANO (left hands are rendered as its mirror image)");
+    if (base.side != Side::Right)
+      fail("--base is a ", sideName(base.side),
+           " hand; give the right MANO (left hands are rendered as its mirror image)");
     std::vector<uint8_t> bones = argmaxBones(base.weights);
     for (const std::string& split : splitList(splits_)) {
       InterHandOptions o;
@@ -227,14 +288,17 @@ bool TrainDataCommands::run(int* rc) {
       o.keepHands(hands_);
       o.keepMesh = true;
       const auto frames = loadInterHand(o, base);
-      if (frames.empty()) fail(o.annotations, ": no ", hands_ == "both" ? "" : hands_ + "-hand ", "frames with MANO parameters");
+      if (frames.empty())
+        fail(o.annotations, ": no ", hands_ == "both" ? "" : hands_ + "-hand ",
+             "frames with MANO parameters");
       Progress bar("hvr masks " + split + ": frames", frames.size());
       size_t empty = 0;
       for (size_t i = 0; i < frames.size(); ++i) {
         const InterHandFrame& f = frames[i];
         const Image8 img = readImage8(root_ + "/images/" + split + "/" + f.fileName);
         if (img.width != f.imageWidth || img.height != f.imageHeight)
-          fail(root_, "/images/", split, "/", f.fileName, ": ", img.width, "x", img.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
+          fail(root_, "/images/", split, "/", f.fileName, ": ", img.width, "x", img.height,
+               " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
         const Camera cam = f.imageCamera();
         MeshRenderOptions ro;
         ro.aoSamples = 0;
@@ -254,8 +318,12 @@ bool TrainDataCommands::run(int* rc) {
         bar.update(i + 1);
       }
       bar.finish();
-      std::printf("hvr masks: %s: %zu masks -> %s/masks_removeblack/%s%s\n", split.c_str(), frames.size(), root_.c_str(), split.c_str(),
-                  empty ? (" (" + std::to_string(empty) + " empty: the hand's pixels are outside (10, 200) or off the image)").c_str() : "");
+      std::printf("hvr masks: %s: %zu masks -> %s/masks_removeblack/%s%s\n", split.c_str(),
+                  frames.size(), root_.c_str(), split.c_str(),
+                  empty ? (" (" + std::to_string(empty) +
+                           " empty: the hand's pixels are outside (10, 200) or off the image)")
+                              .c_str()
+                        : "");
     }
     *rc = 0;
     return true;
@@ -279,33 +347,49 @@ bool TrainDataCommands::run(int* rc) {
         so.keyWeight = keyWeight_;
         const Image img = renderSynthFrame(hd, albedo, f, so);
         const int W = frames[i].imageWidth, H = frames[i].imageHeight;
-        auto rgb = downsample(img, {"R", "G", "B"}, ss), alb = downsample(img, {"albedo.R", "albedo.G", "albedo.B"}, ss),
-             shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss), cov = downsample(img, {"A", "A", "A"}, ss),
-             lit = img.find("shading_lit.Y") ? downsample(img, {"shading_lit.Y", "shading_lit.Y", "shading_lit.Y"}, ss) : shd,
-             shadow = img.find("shadow.Y") ? downsample(img, {"shadow.Y", "shadow.Y", "shadow.Y"}, ss) : std::vector<uint8_t>(shd.size(), 0);
+        auto rgb = downsample(img, {"R", "G", "B"}, ss),
+             alb = downsample(img, {"albedo.R", "albedo.G", "albedo.B"}, ss),
+             shd = downsample(img, {"shading.Y", "shading.Y", "shading.Y"}, ss),
+             cov = downsample(img, {"A", "A", "A"}, ss),
+             lit = img.find("shading_lit.Y")
+                       ? downsample(img, {"shading_lit.Y", "shading_lit.Y", "shading_lit.Y"}, ss)
+                       : shd,
+             shadow = img.find("shadow.Y")
+                          ? downsample(img, {"shadow.Y", "shadow.Y", "shadow.Y"}, ss)
+                          : std::vector<uint8_t>(shd.size(), 0);
         for (auto& v : cov) v = v >= 128 ? 255 : 0;
-        for (auto& v : shadow) v = v >= 128 ? 255 : 0;  // pixels at least half in the key light's cast shadow
-        // Palm pixels (hit bone 0), for measuring edits on the palm, and every pixel's bone (the most
-        // frequent of its sub-pixels' hit bones, 255 = background) for edits of other bones.
-        std::vector<uint8_t> palm(size_t(W) * size_t(H) * 3, 0), boneMap(size_t(W) * size_t(H) * 3, 255);
+        for (auto& v : shadow)
+          v = v >= 128 ? 255 : 0;  // pixels at least half in the key light's cast shadow
+        // Palm pixels (hit bone 0), for measuring edits on the palm, and every pixel's bone (the
+        // most frequent of its sub-pixels' hit bones, 255 = background) for edits of other bones.
+        std::vector<uint8_t> palm(size_t(W) * size_t(H) * 3, 0),
+            boneMap(size_t(W) * size_t(H) * 3, 255);
         if (const Channel* b = img.find("bone"))
           for (int y = 0; y < H; ++y)
             for (int x = 0; x < W; ++x) {
               int count[kNumJoints + 1] = {};
               for (int dy = 0; dy < ss; ++dy)
                 for (int dx = 0; dx < ss; ++dx) {
-                  const uint32_t k = b->idata[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
+                  const uint32_t k =
+                      b->idata[size_t(y * ss + dy) * size_t(img.width) + size_t(x * ss + dx)];
                   ++count[k < uint32_t(kNumJoints) ? k : kNumJoints];
                 }
               const uint8_t v = 2 * count[0] >= ss * ss ? 255 : 0;
               const int best = int(std::max_element(count, count + kNumJoints + 1) - count);
               for (int c = 0; c < 3; ++c) {
                 palm[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = v;
-                boneMap[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] = best == kNumJoints ? 255 : uint8_t(best);
+                boneMap[(size_t(y) * size_t(W) + size_t(x)) * 3 + size_t(c)] =
+                    best == kNumJoints ? 255 : uint8_t(best);
               }
             }
-        for (auto [dir, px] : {std::pair{"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb}, {"shading", &shd}, {"palm", &palm},
-                                {"shading_lit", &lit}, {"shadow", &shadow}, {"bone", &boneMap}}) {
+        for (auto [dir, px] : {std::pair{"images", &rgb},
+                               {"masks_removeblack", &cov},
+                               {"albedo", &alb},
+                               {"shading", &shd},
+                               {"palm", &palm},
+                               {"shading_lit", &lit},
+                               {"shadow", &shadow},
+                               {"bone", &boneMap}}) {
           const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
           ensureDir(path);
           writeImage8(path, W, H, 3, px->data());
@@ -326,12 +410,15 @@ bool TrainDataCommands::run(int* rc) {
       for (size_t i = 0; i < frames.size(); ++i) {
         const InterHandFrame& f = frames[i];
         const std::string rel = split + "/" + f.fileName;
-        const Image8 rgb = readImage8(root_ + "/images/" + rel), mask = readImage8(root_ + "/masks_removeblack/" + rel);
+        const Image8 rgb = readImage8(root_ + "/images/" + rel),
+                     mask = readImage8(root_ + "/masks_removeblack/" + rel);
         if (rgb.width != f.imageWidth || rgb.height != f.imageHeight)
-          fail(root_, "/images/", rel, ": ", rgb.width, "x", rgb.height, " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
+          fail(root_, "/images/", rel, ": ", rgb.width, "x", rgb.height,
+               " pixels, but data.json says ", f.imageWidth, "x", f.imageHeight);
         const int S = size_;
-        // The other hand than the avatar's is trained as its mirror image: the crops flipped, the pose
-        // and the camera mirrored (mirrorInput / mirrorParams, exact), so the avatar sees its own side.
+        // The other hand than the avatar's is trained as its mirror image: the crops flipped, the
+        // pose and the camera mirrored (mirrorInput / mirrorParams, exact), so the avatar sees its
+        // own side.
         const HandSide hs(avatar, f.input, f.side);
         auto crop = [&](const Image8& im, int ch) {
           std::vector<float> c = cropImage(im, f, S, ch);
@@ -345,7 +432,9 @@ bool TrainDataCommands::run(int* rc) {
         out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
         for (const char* extra : {"albedo", "shading", "palm", "shading_lit", "shadow"}) {
           const std::string path = root_ + "/" + extra + "/" + rel;
-          if (fs::exists(path)) out.tensors[std::string("gt_") + extra] = Tensor::fromFloat({S, S, 3}, crop(readImage8(path), 3).data());
+          if (fs::exists(path))
+            out.tensors[std::string("gt_") + extra] =
+                Tensor::fromFloat({S, S, 3}, crop(readImage8(path), 3).data());
         }
         // The bone map resampled by nearest neighbour (labels do not interpolate), one channel.
         if (const std::string path = root_ + "/bone/" + rel; fs::exists(path)) {
@@ -354,9 +443,12 @@ bool TrainDataCommands::run(int* rc) {
           const float inv = 1.f / f.cropScale;
           for (int y = 0; y < S; ++y)
             for (int x = 0; x < S; ++x) {
-              const int sx = int(std::lround((float(x) - 0.5f * float(S)) * inv + f.cropCenter.x()));
-              const int sy = int(std::lround((float(y) - 0.5f * float(S)) * inv + f.cropCenter.y()));
-              if (sx >= 0 && sy >= 0 && sx < bm.width && sy < bm.height) lab[size_t(y) * size_t(S) + size_t(x)] = float(bm.at(sx, sy, 0));
+              const int sx =
+                  int(std::lround((float(x) - 0.5f * float(S)) * inv + f.cropCenter.x()));
+              const int sy =
+                  int(std::lround((float(y) - 0.5f * float(S)) * inv + f.cropCenter.y()));
+              if (sx >= 0 && sy >= 0 && sx < bm.width && sy < bm.height)
+                lab[size_t(y) * size_t(S) + size_t(x)] = float(bm.at(sx, sy, 0));
             }
           if (hs.mirror) flipLeftRight(&lab, S, S, 1);
           out.tensors["gt_bone"] = Tensor::fromFloat({S, S}, lab.data());
@@ -369,15 +461,15 @@ bool TrainDataCommands::run(int* rc) {
         std::vector<SampleRecord> rec;
         p.samples = &rec;
         p.shadeThreshold = shadeThreshold_;
-        // The reference grid with the bone-box skip and early termination: exact for every sample whose
-        // weight can exceed the threshold (hvr's fast mode without the calibrated shell, in f32: the
-        // trainer recomputes SELF on these records in f32 and must reproduce this render).
+        // The reference grid with the bone-box skip and early termination: exact for every sample
+        // whose weight can exceed the threshold (hvr's fast mode without the calibrated shell, in
+        // f32: the trainer recomputes SELF on these records in f32 and must reproduce this render).
         p.sampling = Sampling::Fast;
         p.fastSamples = avatar.cfg.nRaySamples;
         p.useShell = false;
-        p.coarseStride = 1;                    // every grid sample (coarse-then-refine is an approximation)
-        p.fastTermination = 1e-4f;             // rays end only when nothing visible is left, and are not
-        p.fastClose = false;                   //   closed (a closed ray's last weight would differ from its record)
+        p.coarseStride = 1;         // every grid sample (coarse-then-refine is an approximation)
+        p.fastTermination = 1e-4f;  // rays end only when nothing visible is left, and are not
+        p.fastClose = false;  //   closed (a closed ray's last weight would differ from its record)
         p.fastShadeThreshold = shadeThreshold_;
         p.precision = PrecisionRequest::F32;
         const NeuralFrame nf = renderNeural(avatar, st, p);
@@ -414,8 +506,9 @@ bool TrainDataCommands::run(int* rc) {
         nSamples += rec.size();
         bar.update(i + 1);
       }
-      std::printf("hvr prepare: %s: %zu frames, %zu shaded samples (%.1f per frame) -> %s/%s\n", split.c_str(), frames.size(), nSamples,
-                  double(nSamples) / double(frames.size()), out_.c_str(), split.c_str());
+      std::printf("hvr prepare: %s: %zu frames, %zu shaded samples (%.1f per frame) -> %s/%s\n",
+                  split.c_str(), frames.size(), nSamples, double(nSamples) / double(frames.size()),
+                  out_.c_str(), split.c_str());
     }
     *rc = 0;
     return true;

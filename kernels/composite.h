@@ -8,14 +8,14 @@
 namespace hvr::kern {
 
 struct RayAccum {
-  float T = 1.f;    // transmittance before the next sample
-  float A = 0.f;    // accumulated alpha
-  float wt = 0.f;   // sum of w t (expected depth = wt / A)
-  float D[16] = {}; // directed soft occupancy up to and including the last sample
+  float T = 1.f;     // transmittance before the next sample
+  float A = 0.f;     // accumulated alpha
+  float wt = 0.f;    // sum of w t (expected depth = wt / A)
+  float D[16] = {};  // directed soft occupancy up to and including the last sample
 };
 
-// Adds one sample (samples in ascending t) and returns its weight. soft: the sample's 16 soft per-bone
-// occupancies.
+// Adds one sample (samples in ascending t) and returns its weight. soft: the sample's 16 soft
+// per-bone occupancies.
 inline float compositeSample(RayAccum& r, float alpha, const float* soft, float t) {
   for (int k = 0; k < 16; ++k) r.D[k] = std::max(r.D[k], soft[k]);
   const float w = alpha * r.T;

@@ -2,9 +2,9 @@
 
 #include "kernels/gemm_avx512.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cstdlib>
-#include <algorithm>
 #include <cstring>
 #include <map>
 #include <memory>
@@ -33,15 +33,17 @@ bool forceDnnl() {
   return force;
 }
 
-void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
-               Act act) {
+void eigenGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0,
+               float* Y, int64_t ldy, bool acc, const float* bias, Act act) {
   using Stride = Eigen::OuterStride<>;
   const int64_t N = L.out();
   Eigen::Map<const RowMat, 0, Stride> x(X, M, K, Stride(ldx));
   Eigen::Map<RowMat, 0, Stride> y(Y, M, N, Stride(ldy));
   const auto w = L.Wt.middleRows(r0, K);
-  if (acc) y.noalias() += x * w;
-  else y.noalias() = x * w;
+  if (acc)
+    y.noalias() += x * w;
+  else
+    y.noalias() = x * w;
   if (bias) y.rowwise() += Eigen::Map<const RowVec>(bias, N);
   if (act == Act::Relu) y = y.cwiseMax(0.f);
   if (act == Act::Softplus100)
@@ -62,11 +64,13 @@ int isaCapLevel() {
 }  // namespace
 
 bool isaAtLeastAvx512() {
-  static const bool ok = isaCapLevel() >= 1 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl");
+  static const bool ok = isaCapLevel() >= 1 && __builtin_cpu_supports("avx512f") &&
+                         __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl");
   return ok;
 }
 bool isaHasAvx512Bf16() {
-  static const bool ok = isaCapLevel() >= 2 && isaAtLeastAvx512() && __builtin_cpu_supports("avx512bf16");
+  static const bool ok =
+      isaCapLevel() >= 2 && isaAtLeastAvx512() && __builtin_cpu_supports("avx512bf16");
   return ok;
 }
 
@@ -87,7 +91,8 @@ struct DnnlState {
 
 DnnlState& state() {
   static DnnlState* s = [] {
-    static const dnnl_cpu_isa_t kCap[] = {dnnl_cpu_isa_avx2, dnnl_cpu_isa_avx512_core, dnnl_cpu_isa_avx512_core_bf16,
+    static const dnnl_cpu_isa_t kCap[] = {dnnl_cpu_isa_avx2, dnnl_cpu_isa_avx512_core,
+                                          dnnl_cpu_isa_avx512_core_bf16,
                                           dnnl_cpu_isa_avx512_core_amx};
     if (isaCapLevel() < 4) dnnl_set_max_cpu_isa(kCap[isaCapLevel()]);
     auto* st = new DnnlState;
@@ -107,14 +112,15 @@ DnnlState& state() {
   return *s;
 }
 
-// Per thread: primitives by (dtype, K, N, ldx, ldy, accumulate, bias, ReLU), a stream, bf16 scratch.
-// Weights are row-major (K x N) slices of a Dense's Wt, so their row stride is N.
+// Per thread: primitives by (dtype, K, N, ldx, ldy, accumulate, bias, ReLU), a stream, bf16
+// scratch. Weights are row-major (K x N) slices of a Dense's Wt, so their row stride is N.
 struct Key {
   int dt;
   int64_t K, N, ldx, ldy;
   bool acc, bias, relu;
   bool operator<(const Key& o) const {
-    return std::tie(dt, K, N, ldx, ldy, acc, bias, relu) < std::tie(o.dt, o.K, o.N, o.ldx, o.ldy, o.acc, o.bias, o.relu);
+    return std::tie(dt, K, N, ldx, ldy, acc, bias, relu) <
+           std::tie(o.dt, o.K, o.N, o.ldx, o.ldy, o.acc, o.bias, o.relu);
   }
 };
 struct ThreadDnnl {
@@ -130,12 +136,17 @@ std::mutex gBf16Mutex;
 // numbers; denormals become zero).
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void toBf16Avx512(const float* src, uint16_t* dst, int64_t n) {
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void toBf16Avx512(const float* src,
+                                                                                  uint16_t* dst,
+                                                                                  int64_t n) {
   int64_t k = 0;
-  for (; k + 16 <= n; k += 16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst + k), (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + k)));
+  for (; k + 16 <= n; k += 16)
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst + k),
+                        (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(src + k)));
   if (k < n) {
     const __mmask16 m = __mmask16((1u << (n - k)) - 1);
-    _mm256_mask_storeu_epi16(dst + k, m, (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + k)));
+    _mm256_mask_storeu_epi16(dst + k, m,
+                             (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, src + k)));
   }
 }
 #pragma GCC diagnostic pop
@@ -149,8 +160,8 @@ const uint16_t* bf16Weights(const Dense& L) {
   return L.WtBf16.data();
 }
 
-void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* biasPtr,
-              Act act, Precision prec) {
+void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0,
+              float* Y, int64_t ldy, bool acc, const float* biasPtr, Act act, Precision prec) {
   using namespace dnnl;
   DnnlState& st = state();
   if (!tl.strm) {
@@ -175,8 +186,11 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
     // Softplus(beta=100) is not fused: oneDNN 2.6's soft_relu has no beta, and neither a chain of
     // linear/soft_relu post-ops nor an output scale reproduced it (tested); it runs after the GEMM.
     attr.set_post_ops(po);
-    dnnl::matmul::desc d = bias ? dnnl::matmul::desc(xmd, wmd, memory::desc({1, N}, memory::data_type::f32, memory::format_tag::ab), ymd)
-                                : dnnl::matmul::desc(xmd, wmd, ymd);
+    dnnl::matmul::desc d =
+        bias ? dnnl::matmul::desc(
+                   xmd, wmd, memory::desc({1, N}, memory::data_type::f32, memory::format_tag::ab),
+                   ymd)
+             : dnnl::matmul::desc(xmd, wmd, ymd);
     it = tl.prims.emplace(key, dnnl::matmul(dnnl::matmul::primitive_desc(d, attr, st.eng))).first;
   }
   const auto xdt = bf ? memory::data_type::bf16 : memory::data_type::f32;
@@ -192,7 +206,8 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
         toBf16Avx512(src, dst, K);
         continue;
       }
-      for (int64_t k = 0; k < K; ++k) {  // round to nearest even (activations are finite); vectorises
+      for (int64_t k = 0; k < K;
+           ++k) {  // round to nearest even (activations are finite); vectorises
         uint32_t u;
         std::memcpy(&u, src + k, 4);
         dst[k] = uint16_t((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
@@ -201,12 +216,16 @@ void dnnlGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L,
     xp = tl.xb.data();
     xld = K;
   }
-  const void* wp = bf ? static_cast<const void*>(bf16Weights(L) + r0 * ldw) : static_cast<const void*>(L.Wt.data() + r0 * ldw);
+  const void* wp = bf ? static_cast<const void*>(bf16Weights(L) + r0 * ldw)
+                      : static_cast<const void*>(L.Wt.data() + r0 * ldw);
   memory xm({{M, K}, xdt, memory::dims{xld, 1}}, st.eng, const_cast<void*>(xp));
   memory wm({{K, N}, xdt, memory::dims{ldw, 1}}, st.eng, const_cast<void*>(wp));
   memory ym({{M, N}, memory::data_type::f32, memory::dims{ldy, 1}}, st.eng, Y);
-  std::unordered_map<int, memory> args{{DNNL_ARG_SRC, xm}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DST, ym}};
-  if (bias) args.emplace(DNNL_ARG_BIAS, memory({{1, N}, memory::data_type::f32, memory::format_tag::ab}, st.eng, const_cast<float*>(biasPtr)));
+  std::unordered_map<int, memory> args{
+      {DNNL_ARG_SRC, xm}, {DNNL_ARG_WEIGHTS, wm}, {DNNL_ARG_DST, ym}};
+  if (bias)
+    args.emplace(DNNL_ARG_BIAS, memory({{1, N}, memory::data_type::f32, memory::format_tag::ab},
+                                       st.eng, const_cast<float*>(biasPtr)));
   it->second.execute(*tl.strm, args);
   tl.strm->wait();
   if (act == Act::Softplus100)
@@ -225,8 +244,12 @@ bool nativeBf16() { return false; }
 #endif
 
 std::string describe(GemmConfig c) {
-  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::BF16 && isaHasAvx512Bf16()) return "hvr bf16 avx512_bf16";
-  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::F32 && isaAtLeastAvx512()) return "hvr f32 avx512";
+  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::BF16 &&
+      isaHasAvx512Bf16())
+    return "hvr bf16 avx512_bf16";
+  if (c.backend == GemmBackend::Hvr && !forceDnnl() && c.precision == Precision::F32 &&
+      isaAtLeastAvx512())
+    return "hvr f32 avx512";
   if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
   const bool bf = c.precision == Precision::BF16 && nativeBf16();
   return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
@@ -238,9 +261,12 @@ double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs) {
   L.Wt.resize(K, N);
   L.b = RowVec::Zero(N);
   RowMat X(M, K), Y(M, N);
-  for (Eigen::Index i = 0; i < L.Wt.size(); ++i) L.Wt.data()[i] = float((i * 7919) % 1000) * 1e-3f - 0.5f;
-  for (Eigen::Index i = 0; i < X.size(); ++i) X.data()[i] = float((i * 104729) % 1000) * 1e-3f - 0.5f;
-  gemm(X.data(), M, K, K, L, 0, Y.data(), N, false, L.b.data());  // warm-up: primitive creation, bf16 weights
+  for (Eigen::Index i = 0; i < L.Wt.size(); ++i)
+    L.Wt.data()[i] = float((i * 7919) % 1000) * 1e-3f - 0.5f;
+  for (Eigen::Index i = 0; i < X.size(); ++i)
+    X.data()[i] = float((i * 104729) % 1000) * 1e-3f - 0.5f;
+  gemm(X.data(), M, K, K, L, 0, Y.data(), N, false,
+       L.b.data());  // warm-up: primitive creation, bf16 weights
   using Clock = std::chrono::steady_clock;
   const auto t0 = Clock::now();
   int64_t reps = 0;
@@ -269,16 +295,19 @@ const detail::PackedF32& packedF32(const Dense& L) {
 }
 
 bool hvrKernelRuns(const GemmConfig& c, int64_t K, int64_t r0) {
-  return c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && !forceDnnl() && isaHasAvx512Bf16() && r0 % 2 == 0 && K <= detail::kMaxK;
+  return c.backend == GemmBackend::Hvr && c.precision == Precision::BF16 && !forceDnnl() &&
+         isaHasAvx512Bf16() && r0 % 2 == 0 && K <= detail::kMaxK;
 }
 bool hvrF32Runs(const GemmConfig& c, int64_t K) {
-  return c.backend == GemmBackend::Hvr && c.precision == Precision::F32 && !forceDnnl() && isaAtLeastAvx512() && K <= detail::kMaxK;
+  return c.backend == GemmBackend::Hvr && c.precision == Precision::F32 && !forceDnnl() &&
+         isaAtLeastAvx512() && K <= detail::kMaxK;
 }
 
-void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
-                 Act act) {
+void libraryGemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0,
+                 float* Y, int64_t ldy, bool acc, const float* bias, Act act) {
 #ifdef HVR_HAVE_DNNL
-  if (tlConfig.backend != GemmBackend::Eigen) return dnnlGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act, tlConfig.precision);
+  if (tlConfig.backend != GemmBackend::Eigen)
+    return dnnlGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act, tlConfig.precision);
 #endif
   eigenGemm(X, M, K, ldx, L, r0, Y, ldy, acc, bias, act);
 }
@@ -289,14 +318,16 @@ GemmBackend bestBackend(Precision p) {
   // With AMX oneDNN's bf16 tiles outrun AVX512-BF16 several times over (1346 vs ~700 GFLOP/s on two
   // threads of the Intel kind): bf16 stays on oneDNN there.
   if (p == Precision::BF16 && gemmIsa() == "avx512_core_amx") return GemmBackend::Dnnl;
-  if (!forceDnnl() && ((p == Precision::BF16 && isaHasAvx512Bf16()) || (p == Precision::F32 && isaAtLeastAvx512()))) return GemmBackend::Hvr;
+  if (!forceDnnl() &&
+      ((p == Precision::BF16 && isaHasAvx512Bf16()) || (p == Precision::F32 && isaAtLeastAvx512())))
+    return GemmBackend::Hvr;
   return dnnlAvailable() ? GemmBackend::Dnnl : GemmBackend::Eigen;
 }
 
 bool hvrKernelActive() { return hvrKernelRuns(tlConfig, 0, 0); }
 
-void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y, int64_t ldy, bool acc, const float* bias,
-          Act act) {
+void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int64_t r0, float* Y,
+          int64_t ldy, bool acc, const float* bias, Act act) {
   GemmEpilogue e;
   e.bias = bias;
   e.accumulate = acc;
@@ -305,7 +336,8 @@ void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int
   gemmEx(&s, 1, M, L, r0, Y, ldy, e);
 }
 
-void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t r0, float* Y,
+            int64_t ldy, const GemmEpilogue& e) {
   if (M <= 0) return;
   int64_t K = 0;
   bool aligned = true;
@@ -313,10 +345,12 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
     K += src[s].K;
     if (s + 1 < nsrc && src[s].K % 32) aligned = false;
   }
-  if (aligned && hvrKernelRuns(tlConfig, K, r0)) return detail::gemmBf16Avx512(src, nsrc, M, packedBf16(L), r0, Y, ldy, e);
+  if (aligned && hvrKernelRuns(tlConfig, K, r0))
+    return detail::gemmBf16Avx512(src, nsrc, M, packedBf16(L), r0, Y, ldy, e);
   bool f32Sources = true;
   for (int s = 0; s < nsrc; ++s) f32Sources = f32Sources && !src[s].Xb;
-  if (aligned && f32Sources && !e.outBf16 && hvrF32Runs(tlConfig, K)) return detail::gemmF32Avx512(src, nsrc, M, packedF32(L), r0, Y, ldy, e);
+  if (aligned && f32Sources && !e.outBf16 && hvrF32Runs(tlConfig, K))
+    return detail::gemmF32Avx512(src, nsrc, M, packedF32(L), r0, Y, ldy, e);
   // The other backends: the input row assembled, and the addend added, as passes of their own.
   thread_local std::vector<float> xin, yout;
   const float* x = src[0].X;
@@ -364,10 +398,12 @@ void gemmEx(const GemmSource* src, int nsrc, int64_t M, const Dense& L, int64_t 
 
 void matmul(const RowMat& X, const Dense& L, RowMat& Y, Act act) {
   Y.resize(X.rows(), L.out());
-  gemm(X.data(), X.rows(), X.cols(), X.cols(), L, 0, Y.data(), Y.cols(), false, L.b.size() ? L.b.data() : nullptr, act);
+  gemm(X.data(), X.rows(), X.cols(), X.cols(), L, 0, Y.data(), Y.cols(), false,
+       L.b.size() ? L.b.data() : nullptr, act);
 }
 
-void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate, const float* bias, Act act) {
+void matmulRows(const RowMat& X, const Dense& L, int64_t r0, RowMat& Y, bool accumulate,
+                const float* bias, Act act) {
   if (!accumulate) Y.resize(X.rows(), L.out());
   gemm(X.data(), X.rows(), X.cols(), X.cols(), L, r0, Y.data(), Y.cols(), accumulate, bias, act);
 }

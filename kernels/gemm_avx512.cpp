@@ -1,10 +1,10 @@
 #include "kernels/gemm_avx512.h"
 
+#include <immintrin.h>
 #include <algorithm>
 #include <array>
 #include <cstring>
 #include <utility>
-#include <immintrin.h>
 
 #include "kernels/softplus_avx512.h"
 
@@ -29,7 +29,8 @@ PackedBf16 packBf16(const Dense& L) {
   const int64_t KP = (p.rows + 1) / 2;
   p.w.assign(size_t(KP * p.Npad * 2), 0);
   for (int64_t r = 0; r < p.rows; ++r)
-    for (int64_t n = 0; n < p.N; ++n) p.w[size_t(((r / 2) * p.Npad + n) * 2 + (r & 1))] = toBf16(L.Wt(r, n));
+    for (int64_t n = 0; n < p.N; ++n)
+      p.w[size_t(((r / 2) * p.Npad + n) * 2 + (r & 1))] = toBf16(L.Wt(r, n));
   return p;
 }
 
@@ -37,17 +38,20 @@ namespace {
 
 #define HVR_AVX512BF16 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16")))
 
-constexpr int kMR = 6;        // rows per tile: 6 x 4 accumulators + 4 weight vectors + 1 broadcast = 29 zmm
+constexpr int kMR =
+    6;  // rows per tile: 6 x 4 accumulators + 4 weight vectors + 1 broadcast = 29 zmm
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 #pragma GCC diagnostic ignored "-Wuninitialized"
 
-// Up to 32 f32 values from x (rem of them; the rest 0), rectified when asked, as bf16 (round to nearest
-// even): the conversion of every f32 source of the bf16 kernel.
+// Up to 32 f32 values from x (rem of them; the rest 0), rectified when asked, as bf16 (round to
+// nearest even): the conversion of every f32 source of the bf16 kernel.
 HVR_AVX512BF16 inline __m512i bf16x32(const float* x, int64_t rem, bool relu) {
   const __mmask16 k0 = rem >= 16 ? __mmask16(0xffff) : __mmask16((1u << rem) - 1);
-  const __mmask16 k1 = rem >= 32 ? __mmask16(0xffff) : rem > 16 ? __mmask16((1u << (rem - 16)) - 1) : __mmask16(0);
+  const __mmask16 k1 = rem >= 32  ? __mmask16(0xffff)
+                       : rem > 16 ? __mmask16((1u << (rem - 16)) - 1)
+                                  : __mmask16(0);
   __m512 lo = _mm512_maskz_loadu_ps(k0, x), hi = _mm512_maskz_loadu_ps(k1, x + 16);
   if (relu) {
     lo = _mm512_max_ps(lo, _mm512_setzero_ps());
@@ -56,15 +60,18 @@ HVR_AVX512BF16 inline __m512i bf16x32(const float* x, int64_t rem, bool relu) {
   return (__m512i)_mm512_cvtne2ps_pbh(hi, lo);
 }
 
-// Tile rows of the sources -> bf16 pairs (round to nearest even; zero-padded to a multiple of 32 columns).
-HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int rows, uint32_t* A, int64_t lda) {
+// Tile rows of the sources -> bf16 pairs (round to nearest even; zero-padded to a multiple of 32
+// columns).
+HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int rows, uint32_t* A,
+                                int64_t lda) {
   for (int r = 0; r < rows; ++r) {
     uint16_t* a = reinterpret_cast<uint16_t*>(A + r * lda);
     for (int s = 0; s < nsrc; ++s) {
       const GemmSource& g = src[s];
       const int64_t row = g.rows ? int64_t(g.rows[m0 + r]) : m0 + r;
       const int64_t K = g.K;
-      if (g.Xb) {  // already bfloat16: copied (ReLU as a signed 16-bit max, exact for bfloat16 bit patterns)
+      if (g.Xb) {  // already bfloat16: copied (ReLU as a signed 16-bit max, exact for bfloat16 bit
+                   // patterns)
         const uint16_t* xb = g.Xb + row * g.ldx;
         for (int64_t k = 0; k < K; k += 32) {
           const int64_t rem = K - k;
@@ -85,11 +92,12 @@ HVR_AVX512BF16 void convertRows(const GemmSource* src, int nsrc, int64_t m0, int
 
 #define HVR_AVX512F __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq")))
 
-// The epilogue on a tile's accumulators, in place: bias, addend, accumulation into Y, activation. The
-// tile then stores them (f32, or bf16 where asked). Inlined into both tiles (its ISA is a subset of theirs).
+// The epilogue on a tile's accumulators, in place: bias, addend, accumulation into Y, activation.
+// The tile then stores them (f32, or bf16 where asked). Inlined into both tiles (its ISA is a
+// subset of theirs).
 template <int MR, int NV, bool Bf16Kernel>
-HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64_t m0, int64_t n0, int64_t N, const float* Y, int64_t ldy,
-                               const GemmEpilogue& e) {
+HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64_t m0, int64_t n0,
+                               int64_t N, const float* Y, int64_t ldy, const GemmEpilogue& e) {
   __m512 b[NV];
   for (int v = 0; v < NV; ++v) {
     const int64_t n = n0 + 16 * v;
@@ -98,68 +106,92 @@ HVR_AVX512F inline void finish(__m512 (&acc)[MR][NV], __mmask16 (&mk)[NV], int64
   }
   for (int r = 0; r < MR; ++r) {
     const int64_t i = m0 + r;
-    const float* add = e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+    const float* add =
+        e.addend ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0
+                 : nullptr;
     const float* yp = e.accumulate ? Y + i * ldy + n0 : nullptr;
     for (int v = 0; v < NV; ++v) {
       __m512 y = _mm512_add_ps(acc[r][v], b[v]);
       if (add) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], add + 16 * v));
       if (yp) y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mk[v], yp + 16 * v));
-      if (e.act == Act::Relu) y = _mm512_max_ps(y, _mm512_setzero_ps());
-      else if (e.act == Act::Softplus100) y = Bf16Kernel ? simd::softplus100x16Deg2Sparse(y) : simd::softplus100x16Sparse(y);
+      if (e.act == Act::Relu)
+        y = _mm512_max_ps(y, _mm512_setzero_ps());
+      else if (e.act == Act::Softplus100)
+        y = Bf16Kernel ? simd::softplus100x16Deg2Sparse(y) : simd::softplus100x16Sparse(y);
       acc[r][v] = y;
     }
   }
 }
 
-// The full 6 x 64 tiles' epilogue on one row's 4 vectors, in place, its choices fixed at compile time
-// (Flags: bit 0 bias, 1 addend, 2 accumulate, 4-5 activation; bit 3, bf16 output, is the caller's
-// store). Shared by tileFull and tileFullF32, which store the row right after (the accumulators stay in
-// registers).
+// The full 6 x 64 tiles' epilogue on one row's 4 vectors, in place, its choices fixed at compile
+// time (Flags: bit 0 bias, 1 addend, 2 accumulate, 4-5 activation; bit 3, bf16 output, is the
+// caller's store). Shared by tileFull and tileFullF32, which store the row right after (the
+// accumulators stay in registers).
 template <int Flags, bool Bf16Kernel>
-HVR_AVX512F inline void finishFullRow(__m512 (&y)[4], int64_t i, int64_t n0, const float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512F inline void finishFullRow(__m512 (&y)[4], int64_t i, int64_t n0, const float* Y,
+                                      int64_t ldy, const GemmEpilogue& e) {
   constexpr bool kBias = Flags & 1, kAdd = Flags & 2, kAcc = Flags & 4;
   constexpr int kAct = (Flags >> 4) & 3;  // 0 none, 1 relu, 2 softplus
-  const float* add = kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0 : nullptr;
+  const float* add =
+      kAdd ? e.addend + (e.addRows ? int64_t(e.addRows[i]) : i % e.addPeriod) * e.ldAdd + n0
+           : nullptr;
   for (int v = 0; v < 4; ++v) {
-    __m512 x = _mm512_add_ps(y[v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
+    __m512 x =
+        _mm512_add_ps(y[v], kBias ? _mm512_loadu_ps(e.bias + n0 + 16 * v) : _mm512_setzero_ps());
     if constexpr (kAdd) x = _mm512_add_ps(x, _mm512_loadu_ps(add + 16 * v));
     if constexpr (kAcc) x = _mm512_add_ps(x, _mm512_loadu_ps(Y + i * ldy + n0 + 16 * v));
-    if constexpr (kAct == 1) x = _mm512_max_ps(x, _mm512_setzero_ps());
-    else if constexpr (kAct == 2) x = Bf16Kernel ? simd::softplus100x16Deg2Sparse(x) : simd::softplus100x16Sparse(x);
+    if constexpr (kAct == 1)
+      x = _mm512_max_ps(x, _mm512_setzero_ps());
+    else if constexpr (kAct == 2)
+      x = Bf16Kernel ? simd::softplus100x16Deg2Sparse(x) : simd::softplus100x16Sparse(x);
     y[v] = x;
   }
 }
 
 // A bf16 tile's accumulators through the epilogue and out (f32, or bf16 where asked): the runtime
-// epilogue for edge tiles, and the one fixed at compile time for full 6 x 64 tiles, each row finished and
-// stored before the next so the accumulators stay in registers.
+// epilogue for edge tiles, and the one fixed at compile time for full 6 x 64 tiles, each row
+// finished and stored before the next so the accumulators stay in registers.
 template <int MR, int NV>
-HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStore(__m512 (&acc)[MR][NV], int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStore(__m512 (&acc)[MR][NV],
+                                                                      int64_t m0, int64_t n0,
+                                                                      int64_t N, float* Y,
+                                                                      int64_t ldy,
+                                                                      const GemmEpilogue& e) {
   __mmask16 mk[NV];
   finish<MR, NV, true>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) {
       const int64_t i = m0 + r, n = n0 + 16 * v;
-      if (e.outBf16) _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v], (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
+      if (e.outBf16)
+        _mm256_mask_storeu_epi16(e.outBf16 + i * e.ldOut + n, mk[v],
+                                 (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else
+        _mm512_mask_storeu_ps(Y + i * ldy + n, mk[v], acc[r][v]);
     }
 }
 template <int Flags>
-HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStoreFull(__m512 (&acc)[kMR][4], int64_t m0, int64_t n0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStoreFull(__m512 (&acc)[kMR][4],
+                                                                          int64_t m0, int64_t n0,
+                                                                          float* Y, int64_t ldy,
+                                                                          const GemmEpilogue& e) {
   constexpr bool kBf16 = Flags & 8;
   for (int r = 0; r < kMR; ++r) {
     const int64_t i = m0 + r;
     finishFullRow<Flags, true>(acc[r], i, n0, Y, ldy, e);
     for (int v = 0; v < 4; ++v)
-      if constexpr (kBf16) _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v), (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
-      else _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
+      if constexpr (kBf16)
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(e.outBf16 + i * e.ldOut + n0 + 16 * v),
+                            (__m256i)_mm512_cvtneps_pbh(acc[r][v]));
+      else
+        _mm512_storeu_ps(Y + i * ldy + n0 + 16 * v, acc[r][v]);
   }
 }
 
 // One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
 template <int MR, int NV>
-HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, int64_t N,
-                         float* Y, int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride,
+                         int64_t KP, int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
+                         const GemmEpilogue& e) {
   __m512 acc[MR][NV];
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -175,12 +207,13 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
 }
 
 // The full 6 x 64 tile with the epilogue's choices fixed at compile time (bit 0 bias, 1 addend, 2
-// accumulate, 3 bf16 output, 4-5 activation): no branch inside the epilogue, and each row is finished
-// and stored before the next, so the accumulators stay in registers. The same arithmetic as tile + finish
-// in the same order (the same bytes).
+// accumulate, 3 bf16 output, 4-5 activation): no branch inside the epilogue, and each row is
+// finished and stored before the next, so the accumulators stay in registers. The same arithmetic
+// as tile + finish in the same order (the same bytes).
 template <int Flags>
-HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride, int64_t KP, int64_t m0, int64_t n0, float* Y,
-                             int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride,
+                             int64_t KP, int64_t m0, int64_t n0, float* Y, int64_t ldy,
+                             const GemmEpilogue& e) {
   __m512 acc[kMR][4];
   for (int r = 0; r < kMR; ++r)
     for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -195,10 +228,10 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
   finishStoreFull<Flags>(acc, m0, n0, Y, ldy, e);
 }
 
-// Direct sources: every source already bfloat16 with an even width, so the tiles read the pairs straight
-// from the sources' rows (gathered through their row index, rectified in the register: ReLU as a signed
-// 16-bit max is exact on bfloat16 bit patterns) instead of from a converted copy. The same values in the
-// same order as convertRows + tile: the same bytes.
+// Direct sources: every source already bfloat16 with an even width, so the tiles read the pairs
+// straight from the sources' rows (gathered through their row index, rectified in the register:
+// ReLU as a signed 16-bit max is exact on bfloat16 bit patterns) instead of from a converted copy.
+// The same values in the same order as convertRows + tile: the same bytes.
 constexpr int kMaxSources = 4;
 struct DirectSrc {
   const uint16_t* p[kMR];
@@ -207,7 +240,10 @@ struct DirectSrc {
 };
 
 template <int MR, int NV, bool Relu>
-HVR_AVX512BF16 __attribute__((always_inline)) inline void kLoopDirect(__m512 (&acc)[MR][NV], const DirectSrc& d, const uint16_t*& W, int64_t wStride) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void kLoopDirect(__m512 (&acc)[MR][NV],
+                                                                      const DirectSrc& d,
+                                                                      const uint16_t*& W,
+                                                                      int64_t wStride) {
   const __m512i zero = _mm512_setzero_si512();
   for (int64_t kp = 0; kp < d.KP; ++kp) {
     __m512bh w[NV];
@@ -224,24 +260,31 @@ HVR_AVX512BF16 __attribute__((always_inline)) inline void kLoopDirect(__m512 (&a
 }
 
 template <int MR, int NV>
-HVR_AVX512BF16 __attribute__((always_inline)) inline void kDirect(__m512 (&acc)[MR][NV], const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride) {
+HVR_AVX512BF16 __attribute__((always_inline)) inline void kDirect(__m512 (&acc)[MR][NV],
+                                                                  const DirectSrc* ds, int nsrc,
+                                                                  const uint16_t* W,
+                                                                  int64_t wStride) {
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
   for (int s = 0; s < nsrc; ++s)
-    if (ds[s].relu) kLoopDirect<MR, NV, true>(acc, ds[s], W, wStride);
-    else kLoopDirect<MR, NV, false>(acc, ds[s], W, wStride);
+    if (ds[s].relu)
+      kLoopDirect<MR, NV, true>(acc, ds[s], W, wStride);
+    else
+      kLoopDirect<MR, NV, false>(acc, ds[s], W, wStride);
 }
 
 template <int MR, int NV>
-HVR_AVX512BF16 void tileDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride, int64_t m0, int64_t n0, int64_t N, float* Y,
-                               int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512BF16 void tileDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride,
+                               int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
+                               const GemmEpilogue& e) {
   __m512 acc[MR][NV];
   kDirect<MR, NV>(acc, ds, nsrc, W, wStride);
   finishStore<MR, NV>(acc, m0, n0, N, Y, ldy, e);
 }
 
 template <int Flags>
-HVR_AVX512BF16 void tileFullDirect(const DirectSrc* ds, int nsrc, const uint16_t* W, int64_t wStride, int64_t m0, int64_t n0, float* Y, int64_t ldy,
+HVR_AVX512BF16 void tileFullDirect(const DirectSrc* ds, int nsrc, const uint16_t* W,
+                                   int64_t wStride, int64_t m0, int64_t n0, float* Y, int64_t ldy,
                                    const GemmEpilogue& e) {
   __m512 acc[kMR][4];
   kDirect<kMR, 4>(acc, ds, nsrc, W, wStride);
@@ -260,11 +303,13 @@ constexpr auto fullTable(std::integer_sequence<int, F...>) {
 
 int fullFlags(const GemmEpilogue& e) {
   const int act = e.act == Act::Relu ? 1 : e.act == Act::Softplus100 ? 2 : 0;
-  return (e.bias ? 1 : 0) | (e.addend ? 2 : 0) | (e.accumulate ? 4 : 0) | (e.outBf16 ? 8 : 0) | (act << 4);
+  return (e.bias ? 1 : 0) | (e.addend ? 2 : 0) | (e.accumulate ? 4 : 0) | (e.outBf16 ? 8 : 0) |
+         (act << 4);
 }
 
 // f32: tile rows of the sources copied (rectified where asked) into a local buffer.
-HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int rows, float* A, int64_t lda) {
+HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int rows, float* A,
+                             int64_t lda) {
   for (int r = 0; r < rows; ++r) {
     float* a = A + r * lda;
     for (int s = 0; s < nsrc; ++s) {
@@ -284,8 +329,9 @@ HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int ro
 
 // One MR x (16 NV) f32 tile: broadcast-FMA K loop, then the same epilogue (f32 output only).
 template <int MR, int NV>
-HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K, int64_t m0, int64_t n0, int64_t N, float* Y,
-                         int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K,
+                         int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
+                         const GemmEpilogue& e) {
   __m512 acc[MR][NV];
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -300,13 +346,15 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
   __mmask16 mk[NV];
   finish<MR, NV, false>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
-    for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
+    for (int v = 0; v < NV; ++v)
+      _mm512_mask_storeu_ps(Y + (m0 + r) * ldy + n0 + 16 * v, mk[v], acc[r][v]);
 }
 
 // The f32 twin of tileFull (f32 output only, as tileF32; the same epilogue).
 template <int Flags>
-HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K, int64_t m0, int64_t n0, float* Y,
-                             int64_t ldy, const GemmEpilogue& e) {
+HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_t wStride,
+                             int64_t K, int64_t m0, int64_t n0, float* Y, int64_t ldy,
+                             const GemmEpilogue& e) {
   __m512 acc[kMR][4];
   for (int r = 0; r < kMR; ++r)
     for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -327,10 +375,13 @@ HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_
 
 template <int... F>
 constexpr auto fullTableF32(std::integer_sequence<int, F...>) {
-  return std::array<decltype(&tileFullF32<0>), sizeof...(F)>{&tileFullF32<(F & 7) | ((F & 24) << 1)>...};
+  return std::array<decltype(&tileFullF32<0>), sizeof...(F)>{
+      &tileFullF32<(F & 7) | ((F & 24) << 1)>...};
 }
 
-HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16)); }
+HVR_AVX512BF16 inline __m512 bf16Lanes(__m256i v) {
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
+}
 
 #pragma GCC diagnostic pop
 
@@ -359,7 +410,8 @@ auto pickTile(int mr, int nv) {
 
 }  // namespace
 
-void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& W, int64_t r0, float* Y, int64_t ldy, const GemmEpilogue& e) {
+void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& W, int64_t r0,
+                   float* Y, int64_t ldy, const GemmEpilogue& e) {
   int64_t K = 0;
   for (int s = 0; s < nsrc; ++s) K += src[s].K;
   const bool direct = nsrc == 1 && !src[0].relu && !src[0].rows && !src[0].Xb;
@@ -373,18 +425,22 @@ void gemmF32Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedF32& 
   for (int64_t m0 = 0; m0 < M; m0 += kMR) {
     const int mr = int(std::min<int64_t>(kMR, M - m0));
     const float* At = A;
-    if (direct) At = src[0].X + m0 * src[0].ldx;
-    else packRowsF32(src, nsrc, m0, mr, A, lda);
+    if (direct)
+      At = src[0].X + m0 * src[0].ldx;
+    else
+      packRowsF32(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      if (mr == kMR && n0 + 64 <= W.N) full(At, lda, Wb + n0, W.Npad, K, m0, n0, Y, ldy, e);
-      else pickTile<TileF32>(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
+      if (mr == kMR && n0 + 64 <= W.N)
+        full(At, lda, Wb + n0, W.Npad, K, m0, n0, Y, ldy, e);
+      else
+        pickTile<TileF32>(mr, nv)(At, lda, Wb + n0, W.Npad, K, m0, n0, W.N, Y, ldy, e);
     }
   }
 }
 
-void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0, float* Y, int64_t ldy,
-                    const GemmEpilogue& e) {
+void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16& W, int64_t r0,
+                    float* Y, int64_t ldy, const GemmEpilogue& e) {
   int64_t K = 0;
   for (int s = 0; s < nsrc; ++s) K += src[s].K;
   const int64_t KP = (K + 1) / 2, lda = (K + 31) / 32 * 16, wStride = W.Npad * 2;
@@ -401,12 +457,15 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
         const GemmSource& g = src[s];
         ds[s].KP = g.K / 2;
         ds[s].relu = g.relu;
-        for (int r = 0; r < mr; ++r) ds[s].p[r] = g.Xb + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
+        for (int r = 0; r < mr; ++r)
+          ds[s].p[r] = g.Xb + (g.rows ? int64_t(g.rows[m0 + r]) : m0 + r) * g.ldx;
       }
       for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
         const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-        if (mr == kMR && n0 + 64 <= W.N) full(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, Y, ldy, e);
-        else pickTile<TileDirect>(mr, nv)(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, W.N, Y, ldy, e);
+        if (mr == kMR && n0 + 64 <= W.N)
+          full(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, Y, ldy, e);
+        else
+          pickTile<TileDirect>(mr, nv)(ds, nsrc, Wb + n0 * 2, wStride, m0, n0, W.N, Y, ldy, e);
       }
     }
     return;
@@ -419,8 +478,10 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
     convertRows(src, nsrc, m0, mr, A, lda);
     for (int64_t n0 = 0; n0 < W.N; n0 += 64) {
       const int nv = int(std::min<int64_t>(4, (W.Npad - n0) / 16));
-      if (mr == kMR && n0 + 64 <= W.N) full(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, Y, ldy, e);
-      else pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
+      if (mr == kMR && n0 + 64 <= W.N)
+        full(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, Y, ldy, e);
+      else
+        pickTile<TileBf16>(mr, nv)(A, lda, Wb + n0 * 2, wStride, KP, m0, n0, W.N, Y, ldy, e);
     }
   }
 }
@@ -428,7 +489,9 @@ void gemmBf16Avx512(const GemmSource* src, int nsrc, int64_t M, const PackedBf16
 HVR_AVX512BF16 void toBf16Avx512(const float* x, int64_t n, uint16_t* y) {
   for (int64_t k = 0; k < n; k += 32) {
     const int64_t rem = n - k;
-    _mm512_mask_storeu_epi16(y + k, rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1ull << rem) - 1), bf16x32(x + k, rem, false));
+    _mm512_mask_storeu_epi16(y + k,
+                             rem >= 32 ? __mmask32(0xffffffffu) : __mmask32((1ull << rem) - 1),
+                             bf16x32(x + k, rem, false));
   }
 }
 
@@ -441,14 +504,16 @@ HVR_AVX512F void softplus100Deg2Avx512(float* x, int64_t n) {
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-HVR_AVX512BF16 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C, uint16_t* P) {
+HVR_AVX512BF16 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C,
+                                       uint16_t* P) {
   for (int64_t m = 0; m < M; ++m) {
     const uint16_t* ha = h + (rows ? int64_t(rows[m]) : m) * C;
     const uint16_t* hb = h + (rows ? int64_t(rows[M + m]) : M + m) * C;
     uint16_t* pm = P + m * C;
     for (int64_t j = 0; j < C; j += 16) {
       const __mmask16 k = C - j >= 16 ? __mmask16(0xffff) : __mmask16((1u << (C - j)) - 1);
-      const __m256i a = _mm256_maskz_loadu_epi16(k, ha + j), b = _mm256_maskz_loadu_epi16(k, hb + j);
+      const __m256i a = _mm256_maskz_loadu_epi16(k, ha + j),
+                    b = _mm256_maskz_loadu_epi16(k, hb + j);
       const __mmask16 ge = _mm512_cmp_ps_mask(bf16Lanes(a), bf16Lanes(b), _CMP_GE_OQ);
       _mm256_mask_storeu_epi16(pm + j, k, _mm256_mask_blend_epi16(ge, b, a));
     }

@@ -60,7 +60,8 @@ void AnchorGrid::build(const float* pts, int n, int targetPerCell) {
   std::vector<int32_t> cellOf(static_cast<size_t>(n));
   for (int i = 0; i < n; ++i) {
     int c[3];
-    for (int a = 0; a < 3; ++a) c[a] = std::clamp(int((pts[3 * i + a] - lo_[a]) * inv_[a]), 0, res_[a] - 1);
+    for (int a = 0; a < 3; ++a)
+      c[a] = std::clamp(int((pts[3 * i + a] - lo_[a]) * inv_[a]), 0, res_[a] - 1);
     cellOf[size_t(i)] = (c[2] * res_[1] + c[1]) * res_[0] + c[0];
     cellStart_[size_t(cellOf[size_t(i)]) + 1]++;
   }
@@ -76,7 +77,8 @@ void AnchorGrid::query4(const float* x, int32_t* idx, float* d2) const {
     d2[k] = std::numeric_limits<float>::infinity();
   }
   int c[3];
-  for (int a = 0; a < 3; ++a) c[a] = std::clamp(int(std::floor((x[a] - lo_[a]) * inv_[a])), 0, res_[a] - 1);
+  for (int a = 0; a < 3; ++a)
+    c[a] = std::clamp(int(std::floor((x[a] - lo_[a]) * inv_[a])), 0, res_[a] - 1);
   const int maxR = std::max({res_[0], res_[1], res_[2]});
   for (int r = 0; r <= maxR; ++r) {
     // Visit the shell of cells at Chebyshev distance r from c.
@@ -90,7 +92,8 @@ void AnchorGrid::query4(const float* x, int32_t* idx, float* d2) const {
           const int cell = (z * res_[1] + y) * res_[0] + xx;
           for (int32_t p = cellStart_[size_t(cell)]; p < cellStart_[size_t(cell) + 1]; ++p) {
             const int32_t i = cellItems_[size_t(p)];
-            const float dx = pts_[3 * size_t(i)] - x[0], dy = pts_[3 * size_t(i) + 1] - x[1], dz = pts_[3 * size_t(i) + 2] - x[2];
+            const float dx = pts_[3 * size_t(i)] - x[0], dy = pts_[3 * size_t(i) + 1] - x[1],
+                        dz = pts_[3 * size_t(i) + 2] - x[2];
             insert4(idx, d2, i, dx * dx + dy * dy + dz * dz);
           }
         }
@@ -99,7 +102,8 @@ void AnchorGrid::query4(const float* x, int32_t* idx, float* d2) const {
     // Every point not yet visited is at least (distance from x to the shell boundary) away.
     float bound = std::numeric_limits<float>::infinity();
     for (int a = 0; a < 3; ++a) {
-      const float lo = lo_[a] + float(c[a] - r) * cell_[a], hi = lo_[a] + float(c[a] + r + 1) * cell_[a];
+      const float lo = lo_[a] + float(c[a] - r) * cell_[a],
+                  hi = lo_[a] + float(c[a] + r + 1) * cell_[a];
       if (c[a] - r > 0) bound = std::min(bound, x[a] - lo);
       if (c[a] + r + 1 < res_[a]) bound = std::min(bound, hi - x[a]);
     }

@@ -12,7 +12,7 @@ namespace hvr::kern {
 namespace detail {
 struct PackedBf16;
 struct PackedF32;
-}
+}  // namespace detail
 
 using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using RowVec = Eigen::Matrix<float, 1, Eigen::Dynamic>;
@@ -21,8 +21,10 @@ using RowVec = Eigen::Matrix<float, 1, Eigen::Dynamic>;
 struct Dense {
   RowMat Wt;
   RowVec b;  // empty = no bias
-  mutable std::vector<uint16_t> WtBf16;  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
-  mutable std::shared_ptr<const detail::PackedBf16> packedBf16;  // hvr's kernel layouts, made on first use
+  mutable std::vector<uint16_t>
+      WtBf16;  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
+  mutable std::shared_ptr<const detail::PackedBf16>
+      packedBf16;  // hvr's kernel layouts, made on first use
   mutable std::shared_ptr<const detail::PackedF32> packedF32;
   int in() const { return int(Wt.rows()); }
   int out() const { return int(Wt.cols()); }

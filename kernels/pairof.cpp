@@ -22,8 +22,8 @@ void resBlock(const ResBlock& b, const RowMat& x, RowMat& t, RowMat& y) {
 }
 
 // The decoder on rows of 64-d features -> raw f per row.
-void decode(const std::array<Dense, 5>& dec, const RowMat& feat, RowMat& d0, RowMat& d1, RowMat& d2, RowMat& d3,
-            std::vector<float>& f) {
+void decode(const std::array<Dense, 5>& dec, const RowMat& feat, RowMat& d0, RowMat& d1, RowMat& d2,
+            RowMat& d3, std::vector<float>& f) {
   matmul(feat, dec[0], d0, Act::Softplus100);
   matmul(d0, dec[1], d1, Act::Softplus100);
   const Eigen::Index h1 = d1.cols();
@@ -33,11 +33,13 @@ void decode(const std::array<Dense, 5>& dec, const RowMat& feat, RowMat& d0, Row
   matmul(d2, dec[2], d3, Act::Softplus100);
   matmul(d3, dec[3], d2, Act::Softplus100);
   f.resize(size_t(feat.rows()));
-  Eigen::Map<Eigen::VectorXf>(f.data(), feat.rows()) = (d2 * dec[4].Wt).col(0).array() + dec[4].b[0];
+  Eigen::Map<Eigen::VectorXf>(f.data(), feat.rows()) =
+      (d2 * dec[4].Wt).col(0).array() + dec[4].b[0];
 }
 
 // Fusion of one point: per bone over pairs (masked soft-max), bone mask, over bones.
-void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t inside, float* occ, float* soft, float* part) {
+void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t inside, float* occ,
+          float* soft, float* part) {
   float P[kBones], S[kBones];
   for (int k = 0; k < kBones; ++k) {
     float v[kPairs], sv[kPairs];
@@ -59,20 +61,23 @@ void fuse(const PairOFNet& net, const float* val, const float* sval, uint16_t in
     for (int k = 0; k < kBones; ++k) part[k] = P[k];
 }
 
-// Per bone, the half size of the box a sample must lie in: the padded box, and with a bone margin m > 0
-// also the tight part box (the padded one / padding) grown by m on every side - their intersection, as
-// both are centred on the same point.
+// Per bone, the half size of the box a sample must lie in: the padded box, and with a bone margin m
+// > 0 also the tight part box (the padded one / padding) grown by m on every side - their
+// intersection, as both are centred on the same point.
 std::array<Eigen::Vector3f, kBones> nearBoxes(const PairOFFrame& fr, float margin, float padding) {
   std::array<Eigen::Vector3f, kBones> near;
   for (int k = 0; k < kBones; ++k) {
     const Eigen::Vector3f& h = fr.bones[size_t(k)].half;
-    near[size_t(k)] = margin > 0 ? Eigen::Vector3f(h.cwiseMin(h / padding + Eigen::Vector3f::Constant(margin))) : h;
+    near[size_t(k)] =
+        margin > 0 ? Eigen::Vector3f(h.cwiseMin(h / padding + Eigen::Vector3f::Constant(margin)))
+                   : h;
   }
   return near;
 }
 
 // Bit k: x inside near[k] (nearBoxes) about bone k's box centre.
-uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q, const std::array<Eigen::Vector3f, kBones>& near) {
+uint16_t boxTests(const PairOFFrame& fr, const float* x, float* q,
+                  const std::array<Eigen::Vector3f, kBones>& near) {
   uint16_t in = 0;
   const Eigen::Vector3f p(x[0], x[1], x[2]);
   for (int k = 0; k < kBones; ++k) {
@@ -123,10 +128,11 @@ void prepareLocalLatents(const PairOFNet& net, PairOFFrame* fr) {
 
 namespace {
 
-// pairofBatch on at most kChunkPoints points: every intermediate matrix stays a few hundred rows, so the
-// layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes. Buffers are
-// plain vectors that only grow (Eigen matrices reallocate on every size change), and the two points of
-// each pair are stacked (rows [0, M) the a-points, [M, 2M) the b-points) so each layer is one GEMM.
+// pairofBatch on at most kChunkPoints points: every intermediate matrix stays a few hundred rows,
+// so the layer-by-layer GEMMs and element-wise passes run out of L2 instead of streaming megabytes.
+// Buffers are plain vectors that only grow (Eigen matrices reallocate on every size change), and
+// the two points of each pair are stacked (rows [0, M) the a-points, [M, 2M) the b-points) so each
+// layer is one GEMM.
 template <class T>
 T* grow(std::vector<T>& v, size_t n) {
   if (v.size() < n) v.resize(n);
@@ -163,8 +169,8 @@ void reluCopy(const float* x, float* y, size_t n) {
   for (size_t i = 0; i < n; ++i) y[i] = std::max(x[i], 0.f);
 }
 
-void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
-                 PairOFScratch& s, PairOFStats* stats, float boneMargin) {
+void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ,
+                 float* soft, float* part, PairOFScratch& s, PairOFStats* stats, float boneMargin) {
   s.in.resize(size_t(N));
   s.q.resize(size_t(N) * 48);
   s.featRow.assign(size_t(N) * kBones, -1);
@@ -200,12 +206,14 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
         const int r = s.featRow[size_t(i) * kBones + size_t(k)];
         if (r < 0) continue;
         const float* q = &s.q[size_t(i) * 48 + size_t(3 * k)];
-        Eigen::Map<RowVec>(X0 + size_t(r) * H, H) = fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
+        Eigen::Map<RowVec>(X0 + size_t(r) * H, H) =
+            fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
       }
   }
-  // Item 6: fc_c + decoder only for slots whose bone is inside its own box (listed here: hvr's path also
-  // runs block_4's point rows only for them, as nothing pools after block_4).
-  std::vector<int32_t>& slotRow = s.slotRow;  // stacked row of the slot's point; pair row m = row % M
+  // Item 6: fc_c + decoder only for slots whose bone is inside its own box (listed here: hvr's path
+  // also runs block_4's point rows only for them, as nothing pools after block_4).
+  std::vector<int32_t>& slotRow =
+      s.slotRow;  // stacked row of the slot's point; pair row m = row % M
   slotRow.clear();
   for (int m = 0; m < M; ++m) {
     const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];
@@ -216,18 +224,18 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   const int K = int(slotRow.size());
   const ResBlock& b0 = net.local.blk[0];
   const bool fused = hvrKernelActive();
-  float* Hs = nullptr;          // the last block's output rows (f32, library path)
+  float* Hs = nullptr;            // the last block's output rows (f32, library path)
   const uint16_t* HsB = nullptr;  // the same in bfloat16 (hvr kernel path)
   const size_t mc = size_t(M) * C;
   if (fused) {
-    // hvr's kernel: rectified inputs, the pooled halves as addends and fc1 + shortcut as one product are
-    // fused into the GEMMs; every activation that only feeds products is kept in bfloat16 (the product
-    // would round it anyway: the same numbers, half the traffic); block 1 reads its pair points from F0
-    // through a row index.
+    // hvr's kernel: rectified inputs, the pooled halves as addends and fc1 + shortcut as one
+    // product are fused into the GEMMs; every activation that only feeds products is kept in
+    // bfloat16 (the product would round it anyway: the same numbers, half the traffic); block 1
+    // reads its pair points from F0 through a row index.
     uint16_t* T0 = grow(s.hT0, size_t(R) * C);
     uint16_t* F0 = grow(s.hF0, size_t(R) * C);
-    // X0 rounded once (both of its products would round it the same way): every source below is then
-    // bfloat16, which the kernel reads in place.
+    // X0 rounded once (both of its products would round it the same way): every source below is
+    // then bfloat16, which the kernel reads in place.
     uint16_t* X0b = grow(s.hX0, size_t(R) * H);
     detail::toBf16Avx512(X0, int64_t(R) * H, X0b);
     GemmEpilogue e;
@@ -237,7 +245,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     e.ldOut = C;
     const GemmSource x0r{nullptr, H, H, true, nullptr, X0b};
     gemmEx(&x0r, 1, R, b0.fc0, 0, nullptr, 0, e);
-    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0}, {nullptr, H, H, false, nullptr, X0b}};
+    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0},
+                                {nullptr, H, H, false, nullptr, X0b}};
     e = GemmEpilogue{};
     e.bias = b0.fc1.b.data();
     e.outBf16 = F0;
@@ -298,55 +307,60 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     }
     HsB = Y;  // one row per slot, in slot order
   } else {
-  float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
-  float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
-  float* F0 = grow(s.bF0, size_t(R) * C);
-  reluCopy(X0, RX, size_t(R) * H);
-  gemm(RX, R, H, H, b0.fc0, 0, T0, C, false, b0.fc0.b.data(), Act::Relu);
-  gemm(T0, R, C, C, b0.fc1, 0, F0, C, false, b0.fc1.b.data());
-  gemm(X0, R, H, H, b0.shortcut, 0, F0, C, true, nullptr);
-  // Pair rows, both points stacked.
-  Hs = grow(s.bH, size_t(2 * M) * C);
-  for (int m = 0; m < M; ++m) {
-    const int i = s.pairPoint[size_t(m)], c = s.pairId[size_t(m)];
-    const float* fa = F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])]) * C;
-    const float* fb = F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])]) * C;
-    std::copy(fa, fa + C, Hs + size_t(m) * C);
-    std::copy(fb, fb + C, Hs + size_t(M + m) * C);
-  }
-  // Item 5: blocks 1, 3, 4 on [h, max(h_a, h_b)]; the pooled halves of fc_0 and the shortcut once per pair.
-  float* P = grow(s.bP, size_t(M) * C);
-  float* T = grow(s.bT2, size_t(M) * C);
-  float* S = grow(s.bS, size_t(M) * C);
-  float* U = grow(s.bU, size_t(2 * M) * C);
-  float* Y = grow(s.bY, size_t(2 * M) * C);
-  for (int b = 1; b < 4; ++b) {
-    const ResBlock& blk = net.local.blk[size_t(b)];
-    for (size_t e = 0; e < mc; ++e) P[e] = std::max(Hs[e], Hs[mc + e]);
-    reluCopy(P, RX, mc);
-    gemm(RX, M, C, C, blk.fc0, blk.fc0.in() - C, T, C, false, blk.fc0.b.data());
-    gemm(P, M, C, C, blk.shortcut, blk.shortcut.in() - C, S, C, false, nullptr);
-    std::copy(T, T + mc, U);
-    std::copy(T, T + mc, U + mc);
-    reluCopy(Hs, RX, 2 * mc);
-    gemm(RX, 2 * M, C, C, blk.fc0, 0, U, C, true, nullptr, Act::Relu);
-    std::copy(S, S + mc, Y);
-    std::copy(S, S + mc, Y + mc);
-    gemm(U, 2 * M, C, C, blk.fc1, 0, Y, C, true, blk.fc1.b.data());
-    gemm(Hs, 2 * M, C, C, blk.shortcut, 0, Y, C, true, nullptr);
-    std::swap(s.bH, s.bY);
-    std::swap(Hs, Y);
-  }
+    float* RX = grow(s.bR, size_t(std::max(R * H, 2 * M * C)));
+    float* T0 = grow(s.bT, size_t(std::max(R, 2 * M)) * C);
+    float* F0 = grow(s.bF0, size_t(R) * C);
+    reluCopy(X0, RX, size_t(R) * H);
+    gemm(RX, R, H, H, b0.fc0, 0, T0, C, false, b0.fc0.b.data(), Act::Relu);
+    gemm(T0, R, C, C, b0.fc1, 0, F0, C, false, b0.fc1.b.data());
+    gemm(X0, R, H, H, b0.shortcut, 0, F0, C, true, nullptr);
+    // Pair rows, both points stacked.
+    Hs = grow(s.bH, size_t(2 * M) * C);
+    for (int m = 0; m < M; ++m) {
+      const int i = s.pairPoint[size_t(m)], c = s.pairId[size_t(m)];
+      const float* fa =
+          F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][0])]) * C;
+      const float* fb =
+          F0 + size_t(s.featRow[size_t(i) * kBones + size_t(net.pairs[size_t(c)][1])]) * C;
+      std::copy(fa, fa + C, Hs + size_t(m) * C);
+      std::copy(fb, fb + C, Hs + size_t(M + m) * C);
+    }
+    // Item 5: blocks 1, 3, 4 on [h, max(h_a, h_b)]; the pooled halves of fc_0 and the shortcut once
+    // per pair.
+    float* P = grow(s.bP, size_t(M) * C);
+    float* T = grow(s.bT2, size_t(M) * C);
+    float* S = grow(s.bS, size_t(M) * C);
+    float* U = grow(s.bU, size_t(2 * M) * C);
+    float* Y = grow(s.bY, size_t(2 * M) * C);
+    for (int b = 1; b < 4; ++b) {
+      const ResBlock& blk = net.local.blk[size_t(b)];
+      for (size_t e = 0; e < mc; ++e) P[e] = std::max(Hs[e], Hs[mc + e]);
+      reluCopy(P, RX, mc);
+      gemm(RX, M, C, C, blk.fc0, blk.fc0.in() - C, T, C, false, blk.fc0.b.data());
+      gemm(P, M, C, C, blk.shortcut, blk.shortcut.in() - C, S, C, false, nullptr);
+      std::copy(T, T + mc, U);
+      std::copy(T, T + mc, U + mc);
+      reluCopy(Hs, RX, 2 * mc);
+      gemm(RX, 2 * M, C, C, blk.fc0, 0, U, C, true, nullptr, Act::Relu);
+      std::copy(S, S + mc, Y);
+      std::copy(S, S + mc, Y + mc);
+      gemm(U, 2 * M, C, C, blk.fc1, 0, Y, C, true, blk.fc1.b.data());
+      gemm(Hs, 2 * M, C, C, blk.shortcut, 0, Y, C, true, nullptr);
+      std::swap(s.bH, s.bY);
+      std::swap(Hs, Y);
+    }
   }
   const auto& d = net.dec;
-  const int D0 = d[0].out(), D1 = d[1].out(), D2 = d[2].out(), D3 = d[3].out(), Cc = net.local.fcC.out();
+  const int D0 = d[0].out(), D1 = d[1].out(), D2 = d[2].out(), D3 = d[3].out(),
+            Cc = net.local.fcC.out();
   // feat (K x Cc) is written straight into the right half of the skip layer's input.
   const int W2in = D1 + Cc;
   float* Dcat = grow(s.bD2, size_t(K) * W2in);
   float* Da = grow(s.bD0, size_t(K) * std::max(D0, D3));
   float* Db = grow(s.bD1, size_t(K) * std::max(D1, D2));
   if (fused) {
-    // bfloat16 between the decoder's layers too; the skip input's 1/sqrt(2) is folded into lin2's weights.
+    // bfloat16 between the decoder's layers too; the skip input's 1/sqrt(2) is folded into lin2's
+    // weights.
     uint16_t* Fe = grow(s.hFe, size_t(K) * Cc);
     uint16_t* E0 = grow(s.hE0, size_t(K) * D0);
     uint16_t* E1 = grow(s.hE1, size_t(K) * D1);
@@ -375,7 +389,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     gemmEx(&e2, 1, K, d[3], 0, Da, D3, e);
   } else {
     float* Z = grow(s.bZ, size_t(K) * C);
-    for (int r = 0; r < K; ++r) reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
+    for (int r = 0; r < K; ++r)
+      reluCopy(Hs + size_t(slotRow[size_t(r)]) * C, Z + size_t(r) * C, size_t(C));
     gemm(Z, K, C, C, net.local.fcC, 0, Dcat + D1, W2in, false, net.local.fcC.b.data());
     gemm(Dcat + D1, K, Cc, W2in, d[0], 0, Da, D0, false, d[0].b.data(), Act::Softplus100);
     gemm(Da, K, D0, D0, d[1], 0, Dcat, W2in, false, d[1].b.data(), Act::Softplus100);
@@ -402,8 +417,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       if (part) std::fill(part + size_t(i) * kBones, part + size_t(i + 1) * kBones, 0.f);
       continue;
     }
-    fuse(net, &s.val[size_t(i) * 30], &s.sval[size_t(i) * 30], s.in[size_t(i)], occ + i, soft + size_t(i) * kBones,
-         part ? part + size_t(i) * kBones : nullptr);
+    fuse(net, &s.val[size_t(i) * 30], &s.sval[size_t(i) * 30], s.in[size_t(i)], occ + i,
+         soft + size_t(i) * kBones, part ? part + size_t(i) * kBones : nullptr);
   }
   if (stats) {
     stats->samples += N;
@@ -414,30 +429,35 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     const double h = double(H), c = double(C);
     double macs = double(R) * (3 * h + h * c + c * c + h * c);
     // Blocks 1, 3, 4: the pooled halves of fc_0 and the shortcut once per pair, then both points.
-    macs += 3.0 * double(M) * (2 * c * c) + (fused ? 2.0 * 2.0 * M + double(K) : 3.0 * 2.0 * M) * (3 * c * c);
-    macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
-                                        d[3].in() * d[3].out() + d[4].in() * d[4].out()));
+    macs += 3.0 * double(M) * (2 * c * c) +
+            (fused ? 2.0 * 2.0 * M + double(K) : 3.0 * 2.0 * M) * (3 * c * c);
+    macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() +
+                                        d[2].in() * d[2].out() + d[3].in() * d[3].out() +
+                                        d[4].in() * d[4].out()));
     stats->macs += macs;
   }
 }
 
 }  // namespace
 
-void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ, float* soft, float* part,
-                 PairOFScratch& s, PairOFStats* stats, float boneMargin) {
+void pairofBatch(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ,
+                 float* soft, float* part, PairOFScratch& s, PairOFStats* stats, float boneMargin) {
   s.inside.resize(size_t(N));
-  // hvr's kernel path: chunks of 32 points (measured 24-32 best on the demo frame; 96 left L2 with the
-  // fused layout's extra buffers). Its results do not depend on the chunking.
+  // hvr's kernel path: chunks of 32 points (measured 24-32 best on the demo frame; 96 left L2 with
+  // the fused layout's extra buffers). Its results do not depend on the chunking.
   const int chunk = hvrKernelActive() ? 32 : kChunkPoints;
   for (int b = 0; b < N; b += chunk) {
-    pairofChunk(net, fr, x + 3 * size_t(b), std::min(chunk, N - b), occ + b, soft + size_t(kBones) * size_t(b),
+    pairofChunk(net, fr, x + 3 * size_t(b), std::min(chunk, N - b), occ + b,
+                soft + size_t(kBones) * size_t(b),
                 part ? part + size_t(kBones) * size_t(b) : nullptr, s, stats, boneMargin);
     std::copy(s.in.begin(), s.in.end(), s.inside.begin() + b);
   }
 }
 
-void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ, float* soft, float* part, float boneMargin) {
-  const GemmScope oracle({GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
+void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, float* occ,
+                  float* soft, float* part, float boneMargin) {
+  const GemmScope oracle(
+      {GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
   float q[48];
   const uint16_t in = boxTests(fr, x, q, nearBoxes(fr, boneMargin, net.bboxPadding));
   float val[30] = {}, sval[30] = {};

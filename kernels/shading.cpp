@@ -28,11 +28,12 @@ void prepareSelfFrame(const SelfNet& net, const float* pose, SelfFrame* fr) {
   const Dense& l2 = net.shadow[2];
   const int off2 = l2.in() - net.poseDim;
   fr->shadowBias2 = l2.b;
-  for (int j = 0; j < net.poseDim; ++j) fr->shadowBias2 += (pose[j] * kInvSqrt2) * l2.Wt.row(off2 + j);
+  for (int j = 0; j < net.poseDim; ++j)
+    fr->shadowBias2 += (pose[j] * kInvSqrt2) * l2.Wt.row(off2 + j);
 }
 
-void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid, const float* x, const float* D, int N, float* albedo, float* illum,
-                SelfScratch& s, double* macs) {
+void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid, const float* x,
+                const float* D, int N, float* albedo, float* illum, SelfScratch& s, double* macs) {
   const Eigen::Index F = net.colorDict.cols(), P = net.anchorEmbed.cols();
   s.idx.resize(size_t(N) * kKnn);
   s.w.resize(size_t(N) * kKnn);
@@ -44,10 +45,10 @@ void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid,
     idwWeights(d2, &s.w[size_t(i) * kKnn]);
     const int32_t* id = &s.idx[size_t(i) * kKnn];
     const float* w = &s.w[size_t(i) * kKnn];
-    s.feat.row(i) = w[0] * net.colorDict.row(id[0]) + w[1] * net.colorDict.row(id[1]) + w[2] * net.colorDict.row(id[2]) +
-                    w[3] * net.colorDict.row(id[3]);
-    s.pe.row(i) = w[0] * net.anchorEmbed.row(id[0]) + w[1] * net.anchorEmbed.row(id[1]) + w[2] * net.anchorEmbed.row(id[2]) +
-                  w[3] * net.anchorEmbed.row(id[3]);
+    s.feat.row(i) = w[0] * net.colorDict.row(id[0]) + w[1] * net.colorDict.row(id[1]) +
+                    w[2] * net.colorDict.row(id[2]) + w[3] * net.colorDict.row(id[3]);
+    s.pe.row(i) = w[0] * net.anchorEmbed.row(id[0]) + w[1] * net.anchorEmbed.row(id[1]) +
+                  w[2] * net.anchorEmbed.row(id[2]) + w[3] * net.anchorEmbed.row(id[3]);
   }
   // M_albedo
   matmul(s.feat, net.color[0], s.h0, Act::Relu);
@@ -74,12 +75,15 @@ void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid,
   // The pose block of the skip input is identical for every row: folded into shadowBias2.
   matmulRows(s.cat, net.shadow[2], 0, s.h2, false, fr.shadowBias2.data(), Act::Softplus100);
   matmul(s.h2, net.shadow[3], s.h3, Act::Softplus100);
-  for (int i = 0; i < N; ++i) illum[i] = sigmoid(s.h3.row(i).dot(net.shadow[4].Wt.col(0)) + net.shadow[4].b[0]);
+  for (int i = 0; i < N; ++i)
+    illum[i] = sigmoid(s.h3.row(i).dot(net.shadow[4].Wt.col(0)) + net.shadow[4].b[0]);
   if (macs) {
     double m = double(N) * (2.0 * kKnn * double(F + P));
-    for (int l = 0; l < 5; ++l) m += double(N) * net.color[size_t(l)].in() * net.color[size_t(l)].out();
+    for (int l = 0; l < 5; ++l)
+      m += double(N) * net.color[size_t(l)].in() * net.color[size_t(l)].out();
     m += double(N) * (double(Din) * net.shadow[0].out());
-    for (int l = 1; l < 5; ++l) m += double(N) * net.shadow[size_t(l)].in() * net.shadow[size_t(l)].out();
+    for (int l = 1; l < 5; ++l)
+      m += double(N) * net.shadow[size_t(l)].in() * net.shadow[size_t(l)].out();
     *macs += m;
   }
 }

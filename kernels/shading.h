@@ -1,6 +1,6 @@
 // SELF shading kernels: IDW blend of the 4 nearest anchor codes -> M_albedo (sigmoid), and
-// [directed occupancy, blended anchor PE, full pose] -> M_illum (sigmoid). The pose part of M_illum's
-// first layer is folded into its bias once per frame.
+// [directed occupancy, blended anchor PE, full pose] -> M_illum (sigmoid). The pose part of
+// M_illum's first layer is folded into its bias once per frame.
 #pragma once
 #include <array>
 
@@ -10,8 +10,8 @@
 namespace hvr::kern {
 
 struct SelfNet {
-  RowMat colorDict;    // (A x 128)
-  RowMat anchorEmbed;  // (A x P), P = 21 or 27
+  RowMat colorDict;             // (A x 128)
+  RowMat anchorEmbed;           // (A x P), P = 21 or 27
   std::array<Dense, 5> color;   // 128 -> 256 x4 -> 3, ReLU, sigmoid (weight norm folded)
   std::array<Dense, 5> shadow;  // d_in -> 256 -> (256 - d_in) -> [h, u]/sqrt2 -> 256 -> 256 -> 1
   int occDim = 16, poseDim = 48;
@@ -32,8 +32,8 @@ struct SelfScratch {
 
 // x: N points (frame N); D: N x 16 directed occupancy. Writes albedo N x 3 and illum N.
 // macs accumulates the multiply-accumulates (k-NN distance work counted separately by the caller).
-void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid, const float* x, const float* D, int N, float* albedo, float* illum,
-                SelfScratch& s, double* macs);
+void shadeBatch(const SelfNet& net, const SelfFrame& fr, const AnchorGrid& grid, const float* x,
+                const float* D, int N, float* albedo, float* illum, SelfScratch& s, double* macs);
 
 // IDW weights of the reference: d clamped to >= 1e-4, w = (1/d) / sum(1/d).
 void idwWeights(const float* d2, float* w);

@@ -1,6 +1,6 @@
 // One path from an API request to pixels, shared by hvr-server (Render, RenderSequence, RenderLive,
-// ExportMesh), the local `hvr render` / `hvr bench` / `hvr mesh` and local batch jobs: a request in the
-// API's units (metres, radians, pixels) is checked and converted to core render parameters (the
+// ExportMesh), the local `hvr render` / `hvr bench` / `hvr mesh` and local batch jobs: a request in
+// the API's units (metres, radians, pixels) is checked and converted to core render parameters (the
 // network's units) once, here, and rendered through the same stages. "A local render equals the
 // server's" holds by construction: both run these functions on the same hvr.v1 messages.
 #pragma once
@@ -25,7 +25,8 @@ struct ResolvedFrame {
   Side side = Side::Right;  // the pose's hand (the other one than the avatar's renders mirrored)
   NeuralRenderParams params;
   bool autoFrame = true;
-  bool thIsTransl = true;  // params.Th is scale x the pose's transl (else a framing's network-origin Th)
+  bool thIsTransl =
+      true;  // params.Th is scale x the pose's transl (else a framing's network-origin Th)
   int size = 256;
   float distance = 0.5f;
 };
@@ -36,19 +37,24 @@ struct RequestLimits {
 
 // The stored appearance of an id for the caller (hvr-server's store): OK with *out filled, or the
 // status to answer with (NOT_FOUND, PERMISSION_DENIED...). Local renders have no store (nullptr).
-using AppearanceLookup = std::function<grpc::Status(const std::string& id, hvr::v1::Appearance* out)>;
+using AppearanceLookup =
+    std::function<grpc::Status(const std::string& id, hvr::v1::Appearance* out)>;
 
-// Checks frame f and options o for avatar av (named avatarName in the request) and fills *out. Errors
-// are INVALID_ARGUMENT (or RESOURCE_EXHAUSTED for sizes above the limits) naming the field (prefixed
-// with `field`, e.g. "frames[3]"), the expected and the actual value.
-grpc::Status resolveFrame(const hvr::v1::Frame& f, const hvr::v1::RenderOptions& o, const std::string& avatarName, const Avatar& av,
-                          const RequestLimits& limits, const std::string& field, const AppearanceLookup& appearances, ResolvedFrame* out);
+// Checks frame f and options o for avatar av (named avatarName in the request) and fills *out.
+// Errors are INVALID_ARGUMENT (or RESOURCE_EXHAUSTED for sizes above the limits) naming the field
+// (prefixed with `field`, e.g. "frames[3]"), the expected and the actual value.
+grpc::Status resolveFrame(const hvr::v1::Frame& f, const hvr::v1::RenderOptions& o,
+                          const std::string& avatarName, const Avatar& av,
+                          const RequestLimits& limits, const std::string& field,
+                          const AppearanceLookup& appearances, ResolvedFrame* out);
 
 // The stages of rendering a resolved frame (the server guards and times each one):
 // 1. the pose's frame state, built for the avatar's hand (mirrored input for the other hand), from
 //    `cache` when given;
-std::shared_ptr<const FrameState> frameStateFor(const Avatar& av, const ResolvedFrame& rf, FrameCache* cache);
-// 2. the camera in the avatar's world: automatic framing of state fs, or the request's camera (mirrored
+std::shared_ptr<const FrameState> frameStateFor(const Avatar& av, const ResolvedFrame& rf,
+                                                FrameCache* cache);
+// 2. the camera in the avatar's world: automatic framing of state fs, or the request's camera
+// (mirrored
 //    for the other hand, smplx's transl moved to the network origin); rf->params gets it;
 void placeCamera(const Avatar& av, const FrameState& fs, ResolvedFrame* rf);
 // 3. the render, flipped back for the other hand; the image's attributes say what ran.
@@ -59,16 +65,19 @@ NeuralFrame renderFrame(const Avatar& av, ResolvedFrame rf, FrameCache* cache);
 
 // One automatic framing for several frames (RenderSequence's framing, GetFraming, batch jobs): the
 // camera and network origin that frame all of rfs's automatically framed frames at once
-// (FRAMING_UNION: every such pose, left hands in the world they are shown in; FRAMING_FIRST: the first
-// one's own). *any = false when no frame is automatically framed (then *out is left empty). Errors
-// name the frame (field + "[i]") whose size or distance differs from the first such frame's.
-grpc::Status sharedFraming(const Avatar& av, const std::vector<ResolvedFrame>& rfs, hvr::v1::Framing framing, FrameCache* cache,
-                           const std::string& field, hvr::v1::SharedFraming* out, bool* any);
-// Frame f, when automatically framed, given framing s (a frame with a camera stays as it is). Resolved
-// again, it renders exactly as sharedFraming's frames: the same camera bits and network origin.
+// (FRAMING_UNION: every such pose, left hands in the world they are shown in; FRAMING_FIRST: the
+// first one's own). *any = false when no frame is automatically framed (then *out is left empty).
+// Errors name the frame (field + "[i]") whose size or distance differs from the first such frame's.
+grpc::Status sharedFraming(const Avatar& av, const std::vector<ResolvedFrame>& rfs,
+                           hvr::v1::Framing framing, FrameCache* cache, const std::string& field,
+                           hvr::v1::SharedFraming* out, bool* any);
+// Frame f, when automatically framed, given framing s (a frame with a camera stays as it is).
+// Resolved again, it renders exactly as sharedFraming's frames: the same camera bits and network
+// origin.
 void applyFraming(const hvr::v1::SharedFraming& s, hvr::v1::Frame* f);
-// *into becomes the union framing of its frames and a's (both framed at one size and distance), bit for
-// bit what framing all of them at once gives. Throws hvr::Error for framings that do not fit together.
+// *into becomes the union framing of its frames and a's (both framed at one size and distance), bit
+// for bit what framing all of them at once gives. Throws hvr::Error for framings that do not fit
+// together.
 void mergeFramings(const hvr::v1::SharedFraming& a, hvr::v1::SharedFraming* into);
 
 }  // namespace hvr::api

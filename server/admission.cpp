@@ -15,8 +15,8 @@ void AdmissionQueue::release() {
   dispatchLocked();
 }
 
-// Hands free slots to waiters: the client at the front of the turn list gets its oldest waiter served,
-// then goes to the back if it has more.
+// Hands free slots to waiters: the client at the front of the turn list gets its oldest waiter
+// served, then goes to the back if it has more.
 void AdmissionQueue::dispatchLocked() {
   bool any = false;
   while (busy_ < opt_.slots && !turn_.empty()) {
@@ -25,8 +25,10 @@ void AdmissionQueue::dispatchLocked() {
     auto it = waiting_.find(c);
     Waiter* w = it->second.front();
     it->second.pop_front();
-    if (it->second.empty()) waiting_.erase(it);
-    else turn_.push_back(c);
+    if (it->second.empty())
+      waiting_.erase(it);
+    else
+      turn_.push_back(c);
     w->granted = true;
     ++busy_;
     --queued_;
@@ -35,8 +37,8 @@ void AdmissionQueue::dispatchLocked() {
   if (any) cv_.notify_all();
 }
 
-Status AdmissionQueue::acquire(const std::string& client, const std::function<bool()>& cancelled, Clock::time_point deadline,
-                               std::unique_ptr<Ticket>* t) {
+Status AdmissionQueue::acquire(const std::string& client, const std::function<bool()>& cancelled,
+                               Clock::time_point deadline, std::unique_ptr<Ticket>* t) {
   const auto t0 = Clock::now();
   const auto queueEnd = t0 + std::chrono::milliseconds(int64_t(opt_.queueTimeoutS * 1000));
   std::unique_lock<std::mutex> lock(mu_);
@@ -46,8 +48,9 @@ Status AdmissionQueue::acquire(const std::string& client, const std::function<bo
     return Status::OK;
   }
   if (queued_ >= opt_.maxQueued)
-    return Status(StatusCode::RESOURCE_EXHAUSTED, "server busy: " + std::to_string(opt_.slots) + " renders in flight and " +
-                                                      std::to_string(queued_) + " waiting (max queued renders); retry later");
+    return Status(StatusCode::RESOURCE_EXHAUSTED,
+                  "server busy: " + std::to_string(opt_.slots) + " renders in flight and " +
+                      std::to_string(queued_) + " waiting (max queued renders); retry later");
   Waiter w{client};
   auto& dq = waiting_[client];
   if (dq.empty()) turn_.push_back(client);
@@ -56,12 +59,17 @@ Status AdmissionQueue::acquire(const std::string& client, const std::function<bo
   Status why;
   while (!w.granted) {
     const auto now = Clock::now();
-    if (now >= deadline) why = Status(StatusCode::DEADLINE_EXCEEDED, "deadline passed while waiting for a render slot");
+    if (now >= deadline)
+      why =
+          Status(StatusCode::DEADLINE_EXCEEDED, "deadline passed while waiting for a render slot");
     else if (now >= queueEnd)
-      why = Status(StatusCode::RESOURCE_EXHAUSTED, "server busy: no render slot within the queue timeout of " +
-                                                       std::to_string(int(opt_.queueTimeoutS)) + " s (max concurrent renders " +
-                                                       std::to_string(opt_.slots) + "); retry later");
-    else if (cancelled && cancelled()) why = Status(StatusCode::CANCELLED, "cancelled by the client while waiting for a render slot");
+      why = Status(StatusCode::RESOURCE_EXHAUSTED,
+                   "server busy: no render slot within the queue timeout of " +
+                       std::to_string(int(opt_.queueTimeoutS)) + " s (max concurrent renders " +
+                       std::to_string(opt_.slots) + "); retry later");
+    else if (cancelled && cancelled())
+      why =
+          Status(StatusCode::CANCELLED, "cancelled by the client while waiting for a render slot");
     if (!why.ok()) break;
     // Wakes on a grant, or every 50 ms to poll cancellation.
     cv_.wait_until(lock, std::min({deadline, queueEnd, now + std::chrono::milliseconds(50)}));
@@ -102,7 +110,8 @@ Watchdog::~Watchdog() {
   thread_.join();
 }
 
-std::unique_ptr<Watchdog::Watch> Watchdog::watch(grpc::ServerContext* ctx, Clock::time_point idle, Clock::time_point call) {
+std::unique_ptr<Watchdog::Watch> Watchdog::watch(grpc::ServerContext* ctx, Clock::time_point idle,
+                                                 Clock::time_point call) {
   std::unique_ptr<Watch> w(new Watch(this, ctx, idle, call));
   {
     std::lock_guard<std::mutex> lock(mu_);

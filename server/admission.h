@@ -44,12 +44,13 @@ class AdmissionQueue {
   };
 
   explicit AdmissionQueue(Options o) : opt_(o) {}
-  // Waits for a slot, served round-robin over `client` keys. OK with *t set; RESOURCE_EXHAUSTED when the
-  // queue is full or the wait exceeds the queue timeout; DEADLINE_EXCEEDED when `deadline` comes first;
-  // CANCELLED when `cancelled()` turns true (polled). A draining server refuses new calls before they get
-  // here; frames of calls already running (queued ones too) are still served within the grace period.
-  grpc::Status acquire(const std::string& client, const std::function<bool()>& cancelled, Clock::time_point deadline,
-                       std::unique_ptr<Ticket>* t);
+  // Waits for a slot, served round-robin over `client` keys. OK with *t set; RESOURCE_EXHAUSTED
+  // when the queue is full or the wait exceeds the queue timeout; DEADLINE_EXCEEDED when `deadline`
+  // comes first; CANCELLED when `cancelled()` turns true (polled). A draining server refuses new
+  // calls before they get here; frames of calls already running (queued ones too) are still served
+  // within the grace period.
+  grpc::Status acquire(const std::string& client, const std::function<bool()>& cancelled,
+                       Clock::time_point deadline, std::unique_ptr<Ticket>* t);
   int inFlight() const;
   int queued() const;
   const Options& options() const { return opt_; }
@@ -67,11 +68,11 @@ class AdmissionQueue {
   std::condition_variable cv_;
   int busy_ = 0, queued_ = 0;
   std::map<std::string, std::deque<Waiter*>> waiting_;  // per client, in arrival order
-  std::list<std::string> turn_;                          // clients with waiters; the front is served next
+  std::list<std::string> turn_;  // clients with waiters; the front is served next
 };
 
-// Cancels registered calls whose deadline has passed (one thread for the whole server). Used for the
-// first-message and idle timeouts of streams and for their whole-call deadline.
+// Cancels registered calls whose deadline has passed (one thread for the whole server). Used for
+// the first-message and idle timeouts of streams and for their whole-call deadline.
 class Watchdog {
  public:
   using Clock = std::chrono::steady_clock;
@@ -97,7 +98,8 @@ class Watchdog {
     std::string reason_;
   };
   // Watches `ctx` until the returned Watch is destroyed: TryCancel at min(idle, call).
-  std::unique_ptr<Watch> watch(grpc::ServerContext* ctx, Clock::time_point idle, Clock::time_point call);
+  std::unique_ptr<Watch> watch(grpc::ServerContext* ctx, Clock::time_point idle,
+                               Clock::time_point call);
 
  private:
   void run();

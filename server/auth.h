@@ -1,5 +1,6 @@
-// Optional bearer-token authentication for hvr-server: tokens from a file (reloaded on SIGHUP), each
-// naming a tenant with its own quotas. Without a token file every call is the anonymous tenant "".
+// Optional bearer-token authentication for hvr-server: tokens from a file (reloaded on SIGHUP),
+// each naming a tenant with its own quotas. Without a token file every call is the anonymous tenant
+// "".
 //
 // Token file: one tenant per line, `#` starts a comment:
 //   NAME TOKEN [max_concurrent=N] [max_appearances=N]
@@ -39,12 +40,14 @@ class TokenStore {
   std::map<std::string, Tenant> byToken_;  // by the token's SHA-256 (auth.cpp: tokenDigest)
 };
 
-// TLS (mTLS with clientCaPath) server credentials that follow their files: gRPC's file watcher re-reads
-// the key, the certificate chain and the client CA bundle every refreshSeconds and serves the new ones
-// from then on when they changed (certificate rotation, e.g. cert-manager, without a restart); a
-// half-written or mismatched pair keeps the previous one serving. The files are checked once here:
-// errors name the file.
-std::shared_ptr<grpc::ServerCredentials> tlsServerCredentials(const std::string& certPath, const std::string& keyPath,
-                                                              const std::string& clientCaPath, unsigned refreshSeconds);
+// TLS (mTLS with clientCaPath) server credentials that follow their files: gRPC's file watcher
+// re-reads the key, the certificate chain and the client CA bundle every refreshSeconds and serves
+// the new ones from then on when they changed (certificate rotation, e.g. cert-manager, without a
+// restart); a half-written or mismatched pair keeps the previous one serving. The files are checked
+// once here: errors name the file.
+std::shared_ptr<grpc::ServerCredentials> tlsServerCredentials(const std::string& certPath,
+                                                              const std::string& keyPath,
+                                                              const std::string& clientCaPath,
+                                                              unsigned refreshSeconds);
 
 }  // namespace hvr::server

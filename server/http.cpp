@@ -27,11 +27,13 @@ void send(const HttpReply& x, httplib::Response& r) {
 
 }  // namespace
 
-HttpSidePort::HttpSidePort(const std::string& hostPort, Handlers h) : impl_(std::make_unique<Impl>()) {
+HttpSidePort::HttpSidePort(const std::string& hostPort, Handlers h)
+    : impl_(std::make_unique<Impl>()) {
   const size_t colon = hostPort.rfind(':');
   if (colon == std::string::npos) fail("--http is '", hostPort, "', expected HOST:PORT");
   std::string host = hostPort.substr(0, colon);
-  if (host.size() > 1 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  if (host.size() > 1 && host.front() == '[' && host.back() == ']')
+    host = host.substr(1, host.size() - 2);
   int port = 0;
   try {
     port = std::stoi(hostPort.substr(colon + 1));
@@ -40,7 +42,9 @@ HttpSidePort::HttpSidePort(const std::string& hostPort, Handlers h) : impl_(std:
   }
   if (port < 0 || port > 65535) fail("--http port ", port, " outside 0..65535");
   httplib::Server& s = impl_->srv;
-  s.new_task_queue = [] { return new httplib::ThreadPool(8); };  // scrapes, probes, at most 4 viewer renders
+  s.new_task_queue = [] {
+    return new httplib::ThreadPool(8);
+  };  // scrapes, probes, at most 4 viewer renders
   s.set_read_timeout(5, 0);
   s.set_write_timeout(5, 0);
   s.set_idle_interval(0, 100000);
@@ -50,19 +54,24 @@ HttpSidePort::HttpSidePort(const std::string& hostPort, Handlers h) : impl_(std:
   s.Get("/metrics", [m = h.metrics](const httplib::Request&, httplib::Response& r) {
     r.set_content(m(), "text/plain; version=0.0.4; charset=utf-8");
   });
-  s.Get("/healthz", [](const httplib::Request&, httplib::Response& r) { r.set_content("ok\n", "text/plain"); });
+  s.Get("/healthz",
+        [](const httplib::Request&, httplib::Response& r) { r.set_content("ok\n", "text/plain"); });
   s.Get("/readyz", [ready = h.ready](const httplib::Request&, httplib::Response& r) {
     const bool ok = ready();
     r.status = ok ? 200 : 503;
     r.set_content(ok ? "ready\n" : "draining\n", "text/plain");
   });
   if (h.render) {
-    s.Get("/", [page = h.page](const httplib::Request&, httplib::Response& r) { r.set_content(page, "text/html; charset=utf-8"); });
-    s.Post("/v1/render", [impl = impl_.get(), render = h.render](const httplib::Request& q, httplib::Response& r) {
+    s.Get("/", [page = h.page](const httplib::Request&, httplib::Response& r) {
+      r.set_content(page, "text/html; charset=utf-8");
+    });
+    s.Post("/v1/render", [impl = impl_.get(), render = h.render](const httplib::Request& q,
+                                                                 httplib::Response& r) {
       if (impl->rendering.fetch_add(1) >= kMaxRendering) {
         impl->rendering.fetch_sub(1);
         r.status = 429;
-        r.set_content("{\"code\":\"RESOURCE_EXHAUSTED\",\"message\":\"" + std::to_string(kMaxRendering) +
+        r.set_content("{\"code\":\"RESOURCE_EXHAUSTED\",\"message\":\"" +
+                          std::to_string(kMaxRendering) +
                           " renders are in flight through the HTTP port; retry when one returns\"}",
                       "application/json");
         return;
@@ -73,7 +82,9 @@ HttpSidePort::HttpSidePort(const std::string& hostPort, Handlers h) : impl_(std:
       } done{impl->rendering};
       send(render(q.body, q.get_header_value("Authorization")), r);
     });
-    s.Get("/v1/avatars", [avatars = h.avatars](const httplib::Request& q, httplib::Response& r) { send(avatars(q.get_header_value("Authorization")), r); });
+    s.Get("/v1/avatars", [avatars = h.avatars](const httplib::Request& q, httplib::Response& r) {
+      send(avatars(q.get_header_value("Authorization")), r);
+    });
   }
   if (port == 0) {
     port = s.bind_to_any_port(host);

@@ -6,9 +6,23 @@ namespace hvr::server {
 
 namespace {
 const char* codeName(int c) {
-  static const char* names[] = {"OK",        "CANCELLED",          "UNKNOWN",           "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND",
-                                "ALREADY_EXISTS", "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED", "OUT_OF_RANGE",
-                                "UNIMPLEMENTED", "INTERNAL",        "UNAVAILABLE",       "DATA_LOSS",        "UNAUTHENTICATED"};
+  static const char* names[] = {"OK",
+                                "CANCELLED",
+                                "UNKNOWN",
+                                "INVALID_ARGUMENT",
+                                "DEADLINE_EXCEEDED",
+                                "NOT_FOUND",
+                                "ALREADY_EXISTS",
+                                "PERMISSION_DENIED",
+                                "RESOURCE_EXHAUSTED",
+                                "FAILED_PRECONDITION",
+                                "ABORTED",
+                                "OUT_OF_RANGE",
+                                "UNIMPLEMENTED",
+                                "INTERNAL",
+                                "UNAVAILABLE",
+                                "DATA_LOSS",
+                                "UNAUTHENTICATED"};
   return c >= 0 && c <= 16 ? names[c] : "UNKNOWN";
 }
 }  // namespace
@@ -36,37 +50,51 @@ std::string Metrics::prometheus(const Gauges& g) const {
   std::lock_guard<std::mutex> l(mu_);
   std::string o;
   char b[1024];
-  o += "# HELP hvr_calls_total Finished gRPC calls by method and status code.\n# TYPE hvr_calls_total counter\n";
+  o += "# HELP hvr_calls_total Finished gRPC calls by method and status code.\n# TYPE "
+       "hvr_calls_total counter\n";
   for (auto& [k, n] : calls_) {
-    std::snprintf(b, sizeof b, "hvr_calls_total{rpc=\"%s\",code=\"%s\"} %llu\n", k.first.c_str(), codeName(k.second), (unsigned long long)n);
+    std::snprintf(b, sizeof b, "hvr_calls_total{rpc=\"%s\",code=\"%s\"} %llu\n", k.first.c_str(),
+                  codeName(k.second), (unsigned long long)n);
     o += b;
   }
-  o += "# HELP hvr_render_seconds Wall time of one frame's render (frame state excluded).\n# TYPE hvr_render_seconds histogram\n";
+  o += "# HELP hvr_render_seconds Wall time of one frame's render (frame state excluded).\n# TYPE "
+       "hvr_render_seconds histogram\n";
   for (size_t i = 0; i < kRenderBuckets.size(); ++i) {
-    std::snprintf(b, sizeof b, "hvr_render_seconds_bucket{le=\"%g\"} %llu\n", kRenderBuckets[i], (unsigned long long)buckets_[i]);
+    std::snprintf(b, sizeof b, "hvr_render_seconds_bucket{le=\"%g\"} %llu\n", kRenderBuckets[i],
+                  (unsigned long long)buckets_[i]);
     o += b;
   }
-  std::snprintf(b, sizeof b, "hvr_render_seconds_bucket{le=\"+Inf\"} %llu\nhvr_render_seconds_sum %.6f\nhvr_render_seconds_count %llu\n",
+  std::snprintf(b, sizeof b,
+                "hvr_render_seconds_bucket{le=\"+Inf\"} %llu\nhvr_render_seconds_sum "
+                "%.6f\nhvr_render_seconds_count %llu\n",
                 (unsigned long long)frames_, renderSum_, (unsigned long long)frames_);
   o += b;
-  std::snprintf(b, sizeof b, "# HELP hvr_samples_total Ray samples evaluated by PairOF.\n# TYPE hvr_samples_total counter\nhvr_samples_total %lld\n",
+  std::snprintf(b, sizeof b,
+                "# HELP hvr_samples_total Ray samples evaluated by PairOF.\n# TYPE "
+                "hvr_samples_total counter\nhvr_samples_total %lld\n",
                 (long long)samples_);
   o += b;
-  o += "# HELP hvr_rejected_total Requests refused by admission control, by reason.\n# TYPE hvr_rejected_total counter\n";
+  o += "# HELP hvr_rejected_total Requests refused by admission control, by reason.\n# TYPE "
+       "hvr_rejected_total counter\n";
   for (auto& [r, n] : rejected_) {
-    std::snprintf(b, sizeof b, "hvr_rejected_total{reason=\"%s\"} %llu\n", r.c_str(), (unsigned long long)n);
+    std::snprintf(b, sizeof b, "hvr_rejected_total{reason=\"%s\"} %llu\n", r.c_str(),
+                  (unsigned long long)n);
     o += b;
   }
   std::snprintf(b, sizeof b,
-                "# HELP hvr_frames_in_flight Frames being rendered.\n# TYPE hvr_frames_in_flight gauge\nhvr_frames_in_flight %d\n"
-                "# HELP hvr_frames_queued Frames waiting for a render slot.\n# TYPE hvr_frames_queued gauge\nhvr_frames_queued %d\n",
+                "# HELP hvr_frames_in_flight Frames being rendered.\n# TYPE hvr_frames_in_flight "
+                "gauge\nhvr_frames_in_flight %d\n"
+                "# HELP hvr_frames_queued Frames waiting for a render slot.\n# TYPE "
+                "hvr_frames_queued gauge\nhvr_frames_queued %d\n",
                 g.inFlight, g.queued);
   o += b;
-  std::snprintf(b, sizeof b,
-                "# HELP hvr_streams_open Open RenderSequence and RenderLive calls.\n# TYPE hvr_streams_open gauge\nhvr_streams_open %d\n"
-                "# HELP hvr_avatars Avatars served.\n# TYPE hvr_avatars gauge\nhvr_avatars %d\n"
-                "# HELP hvr_ready 1 while serving, 0 while draining.\n# TYPE hvr_ready gauge\nhvr_ready %d\n",
-                g.streams, g.avatars, g.ready ? 1 : 0);
+  std::snprintf(
+      b, sizeof b,
+      "# HELP hvr_streams_open Open RenderSequence and RenderLive calls.\n# TYPE hvr_streams_open "
+      "gauge\nhvr_streams_open %d\n"
+      "# HELP hvr_avatars Avatars served.\n# TYPE hvr_avatars gauge\nhvr_avatars %d\n"
+      "# HELP hvr_ready 1 while serving, 0 while draining.\n# TYPE hvr_ready gauge\nhvr_ready %d\n",
+      g.streams, g.avatars, g.ready ? 1 : 0);
   o += b;
   return o;
 }

@@ -1,6 +1,6 @@
 // Server metrics in the Prometheus text exposition format (served on the HTTP side port, /metrics):
-// calls by RPC and status code, render seconds (histogram), samples evaluated, admission rejections;
-// the gauges (frames in flight, queued, open streams, avatars) are read when scraped.
+// calls by RPC and status code, render seconds (histogram), samples evaluated, admission
+// rejections; the gauges (frames in flight, queued, open streams, avatars) are read when scraped.
 #pragma once
 
 #include <array>
@@ -15,11 +15,13 @@ namespace hvr::server {
 class Metrics {
  public:
   // Upper bounds (seconds) of the render histogram's buckets (+Inf implied).
-  static constexpr std::array<double, 10> kRenderBuckets = {0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 120};
+  static constexpr std::array<double, 10> kRenderBuckets = {0.05, 0.1, 0.25, 0.5, 1,
+                                                            2.5,  5,   10,   30,  120};
 
-  void call(const std::string& rpc, int code);         // one finished call (grpc::StatusCode)
+  void call(const std::string& rpc, int code);        // one finished call (grpc::StatusCode)
   void frame(double renderSeconds, int64_t samples);  // one rendered frame
-  void rejected(const std::string& reason);            // an admission refusal (queue full, tenant quota, streams)
+  void rejected(
+      const std::string& reason);  // an admission refusal (queue full, tenant quota, streams)
 
   struct Gauges {
     int inFlight = 0, queued = 0, streams = 0, avatars = 0;

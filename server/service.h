@@ -1,5 +1,6 @@
 // gRPC service glue: request validation -> core render parameters, admission control, chunked
-// streaming, appearances, the avatar registry (reload keeps the old avatar when a new file is broken).
+// streaming, appearances, the avatar registry (reload keeps the old avatar when a new file is
+// broken).
 #pragma once
 #include <grpcpp/grpcpp.h>
 
@@ -14,33 +15,35 @@
 #include <vector>
 
 #include "core/avatar/avatar.h"
-#include "core/render/frame_cache.h"
 #include "core/image/image_io.h"
+#include "core/render/frame_cache.h"
 #include "core/render/mesh_export.h"
 #include "core/render/neural_render.h"
+#include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/request.h"
 #include "server/admission.h"
 #include "server/auth.h"
 #include "server/metrics.h"
-#include "hvr/v1/hvr.grpc.pb.h"
 
 namespace hvr::server {
 
 struct ServerOptions {
-  std::string avatarsDir;       // *.avatar.safetensors (name = file name without the suffix)
-  int maxConcurrent = 2;        // frames being rendered at once (a slot per frame, never per stream)
-  int maxQueued = 64;           // frames waiting for a slot (served round-robin across clients); more are RESOURCE_EXHAUSTED
-  double queueTimeoutS = 30;    // longest wait for a slot
-  int threadsPerRender = 0;     // 0 = all cores
+  std::string avatarsDir;  // *.avatar.safetensors (name = file name without the suffix)
+  int maxConcurrent = 2;   // frames being rendered at once (a slot per frame, never per stream)
+  int maxQueued = 64;  // frames waiting for a slot (served round-robin across clients); more are
+                       // RESOURCE_EXHAUSTED
+  double queueTimeoutS = 30;  // longest wait for a slot
+  int threadsPerRender = 0;   // 0 = all cores
   int maxImageSide = 2048;
-  int maxFrames = 1000;         // per RenderSequence
-  double defaultDeadlineS = 300;  // whole-call deadline of Render / RenderSequence when the client sets none
-  int maxStreams = 16;          // RenderSequence + RenderLive calls open at once
-  double streamIdleS = 30;      // RenderLive: longest wait for the first or the next pose
-  double maxCallS = 3600;       // any call, whatever deadline the client set
-  int maxAppearances = 1024;    // stored appearances (server-wide)
+  int maxFrames = 1000;  // per RenderSequence
+  double defaultDeadlineS =
+      300;              // whole-call deadline of Render / RenderSequence when the client sets none
+  int maxStreams = 16;  // RenderSequence + RenderLive calls open at once
+  double streamIdleS = 30;    // RenderLive: longest wait for the first or the next pose
+  double maxCallS = 3600;     // any call, whatever deadline the client set
+  int maxAppearances = 1024;  // stored appearances (server-wide)
   size_t frameCache = 16;
-  bool quiet = false;           // no per-request log lines
+  bool quiet = false;  // no per-request log lines
 };
 
 class AvatarRegistry {
@@ -48,7 +51,7 @@ class AvatarRegistry {
   struct Report {
     std::vector<std::string> loaded, refused;  // refused: "file: reason"
     std::vector<std::string> unverified;       // loaded without an integrity digest to check
-    std::vector<std::string> unchanged;        // same size and modification time: the loaded avatar stays
+    std::vector<std::string> unchanged;  // same size and modification time: the loaded avatar stays
   };
   // (Re)loads every *.avatar.safetensors of `dir`; a file that fails to load keeps the avatar it
   // would replace. Avatars whose file disappeared are dropped.
@@ -61,7 +64,8 @@ class AvatarRegistry {
   mutable std::shared_mutex mu_;
   std::map<std::string, std::shared_ptr<const Avatar>> avatars_;
   std::set<std::string> fromDir_;
-  std::map<std::string, std::pair<uintmax_t, int64_t>> stamps_;  // file size and mtime of each loaded file
+  std::map<std::string, std::pair<uintmax_t, int64_t>>
+      stamps_;  // file size and mtime of each loaded file
 };
 
 // A validated request (proto/request.h: the one resolution path of server and client).
@@ -69,21 +73,34 @@ using api::ResolvedFrame;
 
 class HandRendererService final : public hvr::v1::HandRenderer::Service {
  public:
-  // `tokens`: bearer-token authentication (null or never loaded: off, every call is the anonymous tenant).
-  HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg, std::shared_ptr<const TokenStore> tokens = nullptr);
+  // `tokens`: bearer-token authentication (null or never loaded: off, every call is the anonymous
+  // tenant).
+  HandRendererService(ServerOptions opt, std::shared_ptr<AvatarRegistry> reg,
+                      std::shared_ptr<const TokenStore> tokens = nullptr);
 
-  grpc::Status ListAvatars(grpc::ServerContext*, const hvr::v1::ListAvatarsRequest*, hvr::v1::ListAvatarsResponse*) override;
-  grpc::Status GetAvatar(grpc::ServerContext*, const hvr::v1::GetAvatarRequest*, hvr::v1::AvatarInfo*) override;
-  grpc::Status Render(grpc::ServerContext*, const hvr::v1::RenderRequest*, grpc::ServerWriter<hvr::v1::FrameChunk>*) override;
+  grpc::Status ListAvatars(grpc::ServerContext*, const hvr::v1::ListAvatarsRequest*,
+                           hvr::v1::ListAvatarsResponse*) override;
+  grpc::Status GetAvatar(grpc::ServerContext*, const hvr::v1::GetAvatarRequest*,
+                         hvr::v1::AvatarInfo*) override;
+  grpc::Status Render(grpc::ServerContext*, const hvr::v1::RenderRequest*,
+                      grpc::ServerWriter<hvr::v1::FrameChunk>*) override;
   grpc::Status RenderSequence(grpc::ServerContext*, const hvr::v1::RenderSequenceRequest*,
                               grpc::ServerWriter<hvr::v1::FrameChunk>*) override;
-  grpc::Status RenderLive(grpc::ServerContext*, grpc::ServerReaderWriter<hvr::v1::FrameChunk, hvr::v1::LiveRequest>*) override;
-  grpc::Status CreateAppearance(grpc::ServerContext*, const hvr::v1::CreateAppearanceRequest*, hvr::v1::Appearance*) override;
-  grpc::Status GetAppearance(grpc::ServerContext*, const hvr::v1::GetAppearanceRequest*, hvr::v1::Appearance*) override;
-  grpc::Status ListAppearances(grpc::ServerContext*, const hvr::v1::ListAppearancesRequest*, hvr::v1::ListAppearancesResponse*) override;
-  grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*, hvr::v1::DeleteAppearanceResponse*) override;
-  grpc::Status ExportMesh(grpc::ServerContext*, const hvr::v1::ExportMeshRequest*, grpc::ServerWriter<hvr::v1::MeshChunk>*) override;
-  grpc::Status GetFraming(grpc::ServerContext*, const hvr::v1::GetFramingRequest*, hvr::v1::SharedFraming*) override;
+  grpc::Status RenderLive(
+      grpc::ServerContext*,
+      grpc::ServerReaderWriter<hvr::v1::FrameChunk, hvr::v1::LiveRequest>*) override;
+  grpc::Status CreateAppearance(grpc::ServerContext*, const hvr::v1::CreateAppearanceRequest*,
+                                hvr::v1::Appearance*) override;
+  grpc::Status GetAppearance(grpc::ServerContext*, const hvr::v1::GetAppearanceRequest*,
+                             hvr::v1::Appearance*) override;
+  grpc::Status ListAppearances(grpc::ServerContext*, const hvr::v1::ListAppearancesRequest*,
+                               hvr::v1::ListAppearancesResponse*) override;
+  grpc::Status DeleteAppearance(grpc::ServerContext*, const hvr::v1::DeleteAppearanceRequest*,
+                                hvr::v1::DeleteAppearanceResponse*) override;
+  grpc::Status ExportMesh(grpc::ServerContext*, const hvr::v1::ExportMeshRequest*,
+                          grpc::ServerWriter<hvr::v1::MeshChunk>*) override;
+  grpc::Status GetFraming(grpc::ServerContext*, const hvr::v1::GetFramingRequest*,
+                          hvr::v1::SharedFraming*) override;
 
   AvatarRegistry& registry() { return *reg_; }
   // Validates a Render request and converts it to render parameters exactly as Render does, for the
@@ -92,10 +109,12 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   // ExportMesh's checks, as the call makes them (the pose as for renders, under "request.pose"; the
   // resolution, level, format and chunk size), for the given tenant; no admission, no evaluation.
   // *avatar (when given): the avatar it was checked against.
-  grpc::Status validateMesh(const hvr::v1::ExportMeshRequest& q, const Tenant& tenant, ResolvedFrame* rf, MeshExportOptions* opt,
+  grpc::Status validateMesh(const hvr::v1::ExportMeshRequest& q, const Tenant& tenant,
+                            ResolvedFrame* rf, MeshExportOptions* opt,
                             std::shared_ptr<const Avatar>* avatar = nullptr);
-  // Graceful shutdown: new calls get UNAVAILABLE; calls already running (their queued frames too) go on,
-  // except that RenderLive streams are told to reconnect elsewhere and end after their current frame.
+  // Graceful shutdown: new calls get UNAVAILABLE; calls already running (their queued frames too)
+  // go on, except that RenderLive streams are told to reconnect elsewhere and end after their
+  // current frame.
   void drain() { draining_ = true; }
   int inFlight() const { return queue_.inFlight(); }
   int queued() const { return queue_.queued(); }
@@ -103,30 +122,37 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   bool draining() const { return draining_; }
   // /metrics on the HTTP side port: the counters and the current gauges.
   std::string prometheus() const {
-    return metrics_.prometheus({inFlight(), queued(), openStreams(), int(reg_->names().size()), !draining_});
+    return metrics_.prometheus(
+        {inFlight(), queued(), openStreams(), int(reg_->names().size()), !draining_});
   }
 
  private:
   struct Call;
   using Clock = std::chrono::steady_clock;
-  grpc::Status resolve(const hvr::v1::Frame& f, const hvr::v1::RenderOptions& o, const std::string& avatarName, const Avatar& av,
-                       const Tenant& tenant, const std::string& field, ResolvedFrame* out);
-  // Waits for a slot (the tenant's or connection's fair-queue turn), renders, encodes. `callEnd`: the
-  // call's soft deadline.
-  grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av, const ResolvedFrame& rf,
-                           const hvr::v1::RenderOptions& o, uint32_t index, Clock::time_point callEnd, hvr::v1::FrameHeader* header,
+  grpc::Status resolve(const hvr::v1::Frame& f, const hvr::v1::RenderOptions& o,
+                       const std::string& avatarName, const Avatar& av, const Tenant& tenant,
+                       const std::string& field, ResolvedFrame* out);
+  // Waits for a slot (the tenant's or connection's fair-queue turn), renders, encodes. `callEnd`:
+  // the call's soft deadline.
+  grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av,
+                           const ResolvedFrame& rf, const hvr::v1::RenderOptions& o, uint32_t index,
+                           Clock::time_point callEnd, hvr::v1::FrameHeader* header,
                            std::vector<uint8_t>* bytes);
   // A render slot (the tenant's or, without authentication, the connection's fair-queue turn) until
   // callEnd; RESOURCE_EXHAUSTED (counted) when the queue is full or the wait too long.
-  grpc::Status acquireSlot(grpc::ServerContext* ctx, const Tenant& tenant, Clock::time_point callEnd, std::unique_ptr<AdmissionQueue::Ticket>* ticket);
+  grpc::Status acquireSlot(grpc::ServerContext* ctx, const Tenant& tenant,
+                           Clock::time_point callEnd,
+                           std::unique_ptr<AdmissionQueue::Ticket>* ticket);
   // RenderSequence's and GetFraming's frame count: 1 .. max frames.
   grpc::Status frameCount(int n) const;
   // The streaming and Render handlers: the tenant, also recorded in the call's log line.
   grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call& call) const;
   // An appearance the tenant may use: NOT_FOUND, or PERMISSION_DENIED when another tenant owns it.
-  grpc::Status findAppearance(const std::string& id, const Tenant& t, const hvr::v1::Appearance** out) const;
+  grpc::Status findAppearance(const std::string& id, const Tenant& t,
+                              const hvr::v1::Appearance** out) const;
   template <typename W>
-  bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes, uint32_t chunk);
+  bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes,
+              uint32_t chunk);
   grpc::Status notFound(const std::string& avatar) const;
   grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
@@ -156,6 +182,5 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   };
   std::map<std::string, StoredAppearance> apps_;
 };
-
 
 }  // namespace hvr::server

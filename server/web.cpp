@@ -41,15 +41,31 @@ int httpStatus(grpc::StatusCode c) {
 }
 
 HttpReply error(grpc::StatusCode code, const std::string& message) {
-  static const char* names[] = {"OK", "CANCELLED", "UNKNOWN", "INVALID_ARGUMENT", "DEADLINE_EXCEEDED", "NOT_FOUND", "ALREADY_EXISTS",
-                                "PERMISSION_DENIED", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION", "ABORTED", "OUT_OF_RANGE",
-                                "UNIMPLEMENTED", "INTERNAL", "UNAVAILABLE", "DATA_LOSS", "UNAUTHENTICATED"};
+  static const char* names[] = {"OK",
+                                "CANCELLED",
+                                "UNKNOWN",
+                                "INVALID_ARGUMENT",
+                                "DEADLINE_EXCEEDED",
+                                "NOT_FOUND",
+                                "ALREADY_EXISTS",
+                                "PERMISSION_DENIED",
+                                "RESOURCE_EXHAUSTED",
+                                "FAILED_PRECONDITION",
+                                "ABORTED",
+                                "OUT_OF_RANGE",
+                                "UNIMPLEMENTED",
+                                "INTERNAL",
+                                "UNAVAILABLE",
+                                "DATA_LOSS",
+                                "UNAUTHENTICATED"};
   const int c = int(code);
   HttpReply r;
   r.status = httpStatus(code);
   r.contentType = "application/json";
   // (invalid UTF-8 in a message is replaced, not thrown on)
-  r.body = nlohmann::json{{"code", c >= 0 && c <= 16 ? names[c] : "UNKNOWN"}, {"message", message}}.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+  r.body =
+      nlohmann::json{{"code", c >= 0 && c <= 16 ? names[c] : "UNKNOWN"}, {"message", message}}.dump(
+          -1, ' ', false, nlohmann::json::error_handler_t::replace);
   return r;
 }
 
@@ -65,7 +81,8 @@ std::string number(double v) {
 
 }  // namespace
 
-WebBridge::WebBridge(std::shared_ptr<grpc::Channel> inProcess, double deadlineS) : impl_(std::make_unique<Impl>()) {
+WebBridge::WebBridge(std::shared_ptr<grpc::Channel> inProcess, double deadlineS)
+    : impl_(std::make_unique<Impl>()) {
   impl_->stub = pb::HandRenderer::NewStub(std::move(inProcess));
   impl_->deadlineS = deadlineS;
 }
@@ -83,9 +100,12 @@ HttpReply WebBridge::render(const std::string& body, const std::string& authoriz
   po.ignore_unknown_fields = false;
   const auto st = google::protobuf::util::JsonStringToMessage(body, &q, po);
   if (!st.ok())
-    return error(grpc::StatusCode::INVALID_ARGUMENT, "the body is not a hvr.v1.RenderRequest in proto3 JSON: " + api::echo(std::string(st.message()), 200));
+    return error(grpc::StatusCode::INVALID_ARGUMENT,
+                 "the body is not a hvr.v1.RenderRequest in proto3 JSON: " +
+                     api::echo(std::string(st.message()), 200));
   grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(impl_->deadlineS * 1000)));
+  ctx.set_deadline(std::chrono::system_clock::now() +
+                   std::chrono::milliseconds(int64_t(impl_->deadlineS * 1000)));
   authorize(&ctx, authorization);
   auto reader = impl_->stub->Render(&ctx, q);
   pb::FrameChunk c;
@@ -107,7 +127,8 @@ HttpReply WebBridge::render(const std::string& body, const std::string& authoriz
                {"x-hvr-height", std::to_string(h.height())},
                {"cache-control", "no-store"}};
   const auto& md = ctx.GetServerInitialMetadata();
-  if (auto it = md.find("hvr-request-id"); it != md.end()) r.headers.push_back({"x-hvr-request-id", std::string(it->second.data(), it->second.size())});
+  if (auto it = md.find("hvr-request-id"); it != md.end())
+    r.headers.push_back({"x-hvr-request-id", std::string(it->second.data(), it->second.size())});
   return r;
 }
 

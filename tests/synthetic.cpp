@@ -31,7 +31,8 @@ void makeDisk(MatX3f* v, MatX3i* f, uint32_t seed) {
   v->resize(Eigen::Index(pts.size()), 3);
   for (size_t i = 0; i < pts.size(); ++i) v->row(Eigen::Index(i)) = pts[i].transpose();
   f->resize(Eigen::Index(tris.size()), 3);
-  for (size_t i = 0; i < tris.size(); ++i) f->row(Eigen::Index(i)) << tris[i][0], tris[i][1], tris[i][2];
+  for (size_t i = 0; i < tris.size(); ++i)
+    f->row(Eigen::Index(i)) << tris[i][0], tris[i][1], tris[i][2];
 }
 
 HandModel makeSyntheticHand(uint32_t seed, bool poseBlendShapes, int betas) {
@@ -80,7 +81,8 @@ HandModel makeSyntheticHand(uint32_t seed, bool poseBlendShapes, int betas) {
   m.hands_mean = Eigen::VectorXf(45);
   for (int i = 0; i < 45; ++i) m.hands_mean[i] = 0.1f * N(rng);
   m.hands_components = MatXf(45, 45);
-  for (Eigen::Index i = 0; i < m.hands_components.size(); ++i) m.hands_components.data()[i] = 0.2f * N(rng);
+  for (Eigen::Index i = 0; i < m.hands_components.size(); ++i)
+    m.hands_components.data()[i] = 0.2f * N(rng);
   m.tip_ids = {10, 20, 30, 40, 50};
   m.name = "synthetic-disk";
   m.license = "synthetic test data";

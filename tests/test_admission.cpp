@@ -66,10 +66,12 @@ TEST(Admission, FullQueueTimeoutAndCancel) {
   waitFor([&] { return q.queued() == 1; });
   grpc::Status full = q.acquire("C", nullptr, far(), &t);
   EXPECT_EQ(full.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
-  EXPECT_NE(full.error_message().find("max queued renders"), std::string::npos) << full.error_message();
+  EXPECT_NE(full.error_message().find("max queued renders"), std::string::npos)
+      << full.error_message();
   w.join();
   EXPECT_EQ(timedOut.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
-  EXPECT_NE(timedOut.error_message().find("queue timeout"), std::string::npos) << timedOut.error_message();
+  EXPECT_NE(timedOut.error_message().find("queue timeout"), std::string::npos)
+      << timedOut.error_message();
   EXPECT_EQ(q.queued(), 0);
   // The caller's deadline comes before the queue timeout.
   grpc::Status late = q.acquire("B", nullptr, Clock::now() + std::chrono::milliseconds(20), &t);
@@ -82,7 +84,8 @@ TEST(Admission, FullQueueTimeoutAndCancel) {
   ASSERT_TRUE(q2.acquire("A", nullptr, far(), &h2).ok());
   std::thread c([&] {
     std::unique_ptr<AdmissionQueue::Ticket> x;
-    cancelled = q2.acquire("B", [&] { return cancel.load(); }, far(), &x);
+    cancelled = q2.acquire(
+        "B", [&] { return cancel.load(); }, far(), &x);
   });
   waitFor([&] { return q2.queued() == 1; });
   cancel = true;
@@ -101,8 +104,8 @@ TEST(Echo, EscapesControlBytesAndTruncates) {
   EXPECT_NE(e.find("(10485760 bytes)"), std::string::npos) << e;
 }
 
-// The 8-bit view a PNG shows of each layer (api::pngView): analytic values on a 3-pixel frame - a near
-// and a far foreground pixel and background.
+// The 8-bit view a PNG shows of each layer (api::pngView): analytic values on a 3-pixel frame - a
+// near and a far foreground pixel and background.
 TEST(PngView, EachLayerMapsAsDocumented) {
   hvr::Image img;
   img.width = 3;

@@ -16,7 +16,9 @@ namespace {
 const std::string kPose =
     R"({"hand_pose": [0,0,0.3, 0,0,0.4, 0,0,0.2, 0,0,0.3, 0,0,0.4, 0,0,0.2, 0,0,0.3, 0,0,0.4, 0,0,0.2, 0,0,0.3, 0,0,0.4, 0,0,0.2, 0.3,0,0, 0.2,0,0, 0.1,0,0], "global_orient": [0, 1.57, 0], "transl": [0, 0, 0.5]})";
 
-std::string job(const std::string& extra) { return R"({"avatar": "synth", "servers": ["h:1"], "poses": [)" + kPose + "]" + extra + "}"; }
+std::string job(const std::string& extra) {
+  return R"({"avatar": "synth", "servers": ["h:1"], "poses": [)" + kPose + "]" + extra + "}";
+}
 
 // The error message of parsing `text` (empty when it parses).
 std::string errorOf(const std::string& text) {
@@ -37,7 +39,7 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
              "size": 128, "output_dir": "out/job", "deadline": 60, "precision": "f32", "encoding": "zip", "layers": ["rgba", "depth"],
              "half": true, "png_preview": true, "framing": "first")"),
       "job.json", "/jobs");
-  EXPECT_EQ(b.avatar, "synth");  // a server's name, not resolved as a path
+  EXPECT_EQ(b.avatar, "synth");   // a server's name, not resolved as a path
   ASSERT_EQ(b.items.size(), 2u);  // 1 pose x 2 cameras
   EXPECT_EQ(b.items[1].cam, 1u);
   EXPECT_EQ(b.items[1].width, 128);
@@ -62,7 +64,8 @@ TEST(BatchJob, ParsesEveryFieldOfTheDocumentedExample) {
   EXPECT_EQ(out.layers_size(), 2);
   EXPECT_TRUE(out.half());
   // Defaults; a local job's avatar is a file beside the job.
-  const BatchJob d = parseBatchJob(R"({"avatar": "a.avatar.safetensors", "poses": [)" + kPose + "]}", "job.json", "/jobs");
+  const BatchJob d = parseBatchJob(
+      R"({"avatar": "a.avatar.safetensors", "poses": [)" + kPose + "]}", "job.json", "/jobs");
   EXPECT_EQ(d.avatar, "/jobs/a.avatar.safetensors");
   EXPECT_EQ(d.sampling, "fast");
   EXPECT_EQ(d.encoding, "zip");  // hvr's default EXR compression (core/image/image_io.h)
@@ -78,7 +81,9 @@ TEST(BatchJob, PosesFileSourcesNameTheFileAndTheIndex) {
     std::ofstream f(dir + "/poses.jsonl");
     f << kPose << "\n\n" << kPose << "\n";
   }
-  const BatchJob b = parseBatchJob(R"({"avatar": "synth", "servers": ["h:1"], "poses_file": "poses.jsonl", "encoding": "png"})", "job.json", dir);
+  const BatchJob b = parseBatchJob(
+      R"({"avatar": "synth", "servers": ["h:1"], "poses_file": "poses.jsonl", "encoding": "png"})",
+      "job.json", dir);
   ASSERT_EQ(b.items.size(), 2u);
   EXPECT_EQ(b.items[1].source, "poses.jsonl[1]");
   EXPECT_EQ(b.extension(), ".png");
@@ -98,7 +103,8 @@ TEST(BatchJob, DamagedJobsAreErrorsNamingTheField) {
       {job(R"(, "sampeling": "fast")"), "did you mean 'sampling'"},
       {job(R"(, "sampling": "slow")"), "\"sampling\" is \"slow\", expected one of fast, reference"},
       {job(R"(, "sampling": 1)"), "\"sampling\" is 1, expected a string"},
-      {job(R"(, "framing": "zoom")"), "\"framing\" is \"zoom\", expected one of union, first, each"},
+      {job(R"(, "framing": "zoom")"),
+       "\"framing\" is \"zoom\", expected one of union, first, each"},
       {job(R"(, "size": "big")"), "\"size\" is \"big\", expected an integer in [8, 8192]"},
       {job(R"(, "size": 1e9)"), "\"size\""},
       {job(R"(, "size": 100000)"), "\"size\" is 100000"},
@@ -109,32 +115,42 @@ TEST(BatchJob, DamagedJobsAreErrorsNamingTheField) {
       {job(R"(, "precision": "bf16", "sampling": "reference")"), "needs \"sampling\": \"fast\""},
       {job(R"(, "encoding": "jpeg")"), "\"encoding\" is \"jpeg\""},
       {job(R"(, "encoding": "png", "half": true)"), "\"encoding\": \"png\" writes 8-bit RGBA"},
-      {job(R"(, "encoding": "png", "layers": ["rgba", "depth"])"), "\"encoding\": \"png\" shows one layer"},
-      {job(R"(, "encoding": "png", "layers": ["occupancy"])"), "\"encoding\": \"png\" shows one layer"},
+      {job(R"(, "encoding": "png", "layers": ["rgba", "depth"])"),
+       "\"encoding\": \"png\" shows one layer"},
+      {job(R"(, "encoding": "png", "layers": ["occupancy"])"),
+       "\"encoding\": \"png\" shows one layer"},
       {job(R"(, "layers": ["rgb"])"), "\"layers\" has \"rgb\""},
       {job(R"(, "layers": "rgba")"), "\"layers\" is \"rgba\", expected an array"},
       {job(R"(, "half": 1)"), "\"half\" is 1, expected true or false"},
       {job(R"(, "servers": [1])"), "\"servers\" has 1"},
-      {job(R"(, "appearances": [{"light_scale": "bright"}])"), "appearances[0]: \"light_scale\" is \"bright\""},
-      {job(R"(, "appearances": [{"light_scale": -1}])"), "appearances[0].light_scale is -1, allowed 0 .. 100"},
+      {job(R"(, "appearances": [{"light_scale": "bright"}])"),
+       "appearances[0]: \"light_scale\" is \"bright\""},
+      {job(R"(, "appearances": [{"light_scale": -1}])"),
+       "appearances[0].light_scale is -1, allowed 0 .. 100"},
       {job(R"(, "appearances": [{"shadow_bones": [16]}])"), "shadow_bones has 16, allowed 0 .. 15"},
-      {job(R"(, "appearances": [{"shadow_bones": [-2]}])"), "\"shadow_bones\" has -2, expected bone numbers 0..15"},
-      {job(R"(, "appearances": [{"albedo_shift": [0.1, 0]}])"), "\"albedo_shift\" is [0.1,0], expected 3 numbers"},
+      {job(R"(, "appearances": [{"shadow_bones": [-2]}])"),
+       "\"shadow_bones\" has -2, expected bone numbers 0..15"},
+      {job(R"(, "appearances": [{"albedo_shift": [0.1, 0]}])"),
+       "\"albedo_shift\" is [0.1,0], expected 3 numbers"},
       {job(R"(, "appearances": [{"lightscale": 2}])"), "did you mean 'light_scale'"},
       {job(R"(, "appearances": [7])"), "appearances[0] must be a JSON object"},
       {job(R"(, "cameras": [{"fx": -1}])"), "cameras[0]"},
-      {job(R"(, "interhand": {"annotations": "a", "mano": "m"})"), "\"interhand\" brings its own poses"},
+      {job(R"(, "interhand": {"annotations": "a", "mano": "m"})"),
+       "\"interhand\" brings its own poses"},
       {R"({"avatar": "s", "interhand": {"mano": "m"}})", "missing field 'annotations'"},
-      {R"({"avatar": "s", "interhand": {"annotations": "a", "split": "dev", "mano": "m"}})", "\"split\" is \"dev\""},
+      {R"({"avatar": "s", "interhand": {"annotations": "a", "split": "dev", "mano": "m"}})",
+       "\"split\" is \"dev\""},
       {R"({"avatar": "s", "poses": [{"hand_pose": [1, 2]}]})", "poses[0]"},
-      {R"({"avatar": "s", "poses": [{"pca": [0.1, 0.2]}]})", "avatars take 45 axis-angles ('hand_pose'), not PCA coefficients"},
+      {R"({"avatar": "s", "poses": [{"pca": [0.1, 0.2]}]})",
+       "avatars take 45 axis-angles ('hand_pose'), not PCA coefficients"},
       {R"({"avatar": "s", "poses": [7]})", "poses[0]"},
       {R"({"avatar": "s", "poses_file": "missing.jsonl"})", "cannot open poses file"},
       {R"({"avatar": "s"})", "no poses"},
   };
   for (const Case& c : cases) {
     const std::string e = errorOf(c.text);
-    EXPECT_NE(e.find(c.mustName), std::string::npos) << "job " << c.text << "\n  gave: " << (e.empty() ? "(no error)" : e);
+    EXPECT_NE(e.find(c.mustName), std::string::npos)
+        << "job " << c.text << "\n  gave: " << (e.empty() ? "(no error)" : e);
     if (c.mustName != "cannot open poses file") {
       EXPECT_NE(e.find("job.json"), std::string::npos) << e;
     }

@@ -1,5 +1,6 @@
-// Conformance against the original HandAvatar code on one frame (../shared/conformance/official-case-1).
-// Skipped, with a message, when the folder is absent (HVR_CONFORMANCE_DIR overrides the location).
+// Conformance against the original HandAvatar code on one frame
+// (../shared/conformance/official-case-1). Skipped, with a message, when the folder is absent
+// (HVR_CONFORMANCE_DIR overrides the location).
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -8,10 +9,10 @@
 #include <nlohmann/json.hpp>
 
 #include "core/avatar/avatar.h"
-#include "core/render/frame_state.h"
-#include "core/image/metrics.h"
-#include "core/render/neural_render.h"
 #include "core/formats/npy.h"
+#include "core/image/metrics.h"
+#include "core/render/frame_state.h"
+#include "core/render/neural_render.h"
 #include "core/render/proxy_shell.h"
 #include "tests/common.h"
 
@@ -67,9 +68,10 @@ Case* loadCase() {
   return c.get();
 }
 
-#define REQUIRE_CASE()                                                                                   \
-  Case* C = loadCase();                                                                                  \
-  if (!C) GTEST_SKIP() << "conformance data not found at " << caseDir() << " (set HVR_CONFORMANCE_DIR)"; \
+#define REQUIRE_CASE()                                                                             \
+  Case* C = loadCase();                                                                            \
+  if (!C)                                                                                          \
+    GTEST_SKIP() << "conformance data not found at " << caseDir() << " (set HVR_CONFORMANCE_DIR)"; \
   (void)C
 
 }  // namespace
@@ -91,7 +93,8 @@ TEST(Conformance, FrameStagesMatchReference) {
     for (int r = 0; r < 4; ++r)
       for (int c = 0; c < 4; ++c) mine.push_back(fs.boneTrans[size_t(k)](r, c));
   EXPECT_LT(relErr(mine, bt), 1e-5);
-  auto bc = C->refs.get("bbox_center", {16, 3}).toFloat(), bs = C->refs.get("bbox_size", {16, 3}).toFloat();
+  auto bc = C->refs.get("bbox_center", {16, 3}).toFloat(),
+       bs = C->refs.get("bbox_size", {16, 3}).toFloat();
   std::vector<float> c2, s2;
   for (int k = 0; k < 16; ++k)
     for (int j = 0; j < 3; ++j) {
@@ -104,7 +107,12 @@ TEST(Conformance, FrameStagesMatchReference) {
   EXPECT_LT(relErr(fs.anchors.data(), gp), 1e-5);
   auto lat = readNpy(caseDir() + "/part_latents.npy").toFloat();
   EXPECT_LT(relErr(fs.pairof.z.data(), lat), 1e-4) << "Q_part codes from the injected samples";
-  std::printf("rel errors: shaped %.2e posed %.2e joints %.2e bone %.2e boxsize %.2e anchors %.2e latents %.2e\n", relErr(fs.shaped.data(), sv), relErr(fs.posed.data(), pv), relErr(fs.joints.data(), jt), relErr(mine, bt), relErr(s2, bs), relErr(fs.anchors.data(), gp), relErr(fs.pairof.z.data(), lat));
+  std::printf(
+      "rel errors: shaped %.2e posed %.2e joints %.2e bone %.2e boxsize %.2e anchors %.2e latents "
+      "%.2e\n",
+      relErr(fs.shaped.data(), sv), relErr(fs.posed.data(), pv), relErr(fs.joints.data(), jt),
+      relErr(mine, bt), relErr(s2, bs), relErr(fs.anchors.data(), gp),
+      relErr(fs.pairof.z.data(), lat));
 }
 
 TEST(Conformance, PairOFAtFixedPoints) {
@@ -119,7 +127,8 @@ TEST(Conformance, PairOFAtFixedPoints) {
   std::vector<float> o(N), s(size_t(N) * 16), p(size_t(N) * 16);
   kern::PairOFScratch scratch;
   kern::PairOFStats stats;
-  kern::pairofBatch(C->avatar.pairof, fs.pairof, pts.data(), N, o.data(), s.data(), p.data(), scratch, &stats);
+  kern::pairofBatch(C->avatar.pairof, fs.pairof, pts.data(), N, o.data(), s.data(), p.data(),
+                    scratch, &stats);
   double eo = 0, ep = 0, es = 0;
   int outMismatch = 0;
   for (int i = 0; i < N; ++i) {
@@ -127,12 +136,17 @@ TEST(Conformance, PairOFAtFixedPoints) {
     bool out = (scratch.inside[size_t(i)] == 0);
     outMismatch += out != bool(allOut[size_t(i)]);
     for (int k = 0; k < 16; ++k) {
-      ep = std::max(ep, double(std::abs(p[size_t(i) * 16 + size_t(k)] - part[size_t(k) * N + size_t(i)])));
-      es = std::max(es, double(std::abs(s[size_t(i) * 16 + size_t(k)] - soft[size_t(k) * N + size_t(i)])));
+      ep = std::max(
+          ep, double(std::abs(p[size_t(i) * 16 + size_t(k)] - part[size_t(k) * N + size_t(i)])));
+      es = std::max(
+          es, double(std::abs(s[size_t(i) * 16 + size_t(k)] - soft[size_t(k) * N + size_t(i)])));
     }
   }
-  std::printf("pairof at 4096 points: max |d occupancy| %.2e, part %.2e, soft part %.2e; all_out mismatches %d; "
-              "%lld in box, %lld pair evals\n", eo, ep, es, outMismatch, (long long)stats.inBox, (long long)stats.pairEvals);
+  std::printf(
+      "pairof at 4096 points: max |d occupancy| %.2e, part %.2e, soft part %.2e; all_out "
+      "mismatches %d; "
+      "%lld in box, %lld pair evals\n",
+      eo, ep, es, outMismatch, (long long)stats.inBox, (long long)stats.pairEvals);
   EXPECT_EQ(outMismatch, 0);
   EXPECT_LT(eo, 1e-4);
   EXPECT_LT(ep, 1e-4);
@@ -166,7 +180,8 @@ NeuralRenderParams referenceParams(const Case& c) {
   p.cam.height = c.input["image_height"].get<int>();
   auto th = c.input["Th"].get<std::vector<float>>();
   p.Th = Vec3f(th[0], th[1], th[2]);
-  auto bmin = c.input["ray_box_min"].get<std::vector<float>>(), bmax = c.input["ray_box_max"].get<std::vector<float>>();
+  auto bmin = c.input["ray_box_min"].get<std::vector<float>>(),
+       bmax = c.input["ray_box_max"].get<std::vector<float>>();
   p.rayBox = std::make_pair(Vec3f(bmin[0], bmin[1], bmin[2]), Vec3f(bmax[0], bmax[1], bmax[2]));
   p.sampling = Sampling::Reference;
   return p;
@@ -191,18 +206,22 @@ TEST(Conformance, RayBoxMatchesReference) {
       maskMismatch += ok != ref;
       if (ok && ref) {
         en = std::max({en, double(std::abs(n - nearR[valid])), double(std::abs(f - farR[valid]))});
-        for (int c = 0; c < 3; ++c) ed = std::max(ed, double(std::abs(d[c] - dR[3 * valid + size_t(c)])));
+        for (int c = 0; c < 3; ++c)
+          ed = std::max(ed, double(std::abs(d[c] - dR[3 * valid + size_t(c)])));
       }
       valid += ref;
     }
-  std::printf("ray box: %zu valid rays, %zu mask mismatches, max |d near/far| %.2e, max |d dir| %.2e\n", valid, maskMismatch, en, ed);
+  std::printf(
+      "ray box: %zu valid rays, %zu mask mismatches, max |d near/far| %.2e, max |d dir| %.2e\n",
+      valid, maskMismatch, en, ed);
   EXPECT_EQ(valid, size_t(C->input["n_valid_rays"].get<int>()));
   EXPECT_EQ(maskMismatch, 0u);
   EXPECT_LT(en, 1e-5);
   EXPECT_LT(ed, 1e-6);
 }
 
-// The full frame with the original's part samples injected: hvr's reference mode reproduces the maps.
+// The full frame with the original's part samples injected: hvr's reference mode reproduces the
+// maps.
 TEST(Conformance, ReferenceFrameWithInjectedSamples) {
   REQUIRE_CASE();
   FrameState fs = buildFrame(C->avatar, C->frameInput);
@@ -211,11 +230,16 @@ TEST(Conformance, ReferenceFrameWithInjectedSamples) {
   const std::string d = caseDir();
   auto rgb = readNpy(d + "/rgb.npy").toFloat(), alpha = readNpy(d + "/alpha.npy").toFloat();
   auto albedo = readNpy(d + "/albedo.npy").toFloat(), shadow = readNpy(d + "/shadow.npy").toFloat();
-  const double pr = psnr(fr.rgb, rgb), pa = psnr(fr.alpha, alpha), pal = psnr(fr.albedo, albedo), ps = psnr(fr.illum, shadow);
-  std::printf("reference mode vs original (injected samples): PSNR rgb %.1f dB, alpha %.1f, albedo %.1f, illum %.1f; "
-              "max |d| rgb %.2e alpha %.2e albedo %.2e illum %.2e; %lld valid rays, %lld pair evals (original %d), wall %.0f ms\n",
-              pr, pa, pal, ps, maxAbs(fr.rgb, rgb), maxAbs(fr.alpha, alpha), maxAbs(fr.albedo, albedo), maxAbs(fr.illum, shadow),
-              (long long)fr.stats.validRays, (long long)fr.stats.pairEvals, C->input["pair_evaluations"]["1"].get<int>(), fr.stats.wallMs);
+  const double pr = psnr(fr.rgb, rgb), pa = psnr(fr.alpha, alpha), pal = psnr(fr.albedo, albedo),
+               ps = psnr(fr.illum, shadow);
+  std::printf(
+      "reference mode vs original (injected samples): PSNR rgb %.1f dB, alpha %.1f, albedo %.1f, "
+      "illum %.1f; "
+      "max |d| rgb %.2e alpha %.2e albedo %.2e illum %.2e; %lld valid rays, %lld pair evals "
+      "(original %d), wall %.0f ms\n",
+      pr, pa, pal, ps, maxAbs(fr.rgb, rgb), maxAbs(fr.alpha, alpha), maxAbs(fr.albedo, albedo),
+      maxAbs(fr.illum, shadow), (long long)fr.stats.validRays, (long long)fr.stats.pairEvals,
+      C->input["pair_evaluations"]["1"].get<int>(), fr.stats.wallMs);
   EXPECT_EQ(fr.stats.validRays, C->input["n_valid_rays"].get<int>());
   // Float reassociation (BLAS vs Eigen, box tests on a boundary, k-NN near-ties) moves a handful of
   // samples; the written tolerance: pair evaluations within 1e-5 relative, PSNR >= 90 dB on every
@@ -226,7 +250,9 @@ TEST(Conformance, ReferenceFrameWithInjectedSamples) {
     for (size_t i = 0; i < a.size(); ++i) n += std::abs(a[i] - b[i]) > 1e-3f;
     return n;
   };
-  std::printf("values off by > 1e-3: rgb %zu, alpha %zu, albedo %zu, illum %zu\n", over(fr.rgb, rgb), over(fr.alpha, alpha), over(fr.albedo, albedo), over(fr.illum, shadow));
+  std::printf("values off by > 1e-3: rgb %zu, alpha %zu, albedo %zu, illum %zu\n",
+              over(fr.rgb, rgb), over(fr.alpha, alpha), over(fr.albedo, albedo),
+              over(fr.illum, shadow));
   EXPECT_GE(pr, 90.0);
   EXPECT_GE(pa, 90.0);
   EXPECT_GE(pal, 90.0);
@@ -249,12 +275,13 @@ TEST(Conformance, SeededSamplesAsCloseAsTheOriginalToItself) {
   const std::string d = caseDir();
   auto rgb = readNpy(d + "/rgb.npy").toFloat(), rgb2 = readNpy(d + "/rgb_seed2.npy").toFloat();
   const double self = psnr(rgb2, rgb), mine = psnr(fr.rgb, rgb);
-  std::printf("seeded samples: hvr vs original %.2f dB; original seed 2 vs seed 1 %.2f dB\n", mine, self);
+  std::printf("seeded samples: hvr vs original %.2f dB; original seed 2 vs seed 1 %.2f dB\n", mine,
+              self);
   EXPECT_GE(mine, self - 1.0);
 }
 
-// Mesh-bounded fast sampling on the official checkpoint (a briefly fitted, loose field): calibrate its
-// shell, then fast (f32 and auto precision) against reference on the same frame and seed.
+// Mesh-bounded fast sampling on the official checkpoint (a briefly fitted, loose field): calibrate
+// its shell, then fast (f32 and auto precision) against reference on the same frame and seed.
 TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   REQUIRE_CASE();
   Avatar a = C->avatar;
@@ -277,7 +304,8 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   m.pixelTolerance = ic.pixelTolerance;
   m.boneMargin = ic.boneMargin;  // every configuration below runs with it
   a.setShell(m);
-  std::printf("calibrated interpolation stride %d, pixel tolerance %g, bone margin %g mm\n", m.interpStride, m.pixelTolerance, 100 * m.boneMargin);
+  std::printf("calibrated interpolation stride %d, pixel tolerance %g, bone margin %g mm\n",
+              m.interpStride, m.pixelTolerance, 100 * m.boneMargin);
   EXPECT_GE(m.interpStride, 2) << "a smooth, loose field interpolates";
   EXPECT_GT(m.pixelTolerance, 0.f) << "and its image is smooth between neighbouring rays";
   struct Config {
@@ -294,16 +322,21 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
       p.fastPixelTolerance = cfg.pixel;
       NeuralFrame fast = renderNeural(a, fs, p);
       const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
-      std::printf("official-case-1 fast (%s, interpolation stride %d, pixel tolerance %g) vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld "
-                  "samples, %lld of %lld rays interpolated\n",
-                  fast.stats.gemm.c_str(), cfg.stride ? cfg.stride : m.interpStride, cfg.pixel < 0 ? m.pixelTolerance : cfg.pixel, prgb, pa,
-                  (long long)fast.stats.samples, (long long)ref.stats.samples, (long long)fast.stats.interpolatedPixels, (long long)fast.stats.validRays);
+      std::printf(
+          "official-case-1 fast (%s, interpolation stride %d, pixel tolerance %g) vs reference: "
+          "rgb %.2f dB, alpha %.2f dB; %lld vs %lld "
+          "samples, %lld of %lld rays interpolated\n",
+          fast.stats.gemm.c_str(), cfg.stride ? cfg.stride : m.interpStride,
+          cfg.pixel < 0 ? m.pixelTolerance : cfg.pixel, prgb, pa, (long long)fast.stats.samples,
+          (long long)ref.stats.samples, (long long)fast.stats.interpolatedPixels,
+          (long long)fast.stats.validRays);
       EXPECT_GE(prgb, 40.0);
       EXPECT_GE(pa, 40.0);
       samples[c] = fast.stats.samples;
     }
     ++c;
   }
-  EXPECT_LT(samples[1], samples[0] * 0.85) << "interpolation along the rays must save samples on this field";
+  EXPECT_LT(samples[1], samples[0] * 0.85)
+      << "interpolation along the rays must save samples on this field";
   EXPECT_LT(samples[2], samples[1] * 0.75) << "and interpolation between them";
 }

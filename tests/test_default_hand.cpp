@@ -49,18 +49,25 @@ TEST_P(DefaultHand, LoadsWithSixteenPartsAndJointsInside) {
   auto bones = argmaxBones(m.weights);
   std::vector<int> count(kNumJoints, 0);
   for (auto b : bones) count[b]++;
-  for (int k = 0; k < kNumJoints; ++k) EXPECT_GT(count[size_t(k)], 0) << "part " << kJointNames[k] << " is empty";
+  for (int k = 0; k < kNumJoints; ++k)
+    EXPECT_GT(count[size_t(k)], 0) << "part " << kJointNames[k] << " is empty";
   MatX3f J = m.J_regressor * m.v_template;
-  for (int k = 0; k < kNumJoints; ++k) EXPECT_TRUE(inside(m.v_template, m.faces, J.row(k).transpose())) << kJointNames[k];
-  // Joints follow shape changes: overall size (beta 0) scales joint offsets from the wrist by 1.1 per unit.
+  for (int k = 0; k < kNumJoints; ++k)
+    EXPECT_TRUE(inside(m.v_template, m.faces, J.row(k).transpose())) << kJointNames[k];
+  // Joints follow shape changes: overall size (beta 0) scales joint offsets from the wrist by 1.1
+  // per unit.
   Eigen::VectorXf b = Eigen::VectorXf::Zero(10);
   b[0] = 1.f;
-  HandOutput o = forwardHand(m, Eigen::Matrix<float, 16, 3, Eigen::RowMajor>::Zero(), b, Vec3f::Zero());
+  HandOutput o =
+      forwardHand(m, Eigen::Matrix<float, 16, 3, Eigen::RowMajor>::Zero(), b, Vec3f::Zero());
   for (int k = 1; k < kNumJoints; ++k)
-    EXPECT_LT((Vec3f(o.joints.row(k) - o.joints.row(0)) - 1.1f * Vec3f(J.row(k) - J.row(0))).norm(), 1e-5f);
+    EXPECT_LT((Vec3f(o.joints.row(k) - o.joints.row(0)) - 1.1f * Vec3f(J.row(k) - J.row(0))).norm(),
+              1e-5f);
   // The HD version is closed too and keeps the counts of 2 subdivisions.
   HandModel hd = buildManoHD(m, 2);
   EXPECT_EQ(hd.faces.rows(), 2314 * 16);
 }
 
-INSTANTIATE_TEST_SUITE_P(Assets, DefaultHand, ::testing::Values("webxr_right.hand.safetensors", "webxr_left.hand.safetensors"));
+INSTANTIATE_TEST_SUITE_P(Assets, DefaultHand,
+                         ::testing::Values("webxr_right.hand.safetensors",
+                                           "webxr_left.hand.safetensors"));

@@ -1,15 +1,15 @@
 // Dispatched GEMM paths against the Eigen oracle (f32 and bf16 bounds derived below), the batched
-// PairOF on them against the scalar oracle, and mesh-bounded fast sampling against reference sampling
-// on the committed (trained) default avatar; the ISA cap HVR_ISA_MAX is exercised by a second ctest run
-// of this binary (tests/CMakeLists.txt).
+// PairOF on them against the scalar oracle, and mesh-bounded fast sampling against reference
+// sampling on the committed (trained) default avatar; the ISA cap HVR_ISA_MAX is exercised by a
+// second ctest run of this binary (tests/CMakeLists.txt).
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
 
 #include <unistd.h>
 
 #include <cmath>
-#include <filesystem>
 #include <cstring>
+#include <filesystem>
 #include <functional>
 #include <random>
 #include <set>
@@ -17,14 +17,14 @@
 #include <nlohmann/json.hpp>
 
 #include "core/avatar/avatar.h"
+#include "core/base/error.h"
 #include "core/geometry/camera.h"
 #include "core/geometry/embree_mesh.h"
-#include "core/base/error.h"
-#include "core/render/frame_state.h"
+#include "core/hand/pose.h"
 #include "core/image/image_io.h"
 #include "core/image/metrics.h"
+#include "core/render/frame_state.h"
 #include "core/render/neural_render.h"
-#include "core/hand/pose.h"
 #include "core/render/proxy_shell.h"
 #include "kernels/composite.h"
 #include "kernels/gemm.h"
@@ -35,27 +35,30 @@ using namespace hvr;
 namespace {
 
 const Avatar& defaultAvatar() {
-  static const Avatar a = Avatar::load(std::string(HVR_SOURCE_DIR) + "/assets/avatars/default_right.avatar.safetensors");
+  static const Avatar a = Avatar::load(std::string(HVR_SOURCE_DIR) +
+                                       "/assets/avatars/default_right.avatar.safetensors");
   return a;
 }
 
 // The README demo pose as a frame input.
 FrameInput demoInput() {
-  const HandPose pose = HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
+  const HandPose pose =
+      HandPose::load(std::string(HVR_SOURCE_DIR) + "/assets/poses/demo.pose.json");
   FrameInput in;
   for (int i = 0; i < 45; ++i) in.pose45[i] = pose.hand[size_t(i)];
   in.root = pose.global_orient;
   return in;
 }
 
-// Held-out pose k (0..3) of the default avatar: a blend of the prior's key poses k and 7 - k that is
-// not a calibration pose itself, with its own root and part-sample seed.
+// Held-out pose k (0..3) of the default avatar: a blend of the prior's key poses k and 7 - k that
+// is not a calibration pose itself, with its own root and part-sample seed.
 FrameInput heldOutInput(int k) {
   const auto keys = priorKeyPoses();
   FrameInput in;
   in.seed = uint64_t(11 + k);
   const float w = 0.3f + 0.15f * float(k);
-  for (int i = 0; i < 45; ++i) in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
+  for (int i = 0; i < 45; ++i)
+    in.pose45[i] = (1 - w) * keys[size_t(k)][size_t(i)] + w * keys[size_t(7 - k)][size_t(i)];
   in.root = Vec3f(0.2f * float(k) - 0.3f, 0.1f * float(k), 0.05f);
   return in;
 }
@@ -75,13 +78,16 @@ HeldOutFrame heldOutReference(const Avatar& a, int k, int size) {
 
 }  // namespace
 
-// The vectorised softplus(beta = 100) against log1p(exp(100 x)) / 100 in double (PyTorch's threshold:
-// x itself when 100 x > 20). Bound: the log term to 3e-9 absolute (its polynomial errors are < 2e-9), the
-// result to 2 f32 ulp of max(|x|, 0.01) beyond that. Odd lengths exercise the tail.
+// The vectorised softplus(beta = 100) against log1p(exp(100 x)) / 100 in double (PyTorch's
+// threshold: x itself when 100 x > 20). Bound: the log term to 3e-9 absolute (its polynomial errors
+// are < 2e-9), the result to 2 f32 ulp of max(|x|, 0.01) beyond that. Odd lengths exercise the
+// tail.
 TEST(Kernels, Softplus100MatchesDoubleReference) {
   std::vector<float> xs;
-  for (int i = -40000; i <= 40000; ++i) xs.push_back(float(i) * 1e-5f);  // [-0.4, 0.4], the active range
-  for (float v : {-90.f, -1.f, -0.8731f, 0.19999f, 0.2f, 0.20001f, 5.f, 1e-30f, -1e-30f, 0.f}) xs.push_back(v);
+  for (int i = -40000; i <= 40000; ++i)
+    xs.push_back(float(i) * 1e-5f);  // [-0.4, 0.4], the active range
+  for (float v : {-90.f, -1.f, -0.8731f, 0.19999f, 0.2f, 0.20001f, 5.f, 1e-30f, -1e-30f, 0.f})
+    xs.push_back(v);
   for (size_t len : {xs.size(), size_t(7), size_t(13)}) {
     std::vector<float> y(xs.begin(), xs.begin() + std::ptrdiff_t(len));
     kern::softplus100InPlace(y.data(), int64_t(len));
@@ -96,7 +102,8 @@ TEST(Kernels, Softplus100MatchesDoubleReference) {
 
 // The bf16 kernel's cheaper softplus (a degree-2 table): within 1.2e-6 + 2 f32 ulp of the double
 // reference - the fit's 1.19e-4 on the log term, times 0.01 - which is below half a bfloat16 ulp of
-// softplus's smallest value (0.0069 * 2^-9 = 1.35e-5), so rounding to bfloat16 hides it but at ties.
+// softplus's smallest value (0.0069 * 2^-9 = 1.35e-5), so rounding to bfloat16 hides it but at
+// ties.
 TEST(Kernels, Softplus100Bf16VariantWithinItsBound) {
   if (!kern::isaAtLeastAvx512()) GTEST_SKIP() << "AVX-512 only (the bf16 kernel's epilogue)";
   std::vector<float> xs;
@@ -109,9 +116,11 @@ TEST(Kernels, Softplus100Bf16VariantWithinItsBound) {
     const double x = xs[i], bx = 100.0 * x;
     const double ref = bx > 20 ? x : std::log1p(std::exp(bx)) / 100.0;
     worst = std::max(worst, std::abs(y[i] - ref));
-    ASSERT_NEAR(y[i], ref, 1.2e-6 + 2.0 * std::ldexp(1.0, -23) * std::max(std::abs(x), 0.01)) << "x = " << x;
+    ASSERT_NEAR(y[i], ref, 1.2e-6 + 2.0 * std::ldexp(1.0, -23) * std::max(std::abs(x), 0.01))
+        << "x = " << x;
   }
-  std::printf("degree-2 softplus: worst |error| %.2e (half a bf16 ulp at the minimum: 1.35e-5)\n", worst);
+  std::printf("degree-2 softplus: worst |error| %.2e (half a bf16 ulp at the minimum: 1.35e-5)\n",
+              worst);
   EXPECT_LT(worst, 1.35e-5 / 5);
 }
 
@@ -131,7 +140,10 @@ TEST(Kernels, CompositingMatchesClosedForm) {
       ASSERT_NEAR(w, wRef, 1e-6) << "a " << a << " sample " << i;
       sumW += wRef;
       sumWt += wRef * i;
-      for (int k = 0; k < 16; ++k) ASSERT_FLOAT_EQ(r.D[k], float(0.01 * k + (i >= 7 ? 0.5 + 7e-3 : 0.0) + (i >= 7 ? 0.0 : 1e-3 * i))) << k;
+      for (int k = 0; k < 16; ++k)
+        ASSERT_FLOAT_EQ(r.D[k],
+                        float(0.01 * k + (i >= 7 ? 0.5 + 7e-3 : 0.0) + (i >= 7 ? 0.0 : 1e-3 * i)))
+            << k;
     }
     EXPECT_NEAR(r.A, 1.0 - std::pow(1.0 - a + 1e-10, n), 1e-5);
     EXPECT_NEAR(r.A, sumW, 1e-5);
@@ -143,7 +155,8 @@ TEST(Kernels, CompositingMatchesClosedForm) {
 }
 
 TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
-  std::printf("GEMM backend: %s; native bf16: %s\n", kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str(),
+  std::printf("GEMM backend: %s; native bf16: %s\n",
+              kern::describe({kern::GemmBackend::Dnnl, kern::Precision::F32}).c_str(),
               kern::nativeBf16() ? "yes" : "no");
   std::mt19937 g(7);
   std::normal_distribution<float> n(0.f, 0.5f);
@@ -173,17 +186,21 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
             kern::matmulRows(X, L, 0, yb, acc, L.b.data(), act);
           }
           {
-            kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::BF16});  // hvr's AVX512-BF16 kernel where the CPU has it
+            kern::GemmScope s(
+                {kern::GemmBackend::Hvr,
+                 kern::Precision::BF16});  // hvr's AVX512-BF16 kernel where the CPU has it
             kern::matmulRows(X, L, 0, yh, acc, L.b.data(), act);
           }
           {
-            kern::GemmScope s({kern::GemmBackend::Hvr, kern::Precision::F32});  // hvr's AVX-512 f32 kernel where the CPU has it
+            kern::GemmScope s(
+                {kern::GemmBackend::Hvr,
+                 kern::Precision::F32});  // hvr's AVX-512 f32 kernel where the CPU has it
             kern::matmulRows(X, L, 0, yf, acc, L.b.data(), act);
           }
-          // f32: two summation orders of K products each within K u |x||w| of the exact sum (u = 2^-24),
-          // plus the bias/accumulator additions; the activations are 1-Lipschitz.
-          // bf16: x and w rounded to 8 significant bits (u = 2^-8): |x~w~ - xw| <= (2u + u^2)|x||w|,
-          // plus the f32 terms. Without native bf16 the bf16 request runs f32 (checked against f32).
+          // f32: two summation orders of K products each within K u |x||w| of the exact sum (u =
+          // 2^-24), plus the bias/accumulator additions; the activations are 1-Lipschitz. bf16: x
+          // and w rounded to 8 significant bits (u = 2^-8): |x~w~ - xw| <= (2u + u^2)|x||w|, plus
+          // the f32 terms. Without native bf16 the bf16 request runs f32 (checked against f32).
           const double uf = std::ldexp(1.0, -24), ub = std::ldexp(1.0, -8);
           const bool bf = kern::nativeBf16();
           for (int i = 0; i < M; ++i)
@@ -191,8 +208,10 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
               const double s = absXW(i, j) + std::abs(b[j]) + 0.25;
               const double f32Bound = 2.0 * (K + 2) * uf * s + 1e-30;
               const double bfBound = (2 * ub + ub * ub) * absXW(i, j) + f32Bound;
-              ASSERT_LE(std::abs(double(yd(i, j)) - ye(i, j)), f32Bound) << "f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
-              ASSERT_LE(std::abs(double(yf(i, j)) - ye(i, j)), f32Bound) << "hvr f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+              ASSERT_LE(std::abs(double(yd(i, j)) - ye(i, j)), f32Bound)
+                  << "f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
+              ASSERT_LE(std::abs(double(yf(i, j)) - ye(i, j)), f32Bound)
+                  << "hvr f32 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
               ASSERT_LE(std::abs(double(yb(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
                   << "bf16 K=" << K << " N=" << N << " M=" << M << " act " << int(act);
               ASSERT_LE(std::abs(double(yh(i, j)) - ye(i, j)), bf ? bfBound : f32Bound)
@@ -203,11 +222,12 @@ TEST(Gemm, DispatchedPathsAgreeWithEigenOracle) {
   }
 }
 
-// gemmEx's fused forms (two sources side by side, one rectified and read through a row index, an addend
-// repeating every P rows, accumulation, softplus) against the same product written out in double on the
-// bf16-rounded operands: the only difference left is f32 accumulation order, K u |x||w| (u = 2^-24), and
-// the rounding of the epilogue's few additions. On a CPU without AVX512-BF16 the request runs oneDNN/Eigen
-// in f32 and is held to the bf16 bound against the unrounded product.
+// gemmEx's fused forms (two sources side by side, one rectified and read through a row index, an
+// addend repeating every P rows, accumulation, softplus) against the same product written out in
+// double on the bf16-rounded operands: the only difference left is f32 accumulation order, K u
+// |x||w| (u = 2^-24), and the rounding of the epilogue's few additions. On a CPU without
+// AVX512-BF16 the request runs oneDNN/Eigen in f32 and is held to the bf16 bound against the
+// unrounded product.
 TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
   std::mt19937 g(11);
   std::normal_distribution<float> n(0.f, 0.5f);
@@ -220,7 +240,8 @@ TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
   const kern::Dense L = kern::Dense::fromTorch(W.data(), N, K1 + K2, b.data());
   std::vector<int32_t> rows(M);
   for (int i = 0; i < M; ++i) rows[size_t(i)] = (i * 7 + 3) % Rsrc;
-  const kern::GemmSource src[2] = {{A.data(), K1, K1, true, rows.data()}, {B.data(), K2, K2, false, nullptr}};
+  const kern::GemmSource src[2] = {{A.data(), K1, K1, true, rows.data()},
+                                   {B.data(), K2, K2, false, nullptr}};
   kern::GemmEpilogue e;
   e.bias = b.data();
   e.addend = Add.data();
@@ -234,7 +255,9 @@ TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
     kern::gemmEx(src, 2, M, L, 0, Y.data(), N, e);
   }
   const bool native = kern::isaHasAvx512Bf16();
-  auto rb = [&](float v) { return native ? double(kern::bf16ToFloat(kern::toBf16(v))) : double(v); };
+  auto rb = [&](float v) {
+    return native ? double(kern::bf16ToFloat(kern::toBf16(v))) : double(v);
+  };
   const double uf = std::ldexp(1.0, -24), ub = std::ldexp(1.0, -8);
   for (int i = 0; i < M; ++i)
     for (int j = 0; j < N; ++j) {
@@ -247,14 +270,16 @@ TEST(Gemm, FusedEpilogueAndSourcesMatchTheirDefinition) {
       const double pre = acc + b[j] + Add(i % P, j) + Y0(i, j);
       const double want = 100 * pre > 20 ? pre : std::log1p(std::exp(100 * pre)) / 100;
       const double sum = mag + std::abs(b[j]) + std::abs(Add(i % P, j)) + std::abs(Y0(i, j));
-      const double bound = (native ? 0.0 : (2 * ub + ub * ub) * mag) + 2.0 * (K1 + K2 + 4) * uf * sum + 1e-6;
+      const double bound =
+          (native ? 0.0 : (2 * ub + ub * ub) * mag) + 2.0 * (K1 + K2 + 4) * uf * sum + 1e-6;
       ASSERT_LE(std::abs(double(Y(i, j)) - want), bound) << "row " << i << " col " << j;
     }
 }
 
-// bfloat16 sources (PairOF's activations) are read in place by hvr's kernel - gathered through their row
-// index and rectified in the register - instead of through a converted copy: the same product, to the
-// bit, as the same values given in f32 (which the kernel rounds to bfloat16 first), for every epilogue.
+// bfloat16 sources (PairOF's activations) are read in place by hvr's kernel - gathered through
+// their row index and rectified in the register - instead of through a converted copy: the same
+// product, to the bit, as the same values given in f32 (which the kernel rounds to bfloat16 first),
+// for every epilogue.
 TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
   if (!kern::isaHasAvx512Bf16()) GTEST_SKIP() << "hvr's bf16 kernel needs AVX512-BF16";
   std::mt19937 g(12);
@@ -267,8 +292,10 @@ TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
   for (int i = 0; i < N; ++i) b[i] = n(g);
   // The f32 values the bf16 sources hold, so both runs multiply the same numbers.
   std::vector<uint16_t> Ab(size_t(A.size())), Bb(size_t(B.size()));
-  for (int i = 0; i < A.size(); ++i) Ab[size_t(i)] = kern::toBf16(A.data()[i]), A.data()[i] = kern::bf16ToFloat(Ab[size_t(i)]);
-  for (int i = 0; i < B.size(); ++i) Bb[size_t(i)] = kern::toBf16(B.data()[i]), B.data()[i] = kern::bf16ToFloat(Bb[size_t(i)]);
+  for (int i = 0; i < A.size(); ++i)
+    Ab[size_t(i)] = kern::toBf16(A.data()[i]), A.data()[i] = kern::bf16ToFloat(Ab[size_t(i)]);
+  for (int i = 0; i < B.size(); ++i)
+    Bb[size_t(i)] = kern::toBf16(B.data()[i]), B.data()[i] = kern::bf16ToFloat(Bb[size_t(i)]);
   const kern::Dense L = kern::Dense::fromTorch(W.data(), N, K1 + K2, b.data());
   std::vector<int32_t> rows(M);
   for (int i = 0; i < M; ++i) rows[size_t(i)] = (i * 5 + 2) % Rsrc;
@@ -276,20 +303,25 @@ TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
   for (int variant = 0; variant < 4; ++variant) {
     kern::GemmEpilogue e;
     e.bias = b.data();
-    e.act = variant == 1 ? kern::Act::Softplus100 : variant == 2 ? kern::Act::Relu : kern::Act::None;
+    e.act = variant == 1   ? kern::Act::Softplus100
+            : variant == 2 ? kern::Act::Relu
+                           : kern::Act::None;
     if (variant == 3) {
       e.addend = Add.data();
       e.ldAdd = N;
       e.addPeriod = M;
     }
     const bool relu = variant != 2;
-    const kern::GemmSource f32[2] = {{A.data(), K1, K1, relu, rows.data(), nullptr}, {B.data(), K2, K2, false, nullptr, nullptr}};
-    const kern::GemmSource bf[2] = {{nullptr, K1, K1, relu, rows.data(), Ab.data()}, {nullptr, K2, K2, false, nullptr, Bb.data()}};
+    const kern::GemmSource f32[2] = {{A.data(), K1, K1, relu, rows.data(), nullptr},
+                                     {B.data(), K2, K2, false, nullptr, nullptr}};
+    const kern::GemmSource bf[2] = {{nullptr, K1, K1, relu, rows.data(), Ab.data()},
+                                    {nullptr, K2, K2, false, nullptr, Bb.data()}};
     kern::RowMat Yf(M, N), Yb(M, N);
     std::vector<uint16_t> Of(size_t(M) * N), Ob(size_t(M) * N);
     kern::gemmEx(f32, 2, M, L, 0, Yf.data(), N, e);
     kern::gemmEx(bf, 2, M, L, 0, Yb.data(), N, e);
-    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N)) << "variant " << variant;
+    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N))
+        << "variant " << variant;
     kern::GemmEpilogue eb = e;  // bf16 outputs too
     eb.outBf16 = Of.data();
     eb.ldOut = N;
@@ -298,16 +330,19 @@ TEST(Gemm, Bf16SourcesReadInPlaceEqualTheirF32Values) {
     kern::gemmEx(bf, 2, M, L, 0, nullptr, 0, eb);
     EXPECT_EQ(Of, Ob) << "variant " << variant;
     // One source, a sub-block of W's rows (r0 > 0).
-    const kern::GemmSource f1{B.data(), K2, K2, true, nullptr, nullptr}, b1{nullptr, K2, K2, true, nullptr, Bb.data()};
+    const kern::GemmSource f1{B.data(), K2, K2, true, nullptr, nullptr},
+        b1{nullptr, K2, K2, true, nullptr, Bb.data()};
     kern::gemmEx(&f1, 1, M, L, K1, Yf.data(), N, e);
     kern::gemmEx(&b1, 1, M, L, K1, Yb.data(), N, e);
-    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N)) << "variant " << variant << ", r0 " << K1;
+    EXPECT_EQ(0, std::memcmp(Yf.data(), Yb.data(), sizeof(float) * size_t(M) * N))
+        << "variant " << variant << ", r0 " << K1;
   }
 }
 
 // Points around the posed proxy of the default avatar (seed `seed`): every `every`-th vertex pushed
 // along its outward normal by each offset (network units).
-std::vector<float> pointsAroundProxy(const FrameState& fs, int every, std::initializer_list<float> offsets) {
+std::vector<float> pointsAroundProxy(const FrameState& fs, int every,
+                                     std::initializer_list<float> offsets) {
   const MatX3f Nv = outwardVertexNormals(fs.posed, fs.sealedFaces);
   std::vector<float> x;
   for (Eigen::Index v = 0; v < fs.posed.rows(); v += every)
@@ -324,14 +359,17 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   // Points around the surface: every 37th proxy vertex pushed 0..6 mm along its normal either way.
   const std::vector<float> x = pointsAroundProxy(fs, 37, {-0.06f, -0.02f, 0.f, 0.02f, 0.06f});
   const int N = int(x.size() / 3);
-  for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32}, {kern::GemmBackend::Dnnl, kern::Precision::BF16},
-                                {kern::GemmBackend::Hvr, kern::Precision::BF16}, {kern::GemmBackend::Hvr, kern::Precision::F32}}) {
+  for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32},
+                               {kern::GemmBackend::Dnnl, kern::Precision::BF16},
+                               {kern::GemmBackend::Hvr, kern::Precision::BF16},
+                               {kern::GemmBackend::Hvr, kern::Precision::F32}}) {
     std::vector<float> occ(static_cast<size_t>(N)), soft(static_cast<size_t>(N) * 16);
     {
       kern::GemmScope s({backend, prec});
       kern::PairOFScratch scratch;
       for (int b = 0; b < N; b += 1024)
-        kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], std::min(1024, N - b), &occ[size_t(b)], &soft[size_t(16 * b)], nullptr, scratch, nullptr);
+        kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], std::min(1024, N - b),
+                          &occ[size_t(b)], &soft[size_t(16 * b)], nullptr, scratch, nullptr);
     }
     double eo = 0, es = 0, mean = 0;
     for (int i = 0; i < N; ++i) {
@@ -339,10 +377,12 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
       kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, nullptr);
       eo = std::max(eo, double(std::abs(o - occ[size_t(i)])));
       mean += std::abs(o - occ[size_t(i)]) / N;
-      for (int k = 0; k < 16; ++k) es = std::max(es, double(std::abs(so[k] - soft[size_t(16 * i + k)])));
+      for (int k = 0; k < 16; ++k)
+        es = std::max(es, double(std::abs(so[k] - soft[size_t(16 * i + k)])));
     }
     const bool bf = prec == kern::Precision::BF16 && kern::nativeBf16();
-    std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n", kern::describe({backend, prec}).c_str(), N, eo, mean, es);
+    std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n",
+                kern::describe({backend, prec}).c_str(), N, eo, mean, es);
     if (!bf) {
       EXPECT_LT(eo, 2e-5);
       EXPECT_LT(es, 2e-5);
@@ -356,9 +396,10 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   }
 }
 
-// The bone margin (kern::pairofBatch, fast sampling): the batched path with a margin equals the scalar
-// oracle with the same margin; a margin that contains every padded box changes no byte; a bone outside
-// its tight box grown by the margin contributes nothing, and fewer pairs are evaluated.
+// The bone margin (kern::pairofBatch, fast sampling): the batched path with a margin equals the
+// scalar oracle with the same margin; a margin that contains every padded box changes no byte; a
+// bone outside its tight box grown by the margin contributes nothing, and fewer pairs are
+// evaluated.
 TEST(PairOF, BoneMarginSkipsOnlyBonesFarFromTheirPart) {
   const Avatar& a = defaultAvatar();
   FrameInput in;
@@ -373,13 +414,15 @@ TEST(PairOF, BoneMarginSkipsOnlyBonesFarFromTheirPart) {
     for (int b = 0; b < N; b += 512) {
       const int m = std::min(512, N - b);
       std::vector<float> soft(size_t(m) * 16);
-      kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], m, &out[size_t(b)], soft.data(), nullptr, scratch, st, margin);
+      kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * b)], m, &out[size_t(b)], soft.data(),
+                        nullptr, scratch, st, margin);
       std::copy(soft.begin(), soft.end(), out.begin() + N + 16 * b);
     }
     return out;
   };
   kern::PairOFStats full, wide, cut;
-  const std::vector<float> none = batch(0.f, &full), huge = batch(100.f, &wide), m25 = batch(0.25f, &cut);
+  const std::vector<float> none = batch(0.f, &full), huge = batch(100.f, &wide),
+                           m25 = batch(0.25f, &cut);
   EXPECT_EQ(none, huge) << "a margin beyond every padded box is the reference's test";
   EXPECT_EQ(full.pairEvals, wide.pairEvals);
   EXPECT_LT(cut.pairEvals, full.pairEvals * 9 / 10) << "25 mm must skip pairs on these points";
@@ -393,27 +436,34 @@ TEST(PairOF, BoneMarginSkipsOnlyBonesFarFromTheirPart) {
       err = std::max(err, double(std::abs(so[k] - m25[size_t(N + 16 * i + k)])));
       // Outside the tight box + margin (but inside the padded one) a bone's soft occupancy is 0.
       const kern::BoneFrame& b = fs.pairof.bones[size_t(k)];
-      const Eigen::Vector3f l = b.R.transpose() * (Eigen::Vector3f(x[size_t(3 * i)], x[size_t(3 * i + 1)], x[size_t(3 * i + 2)]) - b.J);
-      const Eigen::Vector3f d = (l - b.c).cwiseAbs(), nearHalf = b.half / a.cfg.bboxPadding + Eigen::Vector3f::Constant(0.25f);
-      const bool padded = (d.array() < b.half.array()).all(), nearPart = (d.array() < nearHalf.array()).all();
+      const Eigen::Vector3f l =
+          b.R.transpose() *
+          (Eigen::Vector3f(x[size_t(3 * i)], x[size_t(3 * i + 1)], x[size_t(3 * i + 2)]) - b.J);
+      const Eigen::Vector3f d = (l - b.c).cwiseAbs(), nearHalf = b.half / a.cfg.bboxPadding +
+                                                                 Eigen::Vector3f::Constant(0.25f);
+      const bool padded = (d.array() < b.half.array()).all(),
+                 nearPart = (d.array() < nearHalf.array()).all();
       if (padded && !nearPart) {
         ++skippedBones;
         EXPECT_EQ(m25[size_t(N + 16 * i + k)], 0.f) << "point " << i << " bone " << k;
       }
     }
   }
-  std::printf("%d points: pair evaluations %lld -> %lld with a 25 mm bone margin (%d skipped bone slots); batched vs scalar %.3g\n", N,
-              (long long)full.pairEvals, (long long)cut.pairEvals, skippedBones, err);
+  std::printf(
+      "%d points: pair evaluations %lld -> %lld with a 25 mm bone margin (%d skipped bone slots); "
+      "batched vs scalar %.3g\n",
+      N, (long long)full.pairEvals, (long long)cut.pairEvals, skippedBones, err);
   EXPECT_GT(skippedBones, 0);
   EXPECT_LT(err, 2e-5);
 }
 
-// The committed default avatar's calibrated bone margin, judged on held-out poses at 128x128 (the live
-// size): against the same frames without it, no frame loses more than 1.5 dB in rgb or alpha (hvr
-// calibrate allows 1 dB at 64x64), and PairOF evaluates fewer pairs.
+// The committed default avatar's calibrated bone margin, judged on held-out poses at 128x128 (the
+// live size): against the same frames without it, no frame loses more than 1.5 dB in rgb or alpha
+// (hvr calibrate allows 1 dB at 64x64), and PairOF evaluates fewer pairs.
 TEST(FastSampling, CalibratedBoneMarginCostsLittleOnHeldOutPoses) {
   const Avatar& a = defaultAvatar();
-  ASSERT_GT(a.cfg.shell.boneMargin, 0.f) << "the committed default avatar is calibrated with a bone margin";
+  ASSERT_GT(a.cfg.shell.boneMargin, 0.f)
+      << "the committed default avatar is calibrated with a bone margin";
   int64_t with = 0, without = 0;
   for (int k = 0; k < 3; ++k) {
     auto [fs, p, ref] = heldOutReference(a, k, 128);
@@ -422,10 +472,13 @@ TEST(FastSampling, CalibratedBoneMarginCostsLittleOnHeldOutPoses) {
     const NeuralFrame off = renderNeural(a, fs, p);
     p.fastBoneMargin = -1;
     const NeuralFrame on = renderNeural(a, fs, p);
-    const double lossRgb = psnr(off.rgb, ref.rgb) - psnr(on.rgb, ref.rgb), lossAlpha = psnr(off.alpha, ref.alpha) - psnr(on.alpha, ref.alpha);
-    std::printf("held-out pose %d: bone margin %.0f mm costs rgb %.2f dB, alpha %.2f dB (now %.2f / %.2f dB against reference); pairs %lld -> %lld\n", k,
-                100 * a.cfg.shell.boneMargin, lossRgb, lossAlpha, psnr(on.rgb, ref.rgb), psnr(on.alpha, ref.alpha), (long long)off.stats.pairEvals,
-                (long long)on.stats.pairEvals);
+    const double lossRgb = psnr(off.rgb, ref.rgb) - psnr(on.rgb, ref.rgb),
+                 lossAlpha = psnr(off.alpha, ref.alpha) - psnr(on.alpha, ref.alpha);
+    std::printf(
+        "held-out pose %d: bone margin %.0f mm costs rgb %.2f dB, alpha %.2f dB (now %.2f / %.2f "
+        "dB against reference); pairs %lld -> %lld\n",
+        k, 100 * a.cfg.shell.boneMargin, lossRgb, lossAlpha, psnr(on.rgb, ref.rgb),
+        psnr(on.alpha, ref.alpha), (long long)off.stats.pairEvals, (long long)on.stats.pairEvals);
     EXPECT_LE(lossRgb, 1.5) << "pose " << k;
     EXPECT_LE(lossAlpha, 1.5) << "pose " << k;
     EXPECT_GE(psnr(on.alpha, ref.alpha), 40.0);
@@ -449,8 +502,10 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
       p.precision = pr;
       const NeuralFrame fast = renderNeural(a, fs, p);
       const double pr_ = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
-      std::printf("pose %d (%s): fast vs reference rgb %.2f dB, alpha %.2f dB; samples %lld vs %lld\n", k, fast.stats.gemm.c_str(), pr_, pa,
-                  (long long)fast.stats.samples, (long long)ref.stats.samples);
+      std::printf(
+          "pose %d (%s): fast vs reference rgb %.2f dB, alpha %.2f dB; samples %lld vs %lld\n", k,
+          fast.stats.gemm.c_str(), pr_, pa, (long long)fast.stats.samples,
+          (long long)ref.stats.samples);
       worstRgb = std::min(worstRgb, pr_);
       worstAlpha = std::min(worstAlpha, pa);
       fastSamples += fast.stats.samples;
@@ -459,22 +514,24 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
       EXPECT_GE(pa, 40.0) << "pose " << k;
       // Same request, same precision and ISA: same bytes.
       const NeuralFrame again = renderNeural(a, fs, p);
-      EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip), encodeExr(fast.image, ExrCompression::Zip));
-
+      EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip),
+                encodeExr(fast.image, ExrCompression::Zip));
     }
   }
-  std::printf("worst frame: rgb %.2f dB, alpha %.2f dB; fast evaluates %.1f %% of the reference samples\n", worstRgb, worstAlpha,
-              100.0 * double(fastSamples) / double(refSamples));
+  std::printf(
+      "worst frame: rgb %.2f dB, alpha %.2f dB; fast evaluates %.1f %% of the reference samples\n",
+      worstRgb, worstAlpha, 100.0 * double(fastSamples) / double(refSamples));
   EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
 }
 
-// Image-space interpolation (NeuralRenderParams::fastPixelTolerance): every pixel it fills is exactly the
-// mean of its 2 or 4 neighbours one lattice step away (steps 4, 2, 1 by the pixel's coordinates), all of
-// them foreground; the filled pixels stay close to their own marched rays; and tolerance 0 marches every
-// ray, byte for byte the frame without it.
+// Image-space interpolation (NeuralRenderParams::fastPixelTolerance): every pixel it fills is
+// exactly the mean of its 2 or 4 neighbours one lattice step away (steps 4, 2, 1 by the pixel's
+// coordinates), all of them foreground; the filled pixels stay close to their own marched rays; and
+// tolerance 0 marches every ray, byte for byte the frame without it.
 TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
   const Avatar& a = defaultAvatar();
-  ASSERT_GT(a.cfg.shell.pixelTolerance, 0.f) << "the committed default avatar is calibrated with a pixel tolerance";
+  ASSERT_GT(a.cfg.shell.pixelTolerance, 0.f)
+      << "the committed default avatar is calibrated with a pixel tolerance";
   const FrameState fs = buildFrame(a, demoInput());
   NeuralRenderParams p;
   p.sampling = Sampling::Fast;
@@ -497,9 +554,13 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
       ASSERT_LT(h, 4) << "lattice pixels are always marched";
       std::vector<size_t> nb;
       const bool ou = (u / h) & 1, ov = (v / h) & 1;
-      if (ou && ov) nb = {size_t((v - h) * W + u - h), size_t((v - h) * W + u + h), size_t((v + h) * W + u - h), size_t((v + h) * W + u + h)};
-      else if (ou) nb = {size_t(v * W + u - h), size_t(v * W + u + h)};
-      else nb = {size_t((v - h) * W + u), size_t((v + h) * W + u)};
+      if (ou && ov)
+        nb = {size_t((v - h) * W + u - h), size_t((v - h) * W + u + h), size_t((v + h) * W + u - h),
+              size_t((v + h) * W + u + h)};
+      else if (ou)
+        nb = {size_t(v * W + u - h), size_t(v * W + u + h)};
+      else
+        nb = {size_t((v - h) * W + u), size_t((v + h) * W + u)};
       float alpha = 0, rgb[3] = {};
       int fg = 0;
       for (size_t q : nb) fg += fr.alpha[q] > p.fastPixelBackground;
@@ -508,7 +569,8 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
         ++nBackground;
         EXPECT_LE(marched.alpha[px], 0.02f) << u << "," << v;
       } else {
-        for (size_t q : nb) EXPECT_GT(fr.alpha[q], 0.f) << "neighbours are all foreground or all background";
+        for (size_t q : nb)
+          EXPECT_GT(fr.alpha[q], 0.f) << "neighbours are all foreground or all background";
       }
       for (size_t q : nb) {
         alpha += fr.alpha[q] / float(nb.size());
@@ -517,36 +579,43 @@ TEST(FastSampling, ImageSpaceInterpolationIsTheMeanOfItsNeighbours) {
       EXPECT_NEAR(fr.alpha[px], alpha, 1e-6f) << u << "," << v;
       for (int c = 0; c < 3; ++c) {
         EXPECT_NEAR(fr.rgb[3 * px + size_t(c)], rgb[c], 1e-6f) << u << "," << v;
-        maxErr = std::max(maxErr, double(std::abs(fr.rgb[3 * px + size_t(c)] - marched.rgb[3 * px + size_t(c)])));
+        maxErr = std::max(
+            maxErr, double(std::abs(fr.rgb[3 * px + size_t(c)] - marched.rgb[3 * px + size_t(c)])));
       }
     }
   const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha);
-  std::printf("%lld of %lld rays interpolated (%lld as background; tolerance %g), %lld vs %lld samples; against marching them: rgb %.2f dB, alpha %.2f dB, "
-              "worst pixel %.3f\n",
-              (long long)n, (long long)fr.stats.validRays, (long long)nBackground, a.cfg.shell.pixelTolerance, (long long)fr.stats.samples, (long long)marched.stats.samples,
-              prgb, pa, maxErr);
+  std::printf(
+      "%lld of %lld rays interpolated (%lld as background; tolerance %g), %lld vs %lld samples; "
+      "against marching them: rgb %.2f dB, alpha %.2f dB, "
+      "worst pixel %.3f\n",
+      (long long)n, (long long)fr.stats.validRays, (long long)nBackground,
+      a.cfg.shell.pixelTolerance, (long long)fr.stats.samples, (long long)marched.stats.samples,
+      prgb, pa, maxErr);
   EXPECT_EQ(n, fr.stats.interpolatedPixels);
   EXPECT_GT(nBackground, n / 10) << "the fringe around the hand interpolates as background";
   EXPECT_GT(n, fr.stats.validRays / 5) << "the demo hand's interior interpolates";
   EXPECT_LT(fr.stats.samples, marched.stats.samples * 0.85);
   EXPECT_GE(prgb, 45.0);
   EXPECT_GE(pa, 45.0);
-  EXPECT_LT(maxErr, 0.15) << "the tolerance bounds the neighbours' spread, so the mean stays near the pixel's own ray";
+  EXPECT_LT(maxErr, 0.15)
+      << "the tolerance bounds the neighbours' spread, so the mean stays near the pixel's own ray";
   p.fastPixelTolerance = 0;
   NeuralRenderParams q = p;
   q.fastPixelLevels = 0;
-  EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip), encodeExr(marched.image, ExrCompression::Zip));
+  EXPECT_EQ(encodeExr(renderNeural(a, fs, q).image, ExrCompression::Zip),
+            encodeExr(marched.image, ExrCompression::Zip));
 }
 
-// Shading at the neighbours' geometry (NeuralRenderParams::fastPixelShade), judged on the trained default
-// avatar (the demo pose and four held-out blends of the prior's key poses, at 64x64 and 128x128) against
-// marching those pixels' rays: their alpha stays within 0.05 (the offset test keeps folds out), their
-// colour within 0.2 and 0.02 rms (one SELF point for the ray's few shaded samples: measured 0.011-0.017
-// rms, mostly albedo), the frame within 2.5 dB of interpolation alone and at least 44 dB rgb / 49 dB
-// alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5), with fewer samples. At pixel
-// tolerance 0.1, where these bounds were measured: a smaller tolerance (the avatar's calibrated 0.05)
-// sends more pixels this way instead of interpolating them (1,021 instead of ~530 at 128x128, alpha
-// within 0.06, 3-4 dB below interpolation alone, better against reference: the calibration's gate).
+// Shading at the neighbours' geometry (NeuralRenderParams::fastPixelShade), judged on the trained
+// default avatar (the demo pose and four held-out blends of the prior's key poses, at 64x64 and
+// 128x128) against marching those pixels' rays: their alpha stays within 0.05 (the offset test
+// keeps folds out), their colour within 0.2 and 0.02 rms (one SELF point for the ray's few shaded
+// samples: measured 0.011-0.017 rms, mostly albedo), the frame within 2.5 dB of interpolation alone
+// and at least 44 dB rgb / 49 dB alpha against marching every ray (measured 44.6-48.7 / 49.9-68.5),
+// with fewer samples. At pixel tolerance 0.1, where these bounds were measured: a smaller tolerance
+// (the avatar's calibrated 0.05) sends more pixels this way instead of interpolating them (1,021
+// instead of ~530 at 128x128, alpha within 0.06, 3-4 dB below interpolation alone, better against
+// reference: the calibration's gate).
 TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
   const Avatar& a = defaultAvatar();
   int64_t shaded = 0, samples = 0, samplesOff = 0;
@@ -577,11 +646,16 @@ TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
         eamax = std::max(eamax, double(std::abs(fr.alpha[px] - marched.alpha[px])));
       }
       const double rms = std::sqrt(e2 / double(std::max<int64_t>(1, 3 * n)));
-      const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha), prgbOff = psnr(off.rgb, marched.rgb);
-      std::printf("%dx%d pose %d: %lld pixels shaded at their neighbours' geometry, against their own rays rms rgb %.4f (max %.4f), max alpha %.4f; "
-                  "frame against marching every ray: rgb %.2f dB (interpolation alone %.2f), alpha %.2f dB; samples %lld (interpolation alone %lld, marched %lld)\n",
-                  size, size, pose, (long long)n, rms, emax, eamax, prgb, prgbOff, pa, (long long)fr.stats.samples, (long long)off.stats.samples,
-                  (long long)marched.stats.samples);
+      const double prgb = psnr(fr.rgb, marched.rgb), pa = psnr(fr.alpha, marched.alpha),
+                   prgbOff = psnr(off.rgb, marched.rgb);
+      std::printf(
+          "%dx%d pose %d: %lld pixels shaded at their neighbours' geometry, against their own rays "
+          "rms rgb %.4f (max %.4f), max alpha %.4f; "
+          "frame against marching every ray: rgb %.2f dB (interpolation alone %.2f), alpha %.2f "
+          "dB; samples %lld (interpolation alone %lld, marched %lld)\n",
+          size, size, pose, (long long)n, rms, emax, eamax, prgb, prgbOff, pa,
+          (long long)fr.stats.samples, (long long)off.stats.samples,
+          (long long)marched.stats.samples);
       EXPECT_EQ(n, fr.stats.geometryShadedPixels);
       EXPECT_LT(eamax, 0.05);
       EXPECT_LT(emax, 0.2);
@@ -598,8 +672,8 @@ TEST(FastSampling, GeometryShadedPixelsStayNearTheirOwnRays) {
   EXPECT_LT(samples, samplesOff * 0.92);
 }
 
-// Shade merging moves only colour weight: alpha is the same bits, a pixel's colour moves by at most the
-// merge budget (colours are in [0, 1]) and far less on average, and SELF runs on fewer samples.
+// Shade merging moves only colour weight: alpha is the same bits, a pixel's colour moves by at most
+// the merge budget (colours are in [0, 1]) and far less on average, and SELF runs on fewer samples.
 TEST(FastSampling, ShadeMergingMovesOnlySmallWeights) {
   const Avatar& a = defaultAvatar();
   const FrameState fs = buildFrame(a, demoInput());
@@ -614,18 +688,21 @@ TEST(FastSampling, ShadeMergingMovesOnlySmallWeights) {
   const NeuralFrame full = renderNeural(a, fs, q);
   EXPECT_EQ(merged.alpha, full.alpha);
   double worst = 0;
-  for (size_t i = 0; i < full.rgb.size(); ++i) worst = std::max(worst, double(std::abs(merged.rgb[i] - full.rgb[i])));
+  for (size_t i = 0; i < full.rgb.size(); ++i)
+    worst = std::max(worst, double(std::abs(merged.rgb[i] - full.rgb[i])));
   const double prgb = psnr(merged.rgb, full.rgb);
-  std::printf("shade merging: %lld -> %lld shaded samples, rgb %.2f dB against shading every sample, worst %.4f\n", (long long)full.stats.shaded,
-              (long long)merged.stats.shaded, prgb, worst);
+  std::printf(
+      "shade merging: %lld -> %lld shaded samples, rgb %.2f dB against shading every sample, worst "
+      "%.4f\n",
+      (long long)full.stats.shaded, (long long)merged.stats.shaded, prgb, worst);
   EXPECT_LE(worst, p.fastShadeMergeBudget);
   EXPECT_GE(prgb, 50.0);
   EXPECT_LT(merged.stats.shaded, full.stats.shaded * 0.9);
 }
 
 // Every neural frame's header records what ran in the formats a request takes (local renders, the
-// server and batch jobs alike): the pose, the camera (fed back as --camera it is the same camera), the
-// edit (fed back as an appearance it is the same edit), the avatar and the seed.
+// server and batch jobs alike): the pose, the camera (fed back as --camera it is the same camera),
+// the edit (fed back as an appearance it is the same edit), the avatar and the seed.
 TEST(FastSampling, FrameHeaderRecordsWhatRan) {
   const Avatar& a = defaultAvatar();
   FrameInput in;
@@ -662,11 +739,12 @@ TEST(FastSampling, FrameHeaderRecordsWhatRan) {
   EXPECT_FALSE(at.at("gemm").empty());
 }
 
-// A left hand from the right avatar (issue 14): the pose mirrored (axis-angles (x, y, z) -> (x, -y, -z)),
-// rendered in the mirrored world and flipped back. So the left hand whose mirror image is pose P, seen by
-// the mirror of camera C, is exactly the right hand in P seen by C, flipped left-right - every layer, the
-// normals' x negated - and its header names the left pose and the requested camera. A non-square image
-// with an off-centre principal point and a turned camera catches a wrong flip axis or cx.
+// A left hand from the right avatar (issue 14): the pose mirrored (axis-angles (x, y, z) -> (x, -y,
+// -z)), rendered in the mirrored world and flipped back. So the left hand whose mirror image is
+// pose P, seen by the mirror of camera C, is exactly the right hand in P seen by C, flipped
+// left-right - every layer, the normals' x negated - and its header names the left pose and the
+// requested camera. A non-square image with an off-centre principal point and a turned camera
+// catches a wrong flip axis or cx.
 TEST(FastSampling, LeftHandIsTheMirrorImageOfTheRightHand) {
   const Avatar& a = defaultAvatar();
   ASSERT_EQ(a.cfg.side, Side::Right);
@@ -710,9 +788,11 @@ TEST(FastSampling, LeftHandIsTheMirrorImageOfTheRightHand) {
     ASSERT_TRUE(cl && cr) << ch;
     for (int y = 0; y < H; ++y)
       for (int x = 0; x < W; ++x) {
-        const float want = (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * W + (W - 1 - x))];
+        const float want =
+            (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * W + (W - 1 - x))];
         const float got = cl->data[size_t(y * W + x)];
-        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want))) << ch << " at " << x << "," << y;
+        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want)))
+            << ch << " at " << x << "," << y;
       }
   }
   const auto& at = l.image.attributes;
@@ -725,8 +805,8 @@ TEST(FastSampling, LeftHandIsTheMirrorImageOfTheRightHand) {
   EXPECT_NEAR((cam.t - Q.cam.T / a.cfg.scale).norm(), 0, 1e-6);
 }
 
-// A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused by
-// the next camera; the reused scenes give the bytes a fresh build gives.
+// A pose's Embree scenes (the shell and the sealed proxy) are built by its first render and reused
+// by the next camera; the reused scenes give the bytes a fresh build gives.
 TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
   const Avatar& a = defaultAvatar();
   ASSERT_TRUE(a.cfg.shell.valid);
@@ -741,7 +821,8 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
   const auto shell = fs.scenes->shell;
   const auto sealed = fs.scenes->sealed;
   ASSERT_TRUE(shell && sealed) << "the first render builds both scenes";
-  NeuralRenderParams q = p;  // a second camera: shifted sideways and back, wider, another principal point
+  NeuralRenderParams q =
+      p;  // a second camera: shifted sideways and back, wider, another principal point
   q.cam.T = p.cam.T + Vec3f(0.1f, -0.05f, 0.3f);
   q.cam.K(0, 2) += 3.f;
   q.cam.K(0, 0) *= 0.5f;  // wider: background around the hand
@@ -765,11 +846,13 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
     }
   }
   EXPECT_GT(bg, 0u);
-  EXPECT_EQ(encodeExr(reused.image, ExrCompression::Zip), encodeExr(built.image, ExrCompression::Zip));
+  EXPECT_EQ(encodeExr(reused.image, ExrCompression::Zip),
+            encodeExr(built.image, ExrCompression::Zip));
 }
 
-// A pose's scenes are refitted from the avatar's pool (every tree built once over the rest-pose proxy):
-// what a frame traces depends on its pose only, not on which pose a pooled scene served before.
+// A pose's scenes are refitted from the avatar's pool (every tree built once over the rest-pose
+// proxy): what a frame traces depends on its pose only, not on which pose a pooled scene served
+// before.
 TEST(FastSampling, RefittedScenesDependOnThePoseOnly) {
   Avatar a = defaultAvatar();
   a.proxyScenes = newProxySceneSlot();  // a pool of its own
@@ -793,7 +876,8 @@ TEST(FastSampling, RefittedScenesDependOnThePoseOnly) {
     NeuralRenderParams q = p;
     autoFrame(fy, 48, 5.f, &q.cam, &q.Th);
     renderNeural(a, fy, q);
-    EXPECT_TRUE(pooled.count(fy.scenes->sealed.get()) && pooled.count(&fy.scenes->shell->mesh())) << "the fist refits the released scenes";
+    EXPECT_TRUE(pooled.count(fy.scenes->sealed.get()) && pooled.count(&fy.scenes->shell->mesh()))
+        << "the fist refits the released scenes";
   }
   const FrameState fx2 = buildFrame(a, x);
   const NeuralFrame again = renderNeural(a, fx2, p);
@@ -808,8 +892,9 @@ TEST(FastSampling, RefittedScenesDependOnThePoseOnly) {
   EXPECT_GE(psnr(built.rgb, again.rgb), 60.0);
 }
 
-// Same bytes in any TBB arena (the server and hvr bench render inside arenas): Embree's parallel BVH
-// builds once made the shell's crossings at shared edges, and so this frame, depend on the arena.
+// Same bytes in any TBB arena (the server and hvr bench render inside arenas): Embree's parallel
+// BVH builds once made the shell's crossings at shared edges, and so this frame, depend on the
+// arena.
 TEST(FastSampling, SameBytesInAnyArena) {
   const Avatar& a = defaultAvatar();
   const FrameState fs = buildFrame(a, demoInput());
@@ -822,7 +907,8 @@ TEST(FastSampling, SameBytesInAnyArena) {
     NeuralFrame f;
     arena.execute([&] { f = renderNeural(a, fs, p); });
     EXPECT_EQ(f.stats.samples, base.stats.samples) << threads << " threads";
-    EXPECT_EQ(encodeExr(f.image, ExrCompression::Zip), encodeExr(base.image, ExrCompression::Zip)) << threads << " threads";
+    EXPECT_EQ(encodeExr(f.image, ExrCompression::Zip), encodeExr(base.image, ExrCompression::Zip))
+        << threads << " threads";
   }
 }
 
@@ -838,12 +924,13 @@ TEST(FastSampling, WithoutMarginsFallsBackToBoneBoxes) {
   p.precision = PrecisionRequest::F32;
   const NeuralFrame fast = renderNeural(a, fs, p);
   EXPECT_EQ(fast.image.attributes.at("sampling"), "fast (bone-box intervals)");
-  EXPECT_GE(psnr(fast.rgb, ref.rgb), 70.0) << "bone boxes are exact; only early termination differs";
+  EXPECT_GE(psnr(fast.rgb, ref.rgb), 70.0)
+      << "bone boxes are exact; only early termination differs";
 }
 
-// Translations finite in a request but unusable after the metres -> network-units conversion (a camera
-// 2e18 m away made Embree abort in mesh mode) are refused by name, on the camera JSON path and at the
-// renderer's entry, which every caller (CLI, server, batch) goes through.
+// Translations finite in a request but unusable after the metres -> network-units conversion (a
+// camera 2e18 m away made Embree abort in mesh mode) are refused by name, on the camera JSON path
+// and at the renderer's entry, which every caller (CLI, server, batch) goes through.
 TEST(Validation, FarTranslationsAreRefusedByName) {
   auto msgOf = [](const std::function<void()>& f) -> std::string {
     try {
@@ -853,8 +940,10 @@ TEST(Validation, FarTranslationsAreRefusedByName) {
     }
     return "";
   };
-  EXPECT_NE(msgOf([] { Camera::fromJson(R"({"fx":480,"fy":480,"cx":8,"cy":8,"width":16,"height":16,"t":[2e18,0,0]})"); })
-                .find("field 't'[0] is 2e+18 m, expected |t| <= 1000 m"),
+  EXPECT_NE(msgOf([] {
+              Camera::fromJson(
+                  R"({"fx":480,"fy":480,"cx":8,"cy":8,"width":16,"height":16,"t":[2e18,0,0]})");
+            }).find("field 't'[0] is 2e+18 m, expected |t| <= 1000 m"),
             std::string::npos);
   HandPose hp;
   hp.hand.assign(45, 0.f);
@@ -866,20 +955,25 @@ TEST(Validation, FarTranslationsAreRefusedByName) {
   autoFrame(fs, 16, 0.5f * a.cfg.scale, &p.cam, &p.Th);
   NeuralRenderParams far = p;
   far.cam.T = Vec3f(0, 3e38f, 0) * a.cfg.scale;  // +inf after scaling
-  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera translation[1]"), std::string::npos);
+  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera translation[1]"),
+            std::string::npos);
   far = p;
   far.Th = Vec3f(2e4f * a.cfg.scale, 0, 0);
-  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: hand translation[0] is 20000 m"), std::string::npos);
+  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: hand translation[0] is 20000 m"),
+            std::string::npos);
   far = p;
   far.cam.R(0, 0) = 2.f;
-  EXPECT_NE(msgOf([&] { renderNeural(a, fs, far); }).find("render: camera R is not a finite rotation"), std::string::npos);
+  EXPECT_NE(
+      msgOf([&] { renderNeural(a, fs, far); }).find("render: camera R is not a finite rotation"),
+      std::string::npos);
 }
 
 // A pose's transl on the neural path, both origins, both hands: with "mano" (smplx's transl) the
-// avatar's posed joints land where its own MANO layer (forwardShaped on the state's shaped template,
-// the pose it rendered) plus transl puts them - mirrored for a left hand from this right avatar - and
-// with "middle_mcp" the posed middle MCP lands at transl; within 1e-5 m. A rendered frame's header gives
-// back the transl and origin it was asked for (a header's pose and camera re-render the frame).
+// avatar's posed joints land where its own MANO layer (forwardShaped on the state's shaped
+// template, the pose it rendered) plus transl puts them - mirrored for a left hand from this right
+// avatar - and with "middle_mcp" the posed middle MCP lands at transl; within 1e-5 m. A rendered
+// frame's header gives back the transl and origin it was asked for (a header's pose and camera
+// re-render the frame).
 TEST(TranslOrigin, NeuralHandLandsWhereTheManoLayerPutsIt) {
   const Avatar& a = defaultAvatar();
   const float s = a.cfg.scale;
@@ -895,19 +989,23 @@ TEST(TranslOrigin, NeuralHandLandsWhereTheManoLayerPutsIt) {
         p.translOrigin = origin;
         hs.intoAvatarWorld(&p, fs);
         Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
-        for (int j = 0; j < 16; ++j) P.row(j) << fs.fullPose[size_t(3 * j)], fs.fullPose[size_t(3 * j + 1)], fs.fullPose[size_t(3 * j + 2)];
+        for (int j = 0; j < 16; ++j)
+          P.row(j) << fs.fullPose[size_t(3 * j)], fs.fullPose[size_t(3 * j + 1)],
+              fs.fullPose[size_t(3 * j + 2)];
         const HandOutput mano = forwardShaped(a.hd, fs.shaped, P, Vec3f::Zero());
         const Vec3f mcp = mano.joints.row(a.cfg.centerJoint).transpose();
         for (int j = 0; j < 16; ++j) {
           Vec3f world = (Vec3f(fs.joints.row(j).transpose()) + p.Th) / s;  // the avatar's world
-          Vec3f expect = Vec3f(mano.joints.row(j).transpose()) - (origin == TranslOrigin::MiddleMcp ? mcp : Vec3f::Zero());
+          Vec3f expect = Vec3f(mano.joints.row(j).transpose()) -
+                         (origin == TranslOrigin::MiddleMcp ? mcp : Vec3f::Zero());
           if (hs.mirror) {
             world.x() = -world.x();
             expect.x() = -expect.x();
           }
           expect += t;
           EXPECT_LE((world - expect).cwiseAbs().maxCoeff(), 1e-5f)
-              << "pose " << k << " " << sideName(side) << " " << translOriginName(origin) << " joint " << j;
+              << "pose " << k << " " << sideName(side) << " " << translOriginName(origin)
+              << " joint " << j;
         }
         if (k == 0) {  // the header: the request's transl and origin
           p.cam.K << 40, 0, 8, 0, 40, 8, 0, 0, 1;
@@ -916,20 +1014,24 @@ TEST(TranslOrigin, NeuralHandLandsWhereTheManoLayerPutsIt) {
           NeuralFrame fr = renderNeural(a, fs, p);
           hs.finish(&fr, p);
           const nlohmann::json pose = nlohmann::json::parse(fr.image.attributes.at("pose"));
-          for (int c = 0; c < 3; ++c) EXPECT_NEAR(pose.at("transl").at(size_t(c)).get<float>(), t[c], 1e-6f) << translOriginName(origin);
+          for (int c = 0; c < 3; ++c)
+            EXPECT_NEAR(pose.at("transl").at(size_t(c)).get<float>(), t[c], 1e-6f)
+                << translOriginName(origin);
           EXPECT_EQ(pose.at("transl_origin").get<std::string>(), translOriginName(origin));
         }
       }
 }
 
-// Colour conventions (docs/formats.md, "Colour"): the EXR holds linear light premultiplied by alpha,
-// R = A x linear(c / A) of the network's code value c (the renderer's buffers keep c); the PNG holds the
-// straight sRGB colour round(255 c / A); hvr eval's readRgb gives c back; sRGB's transfer at known points.
+// Colour conventions (docs/formats.md, "Colour"): the EXR holds linear light premultiplied by
+// alpha, R = A x linear(c / A) of the network's code value c (the renderer's buffers keep c); the
+// PNG holds the straight sRGB colour round(255 c / A); hvr eval's readRgb gives c back; sRGB's
+// transfer at known points.
 TEST(Colour, LinearExrStraightSrgbPngAndTheNetworksValuesBack) {
   EXPECT_NEAR(linearFromSrgb(0.5f), 0.2140411f, 1e-6f);
   EXPECT_NEAR(linearFromSrgb(0.04045f), 0.04045f / 12.92f, 1e-7f);
   EXPECT_NEAR(srgbFromLinear(0.0031308f), 0.04045f, 1e-5f);
-  for (int i = 0; i <= 1000; ++i) EXPECT_NEAR(srgbFromLinear(linearFromSrgb(i / 1000.f)), i / 1000.f, 2e-6f) << i;
+  for (int i = 0; i <= 1000; ++i)
+    EXPECT_NEAR(srgbFromLinear(linearFromSrgb(i / 1000.f)), i / 1000.f, 2e-6f) << i;
   const Avatar& a = defaultAvatar();
   const FrameState fs = buildFrame(a, demoInput());
   NeuralRenderParams p;
@@ -944,12 +1046,14 @@ TEST(Colour, LinearExrStraightSrgbPngAndTheNetworksValuesBack) {
     const float al = fr.alpha[i], c = fr.rgb[3 * i];
     const float want = al > 0 ? al * linearFromSrgb(c / al) : linearFromSrgb(c);
     ASSERT_NEAR(R->data[i], want, 1e-6f) << i;
-    ASSERT_NEAR(alb->data[i], al > 0 ? al * linearFromSrgb(fr.albedo[3 * i + 1] / al) : 0.f, 1e-6f) << i;
+    ASSERT_NEAR(alb->data[i], al > 0 ? al * linearFromSrgb(fr.albedo[3 * i + 1] / al) : 0.f, 1e-6f)
+        << i;
     ASSERT_EQ(A->data[i], al);
     edge += al > 0.05f && al < 0.95f;
   }
   EXPECT_GT(edge, 10);  // partial-alpha pixels exercised
-  const auto dir = std::filesystem::temp_directory_path() / ("hvr_colour_" + std::to_string(::getpid()));
+  const auto dir =
+      std::filesystem::temp_directory_path() / ("hvr_colour_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   writePng((dir / "f.png").string(), img);
   writeExr((dir / "f.exr").string(), img);
@@ -965,7 +1069,8 @@ TEST(Colour, LinearExrStraightSrgbPngAndTheNetworksValuesBack) {
   EXPECT_LE(worst, 1);  // (rounding of the float round trip at .5)
   const RgbImage back = readRgb((dir / "f.exr").string());
   double maxErr = 0;
-  for (size_t i = 0; i < fr.rgb.size(); ++i) maxErr = std::max(maxErr, std::abs(double(back.rgb[i]) - fr.rgb[i]));
+  for (size_t i = 0; i < fr.rgb.size(); ++i)
+    maxErr = std::max(maxErr, std::abs(double(back.rgb[i]) - fr.rgb[i]));
   EXPECT_LE(maxErr, 1e-5);
   std::filesystem::remove_all(dir);
 }

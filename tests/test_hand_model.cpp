@@ -42,7 +42,8 @@ TEST(HandModel, RootRotationMovesEveryVertexRigidly) {
   P.row(0) << 0.3f, -1.1f, 0.7f;
   Vec3f transl(0.01f, -0.02f, 0.5f);
   HandOutput o = forwardHand(m, P, Eigen::VectorXf::Zero(m.numBetas()), transl);
-  Mat3f R = Eigen::AngleAxisf(P.row(0).norm(), P.row(0).transpose().normalized()).toRotationMatrix();
+  Mat3f R =
+      Eigen::AngleAxisf(P.row(0).norm(), P.row(0).transpose().normalized()).toRotationMatrix();
   Vec3f J0 = (m.J_regressor.row(0) * m.v_template).transpose();
   for (Eigen::Index v = 0; v < m.v_template.rows(); ++v) {
     Vec3f expect = R * (Vec3f(m.v_template.row(v)) - J0) + J0 + transl;
@@ -66,8 +67,10 @@ TEST(HandModel, SingleBoneRotationMovesOnlyItsSubtree) {
       for (int j = 0; j < kNumJoints; ++j)
         if (sub[size_t(j)]) w += m.weights(v, j);
       bool same = (o.vertices.row(v).array() == m.v_template.row(v).array()).all();
-      if (w == 0.f) EXPECT_TRUE(same) << "bone " << bone << " moved vertex " << v << " outside its subtree";
-      else moved += !same;
+      if (w == 0.f)
+        EXPECT_TRUE(same) << "bone " << bone << " moved vertex " << v << " outside its subtree";
+      else
+        moved += !same;
     }
     EXPECT_GT(moved, 0);
   }
@@ -79,7 +82,8 @@ TEST(HandModel, ShapeBlendShapesAndPoseBlendShapes) {
   b[2] = 1.5f;
   HandOutput o = forwardHand(m, Pose16::Zero(), b, Vec3f::Zero());
   for (Eigen::Index v = 0; v < m.v_template.rows(); v += 97)
-    for (int c = 0; c < 3; ++c) EXPECT_NEAR(o.vertices(v, c), m.v_template(v, c) + 1.5f * m.shapedirs(3 * v + c, 2), 1e-6f);
+    for (int c = 0; c < 3; ++c)
+      EXPECT_NEAR(o.vertices(v, c), m.v_template(v, c) + 1.5f * m.shapedirs(3 * v + c, 2), 1e-6f);
   // Pose blend shapes: with a rotation on joint 2 only, feature block 1 is R - I.
   Pose16 P = Pose16::Zero();
   P.row(2) << 0.f, 0.f, 0.6f;
@@ -112,7 +116,9 @@ TEST(HandModel, ValidationNamesTheArray) {
   try {
     bad.validate();
   } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("'J_regressor' has shape (15, 778), expected (16, 778)"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("'J_regressor' has shape (15, 778), expected (16, 778)"),
+              std::string::npos)
+        << e.what();
   }
   bad = m;
   bad.v_template(3, 1) = std::nanf("");
@@ -157,12 +163,14 @@ TEST(HandPose, ConventionsAndPca) {
   HandPose q = HandPose::fromJson(R"({"pca": [0.5, -1.0]})");
   auto Q = q.fullPose(m);
   for (int i = 0; i < 45; ++i)
-    EXPECT_NEAR(Q(1 + i / 3, i % 3), 0.5f * m.hands_components(0, i) - 1.0f * m.hands_components(1, i), 1e-6f);
+    EXPECT_NEAR(Q(1 + i / 3, i % 3),
+                0.5f * m.hands_components(0, i) - 1.0f * m.hands_components(1, i), 1e-6f);
 }
 
-// A left pose on a right model (the mesh preview's path for "side": "left") equals the same pose on the
-// right model's mirror image - a left MANO-shaped model: template, shape directions, hands_mean and PCA
-// basis mirrored, faces rewound - for flat and mean-relative axis-angles and for PCA coefficients.
+// A left pose on a right model (the mesh preview's path for "side": "left") equals the same pose on
+// the right model's mirror image - a left MANO-shaped model: template, shape directions, hands_mean
+// and PCA basis mirrored, faces rewound - for flat and mean-relative axis-angles and for PCA
+// coefficients.
 TEST(HandPose, LeftPoseOnARightModelMatchesTheMirroredModel) {
   const HandModel R = test::makeSyntheticHand(3, /*poseBlendShapes=*/false);
   HandModel L = R;
@@ -170,7 +178,8 @@ TEST(HandPose, LeftPoseOnARightModelMatchesTheMirroredModel) {
   L.v_template.col(0) *= -1.f;
   L.faces.col(1).swap(L.faces.col(2));
   for (int v = 0; v < R.numVertices(); ++v) L.shapedirs.row(3 * v) *= -1.f;
-  L.hands_mean = R.hands_mean.size() == 45 ? R.hands_mean : Eigen::VectorXf::LinSpaced(45, -0.2f, 0.3f);
+  L.hands_mean =
+      R.hands_mean.size() == 45 ? R.hands_mean : Eigen::VectorXf::LinSpaced(45, -0.2f, 0.3f);
   HandModel R2 = R;
   R2.hands_mean = L.hands_mean;
   if (R2.hands_components.rows() != 45) R2.hands_components = Eigen::MatrixXf::Identity(45, 45);
@@ -204,28 +213,32 @@ TEST(HandPose, LeftPoseOnARightModelMatchesTheMirroredModel) {
   }
 }
 
-// Poses as smplx's MANO layer writes them: hand_pose as (15, 3) rows, tensors batched [[...]] of one,
-// flat_hand_mean for the convention; a batch of more is refused, and so are what an avatar cannot take
-// (non-zero betas, the mean convention) with the reason.
+// Poses as smplx's MANO layer writes them: hand_pose as (15, 3) rows, tensors batched [[...]] of
+// one, flat_hand_mean for the convention; a batch of more is refused, and so are what an avatar
+// cannot take (non-zero betas, the mean convention) with the reason.
 TEST(HandPose, SmplxLayoutsAreTheSamePose) {
   std::vector<float> h(45);
   for (int i = 0; i < 45; ++i) h[size_t(i)] = 0.01f * float(i) - 0.2f;
-  nlohmann::json flat = {{"hand_pose", h}, {"global_orient", {0.1, 0.2, 0.3}}, {"transl", {0.01, 0.02, 0.5}}};
+  nlohmann::json flat = {
+      {"hand_pose", h}, {"global_orient", {0.1, 0.2, 0.3}}, {"transl", {0.01, 0.02, 0.5}}};
   nlohmann::json rows = flat, batched = flat;
   rows["hand_pose"] = nlohmann::json::array();
-  for (int j = 0; j < 15; ++j) rows["hand_pose"].push_back({h[size_t(3 * j)], h[size_t(3 * j + 1)], h[size_t(3 * j + 2)]});
+  for (int j = 0; j < 15; ++j)
+    rows["hand_pose"].push_back({h[size_t(3 * j)], h[size_t(3 * j + 1)], h[size_t(3 * j + 2)]});
   batched["hand_pose"] = {rows["hand_pose"]};
   batched["global_orient"] = {flat["global_orient"]};
   batched["transl"] = {flat["transl"]};
   batched["betas"] = {{0, 0}};
   batched["flat_hand_mean"] = true;
-  const HandPose a = HandPose::fromJson(flat.dump()), b = HandPose::fromJson(rows.dump()), c = HandPose::fromJson(batched.dump());
+  const HandPose a = HandPose::fromJson(flat.dump()), b = HandPose::fromJson(rows.dump()),
+                 c = HandPose::fromJson(batched.dump());
   EXPECT_EQ(a.hand, b.hand);
   EXPECT_EQ(a.hand, c.hand);
   EXPECT_EQ(a.global_orient, c.global_orient);
   EXPECT_EQ(a.transl, c.transl);
   EXPECT_EQ(c.convention, PoseConvention::FlatRelative);
-  EXPECT_EQ(HandPose::fromJson(R"({"flat_hand_mean": false})").convention, PoseConvention::MeanRelative);
+  EXPECT_EQ(HandPose::fromJson(R"({"flat_hand_mean": false})").convention,
+            PoseConvention::MeanRelative);
   auto expectMsg = [](const std::string& json, const std::string& needle, bool forAvatar = false) {
     try {
       HandPose p = HandPose::fromJson(json);

@@ -1,5 +1,6 @@
-// hvr import: PyTorch zip checkpoints, pairof.ckpt, lbs_weights.pth, MANO pickles and hostile files,
-// against fixtures written at test time by tests/fixtures/make_import_fixtures.py (random data only).
+// hvr import: PyTorch zip checkpoints, pairof.ckpt, lbs_weights.pth, MANO pickles and hostile
+// files, against fixtures written at test time by tests/fixtures/make_import_fixtures.py (random
+// data only).
 #include <gtest/gtest.h>
 
 #include <cstring>
@@ -7,14 +8,14 @@
 
 #include "core/avatar/avatar.h"
 #include "core/base/error.h"
-#include "core/render/frame_state.h"
-#include "core/image/image_io.h"
-#include "core/import/mano_import.h"
-#include "core/render/neural_render.h"
 #include "core/formats/npy.h"
-#include "core/import/official_import.h"
 #include "core/formats/safetensors.h"
 #include "core/formats/torch_checkpoint.h"
+#include "core/image/image_io.h"
+#include "core/import/mano_import.h"
+#include "core/import/official_import.h"
+#include "core/render/frame_state.h"
+#include "core/render/neural_render.h"
 
 using namespace hvr;
 
@@ -47,7 +48,8 @@ TEST(TorchCheckpoint, EveryDtypeBitForBitCpuAndCuda) {
     ASSERT_EQ(root->kind, PyObj::Dict);
     EXPECT_EQ(root->get("iter")->i, 123);
     TensorFile f = stateDictToTensorFile(root->get("network"), file);
-    for (const char* k : {"f32", "f64", "f16", "bf16", "i64", "i32", "i16", "i8", "u8", "b", "scalar", "empty"}) {
+    for (const char* k :
+         {"f32", "f64", "f16", "bf16", "i64", "i32", "i16", "i8", "u8", "b", "scalar", "empty"}) {
       ASSERT_TRUE(f.has(k)) << file << " " << k;
       const Tensor& want = expected().get(std::string("cpu__") + k);
       expectSameBytes(f.tensors.at(k), want, std::string(file) + ":" + k);
@@ -70,14 +72,22 @@ TEST(TorchCheckpoint, PairofAndLbsWeights) {
   TensorFile p = importPairofCheckpoint(dir() + "/pairof.ckpt");
   EXPECT_TRUE(p.has("part_encoder.fc_pos.weight"));
   EXPECT_FALSE(p.has("model.decoder.lin0.weight"));
-  expectSameBytes(p.tensors.at("decoder.lin2.weight"), expected().get("pairof__decoder.lin2.weight"), "pairof decoder");
-  HandModel base = HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors");
+  expectSameBytes(p.tensors.at("decoder.lin2.weight"),
+                  expected().get("pairof__decoder.lin2.weight"), "pairof decoder");
+  HandModel base =
+      HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors");
   HandModel hd = importLbsWeights(dir() + "/lbs_weights.pth", base);
   EXPECT_EQ(hd.numVertices(), 18514);
   auto w = expected().get("lbs__weights").toFloat();
   EXPECT_EQ(0, std::memcmp(hd.weights.data(), w.data(), w.size() * 4)) << "weights bit for bit";
-  expectError([&] { importLbsWeights(dir() + "/lbs_weights.pth", HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors"), 1); },
-              "expected (4630, 16)");
+  expectError(
+      [&] {
+        importLbsWeights(dir() + "/lbs_weights.pth",
+                         HandModel::load(std::string(HVR_SOURCE_DIR) +
+                                         "/assets/hands/webxr_right.hand.safetensors"),
+                         1);
+      },
+      "expected (4630, 16)");
 }
 
 TEST(TorchCheckpoint, HostileFilesAreClearErrors) {
@@ -85,17 +95,23 @@ TEST(TorchCheckpoint, HostileFilesAreClearErrors) {
   expectError([&] { loadTorchCheckpoint(d + "legacy.pt"); }, "legacy (pre-1.6");
   expectError([&] { loadTorchCheckpoint(d + "truncated.pt"); }, "truncated");
   expectError([&] { loadTorchCheckpoint(d + "corrupt_method.pt"); }, "compression method 99");
-  expectError([&] { loadTorchCheckpoint(d + "huge_member.pt"); }, "has size 4294967280 but 2 stored bytes");
+  expectError([&] { loadTorchCheckpoint(d + "huge_member.pt"); },
+              "has size 4294967280 but 2 stored bytes");
   EXPECT_THROW(loadTorchCheckpoint(d + "scribbled.pt"), Error);
-  expectError([&] { loadTorchCheckpoint(d + "os_system.pt"); }, "global 'os.system', which is not on the allow-list");
+  expectError([&] { loadTorchCheckpoint(d + "os_system.pt"); },
+              "global 'os.system', which is not on the allow-list");
   expectError([&] { loadTorchCheckpoint(d + "deep.pt"); }, "nests deeper than");
   expectError([&] { loadTorchCheckpoint(d + "nested.pt"); }, "STOP with 100000 values");
-  expectError([&] { loadTorchCheckpoint(d + "short_storage.pt"); }, "reads element 7 of storage '0' which has 4");
-  expectError([&] { loadTorchCheckpoint(d + "storage_too_small.pt"); }, "storage '0' has 8 bytes, shorter than its 4 elements");
+  expectError([&] { loadTorchCheckpoint(d + "short_storage.pt"); },
+              "reads element 7 of storage '0' which has 4");
+  expectError([&] { loadTorchCheckpoint(d + "storage_too_small.pt"); },
+              "storage '0' has 8 bytes, shorter than its 4 elements");
   // Every prefix of a valid checkpoint is an error, never a crash.
   auto good = readFileBytes(d + "cpu.pt");
   for (size_t cut = 0; cut < good.size(); cut += good.size() / 97 + 1)
-    EXPECT_THROW(loadTorchCheckpointBytes(std::vector<uint8_t>(good.begin(), good.begin() + long(cut)), "cut"), Error);
+    EXPECT_THROW(loadTorchCheckpointBytes(
+                     std::vector<uint8_t>(good.begin(), good.begin() + long(cut)), "cut"),
+                 Error);
 }
 
 TEST(OfficialImport, AvatarRendersBitIdenticalToTheDirectFile) {
@@ -119,20 +135,31 @@ TEST(OfficialImport, AvatarRendersBitIdenticalToTheDirectFile) {
   // Wrong shapes and missing keys name the key, the expected and the actual shape.
   TensorFile broken = imported;
   broken.tensors.erase("shadow_network.lin3.weight");
-  expectError([&] { Avatar::fromTensorFile(broken, "avatar"); }, "missing tensor 'shadow_network.lin3.weight'");
+  expectError([&] { Avatar::fromTensorFile(broken, "avatar"); },
+              "missing tensor 'shadow_network.lin3.weight'");
   broken = imported;
   std::vector<float> z(static_cast<size_t>(64 * 60), 0.f);
   broken.tensors["smpl_body.coap.decoder.lin1.weight"] = Tensor::fromFloat({64, 60}, z.data());
-  expectError([&] { Avatar::fromTensorFile(broken, "avatar"); }, "tensor 'smpl_body.coap.decoder.lin1.weight' has shape (64, 60), expected (-1, 128)");
-  expectError([&] { importOfficialAvatar(fx + "/latest.tar", {{"bogus", "1"}}); }, "'bogus' is not an avatar setting");
-  expectError([&] { importOfficialAvatar(fx + "/latest.tar", {{"sigma", "abc"}}); }, "metadata 'sigma' is 'abc'");
+  expectError([&] { Avatar::fromTensorFile(broken, "avatar"); },
+              "tensor 'smpl_body.coap.decoder.lin1.weight' has shape (64, 60), expected (-1, 128)");
+  expectError(
+      [&] {
+        importOfficialAvatar(fx + "/latest.tar", {{"bogus", "1"}});
+      },
+      "'bogus' is not an avatar setting");
+  expectError(
+      [&] {
+        importOfficialAvatar(fx + "/latest.tar", {{"sigma", "abc"}});
+      },
+      "metadata 'sigma' is 'abc'");
 }
 
 TEST(ManoImport, SyntheticPickleRightAndLeft) {
   HandModel r = importManoPickle(dir() + "/MANO_RIGHT.pkl");
   const TensorFile& e = expected();
   auto cmp = [&](const float* got, const char* key) {
-    auto want = e.get(std::string("mano__") + key).toFloat();  // float64 -> float32, as hvr stores it
+    auto want =
+        e.get(std::string("mano__") + key).toFloat();  // float64 -> float32, as hvr stores it
     EXPECT_EQ(0, std::memcmp(got, want.data(), want.size() * 4)) << key;
   };
   EXPECT_EQ(r.numVertices(), 778);
@@ -141,9 +168,9 @@ TEST(ManoImport, SyntheticPickleRightAndLeft) {
   EXPECT_EQ(r.side, Side::Right);
   cmp(r.v_template.data(), "v_template");
   cmp(r.weights.data(), "weights");
-  cmp(r.posedirs.data(), "posedirs");  // Fortran-ordered in the pickle
+  cmp(r.posedirs.data(), "posedirs");        // Fortran-ordered in the pickle
   cmp(r.J_regressor.data(), "J_regressor");  // CSC -> dense
-  cmp(r.shapedirs.data(), "shapedirs");  // chumpy Select over a Ch
+  cmp(r.shapedirs.data(), "shapedirs");      // chumpy Select over a Ch
   cmp(r.hands_mean.data(), "hands_mean");
   cmp(r.hands_components.data(), "hands_components");
   auto f = e.get("mano__f").toInt64();
@@ -157,7 +184,9 @@ TEST(ManoImport, SyntheticPickleRightAndLeft) {
     EXPECT_EQ(l.shapedirs(3 * v + 1, 2), r.shapedirs(3 * v + 1, 2));
   }
   // A pickle that calls os.system is refused by the same reader.
-  std::string evil = "\x80\x02" "cos\nsystem\nq\x00X\x04\x00\x00\x00trueq\x01\x85q\x02Rq\x03.";
+  std::string evil =
+      "\x80\x02"
+      "cos\nsystem\nq\x00X\x04\x00\x00\x00trueq\x01\x85q\x02Rq\x03.";
   std::vector<uint8_t> ev(evil.begin(), evil.end());
   expectError([&] { importManoPickleBytes(ev, "evil.pkl", false, {}); }, "'os.system'");
 }

@@ -48,7 +48,8 @@ TEST(ManoHD, TwoLevelsGiveManoHdCounts) {
   EXPECT_EQ(v.rows() - Eigen::Index(e.size()) + f.rows(), 2);
   std::set<std::pair<int, int>> directed;
   for (Eigen::Index i = 0; i < f.rows(); ++i)
-    for (int k = 0; k < 3; ++k) EXPECT_TRUE(directed.insert({f(i, k), f(i, (k + 1) % 3)}).second) << "inconsistent winding";
+    for (int k = 0; k < 3; ++k)
+      EXPECT_TRUE(directed.insert({f(i, k), f(i, (k + 1) % 3)}).second) << "inconsistent winding";
 }
 
 TEST(ManoHD, AttributesAreEndpointAverages) {
@@ -65,10 +66,13 @@ TEST(ManoHD, AttributesAreEndpointAverages) {
   for (size_t e = 0; e < s.edges.size(); e += 37) {
     auto [p, q] = s.edges[e];
     Eigen::Index n = Eigen::Index(778 + e);
-    EXPECT_TRUE(hd1.v_template.row(n).isApprox(0.5f * (base.v_template.row(p) + base.v_template.row(q))));
+    EXPECT_TRUE(
+        hd1.v_template.row(n).isApprox(0.5f * (base.v_template.row(p) + base.v_template.row(q))));
     EXPECT_TRUE(hd1.weights.row(n).isApprox(0.5f * (base.weights.row(p) + base.weights.row(q))));
-    EXPECT_TRUE(hd1.shapedirs.middleRows(3 * n, 3).isApprox(0.5f * (base.shapedirs.middleRows(3 * p, 3) + base.shapedirs.middleRows(3 * q, 3))));
-    EXPECT_TRUE(hd1.posedirs.middleRows(3 * n, 3).isApprox(0.5f * (base.posedirs.middleRows(3 * p, 3) + base.posedirs.middleRows(3 * q, 3))));
+    EXPECT_TRUE(hd1.shapedirs.middleRows(3 * n, 3).isApprox(
+        0.5f * (base.shapedirs.middleRows(3 * p, 3) + base.shapedirs.middleRows(3 * q, 3))));
+    EXPECT_TRUE(hd1.posedirs.middleRows(3 * n, 3).isApprox(
+        0.5f * (base.posedirs.middleRows(3 * p, 3) + base.posedirs.middleRows(3 * q, 3))));
     EXPECT_EQ(hd1.J_regressor.col(n).cwiseAbs().maxCoeff(), 0.f);
   }
   EXPECT_TRUE(hd1.J_regressor.leftCols(778).isApprox(base.J_regressor));
@@ -77,7 +81,8 @@ TEST(ManoHD, AttributesAreEndpointAverages) {
 TEST(ManoHD, SmoothingIsOneUmbrellaStep) {
   HandModel base = test::makeSyntheticHand(3);
   HandModel raw = buildManoHD(base, 2, false), hd = buildManoHD(base, 2, true);
-  // Vertex 0 (the disk centre) has the 16-fan neighbours at level 0; check against a direct one-ring mean.
+  // Vertex 0 (the disk centre) has the 16-fan neighbours at level 0; check against a direct
+  // one-ring mean.
   std::set<int> ring;
   for (Eigen::Index i = 0; i < raw.faces.rows(); ++i)
     for (int k = 0; k < 3; ++k)

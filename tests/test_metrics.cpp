@@ -31,7 +31,8 @@ RgbImage randomImage(int w, int h, uint32_t seed) {
 double ssimDirect(const RgbImage& a, const RgbImage& b) {
   double g[11][11], gs = 0;
   for (int i = 0; i < 11; ++i)
-    for (int j = 0; j < 11; ++j) gs += g[i][j] = std::exp(-double((i - 5) * (i - 5) + (j - 5) * (j - 5)) / 4.5);
+    for (int j = 0; j < 11; ++j)
+      gs += g[i][j] = std::exp(-double((i - 5) * (i - 5) + (j - 5) * (j - 5)) / 4.5);
   double total = 0;
   for (int c = 0; c < 3; ++c) {
     double sum = 0;
@@ -42,11 +43,17 @@ double ssimDirect(const RgbImage& a, const RgbImage& b) {
           for (int j = 0; j < 11; ++j) {
             const double w = g[i][j] / gs;
             const size_t p = (size_t(y + i) * size_t(a.width) + size_t(x + j)) * 3 + size_t(c);
-            m1 += w * a.rgb[p]; m2 += w * b.rgb[p];
-            s11 += w * a.rgb[p] * a.rgb[p]; s22 += w * b.rgb[p] * b.rgb[p]; s12 += w * a.rgb[p] * b.rgb[p];
+            m1 += w * a.rgb[p];
+            m2 += w * b.rgb[p];
+            s11 += w * a.rgb[p] * a.rgb[p];
+            s22 += w * b.rgb[p] * b.rgb[p];
+            s12 += w * a.rgb[p] * b.rgb[p];
           }
-        s11 -= m1 * m1; s22 -= m2 * m2; s12 -= m1 * m2;
-        sum += ((2 * m1 * m2 + 1e-4) * (2 * s12 + 9e-4)) / ((m1 * m1 + m2 * m2 + 1e-4) * (s11 + s22 + 9e-4));
+        s11 -= m1 * m1;
+        s22 -= m2 * m2;
+        s12 -= m1 * m2;
+        sum += ((2 * m1 * m2 + 1e-4) * (2 * s12 + 9e-4)) /
+               ((m1 * m1 + m2 * m2 + 1e-4) * (s11 + s22 + 9e-4));
       }
     total += sum / double((a.width - 10) * (a.height - 10));
   }
@@ -76,12 +83,13 @@ TEST(Metrics, SsimMatchesTheDirectWindowedReference) {
   EXPECT_THROW(ssim(a, randomImage(10, 10, 3)), std::exception);
 }
 
-// The 8-bit codecs (libpng, TurboJPEG) that hvr eval / prepare / synth read and write: PNG round trips
-// exactly for 1-4 channels, a 16-bit PNG keeps its code values scaled to 8 bits (round(v * 255 / 65535),
-// no gamma), JPEG (quality 95) of a smooth gradient stays within 3 code values, readRgb scales by 1/255,
-// and what is not PNG or JPEG is refused by name.
+// The 8-bit codecs (libpng, TurboJPEG) that hvr eval / prepare / synth read and write: PNG round
+// trips exactly for 1-4 channels, a 16-bit PNG keeps its code values scaled to 8 bits (round(v *
+// 255 / 65535), no gamma), JPEG (quality 95) of a smooth gradient stays within 3 code values,
+// readRgb scales by 1/255, and what is not PNG or JPEG is refused by name.
 TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
-  const auto dir = std::filesystem::temp_directory_path() / ("hvr_codecs_" + std::to_string(::getpid()));
+  const auto dir =
+      std::filesystem::temp_directory_path() / ("hvr_codecs_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   const int W = 37, H = 23;
   for (int ch = 1; ch <= 4; ++ch) {
@@ -110,20 +118,23 @@ TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
     ASSERT_EQ(back.channels, 3);
     int worst = 0;
     for (size_t i = 0; i < w16.size(); ++i)
-      worst = std::max(worst, std::abs(int(back.px[i]) - int(std::lround(w16[i] * 255.0 / 65535.0))));
+      worst =
+          std::max(worst, std::abs(int(back.px[i]) - int(std::lround(w16[i] * 255.0 / 65535.0))));
     EXPECT_LE(worst, 0);
   }
   {
     std::vector<uint8_t> px(size_t(W) * H * 3);
     for (int y = 0; y < H; ++y)
       for (int x = 0; x < W; ++x)
-        for (int c = 0; c < 3; ++c) px[(size_t(y) * W + x) * 3 + c] = uint8_t(40 + 3 * x + 2 * y + 20 * c);
+        for (int c = 0; c < 3; ++c)
+          px[(size_t(y) * W + x) * 3 + c] = uint8_t(40 + 3 * x + 2 * y + 20 * c);
     const std::string p = (dir / "g.jpg").string();
     writeImage8(p, W, H, 3, px.data());
     const Image8 back = readImage8(p);
     ASSERT_EQ(back.channels, 3);
     int worst = 0;
-    for (size_t i = 0; i < px.size(); ++i) worst = std::max(worst, std::abs(int(back.px[i]) - int(px[i])));
+    for (size_t i = 0; i < px.size(); ++i)
+      worst = std::max(worst, std::abs(int(back.px[i]) - int(px[i])));
     EXPECT_LE(worst, 3);
     const RgbImage f = readRgb(p);
     ASSERT_EQ(f.rgb.size(), px.size());
@@ -146,11 +157,11 @@ TEST(ImageCodecs, PngAndJpegRoundTripsAndOtherFormatsAreRefused) {
   std::filesystem::remove_all(dir);
 }
 
-// An EXR whose data window does not start at (0, 0) (legal, and what the image fuzzer's corrupted heap
-// led to): readExr reads its pixels into the image, not past the end of its buffers (OpenEXR addresses
-// slices in absolute pixel coordinates).
-// encodeExr compresses line blocks on OpenEXR's thread pool and writes them in order: the same bytes
-// for one block in flight or many, for every compression; and they read back exactly.
+// An EXR whose data window does not start at (0, 0) (legal, and what the image fuzzer's corrupted
+// heap led to): readExr reads its pixels into the image, not past the end of its buffers (OpenEXR
+// addresses slices in absolute pixel coordinates). encodeExr compresses line blocks on OpenEXR's
+// thread pool and writes them in order: the same bytes for one block in flight or many, for every
+// compression; and they read back exactly.
 TEST(ImageCodecs, ExrBytesDoNotDependOnTheEncodingThreads) {
   Image img;
   img.width = 96;
@@ -160,11 +171,15 @@ TEST(ImageCodecs, ExrBytesDoNotDependOnTheEncodingThreads) {
     Channel& c = img.add(name, name[0] == 'Z' ? PixelType::Float : PixelType::Half);
     for (size_t i = 0; i < n; ++i) {
       const float x = float(i % size_t(img.width)), y = float(i / size_t(img.width));
-      const bool fg = (x - 48) * (x - 48) + (y - 40) * (y - 40) < 900;  // a disc on a flat background, like a frame
-      c.data[i] = fg ? 0.25f + 0.5f * std::sin(0.1f * x + 0.07f * y + float(name[0])) * std::cos(0.13f * y) : 0.f;
+      const bool fg = (x - 48) * (x - 48) + (y - 40) * (y - 40) <
+                      900;  // a disc on a flat background, like a frame
+      c.data[i] =
+          fg ? 0.25f + 0.5f * std::sin(0.1f * x + 0.07f * y + float(name[0])) * std::cos(0.13f * y)
+             : 0.f;
     }
   }
-  for (ExrCompression comp : {ExrCompression::Zip, ExrCompression::Piz, ExrCompression::None, ExrCompression::Dwaa}) {
+  for (ExrCompression comp :
+       {ExrCompression::Zip, ExrCompression::Piz, ExrCompression::None, ExrCompression::Dwaa}) {
     const std::vector<uint8_t> one = encodeExr(img, comp, 1), pool = encodeExr(img, comp);
     EXPECT_EQ(one, pool) << int(comp);
     EXPECT_EQ(encodeExr(img, comp), pool) << int(comp);
@@ -175,12 +190,15 @@ TEST(ImageCodecs, ExrBytesDoNotDependOnTheEncodingThreads) {
   for (const Channel& c : img.channels) {
     const Channel* b = back.find(c.name);
     ASSERT_NE(b, nullptr) << c.name;
-    for (size_t i = 0; i < n; ++i) ASSERT_EQ(b->data[i], c.type == PixelType::Half ? float(half(c.data[i])) : c.data[i]) << c.name << " " << i;
+    for (size_t i = 0; i < n; ++i)
+      ASSERT_EQ(b->data[i], c.type == PixelType::Half ? float(half(c.data[i])) : c.data[i])
+          << c.name << " " << i;
   }
 }
 
 TEST(ImageCodecs, ExrWithAnOffsetDataWindowReadsItsPixels) {
-  const auto path = std::filesystem::temp_directory_path() / ("hvr_dw_" + std::to_string(::getpid()) + ".exr");
+  const auto path =
+      std::filesystem::temp_directory_path() / ("hvr_dw_" + std::to_string(::getpid()) + ".exr");
   const int W = 5, H = 3;
   const Imath::Box2i dw(Imath::V2i(3000, 2000), Imath::V2i(3000 + W - 1, 2000 + H - 1));
   std::vector<float> px(size_t(W) * H);

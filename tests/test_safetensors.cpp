@@ -75,13 +75,21 @@ TEST(Safetensors, DtypeConversion) {
 
 TEST(Safetensors, RejectsTruncatedAndInconsistentFiles) {
   auto good = serializeSafetensors(sample());
-  expectError(std::vector<uint8_t>(good.begin(), good.begin() + 5), "shorter than its 8-byte header length");
+  expectError(std::vector<uint8_t>(good.begin(), good.begin() + 5),
+              "shorter than its 8-byte header length");
   expectError(std::vector<uint8_t>(good.begin(), good.begin() + 40), "truncated");
   expectError(std::vector<uint8_t>(good.begin(), good.end() - 4), "outside the data section");
-  expectError(withHeader(R"({"a":{"dtype":"F32","shape":[2,2],"data_offsets":[0,12]}})", 12), "needs 16 bytes, data_offsets give 12");
-  expectError(withHeader(R"({"a":{"dtype":"Q7","shape":[1],"data_offsets":[0,4]}})", 4), "unsupported dtype");
-  expectError(withHeader(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}})", 4), "not a non-negative integer");
-  expectError(withHeader(R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[2,6]}})", 8), "overlap");
+  expectError(withHeader(R"({"a":{"dtype":"F32","shape":[2,2],"data_offsets":[0,12]}})", 12),
+              "needs 16 bytes, data_offsets give 12");
+  expectError(withHeader(R"({"a":{"dtype":"Q7","shape":[1],"data_offsets":[0,4]}})", 4),
+              "unsupported dtype");
+  expectError(withHeader(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}})", 4),
+              "not a non-negative integer");
+  expectError(
+      withHeader(
+          R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[2,6]}})",
+          8),
+      "overlap");
   expectError(withHeader("{not json", 0), "not valid JSON");
   std::vector<uint8_t> huge(16, 0);
   uint64_t n = 1ull << 60;
@@ -100,9 +108,10 @@ TEST(Safetensors, LookupErrorsNameKeyAndShapes) {
   EXPECT_THROW(f.get("zz", {}, "avatar"), Error);
 }
 
-// hvr records a SHA-256 digest over metadata and tensors when it writes a file and checks it on read:
-// every single-byte corruption of a written file is refused (before digests, 8 of 25 corruptions of an
-// avatar's data section rendered silently different images). Files without a digest still load.
+// hvr records a SHA-256 digest over metadata and tensors when it writes a file and checks it on
+// read: every single-byte corruption of a written file is refused (before digests, 8 of 25
+// corruptions of an avatar's data section rendered silently different images). Files without a
+// digest still load.
 TEST(Safetensors, DigestCatchesEveryCorruption) {
   std::vector<float> big(4096);
   for (size_t i = 0; i < big.size(); ++i) big[i] = std::sin(float(i));
@@ -121,7 +130,8 @@ TEST(Safetensors, DigestCatchesEveryCorruption) {
     for (uint8_t flip : {uint8_t(0x01), uint8_t(0x80)}) {
       std::vector<uint8_t> bad = bytes;
       bad[pos] ^= flip;
-      if (pos >= 8 && pos < 8 + hlen && (bad[pos] == ' ' || bytes[pos] == ' ')) continue;  // JSON whitespace padding is not content
+      if (pos >= 8 && pos < 8 + hlen && (bad[pos] == ' ' || bytes[pos] == ' '))
+        continue;  // JSON whitespace padding is not content
       ++tries;
       try {
         parseSafetensors(bad.data(), bad.size(), "bad.safetensors");
@@ -130,11 +140,13 @@ TEST(Safetensors, DigestCatchesEveryCorruption) {
         digestErrors += std::string(e.what()).find("integrity check failed") != std::string::npos;
         continue;
       }
-      ADD_FAILURE() << "a flip of byte " << pos << " (0x" << std::hex << int(flip) << ") loaded silently";
+      ADD_FAILURE() << "a flip of byte " << pos << " (0x" << std::hex << int(flip)
+                    << ") loaded silently";
     }
   }
   EXPECT_EQ(refused, tries);
-  EXPECT_GT(digestErrors, tries / 2) << "most corruptions (all in the data section) are caught by the digest";
+  EXPECT_GT(digestErrors, tries / 2)
+      << "most corruptions (all in the data section) are caught by the digest";
   // Without a digest (another tool's file): loads, not verified.
   TensorFile plain = sample();
   std::vector<uint8_t> noDigest = serializeSafetensors(plain);
@@ -146,7 +158,9 @@ TEST(Safetensors, DigestCatchesEveryCorruption) {
     h["__metadata__"] = t.metadata;
     uint64_t off = 0;
     for (auto& [k, v] : t.tensors) {
-      h[k] = {{"dtype", dtypeName(v.dtype)}, {"shape", v.shape}, {"data_offsets", {off, off + v.data.size()}}};
+      h[k] = {{"dtype", dtypeName(v.dtype)},
+              {"shape", v.shape},
+              {"data_offsets", {off, off + v.data.size()}}};
       off += v.data.size();
     }
     std::vector<uint8_t> other = withHeader(h.dump(), size_t(off));

@@ -3,8 +3,8 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
-#include "kernels/gemm.h"
 #include <grpcpp/grpcpp.h>
+#include "kernels/gemm.h"
 
 #include <filesystem>
 #include <fstream>
@@ -12,10 +12,10 @@
 #include <sstream>
 #include <thread>
 
+#include <Imath/half.h>
 #include "core/base/error.h"
 #include "core/image/image_io.h"
 #include "core/render/mesh_export.h"
-#include <Imath/half.h>
 #include "proto/edit.h"
 #include "proto/request.h"
 #include "server/service.h"
@@ -25,19 +25,26 @@ namespace pb = hvr::v1;
 
 namespace {
 
-std::string fixtureAvatar() { return std::string(HVR_BINARY_DIR) + "/fixtures/avatar/avatar.safetensors"; }
+std::string fixtureAvatar() {
+  return std::string(HVR_BINARY_DIR) + "/fixtures/avatar/avatar.safetensors";
+}
 
 struct Server {
   std::string dir;
   std::unique_ptr<server::HandRendererService> service;
   std::unique_ptr<grpc::Server> grpc;
   std::unique_ptr<pb::HandRenderer::Stub> stub;
-  explicit Server(server::ServerOptions opt, std::shared_ptr<grpc::ServerCredentials> serverCreds = grpc::InsecureServerCredentials(),
-                  std::shared_ptr<grpc::ChannelCredentials> channelCreds = grpc::InsecureChannelCredentials(),
-                  std::shared_ptr<const server::TokenStore> tokens = nullptr) {
-    dir = (std::filesystem::temp_directory_path() / ("hvr-svc-" + std::to_string(::getpid()) + "-" + std::to_string(counter()++))).string();
+  explicit Server(
+      server::ServerOptions opt,
+      std::shared_ptr<grpc::ServerCredentials> serverCreds = grpc::InsecureServerCredentials(),
+      std::shared_ptr<grpc::ChannelCredentials> channelCreds = grpc::InsecureChannelCredentials(),
+      std::shared_ptr<const server::TokenStore> tokens = nullptr) {
+    dir = (std::filesystem::temp_directory_path() /
+           ("hvr-svc-" + std::to_string(::getpid()) + "-" + std::to_string(counter()++)))
+              .string();
     std::filesystem::create_directories(dir);
-    std::filesystem::copy_file(fixtureAvatar(), dir + "/synth.avatar.safetensors", std::filesystem::copy_options::overwrite_existing);
+    std::filesystem::copy_file(fixtureAvatar(), dir + "/synth.avatar.safetensors",
+                               std::filesystem::copy_options::overwrite_existing);
     opt.avatarsDir = dir;
     opt.quiet = true;
     auto reg = std::make_shared<server::AvatarRegistry>();
@@ -50,10 +57,12 @@ struct Server {
     grpc = b.BuildAndStart();
     stub = connect(channelCreds);
   }
-  std::unique_ptr<pb::HandRenderer::Stub> connect(std::shared_ptr<grpc::ChannelCredentials> creds, const std::string& host = "127.0.0.1") {
+  std::unique_ptr<pb::HandRenderer::Stub> connect(std::shared_ptr<grpc::ChannelCredentials> creds,
+                                                  const std::string& host = "127.0.0.1") {
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(8 << 20);
-    return pb::HandRenderer::NewStub(grpc::CreateCustomChannel(host + ":" + std::to_string(port), creds, args));
+    return pb::HandRenderer::NewStub(
+        grpc::CreateCustomChannel(host + ":" + std::to_string(port), creds, args));
   }
   int port = 0;
   ~Server() {
@@ -69,7 +78,8 @@ struct Server {
 pb::RenderRequest request(int size = 24) {
   pb::RenderRequest q;
   q.set_avatar("synth");
-  for (int i = 0; i < 45; ++i) q.mutable_frame()->mutable_pose()->add_hand_pose(0.05f * float(i % 5));
+  for (int i = 0; i < 45; ++i)
+    q.mutable_frame()->mutable_pose()->add_hand_pose(0.05f * float(i % 5));
   for (float v : {0.1f, 1.5f, 0.1f}) q.mutable_frame()->mutable_pose()->add_global_orient(v);
   q.mutable_frame()->set_size(uint32_t(size));
   q.mutable_options()->set_seed(3);
@@ -105,13 +115,16 @@ Got drain(R& rd) {
 
 Got render(Server& s, const pb::RenderRequest& q, double deadlineS = 60) {
   grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(int64_t(deadlineS * 1000)));
+  ctx.set_deadline(std::chrono::system_clock::now() +
+                   std::chrono::milliseconds(int64_t(deadlineS * 1000)));
   auto rd = s.stub->Render(&ctx, q);
   return drain(rd);
 }
 
 Image decode(const std::vector<uint8_t>& b) {
-  auto p = (std::filesystem::temp_directory_path() / ("hvr-dec-" + std::to_string(::getpid()) + ".exr")).string();
+  auto p =
+      (std::filesystem::temp_directory_path() / ("hvr-dec-" + std::to_string(::getpid()) + ".exr"))
+          .string();
   writeFileAtomic(p, b.data(), b.size());
   Image img = readExr(p);
   std::filesystem::remove(p);
@@ -138,7 +151,8 @@ TEST(Service, ListGetAndRenderMatchesInProcess) {
   pb::GetAvatarRequest g;
   g.set_name("nobody");
   pb::AvatarInfo info;
-  expectCode(s.stub->GetAvatar(&c2, g, &info), grpc::StatusCode::NOT_FOUND, "avatar \"nobody\" not found; served: \"synth\"");
+  expectCode(s.stub->GetAvatar(&c2, g, &info), grpc::StatusCode::NOT_FOUND,
+             "avatar \"nobody\" not found; served: \"synth\"");
   pb::RenderRequest q = request();
   Got r = render(s, q);
   ASSERT_TRUE(r.status.ok()) << r.status.error_message();
@@ -188,28 +202,33 @@ TEST(Service, SharedRequestPathGivesRendersBytes) {
     Got r = render(s, qs[i]);
     ASSERT_TRUE(r.status.ok()) << i << ": " << r.status.error_message();
     api::ResolvedFrame rf;
-    const grpc::Status st = api::resolveFrame(qs[i].frame(), qs[i].options(), "synth", av, {}, "frame", nullptr, &rf);
+    const grpc::Status st =
+        api::resolveFrame(qs[i].frame(), qs[i].options(), "synth", av, {}, "frame", nullptr, &rf);
     ASSERT_TRUE(st.ok()) << st.error_message();
     const NeuralFrame fr = api::renderFrame(av, rf, &cache);
     std::vector<std::string> chans;
-    EXPECT_EQ(api::encodeOutput(fr.image, qs[i].options().output(), &chans), r.frames.at(0)) << "request " << i;
+    EXPECT_EQ(api::encodeOutput(fr.image, qs[i].options().output(), &chans), r.frames.at(0))
+        << "request " << i;
   }
   // Without a server's store an appearance id is refused, naming where appearances live.
   pb::RenderRequest q = request(20);
   q.mutable_options()->set_appearance_id("app-1");
   api::ResolvedFrame rf;
-  expectCode(api::resolveFrame(q.frame(), q.options(), "synth", av, {}, "frame", nullptr, &rf), grpc::StatusCode::INVALID_ARGUMENT,
+  expectCode(api::resolveFrame(q.frame(), q.options(), "synth", av, {}, "frame", nullptr, &rf),
+             grpc::StatusCode::INVALID_ARGUMENT,
              "options.appearance_id \"app-1\": appearances are stored on hvr-server");
 }
 
-// ExportMesh: the in-process mesh's bytes, in chunks; a left hand is the mirror image of the right hand
-// of the mirrored pose; bad values name the field.
+// ExportMesh: the in-process mesh's bytes, in chunks; a left hand is the mirror image of the right
+// hand of the mirrored pose; bad values name the field.
 TEST(Service, ExportMeshMatchesInProcess) {
   Server s({});
   // The trained default avatar (the random test avatar's occupancy has no surface to extract).
-  const std::string trained = std::string(HVR_SOURCE_DIR) + "/assets/avatars/default_right.avatar.safetensors";
+  const std::string trained =
+      std::string(HVR_SOURCE_DIR) + "/assets/avatars/default_right.avatar.safetensors";
   std::filesystem::copy_file(trained, s.dir + "/default_right.avatar.safetensors");
-  ASSERT_EQ(s.service->registry().reload(s.dir).loaded.size(), 1u);  // (the new file; synth is unchanged)
+  ASSERT_EQ(s.service->registry().reload(s.dir).loaded.size(),
+            1u);  // (the new file; synth is unchanged)
   pb::ExportMeshRequest q;
   q.set_avatar("default_right");
   for (int i = 0; i < 45; ++i) q.mutable_pose()->add_hand_pose(0.05f * float(i % 5));
@@ -254,8 +273,11 @@ TEST(Service, ExportMeshMatchesInProcess) {
   // transl (0 here) as smplx's: the mesh in the MANO layer's coordinates, its origin moved from the
   // network origin (the posed middle MCP) by -manoOrigin / scale.
   ExtractedMesh placed = m;
-  placed.V.rowwise() += HandSide(av, in, Side::Right).meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano).transpose();
-  EXPECT_GT((placed.V - m.V).cwiseAbs().maxCoeff(), 0.01f);  // (the centre joint is centimetres from MANO's origin)
+  placed.V.rowwise() += HandSide(av, in, Side::Right)
+                            .meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano)
+                            .transpose();
+  EXPECT_GT((placed.V - m.V).cwiseAbs().maxCoeff(),
+            0.01f);  // (the centre joint is centimetres from MANO's origin)
   EXPECT_EQ(glb, encodeGlb(placed));
   {  // "middle_mcp": the posed middle MCP at transl (0): the network frame as it is
     pb::ExportMeshRequest mid = q;
@@ -265,7 +287,8 @@ TEST(Service, ExportMeshMatchesInProcess) {
   // The left hand of the mirrored pose, as PLY.
   pb::ExportMeshRequest left = q;
   for (int j = 0; j < 15; ++j)
-    for (int k : {1, 2}) left.mutable_pose()->set_hand_pose(3 * j + k, -q.pose().hand_pose(3 * j + k));
+    for (int k : {1, 2})
+      left.mutable_pose()->set_hand_pose(3 * j + k, -q.pose().hand_pose(3 * j + k));
   for (int k : {1, 2}) left.mutable_pose()->set_global_orient(k, -q.pose().global_orient(k));
   left.mutable_pose()->set_side("left");
   left.set_format(pb::MESH_FORMAT_PLY);
@@ -274,26 +297,32 @@ TEST(Service, ExportMeshMatchesInProcess) {
   FrameInput leftIn = in;  // (its state is the right pose's: mirrorInput(leftIn) == in)
   leftIn.pose45 = mirrorInput(in).pose45;
   leftIn.root = mirrorInput(in).root;
-  mirrored.V.rowwise() += HandSide(av, leftIn, Side::Left).meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano).transpose();
+  mirrored.V.rowwise() += HandSide(av, leftIn, Side::Left)
+                              .meshTranslation(fs, Vec3f::Zero(), TranslOrigin::Mano)
+                              .transpose();
   EXPECT_EQ(exportMesh(left, &h), encodePly(mirrored));
-  for (auto [field, set] : std::vector<std::pair<std::string, std::function<void(pb::ExportMeshRequest&)>>>{
-           {"request.resolution is 4, allowed 8 .. 256", [](pb::ExportMeshRequest& r) { r.set_resolution(4); }},
+  for (auto [field, set] :
+       std::vector<std::pair<std::string, std::function<void(pb::ExportMeshRequest&)>>>{
+           {"request.resolution is 4, allowed 8 .. 256",
+            [](pb::ExportMeshRequest& r) { r.set_resolution(4); }},
            {"request.level is 1.5", [](pb::ExportMeshRequest& r) { r.set_level(1.5f); }},
-           {"request.format is 9", [](pb::ExportMeshRequest& r) { r.set_format(pb::MeshFormat(9)); }},
-           {"request.pose.hand_pose has 3 values, expected 45", [](pb::ExportMeshRequest& r) { r.mutable_pose()->mutable_hand_pose()->Truncate(3); }}}) {
+           {"request.format is 9",
+            [](pb::ExportMeshRequest& r) { r.set_format(pb::MeshFormat(9)); }},
+           {"request.pose.hand_pose has 3 values, expected 45", [](pb::ExportMeshRequest& r) {
+              r.mutable_pose()->mutable_hand_pose()->Truncate(3);
+            }}}) {
     pb::ExportMeshRequest bad = q;
     set(bad);
     grpc::ClientContext ctx;
     auto rd = s.stub->ExportMesh(&ctx, bad);
     pb::MeshChunk c;
-    while (rd->Read(&c)) {
-    }
+    while (rd->Read(&c)) {}
     expectCode(rd->Finish(), grpc::StatusCode::INVALID_ARGUMENT, field);
   }
 }
 
-// options.precision reaches the renderer and the EXR header says what ran; f32 fast frames are the bytes
-// of the in-process renderer at f32.
+// options.precision reaches the renderer and the EXR header says what ran; f32 fast frames are the
+// bytes of the in-process renderer at f32.
 TEST(Service, PrecisionOptionSelectsTheGemms) {
   Server s({});
   for (pb::Precision pr : {pb::PRECISION_F32, pb::PRECISION_BF16, pb::PRECISION_AUTO}) {
@@ -305,7 +334,8 @@ TEST(Service, PrecisionOptionSelectsTheGemms) {
     ASSERT_EQ(g.frames.size(), 1u);
     const std::string gemm = decode(g.frames[0]).attributes.at("gemm");
     const bool bf = kern::nativeBf16() && pr != pb::PRECISION_F32;
-    EXPECT_EQ(gemm.find(" bf16 ") != std::string::npos, bf) << gemm << " precision " << int(pr);  // "onednn bf16 <isa>"
+    EXPECT_EQ(gemm.find(" bf16 ") != std::string::npos, bf)
+        << gemm << " precision " << int(pr);  // "onednn bf16 <isa>"
   }
 }
 
@@ -330,13 +360,18 @@ TEST(Service, LeftHandsRenderMirrored) {
     ASSERT_TRUE(cl && cr) << ch;
     for (int y = 0; y < 20; ++y)
       for (int x = 0; x < 20; ++x) {
-        const float want = (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * 20 + 19 - x)], got = cl->data[size_t(y * 20 + x)];
-        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want))) << ch << " " << x << "," << y;
+        const float want =
+                        (std::string(ch) == "N.X" ? -1.f : 1.f) * cr->data[size_t(y * 20 + 19 - x)],
+                    got = cl->data[size_t(y * 20 + x)];
+        ASSERT_TRUE(got == want || (std::isinf(got) && std::isinf(want)))
+            << ch << " " << x << "," << y;
       }
   }
-  EXPECT_NE(l.attributes.at("pose").find("\"side\":\"left\""), std::string::npos) << l.attributes.at("pose");
+  EXPECT_NE(l.attributes.at("pose").find("\"side\":\"left\""), std::string::npos)
+      << l.attributes.at("pose");
   pose->set_side("middle");
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.side is \"middle\", expected \"right\" or \"left\"");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.pose.side is \"middle\", expected \"right\" or \"left\"");
 }
 
 TEST(Service, InvalidArgumentsNameTheField) {
@@ -346,31 +381,42 @@ TEST(Service, InvalidArgumentsNameTheField) {
   Server s(o);
   auto q = request();
   q.mutable_frame()->mutable_pose()->mutable_hand_pose()->RemoveLast();
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.hand_pose has 44 values, expected 45");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.pose.hand_pose has 44 values, expected 45");
   q = request();
   q.mutable_frame()->mutable_pose()->set_hand_pose(7, std::nanf(""));
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.hand_pose[7]");
   q = request();
   q.mutable_options()->mutable_edit()->set_light_scale(-1);
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.light_scale is -1, allowed 0 .. 100");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.edit.light_scale is -1, allowed 0 .. 100");
   q = request();
   q.mutable_options()->mutable_edit()->add_shadow_bones(16);
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has 16, allowed 0 .. 15");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.edit.shadow_bones has 16, allowed 0 .. 15");
   q = request();
   q.mutable_options()->mutable_output()->add_layers("sparkles");
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.output.layers has \"sparkles\"");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.output.layers has \"sparkles\"");
   q = request();
   auto* cam = q.mutable_frame()->mutable_camera();
-  cam->set_fx(100); cam->set_fy(100); cam->set_width(0); cam->set_height(10);
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.camera.width/height are 0x10");
-  cam->set_width(4000); cam->set_height(4000);
-  expectCode(render(s, q).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "larger than the server's max image side 512");
+  cam->set_fx(100);
+  cam->set_fy(100);
+  cam->set_width(0);
+  cam->set_height(10);
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.camera.width/height are 0x10");
+  cam->set_width(4000);
+  cam->set_height(4000);
+  expectCode(render(s, q).status, grpc::StatusCode::RESOURCE_EXHAUSTED,
+             "larger than the server's max image side 512");
   q = request();
   q.mutable_options()->set_precision(pb::Precision(99));
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.precision is 99");
   q = request();
   q.mutable_options()->set_precision(pb::PRECISION_BF16);  // reference sampling
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "reference sampling always runs f32");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "reference sampling always runs f32");
   q = request();
   q.set_avatar("ghost");
   expectCode(render(s, q).status, grpc::StatusCode::NOT_FOUND, "avatar \"ghost\" not found");
@@ -423,7 +469,8 @@ TEST(Service, AppearancesCreateGetListRenderDelete) {
     ASSERT_EQ(a1.channels.size(), a2.channels.size());
     for (auto& c : a1.channels) {
       ASSERT_NE(a2.find(c.name), nullptr) << c.name;
-      EXPECT_EQ(c.data, a2.find(c.name)->data) << "an appearance id renders like the same inline edit: " << c.name;
+      EXPECT_EQ(c.data, a2.find(c.name)->data)
+          << "an appearance id renders like the same inline edit: " << c.name;
     }
     EXPECT_NE(a1.attributes.at("edit").find(a.id()), std::string::npos);
   }
@@ -443,7 +490,8 @@ TEST(Service, AppearancesCreateGetListRenderDelete) {
   }
   cq.mutable_edit()->add_albedo_shift(0.1f);
   grpc::ClientContext ctx;
-  expectCode(s.stub->CreateAppearance(&ctx, cq, &a), grpc::StatusCode::INVALID_ARGUMENT, "edit.albedo_shift has 1 values, expected 3");
+  expectCode(s.stub->CreateAppearance(&ctx, cq, &a), grpc::StatusCode::INVALID_ARGUMENT,
+             "edit.albedo_shift has 1 values, expected 3");
 }
 
 TEST(Service, DeadlineCancellationAndAdmission) {
@@ -455,11 +503,13 @@ TEST(Service, DeadlineCancellationAndAdmission) {
   auto big = request(96);
   expectCode(render(s, big, 0.15).status, grpc::StatusCode::DEADLINE_EXCEEDED, "");
   // Admission: while one render runs, a second is refused before any work.
-  while (s.service->inFlight() != 0) std::this_thread::sleep_for(std::chrono::milliseconds(5));  // the abandoned render stops
+  while (s.service->inFlight() != 0)
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));  // the abandoned render stops
   std::thread slow([&] { EXPECT_TRUE(render(s, big).status.ok()); });
   while (s.service->inFlight() == 0) std::this_thread::sleep_for(std::chrono::milliseconds(1));
   const int seen = s.service->inFlight();
-  expectCode(render(s, request()).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "max queued renders");
+  expectCode(render(s, request()).status, grpc::StatusCode::RESOURCE_EXHAUSTED,
+             "max queued renders");
   EXPECT_EQ(seen, 1);
   slow.join();
   // Cancellation mid-stream: take the first frame of a sequence, then cancel.
@@ -494,20 +544,23 @@ TEST(Service, SequenceStreamsFramesInOrderWithAttributes) {
   EXPECT_NE(g.frames[0], g.frames[1]);
   Image img = decode(g.frames[2]);
   EXPECT_NE(img.attributes.at("pose").find("hand_pose"), std::string::npos);
-  EXPECT_NE(img.attributes.at("edit").find("\"light_scale\":1.25"), std::string::npos) << img.attributes.at("edit");
+  EXPECT_NE(img.attributes.at("edit").find("\"light_scale\":1.25"), std::string::npos)
+      << img.attributes.at("edit");
   EXPECT_EQ(img.attributes.at("avatar"), "synth");
 }
 
-// A sequence's automatically framed frames share one camera by default (the union of their poses: the
-// video does not zoom); FRAMING_FIRST takes the first pose's own, FRAMING_EACH frames each anew. The
-// union camera is what core's autoFrameUnion gives for the same poses, left hands included.
+// A sequence's automatically framed frames share one camera by default (the union of their poses:
+// the video does not zoom); FRAMING_FIRST takes the first pose's own, FRAMING_EACH frames each
+// anew. The union camera is what core's autoFrameUnion gives for the same poses, left hands
+// included.
 TEST(Service, SequenceFramingIsSharedByDefault) {
   Server s({});
   pb::RenderSequenceRequest sq;
   sq.set_avatar("synth");
   for (int i = 0; i < 3; ++i) {
     *sq.add_frames() = request(16).frame();
-    sq.mutable_frames(i)->mutable_pose()->set_hand_pose(2, 0.6f * float(i));  // the hand curls: its bounds change
+    sq.mutable_frames(i)->mutable_pose()->set_hand_pose(
+        2, 0.6f * float(i));  // the hand curls: its bounds change
   }
   sq.mutable_frames(2)->mutable_pose()->set_side("left");
   auto cameras = [&](pb::Framing framing) {
@@ -520,7 +573,8 @@ TEST(Service, SequenceFramingIsSharedByDefault) {
     for (auto& f : g.frames) cams.push_back(decode(f).attributes.at("camera"));
     return cams;
   };
-  const auto each = cameras(pb::FRAMING_EACH), uni = cameras(pb::FRAMING_UNION), first = cameras(pb::FRAMING_FIRST);
+  const auto each = cameras(pb::FRAMING_EACH), uni = cameras(pb::FRAMING_UNION),
+             first = cameras(pb::FRAMING_FIRST);
   ASSERT_EQ(each.size(), 3u);
   EXPECT_NE(each[0], each[1]);
   EXPECT_EQ(uni[0], uni[1]);
@@ -540,10 +594,12 @@ TEST(Service, SequenceFramingIsSharedByDefault) {
   }
   NeuralCamera cam;
   Vec3f Th;
-  autoFrameUnion({&states[0], &states[1], &states[2]}, {false, false, true}, 16, 0.5f * av.cfg.scale, &cam, &Th);
+  autoFrameUnion({&states[0], &states[1], &states[2]}, {false, false, true}, 16,
+                 0.5f * av.cfg.scale, &cam, &Th);
   NeuralCamera one;
   Vec3f Th1;
-  for (int i = 0; i < 3; ++i) {  // it holds every pose: its field of view is at least each pose's own
+  for (int i = 0; i < 3;
+       ++i) {  // it holds every pose: its field of view is at least each pose's own
     autoFrame(states[size_t(i)], 16, 0.5f * av.cfg.scale, &one, &Th1);
     EXPECT_LE(cam.K(0, 0), one.K(0, 0) * (1 + 1e-6f));
   }
@@ -555,12 +611,13 @@ TEST(Service, SequenceFramingIsSharedByDefault) {
   sq.set_framing(pb::FRAMING_UNION);
   grpc::ClientContext ctx;
   auto rd = s.stub->RenderSequence(&ctx, sq);
-  expectCode(drain(rd).status, grpc::StatusCode::INVALID_ARGUMENT, "frames[1] asks for automatic framing at size 32");
+  expectCode(drain(rd).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frames[1] asks for automatic framing at size 32");
 }
 
 // GetFraming: the camera and network origin of a sequence's shared framing, for clients that render
-// frame by frame (batch jobs): each frame sent with it renders the sequence's bytes; framings of two
-// sets merge into the framing of both, bit for bit; bad requests name the field.
+// frame by frame (batch jobs): each frame sent with it renders the sequence's bytes; framings of
+// two sets merge into the framing of both, bit for bit; bad requests name the field.
 TEST(Service, GetFramingGivesTheSequencesFrames) {
   Server s({});
   pb::RenderSequenceRequest sq;
@@ -600,7 +657,8 @@ TEST(Service, GetFramingGivesTheSequencesFrames) {
   ASSERT_TRUE(framing(0, 2, &a).ok());
   ASSERT_TRUE(framing(2, 3, &b).ok());
   api::mergeFramings(b, &a);
-  EXPECT_EQ(a.SerializeAsString(), all.SerializeAsString()) << a.ShortDebugString() << " vs " << all.ShortDebugString();
+  EXPECT_EQ(a.SerializeAsString(), all.SerializeAsString())
+      << a.ShortDebugString() << " vs " << all.ShortDebugString();
   // Errors.
   pb::GetFramingRequest q;
   q.set_avatar("synth");
@@ -608,24 +666,33 @@ TEST(Service, GetFramingGivesTheSequencesFrames) {
   q.set_framing(pb::FRAMING_EACH);
   pb::SharedFraming out;
   grpc::ClientContext c1;
-  expectCode(s.stub->GetFraming(&c1, q, &out), grpc::StatusCode::INVALID_ARGUMENT, "FRAMING_EACH frames every frame anew");
+  expectCode(s.stub->GetFraming(&c1, q, &out), grpc::StatusCode::INVALID_ARGUMENT,
+             "FRAMING_EACH frames every frame anew");
   q.set_framing(pb::FRAMING_UNION);
   api::applyFraming(all, q.mutable_frames(0));
   grpc::ClientContext c2;
-  expectCode(s.stub->GetFraming(&c2, q, &out), grpc::StatusCode::INVALID_ARGUMENT, "every frame has a camera");
+  expectCode(s.stub->GetFraming(&c2, q, &out), grpc::StatusCode::INVALID_ARGUMENT,
+             "every frame has a camera");
   pb::RenderRequest bad = request(16);
   for (float v : {0.f, 0.f, 0.5f}) bad.mutable_frame()->add_network_origin(v);
-  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.network_origin needs a camera");
+  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.network_origin needs a camera");
   bad.mutable_frame()->mutable_network_origin()->RemoveLast();
   *bad.mutable_frame()->mutable_camera() = all.camera();
-  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.network_origin has 2 values, expected 3 finite");
+  expectCode(render(s, bad).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.network_origin has 2 values, expected 3 finite");
 }
 
 TEST(Service, LargeFrameStreamsInChunks) {
   Server s({});
   auto q = request();
   auto* cam = q.mutable_frame()->mutable_camera();
-  cam->set_fx(60); cam->set_fy(60); cam->set_cx(400); cam->set_cy(400); cam->set_width(800); cam->set_height(800);
+  cam->set_fx(60);
+  cam->set_fy(60);
+  cam->set_cx(400);
+  cam->set_cy(400);
+  cam->set_width(800);
+  cam->set_height(800);
   q.mutable_frame()->mutable_pose()->clear_transl();
   for (float v : {0.f, 0.f, 0.5f}) q.mutable_frame()->mutable_pose()->add_transl(v);
   q.mutable_options()->mutable_output()->set_encoding(pb::ENCODING_EXR_NONE);
@@ -633,7 +700,8 @@ TEST(Service, LargeFrameStreamsInChunks) {
   Got r = render(s, q);
   ASSERT_TRUE(r.status.ok()) << r.status.error_message();
   ASSERT_EQ(r.frames.size(), 1u);
-  EXPECT_GT(r.frames[0].size(), size_t(4) << 20) << "the frame exceeds gRPC's 4 MiB default message size";
+  EXPECT_GT(r.frames[0].size(), size_t(4) << 20)
+      << "the frame exceeds gRPC's 4 MiB default message size";
   EXPECT_GE(r.chunks, 5);
   Image img = decode(r.frames[0]);
   EXPECT_EQ(img.width, 800);
@@ -662,7 +730,8 @@ TEST(Service, ReloadRefusesABrokenFileAndKeepsServing) {
   EXPECT_TRUE(r.status.ok()) << "the old avatar keeps serving: " << r.status.error_message();
   std::filesystem::remove(f);
   s.service->registry().reload(s.dir);
-  expectCode(render(s, request()).status, grpc::StatusCode::NOT_FOUND, "avatar \"synth\" not found; served: none");
+  expectCode(render(s, request()).status, grpc::StatusCode::NOT_FOUND,
+             "avatar \"synth\" not found; served: none");
 }
 
 TEST(Service, LiveNewestPoseWins) {
@@ -683,19 +752,28 @@ TEST(Service, LiveNewestPoseWins) {
   ASSERT_GE(g.headers.size(), 1u);
   size_t skipped = 0;
   for (auto& h : g.headers) skipped += size_t(h.skipped_pose_ids_size());
-  EXPECT_EQ(g.headers.size() + skipped, size_t(n)) << "every pose is either rendered or reported skipped";
-  EXPECT_EQ(g.headers.back().pose_id(), uint64_t(100 + n - 1)) << "the newest pose is always rendered";
-  EXPECT_LT(g.headers.size(), size_t(n)) << "the client outran the server, so some poses were skipped";
+  EXPECT_EQ(g.headers.size() + skipped, size_t(n))
+      << "every pose is either rendered or reported skipped";
+  EXPECT_EQ(g.headers.back().pose_id(), uint64_t(100 + n - 1))
+      << "the newest pose is always rendered";
+  EXPECT_LT(g.headers.size(), size_t(n))
+      << "the client outran the server, so some poses were skipped";
 }
 
-// Progressive live frames: a pose's preview comes first, at 1/preview_scale of the size with the camera
-// scaled to it (explicit cameras keep their pixel centres), then its full frame once no newer pose
-// is waiting; the full frame is the bytes of a plain Render. preview_scale above 8 is refused.
+// Progressive live frames: a pose's preview comes first, at 1/preview_scale of the size with the
+// camera scaled to it (explicit cameras keep their pixel centres), then its full frame once no
+// newer pose is waiting; the full frame is the bytes of a plain Render. preview_scale above 8 is
+// refused.
 TEST(Service, LivePreviewThenFullFrame) {
   Server s({});
   auto q0 = request(32);
   auto* cam = q0.mutable_frame()->mutable_camera();
-  cam->set_fx(60); cam->set_fy(60); cam->set_cx(15.5f); cam->set_cy(15.5f); cam->set_width(32); cam->set_height(32);
+  cam->set_fx(60);
+  cam->set_fy(60);
+  cam->set_cx(15.5f);
+  cam->set_cy(15.5f);
+  cam->set_width(32);
+  cam->set_height(32);
   for (float v : {0.f, 0.f, 0.5f}) cam->add_translation(v);
   grpc::ClientContext ctx;
   auto rw = s.stub->RenderLive(&ctx);
@@ -718,7 +796,8 @@ TEST(Service, LivePreviewThenFullFrame) {
   ASSERT_TRUE(plain.status.ok());
   EXPECT_EQ(decode(g.frames[1]).channels.size(), decode(plain.frames[0]).channels.size());
   const Image a = decode(g.frames[1]), b = decode(plain.frames[0]);
-  for (size_t c = 0; c < a.channels.size(); ++c) EXPECT_EQ(a.channels[c].data, b.channels[c].data) << a.channels[c].name;
+  for (size_t c = 0; c < a.channels.size(); ++c)
+    EXPECT_EQ(a.channels[c].data, b.channels[c].data) << a.channels[c].name;
   grpc::ClientContext ctx2;
   auto rw2 = s.stub->RenderLive(&ctx2);
   q.set_preview_scale(9);
@@ -739,13 +818,13 @@ pb::LiveRequest livePose(uint64_t id, int size = 16) {
 }
 }  // namespace
 
-// Idle RenderLive streams (one that never sent a pose, one that sent one and went quiet) hold no render
-// slot: with one slot, renders still succeed at once. The idle timeout closes both streams; the one that
-// had sent a pose is told why in a frame before the call ends.
+// Idle RenderLive streams (one that never sent a pose, one that sent one and went quiet) hold no
+// render slot: with one slot, renders still succeed at once. The idle timeout closes both streams;
+// the one that had sent a pose is told why in a frame before the call ends.
 TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
   server::ServerOptions o;
   o.maxConcurrent = 1;
-  o.maxQueued = 0;  // a held slot would show as RESOURCE_EXHAUSTED at once
+  o.maxQueued = 0;    // a held slot would show as RESOURCE_EXHAUSTED at once
   o.streamIdleS = 6;  // long enough for the renders below even under sanitizers
   Server s(o);
   grpc::ClientContext silentCtx, quietCtx;
@@ -756,21 +835,26 @@ TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
   ASSERT_TRUE(quiet->Read(&c));  // its frame came: the stream is now idle
   ASSERT_TRUE(c.has_header());
   EXPECT_EQ(c.header().error_code(), 0);
-  for (int i = 0; i < 200 && s.service->openStreams() < 2; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  for (int i = 0; i < 200 && s.service->openStreams() < 2; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
   ASSERT_EQ(s.service->openStreams(), 2);
   for (int i = 0; i < 2; ++i) {
     Got r = render(s, request(16));
-    EXPECT_TRUE(r.status.ok()) << "render " << i << " beside two idle streams: " << r.status.error_message();
+    EXPECT_TRUE(r.status.ok()) << "render " << i
+                               << " beside two idle streams: " << r.status.error_message();
   }
   EXPECT_EQ(s.service->openStreams(), 2) << "the renders ran while both streams were open";
-  // Idle timeout: the quiet stream gets a frame saying why, then the call ends; the silent one just ends.
+  // Idle timeout: the quiet stream gets a frame saying why, then the call ends; the silent one just
+  // ends.
   Got q = drain(quiet);
   ASSERT_GE(q.headers.size(), 1u);
   EXPECT_EQ(q.headers.back().error_code(), int(grpc::StatusCode::DEADLINE_EXCEEDED));
-  EXPECT_NE(q.headers.back().error_message().find("idle timeout"), std::string::npos) << q.headers.back().error_message();
+  EXPECT_NE(q.headers.back().error_message().find("idle timeout"), std::string::npos)
+      << q.headers.back().error_message();
   EXPECT_FALSE(q.status.ok());
   EXPECT_FALSE(drain(silent).status.ok());
-  for (int i = 0; i < 200 && s.service->openStreams() != 0; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  for (int i = 0; i < 200 && s.service->openStreams() != 0; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
   EXPECT_EQ(s.service->openStreams(), 0);
 }
 
@@ -783,7 +867,8 @@ TEST(Service, StreamCapRefusesExtraStreams) {
   grpc::ClientContext c1, c2, c3;
   auto a = s.stub->RenderLive(&c1);
   auto b = s.stub->RenderLive(&c2);
-  for (int i = 0; i < 400 && s.service->openStreams() < 2; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  for (int i = 0; i < 400 && s.service->openStreams() < 2; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
   ASSERT_EQ(s.service->openStreams(), 2);
   auto extra = s.stub->RenderLive(&c3);
   expectCode(drain(extra).status, grpc::StatusCode::RESOURCE_EXHAUSTED, "max streams");
@@ -793,8 +878,8 @@ TEST(Service, StreamCapRefusesExtraStreams) {
   drain(b);
 }
 
-// A sequence takes a slot per frame: with one slot, a Render sent while a 5-frame sequence runs waits
-// for one frame (queued), not for the whole sequence, and reports its queue time.
+// A sequence takes a slot per frame: with one slot, a Render sent while a 5-frame sequence runs
+// waits for one frame (queued), not for the whole sequence, and reports its queue time.
 TEST(Service, SequenceTakesASlotPerFrame) {
   server::ServerOptions o;
   o.maxConcurrent = 1;
@@ -825,7 +910,8 @@ TEST(Service, LiveReportsBadPosesWithTheirStatus) {
     auto q = livePose(1);
     q.mutable_render()->mutable_frame()->mutable_pose()->mutable_hand_pose()->RemoveLast();
     ASSERT_TRUE(rw->Write(q));
-    expectCode(drain(rw).status, grpc::StatusCode::INVALID_ARGUMENT, "render.frame.pose.hand_pose has 44 values, expected 45");
+    expectCode(drain(rw).status, grpc::StatusCode::INVALID_ARGUMENT,
+               "render.frame.pose.hand_pose has 44 values, expected 45");
   }
   grpc::ClientContext ctx;
   auto rw = s.stub->RenderLive(&ctx);
@@ -837,7 +923,8 @@ TEST(Service, LiveReportsBadPosesWithTheirStatus) {
   ASSERT_TRUE(rw->Write(bad));
   while (!c.has_header() || c.header().pose_id() != 2) ASSERT_TRUE(rw->Read(&c));
   EXPECT_EQ(c.header().error_code(), int(grpc::StatusCode::INVALID_ARGUMENT));
-  EXPECT_NE(c.header().error_message().find("render.frame.pose.hand_pose[3]"), std::string::npos) << c.header().error_message();
+  EXPECT_NE(c.header().error_message().find("render.frame.pose.hand_pose[3]"), std::string::npos)
+      << c.header().error_message();
   EXPECT_TRUE(c.last());
   ASSERT_TRUE(rw->Write(livePose(3)));
   rw->WritesDone();
@@ -848,8 +935,8 @@ TEST(Service, LiveReportsBadPosesWithTheirStatus) {
   EXPECT_EQ(g.headers.back().error_code(), 0);
 }
 
-// Unknown enum values, translations beyond the limit (finite, but unusable: a camera 2e18 m away made
-// Embree abort) and over-long edits are INVALID_ARGUMENT naming the field.
+// Unknown enum values, translations beyond the limit (finite, but unusable: a camera 2e18 m away
+// made Embree abort) and over-long edits are INVALID_ARGUMENT naming the field.
 TEST(Service, RefusesUnknownEnumsAndOutOfRangeValues) {
   Server s({});
   auto q = request();
@@ -857,21 +944,31 @@ TEST(Service, RefusesUnknownEnumsAndOutOfRangeValues) {
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.sampling is 99");
   q = request();
   q.mutable_options()->mutable_output()->set_encoding(pb::Encoding(99));
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.output.encoding is 99");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.output.encoding is 99");
   q = request();
   auto* cam = q.mutable_frame()->mutable_camera();
-  cam->set_fx(480); cam->set_fy(480); cam->set_cx(8); cam->set_cy(8); cam->set_width(16); cam->set_height(16);
+  cam->set_fx(480);
+  cam->set_fy(480);
+  cam->set_cx(8);
+  cam->set_cy(8);
+  cam->set_width(16);
+  cam->set_height(16);
   for (float v : {2e18f, 0.f, 0.f}) cam->add_translation(v);
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.camera.translation[0] is 2e+18, allowed -1000 .. 1000");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "frame.camera.translation[0] is 2e+18, allowed -1000 .. 1000");
   q = request();
   for (float v : {0.f, 3e37f, 0.f}) q.mutable_frame()->mutable_pose()->add_transl(v);
   expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "frame.pose.transl[1]");
   q = request();
-  for (int i = 0; i < 17; ++i) q.mutable_options()->mutable_edit()->add_shadow_bones(uint32_t(i % 16));
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has 17 entries, allowed at most 16");
+  for (int i = 0; i < 17; ++i)
+    q.mutable_options()->mutable_edit()->add_shadow_bones(uint32_t(i % 16));
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.edit.shadow_bones has 17 entries, allowed at most 16");
   q = request();
   for (uint32_t b : {5u, 11u, 5u}) q.mutable_options()->mutable_edit()->add_shadow_bones(b);
-  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT, "options.edit.shadow_bones has bone 5 twice");
+  expectCode(render(s, q).status, grpc::StatusCode::INVALID_ARGUMENT,
+             "options.edit.shadow_bones has bone 5 twice");
 }
 
 // The appearance store is bounded and its ids are unguessable (128 random bits, not a counter).
@@ -894,11 +991,12 @@ TEST(Service, AppearanceStoreIsBoundedWithRandomIds) {
   EXPECT_EQ(ids.size(), 3u);
   grpc::ClientContext ctx;
   pb::Appearance a;
-  expectCode(s.stub->CreateAppearance(&ctx, cq, &a), grpc::StatusCode::RESOURCE_EXHAUSTED, "max appearances");
+  expectCode(s.stub->CreateAppearance(&ctx, cq, &a), grpc::StatusCode::RESOURCE_EXHAUSTED,
+             "max appearances");
 }
 
-// Client strings reach the log escaped and cut: a name with a newline cannot forge a log line, and a
-// 10 MB name gives a short error (it overflowed gRPC's metadata limit before).
+// Client strings reach the log escaped and cut: a name with a newline cannot forge a log line, and
+// a 10 MB name gives a short error (it overflowed gRPC's metadata limit before).
 TEST(Service, LogAndErrorsEscapeClientStrings) {
   Server s({});  // for its avatar folder; the service below logs
   {
@@ -913,7 +1011,8 @@ TEST(Service, LogAndErrorsEscapeClientStrings) {
     b.RegisterService(svc.get());
     b.SetMaxReceiveMessageSize(16 << 20);  // as hvr-server
     auto srv = b.BuildAndStart();
-    auto stub = pb::HandRenderer::NewStub(grpc::CreateChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials()));
+    auto stub = pb::HandRenderer::NewStub(grpc::CreateChannel("127.0.0.1:" + std::to_string(port),
+                                                              grpc::InsecureChannelCredentials()));
     testing::internal::CaptureStderr();
     auto q = request();
     q.set_avatar("evil\nhvr-server: id=999 rpc=Render forged=1");
@@ -928,7 +1027,8 @@ TEST(Service, LogAndErrorsEscapeClientStrings) {
     auto rd = stub->Render(&ctx, q);
     Got g = drain(rd);
     const std::string err = testing::internal::GetCapturedStderr();
-    EXPECT_EQ(g.status.error_code(), grpc::StatusCode::NOT_FOUND) << g.status.error_message().substr(0, 200);
+    EXPECT_EQ(g.status.error_code(), grpc::StatusCode::NOT_FOUND)
+        << g.status.error_message().substr(0, 200);
     EXPECT_LT(g.status.error_message().size(), 400u);
     int lines = 0;
     std::istringstream in(err);
@@ -951,16 +1051,18 @@ TEST(Service, PngEncodingNeedsNoTemporaryFile) {
   auto q = request(16);
   q.mutable_options()->mutable_output()->set_encoding(pb::ENCODING_PNG);
   Got g = render(s, q);
-  if (old) setenv("TMPDIR", keep.c_str(), 1);
-  else unsetenv("TMPDIR");
+  if (old)
+    setenv("TMPDIR", keep.c_str(), 1);
+  else
+    unsetenv("TMPDIR");
   ASSERT_TRUE(g.status.ok()) << g.status.error_message();
   ASSERT_EQ(g.frames.size(), 1u);
   ASSERT_GT(g.frames[0].size(), 8u);
   EXPECT_EQ(std::string(g.frames[0].begin() + 1, g.frames[0].begin() + 4), "PNG");
 }
 
-// TLS and mTLS with certificates made at test time (openssl): a TLS client renders; a plaintext client
-// and, under mTLS, a client without a certificate are refused.
+// TLS and mTLS with certificates made at test time (openssl): a TLS client renders; a plaintext
+// client and, under mTLS, a client without a certificate are refused.
 namespace {
 std::string slurp(const std::string& p) {
   const auto b = readFileBytes(p);
@@ -969,16 +1071,22 @@ std::string slurp(const std::string& p) {
 struct Pki {
   std::string dir, ca, serverCert, serverKey, clientCert, clientKey;
   explicit Pki(const std::string& tag = "") {
-    dir = (std::filesystem::temp_directory_path() / ("hvr-pki-" + std::to_string(::getpid()) + tag)).string();
+    dir = (std::filesystem::temp_directory_path() / ("hvr-pki-" + std::to_string(::getpid()) + tag))
+              .string();
     std::filesystem::create_directories(dir);
     const std::string d = dir;
-    const std::string cmd =
-        "cd " + d + " && openssl req -x509 -newkey rsa:2048 -nodes -keyout ca.key -out ca.pem -days 2 -subj /CN=hvr-test-ca 2>/dev/null"
-        " && openssl req -newkey rsa:2048 -nodes -keyout server.key -out server.csr -subj /CN=localhost 2>/dev/null"
-        " && printf 'subjectAltName=DNS:localhost,IP:127.0.0.1\\n' > san.ext"
-        " && openssl x509 -req -in server.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out server.pem -days 2 -extfile san.ext 2>/dev/null"
-        " && openssl req -newkey rsa:2048 -nodes -keyout client.key -out client.csr -subj /CN=hvr-test-client 2>/dev/null"
-        " && openssl x509 -req -in client.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out client.pem -days 2 2>/dev/null";
+    const std::string cmd = "cd " + d +
+                            " && openssl req -x509 -newkey rsa:2048 -nodes -keyout ca.key -out "
+                            "ca.pem -days 2 -subj /CN=hvr-test-ca 2>/dev/null"
+                            " && openssl req -newkey rsa:2048 -nodes -keyout server.key -out "
+                            "server.csr -subj /CN=localhost 2>/dev/null"
+                            " && printf 'subjectAltName=DNS:localhost,IP:127.0.0.1\\n' > san.ext"
+                            " && openssl x509 -req -in server.csr -CA ca.pem -CAkey ca.key "
+                            "-CAcreateserial -out server.pem -days 2 -extfile san.ext 2>/dev/null"
+                            " && openssl req -newkey rsa:2048 -nodes -keyout client.key -out "
+                            "client.csr -subj /CN=hvr-test-client 2>/dev/null"
+                            " && openssl x509 -req -in client.csr -CA ca.pem -CAkey ca.key "
+                            "-CAcreateserial -out client.pem -days 2 2>/dev/null";
     EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;
     ca = slurp(d + "/ca.pem");
     serverCert = slurp(d + "/server.pem");
@@ -996,13 +1104,16 @@ TEST(Service, TlsAndMutualTls) {
   grpc::SslCredentialsOptions clientTls;
   clientTls.pem_root_certs = pki.ca;
   for (bool mutual : {false, true}) {
-    grpc::SslServerCredentialsOptions so(mutual ? GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY : GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+    grpc::SslServerCredentialsOptions so(
+        mutual ? GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY
+               : GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
     so.pem_key_cert_pairs.push_back({pki.serverKey, pki.serverCert});
     if (mutual) so.pem_root_certs = pki.ca;
     grpc::SslCredentialsOptions withCert = clientTls;
     withCert.pem_cert_chain = pki.clientCert;
     withCert.pem_private_key = pki.clientKey;
-    Server s({}, grpc::SslServerCredentials(so), grpc::SslCredentials(mutual ? withCert : clientTls));
+    Server s({}, grpc::SslServerCredentials(so),
+             grpc::SslCredentials(mutual ? withCert : clientTls));
     Got ok = render(s, request(16), 20);
     EXPECT_TRUE(ok.status.ok()) << (mutual ? "mTLS: " : "TLS: ") << ok.status.error_message();
     {
@@ -1010,31 +1121,34 @@ TEST(Service, TlsAndMutualTls) {
       grpc::ClientContext ctx;
       ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
       pb::ListAvatarsResponse r;
-      EXPECT_EQ(plain->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE) << "plaintext to a TLS server";
+      EXPECT_EQ(plain->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE)
+          << "plaintext to a TLS server";
     }
     if (mutual) {
       auto noCert = s.connect(grpc::SslCredentials(clientTls));
       grpc::ClientContext ctx;
       ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
       pb::ListAvatarsResponse r;
-      EXPECT_EQ(noCert->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE) << "mTLS without a client certificate";
+      EXPECT_EQ(noCert->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE)
+          << "mTLS without a client certificate";
     }
   }
 }
 
-// TLS from files that rotate: hvr-server's credentials (tlsServerCredentials, as --tls-cert/--tls-key)
-// serve a new certificate after the files change, without a restart; clients trusting only the old CA
-// are then refused.
+// TLS from files that rotate: hvr-server's credentials (tlsServerCredentials, as
+// --tls-cert/--tls-key) serve a new certificate after the files change, without a restart; clients
+// trusting only the old CA are then refused.
 TEST(Service, TlsCertificatesRotateWithoutRestart) {
   Pki a("-a"), b("-b");
   const std::string dir = a.dir + "-live";
   std::filesystem::create_directories(dir);
-  auto put = [&](const Pki& p) {  // the key and the chain, each replaced atomically (as cert-manager does)
-    for (auto [name, text] : {std::pair{"tls.key", &p.serverKey}, {"tls.crt", &p.serverCert}}) {
-      std::ofstream(dir + "/" + name + ".tmp") << *text;
-      std::filesystem::rename(dir + "/" + name + ".tmp", dir + "/" + name);
-    }
-  };
+  auto put =
+      [&](const Pki& p) {  // the key and the chain, each replaced atomically (as cert-manager does)
+        for (auto [name, text] : {std::pair{"tls.key", &p.serverKey}, {"tls.crt", &p.serverCert}}) {
+          std::ofstream(dir + "/" + name + ".tmp") << *text;
+          std::filesystem::rename(dir + "/" + name + ".tmp", dir + "/" + name);
+        }
+      };
   put(a);
   auto trusting = [](const Pki& p) {
     grpc::SslCredentialsOptions o;
@@ -1048,24 +1162,30 @@ TEST(Service, TlsCertificatesRotateWithoutRestart) {
     pb::ListAvatarsResponse r;
     return stub->ListAvatars(&ctx, {}, &r).error_code();
   };
-  Server s({}, server::tlsServerCredentials(dir + "/tls.crt", dir + "/tls.key", "", 1), trusting(a));
+  Server s({}, server::tlsServerCredentials(dir + "/tls.crt", dir + "/tls.key", "", 1),
+           trusting(a));
   EXPECT_EQ(listWith(s, trusting(a)), grpc::StatusCode::OK) << "the first certificate";
   put(b);
   grpc::StatusCode withB = grpc::StatusCode::UNAVAILABLE;
-  for (int i = 0; i < 40 && withB != grpc::StatusCode::OK; ++i) {  // the watcher checks every second
+  for (int i = 0; i < 40 && withB != grpc::StatusCode::OK;
+       ++i) {  // the watcher checks every second
     std::this_thread::sleep_for(std::chrono::milliseconds(250));
     withB = listWith(s, trusting(b));
   }
   EXPECT_EQ(withB, grpc::StatusCode::OK) << "the rotated certificate is served";
-  EXPECT_EQ(listWith(s, trusting(a)), grpc::StatusCode::UNAVAILABLE) << "the old CA no longer verifies the server";
-  EXPECT_THROW(server::tlsServerCredentials(dir + "/missing.crt", dir + "/tls.key", "", 1), std::exception);
+  EXPECT_EQ(listWith(s, trusting(a)), grpc::StatusCode::UNAVAILABLE)
+      << "the old CA no longer verifies the server";
+  EXPECT_THROW(server::tlsServerCredentials(dir + "/missing.crt", dir + "/tls.key", "", 1),
+               std::exception);
   std::filesystem::remove_all(dir);
 }
 
 // Bearer tokens: no or a wrong token is UNAUTHENTICATED; appearances are the creating tenant's own
 // (another tenant gets PERMISSION_DENIED and does not see them listed); per-tenant quotas hold.
 TEST(Service, TokensAuthenticateAndScopeAppearances) {
-  const std::string tf = (std::filesystem::temp_directory_path() / ("hvr-tokens-" + std::to_string(::getpid()))).string();
+  const std::string tf =
+      (std::filesystem::temp_directory_path() / ("hvr-tokens-" + std::to_string(::getpid())))
+          .string();
   {
     std::ofstream(tf) << "# test tokens\n"
                          "alice aaaaaaaaaaaaaaaaaaaaaaaa max_appearances=1\n"
@@ -1105,7 +1225,8 @@ TEST(Service, TokensAuthenticateAndScopeAppearances) {
     grpc::ClientContext c;
     as(&c, "aaaaaaaaaaaaaaaaaaaaaaaa");
     pb::Appearance a2;
-    expectCode(s.stub->CreateAppearance(&c, cq, &a2), grpc::StatusCode::RESOURCE_EXHAUSTED, "max_appearances");
+    expectCode(s.stub->CreateAppearance(&c, cq, &a2), grpc::StatusCode::RESOURCE_EXHAUSTED,
+               "max_appearances");
   }
   {
     grpc::ClientContext c;
@@ -1113,7 +1234,8 @@ TEST(Service, TokensAuthenticateAndScopeAppearances) {
     pb::GetAppearanceRequest g;
     g.set_id(mine.id());
     pb::Appearance a;
-    expectCode(s.stub->GetAppearance(&c, g, &a), grpc::StatusCode::PERMISSION_DENIED, "belongs to another tenant");
+    expectCode(s.stub->GetAppearance(&c, g, &a), grpc::StatusCode::PERMISSION_DENIED,
+               "belongs to another tenant");
   }
   {
     grpc::ClientContext c;
@@ -1136,7 +1258,8 @@ TEST(Service, TokensAuthenticateAndScopeAppearances) {
     auto rd = s.stub->Render(&c, q);
     EXPECT_TRUE(drain(rd).status.ok());
   }
-  // bob: max_concurrent=1 -> while a big render of his runs, his second is refused; alice is not affected.
+  // bob: max_concurrent=1 -> while a big render of his runs, his second is refused; alice is not
+  // affected.
   std::thread slow([&] {
     grpc::ClientContext c;
     as(&c, "bbbbbbbbbbbbbbbbbbbbbbbb");

@@ -7,15 +7,15 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include <tbb/task_arena.h>
 #include "core/avatar/avatar.h"
-#include "core/render/frame_cache.h"
-#include "core/render/frame_state.h"
-#include "core/image/metrics.h"
-#include "core/render/neural_render.h"
 #include "core/formats/npy.h"
 #include "core/hand/pose.h"
+#include "core/image/metrics.h"
+#include "core/render/frame_cache.h"
+#include "core/render/frame_state.h"
+#include "core/render/neural_render.h"
 #include "tests/common.h"
-#include <tbb/task_arena.h>
 
 using namespace hvr;
 using hvr::test::maxAbs;
@@ -47,7 +47,8 @@ Fixture& fixture() {
   f->refs = readNpz(d + "/refs.npz");
   const Tensor& ps = f->refs.get("part_samples", {16, 256, 6});
   auto v = ps.toFloat();
-  for (int k = 0; k < 16; ++k) f->samples[size_t(k)] = Eigen::Map<kern::RowMat>(v.data() + size_t(k) * 256 * 6, 256, 6);
+  for (int k = 0; k < 16; ++k)
+    f->samples[size_t(k)] = Eigen::Map<kern::RowMat>(v.data() + size_t(k) * 256 * 6, 256, 6);
   auto pv = f->input["dst_posevec_float32"].get<std::vector<float>>();
   auto root = f->input["root_rotation_axis_angle_cam"].get<std::vector<float>>();
   for (int i = 0; i < 45; ++i) f->in.pose45[i] = pv[size_t(i)];
@@ -64,7 +65,8 @@ NeuralRenderParams params(const Fixture& f) {
   p.cam.width = p.cam.height = f.input["image_width"].get<int>();
   auto th = f.input["Th"].get<std::vector<float>>();
   p.Th = Vec3f(th[0], th[1], th[2]);
-  auto a = f.input["ray_box_min"].get<std::vector<float>>(), b = f.input["ray_box_max"].get<std::vector<float>>();
+  auto a = f.input["ray_box_min"].get<std::vector<float>>(),
+       b = f.input["ray_box_max"].get<std::vector<float>>();
   p.rayBox = std::make_pair(Vec3f(a[0], a[1], a[2]), Vec3f(b[0], b[1], b[2]));
   return p;
 }
@@ -75,7 +77,8 @@ TEST(TorchReference, FrameStages) {
   Fixture& F = fixture();
   FrameState fs = buildFrame(F.avatar, F.in);
   EXPECT_LT(relErr(fs.fullPose.data(), F.refs.get("full_pose").toFloat()), 1e-6);
-  EXPECT_LT(relErr(fs.shaped.data(), F.refs.get("shaped_verts").toFloat()), 1e-4) << "deformer offsets";
+  EXPECT_LT(relErr(fs.shaped.data(), F.refs.get("shaped_verts").toFloat()), 1e-4)
+      << "deformer offsets";
   EXPECT_LT(relErr(fs.posed.data(), F.refs.get("posed_vertices").toFloat()), 1e-4);
   EXPECT_LT(relErr(fs.joints.data(), F.refs.get("joints").toFloat()), 1e-4);
   std::vector<float> bt, bc, bs;
@@ -101,14 +104,16 @@ TEST(TorchReference, OccupancyAndShadingAtGivenPoints) {
   const int N = int(pts.size() / 3);
   std::vector<float> occ(static_cast<size_t>(N)), soft(size_t(N) * 16), part(size_t(N) * 16);
   kern::PairOFScratch s;
-  kern::pairofBatch(F.avatar.pairof, fs.pairof, pts.data(), N, occ.data(), soft.data(), part.data(), s, nullptr);
+  kern::pairofBatch(F.avatar.pairof, fs.pairof, pts.data(), N, occ.data(), soft.data(), part.data(),
+                    s, nullptr);
   EXPECT_LT(relErr(occ.data(), F.refs.get("occupancy").toFloat()), 1e-4);
   EXPECT_LT(relErr(part.data(), F.refs.get("part_occupancy").toFloat()), 1e-4);
   EXPECT_LT(relErr(soft.data(), F.refs.get("soft_part_occupancy").toFloat()), 1e-4);
   auto D = F.refs.get("shade_D", {N, 16}).toFloat();
   std::vector<float> alb(static_cast<size_t>(3 * N)), ill(static_cast<size_t>(N));
   kern::SelfScratch ss;
-  kern::shadeBatch(F.avatar.self, fs.self, fs.grid, pts.data(), D.data(), N, alb.data(), ill.data(), ss, nullptr);
+  kern::shadeBatch(F.avatar.self, fs.self, fs.grid, pts.data(), D.data(), N, alb.data(), ill.data(),
+                   ss, nullptr);
   EXPECT_LT(relErr(alb.data(), F.refs.get("albedo_at").toFloat()), 1e-4);
   EXPECT_LT(relErr(ill.data(), F.refs.get("illum_at").toFloat()), 1e-4);
 }
@@ -121,10 +126,14 @@ TEST(TorchReference, SmallReferenceFrameWithin1e3) {
   size_t mm = 0;
   for (size_t i = 0; i < mask.size(); ++i) mm += bool(mask[i]) != bool(fr.rayMask[i]);
   EXPECT_EQ(mm, 0u);
-  const double er = maxAbs(fr.rgb, F.refs.get("rgb").toFloat()), ea = maxAbs(fr.alpha, F.refs.get("alpha").toFloat());
-  const double eb = maxAbs(fr.albedo, F.refs.get("albedo").toFloat()), ei = maxAbs(fr.illum, F.refs.get("illum").toFloat());
-  std::printf("64x64 frame vs PyTorch: max |d| rgb %.2e alpha %.2e albedo %.2e illum %.2e (%lld valid rays)\n", er, ea, eb, ei,
-              (long long)fr.stats.validRays);
+  const double er = maxAbs(fr.rgb, F.refs.get("rgb").toFloat()),
+               ea = maxAbs(fr.alpha, F.refs.get("alpha").toFloat());
+  const double eb = maxAbs(fr.albedo, F.refs.get("albedo").toFloat()),
+               ei = maxAbs(fr.illum, F.refs.get("illum").toFloat());
+  std::printf(
+      "64x64 frame vs PyTorch: max |d| rgb %.2e alpha %.2e albedo %.2e illum %.2e (%lld valid "
+      "rays)\n",
+      er, ea, eb, ei, (long long)fr.stats.validRays);
   EXPECT_LT(er, 1e-3);
   EXPECT_LT(ea, 1e-3);
   EXPECT_LT(eb, 1e-3);
@@ -135,7 +144,10 @@ namespace {
 NeuralRenderParams smallParams(const Fixture& f, int size) {
   NeuralRenderParams p = params(f);
   const float s = float(size) / float(p.cam.width);
-  p.cam.K(0, 0) *= s; p.cam.K(1, 1) *= s; p.cam.K(0, 2) *= s; p.cam.K(1, 2) *= s;
+  p.cam.K(0, 0) *= s;
+  p.cam.K(1, 1) *= s;
+  p.cam.K(0, 2) *= s;
+  p.cam.K(1, 2) *= s;
   p.cam.width = p.cam.height = size;
   return p;
 }
@@ -149,7 +161,8 @@ TEST(Kernels, BatchedPairOFMatchesScalarReference) {
   std::vector<float> occ(static_cast<size_t>(N)), soft(size_t(N) * 16), part(size_t(N) * 16);
   kern::PairOFScratch s;
   kern::PairOFStats st;
-  kern::pairofBatch(F.avatar.pairof, fs.pairof, pts.data(), N, occ.data(), soft.data(), part.data(), s, &st);
+  kern::pairofBatch(F.avatar.pairof, fs.pairof, pts.data(), N, occ.data(), soft.data(), part.data(),
+                    s, &st);
   EXPECT_GT(st.pairEvals, 0);
   EXPECT_LT(st.slotEvals, 2 * st.pairEvals) << "item 6 should skip some slots";
   double e = 0;
@@ -206,7 +219,9 @@ TEST(NeuralRender, DeterministicBytesAcrossRunsAndThreads) {
   EXPECT_EQ(bytes[0], bytes[2]) << "1 thread vs 2 threads";
   in.seed = 43;
   FrameState fs = buildFrame(F.avatar, in);
-  EXPECT_NE(encodeExr(renderNeural(F.avatar, fs, smallParams(F, 32)).image, ExrCompression::Zip), bytes[0]) << "the seed matters";
+  EXPECT_NE(encodeExr(renderNeural(F.avatar, fs, smallParams(F, 32)).image, ExrCompression::Zip),
+            bytes[0])
+      << "the seed matters";
 }
 
 TEST(NeuralRender, TextureEdits) {
@@ -225,7 +240,8 @@ TEST(NeuralRender, TextureEdits) {
     fg += base.alpha[i];
   }
   EXPECT_GT(fg, 10.0);
-  // Shadow: thumb bones' directed occupancy zeroed: alpha and albedo unchanged, illumination changes.
+  // Shadow: thumb bones' directed occupancy zeroed: alpha and albedo unchanged, illumination
+  // changes.
   p.edit = {};
   p.edit.shadowMask = (1u << 13) | (1u << 14) | (1u << 15) | 1u;
   NeuralFrame sh = renderNeural(F.avatar, fs, p);
@@ -245,7 +261,8 @@ TEST(NeuralRender, TextureEdits) {
     Eigen::Vector3d s = Eigen::Vector3d::Zero();
     double A = 0;
     for (size_t i = 0; i < al.alpha.size(); ++i) {
-      for (int c = 0; c < 3; ++c) s[c] += al.albedo[3 * i + c];  // background is black: the map is sum w a
+      for (int c = 0; c < 3; ++c)
+        s[c] += al.albedo[3 * i + c];  // background is black: the map is sum w a
       A += al.alpha[i];
     }
     Eigen::Vector3d mean = s / A;
@@ -263,17 +280,20 @@ TEST(NeuralRender, FastModeQualityAgainstReference) {
   NeuralFrame ref = renderNeural(F.avatar, fs, p);
   p.sampling = Sampling::Fast;
   p.fastSamples = 64;
-  // What this test checks is the termination bound, so it pins the settings the bound is about: T < 1e-4
-  // without closing, coarse stride 2. The defaults (1e-2 with closing, stride 3) are approximations judged
-  // on trained avatars (test_fast_paths: held-out poses of the default avatar; test_conformance:
-  // official-case-1); on this random field stride 3 gives 58.8 dB, stride 2 88 dB.
+  // What this test checks is the termination bound, so it pins the settings the bound is about: T <
+  // 1e-4 without closing, coarse stride 2. The defaults (1e-2 with closing, stride 3) are
+  // approximations judged on trained avatars (test_fast_paths: held-out poses of the default
+  // avatar; test_conformance: official-case-1); on this random field stride 3 gives 58.8 dB, stride
+  // 2 88 dB.
   p.fastTermination = 1e-4f;
   p.fastClose = false;
   p.coarseStride = 2;
   NeuralFrame fast = renderNeural(F.avatar, fs, p);
   const double db = psnr(fast.rgb, ref.rgb);
-  std::printf("fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs %lld\n", db, (long long)fast.stats.samples,
-              (long long)ref.stats.samples);
+  std::printf(
+      "fast (64-sample grid, early termination) vs reference: rgb PSNR %.2f dB, samples %lld vs "
+      "%lld\n",
+      db, (long long)fast.stats.samples, (long long)ref.stats.samples);
   EXPECT_GT(db, 70.0) << "early termination at T < 1e-4 bounds the per-pixel error";
 }
 
@@ -299,13 +319,15 @@ TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
   EXPECT_EQ(cache.misses(), 4u);
 }
 
-// Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and betas,
-// flat_hand_mean true and false, transl) against tools/handavatar/mano_layer.py, a PyTorch MANO layer
-// (float64) on the default hand (tests/fixtures/make_mano_layer_fixture.py): hvr's forward kinematics,
-// with transl as smplx's (the default "transl_origin": "mano"), puts the 16 joints and the vertices
-// where that layer does, within 1e-5 m (float32 against float64: the fixture's largest error is ~1e-6).
+// Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and
+// betas, flat_hand_mean true and false, transl) against tools/handavatar/mano_layer.py, a PyTorch
+// MANO layer (float64) on the default hand (tests/fixtures/make_mano_layer_fixture.py): hvr's
+// forward kinematics, with transl as smplx's (the default "transl_origin": "mano"), puts the 16
+// joints and the vertices where that layer does, within 1e-5 m (float32 against float64: the
+// fixture's largest error is ~1e-6).
 TEST(ManoLayer, JointsAndVerticesMatchTheTorchLayerInBothConventions) {
-  const HandModel hand = HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors");
+  const HandModel hand =
+      HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors");
   std::ifstream is(std::string(HVR_BINARY_DIR) + "/fixtures/mano_layer.json");
   ASSERT_TRUE(is) << "fixture mano_layer.json missing (ctest runs fixture.mano_layer)";
   const nlohmann::json fx = nlohmann::json::parse(is);
@@ -319,13 +341,15 @@ TEST(ManoLayer, JointsAndVerticesMatchTheTorchLayerInBothConventions) {
     const HandOutput o = forwardHand(hand, pose.fullPose(hand), pose.betaVector(hand), pose.transl);
     for (int k = 0; k < 16; ++k)
       for (int c = 0; c < 3; ++c) {
-        const double e = std::abs(double(o.joints(k, c)) - item.at("joints").at(size_t(k)).at(size_t(c)).get<double>());
+        const double e = std::abs(double(o.joints(k, c)) -
+                                  item.at("joints").at(size_t(k)).at(size_t(c)).get<double>());
         worst = std::max(worst, e);
         EXPECT_LE(e, 1e-5) << "joint " << k << " axis " << c;
       }
     for (const auto& [v, xyz] : item.at("vertices").items())
       for (int c = 0; c < 3; ++c) {
-        const double e = std::abs(double(o.vertices(std::stoi(v), c)) - xyz.at(size_t(c)).get<double>());
+        const double e =
+            std::abs(double(o.vertices(std::stoi(v), c)) - xyz.at(size_t(c)).get<double>());
         worst = std::max(worst, e);
         EXPECT_LE(e, 1e-5) << "vertex " << v << " axis " << c;
       }

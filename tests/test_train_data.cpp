@@ -5,9 +5,9 @@
 #include <cmath>
 #include <random>
 
+#include "core/data/synth.h"
 #include "core/hand/mano_hd.h"
 #include "core/render/mesh_render.h"
-#include "core/data/synth.h"
 
 using namespace hvr;
 
@@ -16,8 +16,11 @@ namespace {
 void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F) {
   const int v0 = int(V->rows());
   V->conservativeResize(v0 + 8, 3);
-  for (int i = 0; i < 8; ++i) V->row(v0 + i) = (c + h * Vec3f(i & 1 ? 1.f : -1.f, i & 2 ? 1.f : -1.f, i & 4 ? 1.f : -1.f)).transpose();
-  const int q[6][4] = {{0, 2, 3, 1}, {4, 5, 7, 6}, {0, 1, 5, 4}, {2, 6, 7, 3}, {0, 4, 6, 2}, {1, 3, 7, 5}};
+  for (int i = 0; i < 8; ++i)
+    V->row(v0 + i) =
+        (c + h * Vec3f(i & 1 ? 1.f : -1.f, i & 2 ? 1.f : -1.f, i & 4 ? 1.f : -1.f)).transpose();
+  const int q[6][4] = {{0, 2, 3, 1}, {4, 5, 7, 6}, {0, 1, 5, 4},
+                       {2, 6, 7, 3}, {0, 4, 6, 2}, {1, 3, 7, 5}};
   const int f0 = int(F->rows());
   F->conservativeResize(f0 + 12, 3);
   for (int s = 0; s < 6; ++s) {
@@ -64,11 +67,14 @@ TEST(TrainData, AmbientOcclusionIsOneOnAConvexMeshAndLowerInACrevice) {
   box(Vec3f(0.022f, 0, 0), 0.01f, &V, &F);
   ao = vertexAmbientOcclusion(V, F, 256, 0.03f, 1);
   EXPECT_EQ(ao, vertexAmbientOcclusion(V, F, 256, 0.03f, 1)) << "deterministic";
-  // Corner normals are the box diagonals, so only part of each corner's hemisphere sees the neighbour.
+  // Corner normals are the box diagonals, so only part of each corner's hemisphere sees the
+  // neighbour.
   float facing = 0;
   for (int i = 0; i < 8; ++i) {
-    if (i & 1) facing += ao[size_t(i)] / 4;  // +x corners of the first box
-    else EXPECT_EQ(ao[size_t(i)], 1.f) << i;
+    if (i & 1)
+      facing += ao[size_t(i)] / 4;  // +x corners of the first box
+    else
+      EXPECT_EQ(ao[size_t(i)], 1.f) << i;
     EXPECT_LE(ao[size_t(i)], 1.f);
   }
   EXPECT_LT(facing, 0.99f);
@@ -76,11 +82,12 @@ TEST(TrainData, AmbientOcclusionIsOneOnAConvexMeshAndLowerInACrevice) {
 
 TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
   // A floor (a 1 m quad at z = 0) and a 2 cm cube floating 5 cm above it; the key light
-  // comes from +x+z at 45 degrees, the camera looks straight down from 1 m. The cube's shadow on the
-  // floor is its projection along the light: x in [-7, -3] cm, |y| < 1 cm.
+  // comes from +x+z at 45 degrees, the camera looks straight down from 1 m. The cube's shadow on
+  // the floor is its projection along the light: x in [-7, -3] cm, |y| < 1 cm.
   MatX3f V(4, 3);
   MatX3i F(2, 3);
-  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f, 0.f;  // one flat quad: every vertex normal is +z
+  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f,
+      0.f;  // one flat quad: every vertex normal is +z
   F << 0, 1, 2, 0, 2, 3;
   box(Vec3f(0, 0, 0.05f), 0.01f, &V, &F);
   const MatX3f albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
@@ -99,20 +106,24 @@ TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
   ro.keyLight = &key;
   ro.keyWeight = 0.6f;
   const Image img = renderMesh(V, F, std::vector<uint8_t>(size_t(V.rows()), 0), cam, ro);
-  const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"), *shadow = img.find("shadow.Y");
+  const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"),
+                *shadow = img.find("shadow.Y");
   ASSERT_TRUE(shade && lit && shadow);
   auto at = [&](const Channel* c, float x, float y) {  // the pixel of floor point (x, y, 0)
     const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
     return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
   };
-  // Floor, camera straight above: camera Lambert 1 (at the image centre; ~0.99 at 5 cm), key Lambert 1/sqrt(2).
+  // Floor, camera straight above: camera Lambert 1 (at the image centre; ~0.99 at 5 cm), key
+  // Lambert 1/sqrt(2).
   for (float x : {-0.06f, -0.05f, -0.04f}) {
     EXPECT_EQ(at(shadow, x, 0.f), 1.f) << x;
-    const float camL = 1.f / std::sqrt(1.f + x * x);  // cos of the view ray against the floor normal
+    const float camL =
+        1.f / std::sqrt(1.f + x * x);  // cos of the view ray against the floor normal
     EXPECT_NEAR(at(shade, x, 0.f), 0.2f + 0.8f * 0.4f * camL, 2e-3f) << x;
     EXPECT_NEAR(at(lit, x, 0.f), 0.2f + 0.8f * (0.4f * camL + 0.6f / std::sqrt(2.f)), 2e-3f) << x;
   }
-  for (float x : {0.04f, 0.06f, -0.05f}) {  // beside the shadow (and at y = 2 cm, beside it sideways)
+  for (float x :
+       {0.04f, 0.06f, -0.05f}) {  // beside the shadow (and at y = 2 cm, beside it sideways)
     const float y = x == -0.05f ? 0.02f : 0.f;
     EXPECT_EQ(at(shadow, x, y), 0.f) << x;
     EXPECT_EQ(at(shade, x, y), at(lit, x, y)) << x;
@@ -121,7 +132,8 @@ TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
   ro.keyLight = nullptr;
   const Image plain = renderMesh(V, F, std::vector<uint8_t>(size_t(V.rows()), 0), cam, ro);
   EXPECT_EQ(plain.find("shadow.Y"), nullptr);
-  EXPECT_NEAR(plain.find("shading.Y")->data[64 * 128 + 30], 0.2f + 0.8f * 1.f / std::sqrt(1.f + std::pow((30 - 64) / 500.f, 2.f)), 2e-3f);
+  EXPECT_NEAR(plain.find("shading.Y")->data[64 * 128 + 30],
+              0.2f + 0.8f * 1.f / std::sqrt(1.f + std::pow((30 - 64) / 500.f, 2.f)), 2e-3f);
 }
 
 TEST(TrainData, CropResamplesALinearRampExactly) {
@@ -131,7 +143,8 @@ TEST(TrainData, CropResamplesALinearRampExactly) {
   im.channels = 1;
   im.px.resize(size_t(im.width * im.height));
   for (int y = 0; y < im.height; ++y)
-    for (int x = 0; x < im.width; ++x) im.px[size_t(y * im.width + x)] = uint8_t(x + y);  // <= 255 inside
+    for (int x = 0; x < im.width; ++x)
+      im.px[size_t(y * im.width + x)] = uint8_t(x + y);  // <= 255 inside
   InterHandFrame f;
   f.cropScale = 1.6f;
   f.cropCenter = Eigen::Vector2f(90.f, 60.f);
@@ -140,7 +153,8 @@ TEST(TrainData, CropResamplesALinearRampExactly) {
   for (int y = 0; y < S; ++y)
     for (int x = 0; x < S; ++x) {
       const float sx = (float(x) - 32.f) / 1.6f + 90.f, sy = (float(y) - 32.f) / 1.6f + 60.f;
-      for (int c = 0; c < 3; ++c) EXPECT_NEAR(out[size_t((y * S + x) * 3 + c)] * 255.f, sx + sy, 2e-3f) << x << "," << y;
+      for (int c = 0; c < 3; ++c)
+        EXPECT_NEAR(out[size_t((y * S + x) * 3 + c)] * 255.f, sx + sy, 2e-3f) << x << "," << y;
     }
   // Outside the image: zero (the reference border), fading over the last pixel.
   f.cropCenter = Eigen::Vector2f(-100.f, -100.f);
@@ -148,7 +162,9 @@ TEST(TrainData, CropResamplesALinearRampExactly) {
 }
 
 TEST(TrainData, ProceduralAlbedoSeparatesPalmAndBackAndIsDeterministic) {
-  const HandModel hd = buildManoHD(HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors"), 1);
+  const HandModel hd = buildManoHD(
+      HandModel::load(std::string(HVR_SOURCE_DIR) + "/assets/hands/webxr_right.hand.safetensors"),
+      1);
   const MatX3f A = proceduralAlbedo(hd), B = proceduralAlbedo(hd);
   EXPECT_EQ((A - B).cwiseAbs().maxCoeff(), 0.f);
   const MatX3f N = vertexNormals(hd.v_template, hd.faces), J = hd.J_regressor * hd.v_template;

@@ -22,7 +22,7 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev libdnnl-dev libcpp-httplib-dev libopenvdb-dev
   libboost-dev  # OpenVDB's headers include Boost's, and libopenvdb-dev does not depend on them
 )
-test_packages=(openssl python3-numpy python3-torch python3-scipy python3-pil libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml python3-pip python3-setuptools clang)
+test_packages=(openssl python3-numpy python3-torch python3-scipy python3-pil libopenblas0-pthread python3-grpcio python3-protobuf python3-yaml python3-pip python3-setuptools clang clang-format)
 
 need=()
 want=("${packages[@]}")

@@ -2,8 +2,8 @@
 
 #include <cmath>
 #include <filesystem>
-#include <string_view>
 #include <nlohmann/json.hpp>
+#include <string_view>
 
 #include "core/base/error.h"
 #include "core/formats/safetensors.h"
@@ -18,7 +18,8 @@ using kern::RowMat;
 void foldWeightNorm(TensorFile* f) {
   std::vector<std::string> layers;
   for (auto& [k, t] : f->tensors)
-    if (k.size() > 9 && k.substr(k.size() - 9) == ".weight_g") layers.push_back(k.substr(0, k.size() - 9));
+    if (k.size() > 9 && k.substr(k.size() - 9) == ".weight_g")
+      layers.push_back(k.substr(0, k.size() - 9));
   for (auto& l : layers) {
     const Tensor& g = f->get(l + ".weight_g", {-1, 1}, "avatar");
     const Tensor& v = f->get(l + ".weight_v", {g.shape[0], -1}, "avatar");
@@ -38,12 +39,24 @@ void foldWeightNorm(TensorFile* f) {
 }
 
 void fillDefaultAvatarMetadata(TensorFile* f) {
-  const std::map<std::string, std::string> defs = {
-      {"format", "hvr.avatar/1"}, {"name", "avatar"}, {"side", "right"}, {"sigma", "0.05"}, {"soft_beta", "0.05"},
-      {"bbox_padding", "2.0"}, {"scale", "10.0"}, {"pose_offset", "0.01"}, {"center_joint", "4"}, {"knn", "4"},
-      {"n_tight", "128"}, {"n_extended", "128"}, {"n_ray_samples", "64"}, {"ray_box_offset", "0.01"},
-      {"ray_box_test_pad", "0.01"}, {"distal_ids", "[333,444,672,555,744]"}, {"flat_hand_mean", "true"},
-      {"config", "test_cap0"}};
+  const std::map<std::string, std::string> defs = {{"format", "hvr.avatar/1"},
+                                                   {"name", "avatar"},
+                                                   {"side", "right"},
+                                                   {"sigma", "0.05"},
+                                                   {"soft_beta", "0.05"},
+                                                   {"bbox_padding", "2.0"},
+                                                   {"scale", "10.0"},
+                                                   {"pose_offset", "0.01"},
+                                                   {"center_joint", "4"},
+                                                   {"knn", "4"},
+                                                   {"n_tight", "128"},
+                                                   {"n_extended", "128"},
+                                                   {"n_ray_samples", "64"},
+                                                   {"ray_box_offset", "0.01"},
+                                                   {"ray_box_test_pad", "0.01"},
+                                                   {"distal_ids", "[333,444,672,555,744]"},
+                                                   {"flat_hand_mean", "true"},
+                                                   {"config", "test_cap0"}};
   for (auto& [k, v] : defs)
     if (!f->metadata.count(k)) f->metadata[k] = v;
 }
@@ -54,12 +67,15 @@ struct Loader {
   const TensorFile& f;
   std::string what;
 
-  const Tensor& get(const std::string& key, const std::vector<int64_t>& shape) const { return f.get(key, shape, what); }
+  const Tensor& get(const std::string& key, const std::vector<int64_t>& shape) const {
+    return f.get(key, shape, what);
+  }
   std::vector<float> floats(const std::string& key, const std::vector<int64_t>& shape) const {
     const Tensor& t = get(key, shape);
     auto v = t.toFloat();
     for (size_t i = 0; i < v.size(); ++i)
-      if (!std::isfinite(v[i])) fail(what, ": tensor '", key, "' has a non-finite value at flat index ", i);
+      if (!std::isfinite(v[i]))
+        fail(what, ": tensor '", key, "' has a non-finite value at flat index ", i);
     return v;
   }
   Dense linear(const std::string& key, int64_t out, int64_t in, bool bias = true) const {
@@ -67,13 +83,15 @@ struct Loader {
     auto wv = floats(key + ".weight", {out, in});
     std::vector<float> bv;
     if (bias) bv = floats(key + ".bias", {w.shape[0]});
-    return Dense::fromTorch(wv.data(), int(w.shape[0]), int(w.shape[1]), bias ? bv.data() : nullptr);
+    return Dense::fromTorch(wv.data(), int(w.shape[0]), int(w.shape[1]),
+                            bias ? bv.data() : nullptr);
   }
   kern::PointNet pointnet(const std::string& p, int64_t in) const {
     kern::PointNet n;
     n.fcPos = linear(p + ".fc_pos", -1, in);
     const int64_t h2 = n.fcPos.out(), h = h2 / 2;
-    if (h2 % 2) fail(what, ": tensor '", p, ".fc_pos.weight' has ", h2, " outputs, expected an even width");
+    if (h2 % 2)
+      fail(what, ": tensor '", p, ".fc_pos.weight' has ", h2, " outputs, expected an even width");
     const char* names[4] = {"block_0", "block_1", "block_3", "block_4"};
     for (int b = 0; b < 4; ++b) {
       const std::string k = p + "." + names[b];
@@ -84,7 +102,9 @@ struct Loader {
     n.fcC = linear(p + ".fc_c", -1, h);
     return n;
   }
-  std::vector<int64_t> ints(const std::string& key, const std::vector<int64_t>& shape) const { return get(key, shape).toInt64(); }
+  std::vector<int64_t> ints(const std::string& key, const std::vector<int64_t>& shape) const {
+    return get(key, shape).toInt64();
+  }
 };
 
 float metaFloat(const TensorFile& f, const std::string& k, const std::string& what) {
@@ -130,7 +150,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
   AvatarConfig& c = a.cfg;
   c.name = f.meta("name");
   std::string side = f.meta("side");
-  if (side != "right" && side != "left") fail(what, ": metadata 'side' is '", side, "', expected 'right' or 'left'");
+  if (side != "right" && side != "left")
+    fail(what, ": metadata 'side' is '", side, "', expected 'right' or 'left'");
   c.side = side == "right" ? Side::Right : Side::Left;
   c.sigma = metaFloat(f, "sigma", what);
   c.softBeta = metaFloat(f, "soft_beta", what);
@@ -144,7 +165,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
   c.nTight = metaInt(f, "n_tight", what, 1, 1 << 16);
   c.nExtended = metaInt(f, "n_extended", what, 0, 1 << 16);
   c.nRaySamples = metaInt(f, "n_ray_samples", what, 2, 4096);
-  if (!(c.sigma > 0) || !(c.scale > 0) || !(c.bboxPadding > 0)) fail(what, ": metadata sigma, scale and bbox_padding must be > 0");
+  if (!(c.sigma > 0) || !(c.scale > 0) || !(c.bboxPadding > 0))
+    fail(what, ": metadata sigma, scale and bbox_padding must be > 0");
 
   // MANO-HD.
   const Tensor& vt = L.get("smpl_body.v_template", {-1, 3});
@@ -153,7 +175,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
   {
     auto v = L.floats("smpl_body.v_template", {V, 3});
     h.v_template = Eigen::Map<MatX3f>(v.data(), V, 3);
-    h.faces = tensorToFaces(L.get("smpl_body.faces_tensor", {-1, 3}), V, what + ": tensor 'smpl_body.faces_tensor'");
+    h.faces = tensorToFaces(L.get("smpl_body.faces_tensor", {-1, 3}), V,
+                            what + ": tensor 'smpl_body.faces_tensor'");
     auto w = L.floats("smpl_body.lbs_weights", {V, 16});
     h.weights = Eigen::Map<MatXf>(w.data(), V, 16);
     auto jr = L.floats("smpl_body.J_regressor", {16, V});
@@ -162,7 +185,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       auto pd = L.floats("smpl_body.posedirs", {135, 3 * V});
       h.posedirs = Eigen::Map<MatXf>(pd.data(), 135, 3 * V).transpose();
     } else {
-      h.posedirs = MatXf::Zero(3 * V, 135);  // absent = no pose blend shapes (compact avatars, docs/formats.md)
+      h.posedirs = MatXf::Zero(
+          3 * V, 135);  // absent = no pose blend shapes (compact avatars, docs/formats.md)
     }
     auto par = L.ints("smpl_body.parents", {16});
     for (int k = 0; k < 16; ++k) h.parents[size_t(k)] = int(par[size_t(k)]);
@@ -172,7 +196,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     auto d = metaIntList(f, "distal_ids", what);
     if (d.size() != 5) fail(what, ": metadata 'distal_ids' has ", d.size(), " entries, expected 5");
     for (int t = 0; t < 5; ++t) c.distal[size_t(t)] = d[size_t(t)];
-    // tip_ids order thumb, index, middle, ring, pinky from distal (index, middle, pinky, ring, thumb).
+    // tip_ids order thumb, index, middle, ring, pinky from distal (index, middle, pinky, ring,
+    // thumb).
     h.tip_ids = {c.distal[4], c.distal[0], c.distal[1], c.distal[3], c.distal[2]};
     h.side = c.side;
     h.name = c.name;
@@ -198,16 +223,20 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       m.perVertex = L.floats("hvr.shell_outside_dm", {V + 1});
       for (size_t v = 0; v < m.perVertex.size(); ++v)
         if (!(m.perVertex[v] >= 0 && m.perVertex[v] <= 10))
-          fail(what, ": tensor 'hvr.shell_outside_dm' [", v, "] is ", m.perVertex[v], ", expected a distance in [0, 10] dm");
+          fail(what, ": tensor 'hvr.shell_outside_dm' [", v, "] is ", m.perVertex[v],
+               ", expected a distance in [0, 10] dm");
       m.outside = shellRegionMaxima(m.perVertex, a.shellRegion);
       if (j.is_object()) {
-        if (j.contains("inside_dm") && j["inside_dm"].is_number()) m.inside = j["inside_dm"].get<float>();
-        if (j.contains("opaque_fraction") && j["opaque_fraction"].is_number()) m.opaqueFraction = j["opaque_fraction"].get<float>();
+        if (j.contains("inside_dm") && j["inside_dm"].is_number())
+          m.inside = j["inside_dm"].get<float>();
+        if (j.contains("opaque_fraction") && j["opaque_fraction"].is_number())
+          m.opaqueFraction = j["opaque_fraction"].get<float>();
         if (j.contains("how") && j["how"].is_string()) m.how = j["how"].get<std::string>();
         if (j.contains("interp_stride")) {
           const auto& v = j["interp_stride"];
           if (!v.is_number_integer() || v.get<int64_t>() < 1 || v.get<int64_t>() > 8)
-            fail(what, ": metadata 'shell_margins.interp_stride' is ", v.dump().substr(0, 40), ", expected an integer in [1, 8]");
+            fail(what, ": metadata 'shell_margins.interp_stride' is ", v.dump().substr(0, 40),
+                 ", expected an integer in [1, 8]");
           m.interpStride = v.get<int>();
         }
         // An optional number in [0, hi]; absent keeps the default (off).
@@ -215,7 +244,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
           if (!j.contains(key)) return;
           const auto& v = j[key];
           if (!v.is_number() || !(v.get<double>() >= 0 && v.get<double>() <= hi))
-            fail(what, ": metadata 'shell_margins.", key, "' is ", v.dump().substr(0, 40), ", expected a number in [0, ", hi, "]", note);
+            fail(what, ": metadata 'shell_margins.", key, "' is ", v.dump().substr(0, 40),
+                 ", expected a number in [0, ", hi, "]", note);
           *out = v.get<float>();
         };
         number("pixel_tolerance", 1, "", &m.pixelTolerance);
@@ -240,7 +270,8 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       const int64_t pe = vd.shape[2];
       auto v = L.floats("deformer.vert_dict", {1, V, pe});
       a.vertDict = Eigen::Map<RowMat>(v.data(), V, pe);
-    } else {  // absent = NeRF PE with 6 frequencies of the template (what the reference stores), computed here
+    } else {  // absent = NeRF PE with 6 frequencies of the template (what the reference stores),
+              // computed here
       a.vertDict.resize(V, 39);
       for (int64_t v = 0; v < V; ++v)
         for (int c = 0; c < 3; ++c) {
@@ -255,7 +286,9 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     }
     const int64_t pe = a.vertDict.cols();
     a.deformer[0] = L.linear("deformer.lin0", -1, pe + 45);
-    for (int l = 1; l < 4; ++l) a.deformer[size_t(l)] = L.linear("deformer.lin" + std::to_string(l), -1, a.deformer[size_t(l - 1)].out());
+    for (int l = 1; l < 4; ++l)
+      a.deformer[size_t(l)] =
+          L.linear("deformer.lin" + std::to_string(l), -1, a.deformer[size_t(l - 1)].out());
     a.deformer[4] = L.linear("deformer.lin4", 3, a.deformer[3].out());
   }
   // Partitioner and anchors.
@@ -263,14 +296,16 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     const Tensor& tf = L.get("smpl_body.coap.partitioner.tight_face_tensor", {16, -1, 3});
     const Tensor& ef = L.get("smpl_body.coap.partitioner.extended_face_tensor", {16, -1, 3});
     const Tensor& tv = L.get("smpl_body.coap.partitioner.tight_vert_selector", {16, -1});
-    auto facesOf = [&](const Tensor& t, const char* key, std::array<std::vector<std::array<int32_t, 3>>, 16>& out) {
+    auto facesOf = [&](const Tensor& t, const char* key,
+                       std::array<std::vector<std::array<int32_t, 3>>, 16>& out) {
       auto v = t.toInt64();
       const int64_t n = t.shape[1];
       for (int k = 0; k < 16; ++k) {
         for (int64_t r = 0; r < n; ++r) {
           const int64_t* p = &v[size_t((k * n + r) * 3)];
           if (p[0] < 0 || p[1] < 0 || p[2] < 0) continue;  // -1 padding rows
-          if (p[0] >= V || p[1] >= V || p[2] >= V) fail(what, ": tensor '", key, "' part ", k, " row ", r, " has a vertex id >= ", V);
+          if (p[0] >= V || p[1] >= V || p[2] >= V)
+            fail(what, ": tensor '", key, "' part ", k, " row ", r, " has a vertex id >= ", V);
           out[size_t(k)].push_back({int32_t(p[0]), int32_t(p[1]), int32_t(p[2])});
         }
         if (out[size_t(k)].empty()) fail(what, ": tensor '", key, "' has no faces for part ", k);
@@ -283,7 +318,9 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     for (int k = 0; k < 16; ++k)
       for (int64_t r = 0; r < n; ++r) {
         int64_t id = sel[size_t(k * n + r)];
-        if (id < 0 || id >= V) fail(what, ": tensor 'smpl_body.coap.partitioner.tight_vert_selector' part ", k, " has vertex id ", id);
+        if (id < 0 || id >= V)
+          fail(what, ": tensor 'smpl_body.coap.partitioner.tight_vert_selector' part ", k,
+               " has vertex id ", id);
         a.tightVerts[size_t(k)].push_back(int32_t(id));
       }
     const Tensor& sf = L.get("smpl_body.coap.partitioner.sample_face_tensor", {-1, 3});
@@ -296,7 +333,9 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       std::array<int32_t, 3> fa;
       for (int j = 0; j < 3; ++j) {
         int64_t id = sfi[size_t(i * 3 + j)];
-        if (id < 0 || id >= V) fail(what, ": tensor 'smpl_body.coap.partitioner.sample_face_tensor' row ", i, " has vertex id ", id);
+        if (id < 0 || id >= V)
+          fail(what, ": tensor 'smpl_body.coap.partitioner.sample_face_tensor' row ", i,
+               " has vertex id ", id);
         fa[size_t(j)] = int32_t(id);
       }
       a.anchorFaces.push_back(fa);
@@ -307,7 +346,9 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     for (int p = 0; p < 15; ++p) {
       for (int s = 0; s < 2; ++s) {
         int64_t b = conn[size_t(2 * p + s)];
-        if (b < 0 || b > 15) fail(what, ": tensor 'smpl_body.coap.connect' entry ", 2 * p + s, " is ", b, ", expected a bone in [0, 15]");
+        if (b < 0 || b > 15)
+          fail(what, ": tensor 'smpl_body.coap.connect' entry ", 2 * p + s, " is ", b,
+               ", expected a bone in [0, 15]");
         a.pairof.pairs[size_t(p)][size_t(s)] = int(b);
       }
     }
@@ -333,7 +374,9 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
     a.self.anchorEmbed = Eigen::Map<RowMat>(ae.data(), A, P);
     auto& cn = a.self.color;
     cn[0] = L.linear("color_network.lin0", -1, F);
-    for (int l = 1; l < 4; ++l) cn[size_t(l)] = L.linear("color_network.lin" + std::to_string(l), -1, cn[size_t(l - 1)].out());
+    for (int l = 1; l < 4; ++l)
+      cn[size_t(l)] =
+          L.linear("color_network.lin" + std::to_string(l), -1, cn[size_t(l - 1)].out());
     cn[4] = L.linear("color_network.lin4", 3, cn[3].out());
     auto& sn = a.self.shadow;
     const int64_t din = 16 + P + 48;
@@ -370,14 +413,18 @@ std::string avatarNameFromPath(const std::string& path) {
   return file.substr(0, file.size() - kSuffix.size());
 }
 
-std::array<float, 17> shellRegionMaxima(const std::vector<float>& perVertex, const std::vector<uint8_t>& region) {
+std::array<float, 17> shellRegionMaxima(const std::vector<float>& perVertex,
+                                        const std::vector<uint8_t>& region) {
   std::array<float, 17> out{};
-  for (size_t v = 0; v < perVertex.size() && v < region.size(); ++v) out[region[v]] = std::max(out[region[v]], perVertex[v]);
+  for (size_t v = 0; v < perVertex.size() && v < region.size(); ++v)
+    out[region[v]] = std::max(out[region[v]], perVertex[v]);
   return out;
 }
 
 void Avatar::setShell(const ShellMargins& m) {
-  if (m.perVertex.size() != size_t(numVertices() + 1)) fail("shell margins: ", m.perVertex.size(), " values for ", numVertices() + 1, " proxy vertices");
+  if (m.perVertex.size() != size_t(numVertices() + 1))
+    fail("shell margins: ", m.perVertex.size(), " values for ", numVertices() + 1,
+         " proxy vertices");
   cfg.shell = m;
   nlohmann::json j;
   j["outside_dm_by_region"] = std::vector<float>(m.outside.begin(), m.outside.end());
@@ -385,10 +432,12 @@ void Avatar::setShell(const ShellMargins& m) {
   j["opaque_fraction"] = m.opaqueFraction;
   j["how"] = m.how;
   j["interp_stride"] = m.interpStride;
-  j["pixel_tolerance"] = std::round(double(m.pixelTolerance) * 1e6) / 1e6;  // 0.1, not 0.10000000149
+  j["pixel_tolerance"] =
+      std::round(double(m.pixelTolerance) * 1e6) / 1e6;  // 0.1, not 0.10000000149
   j["bone_margin_dm"] = std::round(double(m.boneMargin) * 1e6) / 1e6;
   source.metadata["shell_margins"] = j.dump();
-  source.tensors["hvr.shell_outside_dm"] = Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
+  source.tensors["hvr.shell_outside_dm"] =
+      Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());
 }
 
 void Avatar::save(const std::string& path) const {

@@ -57,7 +57,8 @@ std::vector<uint8_t> readFileBytes(const std::string& path, size_t maxBytes) {
   if (!f) fail("cannot open '", path, "'");
   std::streamoff n = f.tellg();
   if (n < 0) fail("cannot read '", path, "'");
-  if (size_t(n) > maxBytes) fail("'", path, "' is ", n, " bytes, more than the limit of ", maxBytes);
+  if (size_t(n) > maxBytes)
+    fail("'", path, "' is ", n, " bytes, more than the limit of ", maxBytes);
   std::vector<uint8_t> buf(static_cast<size_t>(n));
   f.seekg(0);
   if (n > 0 && !f.read(reinterpret_cast<char*>(buf.data()), n)) fail("cannot read '", path, "'");

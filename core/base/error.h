@@ -1,5 +1,5 @@
-// hvr error type and formatting helpers. Every user-facing error names the field or key, the expected
-// and the actual value.
+// hvr error type and formatting helpers. Every user-facing error names the field or key, the
+// expected and the actual value.
 #pragma once
 #include <cstdint>
 #include <sstream>

@@ -1,5 +1,5 @@
-// Counter-based random numbers for deterministic sampling: the same (seed, index) gives the same value
-// on every thread, run and machine.
+// Counter-based random numbers for deterministic sampling: the same (seed, index) gives the same
+// value on every thread, run and machine.
 #pragma once
 #include <cstdint>
 

@@ -1,16 +1,17 @@
-// A dtype-tagged, shape-tagged array: the unit of every asset file (safetensors, torch checkpoints, npy).
+// A dtype-tagged, shape-tagged array: the unit of every asset file (safetensors, torch checkpoints,
+// npy).
 #pragma once
-#include "kernels/bf16.h"
 #include <cstdint>
 #include <map>
 #include <string>
 #include <vector>
+#include "kernels/bf16.h"
 
 namespace hvr {
 
 enum class DType { F32, F64, F16, BF16, I64, I32, I16, I8, U8, BOOL };
 
-const char* dtypeName(DType d);      // safetensors spelling: "F32", "I64", ...
+const char* dtypeName(DType d);  // safetensors spelling: "F32", "I64", ...
 size_t dtypeSize(DType d);
 bool parseDType(const std::string& s, DType* out);
 
@@ -36,12 +37,14 @@ using kern::bf16ToFloat;  // bf16 -> f32 (kernels/bf16.h)
 struct TensorFile {
   std::map<std::string, Tensor> tensors;
   std::map<std::string, std::string> metadata;
-  // Set by the safetensors reader: the file carried a digest (metadata "hvr.digest") and it matched.
-  // Files without one (older hvr, other tools) load with digestVerified false; a mismatch is an error.
+  // Set by the safetensors reader: the file carried a digest (metadata "hvr.digest") and it
+  // matched. Files without one (older hvr, other tools) load with digestVerified false; a mismatch
+  // is an error.
   bool digestVerified = false;
 
   bool has(const std::string& key) const { return tensors.count(key) != 0; }
-  // Looks up `key` and checks its shape (-1 = any extent); errors name the file kind, key, expected, actual.
+  // Looks up `key` and checks its shape (-1 = any extent); errors name the file kind, key,
+  // expected, actual.
   const Tensor& get(const std::string& key, const std::vector<int64_t>& expectShape = {},
                     const std::string& what = "file") const;
   std::string meta(const std::string& key, const std::string& def = "") const;

@@ -1,4 +1,5 @@
-// Wall-clock helpers shared by the renderer, the server and the CLI (stage timings, progress, logs).
+// Wall-clock helpers shared by the renderer, the server and the CLI (stage timings, progress,
+// logs).
 #pragma once
 #include <chrono>
 

@@ -5,7 +5,9 @@
 namespace hvr {
 
 const std::string& versionString() {
-  static const std::string v = std::string(HVR_VERSION) + (std::string(HVR_GIT).empty() ? "" : " (git " + std::string(HVR_GIT) + ")");
+  static const std::string v =
+      std::string(HVR_VERSION) +
+      (std::string(HVR_GIT).empty() ? "" : " (git " + std::string(HVR_GIT) + ")");
   return v;
 }
 

@@ -20,7 +20,8 @@ MatX3f proceduralAlbedo(const HandModel& hd) {
   const MatX3f J = hd.J_regressor * V;
   const std::vector<uint8_t> bone = argmaxBones(hd.weights);
   auto j = [&](int k) { return Vec3f(J.row(k).transpose()); };
-  // Palm normal: (index MCP - wrist) x (pinky MCP - wrist) for a right hand, mirrored for a left one.
+  // Palm normal: (index MCP - wrist) x (pinky MCP - wrist) for a right hand, mirrored for a left
+  // one.
   Vec3f palm = (j(1) - j(0)).cross(j(7) - j(0)).normalized();
   if (hd.side == Side::Left) palm = -palm;
   const Vec3f along = (j(4) - j(0)).normalized();  // wrist -> middle MCP
@@ -41,13 +42,16 @@ MatX3f proceduralAlbedo(const HandModel& hd) {
       const Vec3f axis = (j(jj) - j(par)).normalized();
       const float d = (p - j(jj)).dot(axis), r = (p - j(jj)).norm();
       if (r > 0.02f) continue;
-      dark = std::max(dark, 0.35f * std::exp(-(d * d) / (0.0011f * 0.0011f)) * smoothstep(0.1f, 0.4f, side));
+      dark = std::max(
+          dark, 0.35f * std::exp(-(d * d) / (0.0011f * 0.0011f)) * smoothstep(0.1f, 0.4f, side));
     }
     // Two palm lines across the palm, towards the wrist from the finger roots.
     if (k == 0)
       for (float off : {0.012f, 0.028f}) {
-        const float d = (p - j(4)).dot(along) + off + 0.004f * std::sin(120.f * p.dot(palm.cross(along)));
-        dark = std::max(dark, 0.3f * std::exp(-(d * d) / (0.0012f * 0.0012f)) * smoothstep(0.3f, 0.6f, side));
+        const float d =
+            (p - j(4)).dot(along) + off + 0.004f * std::sin(120.f * p.dot(palm.cross(along)));
+        dark = std::max(
+            dark, 0.3f * std::exp(-(d * d) / (0.0012f * 0.0012f)) * smoothstep(0.3f, 0.6f, side));
       }
     c *= 1.f - dark;
     // Nails: the back of each distal segment's outer half.
@@ -61,7 +65,8 @@ MatX3f proceduralAlbedo(const HandModel& hd) {
       c = c + (nail - c) * m;
     }
     // Faint mottling.
-    c *= 1.f + 0.04f * std::sin(210.f * p.x() + 1.3f) * std::sin(170.f * p.y() + 0.7f) * std::sin(190.f * p.z());
+    c *= 1.f + 0.04f * std::sin(210.f * p.x() + 1.3f) * std::sin(170.f * p.y() + 0.7f) *
+                   std::sin(190.f * p.z());
     A.row(v) = c.cwiseMax(0.f).cwiseMin(1.f).transpose();
   }
   return A;
@@ -76,15 +81,19 @@ Vec3f synthKeyLight(const HandModel& hd, const SynthOptions& o) {
   Vec3f thumbward = j(1) - j(7);
   thumbward = (thumbward - thumbward.dot(along) * along).normalized();
   const Vec3f d = o.keyPalm * palm + o.keyThumbward * thumbward + o.keyAlong * along;
-  if (!(d.norm() > 0.f)) fail("synthetic key light: the direction mix (", o.keyPalm, ", ", o.keyThumbward, ", ", o.keyAlong, ") is zero");
+  if (!(d.norm() > 0.f))
+    fail("synthetic key light: the direction mix (", o.keyPalm, ", ", o.keyThumbward, ", ",
+         o.keyAlong, ") is zero");
   return d.normalized();
 }
 
-Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f, const SynthOptions& o) {
+Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f,
+                       const SynthOptions& o) {
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
   P.row(0) = f.input.root.transpose();
   for (int k = 0; k < 15; ++k)
-    for (int c = 0; c < 3; ++c) P(k + 1, c) = f.input.pose45[3 * k + c] + (f.input.poseHasOffset ? 0.f : o.poseOffset);
+    for (int c = 0; c < 3; ++c)
+      P(k + 1, c) = f.input.pose45[3 * k + c] + (f.input.poseHasOffset ? 0.f : o.poseOffset);
   HandOutput ho = forwardHand(hd, P, Eigen::VectorXf::Zero(hd.numBetas()), Vec3f::Zero());
   MatX3f V = ho.vertices;
   MatX3i F = hd.faces;
@@ -98,7 +107,8 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   }
   // Network frame (centred on the posed centre joint, x scale) + Th = camera frame; back to metres.
   const Vec3f c = ho.joints.row(o.centerJoint).transpose();
-  V = ((((V.rowwise() - c.transpose()) * o.scale).rowwise() + f.params.Th.transpose()) / o.scale).eval();
+  V = ((((V.rowwise() - c.transpose()) * o.scale).rowwise() + f.params.Th.transpose()) / o.scale)
+          .eval();
   const std::vector<float> ao = vertexAmbientOcclusion(V, F, o.aoSamples, o.aoDistance, 0);
   std::vector<uint8_t> bones = argmaxBones(hd.weights);
   bones.resize(size_t(V.rows()), 0);
@@ -107,7 +117,8 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   ro.vertexAlbedo = &A;
   ro.vertexAO = &ao;
   ro.ambient = o.ambient;
-  // The key light turns with the root (G_0's rotation); the network-frame shift and scale keep directions.
+  // The key light turns with the root (G_0's rotation); the network-frame shift and scale keep
+  // directions.
   const Vec3f key = ho.transforms[0].topLeftCorner<3, 3>() * synthKeyLight(hd, o);
   if (o.keyWeight > 0.f) {
     ro.keyLight = &key;
@@ -121,7 +132,8 @@ std::vector<float> cropImage(const Image8& im, const InterHandFrame& f, int size
   const float inv = 1.f / f.cropScale;
   for (int y = 0; y < size; ++y)
     for (int x = 0; x < size; ++x) {
-      const float sx = (float(x) - 0.5f * float(size)) * inv + f.cropCenter.x(), sy = (float(y) - 0.5f * float(size)) * inv + f.cropCenter.y();
+      const float sx = (float(x) - 0.5f * float(size)) * inv + f.cropCenter.x(),
+                  sy = (float(y) - 0.5f * float(size)) * inv + f.cropCenter.y();
       const int x0 = int(std::floor(sx)), y0 = int(std::floor(sy));
       const float fx = sx - float(x0), fy = sy - float(y0);
       for (int c = 0; c < channels; ++c) {

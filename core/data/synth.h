@@ -4,30 +4,31 @@
 #pragma once
 #include <vector>
 
+#include "core/data/interhand.h"
 #include "core/hand/hand_model.h"
 #include "core/image/image_io.h"
-#include "core/data/interhand.h"
 
 namespace hvr {
 
-// Per-vertex albedo (linear 0..1) from the rest template: palm and back tones blended by the normal's
-// side of the palm plane, darker flexion creases at the finger joints and two palm lines, nails on the
-// back of the distal segments, and a faint low-frequency mottling. Deterministic.
+// Per-vertex albedo (linear 0..1) from the rest template: palm and back tones blended by the
+// normal's side of the palm plane, darker flexion creases at the finger joints and two palm lines,
+// nails on the back of the distal segments, and a faint low-frequency mottling. Deterministic.
 MatX3f proceduralAlbedo(const HandModel& hd);
 
 struct SynthOptions {
-  float poseOffset = 0.01f;  // the avatar's +0.01 on the hand pose, so the ground truth is the avatar's geometry
-  float scale = 10.f;        // network units per metre
+  float poseOffset =
+      0.01f;  // the avatar's +0.01 on the hand pose, so the ground truth is the avatar's geometry
+  float scale = 10.f;  // network units per metre
   int centerJoint = 4;
   int aoSamples = 128;
   float aoDistance = 0.03f;  // metres
   float ambient = 0.2f;
-  // The key light, fixed in the wrist frame (it turns with the hand's root, so its cast shadows follow
-  // the pose, not the camera): its direction as a mix of the rest hand's palm normal, the direction
-  // across the palm towards the thumb side (little-finger MCP -> index MCP) and the direction along it
-  // (wrist -> middle MCP). From the palm side, over the thumb and the finger tips: the thumb and bent
-  // fingers cast shadows on the palm, each finger on its neighbour towards the little finger.
-  // keyWeight 0 = the camera light alone (the first synthetic video's shading).
+  // The key light, fixed in the wrist frame (it turns with the hand's root, so its cast shadows
+  // follow the pose, not the camera): its direction as a mix of the rest hand's palm normal, the
+  // direction across the palm towards the thumb side (little-finger MCP -> index MCP) and the
+  // direction along it (wrist -> middle MCP). From the palm side, over the thumb and the finger
+  // tips: the thumb and bent fingers cast shadows on the palm, each finger on its neighbour towards
+  // the little finger. keyWeight 0 = the camera light alone (the first synthetic video's shading).
   float keyPalm = 0.35f, keyThumbward = 0.6f, keyAlong = 0.75f;
   float keyWeight = 0.6f;
 };
@@ -36,13 +37,14 @@ struct SynthOptions {
 Vec3f synthKeyLight(const HandModel& hd, const SynthOptions& o);
 
 // The frame's hand (HD mesh, sealed) in its full camera: layers R,G,B,A (albedo x shading),
-// albedo.R/G/B, shading.Y (AO x (ambient + camera light + key light x its visibility)), shadow.Y (the
-// key light's cast shadows), shading_lit.Y (the shading without them), Z, N.*, bone.
-Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f, const SynthOptions& o);
+// albedo.R/G/B, shading.Y (AO x (ambient + camera light + key light x its visibility)), shadow.Y
+// (the key light's cast shadows), shading_lit.Y (the shading without them), Z, N.*, bone.
+Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f,
+                       const SynthOptions& o);
 
 // The reference crop (section 10.2): bilinear resampling of the full image into size x size with
-// u_image = (u - size/2) / cropScale + cropCenter.x; outside the image = 0. Values 0..1, `channels` per pixel
-// (fewer source channels repeat the last one).
+// u_image = (u - size/2) / cropScale + cropCenter.x; outside the image = 0. Values 0..1, `channels`
+// per pixel (fewer source channels repeat the last one).
 std::vector<float> cropImage(const Image8& im, const InterHandFrame& f, int size, int channels);
 
 }  // namespace hvr

@@ -1,4 +1,5 @@
-// numpy .npy / .npz reader (tests and conformance data): little-endian numeric dtypes, C or Fortran order.
+// numpy .npy / .npz reader (tests and conformance data): little-endian numeric dtypes, C or Fortran
+// order.
 #pragma once
 #include <string>
 

@@ -16,15 +16,30 @@ struct PyObj;
 using PyRef = std::shared_ptr<PyObj>;
 
 struct PyObj {
-  enum Kind { None, Bool, Int, Float, Str, Bytes, Tuple, List, Dict, Set, Global, Storage, TensorK, Object };
+  enum Kind {
+    None,
+    Bool,
+    Int,
+    Float,
+    Str,
+    Bytes,
+    Tuple,
+    List,
+    Dict,
+    Set,
+    Global,
+    Storage,
+    TensorK,
+    Object
+  };
   Kind kind = None;
   int64_t i = 0;
   double f = 0;
-  std::string s;               // Str/Bytes contents; Global: "module.name"; Storage: key
-  std::vector<PyRef> items;    // Tuple/List/Set; Dict: key, value, key, value, ...
-  PyRef callable, args, state; // Object (a reduce of an allow-listed class) / BUILD state
-  DType dtype = DType::F32;    // Storage
-  int64_t numel = 0;           // Storage
+  std::string s;                // Str/Bytes contents; Global: "module.name"; Storage: key
+  std::vector<PyRef> items;     // Tuple/List/Set; Dict: key, value, key, value, ...
+  PyRef callable, args, state;  // Object (a reduce of an allow-listed class) / BUILD state
+  DType dtype = DType::F32;     // Storage
+  int64_t numel = 0;            // Storage
   std::shared_ptr<Tensor> tensor;
   int depth = 0;
 
@@ -37,10 +52,12 @@ struct PickleOptions {
   size_t maxStack = 1 << 22;
   int maxDepth = 200;
   // Resolves a torch storage persistent id (key, dtype, numel) to its raw bytes.
-  std::function<std::vector<uint8_t>(const std::string& key, DType dtype, int64_t numel)> loadStorage;
+  std::function<std::vector<uint8_t>(const std::string& key, DType dtype, int64_t numel)>
+      loadStorage;
   std::vector<std::string> extraGlobals;  // further allowed "module.name" globals (kept as Objects)
 };
 
-PyRef loadPickle(const uint8_t* data, size_t size, const PickleOptions& opt, const std::string& name);
+PyRef loadPickle(const uint8_t* data, size_t size, const PickleOptions& opt,
+                 const std::string& name);
 
 }  // namespace hvr

@@ -20,9 +20,10 @@ struct DTypeInfo {
   size_t size;
 };
 constexpr DTypeInfo kDTypes[] = {
-    {DType::F32, "F32", 4}, {DType::F64, "F64", 8}, {DType::F16, "F16", 2}, {DType::BF16, "BF16", 2},
-    {DType::I64, "I64", 8}, {DType::I32, "I32", 4}, {DType::I16, "I16", 2}, {DType::I8, "I8", 1},
-    {DType::U8, "U8", 1},   {DType::BOOL, "BOOL", 1},
+    {DType::F32, "F32", 4},   {DType::F64, "F64", 8}, {DType::F16, "F16", 2},
+    {DType::BF16, "BF16", 2}, {DType::I64, "I64", 8}, {DType::I32, "I32", 4},
+    {DType::I16, "I16", 2},   {DType::I8, "I8", 1},   {DType::U8, "U8", 1},
+    {DType::BOOL, "BOOL", 1},
 };
 }  // namespace
 
@@ -82,12 +83,42 @@ std::vector<float> Tensor::toFloat() const {
     float v = 0;
     switch (dtype) {
       case DType::F32: std::memcpy(&v, p + 4 * i, 4); break;
-      case DType::F64: { double d; std::memcpy(&d, p + 8 * i, 8); v = float(d); break; }
-      case DType::F16: { uint16_t h; std::memcpy(&h, p + 2 * i, 2); v = halfToFloat(h); break; }
-      case DType::BF16: { uint16_t h; std::memcpy(&h, p + 2 * i, 2); v = bf16ToFloat(h); break; }
-      case DType::I64: { int64_t x; std::memcpy(&x, p + 8 * i, 8); v = float(x); break; }
-      case DType::I32: { int32_t x; std::memcpy(&x, p + 4 * i, 4); v = float(x); break; }
-      case DType::I16: { int16_t x; std::memcpy(&x, p + 2 * i, 2); v = float(x); break; }
+      case DType::F64: {
+        double d;
+        std::memcpy(&d, p + 8 * i, 8);
+        v = float(d);
+        break;
+      }
+      case DType::F16: {
+        uint16_t h;
+        std::memcpy(&h, p + 2 * i, 2);
+        v = halfToFloat(h);
+        break;
+      }
+      case DType::BF16: {
+        uint16_t h;
+        std::memcpy(&h, p + 2 * i, 2);
+        v = bf16ToFloat(h);
+        break;
+      }
+      case DType::I64: {
+        int64_t x;
+        std::memcpy(&x, p + 8 * i, 8);
+        v = float(x);
+        break;
+      }
+      case DType::I32: {
+        int32_t x;
+        std::memcpy(&x, p + 4 * i, 4);
+        v = float(x);
+        break;
+      }
+      case DType::I16: {
+        int16_t x;
+        std::memcpy(&x, p + 2 * i, 2);
+        v = float(x);
+        break;
+      }
       case DType::I8: v = float(int8_t(p[i])); break;
       case DType::U8: v = float(p[i]); break;
       case DType::BOOL: v = p[i] ? 1.f : 0.f; break;
@@ -105,15 +136,45 @@ std::vector<int64_t> Tensor::toInt64() const {
     int64_t v = 0;
     switch (dtype) {
       case DType::I64: std::memcpy(&v, p + 8 * i, 8); break;
-      case DType::I32: { int32_t x; std::memcpy(&x, p + 4 * i, 4); v = x; break; }
-      case DType::I16: { int16_t x; std::memcpy(&x, p + 2 * i, 2); v = x; break; }
+      case DType::I32: {
+        int32_t x;
+        std::memcpy(&x, p + 4 * i, 4);
+        v = x;
+        break;
+      }
+      case DType::I16: {
+        int16_t x;
+        std::memcpy(&x, p + 2 * i, 2);
+        v = x;
+        break;
+      }
       case DType::I8: v = int8_t(p[i]); break;
       case DType::U8: v = p[i]; break;
       case DType::BOOL: v = p[i] ? 1 : 0; break;
-      case DType::F32: { float x; std::memcpy(&x, p + 4 * i, 4); v = int64_t(x); break; }
-      case DType::F64: { double x; std::memcpy(&x, p + 8 * i, 8); v = int64_t(x); break; }
-      case DType::F16: { uint16_t h; std::memcpy(&h, p + 2 * i, 2); v = int64_t(halfToFloat(h)); break; }
-      case DType::BF16: { uint16_t h; std::memcpy(&h, p + 2 * i, 2); v = int64_t(bf16ToFloat(h)); break; }
+      case DType::F32: {
+        float x;
+        std::memcpy(&x, p + 4 * i, 4);
+        v = int64_t(x);
+        break;
+      }
+      case DType::F64: {
+        double x;
+        std::memcpy(&x, p + 8 * i, 8);
+        v = int64_t(x);
+        break;
+      }
+      case DType::F16: {
+        uint16_t h;
+        std::memcpy(&h, p + 2 * i, 2);
+        v = int64_t(halfToFloat(h));
+        break;
+      }
+      case DType::BF16: {
+        uint16_t h;
+        std::memcpy(&h, p + 2 * i, 2);
+        v = int64_t(bf16ToFloat(h));
+        break;
+      }
     }
     out[size_t(i)] = v;
   }
@@ -129,20 +190,29 @@ static Tensor makeTensor(DType d, const std::vector<int64_t>& shape, const T* v)
   if (!t.data.empty()) std::memcpy(t.data.data(), v, t.data.size());
   return t;
 }
-Tensor Tensor::fromFloat(const std::vector<int64_t>& s, const float* v) { return makeTensor(DType::F32, s, v); }
-Tensor Tensor::fromInt32(const std::vector<int64_t>& s, const int32_t* v) { return makeTensor(DType::I32, s, v); }
-Tensor Tensor::fromInt64(const std::vector<int64_t>& s, const int64_t* v) { return makeTensor(DType::I64, s, v); }
+Tensor Tensor::fromFloat(const std::vector<int64_t>& s, const float* v) {
+  return makeTensor(DType::F32, s, v);
+}
+Tensor Tensor::fromInt32(const std::vector<int64_t>& s, const int32_t* v) {
+  return makeTensor(DType::I32, s, v);
+}
+Tensor Tensor::fromInt64(const std::vector<int64_t>& s, const int64_t* v) {
+  return makeTensor(DType::I64, s, v);
+}
 
 const Tensor& TensorFile::get(const std::string& key, const std::vector<int64_t>& expect,
                               const std::string& what) const {
   auto it = tensors.find(key);
-  if (it == tensors.end()) fail(what, ": missing tensor '", key, "'", expect.empty() ? "" : " of shape ",
-                                expect.empty() ? "" : shapeStr(expect));
+  if (it == tensors.end())
+    fail(what, ": missing tensor '", key, "'", expect.empty() ? "" : " of shape ",
+         expect.empty() ? "" : shapeStr(expect));
   const Tensor& t = it->second;
   if (!expect.empty()) {
     bool ok = expect.size() == t.shape.size();
     for (size_t i = 0; ok && i < expect.size(); ++i) ok = expect[i] < 0 || expect[i] == t.shape[i];
-    if (!ok) fail(what, ": tensor '", key, "' has shape ", shapeStr(t.shape), ", expected ", shapeStr(expect));
+    if (!ok)
+      fail(what, ": tensor '", key, "' has shape ", shapeStr(t.shape), ", expected ",
+           shapeStr(expect));
   }
   return t;
 }
@@ -154,11 +224,15 @@ std::string TensorFile::meta(const std::string& key, const std::string& def) con
 
 TensorFile parseSafetensors(const uint8_t* bytes, size_t size, const std::string& name) {
   constexpr uint64_t kMaxHeader = 100ull << 20;
-  if (size < 8) fail(name, ": safetensors file is ", size, " bytes, shorter than its 8-byte header length");
+  if (size < 8)
+    fail(name, ": safetensors file is ", size, " bytes, shorter than its 8-byte header length");
   uint64_t hlen;
   std::memcpy(&hlen, bytes, 8);
-  if (hlen > kMaxHeader) fail(name, ": safetensors header length ", hlen, " exceeds the limit ", kMaxHeader);
-  if (hlen > size - 8) fail(name, ": safetensors header length ", hlen, " but only ", size - 8, " bytes follow (truncated file)");
+  if (hlen > kMaxHeader)
+    fail(name, ": safetensors header length ", hlen, " exceeds the limit ", kMaxHeader);
+  if (hlen > size - 8)
+    fail(name, ": safetensors header length ", hlen, " but only ", size - 8,
+         " bytes follow (truncated file)");
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(bytes + 8, bytes + 8 + hlen);
@@ -179,40 +253,49 @@ TensorFile parseSafetensors(const uint8_t* bytes, size_t size, const std::string
       }
       continue;
     }
-    if (!val.is_object() || !val.contains("dtype") || !val.contains("shape") || !val.contains("data_offsets"))
+    if (!val.is_object() || !val.contains("dtype") || !val.contains("shape") ||
+        !val.contains("data_offsets"))
       fail(name, ": tensor '", key, "' entry needs dtype, shape and data_offsets");
     Tensor t;
     if (!val["dtype"].is_string() || !parseDType(val["dtype"].get<std::string>(), &t.dtype))
       fail(name, ": tensor '", key, "' has unsupported dtype ", val["dtype"].dump());
-    if (!val["shape"].is_array() || val["shape"].size() > 8) fail(name, ": tensor '", key, "' has a bad shape");
+    if (!val["shape"].is_array() || val["shape"].size() > 8)
+      fail(name, ": tensor '", key, "' has a bad shape");
     uint64_t numel = 1;
     for (auto& s : val["shape"]) {
-      if (!s.is_number_unsigned()) fail(name, ": tensor '", key, "' shape entry ", s.dump(), " is not a non-negative integer");
+      if (!s.is_number_unsigned())
+        fail(name, ": tensor '", key, "' shape entry ", s.dump(), " is not a non-negative integer");
       uint64_t e = s.get<uint64_t>();
-      if (e > (1ull << 40) || (e && numel > (1ull << 40) / e)) fail(name, ": tensor '", key, "' shape is too large");
+      if (e > (1ull << 40) || (e && numel > (1ull << 40) / e))
+        fail(name, ": tensor '", key, "' shape is too large");
       numel *= e;
       t.shape.push_back(int64_t(e));
     }
     auto& off = val["data_offsets"];
-    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() || !off[1].is_number_unsigned())
+    if (!off.is_array() || off.size() != 2 || !off[0].is_number_unsigned() ||
+        !off[1].is_number_unsigned())
       fail(name, ": tensor '", key, "' data_offsets must be two non-negative integers");
     uint64_t b = off[0].get<uint64_t>(), e = off[1].get<uint64_t>();
     if (b > e || e > dataSize)
-      fail(name, ": tensor '", key, "' data_offsets [", b, ", ", e, "] outside the data section of ", dataSize, " bytes");
+      fail(name, ": tensor '", key, "' data_offsets [", b, ", ", e,
+           "] outside the data section of ", dataSize, " bytes");
     if (e - b != numel * dtypeSize(t.dtype))
-      fail(name, ": tensor '", key, "' of shape ", shapeStr(t.shape), " and dtype ", dtypeName(t.dtype), " needs ",
-           numel * dtypeSize(t.dtype), " bytes, data_offsets give ", e - b);
+      fail(name, ": tensor '", key, "' of shape ", shapeStr(t.shape), " and dtype ",
+           dtypeName(t.dtype), " needs ", numel * dtypeSize(t.dtype), " bytes, data_offsets give ",
+           e - b);
     ranges.push_back({b, e});
     t.data.assign(data + b, data + e);
     out.tensors.emplace(key, std::move(t));
   }
   std::sort(ranges.begin(), ranges.end());
   for (size_t i = 1; i < ranges.size(); ++i)
-    if (ranges[i].first < ranges[i - 1].second) fail(name, ": safetensors tensors overlap in the data section");
+    if (ranges[i].first < ranges[i - 1].second)
+      fail(name, ": safetensors tensors overlap in the data section");
   if (auto it = out.metadata.find(kDigestKey); it != out.metadata.end()) {
     const std::string got = tensorFileDigest(out);
     if (got != it->second)
-      fail(name, ": integrity check failed: the file's ", kDigestKey, " is ", it->second.substr(0, 80), " but its contents hash to ", got,
+      fail(name, ": integrity check failed: the file's ", kDigestKey, " is ",
+           it->second.substr(0, 80), " but its contents hash to ", got,
            " (the file is corrupted or was edited; restore it or write it again with hvr)");
     out.digestVerified = true;
   }
@@ -221,9 +304,12 @@ TensorFile parseSafetensors(const uint8_t* bytes, size_t size, const std::string
 
 std::string tensorFileDigest(const TensorFile& file) {
   EVP_MD_CTX* ctx = EVP_MD_CTX_new();
-  if (!ctx || EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr) != 1) fail("digest: cannot start SHA-256");
+  if (!ctx || EVP_DigestInit_ex(ctx, EVP_sha256(), nullptr) != 1)
+    fail("digest: cannot start SHA-256");
   auto add = [&](const void* p, size_t n) { EVP_DigestUpdate(ctx, p, n); };
-  auto addStr = [&](const std::string& s) { add(s.data(), s.size() + 1); };  // with its terminating NUL
+  auto addStr = [&](const std::string& s) {
+    add(s.data(), s.size() + 1);
+  };  // with its terminating NUL
   auto addU64 = [&](uint64_t v) { add(&v, 8); };
   addStr("hvr-digest-v1");
   for (auto& [k, v] : file.metadata)
@@ -270,8 +356,11 @@ std::vector<uint8_t> serializeSafetensors(const TensorFile& file) {
   uint64_t off = 0;
   for (auto& [k, t] : file.tensors) {
     if (uint64_t(t.numel()) * dtypeSize(t.dtype) != t.data.size())
-      fail("tensor '", k, "' has ", t.data.size(), " bytes, its shape needs ", t.numel() * int64_t(dtypeSize(t.dtype)));
-    header[k] = {{"dtype", dtypeName(t.dtype)}, {"shape", t.shape}, {"data_offsets", {off, off + t.data.size()}}};
+      fail("tensor '", k, "' has ", t.data.size(), " bytes, its shape needs ",
+           t.numel() * int64_t(dtypeSize(t.dtype)));
+    header[k] = {{"dtype", dtypeName(t.dtype)},
+                 {"shape", t.shape},
+                 {"data_offsets", {off, off + t.data.size()}}};
     off += t.data.size();
   }
   std::string h = header.dump();

@@ -8,15 +8,19 @@
 
 namespace hvr {
 
-// Metadata key of the integrity digest hvr writes into every safetensors file: "sha256:<64 hex>" over the
-// metadata (all other keys) and every tensor's name, dtype, shape and bytes (docs/formats.md).
+// Metadata key of the integrity digest hvr writes into every safetensors file: "sha256:<64 hex>"
+// over the metadata (all other keys) and every tensor's name, dtype, shape and bytes
+// (docs/formats.md).
 constexpr const char* kDigestKey = "hvr.digest";
 std::string tensorFileDigest(const TensorFile& file);
 
-// Reading checks the digest when the file has one (a mismatch names both values) and sets digestVerified.
+// Reading checks the digest when the file has one (a mismatch names both values) and sets
+// digestVerified.
 TensorFile readSafetensors(const std::string& path);
-TensorFile parseSafetensors(const uint8_t* bytes, size_t size, const std::string& name = "<memory>");
+TensorFile parseSafetensors(const uint8_t* bytes, size_t size,
+                            const std::string& name = "<memory>");
 std::vector<uint8_t> serializeSafetensors(const TensorFile& file);
-void writeSafetensors(const std::string& path, const TensorFile& file);  // atomic; records the digest
+void writeSafetensors(const std::string& path,
+                      const TensorFile& file);  // atomic; records the digest
 
 }  // namespace hvr

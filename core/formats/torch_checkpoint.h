@@ -3,8 +3,8 @@
 #pragma once
 #include <string>
 
-#include "core/formats/pickle.h"
 #include "core/base/tensor.h"
+#include "core/formats/pickle.h"
 
 namespace hvr {
 
@@ -13,6 +13,7 @@ PyRef loadTorchCheckpointBytes(std::vector<uint8_t> bytes, const std::string& na
 
 // A dict of name -> tensor (a state_dict) as a TensorFile; keys may be filtered by prefix, which is
 // stripped. Non-tensor values are skipped.
-TensorFile stateDictToTensorFile(const PyRef& dict, const std::string& what, const std::string& prefix = "");
+TensorFile stateDictToTensorFile(const PyRef& dict, const std::string& what,
+                                 const std::string& prefix = "");
 
 }  // namespace hvr

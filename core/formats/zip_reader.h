@@ -9,7 +9,7 @@ namespace hvr {
 
 struct ZipEntry {
   std::string name;
-  uint16_t method = 0;          // 0 stored, 8 deflate
+  uint16_t method = 0;  // 0 stored, 8 deflate
   uint64_t compressedSize = 0, size = 0, localOffset = 0;
   uint32_t crc = 0;
 };
@@ -17,7 +17,8 @@ struct ZipEntry {
 class ZipReader {
  public:
   // `maxMemberBytes` bounds the memory one member may take when extracted.
-  ZipReader(std::vector<uint8_t> bytes, std::string name, uint64_t maxMemberBytes = uint64_t(4) << 30);
+  ZipReader(std::vector<uint8_t> bytes, std::string name,
+            uint64_t maxMemberBytes = uint64_t(4) << 30);
   static ZipReader open(const std::string& path);
 
   const std::vector<ZipEntry>& entries() const { return entries_; }

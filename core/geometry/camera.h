@@ -8,8 +8,9 @@
 namespace hvr {
 
 constexpr int kMaxImageSide = 8192;
-// Largest camera or hand translation accepted, in metres: further away, float rays lose every digit of
-// the hand (and Embree's ray validity checks fail); finite JSON values beyond it are refused by name.
+// Largest camera or hand translation accepted, in metres: further away, float rays lose every digit
+// of the hand (and Embree's ray validity checks fail); finite JSON values beyond it are refused by
+// name.
 constexpr float kMaxTranslationM = 1000.f;
 
 struct Camera {

@@ -24,8 +24,11 @@ void checkFinite(const M& m, const char* name) {
     if (!std::isfinite(double(m.data()[i])))
       fail("hand model: array '", name, "' has a non-finite value at flat index ", i);
 }
-void checkShape(const char* name, Eigen::Index r, Eigen::Index c, Eigen::Index er, Eigen::Index ec) {
-  if (r != er || c != ec) fail("hand model: array '", name, "' has shape (", r, ", ", c, "), expected (", er, ", ", ec, ")");
+void checkShape(const char* name, Eigen::Index r, Eigen::Index c, Eigen::Index er,
+                Eigen::Index ec) {
+  if (r != er || c != ec)
+    fail("hand model: array '", name, "' has shape (", r, ", ", c, "), expected (", er, ", ", ec,
+         ")");
 }
 }  // namespace
 
@@ -35,9 +38,11 @@ void HandModel::validate() const {
   if (faces.rows() < 1) fail("hand model: 'faces' is empty");
   checkShape("weights", weights.rows(), weights.cols(), V, kNumJoints);
   checkShape("J_regressor", J_regressor.rows(), J_regressor.cols(), kNumJoints, V);
-  if (shapedirs.rows() != 3 * V) fail("hand model: array 'shapedirs' has ", shapedirs.rows() / 3, " vertices, expected ", V);
+  if (shapedirs.rows() != 3 * V)
+    fail("hand model: array 'shapedirs' has ", shapedirs.rows() / 3, " vertices, expected ", V);
   checkShape("posedirs", posedirs.rows(), posedirs.cols(), 3 * V, kNumPoseFeatures);
-  if (hands_mean.size() != 45) fail("hand model: array 'hands_mean' has length ", hands_mean.size(), ", expected 45");
+  if (hands_mean.size() != 45)
+    fail("hand model: array 'hands_mean' has length ", hands_mean.size(), ", expected 45");
   checkShape("hands_components", hands_components.rows(), hands_components.cols(), 45, 45);
   checkFinite(v_template, "v_template");
   checkFinite(weights, "weights");
@@ -48,23 +53,32 @@ void HandModel::validate() const {
   checkFinite(hands_components, "hands_components");
   for (Eigen::Index i = 0; i < faces.size(); ++i)
     if (faces.data()[i] < 0 || faces.data()[i] >= V)
-      fail("hand model: 'faces' entry ", i, " is ", faces.data()[i], ", expected a vertex id in [0, ", V, ")");
+      fail("hand model: 'faces' entry ", i, " is ", faces.data()[i],
+           ", expected a vertex id in [0, ", V, ")");
   for (Eigen::Index v = 0; v < V; ++v) {
     float s = weights.row(v).sum();
-    if (std::abs(s - 1.f) > 1e-3f) fail("hand model: 'weights' row ", v, " sums to ", s, ", expected 1");
-    if (weights.row(v).minCoeff() < -1e-6f) fail("hand model: 'weights' row ", v, " has a negative entry");
+    if (std::abs(s - 1.f) > 1e-3f)
+      fail("hand model: 'weights' row ", v, " sums to ", s, ", expected 1");
+    if (weights.row(v).minCoeff() < -1e-6f)
+      fail("hand model: 'weights' row ", v, " has a negative entry");
   }
   for (int j = 0; j < kNumJoints; ++j) {
     float s = J_regressor.row(j).sum();
-    if (std::abs(s - 1.f) > 1e-3f) fail("hand model: 'J_regressor' row ", j, " sums to ", s, ", expected 1");
+    if (std::abs(s - 1.f) > 1e-3f)
+      fail("hand model: 'J_regressor' row ", j, " sums to ", s, ", expected 1");
   }
   if (parents[0] != -1) fail("hand model: 'parents'[0] is ", parents[0], ", expected -1 (root)");
   for (int j = 1; j < kNumJoints; ++j)
-    if (parents[j] < 0 || parents[j] >= j) fail("hand model: 'parents'[", j, "] is ", parents[j], ", expected a parent id in [0, ", j, ")");
+    if (parents[j] < 0 || parents[j] >= j)
+      fail("hand model: 'parents'[", j, "] is ", parents[j], ", expected a parent id in [0, ", j,
+           ")");
   for (int t = 0; t < 5; ++t)
-    if (tip_ids[t] < 0 || tip_ids[t] >= V) fail("hand model: 'tip_ids'[", t, "] is ", tip_ids[t], ", expected a vertex id in [0, ", V, ")");
+    if (tip_ids[t] < 0 || tip_ids[t] >= V)
+      fail("hand model: 'tip_ids'[", t, "] is ", tip_ids[t], ", expected a vertex id in [0, ", V,
+           ")");
   for (int s : seal_loop)
-    if (s < 0 || s >= V) fail("hand model: 'seal_loop' entry ", s, " is not a vertex id in [0, ", V, ")");
+    if (s < 0 || s >= V)
+      fail("hand model: 'seal_loop' entry ", s, " is not a vertex id in [0, ", V, ")");
 }
 
 TensorFile HandModel::toTensorFile() const {
@@ -97,7 +111,8 @@ TensorFile HandModel::toTensorFile() const {
 
 MatXf tensorToMatrix(const Tensor& t, int64_t rows, int64_t cols) {
   auto v = t.toFloat();
-  if (int64_t(v.size()) != rows * cols) fail("tensor of shape ", shapeStr(t.shape), " is not a ", rows, " x ", cols, " matrix");
+  if (int64_t(v.size()) != rows * cols)
+    fail("tensor of shape ", shapeStr(t.shape), " is not a ", rows, " x ", cols, " matrix");
   return MatXf(Eigen::Map<MatXf>(v.data(), rows, cols));
 }
 
@@ -106,7 +121,8 @@ MatX3i tensorToFaces(const Tensor& t, int64_t V, const std::string& what) {
   if (idx.size() % 3) fail(what, " has ", idx.size(), " entries, not a multiple of 3");
   MatX3i f(Eigen::Index(idx.size() / 3), 3);
   for (size_t i = 0; i < idx.size(); ++i) {
-    if (idx[i] < 0 || idx[i] >= V) fail(what, " entry ", i, " is ", idx[i], ", expected a vertex id in [0, ", V, ")");
+    if (idx[i] < 0 || idx[i] >= V)
+      fail(what, " entry ", i, " is ", idx[i], ", expected a vertex id in [0, ", V, ")");
     f.data()[i] = int32_t(idx[i]);
   }
   return f;
@@ -142,13 +158,16 @@ HandModel HandModel::fromTensorFile(const TensorFile& f, const std::string& what
   m.name = f.meta("name");
   m.license = f.meta("license");
   std::string side = f.meta("side", "right");
-  if (side != "right" && side != "left") fail(what, ": metadata 'side' is '", side, "', expected 'right' or 'left'");
+  if (side != "right" && side != "left")
+    fail(what, ": metadata 'side' is '", side, "', expected 'right' or 'left'");
   m.side = side == "right" ? Side::Right : Side::Left;
   m.validate();
   return m;
 }
 
-HandModel HandModel::load(const std::string& path) { return fromTensorFile(readSafetensors(path), path); }
+HandModel HandModel::load(const std::string& path) {
+  return fromTensorFile(readSafetensors(path), path);
+}
 void HandModel::save(const std::string& path) const {
   validate();
   writeSafetensors(path, toTensorFile());
@@ -164,10 +183,12 @@ Mat3f rodrigues(const Vec3f& r, float eps) {
   return Mat3f::Identity() + std::sin(angle) * K + (1.f - std::cos(angle)) * (K * K);
 }
 
-HandOutput forwardHand(const HandModel& m, const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
+HandOutput forwardHand(const HandModel& m,
+                       const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
                        const Eigen::VectorXf& betas, const Vec3f& transl) {
   const int V = m.numVertices();
-  if (betas.size() != m.numBetas()) fail("forward: betas has length ", betas.size(), ", the model has ", m.numBetas());
+  if (betas.size() != m.numBetas())
+    fail("forward: betas has length ", betas.size(), ", the model has ", m.numBetas());
   // 1. shape blend shapes
   MatX3f vShaped = m.v_template;
   if (m.numBetas() > 0 && betas.cwiseAbs().maxCoeff() != 0.f) {
@@ -177,10 +198,12 @@ HandOutput forwardHand(const HandModel& m, const Eigen::Matrix<float, 16, 3, Eig
   return forwardShaped(m, vShaped, fullPose, transl);
 }
 
-HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn, const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
+HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn,
+                         const Eigen::Matrix<float, 16, 3, Eigen::RowMajor>& fullPose,
                          const Vec3f& transl) {
   const int V = m.numVertices();
-  if (vShapedIn.rows() != V) fail("forward: shaped vertices have ", vShapedIn.rows(), " rows, the model has ", V);
+  if (vShapedIn.rows() != V)
+    fail("forward: shaped vertices have ", vShapedIn.rows(), " rows, the model has ", V);
   Eigen::VectorXf vs = Eigen::Map<const Eigen::VectorXf>(vShapedIn.data(), 3 * V);
   Eigen::Map<MatX3f> vShaped(vs.data(), V, 3);
   // 2. joints
@@ -208,7 +231,8 @@ HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn, const Eige
     const int p = m.parents[k];
     out.skinning[k] = p < 0 ? local : Mat4f(out.skinning[p] * local);
     out.transforms[k] = out.skinning[k];
-    out.transforms[k].topRightCorner<3, 1>() = out.skinning[k].topLeftCorner<3, 3>() * j + out.skinning[k].topRightCorner<3, 1>();
+    out.transforms[k].topRightCorner<3, 1>() =
+        out.skinning[k].topLeftCorner<3, 3>() * j + out.skinning[k].topRightCorner<3, 1>();
   }
   // 6. LBS in delta form: v + sum_k w_k (A_k - I) v, exact for the rest pose.
   out.vertices.resize(V, 3);
@@ -227,7 +251,8 @@ HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn, const Eige
     out.vertices.row(v) = (p + T.leftCols<3>() * p + T.col(3) + transl).transpose();
   }
   // 7. joints (posed) and tips
-  for (int k = 0; k < kNumJoints; ++k) out.joints.row(k) = (out.transforms[k].topRightCorner<3, 1>() + transl).transpose();
+  for (int k = 0; k < kNumJoints; ++k)
+    out.joints.row(k) = (out.transforms[k].topRightCorner<3, 1>() + transl).transpose();
   for (int t = 0; t < 5; ++t) out.joints.row(16 + t) = out.vertices.row(m.tip_ids[t]);
   for (int k = 0; k < kNumJoints; ++k) out.transforms[k].topRightCorner<3, 1>() += transl;
   return out;
@@ -240,7 +265,8 @@ std::vector<int> findBoundaryLoop(const MatX3i& faces, int numVertices) {
       int a = faces(f, e), b = faces(f, (e + 1) % 3);
       count[{std::min(a, b), std::max(a, b)}]++;
     }
-  std::unordered_map<int, int> next;  // loop order: next[b] = a for a face edge a->b on the boundary
+  std::unordered_map<int, int>
+      next;  // loop order: next[b] = a for a face edge a->b on the boundary
   for (Eigen::Index f = 0; f < faces.rows(); ++f)
     for (int e = 0; e < 3; ++e) {
       int a = faces(f, e), b = faces(f, (e + 1) % 3);
@@ -254,11 +280,13 @@ std::vector<int> findBoundaryLoop(const MatX3i& faces, int numVertices) {
   for (auto& [k, v] : next) start = std::min(start, k);
   std::vector<int> loop{start};
   for (int cur = next[start]; cur != start; cur = next[cur]) {
-    if (!next.count(cur) || loop.size() > next.size()) fail("mesh boundary is not a closed loop at vertex ", cur);
+    if (!next.count(cur) || loop.size() > next.size())
+      fail("mesh boundary is not a closed loop at vertex ", cur);
     loop.push_back(cur);
   }
   if (loop.size() != next.size())
-    fail("mesh has ", next.size(), " boundary edges in more than one loop (the first has ", loop.size(), "), expected one wrist loop");
+    fail("mesh has ", next.size(), " boundary edges in more than one loop (the first has ",
+         loop.size(), "), expected one wrist loop");
   return loop;
 }
 

@@ -73,8 +73,10 @@ HandModel buildManoHD(const HandModel& base, int levels, bool smooth) {
       auto [a, b] = s.edges[size_t(e)];
       vt.row(V + e) = 0.5f * (m.v_template.row(a) + m.v_template.row(b));
       w.row(V + e) = 0.5f * (m.weights.row(a) + m.weights.row(b));
-      sd.middleRows(3 * (V + e), 3) = 0.5f * (m.shapedirs.middleRows(3 * a, 3) + m.shapedirs.middleRows(3 * b, 3));
-      pd.middleRows(3 * (V + e), 3) = 0.5f * (m.posedirs.middleRows(3 * a, 3) + m.posedirs.middleRows(3 * b, 3));
+      sd.middleRows(3 * (V + e), 3) =
+          0.5f * (m.shapedirs.middleRows(3 * a, 3) + m.shapedirs.middleRows(3 * b, 3));
+      pd.middleRows(3 * (V + e), 3) =
+          0.5f * (m.posedirs.middleRows(3 * a, 3) + m.posedirs.middleRows(3 * b, 3));
     }
     MatXf jr = MatXf::Zero(kNumJoints, NV);
     jr.leftCols(V) = m.J_regressor;

@@ -1,5 +1,6 @@
 // MANO-HD builder: 1->4 midpoint subdivision (twice), endpoint-averaged attributes, zero regressor
-// columns for new vertices, one umbrella smoothing pass on the final level, wrist loop from topology.
+// columns for new vertices, one umbrella smoothing pass on the final level, wrist loop from
+// topology.
 #pragma once
 #include "core/hand/hand_model.h"
 

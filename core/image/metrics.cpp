@@ -1,6 +1,5 @@
 #include "core/image/metrics.h"
 
-
 #include <algorithm>
 #include <cmath>
 
@@ -12,13 +11,15 @@ namespace hvr {
 namespace {
 void sameSize(const RgbImage& a, const RgbImage& b) {
   if (a.width != b.width || a.height != b.height || a.rgb.size() != b.rgb.size())
-    fail("metrics: images are ", a.width, "x", a.height, " and ", b.width, "x", b.height, ", expected the same size");
+    fail("metrics: images are ", a.width, "x", a.height, " and ", b.width, "x", b.height,
+         ", expected the same size");
 }
 }  // namespace
 
 RgbImage quantize8(const RgbImage& img) {
   RgbImage q = img;
-  for (float& v : q.rgb) v = float(int(255.f * std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f))) / 255.f;
+  for (float& v : q.rgb)
+    v = float(int(255.f * std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f))) / 255.f;
   return q;
 }
 
@@ -55,7 +56,11 @@ double ssim(const RgbImage& a, const RgbImage& b) {
         for (int k = 0; k < K; ++k) {
           const size_t p = (size_t(y) * W + size_t(x + k)) * 3 + size_t(c);
           const double u = a.rgb[p], v = b.rgb[p];
-          s[0] += g[k] * u; s[1] += g[k] * v; s[2] += g[k] * u * u; s[3] += g[k] * v * v; s[4] += g[k] * u * v;
+          s[0] += g[k] * u;
+          s[1] += g[k] * v;
+          s[2] += g[k] * u * u;
+          s[3] += g[k] * v * v;
+          s[4] += g[k] * u * v;
         }
         for (int m = 0; m < 5; ++m) rows[(size_t(y) * OW + size_t(x)) * 5 + size_t(m)] = s[m];
       }
@@ -64,9 +69,12 @@ double ssim(const RgbImage& a, const RgbImage& b) {
       for (int x = 0; x < OW; ++x) {
         double s[5] = {0, 0, 0, 0, 0};
         for (int k = 0; k < K; ++k)
-          for (int m = 0; m < 5; ++m) s[m] += g[k] * rows[(size_t(y + k) * OW + size_t(x)) * 5 + size_t(m)];
-        const double mu1 = s[0], mu2 = s[1], s11 = s[2] - mu1 * mu1, s22 = s[3] - mu2 * mu2, s12 = s[4] - mu1 * mu2;
-        sum += ((2 * mu1 * mu2 + C1) * (2 * s12 + C2)) / ((mu1 * mu1 + mu2 * mu2 + C1) * (s11 + s22 + C2));
+          for (int m = 0; m < 5; ++m)
+            s[m] += g[k] * rows[(size_t(y + k) * OW + size_t(x)) * 5 + size_t(m)];
+        const double mu1 = s[0], mu2 = s[1], s11 = s[2] - mu1 * mu1, s22 = s[3] - mu2 * mu2,
+                     s12 = s[4] - mu1 * mu2;
+        sum += ((2 * mu1 * mu2 + C1) * (2 * s12 + C2)) /
+               ((mu1 * mu1 + mu2 * mu2 + C1) * (s11 + s22 + C2));
       }
     total += sum / double(OW * OH);
   }
@@ -82,8 +90,9 @@ RgbImage readRgb(const std::string& path) {
     out.width = img.width;
     out.height = img.height;
     out.rgb.resize(size_t(img.width) * img.height * 3);
-    // A linear render is compared in the code values the ground truth holds (the reference evaluation's):
-    // the network's premultiplied code values, A x encode(R / A) (or encode(R) for an opaque composite).
+    // A linear render is compared in the code values the ground truth holds (the reference
+    // evaluation's): the network's premultiplied code values, A x encode(R / A) (or encode(R) for
+    // an opaque composite).
     const bool srgb = isLinearColour(img), pre = premultipliedColour(img);
     const Channel* a = pre ? img.find("A") : nullptr;
     for (size_t i = 0; i < r->data.size(); ++i) {
@@ -101,7 +110,8 @@ RgbImage readRgb(const std::string& path) {
   out.height = im.height;
   out.rgb.resize(size_t(im.width) * im.height * 3);
   for (size_t i = 0; i < size_t(im.width) * im.height; ++i)
-    for (int c = 0; c < 3; ++c) out.rgb[3 * i + size_t(c)] = float(im.px[i * size_t(im.channels) + size_t(c)]) / 255.f;
+    for (int c = 0; c < 3; ++c)
+      out.rgb[3 * i + size_t(c)] = float(im.px[i * size_t(im.channels) + size_t(c)]) / 255.f;
   return out;
 }
 

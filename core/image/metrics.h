@@ -1,7 +1,7 @@
-// Image metrics of the reference evaluation (handavatar-reference.md 10.4): both images quantised to
-// 8 bits (clip to [0,1], x255, truncated as numpy's astype(uint8)) and back to [0,1]; PSNR over all
-// pixels and channels; SSIM with an 11x11 Gaussian window (sigma 1.5), valid convolution,
-// C1 = 0.01^2, C2 = 0.03^2, per channel, mean of the map.
+// Image metrics of the reference evaluation (handavatar-reference.md 10.4): both images quantised
+// to 8 bits (clip to [0,1], x255, truncated as numpy's astype(uint8)) and back to [0,1]; PSNR over
+// all pixels and channels; SSIM with an 11x11 Gaussian window (sigma 1.5), valid convolution, C1 =
+// 0.01^2, C2 = 0.03^2, per channel, mean of the map.
 #pragma once
 #include <string>
 #include <vector>

@@ -17,9 +17,9 @@ namespace {
 // WebXR joint name -> MANO joint (skin) and whether the joint position defines that MANO joint.
 struct JointMap {
   const char* webxr;
-  int manoBone;    // bone that receives this joint's skinning weight
-  int manoJoint;   // MANO joint located at this WebXR joint (-1: none)
-  int tip;         // tip slot (thumb, index, middle, ring, pinky) or -1
+  int manoBone;   // bone that receives this joint's skinning weight
+  int manoJoint;  // MANO joint located at this WebXR joint (-1: none)
+  int tip;        // tip slot (thumb, index, middle, ring, pinky) or -1
 };
 constexpr JointMap kJointMap[] = {
     {"wrist", 0, 0, -1},
@@ -56,28 +56,37 @@ Eigen::Matrix4d nodeLocal(const tinygltf::Node& n) {
       for (int r = 0; r < 4; ++r) m(r, c) = n.matrix[size_t(c * 4 + r)];
     return m;
   }
-  Eigen::Matrix4d T = Eigen::Matrix4d::Identity(), R = Eigen::Matrix4d::Identity(), S = Eigen::Matrix4d::Identity();
-  if (n.translation.size() == 3) T.topRightCorner<3, 1>() << n.translation[0], n.translation[1], n.translation[2];
+  Eigen::Matrix4d T = Eigen::Matrix4d::Identity(), R = Eigen::Matrix4d::Identity(),
+                  S = Eigen::Matrix4d::Identity();
+  if (n.translation.size() == 3)
+    T.topRightCorner<3, 1>() << n.translation[0], n.translation[1], n.translation[2];
   if (n.rotation.size() == 4)
-    R.topLeftCorner<3, 3>() = Eigen::Quaterniond(n.rotation[3], n.rotation[0], n.rotation[1], n.rotation[2]).toRotationMatrix();
+    R.topLeftCorner<3, 3>() =
+        Eigen::Quaterniond(n.rotation[3], n.rotation[0], n.rotation[1], n.rotation[2])
+            .toRotationMatrix();
   if (n.scale.size() == 3) S.diagonal().head<3>() << n.scale[0], n.scale[1], n.scale[2];
   return T * R * S;
 }
 
 // Reads accessor `idx` as doubles (any component type), `comps` values per element.
-std::vector<double> readAccessor(const tinygltf::Model& m, int idx, int comps, const std::string& what) {
-  if (idx < 0 || size_t(idx) >= m.accessors.size()) fail(what, ": accessor ", idx, " does not exist");
+std::vector<double> readAccessor(const tinygltf::Model& m, int idx, int comps,
+                                 const std::string& what) {
+  if (idx < 0 || size_t(idx) >= m.accessors.size())
+    fail(what, ": accessor ", idx, " does not exist");
   const auto& a = m.accessors[size_t(idx)];
-  if (a.bufferView < 0 || size_t(a.bufferView) >= m.bufferViews.size()) fail(what, ": accessor ", idx, " has no buffer view");
+  if (a.bufferView < 0 || size_t(a.bufferView) >= m.bufferViews.size())
+    fail(what, ": accessor ", idx, " has no buffer view");
   const auto& bv = m.bufferViews[size_t(a.bufferView)];
   const auto& buf = m.buffers[size_t(bv.buffer)];
   const int csize = tinygltf::GetComponentSizeInBytes(uint32_t(a.componentType));
   const int ncomp = tinygltf::GetNumComponentsInType(uint32_t(a.type));
-  if (ncomp != comps) fail(what, ": accessor ", idx, " has ", ncomp, " components, expected ", comps);
+  if (ncomp != comps)
+    fail(what, ": accessor ", idx, " has ", ncomp, " components, expected ", comps);
   const size_t stride = bv.byteStride ? bv.byteStride : size_t(csize * ncomp);
   const size_t base = bv.byteOffset + a.byteOffset;
   if (a.count > 0 && (base + stride * (a.count - 1) + size_t(csize * ncomp) > buf.data.size() ||
-                      base + stride * (a.count - 1) + size_t(csize * ncomp) > bv.byteOffset + bv.byteLength + a.byteOffset + stride))
+                      base + stride * (a.count - 1) + size_t(csize * ncomp) >
+                          bv.byteOffset + bv.byteLength + a.byteOffset + stride))
     fail(what, ": accessor ", idx, " reads past its buffer");
   std::vector<double> out(a.count * size_t(comps));
   for (size_t i = 0; i < a.count; ++i)
@@ -85,11 +94,27 @@ std::vector<double> readAccessor(const tinygltf::Model& m, int idx, int comps, c
       const uint8_t* p = buf.data.data() + base + stride * i + size_t(c * csize);
       double v = 0;
       switch (a.componentType) {
-        case TINYGLTF_COMPONENT_TYPE_FLOAT: { float f; std::memcpy(&f, p, 4); v = f; break; }
+        case TINYGLTF_COMPONENT_TYPE_FLOAT: {
+          float f;
+          std::memcpy(&f, p, 4);
+          v = f;
+          break;
+        }
         case TINYGLTF_COMPONENT_TYPE_UNSIGNED_BYTE: v = *p; break;
-        case TINYGLTF_COMPONENT_TYPE_UNSIGNED_SHORT: { uint16_t s; std::memcpy(&s, p, 2); v = s; break; }
-        case TINYGLTF_COMPONENT_TYPE_UNSIGNED_INT: { uint32_t s; std::memcpy(&s, p, 4); v = s; break; }
-        default: fail(what, ": accessor ", idx, " has unsupported component type ", a.componentType);
+        case TINYGLTF_COMPONENT_TYPE_UNSIGNED_SHORT: {
+          uint16_t s;
+          std::memcpy(&s, p, 2);
+          v = s;
+          break;
+        }
+        case TINYGLTF_COMPONENT_TYPE_UNSIGNED_INT: {
+          uint32_t s;
+          std::memcpy(&s, p, 4);
+          v = s;
+          break;
+        }
+        default:
+          fail(what, ": accessor ", idx, " has unsupported component type ", a.componentType);
       }
       out[i * size_t(comps) + size_t(c)] = v;
     }
@@ -98,7 +123,8 @@ std::vector<double> readAccessor(const tinygltf::Model& m, int idx, int comps, c
 
 }  // namespace
 
-MatXf syntheticShapeSpace(const MatX3f& vt, const MatXf& W, const MatX3f& J, const std::array<int, 5>& tips) {
+MatXf syntheticShapeSpace(const MatX3f& vt, const MatXf& W, const MatX3f& J,
+                          const std::array<int, 5>& tips) {
   const Eigen::Index V = vt.rows();
   constexpr int B = 10;
   MatXf sd = MatXf::Zero(3 * V, B);
@@ -114,8 +140,8 @@ MatXf syntheticShapeSpace(const MatX3f& vt, const MatXf& W, const MatX3f& J, con
   auto put = [&](Eigen::Index v, int b, const Vec3f& d) { sd.block<3, 1>(3 * v, b) = d; };
   for (Eigen::Index v = 0; v < V; ++v) {
     const Vec3f p = vt.row(v);
-    put(v, 0, 0.1f * (p - wrist));                                      // 0 overall size
-    put(v, 1, 0.1f * ((p - palmCentre).dot(lat)) * lat);                // 1 palm width
+    put(v, 0, 0.1f * (p - wrist));                        // 0 overall size
+    put(v, 1, 0.1f * ((p - palmCentre).dot(lat)) * lat);  // 1 palm width
     // 2 thickness: radial offset from the vertex's own bone segment.
     Eigen::Index k;
     W.row(v).maxCoeff(&k);
@@ -123,17 +149,20 @@ MatXf syntheticShapeSpace(const MatX3f& vt, const MatXf& W, const MatX3f& J, con
     int child = -1;
     for (int c = 1; c < kNumJoints; ++c)
       if (kManoParents[c] == int(k) && (child < 0 || c == 4)) child = c;
-    if (child >= 0) b = J.row(child);
+    if (child >= 0)
+      b = J.row(child);
     else {
       int f = 0;
-      for (int i = 0; i < 5; ++i) if (chain[i][2] == int(k)) f = i;
+      for (int i = 0; i < 5; ++i)
+        if (chain[i][2] == int(k)) f = i;
       b = vt.row(tips[size_t(f)]);
     }
     if (k == 0) b = J.row(4);
     Vec3f ab = b - a;
     float s = std::clamp((p - a).dot(ab) / std::max(1e-12f, ab.squaredNorm()), 0.f, 1.f);
     put(v, 2, 0.1f * (p - (a + s * ab)));
-    // 3..8 finger lengths (all, thumb, index, middle, ring, pinky): stretch along each finger from its base.
+    // 3..8 finger lengths (all, thumb, index, middle, ring, pinky): stretch along each finger from
+    // its base.
     for (int f = 0; f < 5; ++f) {
       float wf = W(v, chain[f][0]) + W(v, chain[f][1]) + W(v, chain[f][2]);
       if (wf <= 0) continue;
@@ -154,8 +183,9 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
   tinygltf::TinyGLTF loader;
   tinygltf::Model model;
   std::string err, warn;
-  bool ok = path.size() > 4 && path.substr(path.size() - 4) == ".glb" ? loader.LoadBinaryFromFile(&model, &err, &warn, path)
-                                                                      : loader.LoadASCIIFromFile(&model, &err, &warn, path);
+  bool ok = path.size() > 4 && path.substr(path.size() - 4) == ".glb"
+                ? loader.LoadBinaryFromFile(&model, &err, &warn, path)
+                : loader.LoadASCIIFromFile(&model, &err, &warn, path);
   if (!ok) fail(path, ": cannot read glTF: ", err);
   // Global node transforms.
   std::vector<Eigen::Matrix4d> global(model.nodes.size(), Eigen::Matrix4d::Identity());
@@ -196,7 +226,10 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
         if (std::strcmp(jm.webxr, "wrist") == 0 && nm != "wrist") continue;
         skinToBone[s] = jm.manoBone;
         Eigen::Vector4d p = global[size_t(skin.joints[s])].col(3);
-        if (jm.manoJoint >= 0) { jointPos[size_t(jm.manoJoint)] = p.head<3>().cast<float>(); haveJoint[size_t(jm.manoJoint)] = true; }
+        if (jm.manoJoint >= 0) {
+          jointPos[size_t(jm.manoJoint)] = p.head<3>().cast<float>();
+          haveJoint[size_t(jm.manoJoint)] = true;
+        }
         if (jm.tip >= 0) tipPos[size_t(jm.tip)] = p.head<3>().cast<float>();
       }
     if (skinToBone[s] < 0) fail(path, ": skin joint '", nm, "' is not a WebXR hand joint");
@@ -223,7 +256,8 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
     Eigen::Matrix<float, 16, 1> w = Eigen::Matrix<float, 16, 1>::Zero();
     for (int c = 0; c < 4; ++c) {
       size_t j = size_t(jnt[4 * i + size_t(c)]);
-      if (j >= skinToBone.size()) fail(path, ": vertex ", i, " references skin joint ", j, " of ", skinToBone.size());
+      if (j >= skinToBone.size())
+        fail(path, ": vertex ", i, " references skin joint ", j, " of ", skinToBone.size());
       w[skinToBone[j]] += float(wgt[4 * i + size_t(c)]);
     }
     wts[size_t(it->second)] += w;
@@ -250,13 +284,18 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
     MatX3i f2(h.faces.rows(), 3);
     Eigen::Index m = 0;
     for (Eigen::Index f = 0; f < h.faces.rows(); ++f)
-      if (h.faces(f, 0) != h.faces(f, 1) && h.faces(f, 1) != h.faces(f, 2) && h.faces(f, 0) != h.faces(f, 2)) f2.row(m++) = h.faces.row(f);
+      if (h.faces(f, 0) != h.faces(f, 1) && h.faces(f, 1) != h.faces(f, 2) &&
+          h.faces(f, 0) != h.faces(f, 2))
+        f2.row(m++) = h.faces.row(f);
     h.faces = f2.topRows(m);
   }
   // Tip vertices: nearest vertex to each WebXR tip joint.
   for (int t = 0; t < 5; ++t) {
     Eigen::Index best;
-    (h.v_template.rowwise() - tipPos[size_t(t)].transpose()).rowwise().squaredNorm().minCoeff(&best);
+    (h.v_template.rowwise() - tipPos[size_t(t)].transpose())
+        .rowwise()
+        .squaredNorm()
+        .minCoeff(&best);
     h.tip_ids[size_t(t)] = int(best);
   }
   // Joint regressor: for each joint, the K nearest vertices with weights closest to uniform that
@@ -265,7 +304,8 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
   h.J_regressor = MatXf::Zero(kNumJoints, V);
   for (int k = 0; k < kNumJoints; ++k) {
     std::vector<std::pair<float, int>> d(static_cast<size_t>(V));
-    for (Eigen::Index v = 0; v < V; ++v) d[size_t(v)] = {(Vec3f(h.v_template.row(v)) - jointPos[size_t(k)]).squaredNorm(), int(v)};
+    for (Eigen::Index v = 0; v < V; ++v)
+      d[size_t(v)] = {(Vec3f(h.v_template.row(v)) - jointPos[size_t(k)]).squaredNorm(), int(v)};
     std::partial_sort(d.begin(), d.begin() + K, d.end());
     Eigen::MatrixXd A(4, K);
     for (int i = 0; i < K; ++i) {
@@ -284,8 +324,8 @@ HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt) 
   h.hands_mean = Eigen::VectorXf::Zero(45);
   h.hands_components = MatXf::Identity(45, 45);
   h.parents = kManoParents;
-  // Side from the thumb: for a right hand, (index1 - wrist) x (pinky1 - wrist) points to the palm side
-  // opposite of a left hand; use the file name as the authority when it says so.
+  // Side from the thumb: for a right hand, (index1 - wrist) x (pinky1 - wrist) points to the palm
+  // side opposite of a left hand; use the file name as the authority when it says so.
   h.side = path.find("left") != std::string::npos ? Side::Left : Side::Right;
   h.name = opt.name.empty() ? std::string("gltf-") + sideName(h.side) : opt.name;
   h.license = opt.license;

@@ -7,7 +7,7 @@
 namespace hvr {
 
 struct GltfImportOptions {
-  int regressorNeighbours = 16;   // vertices around each joint used by the derived joint regressor
+  int regressorNeighbours = 16;  // vertices around each joint used by the derived joint regressor
   std::string name, license;
 };
 
@@ -16,7 +16,8 @@ struct GltfImportOptions {
 // docs/formats.md ("Default hand shape space").
 HandModel importGltfHand(const std::string& path, const GltfImportOptions& opt = {});
 
-// The synthetic shape space (10 components, 0.1 relative change per unit) for any MANO-layout model.
+// The synthetic shape space (10 components, 0.1 relative change per unit) for any MANO-layout
+// model.
 MatXf syntheticShapeSpace(const MatX3f& vtemplate, const MatXf& weights, const MatX3f& joints,
                           const std::array<int, 5>& tipIds);
 

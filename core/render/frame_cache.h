@@ -14,7 +14,8 @@ namespace hvr {
 class FrameCache {
  public:
   explicit FrameCache(size_t capacity = 8) : capacity_(capacity) {}
-  // The state for (avatar, input); built on a miss. Inputs with injected part samples bypass the cache.
+  // The state for (avatar, input); built on a miss. Inputs with injected part samples bypass the
+  // cache.
   std::shared_ptr<const FrameState> get(const Avatar& a, const FrameInput& in);
   size_t hits() const { return hits_; }
   size_t misses() const { return misses_; }

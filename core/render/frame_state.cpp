@@ -7,9 +7,9 @@
 #include <chrono>
 #include <cmath>
 
-#include "core/geometry/embree_mesh.h"
 #include "core/base/error.h"
 #include "core/base/random.h"
+#include "core/geometry/embree_mesh.h"
 #include "kernels/gemm.h"
 
 namespace hvr {
@@ -24,11 +24,13 @@ using kern::RowMat;
 
 namespace {
 using Clock = std::chrono::steady_clock;
-double ms(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+double ms(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
 
 // Area-weighted samples on `faces` of the posed mesh: n points with their face normals.
-void sampleFaces(const MatX3f& V, const std::vector<std::array<int32_t, 3>>& faces, int n, uint64_t seed, uint64_t stream,
-                 RowMat& out, int row0) {
+void sampleFaces(const MatX3f& V, const std::vector<std::array<int32_t, 3>>& faces, int n,
+                 uint64_t seed, uint64_t stream, RowMat& out, int row0) {
   std::vector<double> cdf(faces.size());
   double acc = 0;
   for (size_t f = 0; f < faces.size(); ++f) {
@@ -82,28 +84,31 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     const Eigen::Index pe = a.vertDict.cols();
     kern::RowVec b0 = l0.b;
     for (int i = 0; i < 45; ++i) b0 += th[i] * l0.Wt.row(pe + i);
-    // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU fused.
+    // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU
+    // fused.
     constexpr int kBlock = 1024;
     RowMat off(V, 3);
-    tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1), [&](const tbb::blocked_range<int>& r) {
-      RowMat x, y;
-      for (int blk = r.begin(); blk < r.end(); ++blk) {
-        const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
-        x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
-        x.rowwise() += b0;
-        kern::reluInPlace(x);
-        for (int l = 1; l < 4; ++l) {
-          kern::matmul(x, a.deformer[size_t(l)], y, kern::Act::Relu);
-          x.swap(y);
-        }
-        kern::dense(a.deformer[4], x, y);
-        off.middleRows(v0, n) = y;
-      }
-    });
+    tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1),
+                      [&](const tbb::blocked_range<int>& r) {
+                        RowMat x, y;
+                        for (int blk = r.begin(); blk < r.end(); ++blk) {
+                          const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
+                          x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
+                          x.rowwise() += b0;
+                          kern::reluInPlace(x);
+                          for (int l = 1; l < 4; ++l) {
+                            kern::matmul(x, a.deformer[size_t(l)], y, kern::Act::Relu);
+                            x.swap(y);
+                          }
+                          kern::dense(a.deformer[4], x, y);
+                          off.middleRows(v0, n) = y;
+                        }
+                      });
     const RowMat& y = off;
     fs.shaped = h.v_template + MatX3f(y);
     double macs = double(V) * double(pe) * l0.out();
-    for (int l = 1; l < 5; ++l) macs += double(V) * a.deformer[size_t(l)].in() * a.deformer[size_t(l)].out();
+    for (int l = 1; l < 5; ++l)
+      macs += double(V) * a.deformer[size_t(l)].in() * a.deformer[size_t(l)].out();
     fs.timings.deformMacs = macs;
   }
   // 3. re-centre so the regressed joint `centerJoint` does not move.
@@ -116,12 +121,15 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   // 4-8. MANO-HD forward (joints, Rodrigues, pose blend shapes, FK, LBS).
   t0 = Clock::now();
   Eigen::Matrix<float, 16, 3, Eigen::RowMajor> P;
-  for (int k = 0; k < 16; ++k) P.row(k) << fs.fullPose[size_t(3 * k)], fs.fullPose[size_t(3 * k + 1)], fs.fullPose[size_t(3 * k + 2)];
+  for (int k = 0; k < 16; ++k)
+    P.row(k) << fs.fullPose[size_t(3 * k)], fs.fullPose[size_t(3 * k + 1)],
+        fs.fullPose[size_t(3 * k + 2)];
   HandOutput o = forwardShaped(h, fs.shaped, P, Vec3f::Zero());
   // 9. centre on the posed centre joint, scale, add the module translation.
   const Vec3f centre = o.transforms[size_t(c.centerJoint)].topRightCorner<3, 1>();
   fs.posed.resize(V + 1, 3);
-  for (int v = 0; v < V; ++v) fs.posed.row(v) = ((Vec3f(o.vertices.row(v)) - centre) * c.scale + a.transl).transpose();
+  for (int v = 0; v < V; ++v)
+    fs.posed.row(v) = ((Vec3f(o.vertices.row(v)) - centre) * c.scale + a.transl).transpose();
   fs.manoOrigin = -centre * c.scale + a.transl;
   // 10. seal vertex = mean of the wrist loop.
   auto sealVertex = [&](MatX3f& M) {
@@ -149,7 +157,9 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   }
   // Joints 0..15 and the distal vertices 16..20.
   for (int k = 0; k < 16; ++k)
-    fs.joints.row(k) = ((Vec3f(o.transforms[size_t(k)].topRightCorner<3, 1>()) - centre) * c.scale + a.transl).transpose();
+    fs.joints.row(k) =
+        ((Vec3f(o.transforms[size_t(k)].topRightCorner<3, 1>()) - centre) * c.scale + a.transl)
+            .transpose();
   for (int t = 0; t < 5; ++t) fs.joints.row(16 + t) = fs.posed.row(c.distal[size_t(t)]);
   // Bone transforms and padded boxes.
   kern::PairOFFrame& pf = fs.pairof;
@@ -176,17 +186,21 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   const int ns = c.nTight + c.nExtended;
   const int L = a.pairof.part.fcC.out();
   pf.z.resize(16, L);
-  // The 16 parts are independent (own samples, own code row): one task each, the same numbers for any
-  // thread count. (Serial, this was 5.5 ms of a live frame's 16 ms of frame state on 2 threads.)
+  // The 16 parts are independent (own samples, own code row): one task each, the same numbers for
+  // any thread count. (Serial, this was 5.5 ms of a live frame's 16 ms of frame state on 2
+  // threads.)
   auto part = [&](int k) {
     RowMat& S = fs.partSamples[size_t(k)];
     if (in.partSamples) {
       S = (*in.partSamples)[size_t(k)];
-      if (S.rows() != ns || S.cols() != 6) fail("frame: injected part samples of part ", k, " have shape (", S.rows(), ", ", S.cols(), "), expected (", ns, ", 6)");
+      if (S.rows() != ns || S.cols() != 6)
+        fail("frame: injected part samples of part ", k, " have shape (", S.rows(), ", ", S.cols(),
+             "), expected (", ns, ", 6)");
     } else {
       RowMat W(ns, 6);
       sampleFaces(fs.posed, a.tightFaces[size_t(k)], c.nTight, in.seed, uint64_t(2 * k), W, 0);
-      sampleFaces(fs.posed, a.extendedFaces[size_t(k)], c.nExtended, in.seed, uint64_t(2 * k + 1), W, c.nTight);
+      sampleFaces(fs.posed, a.extendedFaces[size_t(k)], c.nExtended, in.seed, uint64_t(2 * k + 1),
+                  W, c.nTight);
       const Mat3f Rt = pf.bones[size_t(k)].R.transpose();
       const Vec3f J = pf.bones[size_t(k)].J;
       S.resize(ns, 6);
@@ -202,7 +216,9 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   {
     const auto& p = a.pairof.part;
     double m = double(p.fcPos.in()) * p.fcPos.out();
-    for (auto& b : p.blk) m += double(b.fc0.in()) * b.fc0.out() + double(b.fc1.in()) * b.fc1.out() + double(b.shortcut.in()) * b.shortcut.out();
+    for (auto& b : p.blk)
+      m += double(b.fc0.in()) * b.fc0.out() + double(b.fc1.in()) * b.fc1.out() +
+           double(b.shortcut.in()) * b.shortcut.out();
     fs.timings.encodeMacs = 16.0 * ns * m + 16.0 * p.fcC.in() * p.fcC.out();
   }
   fs.timings.encodeMs = ms(t0);
@@ -213,7 +229,8 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   for (int i = 0; i < A; ++i) {
     const auto& f = a.anchorFaces[size_t(i)];
     const auto& w = a.anchorBary[size_t(i)];
-    fs.anchors.row(i) = w[0] * fs.posed.row(f[0]) + w[1] * fs.posed.row(f[1]) + w[2] * fs.posed.row(f[2]);
+    fs.anchors.row(i) =
+        w[0] * fs.posed.row(f[0]) + w[1] * fs.posed.row(f[1]) + w[2] * fs.posed.row(f[2]);
   }
   fs.grid.build(fs.anchors.data(), A);
   kern::prepareSelfFrame(a.self, fs.fullPose.data(), &fs.self);

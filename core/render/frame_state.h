@@ -1,6 +1,7 @@
-// Per-pose state of a neural frame (computed once per pose, reused by every ray): the reference pose
-// conventions, M_shape offsets, MANO-HD LBS in the network frame, the seal, bone transforms and padded
-// boxes, seeded per-part surface samples -> Q_part codes, posed anchors and their exact 4-NN grid.
+// Per-pose state of a neural frame (computed once per pose, reused by every ray): the reference
+// pose conventions, M_shape offsets, MANO-HD LBS in the network frame, the seal, bone transforms
+// and padded boxes, seeded per-part surface samples -> Q_part codes, posed anchors and their exact
+// 4-NN grid.
 #pragma once
 #include <array>
 #include <cstdint>
@@ -16,8 +17,10 @@
 namespace hvr {
 
 struct FrameInput {
-  Eigen::Matrix<float, 45, 1> pose45 = Eigen::Matrix<float, 45, 1>::Zero();  // flat-hand relative joints 1..15
-  bool poseHasOffset = false;  // pose45 already includes the avatar's +pose_offset (exact network input)
+  Eigen::Matrix<float, 45, 1> pose45 =
+      Eigen::Matrix<float, 45, 1>::Zero();  // flat-hand relative joints 1..15
+  bool poseHasOffset =
+      false;  // pose45 already includes the avatar's +pose_offset (exact network input)
   Vec3f root = Vec3f::Zero();  // camera-relative root axis-angle
   uint64_t seed = 0;           // part surface samples come from (seed, part, index)
   // Injected part-encoder input (16 parts x (n_tight + n_extended) x 6: bone-frame xyz, normal).
@@ -34,24 +37,28 @@ class ProxyShell;
 class RefitScenePool;
 
 // Embree scenes over a pose's proxy, built on first use and then shared by every render of the pose
-// (other cameras, edits, sampling modes; the server's and batch jobs' FrameCache hands out one state
-// per pose): the sealed posed proxy (normals layer) and the calibrated shell (fast sampling's intervals).
+// (other cameras, edits, sampling modes; the server's and batch jobs' FrameCache hands out one
+// state per pose): the sealed posed proxy (normals layer) and the calibrated shell (fast sampling's
+// intervals).
 struct FrameScenes {
   std::mutex sealedMu, shellMu;  // two: a render builds both at once
   std::shared_ptr<const EmbreeMesh> sealed;
   std::shared_ptr<const ProxyShell> shell;
-  std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other margins builds its own)
-  std::shared_ptr<RefitScenePool> pool;  // the avatar's refittable scenes (both come from it; null: built afresh)
+  std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other
+                                    // margins builds its own)
+  std::shared_ptr<RefitScenePool>
+      pool;  // the avatar's refittable scenes (both come from it; null: built afresh)
 };
 
 struct FrameState {
-  MatX3f shaped;   // (V,3) metres, after M_shape and re-centring
-  MatX3f posed;    // (V+1,3) network frame (dm), seal vertex last
+  MatX3f shaped;  // (V,3) metres, after M_shape and re-centring
+  MatX3f posed;   // (V+1,3) network frame (dm), seal vertex last
   MatX3i sealedFaces;
-  Eigen::Matrix<float, 21, 3, Eigen::RowMajor> joints;  // 16 + distal (index, middle, pinky, ring, thumb)
-  // Where the MANO layer's origin (its output's 0, before smplx's transl) lies in the network frame (dm):
-  // -scale * posed centre joint + the module translation. A pose whose transl is smplx's (TranslOrigin::Mano)
-  // is placed by Th = scale * transl - manoOrigin (HandSide::intoAvatarWorld).
+  Eigen::Matrix<float, 21, 3, Eigen::RowMajor>
+      joints;  // 16 + distal (index, middle, pinky, ring, thumb)
+  // Where the MANO layer's origin (its output's 0, before smplx's transl) lies in the network frame
+  // (dm): -scale * posed centre joint + the module translation. A pose whose transl is smplx's
+  // (TranslOrigin::Mano) is placed by Th = scale * transl - manoOrigin (HandSide::intoAvatarWorld).
   Vec3f manoOrigin = Vec3f::Zero();
   std::array<float, 48> fullPose{};
   std::array<Mat4f, 16> boneTrans;  // B_k = inverse([G_k | J_k])
@@ -62,9 +69,11 @@ struct FrameState {
   kern::AnchorGrid grid;
   kern::SelfFrame self;
   FrameTimings timings;
-  FrameInput input;  // what it was built from (partSamples cleared: `injected` says whether there were any)
+  FrameInput input;  // what it was built from (partSamples cleared: `injected` says whether there
+                     // were any)
   bool injected = false;
-  std::shared_ptr<FrameScenes> scenes = std::make_shared<FrameScenes>();  // shared by copies of this state
+  std::shared_ptr<FrameScenes> scenes =
+      std::make_shared<FrameScenes>();  // shared by copies of this state
 };
 
 FrameState buildFrame(const Avatar& a, const FrameInput& in);

@@ -20,8 +20,8 @@
 #include "core/formats/tinygltf.h"
 
 #include "core/base/error.h"
-#include "core/render/neural_render.h"
 #include "core/base/timing.h"
+#include "core/render/neural_render.h"
 #include "kernels/gemm.h"
 #include "kernels/pairof.h"
 #include "kernels/shading.h"
@@ -40,15 +40,19 @@ float srgbToLinear(float c) {
 
 }  // namespace
 
-ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0, const Eigen::Vector3f& hi0, int resolution, float level,
+ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0,
+                              const Eigen::Vector3f& hi0, int resolution, float level,
                               const std::function<bool()>& cancelled) {
-  if (resolution < 4 || resolution > 1024) fail("mesh resolution: expected 4..1024 voxels along the longest axis, got ", resolution);
-  if (!(lo0.array() < hi0.array()).all() || !lo0.allFinite() || !hi0.allFinite()) fail("mesh bounds are empty or not finite");
+  if (resolution < 4 || resolution > 1024)
+    fail("mesh resolution: expected 4..1024 voxels along the longest axis, got ", resolution);
+  if (!(lo0.array() < hi0.array()).all() || !lo0.allFinite() || !hi0.allFinite())
+    fail("mesh bounds are empty or not finite");
   static std::once_flag vdbInit;
   std::call_once(vdbInit, [] { openvdb::initialize(); });
   ExtractedMesh m;
   const float voxel = (hi0 - lo0).maxCoeff() / float(resolution);
-  const Eigen::Vector3f lo = lo0 - Eigen::Vector3f::Constant(voxel);  // one voxel of padding on every side
+  const Eigen::Vector3f lo =
+      lo0 - Eigen::Vector3f::Constant(voxel);  // one voxel of padding on every side
   int n[3];
   for (int d = 0; d < 3; ++d) n[d] = int(std::ceil((hi0[d] + voxel - lo[d]) / voxel)) + 1;
   std::copy(n, n + 3, m.grid);
@@ -90,7 +94,8 @@ ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0, 
       for (int j = 0; j < n[1]; ++j)
         for (int i = 0; i < n[0]; ++i) {
           const float v = val[size_t(slice * k + int64_t(j) * n[0] + i)];
-          if (!std::isfinite(v)) fail("mesh field: not finite at grid point (", i, ", ", j, ", ", k, ")");
+          if (!std::isfinite(v))
+            fail("mesh field: not finite at grid point (", i, ", ", j, ", ", k, ")");
           acc.setValue(openvdb::Coord(i, j, k), level - v);
         }
   }
@@ -114,7 +119,9 @@ ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0, 
   // Counter-clockwise from outside: the enclosed volume is positive (the divergence theorem).
   double vol = 0;
   for (Eigen::Index i = 0; i < m.F.rows(); ++i) {
-    const Eigen::Vector3d a = m.V.row(m.F(i, 0)).cast<double>(), b = m.V.row(m.F(i, 1)).cast<double>(), c = m.V.row(m.F(i, 2)).cast<double>();
+    const Eigen::Vector3d a = m.V.row(m.F(i, 0)).cast<double>(),
+                          b = m.V.row(m.F(i, 1)).cast<double>(),
+                          c = m.V.row(m.F(i, 2)).cast<double>();
     vol += a.dot(b.cross(c)) / 6.0;
   }
   if (vol < 0) m.F.col(1).swap(m.F.col(2));
@@ -123,7 +130,8 @@ ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0, 
 }
 
 ExtractedMesh avatarMesh(const Avatar& a, const FrameState& fs, const MeshExportOptions& opt) {
-  if (!(opt.level > 0.f && opt.level < 1.f)) fail("mesh level: expected an occupancy in (0, 1), got ", opt.level);
+  if (!(opt.level > 0.f && opt.level < 1.f))
+    fail("mesh level: expected an occupancy in (0, 1), got ", opt.level);
   // The union of the bone boxes (frame N): the occupancy is exactly 0 outside them.
   Eigen::Vector3f lo = Eigen::Vector3f::Constant(std::numeric_limits<float>::infinity()), hi = -lo;
   for (const kern::BoneFrame& b : fs.pairof.bones)
@@ -144,7 +152,8 @@ ExtractedMesh avatarMesh(const Avatar& a, const FrameState& fs, const MeshExport
     soft.resize(size_t(16 * kBatch));
     for (int64_t b = 0; b < n; b += kBatch) {
       const int m = int(std::min(kBatch, n - b));
-      kern::pairofBatch(a.pairof, fs.pairof, x + 3 * b, m, out + b, soft.data(), nullptr, s, nullptr);
+      kern::pairofBatch(a.pairof, fs.pairof, x + 3 * b, m, out + b, soft.data(), nullptr, s,
+                        nullptr);
     }
   };
   ExtractedMesh m = extractLevelSet(occupancy, lo, hi, opt.resolution, opt.level, opt.cancelled);
@@ -159,9 +168,11 @@ ExtractedMesh avatarMesh(const Avatar& a, const FrameState& fs, const MeshExport
     tbb::parallel_for(int64_t(0), (nv + kBatch - 1) / kBatch, [&](int64_t bi) {
       const kern::GemmScope scope(gemm);
       const int64_t b = bi * kBatch, cnt = std::min(kBatch, nv - b);
-      std::vector<float> D(size_t(16 * cnt), 0.f), ill(static_cast<size_t>(cnt)), alb(static_cast<size_t>(3 * cnt));
+      std::vector<float> D(size_t(16 * cnt), 0.f), ill(static_cast<size_t>(cnt)),
+          alb(static_cast<size_t>(3 * cnt));
       double macs = 0;
-      kern::shadeBatch(a.self, fs.self, fs.grid, m.V.data() + 3 * b, D.data(), int(cnt), alb.data(), ill.data(), selfScratch.local(), &macs);
+      kern::shadeBatch(a.self, fs.self, fs.grid, m.V.data() + 3 * b, D.data(), int(cnt), alb.data(),
+                       ill.data(), selfScratch.local(), &macs);
       for (int64_t i = 0; i < cnt; ++i)
         for (int c = 0; c < 3; ++c) m.albedo(b + i, c) = alb[size_t(3 * i + c)];
     });
@@ -192,12 +203,14 @@ std::string encodeGlb(const ExtractedMesh& m) {
   if (colour) {
     col.resize(3 * nv);
     for (size_t i = 0; i < nv; ++i)
-      for (int c = 0; c < 3; ++c) col[3 * i + size_t(c)] = srgbToLinear(m.albedo(Eigen::Index(i), c));
+      for (int c = 0; c < 3; ++c)
+        col[3 * i + size_t(c)] = srgbToLinear(m.albedo(Eigen::Index(i), c));
   }
   std::vector<uint32_t> idx(3 * nf);
   for (size_t i = 0; i < nf; ++i)
     for (int c = 0; c < 3; ++c) idx[3 * i + size_t(c)] = uint32_t(m.F(Eigen::Index(i), c));
-  const size_t offV = append(m.V.data(), 12 * nv), offC = colour ? append(col.data(), 12 * nv) : 0, offI = append(idx.data(), 4 * idx.size());
+  const size_t offV = append(m.V.data(), 12 * nv), offC = colour ? append(col.data(), 12 * nv) : 0,
+               offI = append(idx.data(), 4 * idx.size());
   model.buffers.push_back(buf);
   auto view = [&](size_t off, size_t bytes, int target) {
     tinygltf::BufferView v;
@@ -217,16 +230,21 @@ std::string encodeGlb(const ExtractedMesh& m) {
     model.accessors.push_back(acc);
     return int(model.accessors.size() - 1);
   };
-  const int aV = accessor(view(offV, 12 * nv, TINYGLTF_TARGET_ARRAY_BUFFER), TINYGLTF_COMPONENT_TYPE_FLOAT, nv, TINYGLTF_TYPE_VEC3);
+  const int aV = accessor(view(offV, 12 * nv, TINYGLTF_TARGET_ARRAY_BUFFER),
+                          TINYGLTF_COMPONENT_TYPE_FLOAT, nv, TINYGLTF_TYPE_VEC3);
   if (nv > 0) {
-    Eigen::Vector3f lo = m.V.colwise().minCoeff().transpose(), hi = m.V.colwise().maxCoeff().transpose();
+    Eigen::Vector3f lo = m.V.colwise().minCoeff().transpose(),
+                    hi = m.V.colwise().maxCoeff().transpose();
     model.accessors[size_t(aV)].minValues = {lo.x(), lo.y(), lo.z()};
     model.accessors[size_t(aV)].maxValues = {hi.x(), hi.y(), hi.z()};
   }
   tinygltf::Primitive prim;
   prim.attributes["POSITION"] = aV;
-  if (colour) prim.attributes["COLOR_0"] = accessor(view(offC, 12 * nv, TINYGLTF_TARGET_ARRAY_BUFFER), TINYGLTF_COMPONENT_TYPE_FLOAT, nv, TINYGLTF_TYPE_VEC3);
-  prim.indices = accessor(view(offI, 4 * idx.size(), TINYGLTF_TARGET_ELEMENT_ARRAY_BUFFER), TINYGLTF_COMPONENT_TYPE_UNSIGNED_INT, idx.size(), TINYGLTF_TYPE_SCALAR);
+  if (colour)
+    prim.attributes["COLOR_0"] = accessor(view(offC, 12 * nv, TINYGLTF_TARGET_ARRAY_BUFFER),
+                                          TINYGLTF_COMPONENT_TYPE_FLOAT, nv, TINYGLTF_TYPE_VEC3);
+  prim.indices = accessor(view(offI, 4 * idx.size(), TINYGLTF_TARGET_ELEMENT_ARRAY_BUFFER),
+                          TINYGLTF_COMPONENT_TYPE_UNSIGNED_INT, idx.size(), TINYGLTF_TYPE_SCALAR);
   prim.mode = TINYGLTF_MODE_TRIANGLES;
   tinygltf::Mesh mesh;
   mesh.name = "hvr occupancy";
@@ -250,8 +268,9 @@ std::string encodeGlb(const ExtractedMesh& m) {
 std::string encodePly(const ExtractedMesh& m) {
   const bool colour = m.albedo.rows() == m.V.rows() && m.V.rows() > 0;
   std::ostringstream os;
-  os << "ply\nformat binary_little_endian 1.0\ncomment hvr mesh: PairOF occupancy level set, metres\nelement vertex " << m.V.rows()
-     << "\nproperty float x\nproperty float y\nproperty float z\n";
+  os << "ply\nformat binary_little_endian 1.0\ncomment hvr mesh: PairOF occupancy level set, "
+        "metres\nelement vertex "
+     << m.V.rows() << "\nproperty float x\nproperty float y\nproperty float z\n";
   if (colour) os << "property uchar red\nproperty uchar green\nproperty uchar blue\n";
   os << "element face " << m.F.rows() << "\nproperty list uchar int vertex_indices\nend_header\n";
   for (Eigen::Index i = 0; i < m.V.rows(); ++i) {
@@ -273,22 +292,27 @@ std::string encodePly(const ExtractedMesh& m) {
 std::string encodeObj(const ExtractedMesh& m) {
   const bool colour = m.albedo.rows() == m.V.rows() && m.V.rows() > 0;
   std::ostringstream os;
-  os << "# hvr mesh: PairOF occupancy level set, metres" << (colour ? "; vertex colours: M_albedo (sRGB)" : "") << "\n";
+  os << "# hvr mesh: PairOF occupancy level set, metres"
+     << (colour ? "; vertex colours: M_albedo (sRGB)" : "") << "\n";
   char line[160];
   for (Eigen::Index i = 0; i < m.V.rows(); ++i) {
     if (colour)
-      std::snprintf(line, sizeof line, "v %.6f %.6f %.6f %.4f %.4f %.4f\n", m.V(i, 0), m.V(i, 1), m.V(i, 2), std::clamp(m.albedo(i, 0), 0.f, 1.f),
+      std::snprintf(line, sizeof line, "v %.6f %.6f %.6f %.4f %.4f %.4f\n", m.V(i, 0), m.V(i, 1),
+                    m.V(i, 2), std::clamp(m.albedo(i, 0), 0.f, 1.f),
                     std::clamp(m.albedo(i, 1), 0.f, 1.f), std::clamp(m.albedo(i, 2), 0.f, 1.f));
-    else std::snprintf(line, sizeof line, "v %.6f %.6f %.6f\n", m.V(i, 0), m.V(i, 1), m.V(i, 2));
+    else
+      std::snprintf(line, sizeof line, "v %.6f %.6f %.6f\n", m.V(i, 0), m.V(i, 1), m.V(i, 2));
     os << line;
   }
-  for (Eigen::Index i = 0; i < m.F.rows(); ++i) os << "f " << m.F(i, 0) + 1 << ' ' << m.F(i, 1) + 1 << ' ' << m.F(i, 2) + 1 << '\n';
+  for (Eigen::Index i = 0; i < m.F.rows(); ++i)
+    os << "f " << m.F(i, 0) + 1 << ' ' << m.F(i, 1) + 1 << ' ' << m.F(i, 2) + 1 << '\n';
   return os.str();
 }
 
 MeshFormat meshFormatOf(const std::string& path) {
   std::string ext = std::filesystem::path(path).extension().string();
-  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  std::transform(ext.begin(), ext.end(), ext.begin(),
+                 [](unsigned char c) { return char(std::tolower(c)); });
   if (ext == ".glb") return MeshFormat::Glb;
   if (ext == ".ply") return MeshFormat::Ply;
   if (ext == ".obj") return MeshFormat::Obj;
@@ -297,7 +321,9 @@ MeshFormat meshFormatOf(const std::string& path) {
 
 void writeMesh(const ExtractedMesh& m, const std::string& path) {
   const MeshFormat f = meshFormatOf(path);
-  const std::string bytes = f == MeshFormat::Glb ? encodeGlb(m) : f == MeshFormat::Ply ? encodePly(m) : encodeObj(m);
+  const std::string bytes = f == MeshFormat::Glb   ? encodeGlb(m)
+                            : f == MeshFormat::Ply ? encodePly(m)
+                                                   : encodeObj(m);
   writeFileAtomic(path, bytes.data(), bytes.size());
 }
 
@@ -315,8 +341,10 @@ bool isClosedManifold(const ExtractedMesh& m) {
 
 namespace {
 
-// Closest point on triangle abc to p (Ericson, Real-Time Collision Detection 5.1.5), squared distance.
-float pointTriangleDist2(const Eigen::Vector3f& p, const Eigen::Vector3f& a, const Eigen::Vector3f& b, const Eigen::Vector3f& c) {
+// Closest point on triangle abc to p (Ericson, Real-Time Collision Detection 5.1.5), squared
+// distance.
+float pointTriangleDist2(const Eigen::Vector3f& p, const Eigen::Vector3f& a,
+                         const Eigen::Vector3f& b, const Eigen::Vector3f& c) {
   const Eigen::Vector3f ab = b - a, ac = c - a, ap = p - a;
   const float d1 = ab.dot(ap), d2 = ac.dot(ap);
   if (d1 <= 0 && d2 <= 0) return ap.squaredNorm();
@@ -331,7 +359,8 @@ float pointTriangleDist2(const Eigen::Vector3f& p, const Eigen::Vector3f& a, con
   const float vb = d5 * d2 - d1 * d6;
   if (vb <= 0 && d2 >= 0 && d6 <= 0) return (p - (a + ac * (d2 / (d2 - d6)))).squaredNorm();
   const float va = d3 * d6 - d5 * d4;
-  if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0) return (p - (b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))))).squaredNorm();
+  if (va <= 0 && (d4 - d3) >= 0 && (d5 - d6) >= 0)
+    return (p - (b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))))).squaredNorm();
   const float den = 1.f / (va + vb + vc);
   return (p - (a + ab * (vb * den) + ac * (vc * den))).squaredNorm();
 }
@@ -342,7 +371,8 @@ std::vector<float> distancesToMesh(const ExtractedMesh& m, const MatX3f& V, cons
   // A uniform grid of the triangles' bounding boxes; each query searches growing cubes of cells.
   std::vector<float> out(size_t(m.V.rows()), std::numeric_limits<float>::infinity());
   if (F.rows() == 0) return out;
-  const Eigen::Vector3f lo = V.colwise().minCoeff().transpose(), hi = V.colwise().maxCoeff().transpose();
+  const Eigen::Vector3f lo = V.colwise().minCoeff().transpose(),
+                        hi = V.colwise().maxCoeff().transpose();
   const float cell = std::max((hi - lo).maxCoeff() / 64.f, 1e-6f);
   int n[3];
   for (int d = 0; d < 3; ++d) n[d] = std::max(1, int(std::ceil((hi[d] - lo[d]) / cell)) + 1);
@@ -357,7 +387,8 @@ std::vector<float> distancesToMesh(const ExtractedMesh& m, const MatX3f& V, cons
     }
     for (int k = cellOf(a.z(), 2); k <= cellOf(b.z(), 2); ++k)
       for (int j = cellOf(a.y(), 1); j <= cellOf(b.y(), 1); ++j)
-        for (int i = cellOf(a.x(), 0); i <= cellOf(b.x(), 0); ++i) cells[key(i, j, k)].push_back(int(t));
+        for (int i = cellOf(a.x(), 0); i <= cellOf(b.x(), 0); ++i)
+          cells[key(i, j, k)].push_back(int(t));
   }
   tbb::parallel_for(Eigen::Index(0), m.V.rows(), [&](Eigen::Index q) {
     const Eigen::Vector3f p = m.V.row(q);
@@ -369,16 +400,22 @@ std::vector<float> distancesToMesh(const ExtractedMesh& m, const MatX3f& V, cons
       for (int k = ck - r; k <= ck + r; ++k)
         for (int j = cj - r; j <= cj + r; ++j)
           for (int i = ci - r; i <= ci + r; ++i) {
-            if (std::max({std::abs(i - ci), std::abs(j - cj), std::abs(k - ck)}) != r) continue;  // the shell of this ring only
+            if (std::max({std::abs(i - ci), std::abs(j - cj), std::abs(k - ck)}) != r)
+              continue;  // the shell of this ring only
             if (i < 0 || j < 0 || k < 0 || i >= n[0] || j >= n[1] || k >= n[2]) continue;
             auto it = cells.find(key(i, j, k));
             if (it == cells.end()) continue;
-            for (int t : it->second) best = std::min(best, pointTriangleDist2(p, V.row(F(t, 0)), V.row(F(t, 1)), V.row(F(t, 2))));
+            for (int t : it->second)
+              best = std::min(
+                  best, pointTriangleDist2(p, V.row(F(t, 0)), V.row(F(t, 1)), V.row(F(t, 2))));
           }
       // Every triangle within r cells' distance of p's cell has been seen.
-      const Eigen::Vector3f inCell = (p - lo) / cell - Eigen::Vector3f(float(ci), float(cj), float(ck));
-      const float margin = (float(r) + std::min({inCell.minCoeff(), 1.f - inCell.maxCoeff(), 1.f})) * cell;
-      if (best < std::numeric_limits<float>::infinity() && std::sqrt(best) <= std::max(margin, 0.f)) break;
+      const Eigen::Vector3f inCell =
+          (p - lo) / cell - Eigen::Vector3f(float(ci), float(cj), float(ck));
+      const float margin =
+          (float(r) + std::min({inCell.minCoeff(), 1.f - inCell.maxCoeff(), 1.f})) * cell;
+      if (best < std::numeric_limits<float>::infinity() && std::sqrt(best) <= std::max(margin, 0.f))
+        break;
     }
     out[size_t(q)] = std::sqrt(best);
   });

@@ -7,22 +7,25 @@
 #include <cmath>
 #include <memory>
 
-#include "core/geometry/embree_mesh.h"
 #include "core/base/error.h"
 #include "core/base/random.h"
+#include "core/geometry/embree_mesh.h"
 
 namespace hvr {
 
-Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& vertexBone, const Camera& cam,
-                 const MeshRenderOptions& opt) {
+Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& vertexBone,
+                 const Camera& cam, const MeshRenderOptions& opt) {
   cam.validate();
-  if (vertexBone.size() < size_t(V.rows())) fail("mesh render: vertex bone table shorter than the vertex count");
+  if (vertexBone.size() < size_t(V.rows()))
+    fail("mesh render: vertex bone table shorter than the vertex count");
   const EmbreeMesh mesh(V, F);
 
   const MatX3f N = vertexNormals(V, F);
   const bool synth = opt.vertexAlbedo != nullptr;
-  if (synth && opt.vertexAlbedo->rows() != V.rows()) fail("mesh render: vertex albedo has ", opt.vertexAlbedo->rows(), " rows, expected ", V.rows());
-  if (opt.vertexAO && opt.vertexAO->size() != size_t(V.rows())) fail("mesh render: vertex AO has ", opt.vertexAO->size(), " values, expected ", V.rows());
+  if (synth && opt.vertexAlbedo->rows() != V.rows())
+    fail("mesh render: vertex albedo has ", opt.vertexAlbedo->rows(), " rows, expected ", V.rows());
+  if (opt.vertexAO && opt.vertexAO->size() != size_t(V.rows()))
+    fail("mesh render: vertex AO has ", opt.vertexAO->size(), " values, expected ", V.rows());
 
   const int W = cam.width, H = cam.height;
   Image img;
@@ -35,9 +38,11 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
   float *AR = nullptr, *AG = nullptr, *AB = nullptr, *SY = nullptr, *SH = nullptr, *SL = nullptr;
   const bool key = synth && opt.keyLight != nullptr;
   if (key && !opt.vertexAO) fail("mesh render: a key light needs the per-vertex ambient occlusion");
-  if (key && !(opt.keyWeight >= 0.f && opt.keyWeight <= 1.f)) fail("mesh render: key light weight must be in [0, 1], got ", opt.keyWeight);
+  if (key && !(opt.keyWeight >= 0.f && opt.keyWeight <= 1.f))
+    fail("mesh render: key light weight must be in [0, 1], got ", opt.keyWeight);
   if (synth) {
-    for (const char* c : {"albedo.R", "albedo.G", "albedo.B", "shading.Y"}) img.add(c, PixelType::Float);
+    for (const char* c : {"albedo.R", "albedo.G", "albedo.B", "shading.Y"})
+      img.add(c, PixelType::Float);
     if (key)
       for (const char* c : {"shadow.Y", "shading_lit.Y"}) img.add(c, PixelType::Float);
     AR = img.channels[9].data.data();
@@ -74,11 +79,18 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           Vec3f o, d;
           cam.ray(float(x), float(y), &o, &d);
           dirs[i] = d;
-          rh.ray.org_x[i] = o.x(); rh.ray.org_y[i] = o.y(); rh.ray.org_z[i] = o.z();
-          rh.ray.dir_x[i] = d.x(); rh.ray.dir_y[i] = d.y(); rh.ray.dir_z[i] = d.z();
+          rh.ray.org_x[i] = o.x();
+          rh.ray.org_y[i] = o.y();
+          rh.ray.org_z[i] = o.z();
+          rh.ray.dir_x[i] = d.x();
+          rh.ray.dir_y[i] = d.y();
+          rh.ray.dir_z[i] = d.z();
           rh.ray.tnear[i] = 0.f;
           rh.ray.tfar[i] = std::numeric_limits<float>::infinity();
-          rh.ray.mask[i] = 0xffffffffu; rh.ray.time[i] = 0.f; rh.ray.id[i] = unsigned(i); rh.ray.flags[i] = 0;
+          rh.ray.mask[i] = 0xffffffffu;
+          rh.ray.time[i] = 0.f;
+          rh.ray.id[i] = unsigned(i);
+          rh.ray.flags[i] = 0;
           rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
           rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
         }
@@ -86,10 +98,17 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
         for (int i = 0; i < 8 && x0 + i < W; ++i) {
           const size_t p = size_t(y) * size_t(W) + size_t(x0 + i);
           if (rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
-            R[p] = opt.background.x(); G[p] = opt.background.y(); B[p] = opt.background.z();
-            A[p] = 0.f; Z[p] = std::numeric_limits<float>::infinity(); BONE[p] = kNoBone;  // background: Z = +inf (OpenEXR)
+            R[p] = opt.background.x();
+            G[p] = opt.background.y();
+            B[p] = opt.background.z();
+            A[p] = 0.f;
+            Z[p] = std::numeric_limits<float>::infinity();
+            BONE[p] = kNoBone;  // background: Z = +inf (OpenEXR)
             if (synth) {
-              AR[p] = opt.background.x(); AG[p] = opt.background.y(); AB[p] = opt.background.z(); SY[p] = 0.f;
+              AR[p] = opt.background.x();
+              AG[p] = opt.background.y();
+              AB[p] = opt.background.z();
+              SY[p] = 0.f;
               if (key) SH[p] = SL[p] = 0.f;
             }
             continue;
@@ -103,19 +122,26 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           const float t = rh.ray.tfar[i];
           const Vec3f hit = Vec3f(rh.ray.org_x[i], rh.ray.org_y[i], rh.ray.org_z[i]) + t * dirs[i];
           const float lambert = std::max(0.f, -n.dot(dn));
-          const Vec3f alb = synth ? Vec3f((w0 * opt.vertexAlbedo->row(i0) + u * opt.vertexAlbedo->row(i1) + v * opt.vertexAlbedo->row(i2)).transpose())
-                                  : opt.albedo;
+          const Vec3f alb =
+              synth ? Vec3f((w0 * opt.vertexAlbedo->row(i0) + u * opt.vertexAlbedo->row(i1) +
+                             v * opt.vertexAlbedo->row(i2))
+                                .transpose())
+                    : opt.albedo;
           float shade, shadeLit = 0.f, shadow = 0.f;
           if (opt.vertexAO) {
             const auto& ao = *opt.vertexAO;
             const float a = w0 * ao[size_t(i0)] + u * ao[size_t(i1)] + v * ao[size_t(i2)];
             if (key) {
               const float keyLambert = std::max(0.f, n.dot(keyDir));
-              const bool lit = keyLambert > 0.f && !occluded(mesh.scene(), &ctx, hit + 1e-5f * n, keyDir, std::numeric_limits<float>::infinity());
+              const bool lit =
+                  keyLambert > 0.f && !occluded(mesh.scene(), &ctx, hit + 1e-5f * n, keyDir,
+                                                std::numeric_limits<float>::infinity());
               shadow = keyLambert > 0.f && !lit ? 1.f : 0.f;
               const float cam = (1.f - opt.keyWeight) * lambert;
-              shade = a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert * (lit ? 1.f : 0.f)));
-              shadeLit = a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert));
+              shade = a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert *
+                                                                          (lit ? 1.f : 0.f)));
+              shadeLit =
+                  a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert));
             } else {
               shade = a * (opt.ambient + (1.f - opt.ambient) * lambert);
             }
@@ -124,14 +150,21 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
             int unoccluded = 0;
             for (int s = 0; s < opt.aoSamples; ++s) {
               uint64_t h = mix64(opt.seed ^ mix64(p * 131u + unsigned(s)));
-              if (!occluded(mesh.scene(), &ctx, hit + 1e-5f * n, cosineDirection(n, u01(h), u01(mix64(h))), opt.aoDistance)) ++unoccluded;
+              if (!occluded(mesh.scene(), &ctx, hit + 1e-5f * n,
+                            cosineDirection(n, u01(h), u01(mix64(h))), opt.aoDistance))
+                ++unoccluded;
             }
             const float ao = opt.aoSamples > 0 ? float(unoccluded) / float(opt.aoSamples) : 1.f;
             shade = (0.15f + 0.85f * lambert) * (0.35f + 0.65f * ao);
           }
-          R[p] = alb.x() * shade; G[p] = alb.y() * shade; B[p] = alb.z() * shade;
+          R[p] = alb.x() * shade;
+          G[p] = alb.y() * shade;
+          B[p] = alb.z() * shade;
           if (synth) {
-            AR[p] = alb.x(); AG[p] = alb.y(); AB[p] = alb.z(); SY[p] = shade;
+            AR[p] = alb.x();
+            AG[p] = alb.y();
+            AB[p] = alb.z();
+            SY[p] = shade;
             if (key) {
               SH[p] = shadow;
               SL[p] = shadeLit;
@@ -140,7 +173,9 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
           A[p] = 1.f;
           Z[p] = (cam.R * (hit) + cam.t).z();
           const Vec3f nc = cam.R * n;
-          NX[p] = nc.x(); NY[p] = nc.y(); NZ[p] = nc.z();
+          NX[p] = nc.x();
+          NY[p] = nc.y();
+          NZ[p] = nc.z();
           const float wmax = std::max({w0, u, v});
           const int nearest = wmax == w0 ? i0 : (wmax == u ? i1 : i2);
           BONE[p] = vertexBone[size_t(nearest)];

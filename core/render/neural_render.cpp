@@ -1,11 +1,11 @@
 #include "core/render/neural_render.h"
 
 #include <embree3/rtcore.h>
-#include <nlohmann/json.hpp>
 #include <tbb/blocked_range.h>
 #include <tbb/enumerable_thread_specific.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_group.h>
+#include <nlohmann/json.hpp>
 
 #include <malloc.h>
 
@@ -17,13 +17,13 @@
 #include <memory>
 #include <mutex>
 
-#include "core/geometry/embree_mesh.h"
 #include "core/base/error.h"
-#include "core/image/metrics.h"
-#include "core/geometry/camera.h"
-#include "core/image/image_io.h"
-#include "core/render/proxy_shell.h"
 #include "core/base/timing.h"
+#include "core/geometry/camera.h"
+#include "core/geometry/embree_mesh.h"
+#include "core/image/image_io.h"
+#include "core/image/metrics.h"
+#include "core/render/proxy_shell.h"
 #include "kernels/composite.h"
 #include "kernels/shading.h"
 
@@ -31,8 +31,8 @@ namespace hvr {
 
 namespace {
 
-// The per-batch scratch matrices change size every batch: keep glibc from returning them to the kernel
-// (mmap/munmap + page faults were a fifth of a fast frame).
+// The per-batch scratch matrices change size every batch: keep glibc from returning them to the
+// kernel (mmap/munmap + page faults were a fifth of a fast frame).
 const bool kMallocTuned = [] {
   mallopt(M_MMAP_THRESHOLD, 256 << 20);
   mallopt(M_TRIM_THRESHOLD, 512 << 20);
@@ -41,10 +41,10 @@ const bool kMallocTuned = [] {
 
 using Clock = std::chrono::steady_clock;
 
-constexpr int kWave = 8;         // samples per ray evaluated together (early termination granularity)
-constexpr int kWaveFast = 1;     // fast mode: rays end a sample or two into the surface, and a coarse
-                                 // sample that triggers the refinement discards the ones after it
-constexpr int kMaxBatch = 4096;  // points per PairOF batch
+constexpr int kWave = 8;      // samples per ray evaluated together (early termination granularity)
+constexpr int kWaveFast = 1;  // fast mode: rays end a sample or two into the surface, and a coarse
+                              // sample that triggers the refinement discards the ones after it
+constexpr int kMaxBatch = 4096;   // points per PairOF batch
 constexpr int kShadeBatch = 256;  // shading requests gathered before SELF runs (TileMarch::run)
 
 struct Shaded {
@@ -59,7 +59,8 @@ struct RayState {
   float near, far;
   int i0 = 0, i1 = 0;  // sample index range to evaluate
   int cur = 0;         // next sample index to consider
-  int nIv = -1;        // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
+  int nIv =
+      -1;  // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
   float iv0[ProxyShell::kMaxIntervals], iv1[ProxyShell::kMaxIntervals];
   bool wants(float t) const {
     if (nIv < 0) return true;
@@ -69,18 +70,20 @@ struct RayState {
   }
   kern::RayAccum acc;
   bool done = false;
-  // Coarse-then-refine (fast mode): every stride-th wanted sample until one exceeds the trigger alpha;
-  // then the skipped samples since the last coarse one (the back-fill), the trigger sample itself
-  // (stashed, composited after the back-fill) and every sample from there on.
+  // Coarse-then-refine (fast mode): every stride-th wanted sample until one exceeds the trigger
+  // alpha; then the skipped samples since the last coarse one (the back-fill), the trigger sample
+  // itself (stashed, composited after the back-fill) and every sample from there on.
   bool coarse = false;
-  int wantedSeen = 0;     // wanted samples passed during the coarse phase
-  int quiet = 0;          // dense samples in a row at or below the trigger (back to coarse at fastRecoarsen)
-  int lastCoarse = -1;    // index of the last composited coarse sample
+  int wantedSeen = 0;  // wanted samples passed during the coarse phase
+  int quiet =
+      0;  // dense samples in a row at or below the trigger (back to coarse at fastRecoarsen)
+  int lastCoarse = -1;           // index of the last composited coarse sample
   int backFrom = 0, backTo = 0;  // back-fill range still to take
-  bool stash = false, triggered = false;  // triggered: this round's later samples of the ray are discarded
+  bool stash = false,
+       triggered = false;  // triggered: this round's later samples of the ray are discarded
   int stashIdx = 0;
   float stashAlpha = 0, stashT = 0, stashX[3] = {}, stashSoft[16] = {};
-  float mergedW = 0;    // fast mode: colour weight merged into earlier shaded samples (shade merging)
+  float mergedW = 0;  // fast mode: colour weight merged into earlier shaded samples (shade merging)
   int lastShaded = -1;  // fast mode: index of the ray's latest shaded sample in its tile's list
   // Interpolated dense phase (fast mode): the last evaluated, composited sample; an anchor taken
   // interpStride samples ahead of it; the samples between them are interpolated or, where the field
@@ -102,13 +105,14 @@ struct ThreadScratch {
   NeuralRenderStats st;
 };
 
-// SELF on the m samples in S.shadeX / S.shadeD: each one's illumination and albedo into dst[0..m) and
-// the work into the thread's shading stats (its time is the caller's to count).
+// SELF on the m samples in S.shadeX / S.shadeD: each one's illumination and albedo into dst[0..m)
+// and the work into the thread's shading stats (its time is the caller's to count).
 void shadeScratch(const Avatar& a, const FrameState& fs, ThreadScratch& S, int m, Shaded* dst) {
   S.alb.resize(size_t(3 * m));
   S.ill.resize(size_t(m));
   double macs = 0;
-  kern::shadeBatch(a.self, fs.self, fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(), S.ill.data(), S.self, &macs);
+  kern::shadeBatch(a.self, fs.self, fs.grid, S.shadeX.data(), S.shadeD.data(), m, S.alb.data(),
+                   S.ill.data(), S.self, &macs);
   for (int i = 0; i < m; ++i) {
     dst[i].s = S.ill[size_t(i)];
     for (int c = 0; c < 3; ++c) dst[i].a[c] = S.alb[size_t(3 * i + c)];
@@ -153,13 +157,14 @@ bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, floa
   return true;
 }
 
-// The sealed posed proxy (MANO-HD mesh) seen through one pixel: the first hit's ray parameter (+inf on
-// a miss) and its camera-space normal facing the camera.
+// The sealed posed proxy (MANO-HD mesh) seen through one pixel: the first hit's ray parameter (+inf
+// on a miss) and its camera-space normal facing the camera.
 struct ProxyHit {
   float t = std::numeric_limits<float>::infinity();
   float n[3] = {0, 0, 0};
 };
-ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, const Vec3f& origin, const Vec3f& Th, int pixel) {
+ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, const Vec3f& origin,
+                    const Vec3f& Th, int pixel) {
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
   const int u = pixel % cam.width, v = pixel / cam.width;
@@ -178,23 +183,28 @@ ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, 
   return h;
 }
 
-// Camera-space normals of the sealed posed proxy (Embree, one ray per pixel with alpha > 0; 0 elsewhere);
-// pixels whose hit was traced already (image-space interpolation) reuse it.
-std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, const Vec3f& Th, const std::vector<float>& alpha,
-                                const std::vector<ProxyHit>& traced, const std::vector<uint8_t>& tracedDone) {
+// Camera-space normals of the sealed posed proxy (Embree, one ray per pixel with alpha > 0; 0
+// elsewhere); pixels whose hit was traced already (image-space interpolation) reuse it.
+std::vector<float> proxyNormals(const FrameState& fs, const NeuralCamera& cam, const Vec3f& Th,
+                                const std::vector<float>& alpha,
+                                const std::vector<ProxyHit>& traced,
+                                const std::vector<uint8_t>& tracedDone) {
   const size_t np = alpha.size();
   const Mat3f Kinv = cam.K.inverse();
   const Vec3f origin = -cam.R.transpose() * cam.T;
   std::vector<float> nrm(3 * np, 0.f);
   const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
   const RTCScene scene = mesh->scene();
-  tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024), [&](const tbb::blocked_range<size_t>& r) {
-    for (size_t i = r.begin(); i < r.end(); ++i) {
-      if (alpha[i] <= 0) continue;
-      const ProxyHit h = !tracedDone.empty() && tracedDone[i] ? traced[i] : traceProxy(scene, cam, Kinv, origin, Th, int(i));
-      for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = h.n[c];
-    }
-  });
+  tbb::parallel_for(tbb::blocked_range<size_t>(0, np, 1024),
+                    [&](const tbb::blocked_range<size_t>& r) {
+                      for (size_t i = r.begin(); i < r.end(); ++i) {
+                        if (alpha[i] <= 0) continue;
+                        const ProxyHit h = !tracedDone.empty() && tracedDone[i]
+                                               ? traced[i]
+                                               : traceProxy(scene, cam, Kinv, origin, Th, int(i));
+                        for (int c = 0; c < 3; ++c) nrm[3 * i + size_t(c)] = h.n[c];
+                      }
+                    });
   return nrm;
 }
 
@@ -227,28 +237,32 @@ nlohmann::json poseJson(const FrameInput& in, const Vec3f& transl, TranslOrigin 
                          {"global_orient", {in.root.x(), in.root.y(), in.root.z()}},
                          {"transl", {transl.x(), transl.y(), transl.z()}},
                          {"transl_origin", translOriginName(origin)}};
-  if (in.poseHasOffset) pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
+  if (in.poseHasOffset)
+    pose["comment"] = "hand_pose includes the avatar's pose_offset (network input)";
   return pose;
 }
 
 // The film: per-pixel buffers -> EXR layers (RGBA, albedo, illumination, depth, normals, optional
 // per-bone occupancy) and the camera attributes (metres, as the mesh preview writes them).
-void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vector<float>& nrm, const std::vector<float>* boneOcc,
-               const NeuralCamera& cam, float scale, const Vec3f& background) {
+void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vector<float>& nrm,
+               const std::vector<float>* boneOcc, const NeuralCamera& cam, float scale,
+               const Vec3f& background) {
   const int W = cam.width, H = cam.height;
   const size_t np = size_t(W) * size_t(H);
   Image& img = fr.image;
   img.width = W;
   img.height = H;
-  auto layer = [&](const char* name, PixelType type, const std::vector<float>& src, int stride, int off) {
+  auto layer = [&](const char* name, PixelType type, const std::vector<float>& src, int stride,
+                   int off) {
     Channel& c = img.add(name, type);
     for (size_t i = 0; i < np; ++i) c.data[i] = src[i * size_t(stride) + size_t(off)];
   };
   // The network's colours are sRGB code values (it was trained on 8-bit photographs / 255, and its
   // buffers fr.rgb / fr.albedo stay so), composited over black: premultiplied. The EXR holds linear
-  // light premultiplied by alpha, as EXR readers expect: A x decode(c / A); the PNG preview (straight
-  // alpha) is encode(linear / A) = c / A (docs/formats.md, "Colour"). Over a coloured background (the
-  // conformance inputs' bgcolor) the frame is an opaque composite and each value is decoded on its own.
+  // light premultiplied by alpha, as EXR readers expect: A x decode(c / A); the PNG preview
+  // (straight alpha) is encode(linear / A) = c / A (docs/formats.md, "Colour"). Over a coloured
+  // background (the conformance inputs' bgcolor) the frame is an opaque composite and each value is
+  // decoded on its own.
   const bool premultiplied = background.isZero();
   auto colour = [&](const char* name, const std::vector<float>& src, int off) {
     Channel& c = img.add(name, PixelType::Float);
@@ -265,8 +279,10 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
   colour("albedo.B", fr.albedo, 2);
   img.attributes["colour"] = kLinearRec709;
   if (!premultiplied)
-    img.attributes["alpha"] = "coverage only: R, G, B are composited over the background " + std::to_string(background.x()) + ", " +
-                              std::to_string(background.y()) + ", " + std::to_string(background.z()) + " (code values)";
+    img.attributes["alpha"] = "coverage only: R, G, B are composited over the background " +
+                              std::to_string(background.x()) + ", " +
+                              std::to_string(background.y()) + ", " +
+                              std::to_string(background.z()) + " (code values)";
   layer("illum.Y", PixelType::Float, fr.illum, 1, 0);
   layer("Z", PixelType::Float, depth, 1, 0);
   layer("N.X", PixelType::Half, nrm, 3, 0);
@@ -284,10 +300,14 @@ void writeFilm(NeuralFrame& fr, const std::vector<float>& depth, const std::vect
 }  // namespace
 
 bool parsePrecision(const std::string& s, PrecisionRequest* out) {
-  if (s == "f32") *out = PrecisionRequest::F32;
-  else if (s == "bf16") *out = PrecisionRequest::BF16;
-  else if (s == "auto") *out = PrecisionRequest::Auto;
-  else return false;
+  if (s == "f32")
+    *out = PrecisionRequest::F32;
+  else if (s == "bf16")
+    *out = PrecisionRequest::BF16;
+  else if (s == "auto")
+    *out = PrecisionRequest::Auto;
+  else
+    return false;
   return true;
 }
 
@@ -300,7 +320,8 @@ kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req) {
   return c;
 }
 
-bool referenceRayBox(const Vec3f& bmin, const Vec3f& bmax, float pad, const Vec3f& o, Vec3f* d, float* near, float* far) {
+bool referenceRayBox(const Vec3f& bmin, const Vec3f& bmax, float pad, const Vec3f& o, Vec3f* d,
+                     float* near, float* far) {
   const Vec3f lo = bmin - Vec3f::Constant(pad), hi = bmax + Vec3f::Constant(pad);
   for (int a = 0; a < 3; ++a)
     if (std::abs((*d)[a]) < 1e-5f) (*d)[a] = 1e-5f;
@@ -328,8 +349,8 @@ void autoFrame(const FrameState& fs, int size, float distance, NeuralCamera* cam
   autoFrameUnion({&fs}, {false}, size, distance, cam, Th);
 }
 
-void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vector<bool>& mirrored, int size, float distance, NeuralCamera* cam,
-                    Vec3f* Th) {
+void autoFrameUnion(const std::vector<const FrameState*>& states, const std::vector<bool>& mirrored,
+                    int size, float distance, NeuralCamera* cam, Vec3f* Th) {
   if (states.empty() || states.size() != mirrored.size()) fail("auto framing: no poses");
   FramingBounds b(distance);
   for (size_t i = 0; i < states.size(); ++i) b.add(*states[i], mirrored[i]);
@@ -341,9 +362,12 @@ void FramingBounds::add(const FrameState& fs, bool mirrored) {
   for (Eigen::Index v = 0; v < fs.posed.rows(); ++v) {
     Vec3f p = Vec3f(fs.posed.row(v)) + Th;
     if (mirrored) p.x() = -p.x();
-    if (!(p.z() > 1e-3f)) fail("auto framing: the hand reaches behind the camera; give a larger distance");
-    x0 = std::min(x0, p.x() / p.z()); x1 = std::max(x1, p.x() / p.z());
-    y0 = std::min(y0, p.y() / p.z()); y1 = std::max(y1, p.y() / p.z());
+    if (!(p.z() > 1e-3f))
+      fail("auto framing: the hand reaches behind the camera; give a larger distance");
+    x0 = std::min(x0, p.x() / p.z());
+    x1 = std::max(x1, p.x() / p.z());
+    y0 = std::min(y0, p.y() / p.z());
+    y1 = std::max(y1, p.y() / p.z());
   }
   empty = false;
 }
@@ -352,7 +376,8 @@ void FramingBounds::frame(int size, NeuralCamera* cam, Vec3f* Th) const {
   if (empty) fail("auto framing: no poses");
   *Th = Vec3f(0, 0, distance);
   const float side = std::max(x1 - x0, y1 - y0), f = float(size) / (1.3f * side);
-  cam->K << f, 0, float(size) / 2 - f * 0.5f * (x0 + x1), 0, f, float(size) / 2 - f * 0.5f * (y0 + y1), 0, 0, 1;
+  cam->K << f, 0, float(size) / 2 - f * 0.5f * (x0 + x1), 0, f,
+      float(size) / 2 - f * 0.5f * (y0 + y1), 0, 0, 1;
   cam->R.setIdentity();
   cam->T.setZero();
   cam->width = cam->height = size;
@@ -365,28 +390,40 @@ namespace {
 void validate(const Avatar& a, const NeuralRenderParams& p) {
   const NeuralCamera& cam = p.cam;
   const int W = cam.width, H = cam.height;
-  if (W < 1 || H < 1 || W > kMaxImageSide || H > kMaxImageSide) fail("render: image size ", W, "x", H, " outside 1..", kMaxImageSide);
-  if (!cam.K.allFinite() || !(cam.K(0, 0) > 0) || !(cam.K(1, 1) > 0)) fail("render: camera K must be finite with fx, fy > 0");
+  if (W < 1 || H < 1 || W > kMaxImageSide || H > kMaxImageSide)
+    fail("render: image size ", W, "x", H, " outside 1..", kMaxImageSide);
+  if (!cam.K.allFinite() || !(cam.K(0, 0) > 0) || !(cam.K(1, 1) > 0))
+    fail("render: camera K must be finite with fx, fy > 0");
   const float maxT = kMaxTranslationM * a.cfg.scale;
-  if (!cam.R.allFinite() || (cam.R * cam.R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff() > 1e-3f || cam.R.determinant() < 0)
+  if (!cam.R.allFinite() ||
+      (cam.R * cam.R.transpose() - Mat3f::Identity()).cwiseAbs().maxCoeff() > 1e-3f ||
+      cam.R.determinant() < 0)
     fail("render: camera R is not a finite rotation matrix");
   for (int i = 0; i < 3; ++i) {
     if (!std::isfinite(cam.T[i]) || std::abs(cam.T[i]) > maxT)
-      fail("render: camera translation[", i, "] is ", cam.T[i] / a.cfg.scale, " m, expected finite with |t| <= ", kMaxTranslationM, " m");
+      fail("render: camera translation[", i, "] is ", cam.T[i] / a.cfg.scale,
+           " m, expected finite with |t| <= ", kMaxTranslationM, " m");
     if (!std::isfinite(p.Th[i]) || std::abs(p.Th[i]) > maxT)
-      fail("render: hand translation[", i, "] is ", p.Th[i] / a.cfg.scale, " m, expected finite with |transl| <= ", kMaxTranslationM, " m");
-    if (p.rayBox && (!std::isfinite(p.rayBox->first[i]) || !std::isfinite(p.rayBox->second[i]) || std::abs(p.rayBox->first[i]) > maxT ||
-                     std::abs(p.rayBox->second[i]) > maxT))
+      fail("render: hand translation[", i, "] is ", p.Th[i] / a.cfg.scale,
+           " m, expected finite with |transl| <= ", kMaxTranslationM, " m");
+    if (p.rayBox && (!std::isfinite(p.rayBox->first[i]) || !std::isfinite(p.rayBox->second[i]) ||
+                     std::abs(p.rayBox->first[i]) > maxT || std::abs(p.rayBox->second[i]) > maxT))
       fail("render: ray_box[", i, "] must be finite within ", kMaxTranslationM, " m");
   }
-  if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024)) fail("render: fast samples ", p.fastSamples, " outside 2..1024");
-  if (!(p.fastPixelTolerance >= -1 && p.fastPixelTolerance <= 1)) fail("render: pixel tolerance ", p.fastPixelTolerance, " outside [0, 1] (-1 = the avatar's)");
-  if (!(p.fastPixelDepth >= 0 && p.fastPixelDepth <= 1)) fail("render: pixel depth tolerance ", p.fastPixelDepth, " m outside [0, 1]");
-  if (p.fastPixelLevels < 0 || p.fastPixelLevels > 4) fail("render: pixel interpolation levels ", p.fastPixelLevels, " outside 0..4");
-  if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale)) fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
+  if (p.sampling == Sampling::Fast && (p.fastSamples < 2 || p.fastSamples > 1024))
+    fail("render: fast samples ", p.fastSamples, " outside 2..1024");
+  if (!(p.fastPixelTolerance >= -1 && p.fastPixelTolerance <= 1))
+    fail("render: pixel tolerance ", p.fastPixelTolerance, " outside [0, 1] (-1 = the avatar's)");
+  if (!(p.fastPixelDepth >= 0 && p.fastPixelDepth <= 1))
+    fail("render: pixel depth tolerance ", p.fastPixelDepth, " m outside [0, 1]");
+  if (p.fastPixelLevels < 0 || p.fastPixelLevels > 4)
+    fail("render: pixel interpolation levels ", p.fastPixelLevels, " outside 0..4");
+  if (!(p.edit.lightScale >= 0) || !std::isfinite(p.edit.lightScale))
+    fail("render: light_scale ", p.edit.lightScale, " must be finite and >= 0");
 }
 
-// What every tile of one frame shares: the camera, the ray box, the sample grid, the shell, thresholds.
+// What every tile of one frame shares: the camera, the ray box, the sample grid, the shell,
+// thresholds.
 struct FrameSetup {
   const Avatar& a;
   const FrameState& fs;
@@ -395,21 +432,27 @@ struct FrameSetup {
   Vec3f boxMin, boxMax, origin;
   Mat3f Kinv;
   int tileSide = 0, tilesX = 0, tilesY = 0, nTiles = 0;
-  std::shared_ptr<const ProxyShell> shell;  // fast mode with calibrated margins (built once per pose)
+  std::shared_ptr<const ProxyShell>
+      shell;  // fast mode with calibrated margins (built once per pose)
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
-  int interpStride = 1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
-  float mergeEps = 0, mergeBudget = 0;  // fast mode's shade merging (0 = off; off with training records)
+  int interpStride =
+      1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
+  float mergeEps = 0,
+        mergeBudget = 0;     // fast mode's shade merging (0 = off; off with training records)
   bool pixelInterp = false;  // fast mode's image-space interpolation (off with training records)
   int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
   float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
-  bool shadeGeometry = false;  // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
-  float boneMargin = 0;        // fast mode's bone margin, dm (0 = off; off with training records)
-  FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr) : a(av), fs(f), p(pr) {
+  bool shadeGeometry =
+      false;             // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
+  float boneMargin = 0;  // fast mode's bone margin, dm (0 = off; off with training records)
+  FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr)
+      : a(av), fs(f), p(pr) {
     const AvatarConfig& cfg = a.cfg;
     W = p.cam.width;
     H = p.cam.height;
-    // Ray box (reference mode): given, or the posed avatar mesh's AABB + offset, in the world frame.
+    // Ray box (reference mode): given, or the posed avatar mesh's AABB + offset, in the world
+    // frame.
     if (p.rayBox) {
       boxMin = p.rayBox->first;
       boxMax = p.rayBox->second;
@@ -420,20 +463,26 @@ struct FrameSetup {
     Kinv = p.cam.K.inverse();
     origin = -p.cam.R.transpose() * p.cam.T;
     ns = p.sampling == Sampling::Reference ? cfg.nRaySamples : p.fastSamples;
-    // Small frames (live previews) get smaller tiles so that threads have work: at least 16 tiles, of
-    // 8..p.tile pixels. The tiling depends on the image size only (never on the thread count: same
-    // request, same bytes).
+    // Small frames (live previews) get smaller tiles so that threads have work: at least 16 tiles,
+    // of 8..p.tile pixels. The tiling depends on the image size only (never on the thread count:
+    // same request, same bytes).
     tileSide = std::max(1, p.tile);
-    while (tileSide > 8 && ((W + tileSide - 1) / tileSide) * ((H + tileSide - 1) / tileSide) < 16) tileSide /= 2;
+    while (tileSide > 8 && ((W + tileSide - 1) / tileSide) * ((H + tileSide - 1) / tileSide) < 16)
+      tileSide /= 2;
     tilesX = (W + tileSide - 1) / tileSide;
     tilesY = (H + tileSide - 1) / tileSide;
     nTiles = tilesX * tilesY;
     shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
     termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
-    closeRays = p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
-    if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid) shell = proxyShellScene(fs, cfg.shell);
-    pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance : shell ? cfg.shell.pixelTolerance : 0.f;
-    pixelInterp = p.sampling == Sampling::Fast && !p.samples && pixelTolerance > 0 && p.fastPixelLevels > 0;
+    closeRays =
+        p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
+    if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid)
+      shell = proxyShellScene(fs, cfg.shell);
+    pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance
+                     : shell                   ? cfg.shell.pixelTolerance
+                                               : 0.f;
+    pixelInterp =
+        p.sampling == Sampling::Fast && !p.samples && pixelTolerance > 0 && p.fastPixelLevels > 0;
     if (pixelInterp) pixelTop = 1 << std::min(p.fastPixelLevels, 4);
     shadeGeometry = pixelInterp && p.fastPixelShade;
     if (p.sampling == Sampling::Fast && !p.samples) {
@@ -441,7 +490,9 @@ struct FrameSetup {
       mergeBudget = p.fastShadeMergeBudget;
     }
     if (p.sampling == Sampling::Fast && !p.samples) {
-      interpStride = p.fastInterpStride > 0 ? p.fastInterpStride : shell ? std::max(1, cfg.shell.interpStride) : 1;
+      interpStride = p.fastInterpStride > 0 ? p.fastInterpStride
+                     : shell                ? std::max(1, cfg.shell.interpStride)
+                                            : 1;
       boneMargin = p.fastBoneMargin >= 0 ? p.fastBoneMargin : shell ? cfg.shell.boneMargin : 0.f;
     }
   }
@@ -455,9 +506,11 @@ struct FrameBuffers {
   std::vector<std::vector<RayState>> waiting;
   std::vector<float> sums;
   std::vector<uint8_t> resolved, interpolated, hasRay;
-  std::vector<ProxyHit> proxy;      // the proxy seen through each pixel with a ray (hasRay; after the first pass)
-  std::vector<float> chord;         // each ray's length inside the shell (its sample intervals)
-  std::vector<float> surfD;         // shadeGeometry: each resolved pixel's weighted directed occupancy (16; NaN: none)
+  std::vector<ProxyHit>
+      proxy;  // the proxy seen through each pixel with a ray (hasRay; after the first pass)
+  std::vector<float> chord;  // each ray's length inside the shell (its sample intervals)
+  std::vector<float>
+      surfD;  // shadeGeometry: each resolved pixel's weighted directed occupancy (16; NaN: none)
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -465,7 +518,8 @@ struct FrameBuffers {
       : tileShaded(size_t(f.nTiles)),
         tileRecords(f.p.samples ? size_t(f.nTiles) : 0),
         alpha(size_t(f.W) * f.H, 0.f),
-        depth(size_t(f.W) * f.H, std::numeric_limits<float>::infinity()),  // background: Z = +inf (OpenEXR)
+        depth(size_t(f.W) * f.H,
+              std::numeric_limits<float>::infinity()),  // background: Z = +inf (OpenEXR)
         boneOcc(f.p.perBoneOccupancy ? size_t(f.W) * f.H * 16 : 0, 0.f),
         mask(size_t(f.W) * f.H, 0) {
     if (f.pixelInterp) {
@@ -482,9 +536,10 @@ struct FrameBuffers {
   }
 };
 
-// Stage 1: the tile's rays and their sample intervals. Rays outside every bound are background (mask
-// set when they were inside the ray box: no network work).
-void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays, std::vector<uint8_t>& mask) {
+// Stage 1: the tile's rays and their sample intervals. Rays outside every bound are background
+// (mask set when they were inside the ray box: no network work).
+void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays,
+               std::vector<uint8_t>& mask) {
   const NeuralRenderParams& p = f.p;
   const int tx = tile % f.tilesX, ty = tile / f.tilesX, ns = f.ns;
   for (int v = ty * f.tileSide; v < std::min(f.H, (ty + 1) * f.tileSide); ++v)
@@ -497,16 +552,20 @@ void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays, std::
       // Both modes place samples on the reference grid over the ray box; fast mode evaluates only
       // the grid points inside the union of the bone boxes (exact: occupancy and soft occupancy
       // are zero outside) and stops a ray once its transmittance is negligible.
-      bool ok = referenceRayBox(f.boxMin, f.boxMax, f.a.cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
+      bool ok =
+          referenceRayBox(f.boxMin, f.boxMax, f.a.cfg.rayBoxTestPad, r.o, &r.d, &r.near, &r.far);
       r.i1 = ns;
       if (ok && p.sampling == Sampling::Fast) {
         float b0, b1;
         ok = boneBoxInterval(f.fs, r.o - p.Th, r.d, &b0, &b1) && b1 >= r.near && b0 <= r.far;
         if (ok && f.shell) {
-          r.nIv = f.shell->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far), r.iv0, r.iv1);
+          r.nIv = f.shell->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far),
+                                     r.iv0, r.iv1);
           ok = r.nIv > 0;
           if (ok) b0 = r.iv0[0], b1 = r.iv1[r.nIv - 1];
-          if (!ok) mask[size_t(r.pixel)] = 1;  // inside the ray box, outside the shell: background, no work
+          if (!ok)
+            mask[size_t(r.pixel)] =
+                1;  // inside the ray box, outside the shell: background, no work
         }
         if (ok && r.far > r.near) {
           const float span = (r.far - r.near) / float(ns - 1);
@@ -531,16 +590,25 @@ void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays, std::
 // triggers, termination, closing), and SELF shades the ones whose weight matters.
 class TileMarch {
  public:
-  TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays, std::vector<Shaded>& out, std::vector<SampleRecord>* records)
-      : f_(f), p_(f.p), S_(S), rays_(rays), out_(out), records_(records),
-        wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave), stride_(std::max(1, f.p.coarseStride)),
+  TileMarch(const FrameSetup& f, ThreadScratch& S, std::vector<RayState>& rays,
+            std::vector<Shaded>& out, std::vector<SampleRecord>* records)
+      : f_(f),
+        p_(f.p),
+        S_(S),
+        rays_(rays),
+        out_(out),
+        records_(records),
+        wave_(f.p.sampling == Sampling::Fast ? kWaveFast : kWave),
+        stride_(std::max(1, f.p.coarseStride)),
         interp_(f.interpStride),
-        recoarsen_(f.p.sampling == Sampling::Fast && stride_ > 1 && interp_ <= 1 ? std::max(0, f.p.fastRecoarsen) : 0) {}
+        recoarsen_(f.p.sampling == Sampling::Fast && stride_ > 1 && interp_ <= 1
+                       ? std::max(0, f.p.fastRecoarsen)
+                       : 0) {}
 
-  // SELF runs on the shading requests of several rounds at once (at least kShadeBatch, and the rest at
-  // the end): a round composites a few samples per ray, and a product over a handful of rows streams all
-  // of SELF's weights (about 0.9 MB in bf16) for them. Nothing in the march reads the shaded colours, and
-  // every kernel path computes a row independently of the rows beside it.
+  // SELF runs on the shading requests of several rounds at once (at least kShadeBatch, and the rest
+  // at the end): a round composites a few samples per ray, and a product over a handful of rows
+  // streams all of SELF's weights (about 0.9 MB in bf16) for them. Nothing in the march reads the
+  // shaded colours, and every kernel path computes a row independently of the rows beside it.
   void run() {
     S_.shadeX.clear();
     S_.shadeD.clear();
@@ -596,7 +664,8 @@ class TileMarch {
       }
       r.backFrom = r.backTo;
       for (int taken = 0; r.cur < r.i1 && taken < wave_;) {
-        if (interp_ > 1 && !r.coarse && !r.stash && r.lastIdx == r.cur - 1 && r.cur + interp_ - 1 < r.i1) {
+        if (interp_ > 1 && !r.coarse && !r.stash && r.lastIdx == r.cur - 1 &&
+            r.cur + interp_ - 1 < r.i1) {
           // Dense phase with interpolation: the next anchor, if every sample up to it is wanted.
           const int a = r.cur + interp_ - 1;
           bool all = true;
@@ -627,8 +696,8 @@ class TileMarch {
     kern::PairOFStats ps;
     for (int b = 0; b < n; b += kMaxBatch) {
       const int m = std::min(kMaxBatch, n - b);
-      kern::pairofBatch(f_.a.pairof, f_.fs.pairof, &S_.x[size_t(3 * b)], m, &S_.occ[size_t(b)], &S_.soft[size_t(16 * b)], nullptr, S_.pof, &ps,
-                        f_.boneMargin);
+      kern::pairofBatch(f_.a.pairof, f_.fs.pairof, &S_.x[size_t(3 * b)], m, &S_.occ[size_t(b)],
+                        &S_.soft[size_t(16 * b)], nullptr, S_.pof, &ps, f_.boneMargin);
     }
     S_.st.pairof.ms += msSince(t0);
     S_.st.pairof.samples += n;
@@ -638,15 +707,18 @@ class TileMarch {
     S_.st.pairEvals += ps.pairEvals;
   }
 
-  // One sample into its ray: weights, the samples to shade (ray order, then sample order), termination.
-  // carry: colour weight of interpolated samples before this one (their alpha is composited already).
-  void compose(RayState& r, float alpha, const float* soft, const float* x, float t, int idx, float carry = 0.f) {
+  // One sample into its ray: weights, the samples to shade (ray order, then sample order),
+  // termination. carry: colour weight of interpolated samples before this one (their alpha is
+  // composited already).
+  void compose(RayState& r, float alpha, const float* soft, const float* x, float t, int idx,
+               float carry = 0.f) {
     const float w = kern::compositeSample(r.acc, alpha, soft, t);
     r.lastIdx = idx;
     r.lastAlpha = alpha;
     std::copy(soft, soft + 16, r.lastSoft);
     r.lastEntry = -1;
-    if (f_.mergeEps > 0 && r.lastShaded >= 0 && w + carry < f_.mergeEps && r.mergedW + w + carry <= f_.mergeBudget) {
+    if (f_.mergeEps > 0 && r.lastShaded >= 0 && w + carry < f_.mergeEps &&
+        r.mergedW + w + carry <= f_.mergeBudget) {
       // Shade merging: a small weight goes to the ray's previous shaded sample.
       r.mergedW += w + carry;
       out_[size_t(r.lastShaded)].w += w + carry;
@@ -683,13 +755,13 @@ class TileMarch {
     if (!r.done) compose(r, r.stashAlpha, r.stashSoft, r.stashX, r.stashT, r.stashIdx);
   }
 
-  // An anchor of the interpolated dense phase. Where alpha changes by at most fastInterpAlpha between
-  // the last sample and the anchor, the samples between are composited with linearly interpolated alpha
-  // and soft occupancies, and their colour weight goes to the two samples' shading (split linearly; all
-  // to the anchor when the last sample was not shaded). The directed occupancy at the anchor - the
-  // running maximum - is what full evaluation gives unless a soft occupancy peaks between the two (a
-  // linear interpolant never exceeds its ends). Otherwise the samples between are evaluated first (the
-  // back-fill) and the anchor waits in the stash.
+  // An anchor of the interpolated dense phase. Where alpha changes by at most fastInterpAlpha
+  // between the last sample and the anchor, the samples between are composited with linearly
+  // interpolated alpha and soft occupancies, and their colour weight goes to the two samples'
+  // shading (split linearly; all to the anchor when the last sample was not shaded). The directed
+  // occupancy at the anchor - the running maximum - is what full evaluation gives unless a soft
+  // occupancy peaks between the two (a linear interpolant never exceeds its ends). Otherwise the
+  // samples between are evaluated first (the back-fill) and the anchor waits in the stash.
   void anchor(RayState& r, int idx, float alpha, const float* so, const float* xj, float t) {
     r.anchorIdx = -1;
     if (std::abs(alpha - r.lastAlpha) > p_.fastInterpAlpha) {
@@ -721,10 +793,11 @@ class TileMarch {
     compose(r, alpha, so, xj, t, idx, carry);
   }
 
-  // A sample that waits (the stash) until the ray's skipped samples from backFrom up to it have been
-  // evaluated next round (the back-fill): the coarse phase's trigger, or an anchor whose interval the
-  // field changes too much in. Later samples of this round for the ray are discarded.
-  void stashForBackFill(RayState& r, int idx, float alpha, const float* so, const float* xj, float t, int backFrom) {
+  // A sample that waits (the stash) until the ray's skipped samples from backFrom up to it have
+  // been evaluated next round (the back-fill): the coarse phase's trigger, or an anchor whose
+  // interval the field changes too much in. Later samples of this round for the ray are discarded.
+  void stashForBackFill(RayState& r, int idx, float alpha, const float* so, const float* xj,
+                        float t, int backFrom) {
     r.triggered = r.stash = true;
     r.quiet = 0;
     r.stashIdx = idx;
@@ -737,14 +810,15 @@ class TileMarch {
     r.cur = idx + 1;
   }
 
-  // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and the
-  // ray's skipped samples before it are scheduled (the back-fill) for the next round.
+  // Compositing in ray order, then sample order; a coarse sample above the trigger is stashed and
+  // the ray's skipped samples before it are scheduled (the back-fill) for the next round.
   void composite(int n) {
     for (int j = 0; j < n; ++j) {
       RayState& r = rays_[size_t(S_.sampleRay[size_t(j)])];
       if (r.done || r.triggered) continue;
       const int idx = S_.sampleIdx[size_t(j)];
-      if (r.stash && idx > r.stashIdx) flush(r);  // the back-fill is in: the trigger sample, then the rest
+      if (r.stash && idx > r.stashIdx)
+        flush(r);  // the back-fill is in: the trigger sample, then the rest
       if (r.done) continue;
       const float alpha = S_.occ[size_t(j)];
       const float* so = &S_.soft[size_t(16 * j)];
@@ -757,7 +831,8 @@ class TileMarch {
         if (alpha > p_.coarseTrigger) {
           r.coarse = false;
           // (the coarse samples taken beyond it this round are discarded)
-          stashForBackFill(r, idx, alpha, so, xj, S_.sampleT[size_t(j)], r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0);
+          stashForBackFill(r, idx, alpha, so, xj, S_.sampleT[size_t(j)],
+                           r.lastCoarse >= 0 ? r.lastCoarse + 1 : r.i0);
           continue;
         }
         r.lastCoarse = idx;
@@ -765,8 +840,8 @@ class TileMarch {
       const bool dense = !r.coarse;
       compose(r, alpha, so, xj, S_.sampleT[size_t(j)], idx);
       if (dense && recoarsen_ > 0 && !r.done && !r.stash) {
-        // Out of the field again (past a finger, or into the gap before the next part): coarse until
-        // the next trigger, whose back-fill starts after this sample.
+        // Out of the field again (past a finger, or into the gap before the next part): coarse
+        // until the next trigger, whose back-fill starts after this sample.
         r.quiet = alpha <= p_.coarseTrigger ? r.quiet + 1 : 0;
         if (r.quiet >= recoarsen_) {
           r.coarse = true;
@@ -787,7 +862,8 @@ class TileMarch {
   void shade() {
     const int m = int(S_.shadeX.size() / 3);
     if (m == 0) return;
-    Shaded* dst = out_.data() + (out_.size() - size_t(m));  // the requests are the last m entries, in order
+    Shaded* dst =
+        out_.data() + (out_.size() - size_t(m));  // the requests are the last m entries, in order
     shadeScratch(f_.a, f_.fs, S_, m, dst);
     if (records_)
       for (int i = 0; i < m; ++i) {
@@ -813,14 +889,16 @@ class TileMarch {
   std::vector<Shaded>& out_;
   std::vector<SampleRecord>* records_;
   const int wave_, stride_, interp_;
-  const int recoarsen_;  // fast mode: quiet dense samples in a row before a ray is coarse again (0 = never)
+  const int recoarsen_;  // fast mode: quiet dense samples in a row before a ray is coarse again (0
+                         // = never)
 };
 
 // A marched ray's pixel outputs.
 void writeRays(const FrameSetup& f, const std::vector<RayState>& rays, FrameBuffers& buf) {
   for (const RayState& r : rays) {
     buf.alpha[size_t(r.pixel)] = r.acc.A;
-    buf.depth[size_t(r.pixel)] = r.acc.A > 0 ? r.acc.wt / r.acc.A / f.a.cfg.scale : std::numeric_limits<float>::infinity();
+    buf.depth[size_t(r.pixel)] =
+        r.acc.A > 0 ? r.acc.wt / r.acc.A / f.a.cfg.scale : std::numeric_limits<float>::infinity();
     if (f.p.perBoneOccupancy)
       for (int k = 0; k < 16; ++k) buf.boneOcc[size_t(r.pixel) * 16 + size_t(k)] = r.acc.D[k];
     if (f.shadeGeometry && r.dW > 0)
@@ -828,10 +906,11 @@ void writeRays(const FrameSetup& f, const std::vector<RayState>& rays, FrameBuff
   }
 }
 
-// Image-space interpolation. A pixel's step is the largest power of two (at most FrameSetup::pixelTop)
-// dividing both its coordinates; the pixels of the top step (the lattice) are marched first, then each
-// finer step's pixels between them, each from 2 (same row or column) or 4 (diagonal) neighbours one step
-// away - already marched or interpolated - or marched itself where they disagree.
+// Image-space interpolation. A pixel's step is the largest power of two (at most
+// FrameSetup::pixelTop) dividing both its coordinates; the pixels of the top step (the lattice) are
+// marched first, then each finer step's pixels between them, each from 2 (same row or column) or 4
+// (diagonal) neighbours one step away - already marched or interpolated - or marched itself where
+// they disagree.
 int pixelStep(const FrameSetup& f, int pixel) {
   const int u = pixel % f.W, v = pixel / f.W;
   int h = f.pixelTop;
@@ -840,11 +919,14 @@ int pixelStep(const FrameSetup& f, int pixel) {
 }
 
 // The tile's rays of this step stay in rays; the finer ones wait.
-void takeStep(const FrameSetup& f, int step, std::vector<RayState>& rays, std::vector<RayState>& waiting) {
+void takeStep(const FrameSetup& f, int step, std::vector<RayState>& rays,
+              std::vector<RayState>& waiting) {
   size_t n = 0;
   for (RayState& r : rays)
-    if (pixelStep(f, r.pixel) >= step) rays[n++] = r;
-    else waiting.push_back(r);
+    if (pixelStep(f, r.pixel) >= step)
+      rays[n++] = r;
+    else
+      waiting.push_back(r);
   rays.resize(n);
 }
 
@@ -872,15 +954,19 @@ int pixelNeighbours(const FrameSetup& f, int pixel, int step, int nb[4]) {
     return true;
   };
   bool ok;
-  if (ou && ov) ok = add(u - step, v - step) && add(u + step, v - step) && add(u - step, v + step) && add(u + step, v + step);
-  else if (ou) ok = add(u - step, v) && add(u + step, v);
-  else ok = add(u, v - step) && add(u, v + step);
+  if (ou && ov)
+    ok = add(u - step, v - step) && add(u + step, v - step) && add(u - step, v + step) &&
+         add(u + step, v + step);
+  else if (ou)
+    ok = add(u - step, v) && add(u + step, v);
+  else
+    ok = add(u, v - step) && add(u, v + step);
   return ok ? k : 0;
 }
 
-// A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray (its proxy hit
-// moved by their mean field-to-proxy offset), their mean alpha as the sample's weight and their mean
-// directed occupancy.
+// A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray (its proxy
+// hit moved by their mean field-to-proxy offset), their mean alpha as the sample's weight and their
+// mean directed occupancy.
 struct GeometryPixel {
   int pixel;
   float w, t, x[3], D[16];
@@ -891,7 +977,8 @@ struct GeometryPixel {
 // proxy, chord); where only the colours disagree and fastPixelShade is on, the pixel takes the
 // neighbours' geometry and goes into *shade (SELF at its own surface point, no PairOF); the rest go
 // into *march. Returns the pixels interpolated.
-int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& waiting, FrameBuffers& buf, std::vector<RayState>* march,
+int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& waiting,
+                        FrameBuffers& buf, std::vector<RayState>* march,
                         std::vector<GeometryPixel>* shade) {
   const float tol = f.pixelTolerance / float(step), dtol = f.p.fastPixelDepth;
   int64_t n = 0;
@@ -904,9 +991,11 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
     int nb[4];
     const int k = pixelNeighbours(f, r.pixel, step, nb);
     bool ok = k > 0;
-    for (int j = 0; j < k && ok; ++j) ok = buf.resolved[size_t(nb[j])] && buf.alpha[size_t(nb[j])] > 0;
-    // Background: every neighbour outside the shell or marched to (almost) nothing, the proxy missed
-    // here too, and the same chord guard as below (a grazing chord through the field's fringe).
+    for (int j = 0; j < k && ok; ++j)
+      ok = buf.resolved[size_t(nb[j])] && buf.alpha[size_t(nb[j])] > 0;
+    // Background: every neighbour outside the shell or marched to (almost) nothing, the proxy
+    // missed here too, and the same chord guard as below (a grazing chord through the field's
+    // fringe).
     bool bg = k > 0 && f.p.fastPixelBackground >= 0;
     for (int j = 0; j < k && bg; ++j) {
       const size_t q = size_t(nb[j]);
@@ -936,15 +1025,17 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       }
       for (int c = 0; c < 7 && colours; ++c) colours = hi[c] - lo[c] <= tol;
       ok = hi[7] - lo[7] <= tol;
-      // The proxy through this pixel where its neighbours' proxy depths put it (a gap between fingers,
-      // a fingertip or a fold narrower than the step shows here, not in the neighbours' colours).
-      // Where none of them sees the proxy (the field's fringe around it), this pixel must not either.
+      // The proxy through this pixel where its neighbours' proxy depths put it (a gap between
+      // fingers, a fingertip or a fold narrower than the step shows here, not in the neighbours'
+      // colours). Where none of them sees the proxy (the field's fringe around it), this pixel must
+      // not either.
       float tMean = 0;
       for (int j = 0; j < k; ++j) tMean += buf.proxy[size_t(nb[j])].t / float(k);
       const float tp = buf.proxy[size_t(r.pixel)].t;
       bool miss = true;
       for (int j = 0; j < k; ++j) miss = miss && std::isinf(buf.proxy[size_t(nb[j])].t);
-      ok = ok && (miss ? std::isinf(tp) : std::isfinite(tMean) && std::abs(tp - tMean) <= dtol * f.a.cfg.scale);
+      ok = ok && (miss ? std::isinf(tp)
+                       : std::isfinite(tMean) && std::abs(tp - tMean) <= dtol * f.a.cfg.scale);
       // And its ray's length inside the shell (a grazing chord through the field's fringe).
       float cMean = 0;
       for (int j = 0; j < k; ++j) cMean += buf.chord[size_t(nb[j])] / float(k);
@@ -952,10 +1043,11 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
       if (ok && colours) {
         ok = hi[8] - lo[8] <= dtol;  // interpolated: the neighbours' depths agree
       } else if (ok) {
-        // Shaded at the neighbours' geometry: each neighbour's field depth sits at the same offset from
-        // the proxy it sees (within fastPixelShadeOffset; a slanted surface may differ in depth, not in
-        // offset), and this pixel's point is its own proxy hit at their mean offset. It needs their
-        // directed occupancy (a neighbour whose weight all went below the shading threshold has none).
+        // Shaded at the neighbours' geometry: each neighbour's field depth sits at the same offset
+        // from the proxy it sees (within fastPixelShadeOffset; a slanted surface may differ in
+        // depth, not in offset), and this pixel's point is its own proxy hit at their mean offset.
+        // It needs their directed occupancy (a neighbour whose weight all went below the shading
+        // threshold has none).
         ok = f.shadeGeometry && std::isfinite(tp) && !miss;
         float oLo = 0, oHi = 0, oMean = 0;
         for (int j = 0; j < k && ok; ++j) {
@@ -980,11 +1072,13 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
     for (int j = 0; j < k; ++j) {
       const size_t q = size_t(nb[j]);
       if (colours || bg)
-        for (int c = 0; c < 7; ++c) buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
+        for (int c = 0; c < 7; ++c)
+          buf.sums[7 * px + size_t(c)] += share * buf.sums[7 * q + size_t(c)];
       A += share * buf.alpha[q];
       if (buf.alpha[q] > 0) wt += share * buf.alpha[q] * buf.depth[q];
       if (f.p.perBoneOccupancy)
-        for (int b = 0; b < 16; ++b) buf.boneOcc[px * 16 + size_t(b)] += share * buf.boneOcc[q * 16 + size_t(b)];
+        for (int b = 0; b < 16; ++b)
+          buf.boneOcc[px * 16 + size_t(b)] += share * buf.boneOcc[q * 16 + size_t(b)];
     }
     buf.alpha[px] = A;
     buf.depth[px] = A > 0 ? wt / A : std::numeric_limits<float>::infinity();
@@ -1016,7 +1110,8 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
 }
 
 // SELF on the pixels shaded at their neighbours' geometry, one sample each, into the tile's list.
-void shadeGeometryPixels(const FrameSetup& f, ThreadScratch& S, const std::vector<GeometryPixel>& px, std::vector<Shaded>& out) {
+void shadeGeometryPixels(const FrameSetup& f, ThreadScratch& S,
+                         const std::vector<GeometryPixel>& px, std::vector<Shaded>& out) {
   const int m = int(px.size());
   if (m == 0) return;
   const auto t0 = Clock::now();
@@ -1059,14 +1154,15 @@ void developInterpolated(const FrameSetup& f, const FrameBuffers& b, NeuralFrame
     }
 }
 
-// Stage 6, the film: the albedo edit's shift, the per-pixel sums of the shaded samples (light scale on
-// the sums, so the illumination layer and the foreground colour scale by exactly lambda), the
+// Stage 6, the film: the albedo edit's shift, the per-pixel sums of the shaded samples (light scale
+// on the sums, so the illumination layer and the foreground colour scale by exactly lambda), the
 // background, the proxy normals and the EXR layers.
 void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   const NeuralRenderParams& p = f.p;
   NeuralRenderStats& st = fr.stats;
   auto t0 = Clock::now();
-  double sumA = 0;  // over the marched pixels (the interpolated ones have no shaded samples of their own)
+  double sumA =
+      0;  // over the marched pixels (the interpolated ones have no shaded samples of their own)
   for (size_t i = 0; i < b.alpha.size(); ++i)
     if (!f.pixelInterp || !b.interpolated[i]) sumA += b.alpha[i];
   auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {
@@ -1084,7 +1180,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   Vec3f delta = p.edit.albedoShift ? *p.edit.albedoShift : Vec3f::Zero();
   if (p.edit.albedoTargetMean) {
     delta = *p.edit.albedoTargetMean - st.albedoMean;
-    if (p.edit.albedoClamp)  // the clamp makes the mean non-linear in delta: a few fixed-point steps
+    if (p.edit
+            .albedoClamp)  // the clamp makes the mean non-linear in delta: a few fixed-point steps
       for (int it = 0; it < 20; ++it) delta += *p.edit.albedoTargetMean - meanAlbedo(delta, true);
   }
   st.albedoDelta = delta;
@@ -1110,7 +1207,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   for (size_t i = 0; i < np; ++i) {
     fr.illum[i] *= lam;
     for (int c = 0; c < 3; ++c) {
-      fr.rgb[3 * i + size_t(c)] = lam * fr.rgb[3 * i + size_t(c)] + (1.f - b.alpha[i]) * p.background[c];
+      fr.rgb[3 * i + size_t(c)] =
+          lam * fr.rgb[3 * i + size_t(c)] + (1.f - b.alpha[i]) * p.background[c];
       fr.albedo[3 * i + size_t(c)] += (1.f - b.alpha[i]) * p.background[c];
     }
   }
@@ -1120,19 +1218,26 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   t0 = Clock::now();
   const std::vector<float> nrm = proxyNormals(f.fs, p.cam, p.Th, b.alpha, b.proxy, b.hasRay);
   st.composite.ms += msSince(t0);
-  writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale, p.background);
+  writeFilm(fr, b.depth, nrm, p.perBoneOccupancy ? &b.boneOcc : nullptr, p.cam, f.a.cfg.scale,
+            p.background);
   Image& img = fr.image;
   // What ran, in the formats a request takes (docs/formats.md): local renders, the server and batch
   // jobs write the same header.
   img.attributes["avatar"] = f.a.cfg.name;
-  img.attributes["seed"] = f.fs.injected ? "injected part samples" : std::to_string(f.fs.input.seed);
-  const Vec3f transl = (p.Th + (p.translOrigin == TranslOrigin::Mano ? f.fs.manoOrigin : Vec3f::Zero())) / f.a.cfg.scale;
+  img.attributes["seed"] =
+      f.fs.injected ? "injected part samples" : std::to_string(f.fs.input.seed);
+  const Vec3f transl =
+      (p.Th + (p.translOrigin == TranslOrigin::Mano ? f.fs.manoOrigin : Vec3f::Zero())) /
+      f.a.cfg.scale;
   img.attributes["pose"] = poseJson(f.fs.input, transl, p.translOrigin).dump();
   {
     const RenderEdit& e = p.edit;
     nlohmann::json edit = {{"light_scale", e.lightScale}, {"albedo_clamp", e.albedoClamp}};
-    if (e.albedoShift) edit["albedo_shift"] = {e.albedoShift->x(), e.albedoShift->y(), e.albedoShift->z()};
-    if (e.albedoTargetMean) edit["albedo_target"] = {e.albedoTargetMean->x(), e.albedoTargetMean->y(), e.albedoTargetMean->z()};
+    if (e.albedoShift)
+      edit["albedo_shift"] = {e.albedoShift->x(), e.albedoShift->y(), e.albedoShift->z()};
+    if (e.albedoTargetMean)
+      edit["albedo_target"] = {e.albedoTargetMean->x(), e.albedoTargetMean->y(),
+                               e.albedoTargetMean->z()};
     std::vector<int> bones;
     for (int k = 0; k < 16; ++k)
       if ((e.shadowMask >> k) & 1) bones.push_back(k);
@@ -1140,11 +1245,15 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
     img.attributes["edit"] = edit.dump();
   }
   img.attributes["gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
-  img.attributes["sampling"] = p.sampling != Sampling::Fast ? "reference"
-                               : !f.shell                   ? "fast (bone-box intervals)"
-                               : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) + ", pixel tolerance " +
-                                     (f.pixelInterp ? formatG(f.pixelTolerance) : std::string("off")) + ", bone margin " +
-                                     (f.boneMargin > 0 ? formatG(100 * f.boneMargin) + " mm" : std::string("off")) + ")";
+  img.attributes["sampling"] =
+      p.sampling != Sampling::Fast ? "reference"
+      : !f.shell
+          ? "fast (bone-box intervals)"
+          : "fast (calibrated proxy shell, interpolation stride " + std::to_string(f.interpStride) +
+                ", pixel tolerance " +
+                (f.pixelInterp ? formatG(f.pixelTolerance) : std::string("off")) +
+                ", bone margin " +
+                (f.boneMargin > 0 ? formatG(100 * f.boneMargin) + " mm" : std::string("off")) + ")";
 }
 
 }  // namespace
@@ -1176,7 +1285,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   for (int h = f.pixelTop; h > 1; h /= 2) ++levels;
   const int totalSteps = levels * f.nTiles;
   const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
-  // Polled between tiles: the caller's cancellation, once seen, holds for every later tile and pass.
+  // Polled between tiles: the caller's cancellation, once seen, holds for every later tile and
+  // pass.
   auto stop = [&] {
     if (cancelled.load(std::memory_order_relaxed)) return true;
     if (p.cancelled && p.cancelled()) cancelled = true;
@@ -1184,7 +1294,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   };
   // One tile's rays of one pass: marched, their pixels written; with image-space interpolation also
   // their sums and that they are resolved (what the next pass's decisions read). Then the progress.
-  auto march = [&](ThreadScratch& S, int tile, std::vector<RayState>& rays, std::vector<SampleRecord>* records) {
+  auto march = [&](ThreadScratch& S, int tile, std::vector<RayState>& rays,
+                   std::vector<SampleRecord>* records) {
     std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
     const size_t from = out.size();
     TileMarch(f, S, rays, out, records).run();
@@ -1198,61 +1309,69 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
       p.progress(++tilesDone, totalSteps);
     }
   };
-  tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
-    ThreadScratch& S = scratch.local();
-    const kern::GemmScope gemmScope(gemmCfg);
-    for (int tile = range.begin(); tile < range.end(); ++tile) {
-      if (stop()) return;
-      auto t0 = Clock::now();
-      std::vector<RayState> rays;
-      setupRays(f, tile, rays, buf.mask);
-      S.st.rays.ms += msSince(t0);
-      S.st.validRays += int64_t(rays.size());
-      if (f.pixelInterp) {
-        for (const RayState& r : rays) {
-          buf.hasRay[size_t(r.pixel)] = 1;
-          float len = 0;
-          for (int k = 0; k < r.nIv; ++k) len += r.iv1[k] - r.iv0[k];
-          buf.chord[size_t(r.pixel)] = len;
-        }
-        takeStep(f, f.pixelTop, rays, buf.waiting[size_t(tile)]);
-      }
-      march(S, tile, rays, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr);
-    }
-  });
+  tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1),
+                    [&](const tbb::blocked_range<int>& range) {
+                      ThreadScratch& S = scratch.local();
+                      const kern::GemmScope gemmScope(gemmCfg);
+                      for (int tile = range.begin(); tile < range.end(); ++tile) {
+                        if (stop()) return;
+                        auto t0 = Clock::now();
+                        std::vector<RayState> rays;
+                        setupRays(f, tile, rays, buf.mask);
+                        S.st.rays.ms += msSince(t0);
+                        S.st.validRays += int64_t(rays.size());
+                        if (f.pixelInterp) {
+                          for (const RayState& r : rays) {
+                            buf.hasRay[size_t(r.pixel)] = 1;
+                            float len = 0;
+                            for (int k = 0; k < r.nIv; ++k) len += r.iv1[k] - r.iv0[k];
+                            buf.chord[size_t(r.pixel)] = len;
+                          }
+                          takeStep(f, f.pixelTop, rays, buf.waiting[size_t(tile)]);
+                        }
+                        march(S, tile, rays, p.samples ? &buf.tileRecords[size_t(tile)] : nullptr);
+                      }
+                    });
   const double tPass0 = msSince(tStart);
   if (f.pixelInterp && !stop()) {
     sceneBuild.wait();
     const std::shared_ptr<const EmbreeMesh> mesh = sealedProxyScene(fs);
     const RTCScene scene = mesh->scene();
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, buf.hasRay.size(), 1024), [&](const tbb::blocked_range<size_t>& r) {
-      for (size_t i = r.begin(); i < r.end(); ++i)
-        if (buf.hasRay[i]) buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
-    });
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, buf.hasRay.size(), 1024),
+                      [&](const tbb::blocked_range<size_t>& r) {
+                        for (size_t i = r.begin(); i < r.end(); ++i)
+                          if (buf.hasRay[i])
+                            buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
+                      });
   }
   const double tProxy = msSince(tStart);
   for (int step = f.pixelTop / 2; f.pixelInterp && step >= 1 && !stop(); step /= 2)
-    tbb::parallel_for(tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
-      ThreadScratch& S = scratch.local();
-      const kern::GemmScope gemmScope(gemmCfg);
-      for (int tile = range.begin(); tile < range.end(); ++tile) {
-        if (stop()) return;
-        std::vector<RayState> rays;
-        std::vector<GeometryPixel> shade;
-        S.st.interpolatedPixels += interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays, &shade);
-        std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
-        const size_t from = out.size();
-        shadeGeometryPixels(f, S, shade, out);
-        sumShaded(out, from, buf);
-        march(S, tile, rays, nullptr);
-      }
-    });
+    tbb::parallel_for(
+        tbb::blocked_range<int>(0, f.nTiles, 1), [&](const tbb::blocked_range<int>& range) {
+          ThreadScratch& S = scratch.local();
+          const kern::GemmScope gemmScope(gemmCfg);
+          for (int tile = range.begin(); tile < range.end(); ++tile) {
+            if (stop()) return;
+            std::vector<RayState> rays;
+            std::vector<GeometryPixel> shade;
+            S.st.interpolatedPixels +=
+                interpolateStep(f, step, buf.waiting[size_t(tile)], buf, &rays, &shade);
+            std::vector<Shaded>& out = buf.tileShaded[size_t(tile)];
+            const size_t from = out.size();
+            shadeGeometryPixels(f, S, shade, out);
+            sumShaded(out, from, buf);
+            march(S, tile, rays, nullptr);
+          }
+        });
 
   NeuralFrame fr;
   NeuralRenderStats& st = fr.stats;
   st.gemm = kern::describe(gemmCfg);
   for (auto& s : scratch) {
-    for (auto [dst, src] : {std::pair{&st.rays, &s.st.rays}, {&st.pairof, &s.st.pairof}, {&st.shading, &s.st.shading}, {&st.composite, &s.st.composite}}) {
+    for (auto [dst, src] : {std::pair{&st.rays, &s.st.rays},
+                            {&st.pairof, &s.st.pairof},
+                            {&st.shading, &s.st.shading},
+                            {&st.composite, &s.st.composite}}) {
       dst->ms += src->ms;
       dst->samples += src->samples;
       dst->macs += src->macs;
@@ -1309,7 +1428,8 @@ NeuralRenderParams mirrorParams(const NeuralRenderParams& p) {
   return m;
 }
 
-void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInput& reqIn, Side side, float scale) {
+void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInput& reqIn, Side side,
+                 float scale) {
   const int W = req.cam.width, H = req.cam.height;
   auto flip = [&](auto& v, int stride) {
     if (v.size() == size_t(W) * size_t(H) * size_t(stride)) flipLeftRight(&v, W, H, stride);
@@ -1327,7 +1447,8 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
       for (float& v : c.data) v = -v;
   }
   setFrameCamera(req.cam, scale, &img);
-  // The avatar world's transl (renderNeural's header, either origin) is the request's mirrored: x -> -x.
+  // The avatar world's transl (renderNeural's header, either origin) is the request's mirrored: x
+  // -> -x.
   Vec3f transl = req.Th / scale;
   TranslOrigin origin = req.translOrigin;
   if (auto it = img.attributes.find("pose"); it != img.attributes.end()) {
@@ -1338,12 +1459,15 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
   nlohmann::json pose = poseJson(reqIn, transl, origin);
   pose["side"] = sideName(side);
   img.attributes["pose"] = pose.dump();
-  img.attributes["mirrored"] = "rendered from the mirror image (the avatar is a " + std::string(side == Side::Left ? "right" : "left") + " hand)";
+  img.attributes["mirrored"] = "rendered from the mirror image (the avatar is a " +
+                               std::string(side == Side::Left ? "right" : "left") + " hand)";
 }
 
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
-                                         const std::function<void(int, int)>& progress, double pixelGateDb, double marginLossDb) {
-  if (!a.cfg.shell.valid) fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
+                                         const std::function<void(int, int)>& progress,
+                                         double pixelGateDb, double marginLossDb) {
+  if (!a.cfg.shell.valid)
+    fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
   maxStride = std::clamp(maxStride, 1, 8);
   poses = std::clamp(poses, 1, 64);
   static constexpr float kTolerances[] = {0.025f, 0.05f, 0.1f, 0.2f};
@@ -1360,7 +1484,8 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   std::vector<NeuralRenderParams> params;
   std::vector<NeuralFrame> refs;
   for (int k = 0; k < poses; ++k) {
-    // Halfway blends of neighbouring key poses, turned a little (not the test suite's held-out poses).
+    // Halfway blends of neighbouring key poses, turned a little (not the test suite's held-out
+    // poses).
     FrameInput in;
     in.seed = uint64_t(101 + k);
     const auto& p0 = keys[size_t(k % 8)];
@@ -1386,7 +1511,9 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     params.push_back(p);
   }
   InterpCalibration c;
-  for (int s = 2; s <= maxStride && worstRgb[size_t(s)] >= gateDb && worstAlpha[size_t(s)] >= gateDb; ++s) c.stride = s;
+  for (int s = 2;
+       s <= maxStride && worstRgb[size_t(s)] >= gateDb && worstAlpha[size_t(s)] >= gateDb; ++s)
+    c.stride = s;
   // Then the image-space tolerance with that stride (64x64 is the hardest case: the lattice steps
   // cover the most of the hand there).
   for (int k = 0; k < poses; ++k) {
@@ -1401,7 +1528,9 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
       if (progress) progress(++done, total);
     }
   }
-  for (int t = 0; t < nTol && tolRgb[size_t(t)] >= pixelGateDb && tolAlpha[size_t(t)] >= pixelGateDb; ++t) c.pixelTolerance = kTolerances[t];
+  for (int t = 0;
+       t < nTol && tolRgb[size_t(t)] >= pixelGateDb && tolAlpha[size_t(t)] >= pixelGateDb; ++t)
+    c.pixelTolerance = kTolerances[t];
   // Then the bone margin with both, largest first: each frame against itself without one.
   std::vector<double> marLoss(nMar, 0.0);
   int64_t marSamples[nMar + 1] = {};
@@ -1410,39 +1539,51 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     p.fastInterpStride = c.stride;
     p.fastPixelTolerance = c.pixelTolerance;
     const NeuralFrame base = renderNeural(a, states[size_t(k)], p);
-    const double baseRgb = psnr(base.rgb, refs[size_t(k)].rgb), baseAlpha = psnr(base.alpha, refs[size_t(k)].alpha);
+    const double baseRgb = psnr(base.rgb, refs[size_t(k)].rgb),
+                 baseAlpha = psnr(base.alpha, refs[size_t(k)].alpha);
     marSamples[nMar] += base.stats.pairEvals;
     if (progress) progress(++done, total);
     for (int m = 0; m < nMar; ++m) {
       p.fastBoneMargin = kMargins[m];
       const NeuralFrame fast = renderNeural(a, states[size_t(k)], p);
-      marLoss[size_t(m)] = std::max({marLoss[size_t(m)], baseRgb - psnr(fast.rgb, refs[size_t(k)].rgb), baseAlpha - psnr(fast.alpha, refs[size_t(k)].alpha)});
+      marLoss[size_t(m)] =
+          std::max({marLoss[size_t(m)], baseRgb - psnr(fast.rgb, refs[size_t(k)].rgb),
+                    baseAlpha - psnr(fast.alpha, refs[size_t(k)].alpha)});
       marSamples[m] += fast.stats.pairEvals;
       if (progress) progress(++done, total);
     }
   }
   for (int m = 0; m < nMar && marLoss[size_t(m)] <= marginLossDb; ++m) c.boneMargin = kMargins[m];
-  std::string how = "interpolation stride " + std::to_string(c.stride) + " (the largest whose worst frame of " + std::to_string(poses) +
-                    " poses at 64x64 holds " + std::to_string(int(gateDb)) + " dB against reference; worst rgb/alpha dB, samples by stride:";
+  std::string how = "interpolation stride " + std::to_string(c.stride) +
+                    " (the largest whose worst frame of " + std::to_string(poses) +
+                    " poses at 64x64 holds " + std::to_string(int(gateDb)) +
+                    " dB against reference; worst rgb/alpha dB, samples by stride:";
   char buf[96];
   for (int s = 1; s <= maxStride; ++s) {
-    std::snprintf(buf, sizeof buf, " %d: %.1f/%.1f, %lld;", s, worstRgb[size_t(s)], worstAlpha[size_t(s)], (long long)samples[s]);
+    std::snprintf(buf, sizeof buf, " %d: %.1f/%.1f, %lld;", s, worstRgb[size_t(s)],
+                  worstAlpha[size_t(s)], (long long)samples[s]);
     how += buf;
   }
   how.back() = ')';
-  std::snprintf(buf, sizeof buf, "; pixel tolerance %g (the largest holding %d dB with that stride; by tolerance:", c.pixelTolerance, int(pixelGateDb));
+  std::snprintf(buf, sizeof buf,
+                "; pixel tolerance %g (the largest holding %d dB with that stride; by tolerance:",
+                c.pixelTolerance, int(pixelGateDb));
   how += buf;
   for (int t = 0; t < nTol; ++t) {
-    std::snprintf(buf, sizeof buf, " %g: %.1f/%.1f, %lld;", kTolerances[t], tolRgb[size_t(t)], tolAlpha[size_t(t)], (long long)tolSamples[t]);
+    std::snprintf(buf, sizeof buf, " %g: %.1f/%.1f, %lld;", kTolerances[t], tolRgb[size_t(t)],
+                  tolAlpha[size_t(t)], (long long)tolSamples[t]);
     how += buf;
   }
   how.back() = ')';
   char mbuf[200];
-  std::snprintf(mbuf, sizeof mbuf, "; bone margin %g mm (the smallest costing no frame more than %g dB; worst loss dB, pair evaluations by margin: off %lld;",
+  std::snprintf(mbuf, sizeof mbuf,
+                "; bone margin %g mm (the smallest costing no frame more than %g dB; worst loss "
+                "dB, pair evaluations by margin: off %lld;",
                 100 * c.boneMargin, marginLossDb, (long long)marSamples[nMar]);
   how += mbuf;
   for (int m = 0; m < nMar; ++m) {
-    std::snprintf(buf, sizeof buf, " %g mm: %.2f, %lld;", 100 * kMargins[m], marLoss[size_t(m)], (long long)marSamples[m]);
+    std::snprintf(buf, sizeof buf, " %g mm: %.2f, %lld;", 100 * kMargins[m], marLoss[size_t(m)],
+                  (long long)marSamples[m]);
     how += buf;
   }
   how.back() = ')';

@@ -8,17 +8,19 @@
 #include <cmath>
 #include <sstream>
 
-#include "core/geometry/embree_mesh.h"
 #include "core/base/error.h"
+#include "core/geometry/embree_mesh.h"
 #include "kernels/knn.h"
 
 namespace hvr {
 
 namespace {
-// tools/train/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal), radians.
+// tools/train/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal),
+// radians.
 constexpr float kJointLimit[3] = {1.6f, 1.9f, 1.4f};
 // A scene over (V, F): refitted from the avatar's pool when the state has one, else built.
-std::shared_ptr<const EmbreeMesh> sceneOver(const FrameScenes& c, const MatX3f& V, const MatX3i& F) {
+std::shared_ptr<const EmbreeMesh> sceneOver(const FrameScenes& c, const MatX3f& V,
+                                            const MatX3i& F) {
   return c.pool ? c.pool->acquire(V, F) : std::make_shared<const EmbreeMesh>(V, F);
 }
 }  // namespace
@@ -44,11 +46,13 @@ MatX3f outwardVertexNormals(const MatX3f& V, const MatX3i& F, float* orientation
 ProxyShell::ProxyShell(const FrameState& fs, const ShellMargins& m) {
   const MatX3f& V = fs.posed;
   const MatX3i& F = fs.sealedFaces;
-  if (m.perVertex.size() != size_t(V.rows())) fail("proxy shell: ", m.perVertex.size(), " margins for ", V.rows(), " proxy vertices");
+  if (m.perVertex.size() != size_t(V.rows()))
+    fail("proxy shell: ", m.perVertex.size(), " margins for ", V.rows(), " proxy vertices");
   float orientation = 1.f;
   const MatX3f N = outwardVertexNormals(V, F, &orientation);
   MatX3f Vi(V.rows(), 3);
-  for (Eigen::Index v = 0; v < V.rows(); ++v) Vi.row(v) = V.row(v) + m.perVertex[size_t(v)] * N.row(v);
+  for (Eigen::Index v = 0; v < V.rows(); ++v)
+    Vi.row(v) = V.row(v) + m.perVertex[size_t(v)] * N.row(v);
   faceN_.resize(F.rows(), 3);
   for (Eigen::Index f = 0; f < F.rows(); ++f) {
     const Vec3f ai = Vi.row(F(f, 0)), bi = Vi.row(F(f, 1)), ci = Vi.row(F(f, 2));
@@ -80,8 +84,8 @@ std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const Sh
 
 namespace {
 
-// Every candidate hit of one traversal, rejected so that the traversal goes on: the shell's crossings
-// along a ray in one query instead of one closest-hit query per crossing.
+// Every candidate hit of one traversal, rejected so that the traversal goes on: the shell's
+// crossings along a ray in one query instead of one closest-hit query per crossing.
 struct HitCollector {
   RTCIntersectContext ctx;  // first member: the filter gets a pointer to it
   static constexpr int kCap = 64;
@@ -104,10 +108,11 @@ void collectHits(const RTCFilterFunctionNArguments* args) {
 
 }  // namespace
 
-int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0, float* t1) const {
-  // Every crossing of the inflated shell along the ray (the camera is outside it), entering or leaving
-  // by the inflated face's orientation, in ascending t; a crossing at the same t as the one before it
-  // (an edge shared by two faces) counts once.
+int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax, float* t0,
+                          float* t1) const {
+  // Every crossing of the inflated shell along the ray (the camera is outside it), entering or
+  // leaving by the inflated face's orientation, in ascending t; a crossing at the same t as the one
+  // before it (an edge shared by two faces) counts once.
   constexpr int kMaxHits = 32;
   float ht[kMaxHits];
   int hs[kMaxHits];
@@ -133,10 +138,10 @@ int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax
   }
   if (overflow) ht[0] = hc.tMin;
   if (n == 0 && !overflow) return 0;
-  // Crossings that alternate in, out, in, out... bound the intervals inside and the gaps between them
-  // can be skipped. A folded shell (inflation in concave regions) can cross in, in, out, out, where the
-  // gaps are not trustworthy: one interval from the first crossing to the last. Unpaired crossings
-  // (grazing hits, too many crossings): from the first crossing on.
+  // Crossings that alternate in, out, in, out... bound the intervals inside and the gaps between
+  // them can be skipped. A folded shell (inflation in concave regions) can cross in, in, out, out,
+  // where the gaps are not trustworthy: one interval from the first crossing to the last. Unpaired
+  // crossings (grazing hits, too many crossings): from the first crossing on.
   bool alternating = true;
   for (int i = 0; i < n; ++i) alternating = alternating && hs[i] == (i % 2 == 0 ? +1 : -1);
   int k = 0;
@@ -170,9 +175,14 @@ int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax
 
 std::vector<std::array<float, 45>> priorKeyPoses() {
   // tools/train/pose_prior.py key_poses(): curls of index, middle, pinky, ring, thumb.
-  const float curls[8][5] = {{0, 0, 0, 0, 0},           {0.15f, 0.2f, 0.3f, 0.25f, 0.1f}, {0.95f, 0.95f, 0.95f, 0.95f, 0.7f},
-                             {0, 0.9f, 0.9f, 0.9f, 0.6f}, {0.45f, 0.1f, 0.2f, 0.15f, 0.5f}, {0.55f, 0.05f, 0.05f, 0.05f, 0.55f},
-                             {0.95f, 0.95f, 0.95f, 0.95f, 0}, {0, 0, 0.9f, 0.9f, 0.6f}};
+  const float curls[8][5] = {{0, 0, 0, 0, 0},
+                             {0.15f, 0.2f, 0.3f, 0.25f, 0.1f},
+                             {0.95f, 0.95f, 0.95f, 0.95f, 0.7f},
+                             {0, 0.9f, 0.9f, 0.9f, 0.6f},
+                             {0.45f, 0.1f, 0.2f, 0.15f, 0.5f},
+                             {0.55f, 0.05f, 0.05f, 0.05f, 0.55f},
+                             {0.95f, 0.95f, 0.95f, 0.95f, 0},
+                             {0, 0, 0.9f, 0.9f, 0.6f}};
   const Vec3f flex(0, 0, 1), thumb = Vec3f(0, -0.5f, 0.85f).normalized();
   std::vector<std::array<float, 45>> out;
   for (const auto& c : curls) {
@@ -180,7 +190,8 @@ std::vector<std::array<float, 45>> priorKeyPoses() {
     for (int f = 0; f < 5; ++f) {
       const bool isThumb = f == 4;
       for (int j = 0; j < 3; ++j) {
-        const Vec3f aa = (isThumb ? thumb : flex) * (c[f] * kJointLimit[j] * (isThumb ? 0.6f : 1.f));
+        const Vec3f aa =
+            (isThumb ? thumb : flex) * (c[f] * kJointLimit[j] * (isThumb ? 0.6f : 1.f));
         for (int x = 0; x < 3; ++x) p[size_t(9 * f + 3 * j + x)] = aa[x];
       }
     }
@@ -203,14 +214,17 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
     std::array<float, 45> comp[2];
     for (auto& c : comp)
       for (int f = 0; f < 5; ++f) {
-        const auto& kp = keys[std::min<size_t>(7, size_t(hashUniform(opt.seed, 5000 + uint64_t(n), uint64_t(f + (&c - comp) * 5)) * 8))];
+        const auto& kp = keys[std::min<size_t>(
+            7,
+            size_t(hashUniform(opt.seed, 5000 + uint64_t(n), uint64_t(f + (&c - comp) * 5)) * 8))];
         for (int j = 0; j < 9; ++j) c[size_t(9 * f + j)] = kp[size_t(9 * f + j)];
       }
     const float al = float(hashUniform(opt.seed, 6000, uint64_t(n)));
     std::array<float, 45> p{};
     for (int j = 0; j < 15; ++j) {
       Vec3f v;
-      for (int x = 0; x < 3; ++x) v[x] = (1 - al) * comp[0][size_t(3 * j + x)] + al * comp[1][size_t(3 * j + x)];
+      for (int x = 0; x < 3; ++x)
+        v[x] = (1 - al) * comp[0][size_t(3 * j + x)] + al * comp[1][size_t(3 * j + x)];
       const float lim = kJointLimit[j % 3], ang = v.norm();
       if (ang > lim) v *= lim / ang;
       for (int x = 0; x < 3; ++x) p[size_t(3 * j + x)] = v[x];
@@ -219,7 +233,8 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
   }
   const int nPoses = std::clamp(opt.poses, 1, int(poses.size()) + 1);
   const int NV = a.numVertices() + 1;
-  std::vector<float> need(size_t(NV), -1.f);  // per vertex: -1 never the nearest of a probe, else the margin it needs
+  std::vector<float> need(
+      size_t(NV), -1.f);  // per vertex: -1 never the nearest of a probe, else the margin it needs
   bool saturated = false;
   int64_t opaque = 0, probedIn = 0, probes = 0;
   float inside = 0;
@@ -237,7 +252,8 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
     grid.build(V.data(), int(V.rows()));
     std::vector<int> probe;
     for (int i = 0; i < std::min(opt.probesPerPose, NV); ++i)
-      probe.push_back(std::min(NV - 1, int(hashUniform(opt.seed, 977 + uint64_t(pi), uint64_t(i)) * NV)));
+      probe.push_back(
+          std::min(NV - 1, int(hashUniform(opt.seed, 977 + uint64_t(pi), uint64_t(i)) * NV)));
     const int P = int(probe.size()), per = nOut + nIn;
     std::vector<float> x(size_t(P) * per * 3), occ(size_t(P) * per), soft(size_t(P) * per * 16);
     std::vector<uint8_t> use(size_t(P) * per, 0);
@@ -263,11 +279,13 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
       }
     }
     const int total = P * per;
-    tbb::parallel_for(tbb::blocked_range<int>(0, total, 2048), [&](const tbb::blocked_range<int>& r) {
-      kern::PairOFScratch s;
-      kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * r.begin())], int(r.size()), &occ[size_t(r.begin())],
-                        &soft[size_t(16 * r.begin())], nullptr, s, nullptr);
-    });
+    tbb::parallel_for(tbb::blocked_range<int>(0, total, 2048),
+                      [&](const tbb::blocked_range<int>& r) {
+                        kern::PairOFScratch s;
+                        kern::pairofBatch(a.pairof, fs.pairof, &x[size_t(3 * r.begin())],
+                                          int(r.size()), &occ[size_t(r.begin())],
+                                          &soft[size_t(16 * r.begin())], nullptr, s, nullptr);
+                      });
     for (int i = 0; i < P; ++i) {
       const int v = probe[size_t(i)];
       need[size_t(v)] = std::max(need[size_t(v)], 0.f);
@@ -315,21 +333,29 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
     for (Eigen::Index f = 0; f < faces.rows(); ++f) {
       float fm = -1.f;
       for (int k = 0; k < 3; ++k) fm = std::max(fm, mv[size_t(faces(f, k))]);
-      for (int k = 0; k < 3; ++k) next[size_t(faces(f, k))] = std::max(next[size_t(faces(f, k))], fm);
+      for (int k = 0; k < 3; ++k)
+        next[size_t(faces(f, k))] = std::max(next[size_t(faces(f, k))], fm);
     }
     mv.swap(next);
   }
   const std::array<float, 17> reached = shellRegionMaxima(mv, a.shellRegion);
   m.perVertex.resize(size_t(NV));
-  for (int v = 0; v < NV; ++v) m.perVertex[size_t(v)] = kSafety * (mv[size_t(v)] >= 0 ? mv[size_t(v)] : reached[a.shellRegion[size_t(v)]]);
+  for (int v = 0; v < NV; ++v)
+    m.perVertex[size_t(v)] =
+        kSafety * (mv[size_t(v)] >= 0 ? mv[size_t(v)] : reached[a.shellRegion[size_t(v)]]);
   m.outside = shellRegionMaxima(m.perVertex, a.shellRegion);
   m.inside = inside;
   m.opaqueFraction = probedIn ? float(double(opaque) / double(probedIn)) : 0.f;
   std::ostringstream how;
-  how << "hvr calibrate: " << nPoses << " poses (rest, the pose prior's 8 key poses, then its compositions), " << probes << " vertex probes ("
-      << reachedV << " of " << NV << " vertices), outward at 0.5-50 mm, occupancy > " << kOccEps
-      << " -> the nearest proxy vertex needs the next probe's offset, dilated 2 rings, x " << kSafety << "; inside at 1 mm steps, transmittance < " << kTransEps
-      << (saturated ? "; WARNING: the field exceeds the threshold at 5 cm somewhere (margin saturated)" : "");
+  how << "hvr calibrate: " << nPoses
+      << " poses (rest, the pose prior's 8 key poses, then its compositions), " << probes
+      << " vertex probes (" << reachedV << " of " << NV
+      << " vertices), outward at 0.5-50 mm, occupancy > " << kOccEps
+      << " -> the nearest proxy vertex needs the next probe's offset, dilated 2 rings, x "
+      << kSafety << "; inside at 1 mm steps, transmittance < " << kTransEps
+      << (saturated
+              ? "; WARNING: the field exceeds the threshold at 5 cm somewhere (margin saturated)"
+              : "");
   m.how = how.str();
   return m;
 }

@@ -13,7 +13,8 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   try {
     hvr::importGltfHand(path);
   } catch (const hvr::Error&) {
-  } catch (const std::exception&) {  // tinygltf/nlohmann failures surface as std exceptions in the importer
+  } catch (const std::exception&) {  // tinygltf/nlohmann failures surface as std exceptions in the
+                                     // importer
   }
   return 0;
 }

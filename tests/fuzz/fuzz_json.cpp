@@ -3,8 +3,8 @@
 #include <cstdint>
 #include <string>
 
-#include "core/geometry/camera.h"
 #include "core/base/error.h"
+#include "core/geometry/camera.h"
 #include "core/hand/pose.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
@@ -12,14 +12,12 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   try {
     hvr::HandPose p = hvr::HandPose::fromJson(text, "fuzz pose");
     p.validate();
-  } catch (const hvr::Error&) {
-  }
+  } catch (const hvr::Error&) {}
   try {
     hvr::Camera c = hvr::Camera::fromJson(text, "fuzz camera");
     hvr::Vec3f o, d;
     c.ray(0.f, 0.f, &o, &d);
     hvr::Camera::fromJson(c.toJson(), "fuzz camera again");
-  } catch (const hvr::Error&) {
-  }
+  } catch (const hvr::Error&) {}
   return 0;
 }

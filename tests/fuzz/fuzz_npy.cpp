@@ -9,7 +9,6 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   try {
     hvr::Tensor t = hvr::parseNpy(data, size, "fuzz");
     if (t.numel() < (1 << 20)) t.toFloat();
-  } catch (const hvr::Error&) {
-  }
+  } catch (const hvr::Error&) {}
   return 0;
 }

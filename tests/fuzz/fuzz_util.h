@@ -1,5 +1,5 @@
-// Shared by the libFuzzer targets: parsers that take a path get the input through a per-process file
-// in /dev/shm (tmpfs), rewritten for every input.
+// Shared by the libFuzzer targets: parsers that take a path get the input through a per-process
+// file in /dev/shm (tmpfs), rewritten for every input.
 #pragma once
 #include <unistd.h>
 

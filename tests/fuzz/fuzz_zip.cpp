@@ -12,14 +12,11 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     for (auto& e : z.entries()) {
       try {
         z.read(e);
-      } catch (const hvr::Error&) {
-      }
+      } catch (const hvr::Error&) {}
     }
-  } catch (const hvr::Error&) {
-  }
+  } catch (const hvr::Error&) {}
   try {
     hvr::loadTorchCheckpointBytes(std::vector<uint8_t>(data, data + size), "fuzz");
-  } catch (const hvr::Error&) {
-  }
+  } catch (const hvr::Error&) {}
   return 0;
 }
