@@ -1,6 +1,8 @@
-// gRPC service glue: request validation -> core render parameters, admission control, chunked
-// streaming, appearances, the avatar registry (reload keeps the old avatar when a new file is
-// broken).
+// hvr-server's gRPC service (hvr.v1.HandRenderer). The handlers are in two files: service.cpp
+// (avatars, appearances, the checks and the call log shared by every handler) and render_rpcs.cpp
+// (Render, RenderSequence, RenderLive, GetFraming, ExportMesh: admission, rendering, chunked
+// streaming). What they share is server/handler.h; the avatars are server/registry.h's, the stored
+// appearances server/appearance_store.h's.
 #pragma once
 #include <grpcpp/grpcpp.h>
 
@@ -22,50 +24,30 @@
 #include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/request.h"
 #include "server/admission.h"
+#include "server/appearance_store.h"
 #include "server/auth.h"
 #include "server/metrics.h"
+#include "server/registry.h"
 
 namespace hvr::server {
 
 struct ServerOptions {
   std::string avatarsDir;  // *.avatar.safetensors (name = file name without the suffix)
   int maxConcurrent = 2;   // frames being rendered at once (a slot per frame, never per stream)
-  int maxQueued = 64;  // frames waiting for a slot (served round-robin across clients); more are
-                       // RESOURCE_EXHAUSTED
+  // Frames waiting for a slot (served round-robin across clients); more are RESOURCE_EXHAUSTED.
+  int maxQueued = 64;
   double queueTimeoutS = 30;  // longest wait for a slot
   int threadsPerRender = 0;   // 0 = all cores
   int maxImageSide = 2048;
   int maxFrames = 1000;  // per RenderSequence
-  double defaultDeadlineS =
-      300;              // whole-call deadline of Render / RenderSequence when the client sets none
-  int maxStreams = 16;  // RenderSequence + RenderLive calls open at once
+  // Whole-call deadline of Render / RenderSequence when the client sets none.
+  double defaultDeadlineS = 300;
+  int maxStreams = 16;        // RenderSequence + RenderLive calls open at once
   double streamIdleS = 30;    // RenderLive: longest wait for the first or the next pose
   double maxCallS = 3600;     // any call, whatever deadline the client set
   int maxAppearances = 1024;  // stored appearances (server-wide)
   size_t frameCache = 16;
   bool quiet = false;  // no per-request log lines
-};
-
-class AvatarRegistry {
- public:
-  struct Report {
-    std::vector<std::string> loaded, refused;  // refused: "file: reason"
-    std::vector<std::string> unverified;       // loaded without an integrity digest to check
-    std::vector<std::string> unchanged;  // same size and modification time: the loaded avatar stays
-  };
-  // (Re)loads every *.avatar.safetensors of `dir`; a file that fails to load keeps the avatar it
-  // would replace. Avatars whose file disappeared are dropped.
-  Report reload(const std::string& dir);
-  void add(const std::string& name, std::shared_ptr<const Avatar> a);
-  std::shared_ptr<const Avatar> get(const std::string& name) const;
-  std::vector<std::string> names() const;
-
- private:
-  mutable std::shared_mutex mu_;
-  std::map<std::string, std::shared_ptr<const Avatar>> avatars_;
-  std::set<std::string> fromDir_;
-  std::map<std::string, std::pair<uintmax_t, int64_t>>
-      stamps_;  // file size and mtime of each loaded file
 };
 
 // A validated request (proto/request.h: the one resolution path of server and client).
@@ -147,9 +129,6 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   grpc::Status frameCount(int n) const;
   // The streaming and Render handlers: the tenant, also recorded in the call's log line.
   grpc::Status authenticate(grpc::ServerContext* ctx, Tenant* t, Call& call) const;
-  // An appearance the tenant may use: NOT_FOUND, or PERMISSION_DENIED when another tenant owns it.
-  grpc::Status findAppearance(const std::string& id, const Tenant& t,
-                              const hvr::v1::Appearance** out) const;
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes,
               uint32_t chunk);
@@ -175,12 +154,7 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   std::shared_ptr<const TokenStore> tokens_;
   std::mutex tenantMu_;
   std::map<std::string, int> tenantFrames_;  // per tenant: frames queued or rendering
-  mutable std::mutex appMu_;
-  struct StoredAppearance {
-    hvr::v1::Appearance a;
-    std::string owner;  // tenant name ("" when authentication is off)
-  };
-  std::map<std::string, StoredAppearance> apps_;
+  AppearanceStore apps_;
 };
 
 }  // namespace hvr::server
