@@ -292,8 +292,8 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where,
       it.box = std::make_pair(Vec3f(f.params.rayBox->first / scale),
                               Vec3f(f.params.rayBox->second / scale));
       it.source = f.fileName;
-      it.side =
-          f.side;  // a left hand renders mirrored from a right avatar (and the other way round)
+      // a left hand renders mirrored from a right avatar (and the other way round)
+      it.side = f.side;
       it.pose = b.items.size();
       b.items.push_back(it);
     }

@@ -35,10 +35,10 @@ struct BatchItem {
   std::optional<std::pair<Vec3f, Vec3f>> box;  // world metres
   size_t pose = 0, cam = 0;
   Side side = Side::Right;  // the pose's hand
-  TranslOrigin translOrigin =
-      TranslOrigin::Mano;  // what transl places (an InterHand frame's: the network origin)
-  std::string
-      source;  // where the pose came from: "poses[3]", "poses.jsonl[3]" or the InterHand image file
+  // what transl places (an InterHand frame's: the network origin)
+  TranslOrigin translOrigin = TranslOrigin::Mano;
+  // where the pose came from: "poses[3]", "poses.jsonl[3]" or the InterHand image file
+  std::string source;
 };
 
 struct BatchJob {

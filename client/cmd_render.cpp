@@ -62,8 +62,8 @@ int runMeshRender(const RenderArgs& a) {
   opt.seed = a.seed;
   Image img = renderMesh(verts, faces, bones, cam, opt);
   img.attributes["mode"] = "mesh";
-  img.attributes["colour"] =
-      kLinearRec709;  // (the preview's shaded bone colours, as EXR and PNG conventions read them)
+  // (the preview's shaded bone colours, as EXR and PNG conventions read them)
+  img.attributes["colour"] = kLinearRec709;
   img.attributes["hand"] = hd.name;
   img.attributes["side"] = sideName(pose.side);
   if (mirror)

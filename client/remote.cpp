@@ -625,8 +625,8 @@ void withRetry(const std::vector<std::string>& servers, size_t first, const std:
   }
 }
 
-constexpr int kFramingChunk =
-    256;  // poses per GetFraming call (and per local step): under any server's max frames
+// poses per GetFraming call (and per local step): under any server's max frames
+constexpr int kFramingChunk = 256;
 
 // The job's one automatic framing for its frames without a camera (docs/batch.md, "framing"): over
 // all of the job's such poses, whatever the shard, so that every shard and every resumed run frames

@@ -38,8 +38,8 @@ struct RemoteRender {
   std::vector<std::string> layers;
   double deadline = 300;
   double rate = 0;  // hvr live: poses per second read from stdin (0 = as they come)
-  int preview =
-      0;  // hvr live: progressive frames, the first at 1/preview of the resolution (0 = off)
+  // hvr live: progressive frames, the first at 1/preview of the resolution (0 = off)
+  int preview = 0;
   std::string framing = "union";  // hvr sequence: automatic framing of all poses at once (union),
                                   // the first's, or each
   bool pngPreviews = false;       // hvr sequence / live: an sRGB PNG beside each EXR received

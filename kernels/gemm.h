@@ -65,8 +65,8 @@ void gemm(const float* X, int64_t M, int64_t K, int64_t ldx, const Dense& L, int
 // Y = act(X W[r0 : r0 + K, :] + bias + addend[(i % addPeriod) rows] + (Y when accumulate)).
 struct GemmEpilogue {
   const float* bias = nullptr;  // [N] or null
-  const float* addend =
-      nullptr;  // row i adds addend[a * ldAdd : + N], a = addRows ? addRows[i] : i % addPeriod
+  // row i adds addend[a * ldAdd : + N], a = addRows ? addRows[i] : i % addPeriod
+  const float* addend = nullptr;
   int64_t ldAdd = 0, addPeriod = 1;
   const int32_t* addRows = nullptr;
   bool accumulate = false;

@@ -38,8 +38,8 @@ namespace {
 
 #define HVR_AVX512BF16 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16")))
 
-constexpr int kMR =
-    6;  // rows per tile: 6 x 4 accumulators + 4 weight vectors + 1 broadcast = 29 zmm
+// rows per tile: 6 x 4 accumulators + 4 weight vectors + 1 broadcast = 29 zmm
+constexpr int kMR = 6;
 
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"

@@ -21,10 +21,10 @@ using RowVec = Eigen::Matrix<float, 1, Eigen::Dynamic>;
 struct Dense {
   RowMat Wt;
   RowVec b;  // empty = no bias
-  mutable std::vector<uint16_t>
-      WtBf16;  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
-  mutable std::shared_ptr<const detail::PackedBf16>
-      packedBf16;  // hvr's kernel layouts, made on first use
+  // bf16 copy of Wt, made on first bf16 use (kernels/gemm.cpp)
+  mutable std::vector<uint16_t> WtBf16;
+  // hvr's kernel layouts, made on first use
+  mutable std::shared_ptr<const detail::PackedBf16> packedBf16;
   mutable std::shared_ptr<const detail::PackedF32> packedF32;
   int in() const { return int(Wt.rows()); }
   int out() const { return int(Wt.cols()); }

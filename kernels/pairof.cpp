@@ -212,8 +212,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   }
   // Item 6: fc_c + decoder only for slots whose bone is inside its own box (listed here: hvr's path
   // also runs block_4's point rows only for them, as nothing pools after block_4).
-  std::vector<int32_t>& slotRow =
-      s.slotRow;  // stacked row of the slot's point; pair row m = row % M
+  // stacked row of the slot's point; pair row m = row % M
+  std::vector<int32_t>& slotRow = s.slotRow;
   slotRow.clear();
   for (int m = 0; m < M; ++m) {
     const uint16_t in = s.in[size_t(s.pairPoint[size_t(m)])];

@@ -33,8 +33,8 @@ struct PairOFNet {
   std::array<std::array<int, 2>, kPairs> pairs{};  // (a, b) bones of each kinematic pair
   float sigma = 0.05f, softBeta = 0.05f;
   float bboxPadding = 2.f;  // BoneFrame::half is the tight part box's half size times this
-  mutable std::shared_ptr<const Dense>
-      decSkipScaled;  // hvr's kernel: lin2 / sqrt(2), made on first use
+  // hvr's kernel: lin2 / sqrt(2), made on first use
+  mutable std::shared_ptr<const Dense> decSkipScaled;
 };
 
 struct BoneFrame {

@@ -25,8 +25,8 @@ struct ResolvedFrame {
   Side side = Side::Right;  // the pose's hand (the other one than the avatar's renders mirrored)
   NeuralRenderParams params;
   bool autoFrame = true;
-  bool thIsTransl =
-      true;  // params.Th is scale x the pose's transl (else a framing's network-origin Th)
+  // params.Th is scale x the pose's transl (else a framing's network-origin Th)
+  bool thIsTransl = true;
   int size = 256;
   float distance = 0.5f;
 };

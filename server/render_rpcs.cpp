@@ -169,8 +169,8 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx,
       metrics_.rejected("streams");
       return streamsExhausted(opt_.maxStreams);
     }
-    const auto callEnd =
-        callDeadline(ctx, opt_.defaultDeadlineS);  // the whole sequence, not each frame
+    // the whole sequence, not each frame
+    const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
     if (Status e = frameCount(q->frames_size()); !e.ok()) return e;

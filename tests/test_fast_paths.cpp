@@ -821,8 +821,8 @@ TEST(FastSampling, SceneReuseAcrossCamerasIsExact) {
   const auto shell = fs.scenes->shell;
   const auto sealed = fs.scenes->sealed;
   ASSERT_TRUE(shell && sealed) << "the first render builds both scenes";
-  NeuralRenderParams q =
-      p;  // a second camera: shifted sideways and back, wider, another principal point
+  // a second camera: shifted sideways and back, wider, another principal point
+  NeuralRenderParams q = p;
   q.cam.T = p.cam.T + Vec3f(0.1f, -0.05f, 0.3f);
   q.cam.K(0, 2) += 3.f;
   q.cam.K(0, 0) *= 0.5f;  // wider: background around the hand

@@ -117,8 +117,8 @@ TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
   // Lambert 1/sqrt(2).
   for (float x : {-0.06f, -0.05f, -0.04f}) {
     EXPECT_EQ(at(shadow, x, 0.f), 1.f) << x;
-    const float camL =
-        1.f / std::sqrt(1.f + x * x);  // cos of the view ray against the floor normal
+    // cos of the view ray against the floor normal
+    const float camL = 1.f / std::sqrt(1.f + x * x);
     EXPECT_NEAR(at(shade, x, 0.f), 0.2f + 0.8f * 0.4f * camL, 2e-3f) << x;
     EXPECT_NEAR(at(lit, x, 0.f), 0.2f + 0.8f * (0.4f * camL + 0.6f / std::sqrt(2.f)), 2e-3f) << x;
   }

@@ -432,8 +432,8 @@ void Avatar::setShell(const ShellMargins& m) {
   j["opaque_fraction"] = m.opaqueFraction;
   j["how"] = m.how;
   j["interp_stride"] = m.interpStride;
-  j["pixel_tolerance"] =
-      std::round(double(m.pixelTolerance) * 1e6) / 1e6;  // 0.1, not 0.10000000149
+  // 0.1, not 0.10000000149
+  j["pixel_tolerance"] = std::round(double(m.pixelTolerance) * 1e6) / 1e6;
   j["bone_margin_dm"] = std::round(double(m.boneMargin) * 1e6) / 1e6;
   source.metadata["shell_margins"] = j.dump();
   source.tensors["hvr.shell_outside_dm"] =

@@ -26,10 +26,10 @@ struct ShellMargins {
   float inside = 0;  // dm: depth inside where transmittance fell below 1e-4 (1 mm steps)
   float opaqueFraction = 0;  // fraction of probed vertices where it did before leaving the proxy
   std::string how;           // how they were found (poses, points, thresholds)
-  int interpStride =
-      1;  // fast sampling's dense-phase interpolation stride (calibrateInterpolation)
-  float pixelTolerance =
-      0;                 // fast sampling's image-space interpolation tolerance (the same; 0 = off)
+  // fast sampling's dense-phase interpolation stride (calibrateInterpolation)
+  int interpStride = 1;
+  // fast sampling's image-space interpolation tolerance (the same; 0 = off)
+  float pixelTolerance = 0;
   float boneMargin = 0;  // dm: fast sampling's bone margin (kern::pairofBatch; the same; 0 = off)
 };
 
@@ -76,8 +76,8 @@ struct Avatar {
   TensorFile source;  // the tensors as loaded (folded), for writing back
 
   std::vector<uint8_t> shellRegion;  // per sealed-proxy vertex (V+1): dominant bone, 16 = wrist cap
-  std::shared_ptr<ProxySceneSlot> proxyScenes =
-      newProxySceneSlot();  // shared by copies (same topology)
+  // shared by copies (same topology)
+  std::shared_ptr<ProxySceneSlot> proxyScenes = newProxySceneSlot();
 
   int numVertices() const { return hd.numVertices(); }
   // Stores calibrated shell margins in the config and the metadata written by save().

@@ -24,13 +24,13 @@ struct InterHandOptions {
   std::string annotations;  // folder with
                             // InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json
   std::string split = "test";
-  std::string
-      subject;  // substring of file_name, e.g. "Capture0/ROM03_RT_No_Occlusion/" (empty = all)
+  // substring of file_name, e.g. "Capture0/ROM03_RT_No_Occlusion/" (empty = all)
+  std::string subject;
   std::string camera;  // only this camera id (empty = all)
   int every = 1;       // keep every n-th frame of the filtered list
   bool right = true,
-       left =
-           true;  // which annotations' hand_type to keep ("interacting" crops hold both: skipped)
+       // which annotations' hand_type to keep ("interacting" crops hold both: skipped)
+      left = true;
   void keepHands(
       const std::string& which) {  // "right", "left" or "both" (the caller has checked the word)
     right = which != "left";
@@ -38,15 +38,15 @@ struct InterHandOptions {
   }
   int size = 256;
   float scale = 10.f;  // network units per metre (the avatar's scale)
-  bool keepMesh =
-      false;  // each frame keeps the original MANO mesh it was placed by (InterHandFrame::mesh)
+  // each frame keeps the original MANO mesh it was placed by (InterHandFrame::mesh)
+  bool keepMesh = false;
 };
 
 struct InterHandFrame {
   std::string fileName;
   int64_t imageId = 0;
-  Side side =
-      Side::Right;   // hand_type; a left hand's input and parameters are the real (left) world's
+  // hand_type; a left hand's input and parameters are the real (left) world's
+  Side side = Side::Right;
   FrameInput input;  // pose45 flat-relative (without the +0.01), camera-relative root, in the
                      // hand's own convention
   NeuralRenderParams params;  // K (cropped), Th, ray box; reference sampling

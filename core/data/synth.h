@@ -16,8 +16,8 @@ namespace hvr {
 MatX3f proceduralAlbedo(const HandModel& hd);
 
 struct SynthOptions {
-  float poseOffset =
-      0.01f;  // the avatar's +0.01 on the hand pose, so the ground truth is the avatar's geometry
+  // the avatar's +0.01 on the hand pose, so the ground truth is the avatar's geometry
+  float poseOffset = 0.01f;
   float scale = 10.f;  // network units per metre
   int centerJoint = 4;
   int aoSamples = 128;

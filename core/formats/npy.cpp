@@ -42,8 +42,8 @@ Tensor parseNpy(const uint8_t* p, size_t n, const std::string& name) {
     if (e == pos) fail(name, ": bad .npy shape");
     if (e - pos > 12)
       fail(name, ": .npy shape entry '", sh.substr(pos, 20), "' is too large (at most 2^40)");
-    const int64_t extent =
-        std::stoll(sh.substr(pos, e - pos));  // at most 12 digits: cannot overflow
+    // at most 12 digits: cannot overflow
+    const int64_t extent = std::stoll(sh.substr(pos, e - pos));
     if (extent > (int64_t(1) << 40))
       fail(name, ": .npy shape entry ", extent, " is too large (at most 2^40)");
     t.shape.push_back(extent);

@@ -265,8 +265,8 @@ std::vector<int> findBoundaryLoop(const MatX3i& faces, int numVertices) {
       int a = faces(f, e), b = faces(f, (e + 1) % 3);
       count[{std::min(a, b), std::max(a, b)}]++;
     }
-  std::unordered_map<int, int>
-      next;  // loop order: next[b] = a for a face edge a->b on the boundary
+  // loop order: next[b] = a for a face edge a->b on the boundary
+  std::unordered_map<int, int> next;
   for (Eigen::Index f = 0; f < faces.rows(); ++f)
     for (int e = 0; e < 3; ++e) {
       int a = faces(f, e), b = faces(f, (e + 1) % 3);

@@ -59,8 +59,8 @@ struct HandPose;  // core/hand/pose.h
 
 struct HandOutput {
   MatX3f vertices;  // (V,3), plus one seal vertex when sealed
-  Eigen::Matrix<float, 21, 3, Eigen::RowMajor>
-      joints;  // 16 joints + 5 tips (thumb, index, middle, ring, pinky)
+  // 16 joints + 5 tips (thumb, index, middle, ring, pinky)
+  Eigen::Matrix<float, 21, 3, Eigen::RowMajor> joints;
   std::array<Mat4f, kNumJoints> transforms;  // global bone transforms G_k (rotation, posed joint)
   std::array<Mat4f, kNumJoints> skinning;    // A_k = G_k with the rest joint removed
 };

@@ -196,8 +196,8 @@ std::vector<uint8_t> encodePng(const Image& img) {
   auto q = [](float v) {
     return uint8_t(std::lround(std::clamp(std::isfinite(v) ? v : 0.f, 0.f, 1.f) * 255.f));
   };
-  const bool srgb =
-      isLinearColour(img);  // linear light -> straight sRGB code values; data views as they are
+  // linear light -> straight sRGB code values; data views as they are
+  const bool srgb = isLinearColour(img);
   const bool straighten = premultipliedColour(img);
   for (size_t i = 0; i < n; ++i) {
     const float al = a->data[i];
@@ -285,8 +285,8 @@ static Image8 decodePng(const std::string& path, const std::vector<uint8_t>& b, 
   if (!png_image_begin_read_from_memory(&im, b.data(), b.size()))
     fail("image '", path, "': PNG: ", im.message);
   const bool color = im.format & PNG_FORMAT_FLAG_COLOR, alpha = im.format & PNG_FORMAT_FLAG_ALPHA;
-  const bool wide =
-      im.format & PNG_FORMAT_FLAG_LINEAR;  // a 16-bit file: read 16 bits, keep the top 8 (no gamma)
+  // a 16-bit file: read 16 bits, keep the top 8 (no gamma)
+  const bool wide = im.format & PNG_FORMAT_FLAG_LINEAR;
   Image8 out;
   out.channels = (color ? 3 : 1) + (alpha ? 1 : 0);
   if (long(im.width) > maxSide || long(im.height) > maxSide) {
@@ -373,8 +373,8 @@ static void checkExrHeader(const std::string& path) {
   if (b.size() < 8 || b[0] != 0x76 || b[1] != 0x2f || b[2] != 0x31 || b[3] != 0x01)
     fail("EXR '", path, "': not an OpenEXR file");
   const bool multipart = (b[5] & 0x10) != 0;
-  const size_t maxName =
-      (b[5] & 0x04) ? 255 : 31;  // OpenEXR's limit: 31 bytes unless the long-names flag is set
+  // OpenEXR's limit: 31 bytes unless the long-names flag is set
+  const size_t maxName = (b[5] & 0x04) ? 255 : 31;
   size_t p = 8;
   auto cstr = [&](const char* what) {
     const size_t start = p;

@@ -45,8 +45,8 @@ Tensor ndarray(const PyRef& v, const std::string& what) {
   if (!v->state || v->state->kind != PyObj::Tuple || v->state->items.size() < 4)
     fail(what, ": numpy array without its state");
   const auto& st = v->state->items;
-  const size_t o =
-      st.size() >= 5 ? 1 : 0;  // (version, shape, dtype, is_fortran, data); version optional
+  // (version, shape, dtype, is_fortran, data); version optional
+  const size_t o = st.size() >= 5 ? 1 : 0;
   std::vector<int64_t> shape = intTuple(st[o], what);
   const PyRef& dt = st[o + 1];
   if (!isObj(dt, "numpy.dtype") || !dt->args || dt->args->items.empty() ||
@@ -218,8 +218,8 @@ HandModel importManoPickleBytes(const std::vector<uint8_t>& bytes, const std::st
   const int64_t B = sd.shape[2];
   m.shapedirs = toMat(sd, 3 * V, B);
   if (left)
-    m.shapedirs(Eigen::seq(0, Eigen::last, 3), Eigen::all) *=
-        -1.f;  // smplx#48: x of MANO_LEFT shapedirs
+    // smplx#48: x of MANO_LEFT shapedirs
+    m.shapedirs(Eigen::seq(0, Eigen::last, 3), Eigen::all) *= -1.f;
   m.posedirs = toMat(pd, 3 * V, 135);
   {
     auto h = hm.toFloat();

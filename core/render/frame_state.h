@@ -17,10 +17,10 @@
 namespace hvr {
 
 struct FrameInput {
-  Eigen::Matrix<float, 45, 1> pose45 =
-      Eigen::Matrix<float, 45, 1>::Zero();  // flat-hand relative joints 1..15
-  bool poseHasOffset =
-      false;  // pose45 already includes the avatar's +pose_offset (exact network input)
+  // flat-hand relative joints 1..15
+  Eigen::Matrix<float, 45, 1> pose45 = Eigen::Matrix<float, 45, 1>::Zero();
+  // pose45 already includes the avatar's +pose_offset (exact network input)
+  bool poseHasOffset = false;
   Vec3f root = Vec3f::Zero();  // camera-relative root axis-angle
   uint64_t seed = 0;           // part surface samples come from (seed, part, index)
   // Injected part-encoder input (16 parts x (n_tight + n_extended) x 6: bone-frame xyz, normal).
@@ -46,16 +46,16 @@ struct FrameScenes {
   std::shared_ptr<const ProxyShell> shell;
   std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other
                                     // margins builds its own)
-  std::shared_ptr<RefitScenePool>
-      pool;  // the avatar's refittable scenes (both come from it; null: built afresh)
+  // the avatar's refittable scenes (both come from it; null: built afresh)
+  std::shared_ptr<RefitScenePool> pool;
 };
 
 struct FrameState {
   MatX3f shaped;  // (V,3) metres, after M_shape and re-centring
   MatX3f posed;   // (V+1,3) network frame (dm), seal vertex last
   MatX3i sealedFaces;
-  Eigen::Matrix<float, 21, 3, Eigen::RowMajor>
-      joints;  // 16 + distal (index, middle, pinky, ring, thumb)
+  // 16 + distal (index, middle, pinky, ring, thumb)
+  Eigen::Matrix<float, 21, 3, Eigen::RowMajor> joints;
   // Where the MANO layer's origin (its output's 0, before smplx's transl) lies in the network frame
   // (dm): -scale * posed centre joint + the module translation. A pose whose transl is smplx's
   // (TranslOrigin::Mano) is placed by Th = scale * transl - manoOrigin (HandSide::intoAvatarWorld).
@@ -72,8 +72,8 @@ struct FrameState {
   FrameInput input;  // what it was built from (partSamples cleared: `injected` says whether there
                      // were any)
   bool injected = false;
-  std::shared_ptr<FrameScenes> scenes =
-      std::make_shared<FrameScenes>();  // shared by copies of this state
+  // shared by copies of this state
+  std::shared_ptr<FrameScenes> scenes = std::make_shared<FrameScenes>();
 };
 
 FrameState buildFrame(const Avatar& a, const FrameInput& in);

@@ -51,8 +51,8 @@ ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0,
   std::call_once(vdbInit, [] { openvdb::initialize(); });
   ExtractedMesh m;
   const float voxel = (hi0 - lo0).maxCoeff() / float(resolution);
-  const Eigen::Vector3f lo =
-      lo0 - Eigen::Vector3f::Constant(voxel);  // one voxel of padding on every side
+  // one voxel of padding on every side
+  const Eigen::Vector3f lo = lo0 - Eigen::Vector3f::Constant(voxel);
   int n[3];
   for (int d = 0; d < 3; ++d) n[d] = int(std::ceil((hi0[d] + voxel - lo[d]) / voxel)) + 1;
   std::copy(n, n + 3, m.grid);

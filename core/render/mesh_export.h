@@ -21,8 +21,8 @@ struct ExtractedMesh {
   float voxel = 0;          // grid spacing (metres)
   int64_t evaluated = 0;    // field evaluations
   double fieldMs = 0, extractMs = 0, colourMs = 0;
-  bool cancelled =
-      false;  // the caller's cancellation stopped the field evaluation (the mesh is empty)
+  // the caller's cancellation stopped the field evaluation (the mesh is empty)
+  bool cancelled = false;
 };
 
 // A field on points: n points (x, y, z) -> n values.

@@ -59,8 +59,8 @@ struct RayState {
   float near, far;
   int i0 = 0, i1 = 0;  // sample index range to evaluate
   int cur = 0;         // next sample index to consider
-  int nIv =
-      -1;  // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
+  // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
+  int nIv = -1;
   float iv0[ProxyShell::kMaxIntervals], iv1[ProxyShell::kMaxIntervals];
   bool wants(float t) const {
     if (nIv < 0) return true;
@@ -75,8 +75,8 @@ struct RayState {
   // itself (stashed, composited after the back-fill) and every sample from there on.
   bool coarse = false;
   int wantedSeen = 0;  // wanted samples passed during the coarse phase
-  int quiet =
-      0;  // dense samples in a row at or below the trigger (back to coarse at fastRecoarsen)
+  // dense samples in a row at or below the trigger (back to coarse at fastRecoarsen)
+  int quiet = 0;
   int lastCoarse = -1;           // index of the last composited coarse sample
   int backFrom = 0, backTo = 0;  // back-fill range still to take
   bool stash = false,
@@ -432,19 +432,19 @@ struct FrameSetup {
   Vec3f boxMin, boxMax, origin;
   Mat3f Kinv;
   int tileSide = 0, tilesX = 0, tilesY = 0, nTiles = 0;
-  std::shared_ptr<const ProxyShell>
-      shell;  // fast mode with calibrated margins (built once per pose)
+  // fast mode with calibrated margins (built once per pose)
+  std::shared_ptr<const ProxyShell> shell;
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
-  int interpStride =
-      1;  // fast mode's dense-phase interpolation (1 = off; off with training records)
+  // fast mode's dense-phase interpolation (1 = off; off with training records)
+  int interpStride = 1;
   float mergeEps = 0,
         mergeBudget = 0;     // fast mode's shade merging (0 = off; off with training records)
   bool pixelInterp = false;  // fast mode's image-space interpolation (off with training records)
   int pixelTop = 1;          // its coarsest lattice step (a power of two; 1 = off)
   float pixelTolerance = 0;  // at step 1 (FrameSetup: given, or the avatar's calibrated one)
-  bool shadeGeometry =
-      false;             // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
+  // ... and pixels shaded at their neighbours' geometry (fastPixelShade)
+  bool shadeGeometry = false;
   float boneMargin = 0;  // fast mode's bone margin, dm (0 = off; off with training records)
   FrameSetup(const Avatar& av, const FrameState& f, const NeuralRenderParams& pr)
       : a(av), fs(f), p(pr) {
@@ -474,8 +474,8 @@ struct FrameSetup {
     nTiles = tilesX * tilesY;
     shadeEps = p.sampling == Sampling::Fast ? p.fastShadeThreshold : p.shadeThreshold;
     termEps = p.sampling == Sampling::Fast ? p.fastTermination : 0.f;
-    closeRays =
-        p.fastClose && !p.samples;  // a closed ray's last weight would differ from its record
+    // a closed ray's last weight would differ from its record
+    closeRays = p.fastClose && !p.samples;
     if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid)
       shell = proxyShellScene(fs, cfg.shell);
     pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance
@@ -506,11 +506,11 @@ struct FrameBuffers {
   std::vector<std::vector<RayState>> waiting;
   std::vector<float> sums;
   std::vector<uint8_t> resolved, interpolated, hasRay;
-  std::vector<ProxyHit>
-      proxy;  // the proxy seen through each pixel with a ray (hasRay; after the first pass)
+  // the proxy seen through each pixel with a ray (hasRay; after the first pass)
+  std::vector<ProxyHit> proxy;
   std::vector<float> chord;  // each ray's length inside the shell (its sample intervals)
-  std::vector<float>
-      surfD;  // shadeGeometry: each resolved pixel's weighted directed occupancy (16; NaN: none)
+  // shadeGeometry: each resolved pixel's weighted directed occupancy (16; NaN: none)
+  std::vector<float> surfD;
   std::vector<std::vector<SampleRecord>> tileRecords;
   std::vector<float> alpha, depth, boneOcc;
   std::vector<uint8_t> mask;
@@ -564,8 +564,8 @@ void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays,
           ok = r.nIv > 0;
           if (ok) b0 = r.iv0[0], b1 = r.iv1[r.nIv - 1];
           if (!ok)
-            mask[size_t(r.pixel)] =
-                1;  // inside the ray box, outside the shell: background, no work
+            // inside the ray box, outside the shell: background, no work
+            mask[size_t(r.pixel)] = 1;
         }
         if (ok && r.far > r.near) {
           const float span = (r.far - r.near) / float(ns - 1);
@@ -862,8 +862,8 @@ class TileMarch {
   void shade() {
     const int m = int(S_.shadeX.size() / 3);
     if (m == 0) return;
-    Shaded* dst =
-        out_.data() + (out_.size() - size_t(m));  // the requests are the last m entries, in order
+    // the requests are the last m entries, in order
+    Shaded* dst = out_.data() + (out_.size() - size_t(m));
     shadeScratch(f_.a, f_.fs, S_, m, dst);
     if (records_)
       for (int i = 0; i < m; ++i) {
@@ -1161,8 +1161,8 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
   const NeuralRenderParams& p = f.p;
   NeuralRenderStats& st = fr.stats;
   auto t0 = Clock::now();
-  double sumA =
-      0;  // over the marched pixels (the interpolated ones have no shaded samples of their own)
+  // over the marched pixels (the interpolated ones have no shaded samples of their own)
+  double sumA = 0;
   for (size_t i = 0; i < b.alpha.size(); ++i)
     if (!f.pixelInterp || !b.interpolated[i]) sumA += b.alpha[i];
   auto meanAlbedo = [&](const Vec3f& delta, bool clamp) {

@@ -31,8 +31,8 @@ struct NeuralCamera {
 struct RenderEdit {
   float lightScale = 1.f;            // illumination x s
   std::optional<Vec3f> albedoShift;  // RGB delta added to every sample albedo
-  std::optional<Vec3f>
-      albedoTargetMean;      // or: shift so the foreground alpha-weighted mean albedo hits this
+  // or: shift so the foreground alpha-weighted mean albedo hits this
+  std::optional<Vec3f> albedoTargetMean;
   bool albedoClamp = false;  // clamp edited albedo to [0, 1]
   uint16_t shadowMask = 0;   // bit k: directed occupancy of bone k set to 0
   bool active() const { return lightScale != 1.f || albedoShift || albedoTargetMean || shadowMask; }
@@ -55,8 +55,8 @@ struct NeuralRenderParams {
   // (what a smplx-style pose needs to land here); MiddleMcp, Th / scale. The renderer itself only
   // uses Th.
   TranslOrigin translOrigin = TranslOrigin::MiddleMcp;
-  std::optional<std::pair<Vec3f, Vec3f>>
-      rayBox;  // world-frame ray box (after +Th, before the test padding)
+  // world-frame ray box (after +Th, before the test padding)
+  std::optional<std::pair<Vec3f, Vec3f>> rayBox;
   Sampling sampling = Sampling::Reference;
   int fastSamples = 64;  // fast mode: grid samples per ray over the ray box
   // Fast mode stops a ray when transmittance falls below this and gives what is left to the ray's
@@ -123,15 +123,15 @@ struct NeuralRenderParams {
   // off; always off for hvr prepare, whose records must reproduce the reference's soft occupancies.
   float fastBoneMargin = -1.f;
   PrecisionRequest precision = PrecisionRequest::Auto;
-  bool useShell =
-      true;  // fast mode: bound samples by the calibrated proxy shell when the avatar has one
+  // fast mode: bound samples by the calibrated proxy shell when the avatar has one
+  bool useShell = true;
   Vec3f background = Vec3f::Zero();  // 0..1
   RenderEdit edit;
   bool perBoneOccupancy = false;  // extra layers occ.b00..b15 (max soft occupancy along the ray)
   float shadeThreshold = 1e-6f;   // reference mode: samples with w <= this are not shaded
-  float fastShadeThreshold =
-      1e-4f;  // fast mode: the same (the scale of fastTermination; on official-case-1
-              //   30 % fewer shaded samples, rgb vs reference 67.37 -> 67.38 dB)
+  // fast mode: the same (the scale of fastTermination; on official-case-1 30 % fewer shaded
+  // samples, rgb vs reference 67.37 -> 67.38 dB)
+  float fastShadeThreshold = 1e-4f;
   // Fast mode, shade merging: a sample whose colour weight is below fastShadeMerge is not shaded;
   // its weight goes to the ray's previous shaded sample while the ray's merged weight stays within
   // fastShadeMergeBudget, so a pixel's colour moves by at most the budget times the colour
@@ -142,10 +142,10 @@ struct NeuralRenderParams {
   float fastShadeMergeBudget = 0.1f;
   int tile = 32;
   std::function<bool()> cancelled;  // polled between tiles
-  std::function<void(int done, int total)>
-      progress;  // after each tile, one call at a time (any thread)
-  std::vector<SampleRecord>* samples =
-      nullptr;  // when set: every shaded sample, in tile, ray, sample order
+  // after each tile, one call at a time (any thread)
+  std::function<void(int done, int total)> progress;
+  // when set: every shaded sample, in tile, ray, sample order
+  std::vector<SampleRecord>* samples = nullptr;
 };
 
 struct StageStats {
@@ -163,8 +163,8 @@ struct NeuralRenderStats {
   double setupMs = 0, firstPassMs = 0, proxyMs = 0, finerPassesMs = 0, filmMs = 0;
   int64_t validRays = 0, samples = 0, inBox = 0, pairEvals = 0, shaded = 0;
   int64_t interpolatedPixels = 0;  // fast mode's image-space interpolation: valid rays not marched
-  int64_t geometryShadedPixels =
-      0;  // ... and pixels shaded at their neighbours' geometry (not marched)
+  // ... and pixels shaded at their neighbours' geometry (not marched)
+  int64_t geometryShadedPixels = 0;
   Vec3f albedoMean = Vec3f::Zero();   // foreground alpha-weighted mean albedo before edits
   Vec3f albedoDelta = Vec3f::Zero();  // shift applied
   bool cancelled = false;

@@ -34,8 +34,8 @@ class ProxyShell {
   const EmbreeMesh& mesh() const { return *mesh_; }
 
  private:
-  std::shared_ptr<const EmbreeMesh>
-      mesh_;      // from the avatar's refittable pool when the state has one
+  // from the avatar's refittable pool when the state has one
+  std::shared_ptr<const EmbreeMesh> mesh_;
   MatX3f faceN_;  // outward normals of the inflated faces (unnormalised)
 };
 
