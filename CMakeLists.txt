@@ -66,7 +66,7 @@ if(HVR_FUZZ)
     target_link_libraries(fuzz_${t} PRIVATE hvr_core)
   endforeach()
   # InterHand2.6M annotations against a synthetic MANO-layout hand.
-  add_executable(fuzz_interhand tests/fuzz/fuzz_interhand.cpp tests/synthetic.cpp)
+  add_executable(fuzz_interhand tests/fuzz/fuzz_interhand.cpp tests/common/synthetic.cpp)
   target_compile_options(fuzz_interhand PRIVATE -fsanitize=fuzzer)
   target_link_options(fuzz_interhand PRIVATE -fsanitize=fuzzer)
   target_link_libraries(fuzz_interhand PRIVATE hvr_core)

@@ -2,19 +2,20 @@ find_package(GTest CONFIG REQUIRED)
 find_package(Python3 COMPONENTS Interpreter)
 
 add_executable(hvr_tests
-  synthetic.cpp
-  test_safetensors.cpp
-  test_hand_model.cpp
-  test_mano_hd.cpp
-  test_default_hand.cpp
-  test_mesh_render.cpp
-  test_conformance.cpp
-  test_interhand.cpp
-  test_metrics.cpp
-  test_train_data.cpp
-  test_fast_paths.cpp
-  test_mesh_export.cpp
-  test_fuzz_regressions.cpp
+  common/synthetic.cpp
+  core/formats/test_safetensors.cpp
+  core/hand/test_hand_model.cpp
+  core/hand/test_mano_hd.cpp
+  core/hand/test_default_hand.cpp
+  core/render/test_mesh_render.cpp
+  core/render/test_conformance.cpp
+  core/data/test_interhand.cpp
+  core/image/test_metrics.cpp
+  core/data/test_train_data.cpp
+  core/render/test_fast_paths.cpp
+  kernels/test_kernels.cpp
+  core/render/test_mesh_export.cpp
+  server/test_fuzz_regressions.cpp
 )
 target_link_libraries(hvr_tests PRIVATE hvr_core GTest::gtest_main TBB::tbb PNG::PNG OpenEXR::OpenEXR)  # PNG / OpenEXR: test files written directly
 target_compile_definitions(hvr_tests PRIVATE
@@ -41,7 +42,7 @@ add_test(NAME Gemm.paths_capped_at_avx2 COMMAND hvr_tests --gtest_filter=Gemm.*:
 set_tests_properties(Gemm.paths_capped_at_avx2 PROPERTIES ENVIRONMENT "HVR_ISA_MAX=avx2")
 
 # Tests against the PyTorch reference: a fixture generated at test time (Debian python3-torch).
-add_executable(hvr_tests_torch test_torch_reference.cpp)
+add_executable(hvr_tests_torch core/render/test_torch_reference.cpp)
 target_link_libraries(hvr_tests_torch PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests_torch PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 set(HVR_FIXTURES ${PROJECT_BINARY_DIR}/fixtures)
@@ -62,7 +63,7 @@ gtest_discover_tests(hvr_tests_torch WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DIS
   PROPERTIES FIXTURES_REQUIRED avatar LABELS integration)
 
 # Import tests: torch / numpy / scipy fixtures written at test time.
-add_executable(hvr_tests_import test_import.cpp)
+add_executable(hvr_tests_import core/import/test_import.cpp)
 target_link_libraries(hvr_tests_import PRIVATE hvr_core GTest::gtest_main TBB::tbb)
 target_compile_definitions(hvr_tests_import PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 add_test(NAME fixture.import
@@ -83,7 +84,7 @@ if(HVR_CLANGXX)
 endif()
 
 # Service tests (in process, loopback) on the fixture avatar.
-add_executable(hvr_tests_service test_service.cpp test_admission.cpp test_batch_job.cpp)
+add_executable(hvr_tests_service server/test_service.cpp server/test_admission.cpp client/test_batch_job.cpp)
 target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib hvr_client_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar LABELS integration)

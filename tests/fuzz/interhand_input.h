@@ -9,7 +9,7 @@
 #include <nlohmann/json.hpp>
 
 #include "core/data/interhand.h"
-#include "tests/synthetic.h"
+#include "tests/common/synthetic.h"
 
 namespace hvr::test {
 

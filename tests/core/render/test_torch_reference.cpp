@@ -15,7 +15,7 @@
 #include "core/render/frame_cache.h"
 #include "core/render/frame_state.h"
 #include "core/render/neural_render.h"
-#include "tests/common.h"
+#include "tests/common/common.h"
 
 using namespace hvr;
 using hvr::test::maxAbs;

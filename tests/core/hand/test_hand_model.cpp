@@ -8,7 +8,7 @@
 #include "core/base/error.h"
 #include "core/hand/hand_model.h"
 #include "core/hand/pose.h"
-#include "tests/synthetic.h"
+#include "tests/common/synthetic.h"
 
 using namespace hvr;
 using Pose16 = Eigen::Matrix<float, 16, 3, Eigen::RowMajor>;

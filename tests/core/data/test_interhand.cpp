@@ -9,7 +9,7 @@
 
 #include "core/base/error.h"
 #include "core/data/interhand.h"
-#include "tests/synthetic.h"
+#include "tests/common/synthetic.h"
 
 using namespace hvr;
 

@@ -4,7 +4,7 @@
 #include <set>
 
 #include "core/hand/mano_hd.h"
-#include "tests/synthetic.h"
+#include "tests/common/synthetic.h"
 
 using namespace hvr;
 

@@ -14,7 +14,7 @@
 #include "core/render/frame_state.h"
 #include "core/render/neural_render.h"
 #include "core/render/proxy_shell.h"
-#include "tests/common.h"
+#include "tests/common/common.h"
 
 using namespace hvr;
 using hvr::test::maxAbs;

@@ -1,4 +1,4 @@
-#include "tests/synthetic.h"
+#include "tests/common/synthetic.h"
 
 #include <cmath>
 #include <random>
