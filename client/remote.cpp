@@ -30,6 +30,7 @@
 #include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/edit.h"
 #include "proto/request.h"
+#include "proto/status.h"
 
 namespace hvr::client {
 
@@ -217,29 +218,9 @@ std::vector<Received> receive(Reader* rd, std::function<void(Received&)> onFrame
   return frames;
 }
 
-const char* codeName(grpc::StatusCode c) {
-  static const char* n[] = {"OK",
-                            "CANCELLED",
-                            "UNKNOWN",
-                            "INVALID_ARGUMENT",
-                            "DEADLINE_EXCEEDED",
-                            "NOT_FOUND",
-                            "ALREADY_EXISTS",
-                            "PERMISSION_DENIED",
-                            "RESOURCE_EXHAUSTED",
-                            "FAILED_PRECONDITION",
-                            "ABORTED",
-                            "OUT_OF_RANGE",
-                            "UNIMPLEMENTED",
-                            "INTERNAL",
-                            "UNAVAILABLE",
-                            "DATA_LOSS",
-                            "UNAUTHENTICATED"};
-  return int(c) >= 0 && int(c) <= 16 ? n[int(c)] : "?";
-}
-
 void check(const grpc::Status& s, const std::string& what) {
-  if (!s.ok()) fail(what, " failed: ", codeName(s.error_code()), ": ", s.error_message());
+  if (!s.ok())
+    fail(what, " failed: ", api::statusCodeName(int(s.error_code())), ": ", s.error_message());
 }
 
 }  // namespace
@@ -409,7 +390,7 @@ int remoteLive(const RemoteRender& r, const std::string& outDir) {
     if (f.header.error_code() !=
         0) {  // this pose could not be rendered, or the server is closing the stream
       ++errors;
-      lastError = std::string(codeName(grpc::StatusCode(f.header.error_code()))) + ": " +
+      lastError = std::string(api::statusCodeName(int(f.header.error_code()))) + ": " +
                   f.header.error_message();
       std::fprintf(stderr, "hvr live: pose %llu: %s\n", (unsigned long long)f.header.pose_id(),
                    lastError.c_str());

@@ -14,6 +14,6 @@ target_compile_options(hvr_proto PRIVATE -w)
 target_link_libraries(hvr_proto PUBLIC gRPC::grpc++ protobuf::libprotobuf)
 
 # Conversions between the API and core types, shared by server and client.
-add_library(hvr_api STATIC edit.cpp request.cpp)
+add_library(hvr_api STATIC edit.cpp request.cpp status.cpp)
 target_include_directories(hvr_api PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(hvr_api PUBLIC hvr_proto hvr_core)

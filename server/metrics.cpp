@@ -2,30 +2,9 @@
 
 #include <cstdio>
 
-namespace hvr::server {
+#include "proto/status.h"
 
-namespace {
-const char* codeName(int c) {
-  static const char* names[] = {"OK",
-                                "CANCELLED",
-                                "UNKNOWN",
-                                "INVALID_ARGUMENT",
-                                "DEADLINE_EXCEEDED",
-                                "NOT_FOUND",
-                                "ALREADY_EXISTS",
-                                "PERMISSION_DENIED",
-                                "RESOURCE_EXHAUSTED",
-                                "FAILED_PRECONDITION",
-                                "ABORTED",
-                                "OUT_OF_RANGE",
-                                "UNIMPLEMENTED",
-                                "INTERNAL",
-                                "UNAVAILABLE",
-                                "DATA_LOSS",
-                                "UNAUTHENTICATED"};
-  return c >= 0 && c <= 16 ? names[c] : "UNKNOWN";
-}
-}  // namespace
+namespace hvr::server {
 
 void Metrics::call(const std::string& rpc, int code) {
   std::lock_guard<std::mutex> l(mu_);
@@ -54,7 +33,7 @@ std::string Metrics::prometheus(const Gauges& g) const {
        "hvr_calls_total counter\n";
   for (auto& [k, n] : calls_) {
     std::snprintf(b, sizeof b, "hvr_calls_total{rpc=\"%s\",code=\"%s\"} %llu\n", k.first.c_str(),
-                  codeName(k.second), (unsigned long long)n);
+                  api::statusCodeName(k.second), (unsigned long long)n);
     o += b;
   }
   o += "# HELP hvr_render_seconds Wall time of one frame's render (frame state excluded).\n# TYPE "

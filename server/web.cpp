@@ -9,6 +9,7 @@
 
 #include "hvr/v1/hvr.grpc.pb.h"
 #include "proto/edit.h"
+#include "proto/status.h"
 
 namespace hvr::server {
 
@@ -41,31 +42,13 @@ int httpStatus(grpc::StatusCode c) {
 }
 
 HttpReply error(grpc::StatusCode code, const std::string& message) {
-  static const char* names[] = {"OK",
-                                "CANCELLED",
-                                "UNKNOWN",
-                                "INVALID_ARGUMENT",
-                                "DEADLINE_EXCEEDED",
-                                "NOT_FOUND",
-                                "ALREADY_EXISTS",
-                                "PERMISSION_DENIED",
-                                "RESOURCE_EXHAUSTED",
-                                "FAILED_PRECONDITION",
-                                "ABORTED",
-                                "OUT_OF_RANGE",
-                                "UNIMPLEMENTED",
-                                "INTERNAL",
-                                "UNAVAILABLE",
-                                "DATA_LOSS",
-                                "UNAUTHENTICATED"};
   const int c = int(code);
   HttpReply r;
   r.status = httpStatus(code);
   r.contentType = "application/json";
   // (invalid UTF-8 in a message is replaced, not thrown on)
-  r.body =
-      nlohmann::json{{"code", c >= 0 && c <= 16 ? names[c] : "UNKNOWN"}, {"message", message}}.dump(
-          -1, ' ', false, nlohmann::json::error_handler_t::replace);
+  r.body = nlohmann::json{{"code", api::statusCodeName(c)}, {"message", message}}.dump(
+      -1, ' ', false, nlohmann::json::error_handler_t::replace);
   return r;
 }
 
