@@ -127,4 +127,20 @@ bool HandRendererService::stream(W* w, const hvr::v1::FrameHeader& h,
   return writeChunks<hvr::v1::FrameChunk>(w, h, bytes, chunk);
 }
 
+template <typename F>
+grpc::Status HandRendererService::handled(grpc::ServerContext* ctx, const char* rpc,
+                                          const std::string& avatar, F&& body) {
+  Call call{++requestId_, rpc, ctx->peer(), avatar};
+  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
+  Status s = guarded([&]() -> Status {
+    Tenant tenant;
+    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
+    if (draining_)
+      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+    return body(tenant, call);
+  });
+  log(call, s);
+  return s;
+}
+
 }  // namespace hvr::server

@@ -29,14 +29,14 @@ using Clock = std::chrono::steady_clock;
 // for closing (idle, call too long) are reported in a frame header (error_code / error_message).
 Status HandRendererService::RenderLive(
     grpc::ServerContext* ctx, grpc::ServerReaderWriter<pb::FrameChunk, pb::LiveRequest>* rw) {
-  Call call{++requestId_, "RenderLive", ctx->peer(), ""};
-  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
   uint32_t index = 0;
-  Status s = guarded([&]() -> Status {
-    Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
-    if (draining_)
-      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+  return handled(ctx, "RenderLive", "", [&](Tenant& tenant, Call& call) -> Status {
+    // The frames sent, in the log line whichever way the stream ends.
+    struct FramesField {
+      Call& call;
+      const uint32_t& n;
+      ~FramesField() { call.fields.push_back({"frames", std::to_string(n)}); }
+    } framesField{call, index};
     StreamSlot slot(&streams_, opt_.maxStreams);
     if (!slot.ok) {
       metrics_.rejected("streams");
@@ -222,9 +222,6 @@ Status HandRendererService::RenderLive(
     if (result.ok() && clientCancelled) result = Status(StatusCode::CANCELLED, "client went away");
     return result;
   });
-  call.fields.push_back({"frames", std::to_string(index)});
-  log(call, s);
-  return s;
 }
 
 }  // namespace hvr::server

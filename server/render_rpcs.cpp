@@ -122,13 +122,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
 
 Status HandRendererService::Render(grpc::ServerContext* ctx, const pb::RenderRequest* q,
                                    grpc::ServerWriter<pb::FrameChunk>* w) {
-  Call call{++requestId_, "Render", ctx->peer(), q->avatar()};
-  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
-  Status s = guarded([&]() -> Status {
-    Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
-    if (draining_)
-      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+  return handled(ctx, "Render", q->avatar(), [&](Tenant& tenant, Call& call) -> Status {
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
@@ -149,21 +143,14 @@ Status HandRendererService::Render(grpc::ServerContext* ctx, const pb::RenderReq
       return Status(StatusCode::CANCELLED, "client went away");
     return Status::OK;
   });
-  log(call, s);
-  return s;
 }
 
 Status HandRendererService::RenderSequence(grpc::ServerContext* ctx,
                                            const pb::RenderSequenceRequest* q,
                                            grpc::ServerWriter<pb::FrameChunk>* w) {
-  Call call{++requestId_, "RenderSequence", ctx->peer(), q->avatar()};
-  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
-  call.fields.push_back({"frames", std::to_string(q->frames_size())});
-  Status s = guarded([&]() -> Status {
-    Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
-    if (draining_)
-      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+  return handled(ctx, "RenderSequence", q->avatar(), [&](Tenant& tenant, Call& call) -> Status {
+    call.fields.push_back({"frames", std::to_string(q->frames_size())});
+    call.fields.push_back({"frames", std::to_string(q->frames_size())});
     StreamSlot slot(&streams_, opt_.maxStreams);
     if (!slot.ok) {
       metrics_.rejected("streams");
@@ -215,20 +202,13 @@ Status HandRendererService::RenderSequence(grpc::ServerContext* ctx,
     }
     return Status::OK;
   });
-  log(call, s);
-  return s;
 }
 
 Status HandRendererService::GetFraming(grpc::ServerContext* ctx, const pb::GetFramingRequest* q,
                                        pb::SharedFraming* out) {
-  Call call{++requestId_, "GetFraming", ctx->peer(), q->avatar()};
-  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
-  call.fields.push_back({"frames", std::to_string(q->frames_size())});
-  Status s = guarded([&]() -> Status {
-    Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
-    if (draining_)
-      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+  return handled(ctx, "GetFraming", q->avatar(), [&](Tenant& tenant, Call& call) -> Status {
+    call.fields.push_back({"frames", std::to_string(q->frames_size())});
+    call.fields.push_back({"frames", std::to_string(q->frames_size())});
     auto av = reg_->get(q->avatar());
     if (!av) return notFound(q->avatar());
     if (Status e = frameCount(q->frames_size()); !e.ok()) return e;
@@ -253,19 +233,11 @@ Status HandRendererService::GetFraming(grpc::ServerContext* ctx, const pb::GetFr
                     "frames: every frame has a camera; nothing to frame");
     return Status::OK;
   });
-  log(call, s);
-  return s;
 }
 
 Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::ExportMeshRequest* q,
                                        grpc::ServerWriter<pb::MeshChunk>* w) {
-  Call call{++requestId_, "ExportMesh", ctx->peer(), q->avatar()};
-  ctx->AddInitialMetadata("hvr-request-id", std::to_string(call.id));
-  Status s = guarded([&]() -> Status {
-    Tenant tenant;
-    if (Status e = authenticate(ctx, &tenant, call); !e.ok()) return e;
-    if (draining_)
-      return Status(StatusCode::UNAVAILABLE, "server is shutting down; retry on another replica");
+  return handled(ctx, "ExportMesh", q->avatar(), [&](Tenant& tenant, Call& call) -> Status {
     const auto callEnd = callDeadline(ctx, opt_.defaultDeadlineS);
     std::shared_ptr<const Avatar> av;
     ResolvedFrame rf;
@@ -329,8 +301,6 @@ Status HandRendererService::ExportMesh(grpc::ServerContext* ctx, const pb::Expor
       return Status(StatusCode::CANCELLED, "client went away");
     return Status::OK;
   });
-  log(call, s);
-  return s;
 }
 
 }  // namespace hvr::server

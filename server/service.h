@@ -132,6 +132,12 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
   template <typename W>
   bool stream(W* w, const hvr::v1::FrameHeader& h, const std::vector<uint8_t>& bytes,
               uint32_t chunk);
+  // A rendering handler's frame: the call record (its request id in the initial metadata), the
+  // tenant, UNAVAILABLE while draining, the exception guard, and one log line at the end. `body`
+  // (Tenant&, Call&) -> Status does the work and may add fields to the call's log line.
+  template <typename F>
+  grpc::Status handled(grpc::ServerContext* ctx, const char* rpc, const std::string& avatar,
+                       F&& body);
   grpc::Status notFound(const std::string& avatar) const;
   grpc::Status avatarInfo(const std::string& name, hvr::v1::AvatarInfo* info);
   Clock::time_point callDeadline(grpc::ServerContext* ctx, double defaultS) const;
