@@ -23,10 +23,22 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", ".."))
-sys.path.insert(0, os.path.join(HERE, "..", "..", "clients", "python", "src"))
-from hvr_client.exr import read_exr  # noqa: E402
 from tools.handavatar import st  # noqa: E402
 from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+
+
+def _load_exr_reader():
+    """The Python client's uncompressed-EXR reader (standalone: numpy only; the package itself needs its
+    generated gRPC code)."""
+    import importlib.util
+    path = os.path.join(HERE, "..", "..", "clients", "python", "src", "hvr_client", "exr.py")
+    spec = importlib.util.spec_from_file_location("hvr_exr", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.read_exr
+
+
+read_exr = _load_exr_reader()
 
 THUMB = [13, 14, 15]
 MIDDLE_RING = [5, 11]
@@ -34,6 +46,11 @@ MIDDLE_RING_BONES = [4, 5, 6, 10, 11, 12]
 EDITS = [("none", {}), ("light x1.5", {"light_scale": 1.5}), ("light x0.8", {"light_scale": 0.8}),
          ("albedo shift", {"albedo_shift": [0.08, -0.02, -0.06]}), ("thumb shadow", {"shadow_bones": THUMB}),
          ("middle/ring shadow", {"shadow_bones": MIDDLE_RING})]
+
+
+def srgb(x):
+    x = np.clip(x, 0, None)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308), 1 / 2.4) - 0.055)
 
 
 def mean(x):
@@ -88,8 +105,12 @@ def main():
     layers = [[None] * k for _ in range(n)]
     for idx, r in frames.items():
         ch, _ = read_exr(open(os.path.join(job["output_dir"], r["file"]), "rb").read())
-        rgb = np.stack([ch["R"], ch["G"], ch["B"]], -1).astype(np.float32)
-        alb = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1).astype(np.float32)
+        # Back to the network's sRGB code values (the EXR holds linear light premultiplied by alpha,
+        # docs/formats.md "Colour"), where the edits act: c = A x encode(linear / A).
+        A = ch["A"].astype(np.float32)[..., None]
+        code = lambda x: A * srgb(x / np.maximum(A, 1e-6)) * (A > 0)  # noqa: E731
+        rgb = code(np.stack([ch["R"], ch["G"], ch["B"]], -1).astype(np.float32))
+        alb = code(np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1).astype(np.float32))
         layers[idx // k][idx % k] = {"rgb": rgb, "albedo": alb, "illum": ch["illum.Y"].astype(np.float32), "alpha": ch["A"].astype(np.float32)}
     res = {"frames": n, "edits": {}}
     for e, (name, edit) in enumerate(EDITS[1:], 1):
@@ -112,7 +133,6 @@ def main():
         res["edits"][name] = {"edit": edit, "illum_change": {key: mean(v) for key, v in d_illum.items()},
                               "frames_with": {key: len(v) for key, v in d_illum.items()},
                               "rgb_mean_ratio": mean(d_rgb_ratio), "albedo_mean_change": np.mean(d_albedo, 0).round(4).tolist()}
-    # How much of the key light's shadow the ground truth has there: GT shading lit - shaded, for scale.
     with open(os.path.join(args.out, "edits.json"), "w") as f:
         json.dump(res, f, indent=1)
     for name, r in res["edits"].items():
@@ -131,7 +151,6 @@ def pictures(prefix, gt, layers):
     # The frames with the most cast shadow on the palm, and on the middle and ring fingers.
     palm_order = np.argsort([-(g["shadow"] & g["palm"] & g["mask"]).sum() for g in gt])
     mr_order = np.argsort([-(g["shadow"] & np.isin(g["bone"], MIDDLE_RING_BONES) & g["mask"]).sum() for g in gt])
-    srgb = lambda x: np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.clip(x, 0.0031308, None), 1 / 2.4) - 0.055)  # noqa: E731
     to8 = lambda x: (np.clip(x, 0, 1) * 255).round().astype(np.uint8)  # noqa: E731
     grey = lambda x: np.repeat(x[..., None], 3, -1)  # noqa: E731
     diff = lambda d: np.stack([np.clip(d * 5, 0, 1), np.zeros_like(d), np.clip(-d * 5, 0, 1)], -1)  # noqa: E731  red = brighter, x5
@@ -142,17 +161,17 @@ def pictures(prefix, gt, layers):
     rows = []
     for i in palm_order[:2]:
         L = layers[i]
-        rows.append([to8(srgb(L[e]["rgb"])) for e in (0, 1, 2)])
+        rows.append([to8(L[e]["rgb"]) for e in (0, 1, 2)])
     save("light", rows)
-    rows = [[to8(srgb(layers[i][0]["rgb"])), to8(srgb(layers[i][3]["rgb"])), to8(srgb(layers[i][0]["albedo"])), to8(srgb(layers[i][3]["albedo"]))]
+    rows = [[to8(layers[i][0]["rgb"]), to8(layers[i][3]["rgb"]), to8(layers[i][0]["albedo"]), to8(layers[i][3]["albedo"])]
             for i in palm_order[:2]]
     save("albedo", rows)
     rows = []
     for i, e in ((palm_order[0], 4), (palm_order[1], 4), (mr_order[0], 5)):
         g, L = gt[i], layers[i]
         region = g["shadow"] & g["mask"]
-        rows.append([to8(srgb(g["rgb"])), to8(grey(region.astype(np.float32))), to8(srgb(L[0]["rgb"])), to8(grey(L[0]["illum"])),
-                     to8(grey(L[e]["illum"])), to8(diff(L[e]["illum"] - L[0]["illum"])), to8(srgb(L[e]["rgb"]))])
+        rows.append([to8(g["rgb"]), to8(grey(region.astype(np.float32))), to8(L[0]["rgb"]), to8(grey(L[0]["illum"])),
+                     to8(grey(L[e]["illum"])), to8(diff(L[e]["illum"] - L[0]["illum"])), to8(L[e]["rgb"])])
     save("shadow", rows)
 
 
