@@ -178,11 +178,17 @@ void TrainDataCommands::add(CLI::App& app) {
   synth_->add_option("--supersample", supersample_, "samples per pixel side (box filter)")
       ->check(CLI::Range(1, 4));
   synth_
-      ->add_option("--key-light", keyWeight_,
-                   "share of the direct light from the key light fixed in the wrist frame (cast "
-                   "shadows; docs/training.md); "
-                   "0 = a light at the camera alone")
+      ->add_option(
+          "--key-light", keyWeight_,
+          "share of the direct light from the key light (cast shadows; docs/training.md); 0 = a "
+          "light at the camera alone")
       ->check(CLI::Range(0.0, 1.0));
+  synth_
+      ->add_option(
+          "--key-frame", keyFrame_,
+          "where the key light is fixed: camera (up and left of the view; the default avatar's "
+          "video) or wrist (turns with the hand)")
+      ->check(CLI::IsMember({"wrist", "camera"}));
   masks_ = app.add_subcommand("masks",
                               "hand masks (masks_removeblack/) of an InterHand-layout capture from "
                               "its MANO fits, as the reference makes them");
@@ -345,6 +351,7 @@ bool TrainDataCommands::run(int* rc) {
         f.imageHeight *= ss;
         SynthOptions so;
         so.keyWeight = keyWeight_;
+        so.keyInCamera = keyFrame_ == "camera";
         const Image img = renderSynthFrame(hd, albedo, f, so);
         const int W = frames[i].imageWidth, H = frames[i].imageHeight;
         auto rgb = downsample(img, {"R", "G", "B"}, ss),

@@ -20,6 +20,7 @@ class TrainDataCommands {
   std::string root_, hand_, base_, avatar_, out_, splits_ = "train,val", hands_ = "right";
   int size_ = 256, supersample_ = 2, every_ = 1;
   float keyWeight_ = SynthOptions{}.keyWeight;
+  std::string keyFrame_ = "camera";
   float shadeThreshold_ = 1e-4f;
 };
 

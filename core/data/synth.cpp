@@ -119,7 +119,10 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   ro.ambient = o.ambient;
   // The key light turns with the root (G_0's rotation); the network-frame shift and scale keep
   // directions.
-  const Vec3f key = ho.transforms[0].topLeftCorner<3, 3>() * synthKeyLight(hd, o);
+  // (Scene coordinates are the camera's: imageCamera() has R = I, t = 0.)
+  const Vec3f key = o.keyInCamera
+                        ? Vec3f(o.keyCamera.normalized())
+                        : Vec3f(ho.transforms[0].topLeftCorner<3, 3>() * synthKeyLight(hd, o));
   if (o.keyWeight > 0.f) {
     ro.keyLight = &key;
     ro.keyWeight = o.keyWeight;

@@ -23,12 +23,16 @@ struct SynthOptions {
   int aoSamples = 128;
   float aoDistance = 0.03f;  // metres
   float ambient = 0.2f;
-  // The key light, fixed in the wrist frame (it turns with the hand's root, so its cast shadows
-  // follow the pose, not the camera): its direction as a mix of the rest hand's palm normal, the
-  // direction across the palm towards the thumb side (little-finger MCP -> index MCP) and the
-  // direction along it (wrist -> middle MCP). From the palm side, over the thumb and the finger
-  // tips: the thumb and bent fingers cast shadows on the palm, each finger on its neighbour towards
-  // the little finger. keyWeight 0 = the camera light alone (the first synthetic video's shading).
+  // The key light (cast shadows), fixed in the camera frame by default: keyCamera is its direction
+  // (towards the light) in camera axes - x right, y down, z forward - so up and left of the view,
+  // 38 degrees off the axis; its shadows depend on the view, as the reference's camera-relative
+  // illumination input does (handavatar-reference.md 4.3). keyInCamera false: fixed in the wrist
+  // frame instead (it turns with the hand's root), its direction a mix of the rest hand's palm
+  // normal, the direction across the palm towards the thumb side (little-finger MCP -> index MCP)
+  // and the direction along it (wrist -> middle MCP): from the palm side, over the thumb and the
+  // finger tips. keyWeight 0 = the camera light alone (the first synthetic video's shading).
+  bool keyInCamera = true;
+  Vec3f keyCamera = Vec3f(-0.5f, -0.6f, -1.f);
   float keyPalm = 0.35f, keyThumbward = 0.6f, keyAlong = 0.75f;
   float keyWeight = 0.6f;
 };
