@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "core/base/tensor.h"
+#include "core/geometry/scene_slot.h"
 #include "core/hand/hand_model.h"
 #include "kernels/pairof.h"
 #include "kernels/shading.h"
@@ -56,10 +57,6 @@ struct AvatarConfig {
                                744};  // joints 16..20: index, middle, pinky, ring, thumb tips
   ShellMargins shell;  // fast-sampling shell (hvr calibrate); invalid = bone-box intervals
 };
-
-struct ProxySceneSlot;  // the avatar's pool of refittable proxy scenes
-                        // (core/render/frame_state.cpp), made on first use
-std::shared_ptr<ProxySceneSlot> newProxySceneSlot();
 
 struct Avatar {
   AvatarConfig cfg;

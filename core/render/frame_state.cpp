@@ -14,12 +14,6 @@
 
 namespace hvr {
 
-struct ProxySceneSlot {
-  std::once_flag once;
-  std::shared_ptr<RefitScenePool> pool;
-};
-std::shared_ptr<ProxySceneSlot> newProxySceneSlot() { return std::make_shared<ProxySceneSlot>(); }
-
 using kern::RowMat;
 
 namespace {
