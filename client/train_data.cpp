@@ -445,18 +445,7 @@ bool TrainDataCommands::run(int* rc) {
         }
         // The bone map resampled by nearest neighbour (labels do not interpolate), one channel.
         if (const std::string path = root_ + "/bone/" + rel; fs::exists(path)) {
-          const Image8 bm = readImage8(path);
-          std::vector<float> lab(size_t(S) * size_t(S), 255.f);
-          const float inv = 1.f / f.cropScale;
-          for (int y = 0; y < S; ++y)
-            for (int x = 0; x < S; ++x) {
-              const int sx =
-                  int(std::lround((float(x) - 0.5f * float(S)) * inv + f.cropCenter.x()));
-              const int sy =
-                  int(std::lround((float(y) - 0.5f * float(S)) * inv + f.cropCenter.y()));
-              if (sx >= 0 && sy >= 0 && sx < bm.width && sy < bm.height)
-                lab[size_t(y) * size_t(S) + size_t(x)] = float(bm.at(sx, sy, 0));
-            }
+          std::vector<float> lab = cropLabels(readImage8(path), f, S, 255.f);
           if (hs.mirror) flipLeftRight(&lab, S, S, 1);
           out.tensors["gt_bone"] = Tensor::fromFloat({S, S}, lab.data());
         }

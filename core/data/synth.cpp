@@ -130,13 +130,21 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   return renderMesh(V, F, bones, cam, ro);
 }
 
+namespace {
+// Crop pixel (x, y) -> full-image position (section 10.2).
+Eigen::Vector2f cropSource(const InterHandFrame& f, int size, int x, int y) {
+  const float inv = 1.f / f.cropScale;
+  return {(float(x) - 0.5f * float(size)) * inv + f.cropCenter.x(),
+          (float(y) - 0.5f * float(size)) * inv + f.cropCenter.y()};
+}
+}  // namespace
+
 std::vector<float> cropImage(const Image8& im, const InterHandFrame& f, int size, int channels) {
   std::vector<float> out(size_t(size) * size_t(size) * size_t(channels), 0.f);
-  const float inv = 1.f / f.cropScale;
   for (int y = 0; y < size; ++y)
     for (int x = 0; x < size; ++x) {
-      const float sx = (float(x) - 0.5f * float(size)) * inv + f.cropCenter.x(),
-                  sy = (float(y) - 0.5f * float(size)) * inv + f.cropCenter.y();
+      const Eigen::Vector2f src = cropSource(f, size, x, y);
+      const float sx = src.x(), sy = src.y();
       const int x0 = int(std::floor(sx)), y0 = int(std::floor(sy));
       const float fx = sx - float(x0), fy = sy - float(y0);
       for (int c = 0; c < channels; ++c) {
@@ -149,6 +157,18 @@ std::vector<float> cropImage(const Image8& im, const InterHandFrame& f, int size
           }
         out[(size_t(y) * size_t(size) + size_t(x)) * size_t(channels) + size_t(c)] = acc / 255.f;
       }
+    }
+  return out;
+}
+
+std::vector<float> cropLabels(const Image8& im, const InterHandFrame& f, int size, float outside) {
+  std::vector<float> out(size_t(size) * size_t(size), outside);
+  for (int y = 0; y < size; ++y)
+    for (int x = 0; x < size; ++x) {
+      const Eigen::Vector2f src = cropSource(f, size, x, y);
+      const int sx = int(std::lround(src.x())), sy = int(std::lround(src.y()));
+      if (sx >= 0 && sy >= 0 && sx < im.width && sy < im.height)
+        out[size_t(y) * size_t(size) + size_t(x)] = float(im.at(sx, sy, 0));
     }
   return out;
 }

@@ -50,5 +50,8 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
 // u_image = (u - size/2) / cropScale + cropCenter.x; outside the image = 0. Values 0..1, `channels`
 // per pixel (fewer source channels repeat the last one).
 std::vector<float> cropImage(const Image8& im, const InterHandFrame& f, int size, int channels);
+// The same crop of a label image (channel 0) by nearest neighbour, labels kept as they are (not
+// / 255); outside the image = `outside`.
+std::vector<float> cropLabels(const Image8& im, const InterHandFrame& f, int size, float outside);
 
 }  // namespace hvr
