@@ -24,6 +24,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", ".."))
 from tools.handavatar import st  # noqa: E402
+from tools.train.evaluate import heldout_job  # noqa: E402
 from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
 
 
@@ -84,11 +85,9 @@ def main():
         if meta.get("mirrored") == "1":  # cached as its mirror image: back to the real crop
             g = {k: v[:, ::-1] for k, v in g.items()}
         gt.append(g)
-    job = {"avatar": os.path.abspath(args.avatar), "sampling": "fast", "size": int(gt[0]["mask"].shape[0]), "seed": 0,
-           "interhand": {"annotations": os.path.abspath(os.path.join(args.root, "annotations", args.split)), "split": args.split,
-                         "every": args.every, "mano": os.path.abspath(args.base)},
-           "appearances": [e for _, e in EDITS], "encoding": "none", "layers": ["rgba", "albedo", "illum"],
-           "output_dir": os.path.abspath(os.path.join(args.out, "render"))}
+    job = heldout_job(args.root, args.split, args.every, "right", args.base, args.avatar, int(gt[0]["mask"].shape[0]),
+                      os.path.join(args.out, "render"))
+    job.update({"appearances": [e for _, e in EDITS], "encoding": "none", "layers": ["rgba", "albedo", "illum"]})
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "job.json"), "w") as f:
         json.dump(job, f, indent=1)

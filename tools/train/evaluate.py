@@ -22,6 +22,15 @@ from tools.handavatar import st  # noqa: E402
 from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
 
 
+def heldout_job(root, split, every, hands, base, avatar, size, out_dir, sampling="fast"):
+    """The `hvr batch` job that renders a split of an InterHand-layout folder as `hvr prepare` cropped it
+    (the reference loader's crops, cameras and ray boxes; seed 0)."""
+    return {"avatar": os.path.abspath(avatar), "sampling": sampling, "size": size, "seed": 0,
+            "interhand": {"annotations": os.path.abspath(os.path.join(root, "annotations", split)), "split": split,
+                          "every": every, "hands": hands, "mano": os.path.abspath(base)},
+            "output_dir": os.path.abspath(out_dir)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root")
@@ -47,10 +56,8 @@ def main():
         if meta.get("mirrored") == "1":  # a hand of the other side, cached as its mirror image: back to the real crop
             gt = gt[:, ::-1]
         Image.fromarray(np.round(np.clip(gt, 0, 1) * 255).astype(np.uint8)).save(os.path.join(gt_dir, f"frame_{i:06d}.png"))
-    job = {"avatar": os.path.abspath(args.avatar), "sampling": args.sampling, "size": int(t["mask"].shape[0]), "seed": 0,
-           "interhand": {"annotations": os.path.abspath(os.path.join(args.root, "annotations", args.split)), "split": args.split,
-                         "every": args.every, "hands": args.hands, "mano": os.path.abspath(args.base)},
-           "output_dir": os.path.abspath(pred_dir)}
+    job = heldout_job(args.root, args.split, args.every, args.hands, args.base, args.avatar, int(t["mask"].shape[0]), pred_dir,
+                      sampling=args.sampling)
     with open(os.path.join(args.out, "job.json"), "w") as f:
         json.dump(job, f, indent=1)
     subprocess.run([hvr, "batch", os.path.join(args.out, "job.json"), "--quiet"], check=True)
