@@ -124,6 +124,9 @@ void prepareLocalLatents(const PairOFNet& net, PairOFFrame* fr) {
   const Eigen::Index L = fr->z.cols();
   fr->latPos.noalias() = fr->z * net.local.fcPos.Wt.topRows(L);
   fr->latPos.rowwise() += net.local.fcPos.b;
+  const Dense& sc = net.local.blk[0].shortcut;
+  fr->latShort.noalias() = fr->latPos * sc.Wt;
+  fr->xyzShort.noalias() = net.local.fcPos.Wt.bottomRows(3) * sc.Wt;
 }
 
 namespace {
@@ -150,6 +153,30 @@ const Dense& skipScaled(const PairOFNet& net) {
     net.decSkipScaled = std::move(d);
   }
   return *net.decSkipScaled;
+}
+// fc_c (y = x Wc + bc) folded into the decoder layers that read it: lin0 o fc_c = x (Wc W0) +
+// (bc W0 + b0), and the skip layer [h1, fc_c(x)] W2s = h1 W2s_top + x (Wc W2s_bottom) + bc
+// W2s_bottom (PairOFNet::decFolded0 / decFolded2).
+const Dense& decFolded(const PairOFNet& net, int layer) {
+  const Dense& s2 = skipScaled(net);
+  std::lock_guard<std::mutex> g(gFuseMutex);
+  std::shared_ptr<const Dense>& slot = layer == 0 ? net.decFolded0 : net.decFolded2;
+  if (!slot) {
+    const Dense& c = net.local.fcC;
+    auto d = std::make_shared<Dense>();
+    if (layer == 0) {
+      d->Wt = c.Wt * net.dec[0].Wt;
+      d->b = c.b * net.dec[0].Wt + net.dec[0].b;
+    } else {
+      const Eigen::Index h = net.dec[1].out(), f = c.out();
+      d->Wt.resize(h + c.in(), s2.out());
+      d->Wt.topRows(h) = s2.Wt.topRows(h);
+      d->Wt.bottomRows(c.in()) = c.Wt * s2.Wt.bottomRows(f);
+      d->b = s2.b + c.b * s2.Wt.bottomRows(f);
+    }
+    slot = std::move(d);
+  }
+  return *slot;
 }
 // [fc1; shortcut rows [0, rows)] with fc1's bias (see ResBlock::fc1Shortcut).
 const Dense& fc1Shortcut(const ResBlock& b, int rows) {
@@ -197,10 +224,15 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   }
   const int M = int(s.pairPoint.size());
   const int H = net.local.fcPos.out(), C = net.local.blk[0].fc1.out();
-  // Items 3 + 4: fc_pos (latent part precomputed per bone) and block_0 once per (bone, point).
+  const bool fused = hvrKernelActive();
+  // Items 3 + 4: fc_pos (latent part precomputed per bone) and block_0 once per (bone, point). On
+  // hvr's kernel path block_0's shortcut, linear in fc_pos's output, comes the same way (A0, f32):
+  // a per-bone row plus three rows times the point's xyz instead of a 128-deep product.
   float* X0 = grow(s.bX0, size_t(R) * H);
+  float* A0 = fused ? grow(s.bA0, size_t(R) * C) : nullptr;
   {
     const auto Wxyz = net.local.fcPos.Wt.bottomRows(3);
+    const auto& Sx = fr.xyzShort;
     for (int i = 0; i < N; ++i)
       for (int k = 0; k < kBones; ++k) {
         const int r = s.featRow[size_t(i) * kBones + size_t(k)];
@@ -208,6 +240,9 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
         const float* q = &s.q[size_t(i) * 48 + size_t(3 * k)];
         Eigen::Map<RowVec>(X0 + size_t(r) * H, H) =
             fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
+        if (A0)
+          Eigen::Map<RowVec>(A0 + size_t(r) * C, C) =
+              fr.latShort.row(k) + q[0] * Sx.row(0) + q[1] * Sx.row(1) + q[2] * Sx.row(2);
       }
   }
   // Item 6: fc_c + decoder only for slots whose bone is inside its own box (listed here: hvr's path
@@ -223,7 +258,6 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   }
   const int K = int(slotRow.size());
   const ResBlock& b0 = net.local.blk[0];
-  const bool fused = hvrKernelActive();
   float* Hs = nullptr;            // the last block's output rows (f32, library path)
   const uint16_t* HsB = nullptr;  // the same in bfloat16 (hvr kernel path)
   const size_t mc = size_t(M) * C;
@@ -245,13 +279,15 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     e.ldOut = C;
     const GemmSource x0r{nullptr, H, H, true, nullptr, X0b};
     gemmEx(&x0r, 1, R, b0.fc0, 0, nullptr, 0, e);
-    const GemmSource cat0[2] = {{nullptr, C, C, false, nullptr, T0},
-                                {nullptr, H, H, false, nullptr, X0b}};
+    const GemmSource t0{nullptr, C, C, false, nullptr, T0};
     e = GemmEpilogue{};
     e.bias = b0.fc1.b.data();
+    e.addend = A0;
+    e.ldAdd = C;
+    e.addPeriod = std::max(R, 1);
     e.outBf16 = F0;
     e.ldOut = C;
-    gemmEx(cat0, 2, R, fc1Shortcut(b0, H), 0, nullptr, 0, e);
+    gemmEx(&t0, 1, R, b0.fc1, 0, nullptr, 0, e);
     std::vector<int32_t>& rows = s.stackRows;
     rows.resize(size_t(2 * M));
     for (int m = 0; m < M; ++m) {
@@ -361,7 +397,6 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   if (fused) {
     // bfloat16 between the decoder's layers too; the skip input's 1/sqrt(2) is folded into lin2's
     // weights.
-    uint16_t* Fe = grow(s.hFe, size_t(K) * Cc);
     uint16_t* E0 = grow(s.hE0, size_t(K) * D0);
     uint16_t* E1 = grow(s.hE1, size_t(K) * D1);
     uint16_t* E2 = grow(s.hE2, size_t(K) * D2);
@@ -370,20 +405,21 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       e.ldOut = ld;
       return e;
     };
+    // fc_c is folded into lin0 and the skip half of lin2 (decFolded): both read block_4's
+    // rectified rows directly.
     GemmEpilogue e;
-    e.bias = net.local.fcC.b.data();
-    const GemmSource z{nullptr, C, C, true, nullptr, HsB};
-    gemmEx(&z, 1, K, net.local.fcC, 0, nullptr, 0, toBf(e, Fe, Cc));
     e.act = Act::Softplus100;
-    e.bias = d[0].b.data();
-    const GemmSource fe{nullptr, Cc, Cc, false, nullptr, Fe};
-    gemmEx(&fe, 1, K, d[0], 0, nullptr, 0, toBf(e, E0, D0));
+    const Dense& f0 = decFolded(net, 0);
+    const Dense& f2 = decFolded(net, 2);
+    e.bias = f0.b.data();
+    const GemmSource z{nullptr, C, C, true, nullptr, HsB};
+    gemmEx(&z, 1, K, f0, 0, nullptr, 0, toBf(e, E0, D0));
     e.bias = d[1].b.data();
     const GemmSource e0{nullptr, D0, D0, false, nullptr, E0};
     gemmEx(&e0, 1, K, d[1], 0, nullptr, 0, toBf(e, E1, D1));
-    e.bias = d[2].b.data();
-    const GemmSource skip[2] = {{nullptr, D1, D1, false, nullptr, E1}, fe};
-    gemmEx(skip, 2, K, skipScaled(net), 0, nullptr, 0, toBf(e, E2, D2));
+    e.bias = f2.b.data();
+    const GemmSource skip[2] = {{nullptr, D1, D1, false, nullptr, E1}, z};
+    gemmEx(skip, 2, K, f2, 0, nullptr, 0, toBf(e, E2, D2));
     e.bias = d[3].b.data();
     const GemmSource e2{nullptr, D2, D2, false, nullptr, E2};
     gemmEx(&e2, 1, K, d[3], 0, Da, D3, e);
@@ -427,13 +463,16 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     stats->pairEvals += M;
     stats->slotEvals += K;
     const double h = double(H), c = double(C);
-    double macs = double(R) * (3 * h + h * c + c * c + h * c);
+    // fc_pos's xyz rows, fc_0, fc_1 and the shortcut (on the fused path: its xyz rows).
+    double macs = double(R) * (3 * h + h * c + c * c + (fused ? 3 * c : h * c));
     // Blocks 1, 3, 4: the pooled halves of fc_0 and the shortcut once per pair, then both points.
     macs += 3.0 * double(M) * (2 * c * c) +
             (fused ? 2.0 * 2.0 * M + double(K) : 3.0 * 2.0 * M) * (3 * c * c);
-    macs += double(K) * (c * c + double(d[0].in() * d[0].out() + d[1].in() * d[1].out() +
-                                        d[2].in() * d[2].out() + d[3].in() * d[3].out() +
-                                        d[4].in() * d[4].out()));
+    // fc_c (on the fused path folded into lin0 and lin2's skip half) and the decoder.
+    macs += double(K) *
+            ((fused ? 0.0 : c * c) +
+             double(d[0].in() * d[0].out() + d[1].in() * d[1].out() + d[2].in() * d[2].out() +
+                    d[3].in() * d[3].out() + d[4].in() * d[4].out()));
     stats->macs += macs;
   }
 }

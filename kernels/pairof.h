@@ -35,6 +35,9 @@ struct PairOFNet {
   float bboxPadding = 2.f;  // BoneFrame::half is the tight part box's half size times this
   // hvr's kernel: lin2 / sqrt(2), made on first use
   mutable std::shared_ptr<const Dense> decSkipScaled;
+  // hvr's kernel: the local fc_c folded into the two layers that read its output (nothing else
+  // does): lin0 o fc_c, and lin2 / sqrt(2) with fc_c in its skip half; made on first use.
+  mutable std::shared_ptr<const Dense> decFolded0, decFolded2;
 };
 
 struct BoneFrame {
@@ -48,11 +51,15 @@ struct PairOFFrame {
   std::array<BoneFrame, kBones> bones;
   RowMat z;       // (16 x 64) part codes
   RowMat latPos;  // (16 x 128) local fc_pos applied to [z_k, 0] plus its bias
+  // block_0's shortcut is linear in fc_pos's output, so it splits into a per-bone row and a 3-row
+  // product over the point's bone-frame xyz: latShort = latPos S (16 x 64), xyzShort = Wxyz S (3 x
+  // 64).
+  RowMat latShort, xyzShort;
 };
 
 // Q_part on one part's points (N x 6: xyz, normal in the bone frame) -> 64-d code.
 RowVec encodePart(const PointNet& net, const RowMat& pts);
-// Fills frame->latPos from frame->z.
+// Fills frame->latPos, latShort and xyzShort from frame->z.
 void prepareLocalLatents(const PairOFNet& net, PairOFFrame* frame);
 
 struct PairOFStats {
@@ -71,9 +78,9 @@ struct PairOFScratch {
   std::vector<float> q;          // per point 16 x 3
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
-  std::vector<float> bX0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
+  std::vector<float> bX0, bA0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
   std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points
-  std::vector<uint16_t> hX0, hT0, hF0, hP, hU, hY, hYn, hFe, hE0, hE1,
+  std::vector<uint16_t> hX0, hT0, hF0, hP, hU, hY, hYn, hE0, hE1,
       hE2;                        // hvr kernel path: bfloat16 activations (only grow)
   std::vector<float> val, sval;   // per point 15 x 2 (hard / soft slot values)
   std::vector<int32_t> slotRow;   // decoded slots: 2 * pair row + slot
