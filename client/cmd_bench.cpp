@@ -8,6 +8,7 @@
 #include <chrono>
 #include <cstdio>
 #include <fstream>
+#include <map>
 
 #include <nlohmann/json.hpp>
 
@@ -98,13 +99,27 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
                    pbf16 = kern::nativeBf16() ? peak(kern::Precision::BF16, nt) : 0.0;
       run["gemm_peak_gflops"] = {{"f32", pf32}, {"bf16", pbf16}};
       api::ResolvedFrame req = resolveNeural(a, av);
-      auto t0 = Clock::now();
-      FrameState fs =
-          buildFrame(av, HandSide(av, req.input, req.side)
-                             .stateInput());  // (the other hand: timed in its mirrored world)
-      const double tFrame = msSince(t0);
-      api::placeCamera(av, fs, &req);
-      const auto& ft = fs.timings;
+      std::vector<Sampling> modes;
+      if (sampling != "fast") modes.push_back(Sampling::Reference);
+      if (sampling != "reference") modes.push_back(Sampling::Fast);
+      // One frame state per precision the modes resolve to (a fast bf16 render's state is built in
+      // bf16, as frameStateFor builds it); the table shows the last one's stages.
+      std::map<kern::Precision, FrameState> states;
+      double tFrame = 0;
+      for (Sampling mode : modes) {
+        FrameInput in = HandSide(av, req.input, req.side)
+                            .stateInput();  // (the other hand: timed in its mirrored world)
+        in.precision = resolveGemm(mode, req.params.precision).precision;
+        if (states.count(in.precision)) continue;
+        auto t0 = Clock::now();
+        states.emplace(in.precision, buildFrame(av, in));
+        tFrame = msSince(t0);
+      }
+      const FrameState& shown = states.rbegin()->second;
+      api::placeCamera(av, shown, &req);
+      const auto& ft = shown.timings;
+      const char* shownPrecision = shown.input.precision == kern::Precision::BF16 ? "bf16" : "f32";
+      run["frame_state_precision"] = shownPrecision;
       run["width"] = req.params.cam.width;
       run["height"] = req.params.cam.height;
       run["frame_state_ms"] = tFrame;
@@ -118,7 +133,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
         std::printf("  %-26s %10s %10s %9s %10s %9s %7s\n", "stage", "ms", "samples", "per ray",
                     "GMAC", "GFLOP/s", "% peak");
       }
-      double peakNow = pf32;
+      double peakNow = shown.input.precision == kern::Precision::BF16 ? pbf16 : pf32;
       int64_t raysNow = 0;
       nlohmann::json* stages = nullptr;
       auto row = [&](const char* name, double ms, long long samples, double macs,
@@ -146,16 +161,14 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       row("frame: LBS + boxes (wall)", ft.lbsMs, av.numVertices(), 0, true);
       row("frame: Q_part codes (wall)", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended),
           ft.encodeMacs, true);
-      row("frame: anchors + k-NN (wall)", ft.anchorsMs, (long long)fs.anchors.rows(), 0, true);
+      row("frame: anchors + k-NN (wall)", ft.anchorsMs, (long long)shown.anchors.rows(), 0, true);
       run["frame_stages"] = frameStages;
-      if (!json) std::printf("  frame state wall %.1f ms\n", tFrame);
+      if (!json) std::printf("  frame state wall %.1f ms (%s)\n", tFrame, shownPrecision);
       std::vector<float> refRgb, refAlpha;
-      std::vector<Sampling> modes;
-      if (sampling != "fast") modes.push_back(Sampling::Reference);
-      if (sampling != "reference") modes.push_back(Sampling::Fast);
       for (Sampling mode : modes) {
         NeuralRenderParams p = req.params;
         p.sampling = mode;
+        FrameState& fs = states.at(resolveGemm(mode, p.precision).precision);
         // --repeat: the same frame N times (same bytes each time); the table shows the last run's
         // stages and the wall time's median and minimum over the runs.
         std::vector<double> walls;

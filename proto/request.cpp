@@ -208,8 +208,10 @@ Status resolveFrame(const pb::Frame& f, const pb::RenderOptions& o, const std::s
 std::shared_ptr<const FrameState> frameStateFor(const Avatar& av, const ResolvedFrame& rf,
                                                 FrameCache* cache) {
   const HandSide hs(av, rf.input, rf.side);
-  if (cache) return cache->get(av, hs.stateInput());
-  return std::make_shared<const FrameState>(buildFrame(av, hs.stateInput()));
+  FrameInput in = hs.stateInput();
+  in.precision = resolveGemm(rf.params.sampling, rf.params.precision).precision;
+  if (cache) return cache->get(av, in);
+  return std::make_shared<const FrameState>(buildFrame(av, in));
 }
 
 void placeCamera(const Avatar& av, const FrameState& fs, ResolvedFrame* rf) {

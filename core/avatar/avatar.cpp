@@ -1,5 +1,7 @@
 #include "core/avatar/avatar.h"
 
+#include <tbb/parallel_for.h>
+
 #include <cmath>
 #include <filesystem>
 #include <nlohmann/json.hpp>
@@ -290,6 +292,13 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
       a.deformer[size_t(l)] =
           L.linear("deformer.lin" + std::to_string(l), -1, a.deformer[size_t(l - 1)].out());
     a.deformer[4] = L.linear("deformer.lin4", 3, a.deformer[3].out());
+    const int B = Avatar::kDeformBlock, nv = int(V);
+    a.deformBase.resize(nv, a.deformer[0].out());
+    tbb::parallel_for(0, (nv + B - 1) / B, [&](int blk) {
+      const int v0 = blk * B, n = std::min(B, nv - v0);
+      a.deformBase.middleRows(v0, n).noalias() =
+          a.vertDict.middleRows(v0, n) * a.deformer[0].Wt.topRows(pe);
+    });
   }
   // Partitioner and anchors.
   {

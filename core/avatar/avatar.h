@@ -64,6 +64,10 @@ struct Avatar {
   Vec3f transl = Vec3f::Zero();
   kern::RowMat vertDict;  // (V x 39) PE of template vertices
   std::array<kern::Dense, 5> deformer;
+  // M_shape's first layer on the vertex encodings alone (V x 128: vertDict times lin0's first
+  // rows, in blocks of kDeformBlock vertices), pose-independent; buildFrame adds the pose's bias.
+  kern::RowMat deformBase;
+  static constexpr int kDeformBlock = 1024;
   std::array<std::vector<std::array<int32_t, 3>>, 16> tightFaces, extendedFaces;
   std::array<std::vector<int32_t>, 16> tightVerts;
   std::vector<std::array<int32_t, 3>> anchorFaces;

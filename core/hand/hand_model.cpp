@@ -1,5 +1,8 @@
 #include "core/hand/hand_model.h"
 
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
@@ -219,7 +222,15 @@ HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn,
         for (int j = 0; j < 3; ++j) feat[(k - 1) * 9 + i * 3 + j] = d(i, j);
     }
   }
-  if (feat.cwiseAbs().maxCoeff() != 0.f) vs += m.posedirs * feat;
+  // Fixed row blocks on the threads (the same bytes for any thread count): the 135-column product
+  // streams the whole posedirs matrix (30 MB on MANO-HD), so it is memory-bound.
+  constexpr int kRows = 3 * 1024;
+  if (feat.cwiseAbs().maxCoeff() != 0.f)
+    tbb::parallel_for(0, int((3 * int64_t(V) + kRows - 1) / kRows), [&](int b) {
+      const Eigen::Index r0 = Eigen::Index(b) * kRows,
+                         n = std::min<Eigen::Index>(kRows, 3 * Eigen::Index(V) - r0);
+      vs.segment(r0, n).noalias() += m.posedirs.middleRows(r0, n) * feat;
+    });
   // 5. forward kinematics, chained on the skinning matrices: A_k = A_parent [R_k | J_k - R_k J_k]
   // (equal to G_k with the rest joint removed; exactly the identity for a zero pose).
   HandOutput out;
@@ -241,15 +252,17 @@ HandOutput forwardShaped(const HandModel& m, const MatX3f& vShapedIn,
     D[k] = out.skinning[k].topRows<3>();
     D[k].leftCols<3>() -= Mat3f::Identity();
   }
-  for (int v = 0; v < V; ++v) {
-    Eigen::Matrix<float, 3, 4> T = Eigen::Matrix<float, 3, 4>::Zero();
-    for (int k = 0; k < kNumJoints; ++k) {
-      float w = m.weights(v, k);
-      if (w != 0.f) T += w * D[k];
+  tbb::parallel_for(tbb::blocked_range<int>(0, V, 2048), [&](const tbb::blocked_range<int>& r) {
+    for (int v = r.begin(); v < r.end(); ++v) {
+      Eigen::Matrix<float, 3, 4> T = Eigen::Matrix<float, 3, 4>::Zero();
+      for (int k = 0; k < kNumJoints; ++k) {
+        float w = m.weights(v, k);
+        if (w != 0.f) T += w * D[k];
+      }
+      Vec3f p = vShaped.row(v).transpose();
+      out.vertices.row(v) = (p + T.leftCols<3>() * p + T.col(3) + transl).transpose();
     }
-    Vec3f p = vShaped.row(v).transpose();
-    out.vertices.row(v) = (p + T.leftCols<3>() * p + T.col(3) + transl).transpose();
-  }
+  });
   // 7. joints (posed) and tips
   for (int k = 0; k < kNumJoints; ++k)
     out.joints.row(k) = (out.transforms[k].topRightCorner<3, 1>() + transl).transpose();

@@ -5,7 +5,7 @@
 namespace hvr {
 
 std::string FrameCache::key(const Avatar& a, const FrameInput& in) {
-  std::string k(sizeof(const Avatar*) + 45 * 4 + 3 * 4 + 8 + 1, '\0');
+  std::string k(sizeof(const Avatar*) + 45 * 4 + 3 * 4 + 8 + 2, '\0');
   char* p = k.data();
   const Avatar* ap = &a;
   std::memcpy(p, &ap, sizeof ap);
@@ -16,7 +16,8 @@ std::string FrameCache::key(const Avatar& a, const FrameInput& in) {
   p += 12;
   std::memcpy(p, &in.seed, 8);
   p += 8;
-  *p = in.poseHasOffset ? 1 : 0;
+  *p++ = in.poseHasOffset ? 1 : 0;
+  *p = char(in.precision);
   return k;
 }
 

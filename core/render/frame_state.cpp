@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <optional>
 
 #include "core/base/error.h"
 #include "core/base/random.h"
@@ -80,14 +81,24 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     for (int i = 0; i < 45; ++i) b0 += th[i] * l0.Wt.row(pe + i);
     // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU
     // fused.
-    constexpr int kBlock = 1024;
+    // In bf16 the hidden layers run on the best bf16 GEMM (every task sets its own thread's
+    // configuration); f32 keeps the threads' default.
+    const kern::GemmConfig bf{kern::bestBackend(kern::Precision::BF16), kern::Precision::BF16};
+    const bool bf16 = in.precision == kern::Precision::BF16;
+    constexpr int kBlock = Avatar::kDeformBlock;
+    const bool haveBase = a.deformBase.rows() == V && a.deformBase.cols() == l0.out();
     RowMat off(V, 3);
     tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1),
                       [&](const tbb::blocked_range<int>& r) {
+                        std::optional<kern::GemmScope> scope;
+                        if (bf16) scope.emplace(bf);
                         RowMat x, y;
                         for (int blk = r.begin(); blk < r.end(); ++blk) {
                           const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
-                          x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
+                          if (haveBase)
+                            x = a.deformBase.middleRows(v0, n);
+                          else
+                            x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
                           x.rowwise() += b0;
                           kern::reluInPlace(x);
                           for (int l = 1; l < 4; ++l) {
@@ -100,7 +111,7 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
                       });
     const RowMat& y = off;
     fs.shaped = h.v_template + MatX3f(y);
-    double macs = double(V) * double(pe) * l0.out();
+    double macs = haveBase ? 0.0 : double(V) * double(pe) * l0.out();  // else cached per avatar
     for (int l = 1; l < 5; ++l)
       macs += double(V) * a.deformer[size_t(l)].in() * a.deformer[size_t(l)].out();
     fs.timings.deformMacs = macs;
@@ -183,7 +194,10 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   // The 16 parts are independent (own samples, own code row): one task each, the same numbers for
   // any thread count. (Serial, this was 5.5 ms of a live frame's 16 ms of frame state on 2
   // threads.)
+  const kern::GemmConfig bfPart{kern::bestBackend(kern::Precision::BF16), kern::Precision::BF16};
   auto part = [&](int k) {
+    std::optional<kern::GemmScope> scope;
+    if (in.precision == kern::Precision::BF16) scope.emplace(bfPart);
     RowMat& S = fs.partSamples[size_t(k)];
     if (in.partSamples) {
       S = (*in.partSamples)[size_t(k)];

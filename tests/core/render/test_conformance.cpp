@@ -295,6 +295,9 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   FrameState fs = buildFrame(a, in);
   NeuralRenderParams p = referenceParams(*C);
   NeuralFrame ref = renderNeural(a, fs, p);
+  // A fast render in bf16 runs on a frame state built in bf16 too (what frameStateFor gives it).
+  in.precision = resolveGemm(Sampling::Fast, PrecisionRequest::Auto).precision;
+  const FrameState fsAuto = buildFrame(a, in);
   // The dense-phase interpolation stride and the image-space pixel tolerance this loose field
   // calibrates to (hvr calibrate's second step); without either, with the stride, with both: each
   // must hold the gate.
@@ -320,16 +323,16 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
       p.precision = pr;
       p.fastInterpStride = cfg.stride;
       p.fastPixelTolerance = cfg.pixel;
-      NeuralFrame fast = renderNeural(a, fs, p);
+      NeuralFrame fast = renderNeural(a, pr == PrecisionRequest::Auto ? fsAuto : fs, p);
       const double prgb = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
       std::printf(
-          "official-case-1 fast (%s, interpolation stride %d, pixel tolerance %g) vs reference: "
-          "rgb %.2f dB, alpha %.2f dB; %lld vs %lld "
+          "official-case-1 fast (%s, frame state %s, interpolation stride %d, pixel tolerance %g) "
+          "vs reference: rgb %.2f dB, alpha %.2f dB; %lld vs %lld "
           "samples, %lld of %lld rays interpolated\n",
-          fast.stats.gemm.c_str(), cfg.stride ? cfg.stride : m.interpStride,
-          cfg.pixel < 0 ? m.pixelTolerance : cfg.pixel, prgb, pa, (long long)fast.stats.samples,
-          (long long)ref.stats.samples, (long long)fast.stats.interpolatedPixels,
-          (long long)fast.stats.validRays);
+          fast.stats.gemm.c_str(), fast.image.attributes.at("frame_precision").c_str(),
+          cfg.stride ? cfg.stride : m.interpStride, cfg.pixel < 0 ? m.pixelTolerance : cfg.pixel,
+          prgb, pa, (long long)fast.stats.samples, (long long)ref.stats.samples,
+          (long long)fast.stats.interpolatedPixels, (long long)fast.stats.validRays);
       EXPECT_GE(prgb, 40.0);
       EXPECT_GE(pa, 40.0);
       samples[c] = fast.stats.samples;

@@ -235,15 +235,21 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   int64_t fastSamples = 0, refSamples = 0;
   for (int k = 0; k < 4; ++k) {
     auto [fs, p, ref] = heldOutReference(a, k, 64);
+    // A fast render in bf16 runs on a frame state built in bf16 too (what frameStateFor gives it).
+    FrameInput in = fs.input;
+    in.precision = resolveGemm(Sampling::Fast, PrecisionRequest::Auto).precision;
+    const FrameState fsAuto = buildFrame(a, in);
     for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
       p.sampling = Sampling::Fast;
       p.precision = pr;
-      const NeuralFrame fast = renderNeural(a, fs, p);
+      const FrameState& st = pr == PrecisionRequest::Auto ? fsAuto : fs;
+      const NeuralFrame fast = renderNeural(a, st, p);
       const double pr_ = psnr(fast.rgb, ref.rgb), pa = psnr(fast.alpha, ref.alpha);
       std::printf(
-          "pose %d (%s): fast vs reference rgb %.2f dB, alpha %.2f dB; samples %lld vs %lld\n", k,
-          fast.stats.gemm.c_str(), pr_, pa, (long long)fast.stats.samples,
-          (long long)ref.stats.samples);
+          "pose %d (%s, frame state %s): fast vs reference rgb %.2f dB, alpha %.2f dB; samples "
+          "%lld vs %lld\n",
+          k, fast.stats.gemm.c_str(), fast.image.attributes.at("frame_precision").c_str(), pr_, pa,
+          (long long)fast.stats.samples, (long long)ref.stats.samples);
       worstRgb = std::min(worstRgb, pr_);
       worstAlpha = std::min(worstAlpha, pa);
       fastSamples += fast.stats.samples;
@@ -251,7 +257,7 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
       EXPECT_GE(pr_, 40.0) << "pose " << k;
       EXPECT_GE(pa, 40.0) << "pose " << k;
       // Same request, same precision and ISA: same bytes.
-      const NeuralFrame again = renderNeural(a, fs, p);
+      const NeuralFrame again = renderNeural(a, st, p);
       EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip),
                 encodeExr(fast.image, ExrCompression::Zip));
     }

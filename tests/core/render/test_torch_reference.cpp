@@ -317,6 +317,25 @@ TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
   EXPECT_NE(cache.get(F.avatar, in).get(), a.get());
   EXPECT_EQ(cache.hits(), 1u);
   EXPECT_EQ(cache.misses(), 4u);
+  // The state's precision is part of the key: a bf16 state (fast renders in bf16) is another
+  // state, its products rounded, its pose and samples the same.
+  FrameInput inB = in;
+  inB.precision = kern::Precision::BF16;
+  auto f = cache.get(F.avatar, in);
+  auto g = cache.get(F.avatar, inB);
+  EXPECT_NE(f.get(), g.get());
+  EXPECT_EQ(g->input.precision, kern::Precision::BF16);
+  EXPECT_EQ(g->fullPose, f->fullPose);
+  EXPECT_EQ(g->partSamples[3].rows(), f->partSamples[3].rows());
+  if (kern::nativeBf16()) {
+    // bf16 M_shape and Q_part: close to f32 (relative rounding 2^-8 per product input), not equal.
+    const double dz = (g->pairof.z - f->pairof.z).cwiseAbs().maxCoeff(),
+                 sz = f->pairof.z.cwiseAbs().maxCoeff();
+    EXPECT_GT(dz, 0.0);
+    EXPECT_LT(dz, 0.05 * sz) << "Q_part codes in bf16 within 5 % of the largest code value";
+    EXPECT_LT((g->posed - f->posed).cwiseAbs().maxCoeff(), 1e-3)
+        << "posed vertices (dm) within 0.1 mm";
+  }
 }
 
 // Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and
