@@ -133,7 +133,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
         std::printf("  %-26s %10s %10s %9s %10s %9s %7s\n", "stage", "ms", "samples", "per ray",
                     "GMAC", "GFLOP/s", "% peak");
       }
-      double peakNow = shown.input.precision == kern::Precision::BF16 ? pbf16 : pf32;
+      double peakNow = pf32;  // M_shape is f32 in every state; Q_part follows the state
       int64_t raysNow = 0;
       nlohmann::json* stages = nullptr;
       auto row = [&](const char* name, double ms, long long samples, double macs,
@@ -159,6 +159,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       stages = &frameStages;
       row("frame: M_shape (wall)", ft.deformMs, av.numVertices(), ft.deformMacs, true);
       row("frame: LBS + boxes (wall)", ft.lbsMs, av.numVertices(), 0, true);
+      if (shown.input.precision == kern::Precision::BF16) peakNow = pbf16;
       row("frame: Q_part codes (wall)", ft.encodeMs, 16LL * (av.cfg.nTight + av.cfg.nExtended),
           ft.encodeMacs, true);
       row("frame: anchors + k-NN (wall)", ft.anchorsMs, (long long)shown.anchors.rows(), 0, true);

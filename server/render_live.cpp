@@ -92,6 +92,12 @@ Status HandRendererService::RenderLive(
       done = true;
       cv.notify_one();
     });
+    // The stream's frame states: its poses are one-shot, so they stay out of the server's shared
+    // cache (where they would evict other clients' states); one entry keeps the current pose's
+    // state for its preview and full frame, and each new pose's state reuses the memory of the
+    // last one (a cache filling up with live poses cost ~13 MB of fresh pages per frame, at ~10 us
+    // a page fault on this kind of VM, until it was full).
+    FrameCache states(1);
     Status result = Status::OK;
     bool closing = false;  // the stream must end: the client left or cannot be written to
     // A frame that carries only an error for this pose (or the reason the server closes the
@@ -161,7 +167,8 @@ Status HandRendererService::RenderLive(
       auto send = [&](const ResolvedFrame& f, bool preview) -> bool {
         pb::FrameHeader h;
         std::vector<uint8_t> bytes;
-        Status e = renderFrame(ctx, tenant, *av, f, base.options(), index, callEnd, &h, &bytes);
+        Status e =
+            renderFrame(ctx, tenant, *av, f, base.options(), index, callEnd, &h, &bytes, &states);
         call.queueMs += h.queue_ms();
         if (!e.ok()) {
           if (ctx->IsCancelled()) {

@@ -34,7 +34,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
                                         const Avatar& av, const ResolvedFrame& rfIn,
                                         const pb::RenderOptions& o, uint32_t index,
                                         Clock::time_point callEnd, pb::FrameHeader* h,
-                                        std::vector<uint8_t>* bytes) {
+                                        std::vector<uint8_t>* bytes, FrameCache* states) {
   // The tenant's own quota of frames queued or rendering.
   struct TenantFrames {
     std::mutex* mu;
@@ -67,7 +67,7 @@ Status HandRendererService::renderFrame(grpc::ServerContext* ctx, const Tenant& 
   auto t0 = Clock::now();
   std::shared_ptr<const FrameState> fs;
   try {
-    fs = api::frameStateFor(av, rf, &cache_);
+    fs = api::frameStateFor(av, rf, states ? states : &cache_);
   } catch (...) {
     return fromException("pose");
   }

@@ -115,11 +115,12 @@ class HandRendererService final : public hvr::v1::HandRenderer::Service {
                        const std::string& avatarName, const Avatar& av, const Tenant& tenant,
                        const std::string& field, ResolvedFrame* out);
   // Waits for a slot (the tenant's or connection's fair-queue turn), renders, encodes. `callEnd`:
-  // the call's soft deadline.
+  // the call's soft deadline. `states`: where the pose's frame state comes from (null: the
+  // server's shared cache; RenderLive passes its stream's own).
   grpc::Status renderFrame(grpc::ServerContext* ctx, const Tenant& tenant, const Avatar& av,
                            const ResolvedFrame& rf, const hvr::v1::RenderOptions& o, uint32_t index,
                            Clock::time_point callEnd, hvr::v1::FrameHeader* header,
-                           std::vector<uint8_t>* bytes);
+                           std::vector<uint8_t>* bytes, FrameCache* states = nullptr);
   // A render slot (the tenant's or, without authentication, the connection's fair-queue turn) until
   // callEnd; RESOURCE_EXHAUSTED (counted) when the queue is full or the wait too long.
   grpc::Status acquireSlot(grpc::ServerContext* ctx, const Tenant& tenant,

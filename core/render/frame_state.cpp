@@ -81,17 +81,11 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     for (int i = 0; i < 45; ++i) b0 += th[i] * l0.Wt.row(pe + i);
     // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU
     // fused.
-    // In bf16 the hidden layers run on the best bf16 GEMM (every task sets its own thread's
-    // configuration); f32 keeps the threads' default.
-    const kern::GemmConfig bf{kern::bestBackend(kern::Precision::BF16), kern::Precision::BF16};
-    const bool bf16 = in.precision == kern::Precision::BF16;
     constexpr int kBlock = Avatar::kDeformBlock;
     const bool haveBase = a.deformBase.rows() == V && a.deformBase.cols() == l0.out();
     RowMat off(V, 3);
     tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1),
                       [&](const tbb::blocked_range<int>& r) {
-                        std::optional<kern::GemmScope> scope;
-                        if (bf16) scope.emplace(bf);
                         RowMat x, y;
                         for (int blk = r.begin(); blk < r.end(); ++blk) {
                           const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
@@ -194,6 +188,9 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
   // The 16 parts are independent (own samples, own code row): one task each, the same numbers for
   // any thread count. (Serial, this was 5.5 ms of a live frame's 16 ms of frame state on 2
   // threads.)
+  // In bf16 (fast bf16 renders) the codes run on the best bf16 GEMM, each task setting its own
+  // thread's configuration. M_shape above stays f32 whatever the precision: the posed mesh (the
+  // proxy, the bone boxes, automatic framing, mesh export) does not depend on it.
   const kern::GemmConfig bfPart{kern::bestBackend(kern::Precision::BF16), kern::Precision::BF16};
   auto part = [&](int k) {
     std::optional<kern::GemmScope> scope;

@@ -26,8 +26,8 @@ struct FrameInput {
   uint64_t seed = 0;           // part surface samples come from (seed, part, index)
   // Injected part-encoder input (16 parts x (n_tight + n_extended) x 6: bone-frame xyz, normal).
   const std::array<kern::RowMat, 16>* partSamples = nullptr;
-  // The precision of the state's products (M_shape's hidden layers, Q_part): BF16 for fast renders
-  // in bf16 (frameStateFor follows the render's resolved precision), F32 otherwise. Part of the
+  // The precision of the Q_part codes: BF16 for fast renders in bf16 (frameStateFor follows the
+  // render's resolved precision), F32 otherwise. The posed mesh is f32 either way. Part of the
   // frame cache's key.
   kern::Precision precision = kern::Precision::F32;
 };

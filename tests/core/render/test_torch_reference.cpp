@@ -328,14 +328,13 @@ TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
   EXPECT_EQ(g->fullPose, f->fullPose);
   EXPECT_EQ(g->partSamples[3].rows(), f->partSamples[3].rows());
   if (kern::nativeBf16()) {
-    // bf16 M_shape and Q_part: close to f32 (relative rounding 2^-8 per product input), not equal.
+    // Q_part in bf16: close to f32 (relative rounding 2^-8 per product input), not equal.
     const double dz = (g->pairof.z - f->pairof.z).cwiseAbs().maxCoeff(),
                  sz = f->pairof.z.cwiseAbs().maxCoeff();
     EXPECT_GT(dz, 0.0);
     EXPECT_LT(dz, 0.05 * sz) << "Q_part codes in bf16 within 5 % of the largest code value";
-    EXPECT_LT((g->posed - f->posed).cwiseAbs().maxCoeff(), 1e-3)
-        << "posed vertices (dm) within 0.1 mm";
   }
+  EXPECT_EQ(g->posed, f->posed) << "the posed mesh is f32 whatever the precision (framing, proxy)";
 }
 
 // Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and
