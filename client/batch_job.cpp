@@ -8,6 +8,7 @@
 #include <sstream>
 
 #include "core/base/error.h"
+#include "core/base/json.h"
 #include "core/data/interhand.h"
 #include "core/geometry/camera.h"
 #include "core/render/neural_render.h"
@@ -186,12 +187,7 @@ void fillEdit(const json& j, pb::Edit* e, const std::string& where) {
 
 BatchJob parseBatchJob(const std::string& textIn, const std::string& where,
                        const std::string& baseDir) {
-  json job;
-  try {
-    job = json::parse(textIn);
-  } catch (const json::exception& e) {
-    fail(where, ": not valid JSON: ", e.what());
-  }
+  json job = parseJson(textIn, where);
   const std::filesystem::path base(baseDir);
   auto rel = [&](const std::string& p) {
     return std::filesystem::path(p).is_absolute() || base.empty() ? p : (base / p).string();

@@ -8,6 +8,7 @@
 
 #include "client/commands.h"
 #include "core/base/error.h"
+#include "core/base/json.h"
 #include "core/formats/safetensors.h"
 #include "core/hand/hand_model.h"
 #include "core/hand/mano_hd.h"
@@ -98,14 +99,7 @@ class ImportCommand final : public Command {
         hvr::fail("hvr import official needs latest.tar, --pairof or --lbs-weights");
       std::map<std::string, std::string> ov;
       if (!offConfig.empty()) {
-        std::ifstream f(offConfig);
-        if (!f) hvr::fail("cannot open --config '", offConfig, "'");
-        nlohmann::json j;
-        try {
-          j = nlohmann::json::parse(f);
-        } catch (const std::exception& e) {
-          hvr::fail(offConfig, ": not valid JSON: ", e.what());
-        }
+        const nlohmann::json j = hvr::readJsonFile(offConfig, "--config");
         if (!j.is_object()) hvr::fail(offConfig, ": expected a JSON object of settings");
         for (auto& [k, v] : j.items()) ov[k] = v.is_string() ? v.get<std::string>() : v.dump();
       }

@@ -7,6 +7,7 @@
 #include "client/commands.h"
 #include "core/avatar/avatar.h"
 #include "core/base/error.h"
+#include "core/base/json.h"
 
 namespace hvr::client {
 
@@ -62,14 +63,7 @@ hvr::api::ResolvedFrame resolveNeural(const RenderArgs& a, const hvr::Avatar& av
   p.fastPixelTolerance = a.pixelTolerance;
   p.fastBoneMargin = a.boneMargin < 0 ? -1.f : a.boneMargin / 100.f;  // mm -> dm
   if (a.referenceInput.empty()) return r;
-  std::ifstream f(a.referenceInput);
-  if (!f) fail("cannot open --reference-input '", a.referenceInput, "'");
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(f);
-  } catch (const std::exception& e) {
-    fail(a.referenceInput, ": not valid JSON: ", e.what());
-  }
+  const nlohmann::json j = readJsonFile(a.referenceInput, "--reference-input");
   auto vec = [&](const char* k, size_t n) {
     if (!j.contains(k) || !j[k].is_array() || j[k].size() != n)
       fail(a.referenceInput, ": field '", k, "' must be an array of ", n, " numbers");

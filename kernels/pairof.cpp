@@ -199,14 +199,14 @@ void reluCopy(const float* x, float* y, size_t n) {
 void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, int N, float* occ,
                  float* soft, float* part, PairOFScratch& s, PairOFStats* stats, float boneMargin) {
   s.in.resize(size_t(N));
-  s.q.resize(size_t(N) * 48);
+  s.q.resize(size_t(N) * kBoneCoords);
   s.featRow.assign(size_t(N) * kBones, -1);
   s.pairPoint.clear();
   s.pairId.clear();
   int R = 0, inBox = 0;
   const auto near = nearBoxes(fr, boneMargin, net.bboxPadding);
   for (int i = 0; i < N; ++i) {
-    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * 48], near);
+    const uint16_t in = boxTests(fr, x + 3 * i, &s.q[size_t(i) * kBoneCoords], near);
     s.in[size_t(i)] = in;
     if (!in) continue;  // item 1: outside every bone box, alpha = soft = 0 exactly
     ++inBox;
@@ -237,7 +237,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       for (int k = 0; k < kBones; ++k) {
         const int r = s.featRow[size_t(i) * kBones + size_t(k)];
         if (r < 0) continue;
-        const float* q = &s.q[size_t(i) * 48 + size_t(3 * k)];
+        const float* q = &s.q[size_t(i) * kBoneCoords + size_t(3 * k)];
         Eigen::Map<RowVec>(X0 + size_t(r) * H, H) =
             fr.latPos.row(k) + q[0] * Wxyz.row(0) + q[1] * Wxyz.row(1) + q[2] * Wxyz.row(2);
         if (A0)
@@ -438,11 +438,12 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
   f.resize(size_t(K));
   Eigen::Map<Eigen::VectorXf>(f.data(), K) =
       (Eigen::Map<const RowMat>(Da, K, D3) * d[4].Wt).col(0).array() + d[4].b[0];
-  s.val.assign(size_t(N) * 30, 0.f);
-  s.sval.assign(size_t(N) * 30, 0.f);
+  s.val.assign(size_t(N) * kSlots, 0.f);
+  s.sval.assign(size_t(N) * kSlots, 0.f);
   for (int r = 0; r < K; ++r) {
     const int row = slotRow[size_t(r)], m = row % M, slot = row >= M ? 1 : 0;
-    const size_t o = size_t(s.pairPoint[size_t(m)]) * 30 + size_t(2 * s.pairId[size_t(m)] + slot);
+    const size_t o =
+        size_t(s.pairPoint[size_t(m)]) * kSlots + size_t(2 * s.pairId[size_t(m)] + slot);
     s.val[o] = sigmoid(-f[size_t(r)]);
     s.sval[o] = sigmoid(-net.softBeta * f[size_t(r)]);
   }
@@ -453,7 +454,7 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
       if (part) std::fill(part + size_t(i) * kBones, part + size_t(i + 1) * kBones, 0.f);
       continue;
     }
-    fuse(net, &s.val[size_t(i) * 30], &s.sval[size_t(i) * 30], s.in[size_t(i)], occ + i,
+    fuse(net, &s.val[size_t(i) * kSlots], &s.sval[size_t(i) * kSlots], s.in[size_t(i)], occ + i,
          soft + size_t(i) * kBones, part ? part + size_t(i) * kBones : nullptr);
   }
   if (stats) {
@@ -497,9 +498,9 @@ void pairofScalar(const PairOFNet& net, const PairOFFrame& fr, const float* x, f
                   float* soft, float* part, float boneMargin) {
   const GemmScope oracle(
       {GemmBackend::Eigen, Precision::F32});  // the oracle never uses the dispatched GEMMs
-  float q[48];
+  float q[kBoneCoords];
   const uint16_t in = boxTests(fr, x, q, nearBoxes(fr, boneMargin, net.bboxPadding));
-  float val[30] = {}, sval[30] = {};
+  float val[kSlots] = {}, sval[kSlots] = {};
   if (!in) {
     *occ = 0;
     std::fill(soft, soft + kBones, 0.f);

@@ -13,6 +13,8 @@ namespace hvr::kern {
 
 constexpr int kBones = 16;
 constexpr int kPairs = 15;
+constexpr int kBoneCoords = 3 * kBones;  // a point in every bone's frame
+constexpr int kSlots = 2 * kPairs;       // (pair, bone of the pair) outputs per point
 
 struct ResBlock {
   Dense fc0, fc1, shortcut;  // shortcut has no bias
@@ -75,14 +77,14 @@ struct PairOFStats {
 struct PairOFScratch {
   std::vector<uint16_t> inside;  // per point of the last batch: bit k = inside bone k
   std::vector<uint16_t> in;      // the same for the chunk being evaluated
-  std::vector<float> q;          // per point 16 x 3
+  std::vector<float> q;          // per point kBones x 3 (kBoneCoords)
   std::vector<int32_t> featRow;  // per point 16: row in F0 (-1 none)
   std::vector<int32_t> pairPoint, pairId;
   std::vector<float> bX0, bA0, bR, bT, bF0, bH, bP, bT2, bS, bU, bY, bZ, bD0, bD1, bD2;
   std::vector<int32_t> stackRows;  // hvr kernel path: F0 rows of the stacked pair points
   std::vector<uint16_t> hX0, hT0, hF0, hP, hU, hY, hYn, hE0, hE1,
       hE2;                        // hvr kernel path: bfloat16 activations (only grow)
-  std::vector<float> val, sval;   // per point 15 x 2 (hard / soft slot values)
+  std::vector<float> val, sval;   // per point kSlots (hard / soft slot values)
   std::vector<int32_t> slotRow;   // decoded slots: 2 * pair row + slot
   std::vector<int32_t> slotPair;  // hvr kernel path: the pair row of each slot
   std::vector<float> f;           // decoder output per slot

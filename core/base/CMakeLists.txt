@@ -1,6 +1,6 @@
-add_library(hvr_base STATIC error.cpp version.cpp default_assets.cpp)
+add_library(hvr_base STATIC error.cpp version.cpp default_assets.cpp json.cpp)
 target_include_directories(hvr_base PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(hvr_base PUBLIC hvr_kernels Eigen3::Eigen)
+target_link_libraries(hvr_base PUBLIC hvr_kernels Eigen3::Eigen nlohmann_json::nlohmann_json)
 # The commit of the source tree, refreshed at every build (cmake/git_version.cmake).
 add_custom_target(hvr_git_version
   COMMAND ${CMAKE_COMMAND} -DSRC=${PROJECT_SOURCE_DIR} -DOUT=${CMAKE_CURRENT_BINARY_DIR}/generated/hvr_git_version.h

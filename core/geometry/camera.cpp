@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "core/base/error.h"
+#include "core/base/json.h"
 
 namespace hvr {
 
@@ -44,13 +45,7 @@ Eigen::Vector2f Camera::project(const Vec3f& w) const {
 }
 
 Camera Camera::fromJson(const std::string& text, const std::string& what) {
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(text);
-  } catch (const std::exception& e) {
-    fail(what, ": not valid JSON: ", e.what());
-  }
-  if (!j.is_object()) fail(what, ": expected a JSON object");
+  const nlohmann::json j = parseJsonObject(text, what);
   Camera c;
   auto num = [&](const char* k, float* out) {
     if (!j.contains(k)) fail(what, ": missing field '", k, "'");

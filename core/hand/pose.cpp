@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "core/base/error.h"
+#include "core/base/json.h"
 #include "core/geometry/camera.h"
 
 namespace hvr {
@@ -106,13 +107,7 @@ Eigen::VectorXf HandPose::betaVector(const HandModel& m) const {
 }
 
 HandPose HandPose::fromJson(const std::string& text, const std::string& what) {
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(text);
-  } catch (const std::exception& e) {
-    fail(what, ": not valid JSON: ", e.what());
-  }
-  if (!j.is_object()) fail(what, ": expected a JSON object");
+  const nlohmann::json j = parseJsonObject(text, what);
   HandPose p;
   for (auto& [k, v] : j.items()) {
     if (k == "hand_pose")

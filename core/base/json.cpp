@@ -1,0 +1,33 @@
+#include "core/base/json.h"
+
+#include <fstream>
+#include <sstream>
+
+#include "core/base/error.h"
+
+namespace hvr {
+
+nlohmann::json parseJson(const std::string& text, const std::string& what) {
+  try {
+    return nlohmann::json::parse(text);
+  } catch (const std::exception& e) {
+    fail(what, ": not valid JSON: ", e.what());
+  }
+}
+
+nlohmann::json parseJsonObject(const std::string& text, const std::string& what,
+                               const char* expected) {
+  nlohmann::json j = parseJson(text, what);
+  if (!j.is_object()) fail(what, ": expected ", expected);
+  return j;
+}
+
+nlohmann::json readJsonFile(const std::string& path, const std::string& what) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) fail("cannot open ", what, " '", path, "'");
+  std::ostringstream s;
+  s << f.rdbuf();
+  return parseJson(s.str(), path);
+}
+
+}  // namespace hvr
