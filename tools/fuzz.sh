@@ -73,11 +73,24 @@ gl = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(pos), "uri": "
 open(os.path.join(seeds, "gltf", "triangle.gltf"), "w").write(json.dumps(gl))
 PY
 export LSAN_OPTIONS="suppressions=$here/tests/sanitizers/lsan.supp${LSAN_OPTIONS:+:$LSAN_OPTIONS}"
-for t in "${targets[@]}"; do
+# One fuzzer per core at a time (each is single-threaded): rounds of $(nproc) targets, every round
+# waited for and checked before the next.
+fuzz_one() {
+  local t=$1
   mkdir -p "$build/corpus/$t"
-  echo "fuzzing $t for ${secs}s"
-  regress=(); [ -d "tests/fuzz/regressions/$t" ] && regress=("tests/fuzz/regressions/$t")
+  local regress=(); [ -d "tests/fuzz/regressions/$t" ] && regress=("tests/fuzz/regressions/$t")
   "$build/fuzz_$t" "$build/corpus/$t" "$seeds/$t" "${regress[@]}" -artifact_prefix="$build/crash-$t-" -max_total_time="$secs" -max_len=1048576 -rss_limit_mb=2048 \
-    -print_final_stats=1 > "$build/fuzz_$t.log" 2>&1 || { tail -40 "$build/fuzz_$t.log"; echo "fuzz_$t found a failure"; exit 1; }
-  grep -E "DONE|number_of_executed_units|peak_rss" "$build/fuzz_$t.log"
+    -print_final_stats=1 > "$build/fuzz_$t.log" 2>&1
+}
+per_round=$(nproc)
+for ((i = 0; i < ${#targets[@]}; i += per_round)); do
+  round=("${targets[@]:i:per_round}")
+  echo "fuzzing ${round[*]} for ${secs}s each"
+  pids=()
+  for t in "${round[@]}"; do fuzz_one "$t" & pids+=($!); done
+  failed=()
+  for k in "${!round[@]}"; do wait "${pids[$k]}" || failed+=("${round[$k]}"); done
+  for t in "${round[@]}"; do echo "$t:"; grep -E "DONE|number_of_executed_units|peak_rss" "$build/fuzz_$t.log" || true; done
+  for t in "${failed[@]}"; do tail -40 "$build/fuzz_$t.log"; echo "fuzz_$t found a failure"; done
+  [ ${#failed[@]} -eq 0 ] || exit 1
 done
