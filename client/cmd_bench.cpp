@@ -118,7 +118,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       const FrameState& shown = states.rbegin()->second;
       api::placeCamera(av, shown, &req);
       const auto& ft = shown.timings;
-      const char* shownPrecision = shown.input.precision == kern::Precision::BF16 ? "bf16" : "f32";
+      const char* shownPrecision = kern::precisionName(shown.input.precision);
       run["frame_state_precision"] = shownPrecision;
       run["width"] = req.params.cam.width;
       run["height"] = req.params.cam.height;

@@ -252,7 +252,8 @@ std::string describe(GemmConfig c) {
     return "hvr f32 avx512";
   if (c.backend == GemmBackend::Eigen || !dnnlAvailable()) return "eigen f32 x86-64-v3";
   const bool bf = c.precision == Precision::BF16 && nativeBf16();
-  return std::string("onednn ") + (bf ? "bf16" : "f32") + " " + gemmIsa();
+  return std::string("onednn ") + precisionName(bf ? Precision::BF16 : Precision::F32) + " " +
+         gemmIsa();
 }
 
 double measureGemmGflops(GemmConfig c, int M, int K, int N, double minMs) {

@@ -16,6 +16,7 @@
 namespace hvr::kern {
 
 enum class Precision : uint8_t { F32, BF16 };
+inline const char* precisionName(Precision p) { return p == Precision::BF16 ? "bf16" : "f32"; }
 enum class GemmBackend : uint8_t { Eigen, Dnnl, Hvr };
 // Activation applied to the output (ReLU fused into the oneDNN primitive as a post-op; softplus
 // with beta = 100 applied after it by kernels/mlp's vectorised softplus100InPlace).

@@ -143,40 +143,31 @@ T* grow(std::vector<T>& v, size_t n) {
 }
 
 std::mutex gFuseMutex;
-// lin2 with its weights scaled by 1/sqrt(2), the skip input's scale (PairOFNet::decSkipScaled).
-const Dense& skipScaled(const PairOFNet& net) {
+// The decoder's first layers as hvr's kernel runs them (PairOFNet::decFolded0 / decFolded2), made
+// once under one lock: fc_c (y = x Wc + bc) folded into the two layers that read it, lin0 o fc_c =
+// x (Wc W0) + (bc W0 + b0), and the skip layer with its input scale 1/sqrt(2) in the weights, [h1,
+// fc_c(x)] W2s = h1 W2s_top + x (Wc W2s_bottom) + (b2 + bc W2s_bottom), W2s = W2 / sqrt(2).
+struct FoldedDecoder {
+  const Dense &lin0, &lin2;
+};
+FoldedDecoder decFolded(const PairOFNet& net) {
   std::lock_guard<std::mutex> g(gFuseMutex);
-  if (!net.decSkipScaled) {
-    auto d = std::make_shared<Dense>();
-    d->Wt = net.dec[2].Wt * kInvSqrt2;
-    d->b = net.dec[2].b;
-    net.decSkipScaled = std::move(d);
+  if (!net.decFolded0) {
+    const Dense &c = net.local.fcC, &l0 = net.dec[0], &l2 = net.dec[2];
+    const Eigen::Index h = net.dec[1].out(), f = c.out();
+    const RowMat w2s = l2.Wt * kInvSqrt2;
+    auto d0 = std::make_shared<Dense>();
+    d0->Wt = c.Wt * l0.Wt;
+    d0->b = c.b * l0.Wt + l0.b;
+    auto d2 = std::make_shared<Dense>();
+    d2->Wt.resize(h + c.in(), l2.out());
+    d2->Wt.topRows(h) = w2s.topRows(h);
+    d2->Wt.bottomRows(c.in()) = c.Wt * w2s.bottomRows(f);
+    d2->b = l2.b + c.b * w2s.bottomRows(f);
+    net.decFolded2 = std::move(d2);
+    net.decFolded0 = std::move(d0);
   }
-  return *net.decSkipScaled;
-}
-// fc_c (y = x Wc + bc) folded into the decoder layers that read it: lin0 o fc_c = x (Wc W0) +
-// (bc W0 + b0), and the skip layer [h1, fc_c(x)] W2s = h1 W2s_top + x (Wc W2s_bottom) + bc
-// W2s_bottom (PairOFNet::decFolded0 / decFolded2).
-const Dense& decFolded(const PairOFNet& net, int layer) {
-  const Dense& s2 = skipScaled(net);
-  std::lock_guard<std::mutex> g(gFuseMutex);
-  std::shared_ptr<const Dense>& slot = layer == 0 ? net.decFolded0 : net.decFolded2;
-  if (!slot) {
-    const Dense& c = net.local.fcC;
-    auto d = std::make_shared<Dense>();
-    if (layer == 0) {
-      d->Wt = c.Wt * net.dec[0].Wt;
-      d->b = c.b * net.dec[0].Wt + net.dec[0].b;
-    } else {
-      const Eigen::Index h = net.dec[1].out(), f = c.out();
-      d->Wt.resize(h + c.in(), s2.out());
-      d->Wt.topRows(h) = s2.Wt.topRows(h);
-      d->Wt.bottomRows(c.in()) = c.Wt * s2.Wt.bottomRows(f);
-      d->b = s2.b + c.b * s2.Wt.bottomRows(f);
-    }
-    slot = std::move(d);
-  }
-  return *slot;
+  return {*net.decFolded0, *net.decFolded2};
 }
 // [fc1; shortcut rows [0, rows)] with fc1's bias (see ResBlock::fc1Shortcut).
 const Dense& fc1Shortcut(const ResBlock& b, int rows) {
@@ -409,8 +400,8 @@ void pairofChunk(const PairOFNet& net, const PairOFFrame& fr, const float* x, in
     // rectified rows directly.
     GemmEpilogue e;
     e.act = Act::Softplus100;
-    const Dense& f0 = decFolded(net, 0);
-    const Dense& f2 = decFolded(net, 2);
+    const FoldedDecoder fd = decFolded(net);
+    const Dense &f0 = fd.lin0, &f2 = fd.lin2;
     e.bias = f0.b.data();
     const GemmSource z{nullptr, C, C, true, nullptr, HsB};
     gemmEx(&z, 1, K, f0, 0, nullptr, 0, toBf(e, E0, D0));

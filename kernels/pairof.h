@@ -35,8 +35,6 @@ struct PairOFNet {
   std::array<std::array<int, 2>, kPairs> pairs{};  // (a, b) bones of each kinematic pair
   float sigma = 0.05f, softBeta = 0.05f;
   float bboxPadding = 2.f;  // BoneFrame::half is the tight part box's half size times this
-  // hvr's kernel: lin2 / sqrt(2), made on first use
-  mutable std::shared_ptr<const Dense> decSkipScaled;
   // hvr's kernel: the local fc_c folded into the two layers that read its output (nothing else
   // does): lin0 o fc_c, and lin2 / sqrt(2) with fc_c in its skip half; made on first use.
   mutable std::shared_ptr<const Dense> decFolded0, decFolded2;

@@ -82,17 +82,16 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
     // Blocks of vertices in parallel (fixed blocks: the same bytes for any thread count), ReLU
     // fused.
     constexpr int kBlock = Avatar::kDeformBlock;
-    const bool haveBase = a.deformBase.rows() == V && a.deformBase.cols() == l0.out();
+    if (a.deformBase.rows() != V || a.deformBase.cols() != l0.out())
+      fail("frame: the avatar's M_shape base is (", a.deformBase.rows(), ", ", a.deformBase.cols(),
+           "), expected (", V, ", ", l0.out(), ")");
     RowMat off(V, 3);
     tbb::parallel_for(tbb::blocked_range<int>(0, (V + kBlock - 1) / kBlock, 1),
                       [&](const tbb::blocked_range<int>& r) {
                         RowMat x, y;
                         for (int blk = r.begin(); blk < r.end(); ++blk) {
                           const int v0 = blk * kBlock, n = std::min(kBlock, V - v0);
-                          if (haveBase)
-                            x = a.deformBase.middleRows(v0, n);
-                          else
-                            x.noalias() = a.vertDict.middleRows(v0, n) * l0.Wt.topRows(pe);
+                          x = a.deformBase.middleRows(v0, n);
                           x.rowwise() += b0;
                           kern::reluInPlace(x);
                           for (int l = 1; l < 4; ++l) {
@@ -105,7 +104,7 @@ FrameState buildFrame(const Avatar& a, const FrameInput& in) {
                       });
     const RowMat& y = off;
     fs.shaped = h.v_template + MatX3f(y);
-    double macs = haveBase ? 0.0 : double(V) * double(pe) * l0.out();  // else cached per avatar
+    double macs = 0;  // (the vertex encodings' product is the avatar's, made at load)
     for (int l = 1; l < 5; ++l)
       macs += double(V) * a.deformer[size_t(l)].in() * a.deformer[size_t(l)].out();
     fs.timings.deformMacs = macs;

@@ -1245,8 +1245,7 @@ void developFilm(const FrameSetup& f, FrameBuffers& b, NeuralFrame& fr) {
     img.attributes["edit"] = edit.dump();
   }
   img.attributes["gemm"] = st.gemm;  // precision and ISA that ran (reproducible per this pair)
-  img.attributes["frame_precision"] =
-      f.fs.input.precision == kern::Precision::BF16 ? "bf16" : "f32";
+  img.attributes["frame_precision"] = kern::precisionName(f.fs.input.precision);
   img.attributes["sampling"] =
       p.sampling != Sampling::Fast ? "reference"
       : !f.shell
