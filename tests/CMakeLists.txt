@@ -119,6 +119,9 @@ add_test(NAME cli.defaults COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/defaults
 add_test(NAME cli.flags COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/flags.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
 # core/'s parts include only the parts their libraries link; no layer includes one above it.
 add_test(NAME arch.layering COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/arch/layering.py ${PROJECT_SOURCE_DIR})
+# The same layering on the built libraries' symbols (nm): a dependency no include shows is caught too.
+add_test(NAME arch.link_layering COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/arch/layering.py ${PROJECT_SOURCE_DIR}
+         --libs ${PROJECT_BINARY_DIR})
 # The C++ style: clang-format --dry-run over the tree (.clang-format: Google, 100 columns).
 add_test(NAME style.clang_format COMMAND bash ${PROJECT_SOURCE_DIR}/tests/arch/format.sh ${PROJECT_SOURCE_DIR})
 # Every JSON example in README.md and docs/ parses.
@@ -150,7 +153,7 @@ set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.i
                      service.http_side_port cli.defaults cli.flags docs.json_examples deploy.manifests PROPERTIES LABELS integration)
 set_tests_properties(Gemm.paths_capped_at_avx2 service.reliability_short service.batch_two_servers_three_shards viewer.browser
                      deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke train.real_data_walkthrough PROPERTIES LABELS slow)
-set_tests_properties(arch.layering style.clang_format PROPERTIES LABELS unit)
+set_tests_properties(arch.layering arch.link_layering style.clang_format PROPERTIES LABELS unit)
 if(TEST fuzz.smoke)
   set_tests_properties(fuzz.smoke PROPERTIES LABELS slow)
 endif()
