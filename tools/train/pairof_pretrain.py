@@ -191,11 +191,18 @@ def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, ckpt=None):
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.time()
     hist = []
+    posed = {}  # per pool index: the posed mesh and bone frames (M_shape is not trained here, so they are fixed)
     for i in range(start, steps):
-        pose, x, gt = pool[int(torch.randint(len(pool), (1,), generator=gen))]
+        j = int(torch.randint(len(pool), (1,), generator=gen))
+        pose, x, gt = pool[j]
         sel = torch.randperm(x.shape[0], generator=gen)[:batch]
-        fr = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), generator=gen)
-        z = coap.part_encoder(fr["part_samples"])
+        if j not in posed:
+            with torch.no_grad():
+                posed[j] = model.frame(torch.tensor(pose) + 0.01, torch.zeros(3), part_samples=torch.zeros(16, 256, 6))
+        fr = posed[j]
+        # fresh part samples each step, drawn from the same generator stream as model.frame would draw them
+        parts = model.sample_parts(fr["posed"], fr["R"], fr["J"], gen)
+        z = coap.part_encoder(parts)
         occ, _, _, inside = model.pairof_grad(fr, x[sel], z)
         m = inside.any(1)
         hist.append(loop.step(opt, sched, ((occ[m] - gt[sel][m]) ** 2).mean()))
