@@ -165,7 +165,7 @@ void TrainDataCommands::add(CLI::App& app) {
   synth_
       ->add_option("root", root_,
                    "dataset root (annotations/<split>/InterHand2.6M_<split>_*.json; see "
-                   "tools/train/make_synthetic.py)")
+                   "tools/hvrtools/make_synthetic.py)")
       ->required();
   synth_
       ->add_option("--hand", hand_, "MANO-HD hand model rendered (*.hand.safetensors, from hvr hd)")

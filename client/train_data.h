@@ -1,7 +1,7 @@
 // Training-data commands of the hvr CLI: `hvr inside` (mesh inside tests for PairOF labels), `hvr
 // synth` (ground-truth frames for InterHand-layout annotations), `hvr masks` (hand masks of a real
 // capture from its MANO fits) and `hvr prepare` (crops + the shaded samples of an avatar with fixed
-// geometry, the input of tools/train/fit_avatar.py).
+// geometry, the input of tools/hvrtools/fit_avatar.py).
 #pragma once
 #include <CLI/CLI.hpp>
 

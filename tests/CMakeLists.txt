@@ -154,6 +154,9 @@ set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.i
 set_tests_properties(Gemm.paths_capped_at_avx2 service.reliability_short service.batch_two_servers_three_shards viewer.browser
                      deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke train.real_data_walkthrough PROPERTIES LABELS slow)
 set_tests_properties(arch.layering arch.link_layering style.clang_format PROPERTIES LABELS unit)
+# The Python tools are one package (tools/hvrtools); the scripts that import it find it on PYTHONPATH.
+set_tests_properties(fixture.avatar fixture.mano_layer fixture.import train.skinning_smoke train.fit_smoke train.real_data_walkthrough
+                     PROPERTIES ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/tools")
 if(TEST fuzz.smoke)
   set_tests_properties(fuzz.smoke PROPERTIES LABELS slow)
 endif()

@@ -29,7 +29,7 @@ cp tests/fuzz/seeds/image/* "$seeds/image/"
 cp tests/fuzz/seeds/interhand/* "$seeds/interhand/"
 cp tests/fuzz/seeds/batch/* "$seeds/batch/"
 cp assets/poses/demo.pose.json "$seeds/json/"
-/usr/bin/python3 tests/fixtures/make_import_fixtures.py "$seeds/fixtures" 18514 >/dev/null
+PYTHONPATH=tools /usr/bin/python3 tests/fixtures/make_import_fixtures.py "$seeds/fixtures" 18514 >/dev/null
 cp "$seeds"/fixtures/*.pt "$seeds"/fixtures/*.ckpt "$seeds"/fixtures/*.pth "$seeds/zip/"
 cp "$seeds"/fixtures/*.pkl "$seeds/pickle/"
 /usr/bin/python3 - "$seeds" <<'PY'

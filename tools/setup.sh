@@ -57,7 +57,7 @@ case "$mode" in
   build) ;;
   demo)
     mkdir -p out
-    # The embedded default avatar (trained by tools/train/fit.py on a synthetic video of the default
+    # The embedded default avatar (trained by tools/hvrtools/fit.py on a synthetic video of the default
     # hand, docs/training.md) through the full neural pipeline; the mesh preview beside it.
     "$build/client/hvr" render --avatar assets/avatars/default_right.avatar.safetensors \
       --pose assets/poses/demo.pose.json --sampling fast --out out/demo.exr --png out/demo.png

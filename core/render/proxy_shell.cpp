@@ -15,7 +15,7 @@
 namespace hvr {
 
 namespace {
-// tools/train/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal),
+// tools/hvrtools/pose_prior.py LIMIT: max flexion per finger segment (proximal, middle, distal),
 // radians.
 constexpr float kJointLimit[3] = {1.6f, 1.9f, 1.4f};
 // A scene over (V, F): refitted from the avatar's pool when the state has one, else built.
@@ -174,7 +174,7 @@ int ProxyShell::intervals(const Vec3f& o, const Vec3f& d, float tmin, float tmax
 }
 
 std::vector<std::array<float, 45>> priorKeyPoses() {
-  // tools/train/pose_prior.py key_poses(): curls of index, middle, pinky, ring, thumb.
+  // tools/hvrtools/pose_prior.py key_poses(): curls of index, middle, pinky, ring, thumb.
   const float curls[8][5] = {{0, 0, 0, 0, 0},
                              {0.15f, 0.2f, 0.3f, 0.25f, 0.1f},
                              {0.95f, 0.95f, 0.95f, 0.95f, 0.7f},
@@ -207,7 +207,7 @@ ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt) {
   constexpr int nIn = 12;  // 1 mm .. 12 mm inside
   constexpr float kOccEps = 1e-3f, kTransEps = 1e-4f, kSafety = 1.25f;
   // Rest, the key poses, then pose-prior samples (finger-level composition of two key-pose draws,
-  // blended, clipped to the joint limits, as tools/train/pose_prior.py sample()).
+  // blended, clipped to the joint limits, as tools/hvrtools/pose_prior.py sample()).
   auto poses = priorKeyPoses();
   const auto keys = poses;
   for (int n = 0; int(poses.size()) + 1 < opt.poses; ++n) {

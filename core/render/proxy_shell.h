@@ -60,7 +60,7 @@ struct CalibrateOptions {
 // everything is x 1.25.
 ShellMargins calibrateShell(const Avatar& a, const CalibrateOptions& opt);
 
-// The 8 key poses of tools/train/pose_prior.py (flat-hand relative, 45 each).
+// The 8 key poses of tools/hvrtools/pose_prior.py (flat-hand relative, 45 each).
 std::vector<std::array<float, 45>> priorKeyPoses();
 
 }  // namespace hvr

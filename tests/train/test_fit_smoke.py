@@ -17,13 +17,12 @@ import numpy as np
 import torch
 
 src, bin_dir, hd_path = sys.argv[1:4]
-sys.path.insert(0, src)
 sys.path.insert(0, os.path.join(src, "tests", "service"))
 from common import Checks, must  # noqa: E402
-from tools.handavatar import st  # noqa: E402
-from tools.train import fit_avatar, pairof_pretrain as pp  # noqa: E402
+from hvrtools import fit_avatar, pairof_pretrain as pp, st  # noqa: E402
 
 hvr = os.path.join(bin_dir, "client", "hvr")
+tools = os.path.join(src, "tools", "hvr-tools")
 os.environ["HVR_BIN"] = hvr
 base = os.path.join(src, "assets/hands/webxr_right.hand.safetensors")
 tmp = tempfile.mkdtemp(prefix="hvr_fit_smoke_")
@@ -33,7 +32,7 @@ sh = must
 
 
 root = os.path.join(tmp, "data")
-sh("/usr/bin/python3", os.path.join(src, "tools/train/make_synthetic.py"), base, root, "--train", "4", "--val", "2", "--size", "192",
+sh(tools, "make_synthetic", base, root, "--train", "4", "--val", "2", "--size", "192",
    "--focal", "360")
 sh(hvr, "synth", root, "--hand", hd_path, "--base", base, "--supersample", "1")
 
@@ -117,7 +116,7 @@ check(worst["rgb"] <= 1e-5 and worst["mask"] == 0 and worst["render_rgb"] <= 1e-
 
 # 3. Fit, export, render.
 final = os.path.join(tmp, "avatar.safetensors")
-out = sh("/usr/bin/python3", os.path.join(src, "tools/train/fit_avatar.py"), cache, "--init", geo, "-o", final, "--steps", "60", "--frames", "2",
+out = sh(tools, "fit_avatar", cache, "--init", geo, "-o", final, "--steps", "60", "--frames", "2",
          "--patch", "16", "--lr", "5e-3")
 m = re.search(r"l1 ([0-9.]+) -> ([0-9.]+)", out)
 check(m and float(m.group(2)) < float(m.group(1)), f"fit L1 {m.group(1)} -> {m.group(2)}" if m else "fit printed no loss")
@@ -136,13 +135,13 @@ check(r.returncode == 0 and shaded and int(shaded.group(1)) > 0 and finite,
       f"the exported avatar renders: rc {r.returncode}, {shaded.group(1) if shaded else '?'} shaded samples, no NaN in any layer, Inf only in Z")
 # 4. The one documented command on the same folder (tiny settings), stages and resume markers included.
 outdir = os.path.join(tmp, "fit")
-cmd = ["/usr/bin/python3", os.path.join(src, "tools/train/fit.py"), root, "--base", base, "-o", outdir, "--pairof-steps", "20",
+cmd = [tools, "fit", root, "--base", base, "-o", outdir, "--pairof-steps", "20",
        "--pairof-pool", "16", "--steps", "10", "--frames", "1", "--patch", "16", "--size", "32",
        "--calibrate-poses", "2", "--calibrate-probes", "300"]
 out1 = sh(*cmd)
 out2 = sh(*cmd)  # everything exists: no stage runs again
 check(os.path.exists(os.path.join(outdir, "avatar.safetensors")) and "stage wall times" in out1 and "+ " not in out2,
-      "tools/train/fit.py runs all stages once and skips finished stages on a rerun")
+      "tools/hvr-tools fit runs all stages once and skips finished stages on a rerun")
 info = sh(hvr, "info", os.path.join(outdir, "avatar.safetensors"))
 check("fast sampling: calibrated proxy shell" in info, "the trained avatar leaves fit.py calibrated for fast sampling (hvr info)")
 check.exit()

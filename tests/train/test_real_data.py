@@ -7,8 +7,8 @@ left-hand annotation added to the held-out split (frame 0 mirrored: image, camer
   1. hvr import mano: the hand model holds the pickle's template exactly;
   2. hvr masks: masks_removeblack/ for every annotation; IoU >= 0.95 with the synthetic ground-truth
      masks (the default hand at MANO resolution against its MANO-HD render);
-  3. tools/train/fit.py with a tiny budget: a calibrated avatar;
-  4. tools/train/evaluate.py: held-out PSNR through hvr batch + hvr eval, above the untrained geometry's;
+  3. tools/hvr-tools fit with a tiny budget: a calibrated avatar;
+  4. tools/hvr-tools evaluate: held-out PSNR through hvr batch + hvr eval, above the untrained geometry's;
   5. hvr batch, both hands in one job: one frame per annotation, the left one rendered as a left hand,
      each frame's alpha covering its mask crop (IoU >= 0.5 at this budget).
 Usage: test_real_data.py SRC BIN"""
@@ -24,14 +24,14 @@ import numpy as np
 from PIL import Image
 
 src, bin_dir = sys.argv[1:3]
-sys.path.insert(0, src)
 sys.path.insert(0, os.path.join(src, "tests", "service"))
 from common import Checks, must  # noqa: E402
-from tools.handavatar import st  # noqa: E402
+from hvrtools import st  # noqa: E402
 
 hvr = os.path.join(bin_dir, "client", "hvr")
 os.environ["HVR_BIN"] = hvr
 py = "/usr/bin/python3"
+tools = os.path.join(src, "tools", "hvr-tools")
 tmp = tempfile.mkdtemp(prefix="hvr_real_data_")
 check = Checks()
 sh = must
@@ -62,7 +62,7 @@ check(np.array_equal(m["v_template"], h["v_template"]) and np.array_equal(m["fac
 # The "download": annotations, images (hvr synth), a left annotation; its masks are the truth that
 # hvr masks is judged by (a real download has none).
 root = os.path.join(tmp, "download")
-sh(py, os.path.join(src, "tools/train/make_synthetic.py"), mano_hand, root, "--train", "6", "--val", "2", "--size", "192", "--focal", "360")
+sh(tools, "make_synthetic", mano_hand, root, "--train", "6", "--val", "2", "--size", "192", "--focal", "360")
 hd = os.path.join(tmp, "hd.hand.safetensors")
 sh(hvr, "hd", mano_hand, "-o", hd)
 sh(hvr, "synth", root, "--hand", hd, "--base", mano_hand, "--supersample", "1")
@@ -98,11 +98,10 @@ truth = os.path.join(root, "masks_removeblack")
 # One subject of the download as the capture folder the trainer reads (annotations filtered, images linked).
 download = root
 root = os.path.join(tmp, "capture")
-sub = os.path.join(src, "tools/train/subset_interhand.py")
 for split, subject in (("train", "Capture0/synth_train"), ("val", "Capture0/synth_val")):
-    sh(py, sub, root, "--annotations", os.path.join(download, "annotations"), "--images", os.path.join(download, "images"), "--split", split,
+    sh(tools, "subset_interhand", root, "--annotations", os.path.join(download, "annotations"), "--images", os.path.join(download, "images"), "--split", split,
        "--subject", subject)
-r = subprocess.run([py, sub, os.path.join(tmp, "none"), "--annotations", os.path.join(download, "annotations"), "--images",
+r = subprocess.run([tools, "subset_interhand", os.path.join(tmp, "none"), "--annotations", os.path.join(download, "annotations"), "--images",
                     os.path.join(download, "images"), "--split", "train", "--subject", "Capture0/ROM99"], capture_output=True, text=True)
 n_train = len(json.load(open(os.path.join(root, "annotations", "train", "InterHand2.6M_train_data.json")))["images"])
 check(n_train == 6 and r.returncode != 0 and "no hand image of split train has 'Capture0/ROM99/'" in r.stderr,
@@ -120,14 +119,14 @@ check(len(masks) == 9 and min(ious) >= 0.95, f"hvr masks: {len(masks)} masks (6 
 
 # 3. Fit (tiny budget), 4. evaluate.
 fit = os.path.join(tmp, "fit")
-sh(py, os.path.join(src, "tools/train/fit.py"), root, "--base", mano_hand, "-o", fit, "--pairof-steps", "150", "--pairof-pool", "32",
+sh(tools, "fit", root, "--base", mano_hand, "-o", fit, "--pairof-steps", "150", "--pairof-pool", "32",
    "--steps", "60", "--frames", "2", "--patch", "16", "--size", "64", "--calibrate-poses", "2", "--calibrate-probes", "300")
 avatar = os.path.join(fit, "avatar.safetensors")
-check("calibrated proxy shell" in sh(hvr, "info", avatar), "tools/train/fit.py: a trained avatar, calibrated for fast sampling")
+check("calibrated proxy shell" in sh(hvr, "info", avatar), "tools/hvr-tools fit: a trained avatar, calibrated for fast sampling")
 
 
 def held_out_psnr(av, name):
-    r = sh(py, os.path.join(src, "tools/train/evaluate.py"), root, "--avatar", av, "--base", mano_hand, "--cache", os.path.join(fit, "cache", "val"),
+    r = sh(tools, "evaluate", root, "--avatar", av, "--base", mano_hand, "--cache", os.path.join(fit, "cache", "val"),
            "-o", os.path.join(tmp, name))
     m = re.search(r"PSNR ([0-9.]+)", r)
     return float(m.group(1)) if m else 0.0, r.strip().splitlines()[-1]

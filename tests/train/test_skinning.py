@@ -9,11 +9,10 @@ import tempfile
 import torch
 
 src, bin_dir, hd = sys.argv[1:4]
-sys.path.insert(0, src)
 sys.argv = ["skinning_opt.py", os.path.join(src, "assets/hands/webxr_right.hand.safetensors"), hd,
             os.path.join(tempfile.mkdtemp(), "lbs_weights.pth"), "--steps", "15", "--batch", "4"]
 out = sys.argv[3]
-from tools.train.skinning_opt import main  # noqa: E402
+from hvrtools.skinning_opt import main  # noqa: E402
 
 e0, e1, _, _ = main()
 W = torch.load(out)

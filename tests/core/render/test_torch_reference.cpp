@@ -1,4 +1,4 @@
-// hvr against the independent PyTorch implementation (tools/handavatar/model.py) on a random avatar
+// hvr against the independent PyTorch implementation (tools/hvrtools/model.py) on a random avatar
 // built at test time on the subdivided default hand (tests/fixtures/make_avatar_fixture.py).
 #include <gtest/gtest.h>
 
@@ -338,7 +338,7 @@ TEST(FrameCache, ReusesStatePerPoseAndEvicts) {
 }
 
 // Poses as smplx's MANO layer takes them (hand_pose as (15, 3) rows, batched global_orient and
-// betas, flat_hand_mean true and false, transl) against tools/handavatar/mano_layer.py, a PyTorch
+// betas, flat_hand_mean true and false, transl) against tools/hvrtools/mano_layer.py, a PyTorch
 // MANO layer (float64) on the default hand (tests/fixtures/make_mano_layer_fixture.py): hvr's
 // forward kinematics, with transl as smplx's (the default "transl_origin": "mano"), puts the 16
 // joints and the vertices where that layer does, within 1e-5 m (float32 against float64: the

@@ -3,7 +3,7 @@ part partition (tight / extended faces, tight vertices) and the global anchors."
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tools.handavatar.model import MANO_PARENTS
+from .model import MANO_PARENTS
 
 
 def partition(hd, extended_dist=0.01):

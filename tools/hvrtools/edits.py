@@ -21,18 +21,17 @@ import sys
 
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.train.evaluate import heldout_job  # noqa: E402
-from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run edits as a module of hvrtools: tools/hvr-tools edits ARGS")
+from . import REPO, hvr_binary, st
+from .evaluate import heldout_job
 
 
 def _load_exr_reader():
     """The Python client's uncompressed-EXR reader (standalone: numpy only; the package itself needs its
     generated gRPC code)."""
     import importlib.util
-    path = os.path.join(HERE, "..", "..", "clients", "python", "src", "hvr_client", "exr.py")
+    path = os.path.join(REPO, "clients", "python", "src", "hvr_client", "exr.py")
     spec = importlib.util.spec_from_file_location("hvr_exr", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -5,7 +5,7 @@ the images, masks, albedo and shading ground truth for every annotated frame.
 
   make_synthetic.py HAND.hand.safetensors ROOT [--train 96] [--val 24] [--size 512] [--seed 3]
 
-Poses: key frames every 8 frames drawn from the pose prior (tools/train/pose_prior.py: finger-level
+Poses: key frames every 8 frames drawn from the pose prior (tools/hvrtools/pose_prior.py: finger-level
 composition of the key poses, blended), linearly interpolated between key frames. The held-out split
 ('val') uses its own key frames (a different seed), so its poses are not in the training set.
 Camera: one camera per frame (InterHand ids cam0000..), on a slow orbit about the hand's vertical axis
@@ -23,36 +23,21 @@ import os
 import sys
 
 import numpy as np
+import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.train.pose_prior import sample  # noqa: E402
-
-
-def rodrigues(r):
-    a = np.linalg.norm(r)
-    if a < 1e-12:
-        return np.eye(3)
-    k = r / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run make_synthetic as a module of hvrtools: tools/hvr-tools make_synthetic ARGS")
+from . import st
+from .kinematics import blend, rodrigues, skinning_transforms, world_transforms
+from .pose_prior import sample
 
 
 def forward(h, pose48):
-    """Linear blend skinning of the hand model (no shape, no pose blend shapes): vertices, joints (m)."""
-    v0, W, P = h["v_template"].astype(np.float64), h["weights"].astype(np.float64), h["parents"]
-    J = h["J_regressor"].astype(np.float64) @ v0
-    G = np.zeros((16, 4, 4))
-    for k in range(16):
-        L = np.eye(4)
-        L[:3, :3] = rodrigues(pose48[3 * k:3 * k + 3])
-        L[:3, 3] = J[k] - (J[P[k]] if k else 0)
-        G[k] = L if k == 0 else G[P[k]] @ L
-    A = G.copy()
-    A[:, :3, 3] -= np.einsum("kij,kj->ki", G[:, :3, :3], J)
-    T = np.einsum("vk,kij->vij", W, A)
-    v = np.einsum("vij,vj->vi", T[:, :3, :3], v0) + T[:, :3, 3]
-    return v, G[:, :3, 3]
+    """Linear blend skinning of the hand model (no shape, no pose blend shapes), float64: vertices, joints (m)."""
+    v0, W = (torch.tensor(h[k], dtype=torch.float64) for k in ("v_template", "weights"))
+    J = torch.tensor(h["J_regressor"], dtype=torch.float64) @ v0
+    G = world_transforms(rodrigues(torch.tensor(pose48, dtype=torch.float64).view(16, 3)), J, h["parents"])
+    return blend(W, skinning_transforms(G, J), v0).numpy(), G[:, :3, 3].numpy()
 
 
 def pose_sequence(rng, n, every=8):

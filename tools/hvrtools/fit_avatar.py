@@ -17,19 +17,19 @@ The output keeps every other tensor of INIT (geometry, PairOF, M_shape) and its 
 import argparse
 import glob
 import json
-import math
 import os
 import sys
 import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.handavatar.model import ColorNetwork, ImplicitNet  # noqa: E402
-from tools.train import loop  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run fit_avatar as a module of hvrtools: tools/hvr-tools fit_avatar ARGS")
+from . import st
+from .model import ColorNetwork, ImplicitNet
+from . import loop
+from .metrics import psnr, ssim
 
 
 class Frame:
@@ -140,7 +140,7 @@ def compact(t):
     """Smaller files, same renders: drop all-zero pose blend shapes and a vert_dict equal to PE6 of the
     template (the loader recomputes both), int16 face/vertex indices, float16 texture codes and joint
     regressor (joints move by micrometres)."""
-    from tools.handavatar.model import nerf_pe
+    from .model import nerf_pe
     t = dict(t)
     if "smpl_body.posedirs" in t and not np.any(t["smpl_body.posedirs"]):
         del t["smpl_body.posedirs"]
@@ -175,21 +175,6 @@ def save(model, init_t, meta, path, extra_meta):
     os.replace(path + ".tmp", path)
 
 
-def ssim(a, b):
-    """Reference 10.4: 11x11 Gaussian window (sigma 1.5) per channel, valid convolution, C1 = 0.01^2,
-    C2 = 0.03^2, mean of the map. a, b: (H, W, 3) in [0, 1]."""
-    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5 ** 2))
-    g = (g / g.sum())
-    win = (g[:, None] * g[None, :])[None, None].expand(3, 1, 11, 11)
-    x, y = (t.double().permute(2, 0, 1)[None] for t in (a, b))
-    f = lambda t: F.conv2d(t, win, groups=3)  # noqa: E731
-    mx, my = f(x), f(y)
-    sxx, syy, sxy = f(x * x) - mx ** 2, f(y * y) - my ** 2, f(x * y) - mx * my
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
-    return float(m.mean())
-
-
 def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
     """Held-out metrics from the recorded samples (the C++ renderer's geometry, SELF in PyTorch):
     full-crop PSNR and SSIM on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the
@@ -212,11 +197,11 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
             bg = torch.zeros(3)
             rgb, albedo, illum = composite(model, fr, pix, bg)
             gt = ground_truth(fr, pix, bg)
-            ps.append(-10 * math.log10(float(((q(rgb) - q(gt)) ** 2).mean()) + 1e-12))
+            ps.append(psnr(q(rgb), q(gt)))
             ss.append(ssim(q(rgb).view(S, S, 3), q(gt).view(S, S, 3)))
             m = (fr.mask > 0) & fr.ray
             if fr.gt_albedo is not None and m.any():
-                pa.append(-10 * math.log10(float(((albedo[m] - fr.gt_albedo[m]) ** 2).mean()) + 1e-12))
+                pa.append(psnr(albedo[m], fr.gt_albedo[m]))
             if fr.gt_shading is not None and m.any():
                 cs.append(corr(illum[m], fr.gt_shading[m]))
             if fr.gt_shading_lit is not None and m.any():
@@ -335,7 +320,7 @@ def main():
             json.dump({"frames": len(val), **res}, f, indent=1)
     l1_first = float(np.mean(hist[:25])) if hist else float("nan")
     l1_last = float(np.mean(hist[-25:])) if hist else float("nan")
-    save(model, init_t, meta, args.out, {"source": f"tools/train/fit_avatar.py ({args.steps} steps on {len(train)} frames)",
+    save(model, init_t, meta, args.out, {"source": f"tools/hvrtools/fit_avatar.py ({args.steps} steps on {len(train)} frames)",
                                          "fit_l1": f"{l1_last:.5f}", **{f"heldout_{k}": f"{v:.4f}" for k, v in res.items()}})
     print(f"wrote {args.out} (l1 {l1_first:.4f} -> {l1_last:.4f}, {time.time() - t0:.0f} s)")
     return {"l1_first": l1_first, "l1_last": l1_last, **res}

@@ -28,12 +28,13 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.handavatar.build import anchors, partition  # noqa: E402
-from tools.handavatar.model import HandAvatar  # noqa: E402
-from tools.train import loop  # noqa: E402
-from tools.train.pose_prior import sample  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run pairof_pretrain as a module of hvrtools: tools/hvr-tools pairof_pretrain ARGS")
+from . import st
+from .build import anchors, partition
+from .model import HandAvatar
+from . import hvr_binary, loop
+from .pose_prior import sample
 
 
 def winding(points, tri, chunk=96):
@@ -138,13 +139,6 @@ def points_for(fr, per_bone, gen):
         near = surf[idx] + 0.01 * torch.randn(per_bone, 3, generator=gen)
         pts.append(near @ R.T + J)
     return torch.cat(pts)
-
-
-def hvr_binary():
-    for c in (os.environ.get("HVR_BIN", ""), os.path.join(os.path.dirname(__file__), "..", "..", "build", "client", "hvr")):
-        if c and os.path.exists(c):
-            return c
-    return "hvr"
 
 
 def make_pool(model, poses, per_bone, faces, seed, inside="hvr"):
@@ -259,7 +253,7 @@ def main():
           f"{np.mean(hist[-50:]):.4f}; occupancy IoU (level 0.5) held-out {iou0:.3f} -> {iou1:.3f}, training poses {iou_tr:.3f}")
     save_avatar(model, args.out, {"format": "hvr.avatar/1", "name": os.path.basename(args.out).split(".")[0], "side": meta.get("side", "right"),
                                   "distal_ids": json.dumps([int(i) for i in np.asarray(st.read(args.hd)[0]["tip_ids"])[[1, 2, 4, 3, 0]]]),
-                                  "source": f"tools/train/pairof_pretrain.py ({args.steps} steps, held-out IoU {iou1:.3f})",
+                                  "source": f"tools/hvrtools/pairof_pretrain.py ({args.steps} steps, held-out IoU {iou1:.3f})",
                                   "pairof_iou_heldout": f"{iou1:.4f}"})
     if args.ckpt:
         coap = model.smpl_body.coap

@@ -7,23 +7,23 @@ distance), with sparse weights (approximate l0, eta 100), plus 0.01 normal consi
   skinning_opt.py BASE.hand.safetensors HD.hand.safetensors OUT_lbs.pth [--steps 300] [--batch 16]
 
 Weights: clamped to [0,1] and renormalised in the forward pass (kept on the simplex); Adam lr 1e-4
-x 0.999 per step; batches of augmented poses from tools/train/pose_prior.py with random global
+x 0.999 per step; batches of augmented poses from tools/hvrtools/pose_prior.py with random global
 rotations. Prints the Table I columns (Lap., surface distance in 1e-4 m, l0 %) for the averaged and
 the optimised weights on held-out poses; writes the weights as a bare (V,16) tensor, the layout of
 the reference `lbs_weights.pth` (so `hvr import official --lbs-weights` takes it).
 """
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.handavatar.model import MANO_PARENTS, batch_rodrigues  # noqa: E402
-from tools.train.pose_prior import sample  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run skinning_opt as a module of hvrtools: tools/hvr-tools skinning_opt ARGS")
+from . import st
+from .kinematics import blend, rodrigues, skinning_transforms, world_transforms
+from .model import MANO_PARENTS
+from .pose_prior import sample
 
 
 def load(path):
@@ -36,22 +36,9 @@ def lbs(h, W, pose45, root):
     B = pose45.shape[0]
     V = h["v_template"].float()
     J = h["J_regressor"].float() @ V
-    full = torch.cat([root, pose45], 1).view(B * 16, 3)
-    R = batch_rodrigues(full).view(B, 16, 3, 3)
-    rel = J.clone()
-    rel[1:] = J[1:] - J[MANO_PARENTS[1:]]
-    T = torch.zeros(B, 16, 4, 4)
-    T[:, :, :3, :3] = R
-    T[:, :, :3, 3] = rel
-    T[:, :, 3, 3] = 1
-    G = [T[:, 0]]
-    for i in range(1, 16):
-        G.append(G[MANO_PARENTS[i]] @ T[:, i])
-    G = torch.stack(G, 1)
-    A = G.clone()
-    A[:, :, :3, 3] = G[:, :, :3, 3] - (G[:, :, :3, :3] @ J[None, :, :, None])[..., 0]
-    M = torch.einsum("vk,bkij->bvij", W, A)
-    return (M[:, :, :3, :3] @ V[None, :, :, None])[..., 0] + M[:, :, :3, 3]
+    R = rodrigues(torch.cat([root, pose45], 1).view(B * 16, 3), reference=True).view(B, 16, 3, 3)
+    G = world_transforms(R, J, MANO_PARENTS)
+    return blend(W, skinning_transforms(G, J), V)
 
 
 def normalise(W):
@@ -107,7 +94,6 @@ class Energy:
         hdv = lbs(self.hd, W, pose45, root)
         with torch.no_grad():
             bv = lbs(self.base, self.base["weights"].float(), pose45, root)
-        Vn = hdv.shape[1]
         nb = torch.zeros_like(hdv).index_add_(1, self.edges[:, 0], hdv[:, self.edges[:, 1]]).index_add_(1, self.edges[:, 1], hdv[:, self.edges[:, 0]])
         lap = (hdv - nb / self.deg[None, :, None]).norm(dim=-1).mean()
         tri = bv[:, self.bF[self.cand]]  # B, V, K, 3 corners, 3
@@ -160,7 +146,7 @@ def main():
     print("Table I (held-out poses, zero root rotation):")
     r0 = report(E, W0, held, held_root, "averaged")
     t0 = time.time()
-    first = last = None
+    first = None
     for step in range(args.steps):
         poses = torch.tensor(sample(rng, args.batch))
         loss = E.total(normalise(Wv), poses, random_roots(rng, args.batch))
@@ -169,7 +155,6 @@ def main():
         opt.step()
         sched.step()
         first = float(loss) if first is None else first
-        last = float(loss)
         if step % max(1, args.steps // 10) == 0 or step == args.steps - 1:
             print(f"  step {step:5d}  energy {float(loss):.6f}  ({time.time() - t0:.1f} s)", flush=True)
     W = normalise(Wv.detach())

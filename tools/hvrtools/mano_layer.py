@@ -4,17 +4,7 @@ and transl added to the layer's output. Written from the MANO formulation (Romer
 pose blend shapes, joints regressed from the shaped template, linear blend skinning), float64."""
 import torch
 
-
-def rodrigues(rv):
-    """(B, 3) axis-angles -> (B, 3, 3) rotation matrices (exact identity for a zero vector)."""
-    angle = rv.norm(dim=1, keepdim=True)
-    axis = rv / angle.clamp_min(1e-30)
-    x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=1).view(-1, 3, 3)
-    s, c = torch.sin(angle)[:, :, None], torch.cos(angle)[:, :, None]
-    eye = torch.eye(3, dtype=rv.dtype).expand_as(K)
-    return eye + s * K + (1 - c) * (K @ K)
+from .kinematics import blend, rodrigues, skinning_transforms, world_transforms
 
 
 class ManoLayer(torch.nn.Module):
@@ -44,23 +34,9 @@ class ManoLayer(torch.nn.Module):
         R = rodrigues(full).view(B, 16, 3, 3)
         feat = (R[:, 1:] - torch.eye(3, dtype=d)).reshape(B, 135)
         v_posed = v_shaped + torch.einsum("vck,nk->nvc", self.posedirs, feat)
-        # Forward kinematics: G_k = G_parent [R_k | J_k - J_parent].
-        G = []
-        for k in range(16):
-            p = self.parents[k]
-            off = J[:, k] if p < 0 else J[:, k] - J[:, p]
-            local = torch.zeros(B, 4, 4, dtype=d)
-            local[:, :3, :3] = R[:, k]
-            local[:, :3, 3] = off
-            local[:, 3, 3] = 1
-            G.append(local if p < 0 else G[p] @ local)
-        G = torch.stack(G, dim=1)  # (B, 16, 4, 4)
+        G = world_transforms(R, J, self.parents)  # (B, 16, 4, 4)
         joints = G[:, :, :3, 3]
-        # Skinning transforms: the rest joint removed, A_k = G_k - [0 | R_k^G J_k].
-        A = G.clone()
-        A[:, :, :3, 3] -= torch.einsum("nkij,nkj->nki", G[:, :, :3, :3], J)
-        T = torch.einsum("vk,nkij->nvij", self.weights, A)
-        verts = torch.einsum("nvij,nvj->nvi", T[:, :, :3, :3], v_posed) + T[:, :, :3, 3]
+        verts = blend(self.weights, skinning_transforms(G, J), v_posed)
         if transl is not None:
             verts = verts + transl.to(d)[:, None, :]
             joints = joints + transl.to(d)[:, None, :]

@@ -17,9 +17,9 @@ import sys
 import numpy as np
 from PIL import Image
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from tools.handavatar import st  # noqa: E402
-from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run evaluate as a module of hvrtools: tools/hvr-tools evaluate ARGS")
+from . import hvr_binary, st
 
 
 def heldout_job(root, split, every, hands, base, avatar, size, out_dir, sampling="fast"):

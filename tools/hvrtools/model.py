@@ -12,6 +12,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .kinematics import blend, rodrigues, skinning_transforms, world_transforms
+
 PAIRS = [(0, 1), (1, 2), (2, 3), (0, 4), (4, 5), (5, 6), (0, 7), (7, 8), (8, 9), (0, 10), (10, 11), (11, 12),
          (0, 13), (13, 14), (14, 15)]
 MANO_PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14]
@@ -123,17 +125,6 @@ class Deformer(nn.Module):
         return self.lin4(x)
 
 
-def batch_rodrigues(rv):
-    angle = torch.norm(rv + 1e-8, dim=1, keepdim=True)
-    d = rv / angle
-    c, s = torch.cos(angle)[:, :, None], torch.sin(angle)[:, :, None]
-    rx, ry, rz = d[:, 0], d[:, 1], d[:, 2]
-    z = torch.zeros_like(rx)
-    K = torch.stack([z, -rz, ry, rz, z, -rx, -ry, rx, z], 1).view(-1, 3, 3)
-    eye = torch.eye(3, dtype=rv.dtype)[None]
-    return eye + s * K + (1 - c) * torch.bmm(K, K)
-
-
 def masked_softmax(v, dim, sigma):
     m = (v > 0).to(v.dtype)
     e = torch.exp(v / sigma) * m
@@ -190,25 +181,12 @@ class HandAvatar(nn.Module):
         vs = sb.v_template + self.deformer(theta)
         vs = vs - (sb.J_regressor @ vs)[self.center] + (sb.J_regressor @ sb.v_template)[self.center]
         J = sb.J_regressor @ vs
-        R = batch_rodrigues(full_pose.view(16, 3))
+        R = rodrigues(full_pose.view(16, 3), reference=True)
         feat = (R[1:] - torch.eye(3)).reshape(-1)
         vp = vs + (feat @ sb.posedirs).view(V, 3)
-        par = sb.parents
-        rel = J.clone()
-        rel[1:] = J[1:] - J[par[1:]]
-        Tl = torch.zeros(16, 4, 4)
-        Tl[:, :3, :3] = R
-        Tl[:, :3, 3] = rel
-        Tl[:, 3, 3] = 1
-        G = [Tl[0]]
-        for i in range(1, 16):
-            G.append(G[par[i]] @ Tl[i])
-        G = torch.stack(G)
+        G = world_transforms(R, J, sb.parents)
         pj = G[:, :3, 3]
-        A = G.clone()
-        A[:, :3, 3] = G[:, :3, 3] - (G[:, :3, :3] @ J[:, :, None])[:, :, 0]
-        T = (sb.lbs_weights @ A.view(16, 16)).view(V, 4, 4)
-        v = (T[:, :3, :3] @ vp[:, :, None])[:, :, 0] + T[:, :3, 3]
+        v = blend(sb.lbs_weights, skinning_transforms(G, J), vp)
         c = pj[self.center]
         v = (v - c) * self.scale + sb.transl[0]
         joints = (pj - c) * self.scale + sb.transl[0]

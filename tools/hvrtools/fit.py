@@ -1,11 +1,11 @@
 #!/usr/bin/python3
 """Create an avatar from a monocular video in InterHand2.6M layout, in one command (docs/training.md).
 
-  tools/train/fit.py ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 4000] [--steps 1000] [--every 2]
+  tools/hvrtools/fit.py ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 4000] [--steps 1000] [--every 2]
 
 ROOT holds annotations/<split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json,
 images/<split>/<file_name> and masks_removeblack/<split>/<file_name> (optionally albedo/ and shading/
-ground truth, as tools/train/make_synthetic.py + hvr synth write). BASE is the hand model the MANO
+ground truth, as tools/hvrtools/make_synthetic.py + hvr synth write). BASE is the hand model the MANO
 parameters refer to (your MANO imported with `hvr import mano`, or hvr's default hand).
 Stages (each skipped when its output exists, and the two training stages resume from checkpoints):
   1. OUTDIR/hd.hand.safetensors        hvr hd BASE (MANO-HD: subdivision, smoothing, wrist loop)
@@ -19,17 +19,16 @@ ground truth exists). The result renders with `hvr render --avatar OUTDIR/avatar
 import argparse
 import os
 import subprocess
-import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "..", ".."))
-from tools.train.pairof_pretrain import hvr_binary  # noqa: E402
+if not __package__:  # run by path: the relative imports below need the package
+    raise SystemExit("run fit as a module of hvrtools: tools/hvr-tools fit ARGS")
+from . import child_env, hvr_binary, module_command
 
 
 def run(cmd):
     print("+ " + " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+    subprocess.run(cmd, check=True, env=child_env())
 
 
 def main():
@@ -64,7 +63,6 @@ def main():
     final = os.path.join(args.out, "avatar.safetensors")
     ann = lambda s: os.path.join(args.root, "annotations", s)  # noqa: E731
     has_val = os.path.isdir(ann(args.val_split))
-    py = sys.executable
     times = {}
     t = time.time()
     if not os.path.exists(hd):
@@ -72,7 +70,7 @@ def main():
     times["hd"] = time.time() - t
     t = time.time()
     if not os.path.exists(geo):
-        cmd = [py, os.path.join(HERE, "pairof_pretrain.py"), hd, geo, "--poses", ann(args.train_split), "--steps", str(args.pairof_steps),
+        cmd = module_command("pairof_pretrain") + [hd, geo, "--poses", ann(args.train_split), "--steps", str(args.pairof_steps),
                "--pool", str(args.pairof_pool), "--lr", str(args.pairof_lr), "--coord-init", str(args.pairof_coord_init), "--side", args.side]
         if has_val:
             cmd += ["--val-poses", ann(args.val_split)]
@@ -94,7 +92,7 @@ def main():
     times["prepare"] = time.time() - t
     t = time.time()
     if not os.path.exists(final):
-        cmd = [py, os.path.join(HERE, "fit_avatar.py"), cache, "--init", geo, "-o", final, "--steps", str(args.steps),
+        cmd = module_command("fit_avatar") + [cache, "--init", geo, "-o", final, "--steps", str(args.steps),
                "--frames", str(args.frames), "--patch", str(args.patch), "--lr", str(args.lr),
                "--illum-bias", args.illum_bias, "--pictures", os.path.join(args.out, "heldout.png")]
         if args.threads:
