@@ -3,7 +3,7 @@
 synthetic video (docs/editing.md): light x1.5 and x0.8, an albedo mean shift, the thumb shadow edit
 (bones 13-15) and the middle/ring shadow edit (bones 5 and 11).
 
-  edits.py ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
+  tools/hvr-tools edits ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
       [--split val] [--every 2] [--pictures docs/images/editing]
 
 Renders every held-out frame once per edit with `hvr batch` (the reference loader's crops and cameras,

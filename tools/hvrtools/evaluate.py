@@ -4,7 +4,7 @@ InterHand-layout folder with `hvr batch` (the reference loader's crops, cameras 
 the ground truth of the same crops (from `hvr prepare`'s cache: image x mask on black inside the ray
 mask) as PNG, and runs `hvr eval` (8-bit PSNR and SSIM over the full frame).
 
-  evaluate.py ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
+  tools/hvr-tools evaluate ROOT --avatar A.avatar.safetensors --base BASE.hand.safetensors --cache CACHE/val -o OUTDIR
       [--split val] [--every 2]
 """
 import argparse

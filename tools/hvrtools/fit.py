@@ -1,7 +1,7 @@
 #!/usr/bin/python3
 """Create an avatar from a monocular video in InterHand2.6M layout, in one command (docs/training.md).
 
-  tools/hvrtools/fit.py ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 4000] [--steps 1000] [--every 2]
+  tools/hvr-tools fit ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 4000] [--steps 1000] [--every 2]
 
 ROOT holds annotations/<split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json,
 images/<split>/<file_name> and masks_removeblack/<split>/<file_name> (optionally albedo/ and shading/
@@ -45,6 +45,8 @@ def main():
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--lr", type=float, default=2e-3, help="SELF learning rate (the paper: 5e-4 for 50K GPU steps)")
     ap.add_argument("--illum-bias", default="1.0", help="M_illum output-layer restart (fit_avatar.py --illum-bias)")
+    ap.add_argument("--shading-weight", type=float, default=0.0,
+                    help="fit_avatar.py --shading-weight: also fit the illumination to the shading ground truth (synthetic videos only)")
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--patch", type=int, default=32)
     ap.add_argument("--size", type=int, default=256)
@@ -94,7 +96,7 @@ def main():
     if not os.path.exists(final):
         cmd = module_command("fit_avatar") + [cache, "--init", geo, "-o", final, "--steps", str(args.steps),
                "--frames", str(args.frames), "--patch", str(args.patch), "--lr", str(args.lr),
-               "--illum-bias", args.illum_bias, "--pictures", os.path.join(args.out, "heldout.png")]
+               "--illum-bias", args.illum_bias, "--shading-weight", str(args.shading_weight), "--pictures", os.path.join(args.out, "heldout.png")]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         run(cmd)

@@ -10,7 +10,7 @@ a random background colour per frame; loss = L1 between the composited patch and
 composited on the same colour (LPIPS-VGG would need weights that are not shipped: --lpips-weights is refused). Adam (0.9, 0.999) at 5e-4 for the
 three groups, lr x 0.1^(step / steps). Checkpoints every --ckpt-every steps (resume with the same command).
 
-  fit_avatar.py CACHE --init INIT.avatar.safetensors -o OUT.avatar.safetensors [--steps 3000] [--frames 4]
+  tools/hvr-tools fit_avatar CACHE --init INIT.avatar.safetensors -o OUT.avatar.safetensors [--steps 3000] [--frames 4]
 
 The output keeps every other tensor of INIT (geometry, PairOF, M_shape) and its metadata.
 """
@@ -177,12 +177,12 @@ def save(model, init_t, meta, path, extra_meta):
 
 def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
     """Held-out metrics from the recorded samples (the C++ renderer's geometry, SELF in PyTorch):
-    full-crop PSNR and SSIM on black (reference 10.4: 8-bit quantised, ray mask), albedo PSNR inside the
-    GT mask, correlation of the illumination layer with the shading ground truth inside the mask (with and,
+    full-crop PSNR and SSIM on black (reference 10.4: 8-bit quantised, ray mask), the IoU of the alpha
+    (> 0.5) with the mask, albedo PSNR inside the GT mask, correlation of the illumination layer with the shading ground truth inside the mask (with and,
     where the video has a key light, without its cast shadows), and the shadow edit (directed occupancy of
     `shadow_bones` set to 0, as hvr's --shadow-bones) on the palm, on the palm's cast-shadow pixels and on
     the pixels outside every cast shadow."""
-    ps, ss, pa, cs, cs_lit, edit_palm, edit_rest, edit_shadow, edit_lit = [], [], [], [], [], [], [], [], []
+    ps, ss, pa, cs, cs_lit, edit_palm, edit_rest, edit_shadow, edit_lit, iou = [], [], [], [], [], [], [], [], [], []
 
     def corr(x, y):
         a, b = x - x.mean(), y - y.mean()
@@ -200,6 +200,8 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
             ps.append(psnr(q(rgb), q(gt)))
             ss.append(ssim(q(rgb).view(S, S, 3), q(gt).view(S, S, 3)))
             m = (fr.mask > 0) & fr.ray
+            covered = (fr.alpha > 0.5) & fr.ray
+            iou.append(float((covered & m).sum()) / max(float((covered | m).sum()), 1.0))
             if fr.gt_albedo is not None and m.any():
                 pa.append(psnr(albedo[m], fr.gt_albedo[m]))
             if fr.gt_shading is not None and m.any():
@@ -231,7 +233,7 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
         img = (torch.cat(rows, 0).clamp(0, 1) * 255).round().byte().numpy()
         Image.fromarray(img).save(pictures)
     f = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
-    res = {"psnr": f(ps), "ssim": f(ss), "albedo_psnr": f(pa), "illum_corr": f(cs), "shadow_edit_palm": f(edit_palm),
+    res = {"psnr": f(ps), "ssim": f(ss), "mask_iou": f(iou), "albedo_psnr": f(pa), "illum_corr": f(cs), "shadow_edit_palm": f(edit_palm),
            "shadow_edit_rest": f(edit_rest)}
     if cs_lit:
         res.update({"illum_corr_lit": f(cs_lit), "shadow_edit_palm_shadowed": f(edit_shadow), "shadow_edit_unshadowed": f(edit_lit),
@@ -258,6 +260,9 @@ def main():
                     help="restart M_illum's output layer at sigmoid(b) (~0.73 for 1); 'none' keeps the init avatar's")
     ap.add_argument("--min-weight", type=float, default=1e-3,
                     help="train on recorded samples above this compositing weight (1e-3 keeps ~99.8%% of the weight, ~70%% of the samples)")
+    ap.add_argument("--shading-weight", type=float, default=0.0,
+                    help="also fit the illumination layer to the video's shading ground truth (L1 inside the mask, this weight);\n"
+                    "only for synthetic videos, which have it (hvr synth's shading/): 0, the default, is the paper's RGB-only recipe")
     ap.add_argument("--lpips-weights", help="LPIPS-VGG weights (not shipped; see docs/training.md)")
     args = ap.parse_args()
     if args.threads:
@@ -269,6 +274,8 @@ def main():
     val = load_val() if args.eval_every else []
     if not train:
         sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
+    if args.shading_weight and any(f.gt_shading is None for f in train):
+        sys.exit(f"fit_avatar.py: --shading-weight needs shading ground truth, and {args.cache}/train has frames without it")
     init_t, meta = st.read(args.init)
     model = Self(init_t)
     if args.illum_bias is not None:
@@ -289,15 +296,22 @@ def main():
     t0 = time.time()
     for step in range(start, args.steps):
         rng = np.random.default_rng([args.seed, step])
-        preds, gts = [], []
+        preds, gts, shade_err = [], [], []
         for _ in range(args.frames):
             fr = train[rng.integers(len(train))]
             bg = torch.tensor(rng.random(3), dtype=torch.float32)
             for _ in range(2):
                 pix = patch(fr, args.patch, rng)
-                preds.append(composite(model, fr, pix, bg)[0])
+                rgb, _, illum = composite(model, fr, pix, bg)
+                preds.append(rgb)
                 gts.append(ground_truth(fr, pix, bg))
-        hist.append(loop.step(opt, sched, (torch.cat(preds) - torch.cat(gts)).abs().mean()))
+                if args.shading_weight:
+                    on = (fr.mask[pix] > 0) & fr.ray[pix]
+                    shade_err.append((illum[on] - fr.gt_shading[pix][on]).abs())
+        l1 = (torch.cat(preds) - torch.cat(gts)).abs().mean()
+        loss = l1 + args.shading_weight * torch.cat(shade_err).mean() if shade_err else l1
+        loop.step(opt, sched, loss)
+        hist.append(float(l1))
         done = step + 1
         if done % 25 == 0 or done == args.steps:
             print(f"step {done}/{args.steps}  l1 {np.mean(hist[-25:]):.4f}  lr {sched.get_last_lr()[0]:.2e}  {loop.eta(t0, done, start, args.steps)}",
@@ -309,7 +323,7 @@ def main():
     val = load_val()  # read at the end: the held-out split may still be being prepared while training runs
     res = evaluate(model, val, pictures=args.pictures) if val else {}
     if res:
-        print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}, albedo PSNR {res['albedo_psnr']:.2f} dB, "
+        print(f"held-out ({len(val)} frames): PSNR {res['psnr']:.2f} dB, SSIM {res['ssim']:.4f}, mask IoU of the alpha {res['mask_iou']:.3f}, albedo PSNR {res['albedo_psnr']:.2f} dB, "
               f"illumination/shading correlation {res['illum_corr']:.3f}; shadow edit (bones 13-15 masked): mean illumination change "
               f"palm {res['shadow_edit_palm']:+.4f}, elsewhere {res['shadow_edit_rest']:+.4f}")
         if "illum_corr_lit" in res:

@@ -3,7 +3,7 @@
 written as InterHand2.6M annotations (handavatar-reference.md section 10.1). Step 2, `hvr synth`, renders
 the images, masks, albedo and shading ground truth for every annotated frame.
 
-  make_synthetic.py HAND.hand.safetensors ROOT [--train 96] [--val 24] [--size 512] [--seed 3]
+  tools/hvr-tools make_synthetic HAND.hand.safetensors ROOT [--train 96] [--val 24] [--size 512] [--seed 3]
 
 Poses: key frames every 8 frames drawn from the pose prior (tools/hvrtools/pose_prior.py: finger-level
 composition of the key poses, blended), linearly interpolated between key frames. The held-out split

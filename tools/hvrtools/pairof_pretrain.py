@@ -9,7 +9,7 @@ samples for Q_part and a random subset of its points, and minimises the MSE betw
 and the label over points inside at least one bone box. All three PairOF networks train (Adam, lr 2e-3
 with exponential decay to 0.1x; the paper's 5e-4 is for 270K GPU steps). Reports occupancy IoU (level 0.5) on held-out poses.
 
-  pairof_pretrain.py HD.hand.safetensors OUT.avatar.safetensors [--steps 4000] [--poses ROOT/annotations/train]
+  tools/hvr-tools pairof_pretrain HD.hand.safetensors OUT.avatar.safetensors [--steps 4000] [--poses ROOT/annotations/train]
       [--val-poses ROOT/annotations/val] [--init IN.avatar.safetensors] [--ckpt OUT_pairof.ckpt]
 
 Writes an avatar (random SELF, zero M_shape offsets, trained PairOF) in the reference layout, and with

@@ -4,7 +4,7 @@ model in hvr's format: the HD mesh skinned with the optimised weights should sta
 Laplacian), on the surface of the original mesh skinned with its own weights (point-to-surface
 distance), with sparse weights (approximate l0, eta 100), plus 0.01 normal consistency.
 
-  skinning_opt.py BASE.hand.safetensors HD.hand.safetensors OUT_lbs.pth [--steps 300] [--batch 16]
+  tools/hvr-tools skinning_opt BASE.hand.safetensors HD.hand.safetensors OUT_lbs.pth [--steps 300] [--batch 16]
 
 Weights: clamped to [0,1] and renormalised in the forward pass (kept on the simplex); Adam lr 1e-4
 x 0.999 per step; batches of augmented poses from tools/hvrtools/pose_prior.py with random global

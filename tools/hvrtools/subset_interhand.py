@@ -1,7 +1,7 @@
 #!/usr/bin/python3
 """One subject of an InterHand2.6M download as a folder hvr's trainer reads (docs/real-data.md).
 
-  subset_interhand.py --annotations ANN --images IMG DST --split train --subject Capture0/ROM04_RT_Occlusion
+  tools/hvr-tools subset_interhand --annotations ANN --images IMG DST --split train --subject Capture0/ROM04_RT_Occlusion
       [--as train] [--camera ID] [--every N] [--hands right|left|both]
 
 ANN holds <split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json, IMG holds
