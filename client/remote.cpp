@@ -1,3 +1,8 @@
+// The gRPC client side of the CLI: render, sequence, live, mesh, avatars and appearances against a
+// server, then (the second half, "Batch jobs") the batch system that runs a job's items over
+// servers and the local renderer with resumable, sharded manifests. Why one file of ~830 lines: the
+// batch runner uses the same connection, deadline, security and chunk-reassembly helpers as the
+// commands, which are internal to this file.
 #include "client/remote.h"
 
 #include <grpcpp/grpcpp.h>

@@ -1,3 +1,6 @@
+// The training-data commands (hvr inside, synth, prepare, masks): thin glue from flags to
+// core/data. Why one file of ~530 lines: the four commands share the flag parsing, the atomic image
+// writes and the progress reporting; each command's run is a section.
 #include "client/train_data.h"
 
 #include <unistd.h>

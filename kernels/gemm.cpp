@@ -1,3 +1,7 @@
+// GEMM dispatch: the ISA level (HVR_ISA_MAX cap), the backend choice per precision (hvr's AVX-512
+// kernels, oneDNN matmul primitives cached per shape and thread, Eigen), packed-weight caches and
+// the peak measurement hvr bench reports. Why one file of ~410 lines: one dispatcher and its
+// caches.
 #include "kernels/gemm.h"
 
 #include "kernels/gemm_avx512.h"

@@ -1,3 +1,7 @@
+// The AVX-512 (f32) and AVX512-BF16 GEMM micro-kernels with fused epilogues (bias, softplus(100),
+// ReLU, bf16 output) and their weight packing. Why one file of ~520 lines: the kernels are
+// template-instantiated per tile shape and epilogue from tables that must live in the one
+// translation unit compiled with the AVX-512 target attributes.
 #include "kernels/gemm_avx512.h"
 
 #include <immintrin.h>

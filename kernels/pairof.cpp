@@ -1,3 +1,7 @@
+// The batched PairOF occupancy (handavatar-reference.md 3): part and local encoders, the pair
+// decoder and its bf16 folds, the bone masks and the soft maximum, on the dispatched GEMMs. Why one
+// file of ~530 lines: one chunked evaluation whose scratch buffers and folded weights are internal
+// to it.
 #include "kernels/pairof.h"
 
 #include <algorithm>

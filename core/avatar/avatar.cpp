@@ -1,3 +1,7 @@
+// Loading an avatar file: the metadata defaults, the weight-norm fold, every network's tensors
+// checked by name and shape (Loader), the pose-independent caches built at load, the calibrated
+// shell. Why one file of ~460 lines: Avatar::fromTensorFile is one checked walk over the file's
+// tensors.
 #include "core/avatar/avatar.h"
 
 #include <tbb/parallel_for.h>

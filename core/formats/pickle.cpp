@@ -1,3 +1,5 @@
+// Why one file of ~650 lines: the restricted unpickler is one state machine (the opcode loop, its
+// memo and stack, the allow-listed globals, the cycle check) over one internal object type.
 #include "core/formats/pickle.h"
 
 #include <cstring>

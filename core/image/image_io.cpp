@@ -1,3 +1,7 @@
+// Image files: EXR (encode to memory or a file; a checked read whose header walk refuses hostile
+// windows before OpenEXR allocates), PNG and JPEG (8-bit encode/decode with size limits), the sRGB
+// transfer and the camera attributes. Why one file of ~560 lines: these share the Image type's
+// channel conventions and the size limits; each format is a section.
 #include "core/image/image_io.h"
 
 #include <ImathMatrix.h>

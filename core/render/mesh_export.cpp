@@ -1,3 +1,7 @@
+// Mesh export (hvr mesh / ExportMesh): the PairOF occupancy on a grid over the bone boxes,
+// OpenVDB's volume-to-mesh at the level, per-vertex colour from M_albedo, then glTF/PLY/OBJ
+// encoding and the closedness and distance checks the tests use. Why one file of ~430 lines: the
+// extraction and its encoders share the ExtractedMesh layout and nothing else uses them.
 #include "core/render/mesh_export.h"
 
 #include <openvdb/openvdb.h>

@@ -1,4 +1,6 @@
-// In-process tests of hvr-server's service: every RPC and error code, deadline, cancellation,
+// Why one file of ~1,300 lines: every test here drives one in-process server (the fixture at the
+// top) through its RPCs, and they share that fixture and its helpers; the suites are grouped by
+// RPC. In-process tests of hvr-server's service: every RPC and error code, deadline, cancellation,
 // admission, a > 4 MiB frame in chunks, reload of a broken avatar file.
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>

@@ -1,7 +1,8 @@
 // The batched PairOF on the dispatched GEMMs against the scalar oracle, and mesh-bounded fast
 // sampling against reference sampling on the committed (trained) default avatar; the ISA cap
 // HVR_ISA_MAX is exercised by a second ctest run of this binary (tests/CMakeLists.txt). The kernels
-// alone: tests/kernels/test_kernels.cpp.
+// alone: tests/kernels/test_kernels.cpp. Why one file of ~820 lines: the tests share the
+// trained-avatar fixture and the render-and-compare helpers at the top.
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
 
