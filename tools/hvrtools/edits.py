@@ -12,7 +12,6 @@ render on the ground-truth regions `hvr prepare` cached: the mask, the palm (bon
 and the key light's cast shadows (`hvr synth`'s shadow/ layer). Writes OUTDIR/edits.json and, with
 --pictures, PREFIX_light.png, PREFIX_albedo.png and PREFIX_shadow.png.
 """
-import argparse
 import glob
 import json
 import os
@@ -24,7 +23,7 @@ import numpy as np
 if not __package__:  # run by path: the relative imports below need the package
     raise SystemExit("run edits as a module of hvrtools: tools/hvr-tools edits ARGS")
 from . import REPO, hvr_binary, st
-from .evaluate import heldout_job
+from .evaluate import heldout_arguments, heldout_job
 
 
 def _load_exr_reader():
@@ -58,14 +57,7 @@ def mean(x):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("root")
-    ap.add_argument("--avatar", required=True)
-    ap.add_argument("--base", required=True)
-    ap.add_argument("--cache", required=True, help="hvr prepare output of the split (frame_*.safetensors)")
-    ap.add_argument("-o", "--out", required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--every", type=int, default=1, help="the --every given to hvr prepare")
+    ap = heldout_arguments(__doc__)
     ap.add_argument("--pictures", help="path prefix of the PNG figures (e.g. docs/images/editing)")
     ap.add_argument("--min-shadow", type=int, default=20, help="cast-shadow pixels a region needs in a frame to count it")
     args = ap.parse_args()

@@ -31,8 +31,9 @@ def heldout_job(root, split, every, hands, base, avatar, size, out_dir, sampling
             "output_dir": os.path.abspath(out_dir)}
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def heldout_arguments(doc):
+    """The command line of the tools that render a prepared held-out split (evaluate, edits)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root")
     ap.add_argument("--avatar", required=True)
     ap.add_argument("--base", required=True)
@@ -40,6 +41,11 @@ def main():
     ap.add_argument("-o", "--out", required=True)
     ap.add_argument("--split", default="val")
     ap.add_argument("--every", type=int, default=1, help="the --every given to hvr prepare")
+    return ap
+
+
+def main():
+    ap = heldout_arguments(__doc__)
     ap.add_argument("--sampling", default="fast")
     ap.add_argument("--hands", choices=["right", "left"], default="right", help="the --hands given to hvr prepare")
     args = ap.parse_args()
