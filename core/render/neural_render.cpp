@@ -166,13 +166,16 @@ bool boneBoxInterval(const FrameState& fs, const Vec3f& oN, const Vec3f& d, floa
 }
 
 // The sealed posed proxy (MANO-HD mesh) seen through one pixel: the first hit's ray parameter (+inf
-// on a miss) and its camera-space normal facing the camera.
+// on a miss), its camera-space normal facing the camera and, where `region` is given (per sealed
+// vertex: dominant bone, 16 = wrist cap), the region of the hit's nearest vertex (-1 on a miss).
 struct ProxyHit {
   float t = std::numeric_limits<float>::infinity();
   float n[3] = {0, 0, 0};
+  int region = -1;
 };
 ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, const Vec3f& origin,
-                    const Vec3f& Th, int pixel) {
+                    const Vec3f& Th, int pixel, const MatX3i* faces = nullptr,
+                    const std::vector<uint8_t>* region = nullptr) {
   RTCIntersectContext ctx;
   rtcInitIntersectContext(&ctx);
   const int u = pixel % cam.width, v = pixel / cam.width;
@@ -183,6 +186,13 @@ ProxyHit traceProxy(RTCScene scene, const NeuralCamera& cam, const Mat3f& Kinv, 
   ProxyHit h;
   if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return h;
   h.t = rh.ray.tfar;
+  if (faces && region && rh.hit.primID < unsigned(faces->rows())) {
+    // barycentrics (u, v) weigh vertices 1 and 2
+    const float b[3] = {1.f - rh.hit.u - rh.hit.v, rh.hit.u, rh.hit.v};
+    const int c = b[0] >= b[1] && b[0] >= b[2] ? 0 : b[1] >= b[2] ? 1 : 2;
+    const int v = (*faces)(int(rh.hit.primID), c);
+    if (v >= 0 && size_t(v) < region->size()) h.region = (*region)[size_t(v)];
+  }
   Vec3f n(rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z);
   n.normalize();
   if (n.dot(d) > 0) n = -n;
@@ -972,6 +982,16 @@ int pixelNeighbours(const FrameSetup& f, int pixel, int step, int nb[4]) {
   return ok ? k : 0;
 }
 
+// Whether two proxy regions (traceProxy: dominant bone, 16 = wrist cap, -1 = missed) are one
+// continuous surface: the same bone, a bone and its parent or child, or the wrist cap and the
+// wrist. Two fingers (siblings) are not.
+bool regionsTouch(const Avatar& a, int r, int q) {
+  if (r < 0 || q < 0) return false;
+  if (r == q) return true;
+  if (r == 16 || q == 16) return std::min(r, q) == 0;
+  return a.hd.parents[size_t(r)] == q || a.hd.parents[size_t(q)] == r;
+}
+
 // A pixel shaded at its neighbours' geometry (interpolateStep): its point on its own ray (its proxy
 // hit moved by their mean field-to-proxy offset), their mean alpha as the sample's weight and their
 // mean directed occupancy.
@@ -1067,6 +1087,13 @@ int64_t interpolateStep(const FrameSetup& f, int step, std::vector<RayState>& wa
           oMean += o / float(k);
         }
         ok = ok && oHi - oLo <= f.p.fastPixelShadeOffset * f.a.cfg.scale;
+        // And the proxy it sees belongs to the same bone as each neighbour's, or to its parent or
+        // child: where two fingers' proxies touch, the field may leave a gap narrower than the step
+        // that none of the other tests sees (the default avatar: alpha 0.33 between two
+        // neighbours' 1.0).
+        const int rp = buf.proxy[size_t(r.pixel)].region;
+        for (int j = 0; j < k && ok; ++j)
+          ok = regionsTouch(f.a, rp, buf.proxy[size_t(nb[j])].region);
         tShade = tp + oMean;
       }
     }
@@ -1350,7 +1377,8 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
                       [&](const tbb::blocked_range<size_t>& r) {
                         for (size_t i = r.begin(); i < r.end(); ++i)
                           if (buf.hasRay[i])
-                            buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i));
+                            buf.proxy[i] = traceProxy(scene, p.cam, f.Kinv, f.origin, p.Th, int(i),
+                                                      &fs.sealedFaces, &a.shellRegion);
                       });
   }
   const double tProxy = msSince(tStart);

@@ -110,10 +110,12 @@ struct NeuralRenderParams {
   // mean alpha and directed occupancy, and the point on its own ray where its proxy hit plus their
   // mean offset of the field's depth from their proxy hits puts the surface - when those offsets
   // agree within fastPixelShadeOffset (metres; 5 mm let a pixel in a fold take its neighbours'
-  // alpha, 0.36 off). SELF shades that one point instead of PairOF marching the ray: 15-18 % fewer
-  // samples on 128x128 frames of the default avatar, 1-2 dB rgb against marching those pixels (the
-  // albedo of one point against the ray's few shaded samples; test
-  // FastSampling.GeometryShadedPixelsStayNearTheirOwnRays).
+  // alpha, 0.36 off) and the proxy it sees is the same bone as theirs or its parent or child (two
+  // touching fingers' proxies may hide a gap in the field: 0.67 off). SELF shades that one point
+  // instead of PairOF marching the ray: 12-20 % fewer samples on 128x128 frames of the default
+  // avatar, 1.6-4.1 dB rgb against marching those pixels, the frames still 47-51 dB against
+  // marching every ray (one point's albedo and illumination against the ray's few shaded samples;
+  // test FastSampling.GeometryShadedPixelsStayNearTheirOwnRays).
   bool fastPixelShade = true;
   float fastPixelShadeOffset = 0.002f;
   // Fast mode, bone margin (dm; kern::pairofBatch): a bone takes part in PairOF at a sample only

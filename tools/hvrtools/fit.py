@@ -1,7 +1,7 @@
 #!/usr/bin/python3
 """Create an avatar from a monocular video in InterHand2.6M layout, in one command (docs/training.md).
 
-  tools/hvr-tools fit ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 4000] [--steps 1000] [--every 2]
+  tools/hvr-tools fit ROOT --base BASE.hand.safetensors -o OUTDIR [--pairof-steps 10000] [--steps 2000] [--every 2]
 
 ROOT holds annotations/<split>/InterHand2.6M_<split>_{data,camera,joint_3d,MANO_NeuralAnnot}.json,
 images/<split>/<file_name> and masks_removeblack/<split>/<file_name> (optionally albedo/ and shading/
@@ -38,11 +38,11 @@ def main():
     ap.add_argument("-o", "--out", required=True)
     ap.add_argument("--train-split", default="train")
     ap.add_argument("--val-split", default="val")
-    ap.add_argument("--pairof-steps", type=int, default=4000)
+    ap.add_argument("--pairof-steps", type=int, default=10000)
     ap.add_argument("--pairof-lr", type=float, default=2e-3)
     ap.add_argument("--pairof-coord-init", type=float, default=20.0)
-    ap.add_argument("--pairof-pool", type=int, default=256)
-    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--pairof-pool", type=int, default=512)
+    ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--lr", type=float, default=2e-3, help="SELF learning rate (the paper: 5e-4 for 50K GPU steps)")
     ap.add_argument("--illum-bias", default="1.0", help="M_illum output-layer restart (fit_avatar.py --illum-bias)")
     ap.add_argument("--shading-weight", type=float, default=0.0,
