@@ -17,6 +17,7 @@
 #include <sstream>
 #include <thread>
 #include "client/batch_job.h"
+#include "client/commands.h"
 #include "client/progress.h"
 #include "client/remote.h"
 #include "client/remote_internal.h"
@@ -187,6 +188,32 @@ int runBatch(const BatchOptions& o) {
   for (auto& f : all)
     if (int(f.index % size_t(shards)) == shard) mine.push_back(f);
   std::filesystem::create_directories(outDir);
+  // The job this folder's frames belong to: written by the first run, checked by every resume.
+  const std::string marker = outDir + "/.hvr-batch-job";
+  std::string markerText;
+  {
+    const std::string fp = jobFingerprint(job);
+    const std::vector<uint8_t> fb(fp.begin(), fp.end());
+    const nlohmann::json mine = {
+        {"fingerprint_crc32", crcOf(fb)}, {"fingerprint_bytes", fp.size()}, {"frames", all.size()}};
+    std::error_code ec;
+    if (std::filesystem::exists(marker, ec)) {
+      nlohmann::json theirs;
+      try {
+        const std::vector<uint8_t> b = readFileBytes(marker);
+        theirs = nlohmann::json::parse(b.begin(), b.end());
+      } catch (const std::exception&) {
+        fail(marker, " is damaged (expected the JSON hvr batch writes); remove it to render here");
+      }
+      if (theirs.value("fingerprint_crc32", nlohmann::json()) != mine["fingerprint_crc32"] ||
+          theirs.value("fingerprint_bytes", nlohmann::json()) != mine["fingerprint_bytes"])
+        fail("output_dir ", outDir, " holds the frames of another job (", marker, ": ",
+             theirs.dump(), "; this job: ", mine.dump(),
+             "); give this job its own output_dir, or empty that one to render it there");
+    } else {
+      markerText = mine.dump() + "\n";  // written once the renderers are up
+    }
+  }
   // Resume: frames whose file exists and matches a manifest line (size + crc32) are complete.
   std::map<std::string, std::pair<uint64_t, uint32_t>> done;
   for (auto& e : std::filesystem::directory_iterator(outDir)) {
@@ -232,13 +259,17 @@ int runBatch(const BatchOptions& o) {
   std::unique_ptr<FrameCache> cache;
   std::vector<std::unique_ptr<pb::HandRenderer::Stub>> stubs;
   if (servers.empty()) {
-    local = std::make_unique<Avatar>(Avatar::load(job.avatar));
+    const std::string path = std::filesystem::exists(job.avatar)
+                                 ? job.avatar
+                                 : localAvatarPath(job.avatarGiven, "the job's \"avatar\"");
+    local = std::make_unique<Avatar>(Avatar::load(path));
     cache = std::make_unique<FrameCache>(4);
   } else {
     for (auto& s : servers) stubs.push_back(stubFor(s));
   }
   const std::optional<pb::SharedFraming> framing =
       todo.empty() ? std::nullopt : jobFraming(job, local.get(), cache.get(), stubs, o.quiet);
+  if (!markerText.empty()) writeFileAtomic(marker, markerText.data(), markerText.size());
   const auto t0 = Clock::now();
   size_t rendered = 0;
   std::optional<Progress> bar;

@@ -7,6 +7,7 @@
 #include <limits>
 #include <sstream>
 
+#include "core/avatar/avatar.h"
 #include "core/base/error.h"
 #include "core/base/json.h"
 #include "core/data/interhand.h"
@@ -209,6 +210,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where,
         fail(where, ": \"servers\" has ", shown(s), ", expected HOST:PORT strings");
       b.servers.push_back(s.get<std::string>());
     }
+  b.avatarGiven = b.avatar;
   if (b.servers.empty()) b.avatar = rel(b.avatar);
   b.sampling = oneOf(job, "sampling", where, "fast", {"fast", "reference"});
   b.precision = oneOf(job, "precision", where, "auto", {"auto", "f32", "bf16"});
@@ -376,6 +378,45 @@ pb::Output batchOutput(const BatchJob& job) {
   o.set_half(job.half);
   for (const auto& l : job.layers) o.add_layers(l);
   return o;
+}
+
+std::string jobFingerprint(const BatchJob& job) {
+  json items = json::array();
+  for (const BatchItem& it : job.items) {
+    json v = json::array();
+    auto add = [&](const float* p, int n) {
+      for (int i = 0; i < n; ++i) v.push_back(p[i]);
+    };
+    add(it.pose45.data(), 45);
+    add(it.root.data(), 3);
+    add(it.transl.data(), 3);
+    add(it.t.data(), 3);
+    add(it.K.data(), 9);
+    add(it.R.data(), 9);
+    if (it.box) {
+      add(it.box->first.data(), 3);
+      add(it.box->second.data(), 3);
+    }
+    items.push_back({v, it.camera, it.width, it.height, int(it.side), int(it.translOrigin)});
+  }
+  // the avatar by its name (a local job's path depends on where the job file was given from; a
+  // served name, a shipped name and NAME.avatar.safetensors are one avatar)
+  const std::string file = std::filesystem::path(job.avatarGiven).filename().string();
+  const std::string name = avatarNameFromPath(file);
+  const json f = {{"avatar", name.empty() ? file : name},
+                  {"items", items},
+                  {"appearances", job.appearances},
+                  {"sampling", job.sampling},
+                  {"precision", job.precision},
+                  {"samples", job.samples},
+                  {"size", job.size},
+                  {"framing", job.framing},
+                  {"seed", job.seed},
+                  {"encoding", job.encoding},
+                  {"layers", job.layers},
+                  {"half", job.half},
+                  {"png_preview", job.pngPreview}};
+  return f.dump();
 }
 
 }  // namespace hvr::client

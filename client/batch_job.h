@@ -43,6 +43,7 @@ struct BatchItem {
 
 struct BatchJob {
   std::string avatar;  // a server's avatar name, or an avatar file (resolved) for local rendering
+  std::string avatarGiven;  // as the job gives it (locally also a shipped avatar's name)
   std::vector<std::string> servers;
   std::vector<BatchItem> items;             // poses x cameras, in that order
   std::vector<nlohmann::json> appearances;  // at least one ({} = no edit); each checked
@@ -66,6 +67,12 @@ struct BatchJob {
 // (poses_file, interhand annotations and mano) are resolved against baseDir.
 BatchJob parseBatchJob(const std::string& text, const std::string& where,
                        const std::string& baseDir);
+
+// What a job's frames depend on, as one line of text: the avatar, every frame's pose, camera and
+// ray box, the appearances and the render and output settings (not the servers, the output folder
+// or the deadline). hvr batch keeps it in the output folder (.hvr-batch-job) and refuses to resume
+// there with a job whose fingerprint differs, so frames of two jobs are never mixed.
+std::string jobFingerprint(const BatchJob& job);
 
 // The same output choices as a server request's (encoding, layers, half).
 hvr::v1::Output batchOutput(const BatchJob& job);

@@ -50,7 +50,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
   using namespace hvr;
   if (a.avatar.empty()) a.avatar = hvr::defaultAsset(hvr::kDefaultAvatarRel);
   if (a.pose.empty() && a.referenceInput.empty()) a.pose = hvr::defaultAsset(hvr::kDefaultPoseRel);
-  Avatar av = Avatar::load(a.avatar);
+  Avatar av = Avatar::load(hvr::client::localAvatarPath(a.avatar));
   const std::vector<int> threads = hvr::client::parseIntList(threadList, "--threads-list", 1, 256);
   // What the GEMMs can do here: the best of the network's layer shapes (batch 512), per precision,
   // with every thread of the arena running its own GEMM as the renderer does.
@@ -259,8 +259,8 @@ class BenchCommand final : public Command {
         "bench", "time one neural frame per stage (reference and fast sampling), 1 and 2 threads");
     bench_
         ->add_option("--avatar", ba_.avatar,
-                     "avatar (*.avatar.safetensors or a reference latest.tar); default: the "
-                     "committed default avatar")
+                     "avatar (*.avatar.safetensors, a reference latest.tar or a shipped avatar's "
+                     "name); default: the committed default avatar")
         ->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
     bench_->add_option("--pose", ba_.pose, "pose JSON; default: the README demo pose")
         ->default_str(hvr::defaultAsset(hvr::kDefaultPoseRel));

@@ -32,7 +32,8 @@ int runMesh(const MeshArgs& m) {
   using namespace hvr;
   auto t0 = Clock::now();
   meshFormatOf(m.out);  // the output's format before any work
-  Avatar av = Avatar::load(m.avatar.empty() ? defaultAsset(kDefaultAvatarRel) : m.avatar);
+  Avatar av =
+      Avatar::load(m.avatar.empty() ? defaultAsset(kDefaultAvatarRel) : localAvatarPath(m.avatar));
   RenderArgs ra;
   ra.pose = m.pose.empty() ? defaultAsset(kDefaultPoseRel) : m.pose;
   ra.seed = m.seed;
@@ -86,7 +87,9 @@ class MeshCommand final : public Command {
     cmd_ = app.add_subcommand("mesh",
                               "the posed avatar's occupancy surface as a mesh (glTF binary, PLY or "
                               "OBJ) with M_albedo vertex colours");
-    cmd_->add_option("--avatar", m_.avatar, "avatar; default: the committed default avatar")
+    cmd_->add_option(
+            "--avatar", m_.avatar,
+            "avatar (a file or a shipped avatar's name); default: the committed default avatar")
         ->default_str(hvr::defaultAsset(hvr::kDefaultAvatarRel));
     cmd_->add_option("--pose", m_.pose,
                      "pose JSON ('side': 'left' mirrors); default: the README demo pose")

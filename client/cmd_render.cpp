@@ -87,7 +87,7 @@ int runNeuralRender(const RenderArgs& a) {
   if (a.avatar.empty())
     fail("--mode neural needs --avatar (an *.avatar.safetensors or a reference latest.tar)");
   auto t0 = Clock::now();
-  Avatar av = Avatar::load(a.avatar);
+  Avatar av = Avatar::load(localAvatarPath(a.avatar));
   const double tLoad = msSince(t0);
   api::ResolvedFrame req = resolveNeural(a, av);
   t0 = Clock::now();
@@ -193,8 +193,8 @@ class RenderCommand final : public Command {
                        "hand model (*.hand.safetensors) for --mode mesh; default: the shipped "
                        "default hand of the pose's side");
     render->add_option("--avatar", ra_.avatar,
-                       "avatar (*.avatar.safetensors or a reference latest.tar) for --mode neural; "
-                       "default: the shipped default avatar");
+                       "avatar (*.avatar.safetensors, a reference latest.tar or a shipped avatar's "
+                       "name) for --mode neural; default: the shipped default avatar");
     render->add_option("--sampling", ra_.sampling,
                        "reference (the reference ray box, 64 uniform samples) or fast (calibrated "
                        "proxy shell, coarse-then-refine)");

@@ -71,6 +71,9 @@ bool isNeural(const RenderArgs& ra);
 bool parseSamplingOk(const std::string& s);
 inline constexpr const char* kSizeWithCamera =
     "--size applies to automatic framing only (the --camera JSON sets the image size and pose)";
+// A local --avatar: the file it names, or the shipped avatar of that name (`--avatar
+// default_right`, the name hvr avatars and hvr-server use); an error listing the shipped names.
+std::string localAvatarPath(const std::string& arg, const std::string& what = "--avatar");
 // The neural request of the flags, resolved as hvr-server resolves it (client/render_args.cpp).
 api::ResolvedFrame resolveNeural(const RenderArgs& a, const Avatar& av);
 // hvr render / hvr bench: the fast-sampling A/B overrides (--interp-stride, --pixel-tolerance,

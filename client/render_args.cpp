@@ -1,11 +1,14 @@
 // What the render-like commands share: the flags as a remote request, and the neural request they
 // resolve to.
+#include <algorithm>
+#include <filesystem>
 #include <fstream>
 
 #include <nlohmann/json.hpp>
 
 #include "client/commands.h"
 #include "core/avatar/avatar.h"
+#include "core/base/default_assets.h"
 #include "core/base/error.h"
 #include "core/base/json.h"
 
@@ -148,6 +151,28 @@ void checkStreamFlags(CLI::App* sub, RenderArgs* args) {
   if (args->pngPreviews && args->encoding == "png")
     fail("--png-previews applies to EXR output (--encoding png already writes PNG frames)");
   if (args->avatar.empty()) args->avatar = soleRemoteAvatar(args->server);
+}
+
+std::string localAvatarPath(const std::string& arg, const std::string& what) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (fs::exists(arg, ec)) return arg;
+  const fs::path shipped = fs::path(defaultAsset(kDefaultAvatarRel)).parent_path();
+  const bool bare = arg.find('/') == std::string::npos && !arg.empty();
+  if (bare) {
+    const fs::path named = shipped / (arg + ".avatar.safetensors");
+    if (fs::exists(named, ec)) return named.string();
+  }
+  std::vector<std::string> names;
+  for (auto& e : fs::directory_iterator(shipped, ec)) {
+    const std::string n = avatarNameFromPath(e.path().filename().string());
+    if (!n.empty()) names.push_back(n);
+  }
+  std::sort(names.begin(), names.end());
+  std::string list;
+  for (const std::string& n : names) list += (list.empty() ? "" : ", ") + n;
+  fail(what, " '", arg, "': no such file", bare ? ", and no shipped avatar of that name" : "",
+       " (shipped avatars, by name: ", list.empty() ? "none" : list, "; hvr avatars lists them)");
 }
 
 }  // namespace hvr::client

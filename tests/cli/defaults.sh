@@ -2,7 +2,7 @@
 # The CLI's shipped defaults: `hvr render` with no --avatar renders the default avatar (the same pixels
 # as naming it), `--mode mesh` with no --hand the default hand, and a mesh render given --avatar is
 # refused by name; the default sampling is fast (the README demo's); one avatar name (the file stem)
-# in the render line, the EXR header and `hvr avatars`; --version on both binaries and in the header.
+# in the render line, the EXR header and `hvr avatars`, and --avatar takes it; --version on both binaries and in the header.
 # Usage: defaults.sh SOURCE_DIR BINARY_DIR
 set -euo pipefail
 src=$1; bin=$2
@@ -28,4 +28,11 @@ grep -q 'hvr/avatar: "default_right"' "$t/header.txt" || fail "EXR header avatar
 grep -q 'hvr/sampling: "fast (calibrated proxy shell' "$t/header.txt" || fail "EXR header sampling is not the calibrated fast mode"
 "$hvr" avatars > "$t/avatars.txt"
 grep -q "^  default_right  *right  *18514 vertices" "$t/avatars.txt" || { cat "$t/avatars.txt"; fail "hvr avatars does not list default_right"; }
-echo "PASS: default avatar and hand render the shipped assets; --mode mesh --avatar refused; version, names and default sampling agree"
+# --avatar takes the name hvr avatars prints (the same pixels as the file); an unknown one is an error
+# that lists the shipped names.
+"$hvr" render --size 16 --avatar default_right --out "$t/byname.exr" > /dev/null
+idiff -fail 0 -failpercent 0 "$t/default.exr" "$t/byname.exr" > "$t/idiff.log" || { cat "$t/idiff.log"; fail "--avatar default_right != the file"; }
+if "$hvr" render --size 16 --avatar default-right --out "$t/y.exr" 2> "$t/err.log"; then fail "--avatar default-right accepted"; fi
+grep -q -- "--avatar 'default-right': no such file, and no shipped avatar of that name (shipped avatars, by name: default_right;" "$t/err.log" || { cat "$t/err.log"; fail "unknown avatar name: message"; }
+[ ! -e "$t/y.exr" ] || fail "an output was written for an unknown avatar"
+echo "PASS: default avatar and hand render the shipped assets; --mode mesh --avatar refused; version, names (--avatar NAME too) and default sampling agree"

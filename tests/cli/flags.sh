@@ -1,7 +1,8 @@
 #!/bin/bash
 # No flag is silently ignored: `hvr render` refuses a flag that does not apply to the render asked for,
 # naming it and the conflict; batch jobs refuse unknown fields (naming the nearest known one) and
-# unknown sampling values; hvr info says what a non-asset file is. Usage: flags.sh SOURCE_DIR BINARY_DIR
+# unknown sampling values, and a job whose output folder holds another job's frames; hvr info says
+# what a non-asset file is. Usage: flags.sh SOURCE_DIR BINARY_DIR
 set -uo pipefail
 src=$(cd "$1" && pwd); bin=$2
 hvr=$bin/client/hvr
@@ -51,4 +52,18 @@ if "$hvr" batch "$t/job.json" > "$t/batch.out" 2> "$t/batch.err" && grep -q "hvr
 else
   echo "FAIL: hvr batch progress in a log: $(cat -A "$t/batch.err" | head -5)"; fails=$((fails + 1))
 fi
+# A job's output folder holds one job's frames: a shipped avatar by name renders the same frames (the
+# rerun resumes: nothing to render); another job there is refused, the frames left as they were.
+echo "{\"avatar\": \"default_right\", \"poses\": [$pose, $pose], \"size\": 16, \"output_dir\": \"$t/job\"}" > "$t/byname.json"
+before=$(cksum < "$t/job/frame_000000.exr")
+if "$hvr" batch "$t/byname.json" > /dev/null 2> "$t/byname.err" && grep -q "2 already complete, 0 to render" "$t/byname.err"; then
+  echo "ok   hvr batch with the avatar by name resumes the same job"
+else
+  echo "FAIL: hvr batch by name: $(cat "$t/byname.err")"; fails=$((fails + 1))
+fi
+echo "{\"avatar\": \"default_right\", \"poses\": [$pose, $pose], \"size\": 24, \"output_dir\": \"$t/job\"}" > "$t/other.json"
+refused batch "$t/other.json" -- "holds the frames of another job"
+[ "$(cksum < "$t/job/frame_000000.exr")" = "$before" ] || { echo "FAIL: a refused job changed the frames"; fails=$((fails + 1)); }
+echo "{\"avatar\": \"nosuch\", \"poses\": [$pose], \"size\": 16, \"output_dir\": \"$t/job2\"}" > "$t/nosuch.json"
+refused batch "$t/nosuch.json" -- "the job's \"avatar\" 'nosuch': no such file, and no shipped avatar of that name (shipped avatars, by name: default_right"
 [ $fails -eq 0 ] && echo "PASS" || { echo "$fails failure(s)"; exit 1; }

@@ -156,3 +156,28 @@ TEST(BatchJob, DamagedJobsAreErrorsNamingTheField) {
     }
   }
 }
+
+// The fingerprint hvr batch keeps beside a job's frames: the same for the same frames whatever the
+// servers, the output folder, the deadline or the folder the job file was given from; different
+// when a pose, a setting or the avatar changes.
+TEST(BatchJob, FingerprintFollowsWhatTheFramesDependOn) {
+  const std::string local =
+      R"({"avatar": "a/default_right.avatar.safetensors", "poses": [)" + kPose + "]}";
+  const std::string base = jobFingerprint(parseBatchJob(local, "job.json", "/jobs"));
+  EXPECT_EQ(base, jobFingerprint(parseBatchJob(local, "job.json", "/elsewhere/jobs")));
+  const std::string remote = jobFingerprint(parseBatchJob(job(""), "job.json", "/jobs"));
+  const std::string elsewhere = R"({"avatar": "synth", "servers": ["x:2", "y:3"], "poses": [)" +
+                                kPose + R"(], "deadline": 30, "output_dir": "o"})";
+  EXPECT_EQ(remote, jobFingerprint(parseBatchJob(elsewhere, "job.json", "/jobs")));
+  EXPECT_NE(remote, jobFingerprint(parseBatchJob(job(R"(, "size": 128)"), "job.json", "/jobs")));
+  EXPECT_NE(remote, jobFingerprint(
+                        parseBatchJob(job(R"(, "sampling": "reference")"), "job.json", "/jobs")));
+  EXPECT_NE(remote, jobFingerprint(parseBatchJob(job(R"(, "appearances": [{"light_scale": 2}])"),
+                                                 "job.json", "/jobs")));
+  std::string moved = job("");
+  moved.replace(moved.find("0.5]"), 4, "0.6]");
+  EXPECT_NE(remote, jobFingerprint(parseBatchJob(moved, "job.json", "/jobs")));
+  std::string other = job("");
+  other.replace(other.find("synth"), 5, "other");
+  EXPECT_NE(remote, jobFingerprint(parseBatchJob(other, "job.json", "/jobs")));
+}
