@@ -99,15 +99,9 @@ class Unpickler {
       const size_t at = pos_;
       const uint8_t op = d_[pos_++];
       switch (op) {
-        case 0x80:
-          need(1);
-          ++pos_;
-          break;  // PROTO
-        case 0x95:
-          need(8);
-          pos_ += 8;
-          break;     // FRAME
-        case '.': {  // STOP
+        case 0x80: read<uint8_t>(); break;   // PROTO
+        case 0x95: read<uint64_t>(); break;  // FRAME
+        case '.': {                          // STOP
           if (stack_.size() != 1 || !marks_.empty())
             fail(name_, ": pickle STOP with ", stack_.size(), " values on the stack");
           return pop();
@@ -124,36 +118,12 @@ class Unpickler {
           push(v);
           break;
         }
-        case 'J': {
-          need(4);
-          int32_t x;
-          std::memcpy(&x, d_ + pos_, 4);
-          pos_ += 4;
-          pushInt(x);
-          break;
-        }
-        case 'K':
-          need(1);
-          pushInt(d_[pos_++]);
-          break;
-        case 'M':
-          need(2);
-          pushInt(d_[pos_] | d_[pos_ + 1] << 8);
-          pos_ += 2;
-          break;
+        case 'J': pushInt(read<int32_t>()); break;
+        case 'K': pushInt(read<uint8_t>()); break;
+        case 'M': pushInt(read<uint16_t>()); break;
         case 0x8a:
         case 0x8b: {  // LONG1 / LONG4
-          size_t len;
-          if (op == 0x8a) {
-            need(1);
-            len = d_[pos_++];
-          } else {
-            need(4);
-            uint32_t l;
-            std::memcpy(&l, d_ + pos_, 4);
-            pos_ += 4;
-            len = l;
-          }
+          const size_t len = op == 0x8a ? read<uint8_t>() : read<uint32_t>();
           need(len);
           if (len > 8) fail(name_, ": integer of ", len, " bytes does not fit in 64 bits");
           uint64_t v = 0;
@@ -215,21 +185,9 @@ class Unpickler {
         case 'B':
         case 'C':
         case 0x8e: {
-          uint64_t len;
-          if (op == 0x8c || op == 'U' || op == 'C') {
-            need(1);
-            len = d_[pos_++];
-          } else if (op == 0x8d || op == 0x8e) {
-            need(8);
-            std::memcpy(&len, d_ + pos_, 8);
-            pos_ += 8;
-          } else {
-            need(4);
-            uint32_t l;
-            std::memcpy(&l, d_ + pos_, 4);
-            pos_ += 4;
-            len = l;
-          }
+          const uint64_t len = op == 0x8c || op == 'U' || op == 'C' ? read<uint8_t>()
+                               : op == 0x8d || op == 0x8e           ? read<uint64_t>()
+                                                                    : read<uint32_t>();
           need(len);
           auto v = make(op == 'B' || op == 'C' || op == 0x8e ? PyObj::Bytes : PyObj::Str);
           v->s.assign(reinterpret_cast<const char*>(d_ + pos_), size_t(len));
@@ -352,18 +310,8 @@ class Unpickler {
           }
           break;
         }
-        case 'q':
-          need(1);
-          memoPut(d_[pos_++]);
-          break;
-        case 'r': {
-          need(4);
-          uint32_t k;
-          std::memcpy(&k, d_ + pos_, 4);
-          pos_ += 4;
-          memoPut(k);
-          break;
-        }
+        case 'q': memoPut(read<uint8_t>()); break;
+        case 'r': memoPut(read<uint32_t>()); break;
         case 0x94: memoPut(memo_.size()); break;
         case 'g': {
           std::string t = line();
@@ -376,18 +324,8 @@ class Unpickler {
           memoGet(k);
           break;
         }
-        case 'h':
-          need(1);
-          memoGet(d_[pos_++]);
-          break;
-        case 'j': {
-          need(4);
-          uint32_t k;
-          std::memcpy(&k, d_ + pos_, 4);
-          pos_ += 4;
-          memoGet(k);
-          break;
-        }
+        case 'h': memoGet(read<uint8_t>()); break;
+        case 'j': memoGet(read<uint32_t>()); break;
         default:
           fail(name_, ": pickle opcode 0x", hex(op), " at byte ", at,
                " is not supported by the restricted reader");
@@ -403,6 +341,15 @@ class Unpickler {
   void need(uint64_t k) {
     if (k > n_ - pos_)
       fail(name_, ": pickle truncated at byte ", pos_, " (needs ", k, " more bytes)");
+  }
+  // A little-endian field of the opcode's argument (pickle's byte order, as this host's).
+  template <class T>
+  T read() {
+    need(sizeof(T));
+    T v;
+    std::memcpy(&v, d_ + pos_, sizeof(T));
+    pos_ += sizeof(T);
+    return v;
   }
   std::string line() {
     size_t e = pos_;
