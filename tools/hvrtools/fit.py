@@ -40,7 +40,9 @@ def main():
     ap.add_argument("--val-split", default="val")
     ap.add_argument("--pairof-steps", type=int, default=10000)
     ap.add_argument("--pairof-lr", type=float, default=2e-3)
+    ap.add_argument("--pairof-lr-end", type=float, help="pairof_pretrain --lr-end (default: 0.1 x --pairof-lr)")
     ap.add_argument("--pairof-coord-init", type=float, default=20.0)
+    ap.add_argument("--pairof-init", help="continue from this avatar's PairOF (pairof_pretrain --init), e.g. an earlier run's geometry")
     ap.add_argument("--pairof-pool", type=int, default=512)
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--lr", type=float, default=2e-3, help="SELF learning rate (the paper: 5e-4 for 50K GPU steps)")
@@ -76,6 +78,10 @@ def main():
                "--pool", str(args.pairof_pool), "--lr", str(args.pairof_lr), "--coord-init", str(args.pairof_coord_init), "--side", args.side]
         if has_val:
             cmd += ["--val-poses", ann(args.val_split)]
+        if args.pairof_init:
+            cmd += ["--init", args.pairof_init]
+        if args.pairof_lr_end:
+            cmd += ["--lr-end", str(args.pairof_lr_end)]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         run(cmd)

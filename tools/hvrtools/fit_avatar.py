@@ -334,7 +334,8 @@ def main():
             json.dump({"frames": len(val), **res}, f, indent=1)
     l1_first = float(np.mean(hist[:25])) if hist else float("nan")
     l1_last = float(np.mean(hist[-25:])) if hist else float("nan")
-    save(model, init_t, meta, args.out, {"source": f"tools/hvrtools/fit_avatar.py ({args.steps} steps on {len(train)} frames)",
+    shading = f", --shading-weight {args.shading_weight:g}" if args.shading_weight else ""
+    save(model, init_t, meta, args.out, {"source": f"tools/hvrtools/fit_avatar.py ({args.steps} steps on {len(train)} frames{shading})",
                                          "fit_l1": f"{l1_last:.5f}", **{f"heldout_{k}": f"{v:.4f}" for k, v in res.items()}})
     print(f"wrote {args.out} (l1 {l1_first:.4f} -> {l1_last:.4f}, {time.time() - t0:.0f} s)")
     return {"l1_first": l1_first, "l1_last": l1_last, **res}

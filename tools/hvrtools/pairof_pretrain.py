@@ -7,7 +7,9 @@ the sealed posed mesh by the generalised winding number, once (the labelled pool
 labelling dominates the cost, so it is not redone per step). Each step takes one pose, fresh random part
 samples for Q_part and a random subset of its points, and minimises the MSE between the fused occupancy
 and the label over points inside at least one bone box. All three PairOF networks train (Adam, lr 2e-3
-with exponential decay to 0.1x; the paper's 5e-4 is for 270K GPU steps). Reports occupancy IoU (level 0.5) on held-out poses.
+with exponential decay to 0.1x, or to --lr-end; the paper's 5e-4 is for 270K GPU steps). --init continues from
+another avatar's PairOF (a longer budget in two runs: docs/training.md). Reports occupancy IoU (level 0.5) on
+held-out poses.
 
   tools/hvr-tools pairof_pretrain HD.hand.safetensors OUT.avatar.safetensors [--steps 4000] [--poses ROOT/annotations/train]
       [--val-poses ROOT/annotations/val] [--init IN.avatar.safetensors] [--ckpt OUT_pairof.ckpt]
@@ -176,11 +178,12 @@ def occupancy_iou(model, pool, seed=99):
     return inter / max(union, 1.0)
 
 
-def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, ckpt=None):
+def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, ckpt=None, lr_end=None):
     coap = model.smpl_body.coap
     params = list(coap.part_encoder.parameters()) + list(coap.local_encoder.parameters()) + list(coap.decoder.parameters())
     opt = torch.optim.Adam(params, lr=lr)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, 0.1 ** (1.0 / max(steps, 1)))
+    decay = (lr_end / lr) if lr_end else 0.1  # over all the steps
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, decay ** (1.0 / max(steps, 1)))
     start = loop.resume(ckpt, model, opt, sched, "PairOF pre-training")["step"]
     gen = torch.Generator().manual_seed(seed + start)
     t0 = time.time()
@@ -209,6 +212,21 @@ def train(model, pool, steps, batch, lr=5e-4, seed=0, log_every=50, ckpt=None):
     return hist
 
 
+def load_pairof(model, path):
+    """Copies the PairOF tensors (part encoder, local encoder, decoder) of an avatar file into model."""
+    t, _ = st.read(path)
+    own = {k: v for k, v in model.state_dict().items() if k.startswith("smpl_body.coap.")}
+    missing = [k for k in own if k not in t]
+    if missing:
+        sys.exit(f"pairof_pretrain: {path} is not an avatar with a PairOF: no tensor '{missing[0]}' ({len(missing)} missing)")
+    with torch.no_grad():
+        for k, v in own.items():
+            if tuple(t[k].shape) != tuple(v.shape):
+                sys.exit(f"pairof_pretrain: {path}: tensor '{k}' has shape {tuple(t[k].shape)}, expected {tuple(v.shape)}")
+            v.copy_(torch.tensor(t[k].astype(np.float32)))
+    print(f"PairOF initialised from {path} ({len(own)} tensors)", flush=True)
+
+
 def save_avatar(model, path, meta):
     sd = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
     st.write(path + ".tmp", sd, meta)
@@ -228,6 +246,8 @@ def main():
     ap.add_argument("--pool", type=int, default=128, help="labelled points per bone and kind per pose")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr", type=float, default=2e-3, help="initial learning rate (the paper: 5e-4 for 270K GPU steps)")
+    ap.add_argument("--lr-end", type=float, help="learning rate after the last step (default: 0.1 x --lr)")
+    ap.add_argument("--init", help="start from this avatar's PairOF (part encoder, local encoder, decoder) instead of the reference initialisation")
     ap.add_argument("--coord-init", type=float, default=20.0, help="init scale of the coordinate inputs (see new_model)")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--ckpt", help="also write pairof.ckpt (reference layout) here")
@@ -236,6 +256,8 @@ def main():
         torch.set_num_threads(args.threads)
     hd, meta = load_hd(args.hd)
     model = new_model(hd, args.seed, args.coord_init)
+    if args.init:
+        load_pairof(model, args.init)
     faces = sealed_faces(hd)
     train_poses = poses_from_annotations(args.poses, args.side) if args.poses else sample(np.random.default_rng(args.seed), args.prior_poses)
     val_poses = poses_from_annotations(args.val_poses, args.side)[::3] if args.val_poses else sample(np.random.default_rng(args.seed + 999), 8)
@@ -246,14 +268,15 @@ def main():
     iou0 = occupancy_iou(model, val)
     print(f"labelled {len(pool)} training + {len(val)} held-out poses in {t_label:.0f} s; held-out IoU before: {iou0:.3f}")
     t1 = time.time()
-    hist = train(model, pool, args.steps, args.batch, lr=args.lr, seed=args.seed, ckpt=args.out + ".resume.pt")
+    hist = train(model, pool, args.steps, args.batch, lr=args.lr, seed=args.seed, ckpt=args.out + ".resume.pt", lr_end=args.lr_end)
     t_train = time.time() - t1
     iou1, iou_tr = occupancy_iou(model, val), occupancy_iou(model, pool[::8])
     print(f"PairOF: {args.steps} steps in {t_train:.0f} s ({t_train / max(args.steps, 1):.2f} s/step); mse {np.mean(hist[:20]):.4f} -> "
           f"{np.mean(hist[-50:]):.4f}; occupancy IoU (level 0.5) held-out {iou0:.3f} -> {iou1:.3f}, training poses {iou_tr:.3f}")
+    init_note = f" from {os.path.basename(args.init)}" if args.init else ""
     save_avatar(model, args.out, {"format": "hvr.avatar/1", "name": os.path.basename(args.out).split(".")[0], "side": meta.get("side", "right"),
                                   "distal_ids": json.dumps([int(i) for i in np.asarray(st.read(args.hd)[0]["tip_ids"])[[1, 2, 4, 3, 0]]]),
-                                  "source": f"tools/hvrtools/pairof_pretrain.py ({args.steps} steps, held-out IoU {iou1:.3f})",
+                                  "source": f"tools/hvrtools/pairof_pretrain.py ({args.steps} steps{init_note}, held-out IoU {iou1:.3f})",
                                   "pairof_iou_heldout": f"{iou1:.4f}"})
     if args.ckpt:
         coap = model.smpl_body.coap
