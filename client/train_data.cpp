@@ -9,9 +9,11 @@
 #include <cstdio>
 #include <filesystem>
 #include <sstream>
+#include <tuple>
 
 #include "client/commands.h"
 #include "client/progress.h"
+#include "client/remote.h"
 #include "core/avatar/avatar.h"
 #include "core/base/error.h"
 #include "core/data/interhand.h"
@@ -192,6 +194,11 @@ void TrainDataCommands::add(CLI::App& app) {
           "where the key light is fixed: camera (up and left of the view; the default avatar's "
           "video) or wrist (turns with the hand)")
       ->check(CLI::IsMember({"wrist", "camera"}));
+  synth_->add_option(
+      "--key-direction", keyDirection_,
+      "X,Y,Z: towards the key light; with --key-frame camera in camera axes (x right, y down, z "
+      "forward; default -0.5,-0.6,-1), with wrist the mix of the rest hand's palm normal, the "
+      "direction across the palm towards the thumb and the one along it (default 0.35,0.6,0.75)");
   masks_ = app.add_subcommand("masks",
                               "hand masks (masks_removeblack/) of an InterHand-layout capture from "
                               "its MANO fits, as the reference makes them");
@@ -355,6 +362,15 @@ bool TrainDataCommands::run(int* rc) {
         SynthOptions so;
         so.keyWeight = keyWeight_;
         so.keyInCamera = keyFrame_ == "camera";
+        if (!keyDirection_.empty()) {
+          const std::vector<float> d = parseFloatList(keyDirection_, "--key-direction", 3);
+          if (so.keyInCamera)
+            so.keyCamera = Vec3f(d[0], d[1], d[2]);
+          else
+            std::tie(so.keyPalm, so.keyThumbward, so.keyAlong) = std::tie(d[0], d[1], d[2]);
+          if (!(Vec3f(d[0], d[1], d[2]).norm() > 0.f))
+            fail("--key-direction: expected a non-zero direction, got ", keyDirection_);
+        }
         const Image img = renderSynthFrame(hd, albedo, f, so);
         const int W = frames[i].imageWidth, H = frames[i].imageHeight;
         auto rgb = downsample(img, {"R", "G", "B"}, ss),
@@ -392,6 +408,20 @@ bool TrainDataCommands::run(int* rc) {
                     best == kNumJoints ? 255 : uint8_t(best);
               }
             }
+        // The shading without each edit group's cast shadows (SynthOptions::unshadowGroups).
+        std::vector<std::pair<std::string, std::vector<uint8_t>>> unshadowed;
+        for (const auto& g : so.unshadowGroups) {
+          const std::string layer = "shading_without_" + g.name + ".Y";
+          if (img.find(layer))
+            unshadowed.emplace_back(
+                "shading_without_" + g.name,
+                downsample(img, {layer.c_str(), layer.c_str(), layer.c_str()}, ss));
+        }
+        for (auto& [dir, px] : unshadowed) {
+          const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
+          ensureDir(path);
+          writeImage8(path, W, H, 3, px.data());
+        }
         for (auto [dir, px] : {std::pair{"images", &rgb},
                                {"masks_removeblack", &cov},
                                {"albedo", &alb},
@@ -440,7 +470,10 @@ bool TrainDataCommands::run(int* rc) {
         std::vector<float> m = crop(mask, 1);
         for (float& v : m) v = v * 255.f > 150.f ? 1.f : 0.f;  // reference: bilinear, then > 150
         out.tensors["mask"] = Tensor::fromFloat({S, S}, m.data());
-        for (const char* extra : {"albedo", "shading", "palm", "shading_lit", "shadow"}) {
+        std::vector<std::string> extras = {"albedo", "shading", "palm", "shading_lit", "shadow"};
+        for (const auto& g : SynthOptions{}.unshadowGroups)
+          extras.push_back("shading_without_" + g.name);
+        for (const std::string& extra : extras) {
           const std::string path = root_ + "/" + extra + "/" + rel;
           if (fs::exists(path))
             out.tensors[std::string("gt_") + extra] =

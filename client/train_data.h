@@ -21,6 +21,7 @@ class TrainDataCommands {
   int size_ = 256, supersample_ = 2, every_ = 1;
   float keyWeight_ = SynthOptions{}.keyWeight;
   std::string keyFrame_ = "camera";
+  std::string keyDirection_;  // empty: SynthOptions' default for the frame
   float shadeThreshold_ = 1e-4f;
 };
 

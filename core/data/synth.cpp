@@ -126,6 +126,7 @@ Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHan
   if (o.keyWeight > 0.f) {
     ro.keyLight = &key;
     ro.keyWeight = o.keyWeight;
+    ro.unshadowGroups = o.unshadowGroups;
   }
   return renderMesh(V, F, bones, cam, ro);
 }

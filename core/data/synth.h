@@ -7,6 +7,7 @@
 #include "core/data/interhand.h"
 #include "core/hand/hand_model.h"
 #include "core/image/image_io.h"
+#include "core/render/mesh_render.h"
 
 namespace hvr {
 
@@ -35,6 +36,11 @@ struct SynthOptions {
   Vec3f keyCamera = Vec3f(-0.5f, -0.6f, -1.f);
   float keyPalm = 0.35f, keyThumbward = 0.6f, keyAlong = 0.75f;
   float keyWeight = 0.6f;
+  // With the key light: the shading without each group's cast shadows (layers
+  // shading_without_<name>.Y), the ground truth of the two shadow edits docs/editing.md measures -
+  // the thumb (bones 13-15) and the middle and ring fingers' middle segments (bones 5 and 11).
+  std::vector<MeshRenderOptions::UnshadowGroup> unshadowGroups = {{"thumb", {13, 14, 15}},
+                                                                  {"middle_ring", {5, 11}}};
 };
 
 // The key light's direction in the rest hand's frame (unit; mirrored for a left hand).
@@ -42,7 +48,8 @@ Vec3f synthKeyLight(const HandModel& hd, const SynthOptions& o);
 
 // The frame's hand (HD mesh, sealed) in its full camera: layers R,G,B,A (albedo x shading),
 // albedo.R/G/B, shading.Y (AO x (ambient + camera light + key light x its visibility)), shadow.Y
-// (the key light's cast shadows), shading_lit.Y (the shading without them), Z, N.*, bone.
+// (the key light's cast shadows), shading_lit.Y (the shading without them),
+// shading_without_<group>.Y (without one group's cast shadows), Z, N.*, bone.
 Image renderSynthFrame(const HandModel& hd, const MatX3f& albedo, const InterHandFrame& f,
                        const SynthOptions& o);
 

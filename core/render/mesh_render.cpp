@@ -4,6 +4,7 @@
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 
+#include <algorithm>
 #include <cmath>
 #include <memory>
 
@@ -43,8 +44,11 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
   if (synth) {
     for (const char* c : {"albedo.R", "albedo.G", "albedo.B", "shading.Y"})
       img.add(c, PixelType::Float);
-    if (key)
+    if (key) {
       for (const char* c : {"shadow.Y", "shading_lit.Y"}) img.add(c, PixelType::Float);
+      for (const auto& g : opt.unshadowGroups)
+        img.add("shading_without_" + g.name + ".Y", PixelType::Float);
+    }
     AR = img.channels[9].data.data();
     AG = img.channels[10].data.data();
     AB = img.channels[11].data.data();
@@ -55,6 +59,28 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
     }
   }
   const Vec3f keyDir = key ? Vec3f(opt.keyLight->normalized()) : Vec3f::Zero();
+  // Per counterfactual group: the mesh without the group's faces (for its shadow rays) and its
+  // layer.
+  std::vector<std::unique_ptr<EmbreeMesh>> groupMesh;
+  std::vector<float*> groupShade;
+  if (key) {
+    for (const auto& g : opt.unshadowGroups) {
+      for (int b : g.bones)
+        if (b < 0 || b >= 255) fail("mesh render: unshadow group ", g.name, ": bone ", b);
+      auto inGroup = [&](int v) {
+        const int b = vertexBone[size_t(v)];
+        return std::find(g.bones.begin(), g.bones.end(), b) != g.bones.end();
+      };
+      std::vector<int> keep;
+      for (int f = 0; f < int(F.rows()); ++f)
+        if (int(inGroup(F(f, 0))) + int(inGroup(F(f, 1))) + int(inGroup(F(f, 2))) < 2)
+          keep.push_back(f);
+      MatX3i Fg(Eigen::Index(keep.size()), 3);
+      for (size_t k = 0; k < keep.size(); ++k) Fg.row(Eigen::Index(k)) = F.row(keep[k]);
+      groupMesh.push_back(std::make_unique<EmbreeMesh>(V, Fg));
+      groupShade.push_back(img.channels[15 + groupShade.size()].data.data());  // after shading_lit
+    }
+  }
   float* R = img.channels[0].data.data();
   float* G = img.channels[1].data.data();
   float* B = img.channels[2].data.data();
@@ -110,6 +136,7 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
               AB[p] = opt.background.z();
               SY[p] = 0.f;
               if (key) SH[p] = SL[p] = 0.f;
+              for (float* c : groupShade) c[p] = 0.f;
             }
             continue;
           }
@@ -142,6 +169,13 @@ Image renderMesh(const MatX3f& V, const MatX3i& F, const std::vector<uint8_t>& v
                                                                           (lit ? 1.f : 0.f)));
               shadeLit =
                   a * (opt.ambient + (1.f - opt.ambient) * (cam + opt.keyWeight * keyLambert));
+              for (size_t g = 0; g < groupMesh.size(); ++g) {
+                const bool litG =
+                    lit ||
+                    (keyLambert > 0.f && !occluded(groupMesh[g]->scene(), &ctx, hit + 1e-5f * n,
+                                                   keyDir, std::numeric_limits<float>::infinity()));
+                groupShade[g][p] = litG ? shadeLit : shade;
+              }
             } else {
               shade = a * (opt.ambient + (1.f - opt.ambient) * lambert);
             }

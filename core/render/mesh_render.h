@@ -2,6 +2,9 @@
 // at the camera) x ambient occlusion. Layers: R,G,B,A, Z (camera depth, m), N.X/Y/Z (camera-space
 // normal), bone (argmax skinning bone of the hit, 255 = background).
 #pragma once
+#include <string>
+#include <vector>
+
 #include "core/geometry/camera.h"
 #include "core/geometry/mesh_query.h"
 #include "core/image/image_io.h"
@@ -25,6 +28,15 @@ struct MeshRenderOptions {
   float ambient = 0.2f;
   const Vec3f* keyLight = nullptr;  // unit direction towards a distant light, in the mesh's frame
   float keyWeight = 0.6f;
+  // Counterfactual shadings (with a key light): per group, the shading with the key light's shadow
+  // rays passing through the group's faces (a face belongs to the bone of most of its vertices,
+  // vertexBone), i.e. what a shadow edit of those bones should show (handavatar-reference.md 5).
+  // One layer shading_without_<name>.Y per group.
+  struct UnshadowGroup {
+    std::string name;
+    std::vector<int> bones;
+  };
+  std::vector<UnshadowGroup> unshadowGroups;
 };
 
 constexpr uint32_t kNoBone = 255;

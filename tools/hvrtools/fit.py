@@ -49,6 +49,8 @@ def main():
     ap.add_argument("--illum-bias", default="1.0", help="M_illum output-layer restart (fit_avatar.py --illum-bias)")
     ap.add_argument("--shading-weight", type=float, default=0.0,
                     help="fit_avatar.py --shading-weight: also fit the illumination to the shading ground truth (synthetic videos only)")
+    ap.add_argument("--edit-weight", type=float, default=0.0,
+                    help="fit_avatar.py --edit-weight: also fit the shadow edits to the shading without their bones' cast shadows (synthetic videos only)")
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--patch", type=int, default=32)
     ap.add_argument("--size", type=int, default=256)
@@ -102,7 +104,8 @@ def main():
     if not os.path.exists(final):
         cmd = module_command("fit_avatar") + [cache, "--init", geo, "-o", final, "--steps", str(args.steps),
                "--frames", str(args.frames), "--patch", str(args.patch), "--lr", str(args.lr),
-               "--illum-bias", args.illum_bias, "--shading-weight", str(args.shading_weight), "--pictures", os.path.join(args.out, "heldout.png")]
+               "--illum-bias", args.illum_bias, "--shading-weight", str(args.shading_weight),
+               "--edit-weight", str(args.edit_weight), "--pictures", os.path.join(args.out, "heldout.png")]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         run(cmd)

@@ -32,6 +32,10 @@ from . import loop
 from .metrics import psnr, ssim
 
 
+# The shadow edits' bone groups (docs/editing.md), named as hvr synth names their counterfactual shadings.
+EDIT_GROUPS = {"thumb": (13, 14, 15), "middle_ring": (5, 11)}
+
+
 class Frame:
     """One cached frame, samples sorted by pixel with CSR offsets."""
 
@@ -58,6 +62,9 @@ class Frame:
         self.gt_palm = torch.tensor(t["gt_palm"]).view(-1, 3)[:, 0] if "gt_palm" in t else None
         self.gt_shading_lit = torch.tensor(t["gt_shading_lit"]).view(-1, 3)[:, 0] if "gt_shading_lit" in t else None
         self.gt_shadow = torch.tensor(t["gt_shadow"]).view(-1, 3)[:, 0] > 0.5 if "gt_shadow" in t else None
+        # the shading without one edit group's cast shadows (hvr synth's shading_without_<group>/)
+        self.gt_without = {g: torch.tensor(t[f"gt_shading_without_{g}"]).view(-1, 3)[:, 0]
+                           for g in EDIT_GROUPS if f"gt_shading_without_{g}" in t}
         self.on = np.nonzero(t["mask"].reshape(-1) > 0)[0]
         self.off = np.nonzero((t["mask"].reshape(-1) == 0) & (t["ray_mask"].reshape(-1) > 0))[0]
 
@@ -183,6 +190,7 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
     `shadow_bones` set to 0, as hvr's --shadow-bones) on the palm, on the palm's cast-shadow pixels and on
     the pixels outside every cast shadow."""
     ps, ss, pa, cs, cs_lit, edit_palm, edit_rest, edit_shadow, edit_lit, iou = [], [], [], [], [], [], [], [], [], []
+    edit_target = []
 
     def corr(x, y):
         a, b = x - x.mean(), y - y.mean()
@@ -220,6 +228,8 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
                     shadowed, lit = palm & fr.gt_shadow, m & ~fr.gt_shadow
                     if shadowed.sum() >= 20:  # frames with a cast shadow on the palm
                         edit_shadow.append(float((illum_edit[shadowed] - illum[shadowed]).mean()))
+                        if "thumb" in fr.gt_without and tuple(shadow_bones) == EDIT_GROUPS["thumb"]:
+                            edit_target.append(float((fr.gt_without["thumb"][shadowed] - fr.gt_shading[shadowed]).mean()))
                     if lit.any():
                         edit_lit.append(float((illum_edit[lit] - illum[lit]).mean()))
             if pictures is not None and i < 4:
@@ -238,6 +248,8 @@ def evaluate(model, frames, shadow_bones=(13, 14, 15), pictures=None):
     if cs_lit:
         res.update({"illum_corr_lit": f(cs_lit), "shadow_edit_palm_shadowed": f(edit_shadow), "shadow_edit_unshadowed": f(edit_lit),
                     "shadowed_palm_frames": float(len(edit_shadow))})
+    if edit_target:
+        res["shadow_edit_palm_shadowed_truth"] = f(edit_target)
     return res
 
 
@@ -263,6 +275,9 @@ def main():
     ap.add_argument("--shading-weight", type=float, default=0.0,
                     help="also fit the illumination layer to the video's shading ground truth (L1 inside the mask, this weight);\n"
                     "only for synthetic videos, which have it (hvr synth's shading/): 0, the default, is the paper's RGB-only recipe")
+    ap.add_argument("--edit-weight", type=float, default=0.0,
+                    help="also fit the illumination with a shadow edit's bones' D set to 0 to the shading without their cast shadows "
+                         "(synthetic videos from hvr synth only; docs/editing.md)")
     ap.add_argument("--lpips-weights", help="LPIPS-VGG weights (not shipped; see docs/training.md)")
     args = ap.parse_args()
     if args.threads:
@@ -274,6 +289,9 @@ def main():
     val = load_val() if args.eval_every else []
     if not train:
         sys.exit(f"fit_avatar.py: no frames in {args.cache}/train (run hvr prepare first)")
+    if args.edit_weight and any(not f.gt_without for f in train):
+        sys.exit(f"fit_avatar.py: --edit-weight needs the shadings without the edit groups' cast shadows (hvr synth's "
+                 f"shading_without_*/, cached by hvr prepare), and {args.cache}/train has frames without them")
     if args.shading_weight and any(f.gt_shading is None for f in train):
         sys.exit(f"fit_avatar.py: --shading-weight needs shading ground truth, and {args.cache}/train has frames without it")
     init_t, meta = st.read(args.init)
@@ -296,7 +314,7 @@ def main():
     t0 = time.time()
     for step in range(start, args.steps):
         rng = np.random.default_rng([args.seed, step])
-        preds, gts, shade_err = [], [], []
+        preds, gts, shade_err, edit_err = [], [], [], []
         for _ in range(args.frames):
             fr = train[rng.integers(len(train))]
             bg = torch.tensor(rng.random(3), dtype=torch.float32)
@@ -305,11 +323,19 @@ def main():
                 rgb, _, illum = composite(model, fr, pix, bg)
                 preds.append(rgb)
                 gts.append(ground_truth(fr, pix, bg))
+                on = (fr.mask[pix] > 0) & fr.ray[pix]
                 if args.shading_weight:
-                    on = (fr.mask[pix] > 0) & fr.ray[pix]
                     shade_err.append((illum[on] - fr.gt_shading[pix][on]).abs())
+                if args.edit_weight and fr.gt_without:
+                    # the shadow edit's counterfactual: one group's D set to 0 against the shading
+                    # without that group's cast shadows
+                    g = sorted(fr.gt_without)[rng.integers(len(fr.gt_without))]
+                    _, _, illum_edit = composite(model, fr, pix, bg, EDIT_GROUPS[g])
+                    edit_err.append((illum_edit[on] - fr.gt_without[g][pix][on]).abs())
         l1 = (torch.cat(preds) - torch.cat(gts)).abs().mean()
         loss = l1 + args.shading_weight * torch.cat(shade_err).mean() if shade_err else l1
+        if edit_err:
+            loss = loss + args.edit_weight * torch.cat(edit_err).mean()
         loop.step(opt, sched, loss)
         hist.append(float(l1))
         done = step + 1
@@ -330,11 +356,14 @@ def main():
             print(f"  key light: correlation with the shading without cast shadows {res['illum_corr_lit']:.3f}; shadow edit on the palm's "
                   f"cast-shadow pixels {res['shadow_edit_palm_shadowed']:+.4f} ({res['shadowed_palm_frames']:.0f} frames), "
                   f"outside every cast shadow {res['shadow_edit_unshadowed']:+.4f}")
+        if "shadow_edit_palm_shadowed_truth" in res:
+            print(f"  the same in the ground truth (the shading without the thumb's cast shadows): {res['shadow_edit_palm_shadowed_truth']:+.4f}")
         with open(args.out + ".eval.json", "w") as f:
             json.dump({"frames": len(val), **res}, f, indent=1)
     l1_first = float(np.mean(hist[:25])) if hist else float("nan")
     l1_last = float(np.mean(hist[-25:])) if hist else float("nan")
     shading = f", --shading-weight {args.shading_weight:g}" if args.shading_weight else ""
+    shading += f", --edit-weight {args.edit_weight:g}" if args.edit_weight else ""
     save(model, init_t, meta, args.out, {"source": f"tools/hvrtools/fit_avatar.py ({args.steps} steps on {len(train)} frames{shading})",
                                          "fit_l1": f"{l1_last:.5f}", **{f"heldout_{k}": f"{v:.4f}" for k, v in res.items()}})
     print(f"wrote {args.out} (l1 {l1_first:.4f} -> {l1_last:.4f}, {time.time() - t0:.0f} s)")

@@ -136,6 +136,55 @@ TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
               0.2f + 0.8f * 1.f / std::sqrt(1.f + std::pow((30 - 64) / 500.f, 2.f)), 2e-3f);
 }
 
+TEST(TrainData, ShadingWithoutAGroupsCastShadowsLiftsOnlyTheShadowsThatGroupCasts) {
+  // The floor and key light of the test above, with two cubes: bone 1 at x = 0 (shadow x in
+  // [-7, -3] cm) and bone 2 at y = 10 cm (shadow x in [-7, -3] cm, y in [9, 11] cm). Without
+  // bone 1's cast shadows its shadow is lit and bone 2's stays; a group of a bone nothing has (3)
+  // changes nothing.
+  MatX3f V(4, 3);
+  MatX3i F(2, 3);
+  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f, 0.f;
+  F << 0, 1, 2, 0, 2, 3;
+  std::vector<uint8_t> bone(4, 0);
+  box(Vec3f(0, 0, 0.05f), 0.01f, &V, &F);
+  bone.resize(size_t(V.rows()), 1);
+  box(Vec3f(0, 0.1f, 0.05f), 0.01f, &V, &F);
+  bone.resize(size_t(V.rows()), 2);
+  const MatX3f albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
+  const std::vector<float> ao(size_t(V.rows()), 1.f);
+  const Vec3f key = Vec3f(1, 0, 1).normalized();
+  Camera cam;
+  cam.fx = cam.fy = 500.f;
+  cam.cx = cam.cy = 64.f;
+  cam.width = cam.height = 128;
+  cam.R = Vec3f(1, -1, -1).asDiagonal();
+  cam.t = Vec3f(0, 0, 1);
+  MeshRenderOptions ro;
+  ro.vertexAlbedo = &albedo;
+  ro.vertexAO = &ao;
+  ro.keyLight = &key;
+  ro.unshadowGroups = {{"first", {1}}, {"none", {3}}};
+  const Image img = renderMesh(V, F, bone, cam, ro);
+  const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"),
+                *without = img.find("shading_without_first.Y"),
+                *none = img.find("shading_without_none.Y");
+  ASSERT_TRUE(shade && lit && without && none);
+  EXPECT_EQ(without, &img.channels[15]) << "the groups' layers follow shading_lit";
+  auto at = [&](const Channel* c, float x, float y) {
+    const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
+    return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
+  };
+  for (float x : {-0.06f, -0.05f, -0.04f}) {
+    EXPECT_LT(at(shade, x, 0.f), at(lit, x, 0.f) - 0.2f) << x;  // bone 1's shadow
+    EXPECT_EQ(at(without, x, 0.f), at(lit, x, 0.f)) << x;
+    EXPECT_EQ(at(none, x, 0.f), at(shade, x, 0.f)) << x;
+    EXPECT_LT(at(shade, x, 0.1f), at(lit, x, 0.1f) - 0.2f) << x;  // bone 2's shadow stays
+    EXPECT_EQ(at(without, x, 0.1f), at(shade, x, 0.1f)) << x;
+  }
+  for (float x : {0.04f, 0.06f}) EXPECT_EQ(at(without, x, 0.f), at(shade, x, 0.f)) << x;
+  EXPECT_EQ(none->data, shade->data);
+}
+
 TEST(TrainData, CropResamplesALinearRampExactly) {
   Image8 im;
   im.width = 200;
