@@ -73,6 +73,9 @@ def main():
         m = (t["mask"] * t["ray_mask"]) > 0
         g = {"mask": m, "shadow": t["gt_shadow"][..., 0] > 0.5, "palm": t["gt_palm"][..., 0] > 0.5, "bone": np.round(t["gt_bone"]).astype(int),
              "rgb": t["rgb"] * m[..., None]}
+        for group in ("thumb", "middle_ring"):  # the shadings the shadow edits should give (hvr synth)
+            if f"gt_shading_without_{group}" in t:
+                g[f"truth_{group}"] = (t[f"gt_shading_without_{group}"] - t["gt_shading"])[..., 0]
         if meta.get("mirrored") == "1":  # cached as its mirror image: back to the real crop
             g = {k: v[:, ::-1] for k, v in g.items()}
         gt.append(g)
@@ -105,6 +108,8 @@ def main():
     res = {"frames": n, "edits": {}}
     for e, (name, edit) in enumerate(EDITS[1:], 1):
         d_illum = {"mask": [], "palm_shadowed": [], "unshadowed": [], "middle_ring_shadowed": []}
+        group = {"thumb shadow": "thumb", "middle/ring shadow": "middle_ring"}.get(name)
+        truth = {"palm_shadowed": [], "middle_ring_shadowed": [], "unshadowed": []}  # the same regions in the ground truth
         d_rgb_ratio, d_albedo = [], []
         for i, g in enumerate(gt):
             base, ed = layers[i][0], layers[i][e]
@@ -113,16 +118,25 @@ def main():
             d_illum["mask"].append(di[m].mean())
             d_illum["unshadowed"].append(di[m & ~g["shadow"]].mean())
             ps = m & g["shadow"] & g["palm"]
+            tr = g.get(f"truth_{group}") if group else None
+            if tr is not None:
+                truth["unshadowed"].append(tr[m & ~g["shadow"]].mean())
             if ps.sum() >= args.min_shadow:
                 d_illum["palm_shadowed"].append(di[ps].mean())
+                if tr is not None:
+                    truth["palm_shadowed"].append(tr[ps].mean())
             mr = m & g["shadow"] & np.isin(g["bone"], MIDDLE_RING_BONES)
             if mr.sum() >= args.min_shadow:
                 d_illum["middle_ring_shadowed"].append(di[mr].mean())
+                if tr is not None:
+                    truth["middle_ring_shadowed"].append(tr[mr].mean())
             d_rgb_ratio.append(ed["rgb"][m].mean() / max(base["rgb"][m].mean(), 1e-9))
             d_albedo.append((ed["albedo"][m] - base["albedo"][m]).mean(0))
         res["edits"][name] = {"edit": edit, "illum_change": {key: mean(v) for key, v in d_illum.items()},
                               "frames_with": {key: len(v) for key, v in d_illum.items()},
                               "rgb_mean_ratio": mean(d_rgb_ratio), "albedo_mean_change": np.mean(d_albedo, 0).round(4).tolist()}
+        if truth["unshadowed"]:
+            res["edits"][name]["illum_change_truth"] = {key: mean(v) for key, v in truth.items()}
     with open(os.path.join(args.out, "edits.json"), "w") as f:
         json.dump(res, f, indent=1)
     for name, r in res["edits"].items():
@@ -131,6 +145,10 @@ def main():
               f"({r['frames_with']['palm_shadowed']} frames), middle/ring cast shadow {ic['middle_ring_shadowed']:+.4f} "
               f"({r['frames_with']['middle_ring_shadowed']} frames), outside cast shadows {ic['unshadowed']:+.4f}; "
               f"rgb mean x{r['rgb_mean_ratio']:.3f}; albedo mean change {r['albedo_mean_change']}")
+        if "illum_change_truth" in r:
+            t = r["illum_change_truth"]
+            print(f"{'':20s} the ground truth (the shading without those bones' cast shadows): palm cast shadow {t['palm_shadowed']:+.4f}, "
+                  f"middle/ring cast shadow {t['middle_ring_shadowed']:+.4f}, outside cast shadows {t['unshadowed']:+.4f}")
     if args.pictures:
         pictures(args.pictures, gt, layers)
 
