@@ -314,7 +314,7 @@ def main():
     t0 = time.time()
     for step in range(start, args.steps):
         rng = np.random.default_rng([args.seed, step])
-        preds, gts, shade_err, edit_err = [], [], [], []
+        preds, gts, shade_err, edit_err, edit_changed = [], [], [], [], []
         for _ in range(args.frames):
             fr = train[rng.integers(len(train))]
             bg = torch.tensor(rng.random(3), dtype=torch.float32)
@@ -331,11 +331,20 @@ def main():
                     # without that group's cast shadows
                     g = sorted(fr.gt_without)[rng.integers(len(fr.gt_without))]
                     _, _, illum_edit = composite(model, fr, pix, bg, EDIT_GROUPS[g])
-                    edit_err.append((illum_edit[on] - fr.gt_without[g][pix][on]).abs())
+                    target = fr.gt_without[g][pix]
+                    # the pixels the edit should change (by more than 2/255) and the others, as two
+                    # means: the cast shadows are a few % of the pixels and would vanish in one mean
+                    changed = (target - fr.gt_shading[pix]).abs() > 2 / 255
+                    err = (illum_edit - target).abs()
+                    edit_err.append(err[on & ~changed])
+                    edit_changed.append(err[on & changed])
         l1 = (torch.cat(preds) - torch.cat(gts)).abs().mean()
         loss = l1 + args.shading_weight * torch.cat(shade_err).mean() if shade_err else l1
         if edit_err:
             loss = loss + args.edit_weight * torch.cat(edit_err).mean()
+            changed = torch.cat(edit_changed)
+            if len(changed):
+                loss = loss + args.edit_weight * changed.mean()
         loop.step(opt, sched, loss)
         hist.append(float(l1))
         done = step + 1

@@ -128,7 +128,8 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     } else {
       // Not a derived bound: ~15 layers of bf16-rounded inputs compound through softplus(beta=100),
       // whose slope at the surface amplifies them; measured 0.03 worst in the silhouette band
-      // (docs/architecture prior); the image-level gate is the PSNR test below.
+      // (docs/architecture prior); the image-level gate is the PSNR test below. (A PairOF trained
+      // 16k steps, session 18, measured 0.087-0.098 worst / mean 1.9-2.05e-3: a sharper field.)
       EXPECT_LT(eo, 0.1);
       EXPECT_LT(mean, 2e-3);
     }
@@ -251,6 +252,17 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
           "%lld vs %lld\n",
           k, fast.stats.gemm.c_str(), fast.image.attributes.at("frame_precision").c_str(), pr_, pa,
           (long long)fast.stats.samples, (long long)ref.stats.samples);
+      {  // where the alpha differs most (a failing frame is often one pixel)
+        size_t w = 0;
+        for (size_t i = 0; i < fast.alpha.size(); ++i)
+          if (std::abs(fast.alpha[i] - ref.alpha[i]) > std::abs(fast.alpha[w] - ref.alpha[w]))
+            w = i;
+        std::printf(
+            "  worst alpha pixel (%zu, %zu): fast %.3f, reference %.3f (its 4 neighbours: %.2f "
+            "%.2f %.2f %.2f)\n",
+            w % 64, w / 64, fast.alpha[w], ref.alpha[w], ref.alpha[w - 1], ref.alpha[w + 1],
+            ref.alpha[w - 64], ref.alpha[w + 64]);
+      }
       worstRgb = std::min(worstRgb, pr_);
       worstAlpha = std::min(worstAlpha, pa);
       fastSamples += fast.stats.samples;
