@@ -122,6 +122,23 @@ m = re.search(r"l1 ([0-9.]+) -> ([0-9.]+)", out)
 check(m and float(m.group(2)) < float(m.group(1)), f"fit L1 {m.group(1)} -> {m.group(2)}" if m else "fit printed no loss")
 info = sh(hvr, "info", final)
 check("hvr.avatar/1" in info, "hvr info reads the exported avatar")
+# The shadow edits' ground truth (hvr synth: the shading without a group's cast shadows): equal to the
+# shading outside the cast shadows, never darker inside them; and the SELF fit that also fits the edits to it.
+worst_out = worst_in = 0.0
+for name in sorted(os.listdir(os.path.join(cache, "train"))):
+    t, _ = st.read(os.path.join(cache, "train", name))
+    for g in ("thumb", "middle_ring"):
+        d = (t[f"gt_shading_without_{g}"] - t["gt_shading"])[..., 0]
+        lit = t["gt_shadow"][..., 0] < 0.5
+        worst_out = max(worst_out, float(np.abs(d[lit & (t["gt_shading_lit"][..., 0] == t["gt_shading"][..., 0])]).max()))
+        worst_in = min(worst_in, float(d.min()))
+check(worst_out == 0 and worst_in > -1.5 / 255, f"shading without a group's cast shadows: max |change| where nothing is shadowed {worst_out:.4f}, darkest change {worst_in:.4f}")
+edited = os.path.join(tmp, "edited.avatar.safetensors")
+out = sh(tools, "fit_avatar", cache, "--init", geo, "-o", edited, "--steps", "60", "--frames", "2",
+         "--patch", "16", "--lr", "5e-3", "--shading-weight", "1", "--edit-weight", "1")
+m = re.search(r"l1 ([0-9.]+) -> ([0-9.]+)", out)
+check(m and float(m.group(2)) < float(m.group(1)) and "--edit-weight 1" in st.read(edited)[1]["source"],
+      f"fit with --shading-weight 1 --edit-weight 1: L1 {m.group(1)} -> {m.group(2)}, recorded in the source" if m else "fit printed no loss")
 exr = os.path.join(tmp, "render.exr")
 r = subprocess.run([hvr, "render", "--avatar", final, "--size", "32", "--sampling", "fast", "--out", exr], capture_output=True, text=True)
 shaded = re.search(r"(\d+) shaded$", r.stdout + r.stderr, re.M)  # the stats line ends with the shaded samples
