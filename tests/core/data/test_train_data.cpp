@@ -28,6 +28,45 @@ void box(const Vec3f& c, float h, MatX3f* V, MatX3i* F) {
     F->row(f0 + 2 * s + 1) << v0 + q[s][0], v0 + q[s][2], v0 + q[s][3];
   }
 }
+
+// The cast-shadow scene: a floor (a 1 m quad at z = 0, every vertex normal +z), a camera looking
+// straight down from 1 m (128x128, f 500 px) and a key light from +x+z at 45 degrees; cubes added
+// with box() cast their projection along the light onto the floor.
+struct FloorScene {
+  MatX3f V = MatX3f(4, 3);
+  MatX3i F = MatX3i(2, 3);
+  Vec3f key = Vec3f(1, 0, 1).normalized();
+  Camera cam;
+  MatX3f albedo;
+  std::vector<float> ao;
+  FloorScene() {
+    V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f, 0.f;
+    F << 0, 1, 2, 0, 2, 3;
+    cam.fx = cam.fy = 500.f;
+    cam.cx = cam.cy = 64.f;
+    cam.width = cam.height = 128;
+    cam.R = Vec3f(1, -1, -1).asDiagonal();
+    cam.t = Vec3f(0, 0, 1);
+  }
+  // Synthetic-mode options (albedo 0.5, no ambient occlusion) with the key light; call after the
+  // last box().
+  MeshRenderOptions options() {
+    albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
+    ao.assign(size_t(V.rows()), 1.f);
+    MeshRenderOptions ro;
+    ro.vertexAlbedo = &albedo;
+    ro.vertexAO = &ao;
+    ro.ambient = 0.2f;
+    ro.keyLight = &key;
+    ro.keyWeight = 0.6f;
+    return ro;
+  }
+  // The value of a layer at the pixel of floor point (x, y, 0).
+  float at(const Channel* c, float x, float y) const {
+    const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
+    return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
+  }
+};
 }  // namespace
 
 TEST(TrainData, InsideMeshMatchesAnalyticBoxes) {
@@ -81,38 +120,18 @@ TEST(TrainData, AmbientOcclusionIsOneOnAConvexMeshAndLowerInACrevice) {
 }
 
 TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
-  // A floor (a 1 m quad at z = 0) and a 2 cm cube floating 5 cm above it; the key light
-  // comes from +x+z at 45 degrees, the camera looks straight down from 1 m. The cube's shadow on
-  // the floor is its projection along the light: x in [-7, -3] cm, |y| < 1 cm.
-  MatX3f V(4, 3);
-  MatX3i F(2, 3);
-  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f,
-      0.f;  // one flat quad: every vertex normal is +z
-  F << 0, 1, 2, 0, 2, 3;
-  box(Vec3f(0, 0, 0.05f), 0.01f, &V, &F);
-  const MatX3f albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
-  const std::vector<float> ao(size_t(V.rows()), 1.f);
-  const Vec3f key = Vec3f(1, 0, 1).normalized();
-  Camera cam;
-  cam.fx = cam.fy = 500.f;
-  cam.cx = cam.cy = 64.f;
-  cam.width = cam.height = 128;
-  cam.R = Vec3f(1, -1, -1).asDiagonal();
-  cam.t = Vec3f(0, 0, 1);
-  MeshRenderOptions ro;
-  ro.vertexAlbedo = &albedo;
-  ro.vertexAO = &ao;
-  ro.ambient = 0.2f;
-  ro.keyLight = &key;
-  ro.keyWeight = 0.6f;
+  // A 2 cm cube floating 5 cm above the floor: its shadow is x in [-7, -3] cm, |y| < 1 cm.
+  FloorScene sc;
+  box(Vec3f(0, 0, 0.05f), 0.01f, &sc.V, &sc.F);
+  MeshRenderOptions ro = sc.options();
+  const MatX3f& V = sc.V;
+  const MatX3i& F = sc.F;
+  const Camera& cam = sc.cam;
   const Image img = renderMesh(V, F, std::vector<uint8_t>(size_t(V.rows()), 0), cam, ro);
   const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"),
                 *shadow = img.find("shadow.Y");
   ASSERT_TRUE(shade && lit && shadow);
-  auto at = [&](const Channel* c, float x, float y) {  // the pixel of floor point (x, y, 0)
-    const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
-    return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
-  };
+  auto at = [&](const Channel* c, float x, float y) { return sc.at(c, x, y); };
   // Floor, camera straight above: camera Lambert 1 (at the image centre; ~0.99 at 5 cm), key
   // Lambert 1/sqrt(2).
   for (float x : {-0.06f, -0.05f, -0.04f}) {
@@ -137,43 +156,24 @@ TEST(TrainData, KeyLightCastsTheOccludersShadowOnTheFloor) {
 }
 
 TEST(TrainData, ShadingWithoutAGroupsCastShadowsLiftsOnlyTheShadowsThatGroupCasts) {
-  // The floor and key light of the test above, with two cubes: bone 1 at x = 0 (shadow x in
-  // [-7, -3] cm) and bone 2 at y = 10 cm (shadow x in [-7, -3] cm, y in [9, 11] cm). Without
-  // bone 1's cast shadows its shadow is lit and bone 2's stays; a group of a bone nothing has (3)
-  // changes nothing.
-  MatX3f V(4, 3);
-  MatX3i F(2, 3);
-  V << -0.5f, -0.5f, 0.f, 0.5f, -0.5f, 0.f, 0.5f, 0.5f, 0.f, -0.5f, 0.5f, 0.f;
-  F << 0, 1, 2, 0, 2, 3;
+  // The floor scene with two cubes: bone 1 at x = 0 (shadow x in [-7, -3] cm) and bone 2 at
+  // y = 10 cm (shadow x in [-7, -3] cm, y in [9, 11] cm). Without bone 1's cast shadows its shadow
+  // is lit and bone 2's stays; a group of a bone nothing has (3) changes nothing.
+  FloorScene sc;
   std::vector<uint8_t> bone(4, 0);
-  box(Vec3f(0, 0, 0.05f), 0.01f, &V, &F);
-  bone.resize(size_t(V.rows()), 1);
-  box(Vec3f(0, 0.1f, 0.05f), 0.01f, &V, &F);
-  bone.resize(size_t(V.rows()), 2);
-  const MatX3f albedo = MatX3f::Constant(V.rows(), 3, 0.5f);
-  const std::vector<float> ao(size_t(V.rows()), 1.f);
-  const Vec3f key = Vec3f(1, 0, 1).normalized();
-  Camera cam;
-  cam.fx = cam.fy = 500.f;
-  cam.cx = cam.cy = 64.f;
-  cam.width = cam.height = 128;
-  cam.R = Vec3f(1, -1, -1).asDiagonal();
-  cam.t = Vec3f(0, 0, 1);
-  MeshRenderOptions ro;
-  ro.vertexAlbedo = &albedo;
-  ro.vertexAO = &ao;
-  ro.keyLight = &key;
+  box(Vec3f(0, 0, 0.05f), 0.01f, &sc.V, &sc.F);
+  bone.resize(size_t(sc.V.rows()), 1);
+  box(Vec3f(0, 0.1f, 0.05f), 0.01f, &sc.V, &sc.F);
+  bone.resize(size_t(sc.V.rows()), 2);
+  MeshRenderOptions ro = sc.options();
   ro.unshadowGroups = {{"first", {1}}, {"none", {3}}};
-  const Image img = renderMesh(V, F, bone, cam, ro);
+  const Image img = renderMesh(sc.V, sc.F, bone, sc.cam, ro);
   const Channel *shade = img.find("shading.Y"), *lit = img.find("shading_lit.Y"),
                 *without = img.find("shading_without_first.Y"),
                 *none = img.find("shading_without_none.Y");
   ASSERT_TRUE(shade && lit && without && none);
   EXPECT_EQ(without, &img.channels[15]) << "the groups' layers follow shading_lit";
-  auto at = [&](const Channel* c, float x, float y) {
-    const Eigen::Vector2f uv = cam.project(Vec3f(x, y, 0));
-    return c->data[size_t(std::lround(uv.y())) * 128 + size_t(std::lround(uv.x()))];
-  };
+  auto at = [&](const Channel* c, float x, float y) { return sc.at(c, x, y); };
   for (float x : {-0.06f, -0.05f, -0.04f}) {
     EXPECT_LT(at(shade, x, 0.f), at(lit, x, 0.f) - 0.2f) << x;  // bone 1's shadow
     EXPECT_EQ(at(without, x, 0.f), at(lit, x, 0.f)) << x;
