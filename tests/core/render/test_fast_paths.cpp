@@ -253,15 +253,20 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
           k, fast.stats.gemm.c_str(), fast.image.attributes.at("frame_precision").c_str(), pr_, pa,
           (long long)fast.stats.samples, (long long)ref.stats.samples);
       {  // where the alpha differs most (a failing frame is often one pixel)
+        const int W = fast.image.width, H = fast.image.height;
         size_t w = 0;
         for (size_t i = 0; i < fast.alpha.size(); ++i)
           if (std::abs(fast.alpha[i] - ref.alpha[i]) > std::abs(fast.alpha[w] - ref.alpha[w]))
             w = i;
+        const int x = int(w % size_t(W)), y = int(w / size_t(W));
+        auto refAt = [&](int u, int v) {  // 0 outside the frame
+          return u < 0 || v < 0 || u >= W || v >= H ? 0.f : ref.alpha[size_t(v * W + u)];
+        };
         std::printf(
-            "  worst alpha pixel (%zu, %zu): fast %.3f, reference %.3f (its 4 neighbours: %.2f "
-            "%.2f %.2f %.2f)\n",
-            w % 64, w / 64, fast.alpha[w], ref.alpha[w], ref.alpha[w - 1], ref.alpha[w + 1],
-            ref.alpha[w - 64], ref.alpha[w + 64]);
+            "  worst alpha pixel (%d, %d): fast %.3f, reference %.3f (its 4 neighbours: %.2f %.2f "
+            "%.2f %.2f)\n",
+            x, y, fast.alpha[w], ref.alpha[w], refAt(x - 1, y), refAt(x + 1, y), refAt(x, y - 1),
+            refAt(x, y + 1));
       }
       worstRgb = std::min(worstRgb, pr_);
       worstAlpha = std::min(worstAlpha, pa);
