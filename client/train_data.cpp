@@ -364,12 +364,12 @@ bool TrainDataCommands::run(int* rc) {
         so.keyInCamera = keyFrame_ == "camera";
         if (!keyDirection_.empty()) {
           const std::vector<float> d = parseFloatList(keyDirection_, "--key-direction", 3);
+          if (!(Vec3f(d[0], d[1], d[2]).norm() > 0.f))
+            fail("--key-direction: expected a non-zero direction, got ", keyDirection_);
           if (so.keyInCamera)
             so.keyCamera = Vec3f(d[0], d[1], d[2]);
           else
             std::tie(so.keyPalm, so.keyThumbward, so.keyAlong) = std::tie(d[0], d[1], d[2]);
-          if (!(Vec3f(d[0], d[1], d[2]).norm() > 0.f))
-            fail("--key-direction: expected a non-zero direction, got ", keyDirection_);
         }
         const Image img = renderSynthFrame(hd, albedo, f, so);
         const int W = frames[i].imageWidth, H = frames[i].imageHeight;
@@ -408,7 +408,8 @@ bool TrainDataCommands::run(int* rc) {
                     best == kNumJoints ? 255 : uint8_t(best);
               }
             }
-        // The shading without each edit group's cast shadows (SynthOptions::unshadowGroups).
+        // Every layer's folder, and the shading without each edit group's cast shadows
+        // (SynthOptions::unshadowGroups), then one write loop.
         std::vector<std::pair<std::string, std::vector<uint8_t>>> unshadowed;
         for (const auto& g : so.unshadowGroups) {
           const std::string layer = "shading_without_" + g.name + ".Y";
@@ -417,19 +418,11 @@ bool TrainDataCommands::run(int* rc) {
                 "shading_without_" + g.name,
                 downsample(img, {layer.c_str(), layer.c_str(), layer.c_str()}, ss));
         }
-        for (auto& [dir, px] : unshadowed) {
-          const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
-          ensureDir(path);
-          writeImage8(path, W, H, 3, px.data());
-        }
-        for (auto [dir, px] : {std::pair{"images", &rgb},
-                               {"masks_removeblack", &cov},
-                               {"albedo", &alb},
-                               {"shading", &shd},
-                               {"palm", &palm},
-                               {"shading_lit", &lit},
-                               {"shadow", &shadow},
-                               {"bone", &boneMap}}) {
+        std::vector<std::pair<std::string, const std::vector<uint8_t>*>> outputs = {
+            {"images", &rgb}, {"masks_removeblack", &cov}, {"albedo", &alb},    {"shading", &shd},
+            {"palm", &palm},  {"shading_lit", &lit},       {"shadow", &shadow}, {"bone", &boneMap}};
+        for (const auto& [dir, px] : unshadowed) outputs.emplace_back(dir, &px);
+        for (const auto& [dir, px] : outputs) {
           const std::string path = root_ + "/" + dir + "/" + split + "/" + f.fileName;
           ensureDir(path);
           writeImage8(path, W, H, 3, px->data());

@@ -9,6 +9,10 @@ import sys
 
 REPO = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
+# The shadow edits' bone groups (docs/editing.md), by the names hvr synth gives their ground truth
+# (shading_without_<name>/; SynthOptions::unshadowGroups in core/data/synth.h).
+EDIT_GROUPS = {"thumb": (13, 14, 15), "middle_ring": (5, 11)}
+
 
 def hvr_binary():
     """The hvr CLI the tools call: $HVR_BIN, else the checkout's build/client/hvr, else `hvr` on PATH."""

@@ -22,7 +22,7 @@ import numpy as np
 
 if not __package__:  # run by path: the relative imports below need the package
     raise SystemExit("run edits as a module of hvrtools: tools/hvr-tools edits ARGS")
-from . import REPO, hvr_binary, st
+from . import EDIT_GROUPS, REPO, hvr_binary, st
 from .evaluate import heldout_arguments, heldout_job
 
 
@@ -39,8 +39,8 @@ def _load_exr_reader():
 
 read_exr = _load_exr_reader()
 
-THUMB = [13, 14, 15]
-MIDDLE_RING = [5, 11]
+THUMB = list(EDIT_GROUPS["thumb"])
+MIDDLE_RING = list(EDIT_GROUPS["middle_ring"])
 MIDDLE_RING_BONES = [4, 5, 6, 10, 11, 12]
 EDITS = [("none", {}), ("light x1.5", {"light_scale": 1.5}), ("light x0.8", {"light_scale": 0.8}),
          ("albedo shift", {"albedo_shift": [0.08, -0.02, -0.06]}), ("thumb shadow", {"shadow_bones": THUMB}),
@@ -73,7 +73,7 @@ def main():
         m = (t["mask"] * t["ray_mask"]) > 0
         g = {"mask": m, "shadow": t["gt_shadow"][..., 0] > 0.5, "palm": t["gt_palm"][..., 0] > 0.5, "bone": np.round(t["gt_bone"]).astype(int),
              "rgb": t["rgb"] * m[..., None]}
-        for group in ("thumb", "middle_ring"):  # the shadings the shadow edits should give (hvr synth)
+        for group in EDIT_GROUPS:  # the shadings the shadow edits should give (hvr synth)
             if f"gt_shading_without_{group}" in t:
                 g[f"truth_{group}"] = (t[f"gt_shading_without_{group}"] - t["gt_shading"])[..., 0]
         if meta.get("mirrored") == "1":  # cached as its mirror image: back to the real crop
@@ -108,7 +108,8 @@ def main():
     res = {"frames": n, "edits": {}}
     for e, (name, edit) in enumerate(EDITS[1:], 1):
         d_illum = {"mask": [], "palm_shadowed": [], "unshadowed": [], "middle_ring_shadowed": []}
-        group = {"thumb shadow": "thumb", "middle/ring shadow": "middle_ring"}.get(name)
+        bones = tuple(edit.get("shadow_bones", ()))
+        group = next((gname for gname, gb in EDIT_GROUPS.items() if gb == bones), None)
         truth = {"palm_shadowed": [], "middle_ring_shadowed": [], "unshadowed": []}  # the same regions in the ground truth
         d_rgb_ratio, d_albedo = [], []
         for i, g in enumerate(gt):

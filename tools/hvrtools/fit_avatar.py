@@ -28,12 +28,9 @@ if not __package__:  # run by path: the relative imports below need the package
     raise SystemExit("run fit_avatar as a module of hvrtools: tools/hvr-tools fit_avatar ARGS")
 from . import st
 from .model import ColorNetwork, ImplicitNet
-from . import loop
+from . import EDIT_GROUPS, loop
 from .metrics import psnr, ssim
 
-
-# The shadow edits' bone groups (docs/editing.md), named as hvr synth names their counterfactual shadings.
-EDIT_GROUPS = {"thumb": (13, 14, 15), "middle_ring": (5, 11)}
 
 
 class Frame:
