@@ -43,11 +43,12 @@ class RefitScenePool;
 
 // Embree scenes over a pose's proxy, built on first use and then shared by every render of the pose
 // (other cameras, edits, sampling modes; the server's and batch jobs' FrameCache hands out one
-// state per pose): the sealed posed proxy (normals layer) and the calibrated shell (fast sampling's
-// intervals).
+// state per pose): the sealed posed proxy (normals layer), the calibrated shell (fast sampling's
+// intervals) and the coarse phase's guard.
 struct FrameScenes {
-  std::mutex sealedMu, shellMu;  // two: a render builds both at once
+  std::mutex sealedMu, shellMu, guardMu;  // one each: a render builds them at once
   std::shared_ptr<const EmbreeMesh> sealed;
+  std::shared_ptr<const ProxyShell> guard;  // fast sampling's coarse-phase guard (coarseGuardScene)
   std::shared_ptr<const ProxyShell> shell;
   std::vector<float> shellMargins;  // what `shell` was inflated by (a state rendered with other
                                     // margins builds its own)

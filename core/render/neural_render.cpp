@@ -76,6 +76,15 @@ struct RayState {
       if (t >= iv0[k] && t <= iv1[k]) return true;
     return false;
   }
+  // ... and those of the coarse phase's guard (FrameSetup::guard; nPv < 0 = none)
+  int nPv = -1;
+  float pv0[ProxyShell::kMaxIntervals], pv1[ProxyShell::kMaxIntervals];
+  // Whether t lies within pad of the guard (a coarse ray evaluates every such sample).
+  bool nearGuard(float t, float pad) const {
+    for (int k = 0; k < nPv; ++k)
+      if (t >= pv0[k] - pad && t <= pv1[k] + pad) return true;
+    return false;
+  }
   kern::RayAccum acc;
   bool done = false;
   // Coarse-then-refine (fast mode): every stride-th wanted sample until one exceeds the trigger
@@ -452,6 +461,10 @@ struct FrameSetup {
   int tileSide = 0, tilesX = 0, tilesY = 0, nTiles = 0;
   // fast mode with calibrated margins (built once per pose)
   std::shared_ptr<const ProxyShell> shell;
+  // ... and the coarse phase's guard (the proxy + 1 mm): a coarse ray evaluates every grid sample
+  // within one sample spacing of it, so that a grazing chord through a finger thinner than the
+  // coarse stride is never stepped over (fast mode with coarse-then-refine)
+  std::shared_ptr<const ProxyShell> guard;
   float shadeEps = 0, termEps = 0;
   bool closeRays = false;
   // fast mode's dense-phase interpolation (1 = off; off with training records)
@@ -496,6 +509,7 @@ struct FrameSetup {
     closeRays = p.fastClose && !p.samples;
     if (p.sampling == Sampling::Fast && p.useShell && cfg.shell.valid)
       shell = proxyShellScene(fs, cfg.shell);
+    if (p.sampling == Sampling::Fast && p.coarseStride > 1) guard = coarseGuardScene(fs);
     pixelTolerance = p.fastPixelTolerance >= 0 ? p.fastPixelTolerance
                      : shell                   ? cfg.shell.pixelTolerance
                                                : 0.f;
@@ -585,6 +599,9 @@ void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays,
             // inside the ray box, outside the shell: background, no work
             mask[size_t(r.pixel)] = 1;
         }
+        if (ok && f.guard)
+          r.nPv = f.guard->intervals(r.o - p.Th, r.d, std::max(b0, r.near), std::min(b1, r.far),
+                                     r.pv0, r.pv1);
         if (ok && r.far > r.near) {
           const float span = (r.far - r.near) / float(ns - 1);
           r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
@@ -699,7 +716,9 @@ class TileMarch {
         const int i = r.cur++;
         const float t = sampleT(r, i);
         if (!r.wants(t)) continue;
-        if (r.coarse && (r.wantedSeen++ % stride_) != 0) continue;
+        if (r.coarse && (r.wantedSeen++ % stride_) != 0 &&
+            !r.nearGuard(t, (r.far - r.near) / float(f_.ns - 1)))
+          continue;
         take(int(ri), i, t);
         ++taken;
       }

@@ -70,6 +70,18 @@ std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs) {
   return c.sealed;
 }
 
+std::shared_ptr<const ProxyShell> coarseGuardScene(const FrameState& fs) {
+  FrameScenes& c = *fs.scenes;
+  std::lock_guard<std::mutex> lock(c.guardMu);
+  if (!c.guard) {
+    ShellMargins m;
+    m.valid = true;
+    m.perVertex.assign(size_t(fs.posed.rows()), kCoarseGuard);
+    c.guard = std::make_shared<const ProxyShell>(fs, m);
+  }
+  return c.guard;
+}
+
 std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const ShellMargins& m) {
   FrameScenes& c = *fs.scenes;
   std::lock_guard<std::mutex> lock(c.shellMu);

@@ -43,6 +43,12 @@ class ProxyShell {
 // use).
 std::shared_ptr<const EmbreeMesh> sealedProxyScene(const FrameState& fs);
 std::shared_ptr<const ProxyShell> proxyShellScene(const FrameState& fs, const ShellMargins& m);
+// Fast sampling's coarse-phase guard: the sealed proxy inflated by kCoarseGuard everywhere (a
+// coarse ray evaluates every grid sample within one spacing of it; from fs.scenes, built there on
+// first use). 1 mm: on the 16k-step default avatar's held-out poses a ray grazing a finger lost up
+// to 0.12 alpha against dense marching with the bare proxy, 3e-4 with 1 mm, at the same samples.
+constexpr float kCoarseGuard = 0.01f;  // network units (dm)
+std::shared_ptr<const ProxyShell> coarseGuardScene(const FrameState& fs);
 
 struct CalibrateOptions {
   int poses = 24;            // rest pose, the pose prior's 8 key poses, then samples of the prior

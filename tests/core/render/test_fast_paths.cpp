@@ -286,6 +286,48 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
   EXPECT_LT(fastSamples, refSamples / 4) << "the shell must save most of the samples";
 }
 
+// The coarse phase (every coarseStride-th grid sample until the field shows) never steps over a
+// finger: a ray through a chord thinner than the stride gets a sample within one grid spacing of
+// the proxy + 1 mm (kCoarseGuard). Against the same frames with coarse-then-refine off, on the demo
+// pose and four held-out poses at 64x64 and 128x128, no pixel's alpha moves by more than 0.02. On
+// the 16k-step default avatar without the guard a silhouette pixel went from alpha 1 to 0 and
+// fringe pixels lost up to 0.12; with the bare proxy as the guard 0.12; with 1 mm 3e-4.
+TEST(FastSampling, CoarsePhaseNeverStepsOverAFinger) {
+  const Avatar& a = defaultAvatar();
+  double worst = 0;
+  int64_t coarseSamples = 0, denseSamples = 0;
+  for (int size : {64, 128})
+    for (int pose = 0; pose < 5; ++pose) {
+      const FrameState fs = buildFrame(a, pose == 0 ? demoInput() : heldOutInput(pose - 1));
+      NeuralRenderParams p;
+      p.sampling = Sampling::Fast;
+      p.precision = PrecisionRequest::F32;
+      p.fastPixelTolerance = 0;  // every ray marched
+      autoFrame(fs, size, 5.f, &p.cam, &p.Th);
+      ASSERT_GT(p.coarseStride, 1) << "coarse-then-refine is on by default";
+      const NeuralFrame coarse = renderNeural(a, fs, p);
+      p.coarseStride = 1;
+      const NeuralFrame dense = renderNeural(a, fs, p);
+      size_t w = 0;
+      for (size_t i = 0; i < coarse.alpha.size(); ++i)
+        if (std::abs(coarse.alpha[i] - dense.alpha[i]) > std::abs(coarse.alpha[w] - dense.alpha[w]))
+          w = i;
+      const double d = std::abs(coarse.alpha[w] - dense.alpha[w]);
+      std::printf(
+          "%dx%d pose %d: worst alpha change %.4f at (%d, %d) %.3f %.3f; samples %lld vs %lld "
+          "dense\n",
+          size, size, pose, d, int(w % size_t(size)), int(w / size_t(size)), coarse.alpha[w],
+          dense.alpha[w], (long long)coarse.stats.samples, (long long)dense.stats.samples);
+      EXPECT_LE(d, 0.02) << size << "x" << size << " pose " << pose;
+      worst = std::max(worst, d);
+      coarseSamples += coarse.stats.samples;
+      denseSamples += dense.stats.samples;
+    }
+  std::printf("worst %.4f; coarse-then-refine evaluates %.1f %% of the dense samples\n", worst,
+              100.0 * double(coarseSamples) / double(denseSamples));
+  EXPECT_LT(coarseSamples, denseSamples) << "the coarse phase still saves samples";
+}
+
 // Image-space interpolation (NeuralRenderParams::fastPixelTolerance): every pixel it fills is
 // exactly the mean of its 2 or 4 neighbours one lattice step away (steps 4, 2, 1 by the pixel's
 // coordinates), all of them foreground; the filled pixels stay close to their own marched rays; and
@@ -631,20 +673,22 @@ TEST(FastSampling, RefittedScenesDependOnThePoseOnly) {
     const FrameState fx = buildFrame(a, x);
     autoFrame(fx, 48, 5.f, &p.cam, &p.Th);
     first = encodeExr(renderNeural(a, fx, p).image, ExrCompression::Zip);
-    ASSERT_TRUE(fx.scenes->sealed && fx.scenes->shell);
-    pooled = {fx.scenes->sealed.get(), &fx.scenes->shell->mesh()};
+    ASSERT_TRUE(fx.scenes->sealed && fx.scenes->shell && fx.scenes->guard);
+    pooled = {fx.scenes->sealed.get(), &fx.scenes->shell->mesh(), &fx.scenes->guard->mesh()};
   }
   {
     const FrameState fy = buildFrame(a, y);
     NeuralRenderParams q = p;
     autoFrame(fy, 48, 5.f, &q.cam, &q.Th);
     renderNeural(a, fy, q);
-    EXPECT_TRUE(pooled.count(fy.scenes->sealed.get()) && pooled.count(&fy.scenes->shell->mesh()))
+    EXPECT_TRUE(pooled.count(fy.scenes->sealed.get()) && pooled.count(&fy.scenes->shell->mesh()) &&
+                pooled.count(&fy.scenes->guard->mesh()))
         << "the fist refits the released scenes";
   }
   const FrameState fx2 = buildFrame(a, x);
   const NeuralFrame again = renderNeural(a, fx2, p);
-  EXPECT_TRUE(pooled.count(fx2.scenes->sealed.get()) && pooled.count(&fx2.scenes->shell->mesh()));
+  EXPECT_TRUE(pooled.count(fx2.scenes->sealed.get()) && pooled.count(&fx2.scenes->shell->mesh()) &&
+              pooled.count(&fx2.scenes->guard->mesh()));
   EXPECT_EQ(encodeExr(again.image, ExrCompression::Zip), first);
   // Without a pool every scene is built over its own pose: another tree, the same crossings but at
   // exactly shared edges.
