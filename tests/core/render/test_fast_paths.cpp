@@ -13,6 +13,7 @@
 #include <cstring>
 #include <filesystem>
 #include <functional>
+#include <map>
 #include <random>
 #include <set>
 
@@ -28,6 +29,7 @@
 #include "core/render/frame_state.h"
 #include "core/render/neural_render.h"
 #include "core/render/proxy_shell.h"
+#include "kernels/bf16.h"
 #include "kernels/composite.h"
 #include "kernels/gemm.h"
 #include "kernels/gemm_avx512.h"
@@ -92,6 +94,178 @@ std::vector<float> pointsAroundProxy(const FrameState& fs, int every,
   return x;
 }
 
+// What bf16 arithmetic predicts for PairOF's error, point by point: the network of
+// kern::pairofScalar with the bf16 paths' roundings put back (kernels/pairof.cpp): weights rounded
+// to bfloat16 as the paths round them (fc_c folded into lin0 and lin2, and fc_1 beside the
+// shortcut, on hvr's fused kernel), and every value a path rounds - the fused kernel's bfloat16
+// activations (X0, T0, F0, U, Y, E0-E2), oneDNN's rounded GEMM inputs - given a rounding error.
+// Draw 0 rounds to nearest even (an emulation of the path); draws 1.. give each rounding an
+// independent error uniform over one bfloat16 ulp of its value (the probabilistic model of
+// rounding error: a path's roundings are deterministic, but over thousands of unrelated values
+// their errors behave like such draws, so its error at a point is one draw of the model's spread).
+// f32 accumulation order and the fused kernel's softplus table (1.2e-6) are left out; both are 2-4
+// orders below a bfloat16 ulp.
+namespace bf16model {
+using kern::RowMat;
+using kern::RowVec;
+struct Net {
+  const kern::PairOFNet& net;
+  bool fused;  // hvr's kernel (else oneDNN's bf16 matmuls)
+  std::map<const void*, RowMat> cache;
+  const RowMat& rounded(const RowMat& W) {
+    auto it = cache.find(&W);
+    if (it != cache.end()) return it->second;
+    RowMat r = W.unaryExpr([](float v) { return kern::bf16ToFloat(kern::toBf16(v)); });
+    return cache.emplace(&W, std::move(r)).first->second;
+  }
+  std::mt19937 rng{12345};
+  // Rows 2d, 2d + 1 belong to draw d.
+  void round(RowMat& X) {
+    std::uniform_real_distribution<float> U(-0.5f, 0.5f);
+    for (Eigen::Index r = 0; r < X.rows(); ++r)
+      for (Eigen::Index c = 0; c < X.cols(); ++c) {
+        float& v = X(r, c);
+        if (r < 2) {
+          v = kern::bf16ToFloat(kern::toBf16(v));
+        } else if (v != 0) {
+          int e;
+          std::frexp(v, &e);
+          v += U(rng) * std::ldexp(1.f, e - 8);
+        }
+      }
+  }
+  RowMat rnd(RowMat X) {
+    round(X);
+    return X;
+  }
+  // X W (+ b), W as the path holds it
+  RowMat mul(const RowMat& X, const RowMat& W, bool bf, const RowVec* b = nullptr) {
+    RowMat Y = X * (bf ? rounded(W) : W);
+    if (b && b->size()) Y.rowwise() += *b;
+    return Y;
+  }
+  static RowMat relu(RowMat X) { return X.cwiseMax(0.f); }
+  static RowMat softplus(RowMat X) {
+    return X.unaryExpr([](float v) { return kern::softplus100(v); });
+  }
+  // max over each draw's two rows, repeated on both
+  static RowMat pooled(const RowMat& Y) {
+    RowMat P(Y.rows(), Y.cols());
+    for (Eigen::Index r = 0; r < Y.rows(); r += 2)
+      P.row(r) = P.row(r + 1) = Y.row(r).cwiseMax(Y.row(r + 1));
+    return P;
+  }
+  // The decoder's raw output f for every row of u (rows: [z_k, q_k] of the pair's two bones).
+  Eigen::VectorXf f(const RowMat& u) {
+    const kern::PointNet& L = net.local;
+    const RowMat X0 = mul(u, L.fcPos.Wt, false, &L.fcPos.b);
+    const kern::ResBlock& b0 = L.blk[0];
+    const Eigen::Index C = b0.fc1.out();
+    RowMat Y;
+    if (fused) {
+      const RowMat A0 = mul(X0, b0.shortcut.Wt, false);
+      const RowMat T0 = rnd(relu(mul(relu(rnd(X0)), b0.fc0.Wt, true, &b0.fc0.b)));
+      Y = rnd(RowMat(mul(T0, b0.fc1.Wt, true, &b0.fc1.b) + A0));
+      for (int k = 1; k < 4; ++k) {
+        const kern::ResBlock& b = L.blk[size_t(k)];
+        const RowMat P = pooled(Y);
+        const RowMat Wf0 = rounded(b.fc0.Wt), Wsc = rounded(b.shortcut.Wt);
+        const RowMat T = relu(P) * Wf0.bottomRows(C);
+        const RowMat S = P * Wsc.bottomRows(C);
+        RowMat U = relu(Y) * Wf0.topRows(C) + T;
+        U.rowwise() += b.fc0.b;
+        U = rnd(relu(U));
+        RowMat Yn = U * rounded(b.fc1.Wt) + Y * Wsc.topRows(C) + S;
+        Yn.rowwise() += b.fc1.b;
+        Y = rnd(Yn);
+      }
+      const RowMat z = relu(Y);
+      const kern::Dense &c = L.fcC, &l0 = net.dec[0], &l2 = net.dec[2];
+      const RowMat Wf0 = c.Wt * l0.Wt;
+      const RowVec bf0 = c.b * l0.Wt + l0.b;
+      const Eigen::Index h = net.dec[1].out(), fo = c.out();
+      const RowMat w2s = l2.Wt * float(1 / std::sqrt(2.0));
+      RowMat Wf2(h + c.in(), l2.out());
+      Wf2.topRows(h) = w2s.topRows(h);
+      Wf2.bottomRows(c.in()) = c.Wt * w2s.bottomRows(fo);
+      const RowVec bf2 = l2.b + c.b * w2s.bottomRows(fo);
+      RowMat E0 = z * rounded(Wf0);
+      E0.rowwise() += bf0;
+      E0 = rnd(softplus(E0));
+      const RowMat E1 = rnd(softplus(mul(E0, net.dec[1].Wt, true, &net.dec[1].b)));
+      RowMat cat(E1.rows(), E1.cols() + z.cols());
+      cat << E1, z;
+      RowMat E2 = cat * rounded(Wf2);
+      E2.rowwise() += bf2;
+      E2 = rnd(softplus(E2));
+      const RowMat D3 = softplus(mul(E2, net.dec[3].Wt, true, &net.dec[3].b));
+      return (D3 * net.dec[4].Wt).col(0).array() + net.dec[4].b[0];
+    }
+    RowMat T0 = relu(mul(rnd(relu(X0)), b0.fc0.Wt, true, &b0.fc0.b));
+    Y = mul(rnd(T0), b0.fc1.Wt, true, &b0.fc1.b) + mul(rnd(X0), b0.shortcut.Wt, true);
+    for (int k = 1; k < 4; ++k) {
+      const kern::ResBlock& b = L.blk[size_t(k)];
+      RowMat cat(Y.rows(), 2 * C);
+      cat << Y, pooled(Y);
+      const RowMat T = relu(mul(rnd(relu(cat)), b.fc0.Wt, true, &b.fc0.b));
+      Y = mul(rnd(T), b.fc1.Wt, true, &b.fc1.b) + mul(rnd(cat), b.shortcut.Wt, true);
+    }
+    const RowMat feat = mul(rnd(relu(Y)), L.fcC.Wt, true, &L.fcC.b);
+    const RowMat d0 = softplus(mul(rnd(feat), net.dec[0].Wt, true, &net.dec[0].b));
+    const RowMat d1 = softplus(mul(rnd(d0), net.dec[1].Wt, true, &net.dec[1].b));
+    RowMat cat(d1.rows(), d1.cols() + feat.cols());
+    cat << d1, feat;
+    cat *= float(1 / std::sqrt(2.0));
+    const RowMat d2 = softplus(mul(rnd(cat), net.dec[2].Wt, true, &net.dec[2].b));
+    const RowMat d3 = softplus(mul(rnd(d2), net.dec[3].Wt, true, &net.dec[3].b));
+    return (d3 * net.dec[4].Wt).col(0).array() + net.dec[4].b[0];
+  }
+  // Occupancy of each draw at x (in: the bones whose box holds x).
+  std::vector<float> occupancy(const kern::PairOFFrame& fr, const float* x, uint16_t in,
+                               int draws) {
+    const Eigen::Vector3f p(x[0], x[1], x[2]);
+    float q[kern::kBoneCoords];
+    for (int k = 0; k < kern::kBones; ++k) {
+      const kern::BoneFrame& b = fr.bones[size_t(k)];
+      const Eigen::Vector3f l = b.R.transpose() * (p - b.J);
+      for (int j = 0; j < 3; ++j) q[3 * k + j] = l[j];
+    }
+    const Eigen::Index L = fr.z.cols();
+    std::vector<float> val(static_cast<size_t>(draws) * kern::kSlots, 0.f);
+    for (int c = 0; c < kern::kPairs; ++c) {
+      const int a = net.pairs[size_t(c)][0], b = net.pairs[size_t(c)][1];
+      if (!(((in >> a) | (in >> b)) & 1)) continue;
+      RowMat u(2 * draws, L + 3);
+      for (int d = 0; d < draws; ++d)
+        for (int s = 0; s < 2; ++s) {
+          const int k = s ? b : a;
+          u.row(2 * d + s).head(L) = fr.z.row(k);
+          for (int j = 0; j < 3; ++j) u(2 * d + s, L + j) = q[3 * k + j];
+        }
+      const Eigen::VectorXf fv = f(u);
+      for (int d = 0; d < draws; ++d)
+        for (int s = 0; s < 2; ++s)
+          val[size_t(d) * kern::kSlots + size_t(2 * c + s)] = kern::sigmoid(-fv[2 * d + s]);
+    }
+    std::vector<float> occ(static_cast<size_t>(draws));
+    for (int d = 0; d < draws; ++d) {
+      float P[kern::kBones];
+      for (int k = 0; k < kern::kBones; ++k) {
+        float v[kern::kPairs];
+        int n = 0;
+        for (int c = 0; c < kern::kPairs; ++c)
+          for (int s = 0; s < 2; ++s)
+            if (net.pairs[size_t(c)][size_t(s)] == k)
+              v[n++] = val[size_t(d) * kern::kSlots + size_t(2 * c + s)];
+        P[k] = (in >> k) & 1 ? kern::maskedSoftmax(v, n, net.sigma) : 0.f;
+      }
+      occ[size_t(d)] = kern::maskedSoftmax(P, kern::kBones, net.sigma);
+    }
+    return occ;
+  }
+};
+}  // namespace bf16model
+
 }  // namespace
 TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   const Avatar& a = defaultAvatar();
@@ -128,15 +302,55 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     if (!bf) {
       EXPECT_LT(eo, 2e-5);
       EXPECT_LT(es, 2e-5);
-    } else {
-      // Not a derived bound but a regression guard: ~15 layers of bf16-rounded inputs compound
-      // through softplus(beta=100), whose slope at the surface amplifies them; measured 0.03 worst
-      // in the silhouette band on the first default avatar, 0.087-0.098 worst / mean 1.9-2.05e-3
-      // on the 16k-step PairOF (a sharper field). What bf16 may cost is judged on images: the
-      // fast-vs-reference gate below (40 dB; bf16 measured 47.6 dB rgb / 53.7 dB alpha worst).
-      EXPECT_LT(eo, 0.15);
-      EXPECT_LT(mean, 3e-3);
+      continue;
     }
+    // The bf16 paths against what bf16 arithmetic predicts (bf16model above), on every point: the
+    // emulation (round to nearest even where the path rounds) must reproduce the path up to its f32
+    // accumulation order and softplus table, i.e. within 0.02 anywhere and 1e-4 on average
+    // (measured 0.0055-0.0067 / 3.6-6.5e-6 on the 16k-step default avatar, against path errors up
+    // to 0.098); and on every 11th point (every offset from the surface), 16 draws of the
+    // random-rounding model give each point's expected error: the path's rms error must be within a
+    // factor 2 of the model's over the points (measured 1.09-1.36; 0.86-0.87 on every 7th point)
+    // and no point beyond 8 of its model rms + 1e-5 (measured 2.7-5.1; a 16-draw estimate of a
+    // roughly Gaussian spread). What the errors cost in images: the fast-vs-reference gate below.
+    bf16model::Net model{a.pairof, backend == kern::GemmBackend::Hvr};
+    constexpr int kDraws = 16;
+    double se = 0, sm = 0, emulMean = 0, emulMax = 0, worst = 0;
+    int n = 0, beyond = 0;
+    for (int i = 0; i < N; ++i) {
+      float o, so[16], part[16];
+      kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, part);
+      uint16_t inb = 0;
+      for (int k = 0; k < 16; ++k)
+        if (part[k] > 0) inb = uint16_t(inb | (1u << k));
+      if (!inb) continue;
+      const bool drawn = i % 11 == 0;
+      const std::vector<float> d =
+          model.occupancy(fs.pairof, &x[size_t(3 * i)], inb, drawn ? 1 + kDraws : 1);
+      const double diff = std::abs(double(d[0]) - occ[size_t(i)]);
+      emulMean += diff / N;
+      emulMax = std::max(emulMax, diff);
+      if (!drawn) continue;
+      double ms = 0;
+      for (int k = 1; k <= kDraws; ++k)
+        ms += (double(d[size_t(k)]) - o) * (double(d[size_t(k)]) - o) / kDraws;
+      const double e = std::abs(double(occ[size_t(i)]) - o);
+      se += e * e;
+      sm += ms;
+      worst = std::max(worst, e / (std::sqrt(ms) + 1e-6));
+      beyond += e > 8 * std::sqrt(ms) + 1e-5;
+      ++n;
+    }
+    const double ratio = std::sqrt(se / sm);
+    std::printf(
+        "  against bf16 arithmetic: the emulation differs by %.3g on average, %.3g at most; over "
+        "%d points rms error %.3g, the model's %.3g (ratio %.2f), worst point %.1f model rms\n",
+        emulMean, emulMax, n, std::sqrt(se / n), std::sqrt(sm / n), ratio, worst);
+    EXPECT_LT(emulMax, 0.02);
+    EXPECT_LT(emulMean, 1e-4);
+    EXPECT_GT(ratio, 0.5);
+    EXPECT_LT(ratio, 2.0);
+    EXPECT_EQ(beyond, 0) << "points beyond 8 model rms";
   }
 }
 
