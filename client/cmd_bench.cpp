@@ -109,7 +109,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       for (Sampling mode : modes) {
         FrameInput in = HandSide(av, req.input, req.side)
                             .stateInput();  // (the other hand: timed in its mirrored world)
-        in.precision = resolveGemm(mode, req.params.precision).precision;
+        in.precision = resolveGemm(av, mode, req.params.precision).precision;
         if (states.count(in.precision)) continue;
         auto t0 = Clock::now();
         states.emplace(in.precision, buildFrame(av, in));
@@ -169,7 +169,7 @@ int runBench(RenderArgs a, const std::string& threadList, bool json, const std::
       for (Sampling mode : modes) {
         NeuralRenderParams p = req.params;
         p.sampling = mode;
-        FrameState& fs = states.at(resolveGemm(mode, p.precision).precision);
+        FrameState& fs = states.at(resolveGemm(av, mode, p.precision).precision);
         // --repeat: the same frame N times (same bytes each time); the table shows the last run's
         // stages and the wall time's median and minimum over the runs.
         std::vector<double> walls;

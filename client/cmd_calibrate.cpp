@@ -55,6 +55,7 @@ int runCalibrateArgs(const CalibrateArgs& c) {
     m.interpStride = ic.stride;
     m.pixelTolerance = ic.pixelTolerance;
     m.boneMargin = ic.boneMargin;
+    m.fastBf16 = ic.fastBf16;
     m.how += "; " + ic.how;
     av.setShell(m);
   }
@@ -71,9 +72,12 @@ int runCalibrateArgs(const CalibrateArgs& c) {
   std::printf(
       "\n  inside depth to transmittance < 1e-4: %.0f mm (reached at %.0f %% of the probes)\n  "
       "dense-phase interpolation stride %d\n"
-      "  image-space pixel tolerance %g%s\n  bone margin %g mm%s\n  %s\n",
+      "  image-space pixel tolerance %g%s\n  bone margin %g mm%s\n  --precision auto: %s\n  %s\n",
       100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.pixelTolerance,
       m.pixelTolerance > 0 ? "" : " (off)", 100.f * m.boneMargin, m.boneMargin > 0 ? "" : " (off)",
+      m.fastBf16 < 0   ? "bf16 where the CPU has it (not measured here: no native bf16)"
+      : m.fastBf16 > 0 ? "bf16 where the CPU has it (holds the 40 dB gate)"
+                       : "f32 (bf16 fails the 40 dB gate on this avatar)",
       m.how.c_str());
   return 0;
 }

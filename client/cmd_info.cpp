@@ -125,11 +125,14 @@ int runInfo(const std::string& path) {
       std::printf(
           "  fast sampling: calibrated proxy shell, %.1f-%.1f mm outside (wrist cap %.1f mm), "
           "inside depth %.0f mm, interpolation stride %d%s, "
-          "pixel tolerance %g%s, bone margin %g mm%s\n",
+          "pixel tolerance %g%s, bone margin %g mm%s; --precision auto: %s\n",
           100 * lo, 100 * hi, 100 * a.cfg.shell.outside[16], 100 * a.cfg.shell.inside,
           a.cfg.shell.interpStride, a.cfg.shell.interpStride > 1 ? "" : " (off)",
           a.cfg.shell.pixelTolerance, a.cfg.shell.pixelTolerance > 0 ? "" : " (off)",
-          100 * a.cfg.shell.boneMargin, a.cfg.shell.boneMargin > 0 ? "" : " (off)");
+          100 * a.cfg.shell.boneMargin, a.cfg.shell.boneMargin > 0 ? "" : " (off)",
+          a.cfg.shell.fastBf16 < 0   ? "bf16 where the CPU has it (bf16 not measured)"
+          : a.cfg.shell.fastBf16 > 0 ? "bf16 where the CPU has it (measured to hold the gate)"
+                                     : "f32 (bf16 measured to fail the gate)");
     } else {
       std::printf(
           "  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box "

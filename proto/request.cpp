@@ -209,7 +209,7 @@ std::shared_ptr<const FrameState> frameStateFor(const Avatar& av, const Resolved
                                                 FrameCache* cache) {
   const HandSide hs(av, rf.input, rf.side);
   FrameInput in = hs.stateInput();
-  in.precision = resolveGemm(rf.params.sampling, rf.params.precision).precision;
+  in.precision = resolveGemm(av, rf.params.sampling, rf.params.precision).precision;
   if (cache) return cache->get(av, in);
   return std::make_shared<const FrameState>(buildFrame(av, in));
 }

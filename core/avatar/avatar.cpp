@@ -256,6 +256,13 @@ Avatar Avatar::fromTensorFile(TensorFile f, const std::string& what) {
         };
         number("pixel_tolerance", 1, "", &m.pixelTolerance);
         number("bone_margin_dm", 10, " (0 = off)", &m.boneMargin);
+        if (j.contains("fast_bf16")) {
+          const auto& v = j["fast_bf16"];
+          if (!v.is_boolean())
+            fail(what, ": metadata 'shell_margins.fast_bf16' is ", v.dump().substr(0, 40),
+                 ", expected true or false");
+          m.fastBf16 = v.get<bool>() ? 1 : 0;
+        }
       }
       m.valid = true;
     }
@@ -448,6 +455,7 @@ void Avatar::setShell(const ShellMargins& m) {
   // 0.1, not 0.10000000149
   j["pixel_tolerance"] = std::round(double(m.pixelTolerance) * 1e6) / 1e6;
   j["bone_margin_dm"] = std::round(double(m.boneMargin) * 1e6) / 1e6;
+  if (m.fastBf16 >= 0) j["fast_bf16"] = m.fastBf16 == 1;
   source.metadata["shell_margins"] = j.dump();
   source.tensors["hvr.shell_outside_dm"] =
       Tensor::fromFloat({int64_t(m.perVertex.size())}, m.perVertex.data());

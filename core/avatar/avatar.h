@@ -32,6 +32,10 @@ struct ShellMargins {
   // fast sampling's image-space interpolation tolerance (the same; 0 = off)
   float pixelTolerance = 0;
   float boneMargin = 0;  // dm: fast sampling's bone margin (kern::pairofBatch; the same; 0 = off)
+  // Whether fast sampling in bf16 holds the quality gate on this avatar (the same: -1 not measured,
+  // e.g. calibrated on a CPU without native bf16; 0 it does not, 1 it does). `--precision auto`
+  // runs bf16 unless this is 0.
+  int fastBf16 = -1;
 };
 
 // Largest value per region (0..15 dominant bone, 16 wrist cap) of a per-vertex array.

@@ -145,7 +145,7 @@ ExtractedMesh avatarMesh(const Avatar& a, const FrameState& fs, const MeshExport
       lo = lo.cwiseMin(p);
       hi = hi.cwiseMax(p);
     }
-  const kern::GemmConfig gemm = resolveGemm(Sampling::Reference, PrecisionRequest::F32);
+  const kern::GemmConfig gemm = resolveGemm(a, Sampling::Reference, PrecisionRequest::F32);
   tbb::enumerable_thread_specific<kern::PairOFScratch> scratch;
   tbb::enumerable_thread_specific<std::vector<float>> softs;
   auto occupancy = [&](const float* x, int64_t n, float* out) {

@@ -338,10 +338,11 @@ bool parsePrecision(const std::string& s, PrecisionRequest* out) {
   return true;
 }
 
-kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req) {
+kern::GemmConfig resolveGemm(const Avatar& a, Sampling sampling, PrecisionRequest req) {
   kern::GemmConfig c;
   const bool bf = sampling == Sampling::Fast && kern::nativeBf16() &&
-                  (req == PrecisionRequest::BF16 || req == PrecisionRequest::Auto);
+                  (req == PrecisionRequest::BF16 ||
+                   (req == PrecisionRequest::Auto && a.cfg.shell.fastBf16 != 0));
   c.precision = bf ? kern::Precision::BF16 : kern::Precision::F32;
   c.backend = kern::bestBackend(c.precision);
   return c;
@@ -1339,7 +1340,7 @@ NeuralFrame renderNeural(const Avatar& a, const FrameState& fs, const NeuralRend
   int levels = 1;
   for (int h = f.pixelTop; h > 1; h /= 2) ++levels;
   const int totalSteps = levels * f.nTiles;
-  const kern::GemmConfig gemmCfg = resolveGemm(p.sampling, p.precision);
+  const kern::GemmConfig gemmCfg = resolveGemm(a, p.sampling, p.precision);
   // Polled between tiles: the caller's cancellation, once seen, holds for every later tile and
   // pass.
   auto stop = [&] {
@@ -1521,7 +1522,8 @@ void mirrorFrame(NeuralFrame* fr, const NeuralRenderParams& req, const FrameInpu
 
 InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStride, double gateDb,
                                          const std::function<void(int, int)>& progress,
-                                         double pixelGateDb, double marginLossDb) {
+                                         double pixelGateDb, double marginLossDb,
+                                         double bf16GateDb) {
   if (!a.cfg.shell.valid)
     fail("interpolation calibration: the avatar has no shell margins (calibrate the shell first)");
   maxStride = std::clamp(maxStride, 1, 8);
@@ -1534,9 +1536,11 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   std::vector<double> worstRgb(size_t(maxStride + 1), 1e9), worstAlpha(size_t(maxStride + 1), 1e9);
   std::vector<double> tolRgb(nTol, 1e9), tolAlpha(nTol, 1e9);
   int64_t samples[9] = {}, tolSamples[nTol] = {};
-  const int total = poses * (maxStride + 1 + nTol + nMar + 1);
+  const bool bfNative = kern::nativeBf16();
+  const int total = poses * (maxStride + 1 + nTol + nMar + 1 + (bfNative ? 2 : 0));
   int done = 0;
   std::vector<FrameState> states;
+  std::vector<FrameInput> inputs;
   std::vector<NeuralRenderParams> params;
   std::vector<NeuralFrame> refs;
   for (int k = 0; k < poses; ++k) {
@@ -1548,6 +1552,7 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     const auto& p1 = keys[size_t((k + 1) % 8)];
     for (int i = 0; i < 45; ++i) in.pose45[i] = 0.5f * (p0[size_t(i)] + p1[size_t(i)]);
     in.root = Vec3f(0.35f - 0.12f * float(k % 6), 0.25f * float(k % 3) - 0.25f, -0.1f);
+    inputs.push_back(in);
     states.push_back(buildFrame(a, in));
     NeuralRenderParams p;
     autoFrame(states.back(), 64, 5.f, &p.cam, &p.Th);
@@ -1610,6 +1615,26 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     }
   }
   for (int m = 0; m < nMar && marLoss[size_t(m)] <= marginLossDb; ++m) c.boneMargin = kMargins[m];
+  // Then bf16 with all three, beside f32 (the precision `auto` may pick for this avatar).
+  double precRgb[2] = {1e9, 1e9}, precAlpha[2] = {1e9, 1e9};  // f32, bf16
+  if (bfNative) {
+    for (int k = 0; k < poses; ++k) {
+      NeuralRenderParams p = params[size_t(k)];
+      p.fastInterpStride = c.stride;
+      p.fastPixelTolerance = c.pixelTolerance;
+      p.fastBoneMargin = c.boneMargin;
+      for (int bf = 0; bf < 2; ++bf) {
+        p.precision = bf ? PrecisionRequest::BF16 : PrecisionRequest::F32;
+        FrameInput in = inputs[size_t(k)];
+        in.precision = bf ? kern::Precision::BF16 : kern::Precision::F32;
+        const NeuralFrame fast = renderNeural(a, buildFrame(a, in), p);
+        precRgb[bf] = std::min(precRgb[bf], psnr(fast.rgb, refs[size_t(k)].rgb));
+        precAlpha[bf] = std::min(precAlpha[bf], psnr(fast.alpha, refs[size_t(k)].alpha));
+        if (progress) progress(++done, total);
+      }
+    }
+    c.fastBf16 = precRgb[1] >= bf16GateDb && precAlpha[1] >= bf16GateDb ? 1 : 0;
+  }
   std::string how = "interpolation stride " + std::to_string(c.stride) +
                     " (the largest whose worst frame of " + std::to_string(poses) +
                     " poses at 64x64 holds " + std::to_string(int(gateDb)) +
@@ -1643,6 +1668,16 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
     how += buf;
   }
   how.back() = ')';
+  if (bfNative) {
+    std::snprintf(mbuf, sizeof mbuf,
+                  "; fast sampling in bf16 %s the %g dB gate (worst frame rgb/alpha dB: bf16 "
+                  "%.1f/%.1f, f32 %.1f/%.1f)",
+                  c.fastBf16 ? "holds" : "fails", bf16GateDb, precRgb[1], precAlpha[1], precRgb[0],
+                  precAlpha[0]);
+    how += mbuf;
+  } else {
+    how += "; fast sampling in bf16 not measured (this CPU has no native bf16)";
+  }
   c.how = how;
   return c;
 }

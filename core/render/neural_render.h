@@ -15,11 +15,12 @@ namespace hvr {
 
 enum class Sampling { Reference, Fast };
 // GEMM precision of a request: auto = bf16 (f32 accumulation) in fast mode where the CPU has native
-// bf16 (AVX512-BF16 or AMX), f32 otherwise. Reference sampling always runs f32.
+// bf16 (AVX512-BF16 or AMX) and the avatar's calibration did not find that bf16 fails the quality
+// gate (ShellMargins::fastBf16), f32 otherwise. Reference sampling always runs f32.
 enum class PrecisionRequest { F32, BF16, Auto };
 bool parsePrecision(const std::string& s, PrecisionRequest* out);
-// What actually runs for (sampling, request) on this machine.
-kern::GemmConfig resolveGemm(Sampling sampling, PrecisionRequest req);
+// What actually runs for (avatar, sampling, request) on this machine.
+kern::GemmConfig resolveGemm(const Avatar& a, Sampling sampling, PrecisionRequest req);
 
 struct NeuralCamera {
   Mat3f K = Mat3f::Identity();  // intrinsics of the image (u = column, v = row)
@@ -268,15 +269,18 @@ struct InterpCalibration {
   int stride = 1;
   float pixelTolerance = 0;  // image-space interpolation (0 = off)
   float boneMargin = 0;      // dm (NeuralRenderParams::fastBoneMargin; 0 = off)
+  int fastBf16 = -1;         // ShellMargins::fastBf16 (-1: the CPU has no native bf16)
   std::string how;
 };
 // Then, with that stride, the largest image-space pixel tolerance (0.025, 0.05, 0.1, 0.2) whose
 // worst frame holds pixelGateDb (0 = none does); then, with both, the smallest bone margin (4,
 // 3, 2.5, 2, 1.5 cm) that costs no frame more than 1 dB in rgb or alpha against the same frame
-// without one.
+// without one. Last, with all three, whether fast sampling in bf16 (its frame state in bf16 too, as
+// frameStateFor builds it) holds bf16GateDb in rgb and alpha on every frame, beside the same in f32
+// (only where the CPU has native bf16).
 InterpCalibration calibrateInterpolation(
     const Avatar& a, int poses = 6, int maxStride = 4, double gateDb = 50.0,
     const std::function<void(int done, int total)>& progress = {}, double pixelGateDb = 45.0,
-    double marginLossDb = 1.0);
+    double marginLossDb = 1.0, double bf16GateDb = 40.0);
 
 }  // namespace hvr

@@ -296,7 +296,7 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
   NeuralRenderParams p = referenceParams(*C);
   NeuralFrame ref = renderNeural(a, fs, p);
   // A fast render in bf16 runs on a frame state built in bf16 too (what frameStateFor gives it).
-  in.precision = resolveGemm(Sampling::Fast, PrecisionRequest::Auto).precision;
+  in.precision = resolveGemm(a, Sampling::Fast, PrecisionRequest::Auto).precision;
   const FrameState fsAuto = buildFrame(a, in);
   // The dense-phase interpolation stride and the image-space pixel tolerance this loose field
   // calibrates to (hvr calibrate's second step); without either, with the stride, with both: each
@@ -311,6 +311,8 @@ TEST(Conformance, FastSamplingWithCalibratedShellAgainstReference) {
               m.interpStride, m.pixelTolerance, 100 * m.boneMargin);
   EXPECT_GE(m.interpStride, 2) << "a smooth, loose field interpolates";
   EXPECT_GT(m.pixelTolerance, 0.f) << "and its image is smooth between neighbouring rays";
+  // and, where the CPU has native bf16, whether bf16 holds the 40 dB gate (it does on this field)
+  EXPECT_EQ(ic.fastBf16, kern::nativeBf16() ? 1 : -1) << ic.how;
   struct Config {
     int stride;
     float pixel;

@@ -460,7 +460,7 @@ TEST(FastSampling, CalibratedShellMatchesReferenceOnTheDefaultAvatar) {
     auto [fs, p, ref] = heldOutReference(a, k, 64);
     // A fast render in bf16 runs on a frame state built in bf16 too (what frameStateFor gives it).
     FrameInput in = fs.input;
-    in.precision = resolveGemm(Sampling::Fast, PrecisionRequest::Auto).precision;
+    in.precision = resolveGemm(a, Sampling::Fast, PrecisionRequest::Auto).precision;
     const FrameState fsAuto = buildFrame(a, in);
     for (PrecisionRequest pr : {PrecisionRequest::F32, PrecisionRequest::Auto}) {
       p.sampling = Sampling::Fast;
@@ -731,6 +731,39 @@ TEST(FastSampling, ShadeMergingMovesOnlySmallWeights) {
 // Every neural frame's header records what ran in the formats a request takes (local renders, the
 // server and batch jobs alike): the pose, the camera (fed back as --camera it is the same camera),
 // the edit (fed back as an appearance it is the same edit), the avatar and the seed.
+// `--precision auto` follows the avatar's calibration (ShellMargins::fastBf16, measured by hvr
+// calibrate against the 40 dB fast-vs-reference gate): bf16 where the CPU has it unless the
+// avatar's bf16 failed the gate; explicit bf16 is still honoured, reference sampling stays f32; the
+// flag survives a save and load, and the frame's header says what ran.
+TEST(Precision, AutoFollowsTheAvatarsBf16Calibration) {
+  Avatar a = defaultAvatar();
+  ASSERT_EQ(a.cfg.shell.fastBf16, 1) << "the default avatar was calibrated on a bf16 CPU: it holds";
+  const kern::Precision native = kern::nativeBf16() ? kern::Precision::BF16 : kern::Precision::F32;
+  EXPECT_EQ(resolveGemm(a, Sampling::Fast, PrecisionRequest::Auto).precision, native);
+  EXPECT_EQ(resolveGemm(a, Sampling::Reference, PrecisionRequest::Auto).precision,
+            kern::Precision::F32);
+  ShellMargins m = a.cfg.shell;
+  m.fastBf16 = 0;
+  a.setShell(m);
+  EXPECT_EQ(resolveGemm(a, Sampling::Fast, PrecisionRequest::Auto).precision, kern::Precision::F32);
+  EXPECT_EQ(resolveGemm(a, Sampling::Fast, PrecisionRequest::BF16).precision, native);
+  const std::string dir = testing::TempDir() + "/hvr_precision_flag";
+  std::filesystem::create_directories(dir);
+  a.save(dir + "/failing.avatar.safetensors");
+  Avatar b = Avatar::load(dir + "/failing.avatar.safetensors");
+  EXPECT_EQ(b.cfg.shell.fastBf16, 0);
+  const FrameState fs = buildFrame(b, FrameInput{});
+  NeuralRenderParams p;
+  p.sampling = Sampling::Fast;
+  autoFrame(fs, 16, 5.f, &p.cam, &p.Th);
+  const NeuralFrame fr = renderNeural(b, fs, p);
+  EXPECT_NE(fr.stats.gemm.find("f32"), std::string::npos) << fr.stats.gemm;
+  m.fastBf16 = -1;  // not measured (calibrated without native bf16): bf16 where the CPU has it
+  a.setShell(m);
+  EXPECT_EQ(resolveGemm(a, Sampling::Fast, PrecisionRequest::Auto).precision, native);
+  std::filesystem::remove_all(dir);
+}
+
 TEST(FastSampling, FrameHeaderRecordsWhatRan) {
   const Avatar& a = defaultAvatar();
   FrameInput in;
