@@ -1,5 +1,7 @@
 """Minimal safetensors reader/writer for hvr's tools (numpy only; no extra packages)."""
+import hashlib
 import json
+import os
 import struct
 
 import numpy as np
@@ -23,7 +25,49 @@ def read(path):
     return out, meta
 
 
+DIGEST_KEY = "hvr.digest"
+
+
+def digest(tensors, meta):
+    """hvr's integrity digest of a safetensors file (core/formats/safetensors.cpp, tensorFileDigest):
+    SHA-256 over "hvr-digest-v1", every metadata entry but the digest (key, length, value; sorted by
+    key), then every tensor (key, dtype, shape, byte length, bytes; sorted by key); strings with their
+    terminating NUL, integers as little-endian u64."""
+    h = hashlib.sha256()
+
+    def s(text):
+        h.update(text.encode("utf-8") + b"\0")
+
+    def u64(v):
+        h.update(struct.pack("<Q", v))
+
+    s("hvr-digest-v1")
+    for k in sorted(meta, key=lambda k: k.encode("utf-8")):
+        if k == DIGEST_KEY:
+            continue
+        v = meta[k].encode("utf-8")
+        s(k)
+        u64(len(v))
+        h.update(v)
+    s("tensors")
+    for k in sorted(tensors, key=lambda k: k.encode("utf-8")):
+        a = np.ascontiguousarray(tensors[k])
+        raw = a.tobytes()
+        s(k)
+        s(_NAME[a.dtype])
+        u64(a.ndim)
+        for e in a.shape:
+            u64(e)
+        u64(len(raw))
+        h.update(raw)
+    return "sha256:" + h.hexdigest()
+
+
 def write(path, tensors, meta=None):
+    """Writes a safetensors file atomically (a temporary file beside it, then a rename), signed with
+    hvr's digest (any digest in meta is replaced: a rewritten file's old one would be stale)."""
+    meta = {str(k): str(v) for k, v in (meta or {}).items()}
+    meta[DIGEST_KEY] = digest(tensors, meta)
     header, blobs, off = {}, [], 0
     for k in sorted(tensors):
         a = np.ascontiguousarray(tensors[k])
@@ -31,12 +75,18 @@ def write(path, tensors, meta=None):
         header[k] = {"dtype": _NAME[a.dtype], "shape": list(a.shape), "data_offsets": [off, off + len(raw)]}
         blobs.append(raw)
         off += len(raw)
-    if meta:
-        header["__metadata__"] = {str(k): str(v) for k, v in meta.items()}
+    header["__metadata__"] = meta
     h = json.dumps(header).encode()
     h += b" " * ((8 - (len(h) + 8) % 8) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(h)))
-        f.write(h)
-        for b in blobs:
-            f.write(b)
+    tmp = "%s.tmp.%d" % (path, os.getpid())
+    try:
+        with open(tmp, "wb") as f:
+            f.write(struct.pack("<Q", len(h)))
+            f.write(h)
+            for b in blobs:
+                f.write(b)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
