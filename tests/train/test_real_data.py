@@ -135,6 +135,11 @@ def held_out_psnr(av, name):
 p_geo, line_geo = held_out_psnr(os.path.join(fit, "geometry.avatar.safetensors"), "eval_geometry")
 p_fit, line_fit = held_out_psnr(avatar, "eval_fit")
 check(p_fit > p_geo + 1.0, f"evaluate.py (hvr batch + hvr eval) on the held-out split: trained {p_fit:.2f} dB against the untrained SELF's {p_geo:.2f} dB ({line_fit})")
+# A split or --every other than prepare's would pair each render with another frame's ground truth: refused.
+r = subprocess.run([tools, "evaluate", root, "--avatar", avatar, "--base", mano_hand, "--cache", os.path.join(fit, "cache", "val"),
+                    "-o", os.path.join(tmp, "eval_wrong"), "--split", "train"], capture_output=True, text=True)
+check(r.returncode != 0 and "give the --split and --every that hvr prepare was given" in r.stderr,
+      f"evaluate.py with another split than the cache's: refused ({(r.stderr.strip().splitlines() or ['?'])[-1][:160]})")
 
 # 5. Both hands in one batch job (the held-out split: 2 right frames, 1 left).
 job = {"avatar": avatar, "sampling": "fast", "size": 64, "encoding": "png", "layers": ["rgba"],

@@ -23,7 +23,7 @@ import numpy as np
 if not __package__:  # run by path: the relative imports below need the package
     raise SystemExit("run edits as a module of hvrtools: tools/hvr-tools edits ARGS")
 from . import EDIT_GROUPS, REPO, hvr_binary, st
-from .evaluate import heldout_arguments, heldout_job
+from .evaluate import heldout_arguments, heldout_job, rendered_frames
 
 
 def _load_exr_reader():
@@ -64,9 +64,10 @@ def main():
     cached = sorted(glob.glob(os.path.join(args.cache, "frame_*.safetensors")))
     if not cached:
         sys.exit(f"edits.py: no frames in {args.cache}")
-    gt = []
+    gt, sources = [], []
     for p in cached:
         t, meta = st.read(p)
+        sources.append(meta.get("file_name"))
         for k in ("gt_shadow", "gt_palm", "gt_bone"):
             if k not in t:
                 sys.exit(f"edits.py: {p} has no {k}: prepare the cache from a video that `hvr synth` wrote with its key light")
@@ -86,14 +87,8 @@ def main():
     with open(os.path.join(args.out, "job.json"), "w") as f:
         json.dump(job, f, indent=1)
     subprocess.run([hvr_binary(), "batch", os.path.join(args.out, "job.json"), "--quiet"], check=True)
-    frames = {}
-    for path in glob.glob(os.path.join(job["output_dir"], "manifest-*.jsonl")):
-        for line in open(path):
-            r = json.loads(line)
-            frames[r["frame"]] = r
     n, k = len(gt), len(EDITS)
-    if len(frames) != n * k:
-        sys.exit(f"edits.py: the batch rendered {len(frames)} frames, expected {n} x {k}")
+    frames = rendered_frames(job["output_dir"], "edits", sources, per_frame=k)
     # Frames are poses x cameras x appearances, the appearance fastest (docs/batch.md).
     layers = [[None] * k for _ in range(n)]
     for idx, r in frames.items():

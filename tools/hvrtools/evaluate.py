@@ -31,6 +31,28 @@ def heldout_job(root, split, every, hands, base, avatar, size, out_dir, sampling
             "output_dir": os.path.abspath(out_dir)}
 
 
+def rendered_frames(out_dir, tool, sources, per_frame=1):
+    """The manifest records of a held-out batch by frame number, checked against the cached frames'
+    sources (their `file_name`: the batch renders per_frame frames of each, in order). A different
+    --every or --split than hvr prepare's would otherwise pair each render with another frame's
+    ground truth."""
+    frames = {}
+    for path in glob.glob(os.path.join(out_dir, "manifest-*.jsonl")):
+        with open(path) as f:
+            for line in f:
+                r = json.loads(line)
+                frames[r["frame"]] = r
+    n = len(sources)
+    got = [frames[i]["source"] if i in frames else None for i in range(max(len(frames), n * per_frame))]
+    for i, src in enumerate(got):
+        want = sources[i // per_frame] if i // per_frame < n else None
+        if src != want:
+            sys.exit(f"{tool}: the batch rendered {len(frames)} frames for the {n} cached ones "
+                     f"({per_frame} each); frame {i} is {src or 'missing'} but the cache's is {want or 'absent'} - "
+                     "give the --split and --every that hvr prepare was given")
+    return frames
+
+
 def heldout_arguments(doc):
     """The command line of the tools that render a prepared held-out split (evaluate, edits)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,8 +77,10 @@ def main():
     frames = sorted(glob.glob(os.path.join(args.cache, "frame_*.safetensors")))
     if not frames:
         sys.exit(f"evaluate.py: no frames in {args.cache}")
+    sources = []
     for i, p in enumerate(frames):
         t, meta = st.read(p)
+        sources.append(meta.get("file_name"))
         m = (t["mask"] * t["ray_mask"])[..., None]
         gt = t["rgb"] * m
         if meta.get("mirrored") == "1":  # a hand of the other side, cached as its mirror image: back to the real crop
@@ -67,6 +91,7 @@ def main():
     with open(os.path.join(args.out, "job.json"), "w") as f:
         json.dump(job, f, indent=1)
     subprocess.run([hvr, "batch", os.path.join(args.out, "job.json"), "--quiet"], check=True)
+    rendered_frames(pred_dir, "evaluate", sources)
     r = subprocess.run([hvr, "eval", "--pred", pred_dir, "--gt", gt_dir], check=True, capture_output=True, text=True)
     print(r.stdout.strip().splitlines()[-1])
     with open(os.path.join(args.out, "eval.txt"), "w") as f:
