@@ -61,6 +61,13 @@ struct Shaded {
   float a[3];
 };
 
+// Whether t lies in one of the n intervals [lo[k], hi[k]].
+inline bool inIntervals(float t, int n, const float* lo, const float* hi) {
+  for (int k = 0; k < n; ++k)
+    if (t >= lo[k] && t <= hi[k]) return true;
+  return false;
+}
+
 struct RayState {
   int pixel;
   Vec3f o, d;
@@ -70,21 +77,12 @@ struct RayState {
   // fast mode with a shell: intervals [iv0, iv1] of t to evaluate (-1 = all of i0..i1)
   int nIv = -1;
   float iv0[ProxyShell::kMaxIntervals], iv1[ProxyShell::kMaxIntervals];
-  bool wants(float t) const {
-    if (nIv < 0) return true;
-    for (int k = 0; k < nIv; ++k)
-      if (t >= iv0[k] && t <= iv1[k]) return true;
-    return false;
-  }
-  // ... and those of the coarse phase's guard (FrameSetup::guard; nPv < 0 = none)
+  bool wants(float t) const { return nIv < 0 || inIntervals(t, nIv, iv0, iv1); }
+  // ... and those of the coarse phase's guard (FrameSetup::guard), each grown by one grid spacing
+  // (setupRays; nPv < 0 = none): a coarse ray evaluates every sample in them.
   int nPv = -1;
   float pv0[ProxyShell::kMaxIntervals], pv1[ProxyShell::kMaxIntervals];
-  // Whether t lies within pad of the guard (a coarse ray evaluates every such sample).
-  bool nearGuard(float t, float pad) const {
-    for (int k = 0; k < nPv; ++k)
-      if (t >= pv0[k] - pad && t <= pv1[k] + pad) return true;
-    return false;
-  }
+  bool nearGuard(float t) const { return inIntervals(t, nPv, pv0, pv1); }
   kern::RayAccum acc;
   bool done = false;
   // Coarse-then-refine (fast mode): every stride-th wanted sample until one exceeds the trigger
@@ -605,6 +603,10 @@ void setupRays(const FrameSetup& f, int tile, std::vector<RayState>& rays,
                                      r.pv0, r.pv1);
         if (ok && r.far > r.near) {
           const float span = (r.far - r.near) / float(ns - 1);
+          for (int k = 0; k < r.nPv; ++k) {
+            r.pv0[k] -= span;
+            r.pv1[k] += span;
+          }
           r.i0 = std::max(0, int(std::floor((b0 - r.near) / span)) - 1);
           r.i1 = std::min(ns, int(std::ceil((b1 - r.near) / span)) + 2);
         }
@@ -717,9 +719,7 @@ class TileMarch {
         const int i = r.cur++;
         const float t = sampleT(r, i);
         if (!r.wants(t)) continue;
-        if (r.coarse && (r.wantedSeen++ % stride_) != 0 &&
-            !r.nearGuard(t, (r.far - r.near) / float(f_.ns - 1)))
-          continue;
+        if (r.coarse && (r.wantedSeen++ % stride_) != 0 && !r.nearGuard(t)) continue;
         take(int(ri), i, t);
         ++taken;
       }
@@ -1540,7 +1540,7 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
   const int total = poses * (maxStride + 1 + nTol + nMar + 1 + (bfNative ? 2 : 0));
   int done = 0;
   std::vector<FrameState> states;
-  std::vector<FrameInput> inputs;
+  std::vector<FrameInput> inputs;  // (f32 states; the bf16 step builds its own)
   std::vector<NeuralRenderParams> params;
   std::vector<NeuralFrame> refs;
   for (int k = 0; k < poses; ++k) {
@@ -1623,11 +1623,12 @@ InterpCalibration calibrateInterpolation(const Avatar& a, int poses, int maxStri
       p.fastInterpStride = c.stride;
       p.fastPixelTolerance = c.pixelTolerance;
       p.fastBoneMargin = c.boneMargin;
+      FrameInput in = inputs[size_t(k)];
+      in.precision = kern::Precision::BF16;
+      const FrameState bfState = buildFrame(a, in);
       for (int bf = 0; bf < 2; ++bf) {
         p.precision = bf ? PrecisionRequest::BF16 : PrecisionRequest::F32;
-        FrameInput in = inputs[size_t(k)];
-        in.precision = bf ? kern::Precision::BF16 : kern::Precision::F32;
-        const NeuralFrame fast = renderNeural(a, buildFrame(a, in), p);
+        const NeuralFrame fast = renderNeural(a, bf ? bfState : states[size_t(k)], p);
         precRgb[bf] = std::min(precRgb[bf], psnr(fast.rgb, refs[size_t(k)].rgb));
         precAlpha[bf] = std::min(precAlpha[bf], psnr(fast.alpha, refs[size_t(k)].alpha));
         if (progress) progress(++done, total);
