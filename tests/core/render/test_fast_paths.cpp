@@ -275,6 +275,16 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
   // Points around the surface: every 37th proxy vertex pushed 0..6 mm along its normal either way.
   const std::vector<float> x = pointsAroundProxy(fs, 37, {-0.06f, -0.02f, 0.f, 0.02f, 0.06f});
   const int N = int(x.size() / 3);
+  // The scalar oracle once: occupancy, soft occupancies and the bones whose box holds each point.
+  std::vector<float> refOcc(static_cast<size_t>(N)), refSoft(static_cast<size_t>(N) * 16);
+  std::vector<uint16_t> inBoxes(static_cast<size_t>(N), 0);
+  for (int i = 0; i < N; ++i) {
+    float part[16];
+    kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &refOcc[size_t(i)],
+                       &refSoft[size_t(16 * i)], part);
+    for (int k = 0; k < 16; ++k)
+      if (part[k] > 0) inBoxes[size_t(i)] = uint16_t(inBoxes[size_t(i)] | (1u << k));
+  }
   for (auto [backend, prec] : {std::pair{kern::GemmBackend::Dnnl, kern::Precision::F32},
                                {kern::GemmBackend::Dnnl, kern::Precision::BF16},
                                {kern::GemmBackend::Hvr, kern::Precision::BF16},
@@ -289,12 +299,11 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     }
     double eo = 0, es = 0, mean = 0;
     for (int i = 0; i < N; ++i) {
-      float o, so[16];
-      kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, nullptr);
+      const float o = refOcc[size_t(i)];
       eo = std::max(eo, double(std::abs(o - occ[size_t(i)])));
       mean += std::abs(o - occ[size_t(i)]) / N;
       for (int k = 0; k < 16; ++k)
-        es = std::max(es, double(std::abs(so[k] - soft[size_t(16 * i + k)])));
+        es = std::max(es, double(std::abs(refSoft[size_t(16 * i + k)] - soft[size_t(16 * i + k)])));
     }
     const bool bf = prec == kern::Precision::BF16 && kern::nativeBf16();
     std::printf("%s: %d points, max |occupancy error| %.3g (mean %.3g), max |soft error| %.3g\n",
@@ -318,11 +327,8 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     double se = 0, sm = 0, emulMean = 0, emulMax = 0, worst = 0;
     int n = 0, beyond = 0;
     for (int i = 0; i < N; ++i) {
-      float o, so[16], part[16];
-      kern::pairofScalar(a.pairof, fs.pairof, &x[size_t(3 * i)], &o, so, part);
-      uint16_t inb = 0;
-      for (int k = 0; k < 16; ++k)
-        if (part[k] > 0) inb = uint16_t(inb | (1u << k));
+      const float o = refOcc[size_t(i)];
+      const uint16_t inb = inBoxes[size_t(i)];
       if (!inb) continue;
       const bool drawn = i % 11 == 0;
       const std::vector<float> d =
