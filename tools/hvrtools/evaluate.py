@@ -43,8 +43,8 @@ def rendered_frames(out_dir, tool, sources, per_frame=1):
                 r = json.loads(line)
                 frames[r["frame"]] = r
     n = len(sources)
-    got = [frames[i]["source"] if i in frames else None for i in range(max(len(frames), n * per_frame))]
-    for i, src in enumerate(got):
+    for i in range(max(len(frames), n * per_frame)):
+        src = frames[i]["source"] if i in frames else None
         want = sources[i // per_frame] if i // per_frame < n else None
         if src != want:
             sys.exit(f"{tool}: the batch rendered {len(frames)} frames for the {n} cached ones "

@@ -28,7 +28,17 @@ def read(path):
 DIGEST_KEY = "hvr.digest"
 
 
-def digest(tensors, meta):
+def _encoded(tensors):
+    """(key, dtype name, shape, bytes) of every tensor in key order: Python's string order is the
+    UTF-8 byte order hvr's digest and header use."""
+    out = []
+    for k in sorted(tensors):
+        a = np.ascontiguousarray(tensors[k])
+        out.append((k, _NAME[a.dtype], a.shape, a.tobytes()))
+    return out
+
+
+def _digest(encoded, meta):
     """hvr's integrity digest of a safetensors file (core/formats/safetensors.cpp, tensorFileDigest):
     SHA-256 over "hvr-digest-v1", every metadata entry but the digest (key, length, value; sorted by
     key), then every tensor (key, dtype, shape, byte length, bytes; sorted by key); strings with their
@@ -42,7 +52,7 @@ def digest(tensors, meta):
         h.update(struct.pack("<Q", v))
 
     s("hvr-digest-v1")
-    for k in sorted(meta, key=lambda k: k.encode("utf-8")):
+    for k in sorted(meta):
         if k == DIGEST_KEY:
             continue
         v = meta[k].encode("utf-8")
@@ -50,13 +60,11 @@ def digest(tensors, meta):
         u64(len(v))
         h.update(v)
     s("tensors")
-    for k in sorted(tensors, key=lambda k: k.encode("utf-8")):
-        a = np.ascontiguousarray(tensors[k])
-        raw = a.tobytes()
+    for k, dtype, shape, raw in encoded:
         s(k)
-        s(_NAME[a.dtype])
-        u64(a.ndim)
-        for e in a.shape:
+        s(dtype)
+        u64(len(shape))
+        for e in shape:
             u64(e)
         u64(len(raw))
         h.update(raw)
@@ -66,14 +74,12 @@ def digest(tensors, meta):
 def write(path, tensors, meta=None):
     """Writes a safetensors file atomically (a temporary file beside it, then a rename), signed with
     hvr's digest (any digest in meta is replaced: a rewritten file's old one would be stale)."""
+    encoded = _encoded(tensors)
     meta = {str(k): str(v) for k, v in (meta or {}).items()}
-    meta[DIGEST_KEY] = digest(tensors, meta)
-    header, blobs, off = {}, [], 0
-    for k in sorted(tensors):
-        a = np.ascontiguousarray(tensors[k])
-        raw = a.tobytes()
-        header[k] = {"dtype": _NAME[a.dtype], "shape": list(a.shape), "data_offsets": [off, off + len(raw)]}
-        blobs.append(raw)
+    meta[DIGEST_KEY] = _digest(encoded, meta)
+    header, off = {}, 0
+    for k, dtype, shape, raw in encoded:
+        header[k] = {"dtype": dtype, "shape": list(shape), "data_offsets": [off, off + len(raw)]}
         off += len(raw)
     header["__metadata__"] = meta
     h = json.dumps(header).encode()
@@ -83,8 +89,8 @@ def write(path, tensors, meta=None):
         with open(tmp, "wb") as f:
             f.write(struct.pack("<Q", len(h)))
             f.write(h)
-            for b in blobs:
-                f.write(b)
+            for _, _, _, raw in encoded:
+                f.write(raw)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
