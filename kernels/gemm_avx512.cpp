@@ -191,12 +191,15 @@ HVR_AVX512BF16 __attribute__((always_inline)) inline void finishStoreFull(__m512
   }
 }
 
-// One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
+// The K loop of an MR x (16 NV) tile on bf16 pairs: acc = sum over pairs kp of A's pair (r, kp)
+// broadcast times W's pair row kp (dpbf16: f32 accumulation). Its f32 twin kLoopF32 below cannot be
+// one template with it: each must carry its own target attributes (the f32 kernels run where
+// AVX512-BF16 is missing), and GCC inlines a function only into one with at least its features.
 template <int MR, int NV>
-HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride,
-                         int64_t KP, int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
-                         const GemmEpilogue& e) {
-  __m512 acc[MR][NV];
+HVR_AVX512BF16 __attribute__((always_inline)) inline void kLoopBf16(__m512 (&acc)[MR][NV],
+                                                                    const uint32_t* A, int64_t lda,
+                                                                    const uint16_t* W,
+                                                                    int64_t wStride, int64_t KP) {
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
   for (int64_t kp = 0; kp < KP; ++kp) {
@@ -207,6 +210,15 @@ HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int6
       for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
     }
   }
+}
+
+// One MR x (16 NV) tile: the K loop on bf16 pairs, then the epilogue in registers.
+template <int MR, int NV>
+HVR_AVX512BF16 void tile(const uint32_t* A, int64_t lda, const uint16_t* W, int64_t wStride,
+                         int64_t KP, int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
+                         const GemmEpilogue& e) {
+  __m512 acc[MR][NV];
+  kLoopBf16<MR, NV>(acc, A, lda, W, wStride, KP);
   finishStore<MR, NV>(acc, m0, n0, N, Y, ldy, e);
 }
 
@@ -219,16 +231,7 @@ HVR_AVX512BF16 void tileFull(const uint32_t* A, int64_t lda, const uint16_t* W, 
                              int64_t KP, int64_t m0, int64_t n0, float* Y, int64_t ldy,
                              const GemmEpilogue& e) {
   __m512 acc[kMR][4];
-  for (int r = 0; r < kMR; ++r)
-    for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
-  for (int64_t kp = 0; kp < KP; ++kp) {
-    __m512bh w[4];
-    for (int v = 0; v < 4; ++v) w[v] = (__m512bh)_mm512_loadu_si512(W + kp * wStride + 32 * v);
-    for (int r = 0; r < kMR; ++r) {
-      const __m512bh a = (__m512bh)_mm512_set1_epi32(int(A[r * lda + kp]));
-      for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_dpbf16_ps(acc[r][v], a, w[v]);
-    }
-  }
+  kLoopBf16<kMR, 4>(acc, A, lda, W, wStride, KP);
   finishStoreFull<Flags>(acc, m0, n0, Y, ldy, e);
 }
 
@@ -331,12 +334,12 @@ HVR_AVX512F void packRowsF32(const GemmSource* src, int nsrc, int64_t m0, int ro
   }
 }
 
-// One MR x (16 NV) f32 tile: broadcast-FMA K loop, then the same epilogue (f32 output only).
+// The f32 K loop (broadcast FMA) of an MR x (16 NV) tile: kLoopBf16's twin.
 template <int MR, int NV>
-HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K,
-                         int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
-                         const GemmEpilogue& e) {
-  __m512 acc[MR][NV];
+HVR_AVX512F __attribute__((always_inline)) inline void kLoopF32(__m512 (&acc)[MR][NV],
+                                                                const float* A, int64_t lda,
+                                                                const float* W, int64_t wStride,
+                                                                int64_t K) {
   for (int r = 0; r < MR; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
   for (int64_t k = 0; k < K; ++k) {
@@ -347,6 +350,15 @@ HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wS
       for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(a, w[v], acc[r][v]);
     }
   }
+}
+
+// One MR x (16 NV) f32 tile: the K loop, then the same epilogue (f32 output only).
+template <int MR, int NV>
+HVR_AVX512F void tileF32(const float* A, int64_t lda, const float* W, int64_t wStride, int64_t K,
+                         int64_t m0, int64_t n0, int64_t N, float* Y, int64_t ldy,
+                         const GemmEpilogue& e) {
+  __m512 acc[MR][NV];
+  kLoopF32<MR, NV>(acc, A, lda, W, wStride, K);
   __mmask16 mk[NV];
   finish<MR, NV, false>(acc, mk, m0, n0, N, Y, ldy, e);
   for (int r = 0; r < MR; ++r)
@@ -360,16 +372,7 @@ HVR_AVX512F void tileFullF32(const float* A, int64_t lda, const float* W, int64_
                              int64_t K, int64_t m0, int64_t n0, float* Y, int64_t ldy,
                              const GemmEpilogue& e) {
   __m512 acc[kMR][4];
-  for (int r = 0; r < kMR; ++r)
-    for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_setzero_ps();
-  for (int64_t k = 0; k < K; ++k) {
-    __m512 w[4];
-    for (int v = 0; v < 4; ++v) w[v] = _mm512_loadu_ps(W + k * wStride + 16 * v);
-    for (int r = 0; r < kMR; ++r) {
-      const __m512 a = _mm512_set1_ps(A[r * lda + k]);
-      for (int v = 0; v < 4; ++v) acc[r][v] = _mm512_fmadd_ps(a, w[v], acc[r][v]);
-    }
-  }
+  kLoopF32<kMR, 4>(acc, A, lda, W, wStride, K);
   for (int r = 0; r < kMR; ++r) {
     const int64_t i = m0 + r;
     finishFullRow<Flags, false>(acc[r], i, n0, Y, ldy, e);

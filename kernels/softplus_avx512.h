@@ -69,21 +69,29 @@ alignas(64) inline constexpr float kSoftplusTab[7][32] = {
 // positive.)
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-__attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
+// log1p(exp(-|100 x|)) from a table of degree-Deg polynomials over 32 intervals of |100 x| (tab:
+// Deg + 1 coefficient rows, constant term first), evaluated by Horner's rule; then softplus(100 x)
+// / 100 = max(x, 0) + that / 100, and x itself above 0.2 (softplus's threshold 20 / beta).
+template <int Deg>
+__attribute__((target("avx512f"))) inline __m512 softplus100x16Table(const float (*tab)[32],
+                                                                     __m512 v) {
   const __m512 a = _mm512_abs_ps(_mm512_mul_ps(_mm512_set1_ps(100.f), v));
   const __m512i idx = _mm512_min_epi32(_mm512_cvttps_epi32(_mm512_mul_ps(a, _mm512_set1_ps(1.6f))),
                                        _mm512_set1_epi32(31));
   const __m512 u = _mm512_fnmadd_ps(_mm512_cvtepi32_ps(idx), _mm512_set1_ps(0.625f), a);
   auto coef = [&](int j) __attribute__((target("avx512f"))) {
-    return _mm512_permutex2var_ps(_mm512_load_ps(kSoftplusTab[j]), idx,
-                                  _mm512_load_ps(kSoftplusTab[j] + 16));
+    return _mm512_permutex2var_ps(_mm512_load_ps(tab[j]), idx, _mm512_load_ps(tab[j] + 16));
   };
-  __m512 p = coef(6);
-  for (int j = 5; j >= 0; --j) p = _mm512_fmadd_ps(p, u, coef(j));
+  __m512 p = coef(Deg);
+  for (int j = Deg - 1; j >= 0; --j) p = _mm512_fmadd_ps(p, u, coef(j));
   p = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(a, _mm512_set1_ps(20.f), _CMP_LT_OQ), p);
   const __m512 soft =
       _mm512_fmadd_ps(p, _mm512_set1_ps(0.01f), _mm512_max_ps(v, _mm512_setzero_ps()));
   return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(v, _mm512_set1_ps(0.2f), _CMP_GT_OQ), soft, v);
+}
+
+__attribute__((target("avx512f"))) inline __m512 softplus100x16(__m512 v) {
+  return softplus100x16Table<6>(kSoftplusTab, v);
 }
 
 // The bf16 GEMM kernel's variant: the same scheme with a degree-2 polynomial per interval (fitted
@@ -117,33 +125,24 @@ alignas(64) inline constexpr float kSoftplusTab2[3][32] = {
 };
 
 __attribute__((target("avx512f"))) inline __m512 softplus100x16Deg2(__m512 v) {
-  const __m512 a = _mm512_abs_ps(_mm512_mul_ps(_mm512_set1_ps(100.f), v));
-  const __m512i idx = _mm512_min_epi32(_mm512_cvttps_epi32(_mm512_mul_ps(a, _mm512_set1_ps(1.6f))),
-                                       _mm512_set1_epi32(31));
-  const __m512 u = _mm512_fnmadd_ps(_mm512_cvtepi32_ps(idx), _mm512_set1_ps(0.625f), a);
-  auto coef = [&](int j) __attribute__((target("avx512f"))) {
-    return _mm512_permutex2var_ps(_mm512_load_ps(kSoftplusTab2[j]), idx,
-                                  _mm512_load_ps(kSoftplusTab2[j] + 16));
-  };
-  __m512 p = _mm512_fmadd_ps(_mm512_fmadd_ps(coef(2), u, coef(1)), u, coef(0));
-  p = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(a, _mm512_set1_ps(20.f), _CMP_LT_OQ), p);
-  const __m512 soft =
-      _mm512_fmadd_ps(p, _mm512_set1_ps(0.01f), _mm512_max_ps(v, _mm512_setzero_ps()));
-  return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(v, _mm512_set1_ps(0.2f), _CMP_GT_OQ), soft, v);
-}
-__attribute__((target("avx512f"))) inline __m512 softplus100x16Deg2Sparse(__m512 v) {
-  if (_mm512_cmp_ps_mask(_mm512_abs_ps(v), _mm512_set1_ps(0.2f), _CMP_LT_OQ) == 0)
-    return _mm512_max_ps(v, _mm512_setzero_ps());
-  return softplus100x16Deg2(v);
+  return softplus100x16Table<2>(kSoftplusTab2, v);
 }
 
-// The same values, with the table skipped when no lane has |x| < 0.2 (then softplus100x16 returns
-// max(x, 0) bit for bit: x above 0.2, 0 below -0.2). Most vectors of the trained networks' layers
-// are such (76 % of the demo frame's), so the branch pays for itself.
-__attribute__((target("avx512f"))) inline __m512 softplus100x16Sparse(__m512 v) {
+// The same values, with the table skipped when no lane has |x| < 0.2 (then the table functions
+// return max(x, 0) bit for bit: x above 0.2, 0 below -0.2). Most vectors of the trained networks'
+// layers are such (76 % of the demo frame's), so the branch pays for itself.
+template <int Deg>
+__attribute__((target("avx512f"))) inline __m512 softplus100x16TableSparse(const float (*tab)[32],
+                                                                           __m512 v) {
   if (_mm512_cmp_ps_mask(_mm512_abs_ps(v), _mm512_set1_ps(0.2f), _CMP_LT_OQ) == 0)
     return _mm512_max_ps(v, _mm512_setzero_ps());
-  return softplus100x16(v);
+  return softplus100x16Table<Deg>(tab, v);
+}
+__attribute__((target("avx512f"))) inline __m512 softplus100x16Sparse(__m512 v) {
+  return softplus100x16TableSparse<6>(kSoftplusTab, v);
+}
+__attribute__((target("avx512f"))) inline __m512 softplus100x16Deg2Sparse(__m512 v) {
+  return softplus100x16TableSparse<2>(kSoftplusTab2, v);
 }
 #pragma GCC diagnostic pop
 
