@@ -61,17 +61,7 @@ pb::Frame itemFrame(const BatchItem& it, int size) {
   if (it.translOrigin != TranslOrigin::Mano)
     fr.mutable_pose()->set_transl_origin(translOriginName(it.translOrigin));
   if (it.side == Side::Left) fr.mutable_pose()->set_side("left");
-  if (it.camera) {
-    auto* c = fr.mutable_camera();
-    c->set_fx(it.K(0, 0));
-    c->set_fy(it.K(1, 1));
-    c->set_cx(it.K(0, 2));
-    c->set_cy(it.K(1, 2));
-    c->set_width(uint32_t(it.width));
-    c->set_height(uint32_t(it.height));
-    for (int i = 0; i < 9; ++i) c->add_rotation(it.R(i / 3, i % 3));
-    for (int i = 0; i < 3; ++i) c->add_translation(it.t[i]);
-  }
+  if (it.camera) api::writeCamera(it.K, it.width, it.height, fr.mutable_camera(), &it.R, &it.t);
   if (it.box) {
     for (int i = 0; i < 3; ++i) fr.add_ray_box(it.box->first[i]);
     for (int i = 0; i < 3; ++i) fr.add_ray_box(it.box->second[i]);
@@ -158,12 +148,8 @@ std::optional<pb::SharedFraming> jobFraming(
 }  // namespace
 
 int runBatch(const BatchOptions& o) {
-  std::ifstream jf(o.job);
-  if (!jf) fail("cannot open job file '", o.job, "'");
-  std::stringstream jobText;
-  jobText << jf.rdbuf();
-  const BatchJob job =
-      parseBatchJob(jobText.str(), o.job, std::filesystem::path(o.job).parent_path().string());
+  const BatchJob job = parseBatchJob(readTextFile(o.job, "job file"), o.job,
+                                     std::filesystem::path(o.job).parent_path().string());
   const std::vector<BatchItem>& items = job.items;
   const std::vector<nlohmann::json>& apps = job.appearances;
   const std::vector<std::string>& servers = job.servers;

@@ -1,3 +1,7 @@
+// Batch job documents, parsed and checked field by field (client/batch_job.h), the job's output
+// options and its fingerprint. Why one file of ~420 lines: every field of every job kind goes
+// through the same typed readers at the top (checkFields' nearest-key suggestion, text/number/array
+// with their limits), and the kinds share them; it renders nothing.
 #include "client/batch_job.h"
 
 #include <algorithm>
@@ -131,11 +135,7 @@ std::vector<float> floats(const json& v, const std::string& where, size_t n) {
 }  // namespace
 
 std::vector<HandPose> readPoses(const std::string& file) {
-  std::ifstream f(file);
-  if (!f) fail("cannot open poses file '", file, "'");
-  std::stringstream ss;
-  ss << f.rdbuf();
-  const std::string text = ss.str();
+  const std::string text = readTextFile(file, "poses file");
   std::vector<HandPose> out;
   const size_t first = text.find_first_not_of(" \t\r\n");
   if (first != std::string::npos && text[first] == '[') {

@@ -19,6 +19,17 @@
 namespace hvr::client {
 namespace {
 
+// Writes an imported hand model and says what it holds.
+int saveHand(const hvr::HandModel& m, const char* kind, const std::string& in,
+             const std::string& out) {
+  ensureParent(out);
+  m.save(out);
+  std::printf("hvr import %s: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n", kind,
+              in.c_str(), out.c_str(), m.numVertices(), int(m.faces.rows()), m.numBetas(),
+              hvr::sideName(m.side));
+  return 0;
+}
+
 class ImportCommand final : public Command {
  public:
   void add(CLI::App& app) override {
@@ -68,12 +79,7 @@ class ImportCommand final : public Command {
       o.name = gltfName;
       o.license = gltfLicense;
       hvr::HandModel m = hvr::importGltfHand(gltfIn, o);
-      ensureParent(gltfOut);
-      m.save(gltfOut);
-      std::printf("hvr import gltf: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n",
-                  gltfIn.c_str(), gltfOut.c_str(), m.numVertices(), int(m.faces.rows()),
-                  m.numBetas(), hvr::sideName(m.side));
-      return 0;
+      return saveHand(m, "gltf", gltfIn, gltfOut);
     }
     if (*off_) {
       ensureParent(offOut);
@@ -130,12 +136,7 @@ class ImportCommand final : public Command {
       }
       hvr::HandModel m = hvr::importManoPickle(manoIn, o);
       if (manoHd) m = hvr::buildManoHD(m, 2);
-      ensureParent(manoOut);
-      m.save(manoOut);
-      std::printf("hvr import mano: %s -> %s (%d vertices, %d faces, %d betas, side %s)\n",
-                  manoIn.c_str(), manoOut.c_str(), m.numVertices(), int(m.faces.rows()),
-                  m.numBetas(), hvr::sideName(m.side));
-      return 0;
+      return saveHand(m, "mano", manoIn, manoOut);
     }
     return 0;
   }

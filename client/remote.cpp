@@ -101,14 +101,9 @@ void fillPose(const HandPose& p, pb::Pose* out) {
 }
 
 void fillCamera(const Camera& c, pb::Camera* out) {
-  out->set_fx(c.fx);
-  out->set_fy(c.fy);
-  out->set_cx(c.cx);
-  out->set_cy(c.cy);
-  out->set_width(uint32_t(c.width));
-  out->set_height(uint32_t(c.height));
-  for (int i = 0; i < 9; ++i) out->add_rotation(c.R(i / 3, i % 3));
-  for (int i = 0; i < 3; ++i) out->add_translation(c.t[i]);
+  Mat3f K;
+  K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
+  api::writeCamera(K, c.width, c.height, out, &c.R, &c.t);
 }
 
 pb::Encoding encodingOf(const std::string& s) {

@@ -232,17 +232,25 @@ NeuralFrame renderPlaced(const Avatar& av, const FrameState& fs, const ResolvedF
   return fr;
 }
 
+void writeCamera(const Mat3f& K, int width, int height, pb::Camera* out, const Mat3f* R,
+                 const Vec3f* tMetres) {
+  out->set_fx(K(0, 0));
+  out->set_fy(K(1, 1));
+  out->set_cx(K(0, 2));
+  out->set_cy(K(1, 2));
+  out->set_width(uint32_t(width));
+  out->set_height(uint32_t(height));
+  if (R)
+    for (int i = 0; i < 9; ++i) out->add_rotation((*R)(i / 3, i % 3));
+  if (tMetres)
+    for (int i = 0; i < 3; ++i) out->add_translation((*tMetres)[i]);
+}
+
 namespace {
 
 void writeFraming(const NeuralCamera& cam, const FramingBounds& b, float distanceM,
                   pb::SharedFraming* out) {
-  pb::Camera* c = out->mutable_camera();
-  c->set_fx(cam.K(0, 0));
-  c->set_fy(cam.K(1, 1));
-  c->set_cx(cam.K(0, 2));
-  c->set_cy(cam.K(1, 2));
-  c->set_width(uint32_t(cam.width));
-  c->set_height(uint32_t(cam.height));
+  writeCamera(cam.K, cam.width, cam.height, out->mutable_camera());
   for (float v : {0.f, 0.f, distanceM}) out->add_network_origin(v);
   for (float v : {b.x0, b.x1, b.y0, b.y1}) out->add_bounds(v);
 }

@@ -71,6 +71,10 @@ NeuralFrame renderFrame(const Avatar& av, ResolvedFrame rf, FrameCache* cache);
 grpc::Status sharedFraming(const Avatar& av, const std::vector<ResolvedFrame>& rfs,
                            hvr::v1::Framing framing, FrameCache* cache, const std::string& field,
                            hvr::v1::SharedFraming* out, bool* any);
+// Intrinsics K (pixels) and the image size -> the API's Camera, with the world-to-camera rotation
+// and translation (metres) when given: how every client, batch job and the server write a camera.
+void writeCamera(const Mat3f& K, int width, int height, hvr::v1::Camera* out,
+                 const Mat3f* R = nullptr, const Vec3f* tMetres = nullptr);
 // Frame f, when automatically framed, given framing s (a frame with a camera stays as it is).
 // Resolved again, it renders exactly as sharedFraming's frames: the same camera bits and network
 // origin.

@@ -180,13 +180,7 @@ Status HandRendererService::avatarInfo(const std::string& name, pb::AvatarInfo* 
     NeuralCamera cam;
     Vec3f th;
     autoFrame(*fs, 256, 0.5f * a->cfg.scale, &cam, &th);
-    auto* c = info->mutable_default_camera();
-    c->set_fx(cam.K(0, 0));
-    c->set_fy(cam.K(1, 1));
-    c->set_cx(cam.K(0, 2));
-    c->set_cy(cam.K(1, 2));
-    c->set_width(256);
-    c->set_height(256);
+    api::writeCamera(cam.K, 256, 256, info->mutable_default_camera());
   } catch (const hvr::Error&) {  // an avatar whose rest pose cannot be framed has no default camera
   }
   return Status::OK;

@@ -8,6 +8,7 @@
 #include <cstring>
 #include <fstream>
 #include <random>
+#include <sstream>
 
 namespace hvr {
 
@@ -63,6 +64,14 @@ std::vector<uint8_t> readFileBytes(const std::string& path, size_t maxBytes) {
   f.seekg(0);
   if (n > 0 && !f.read(reinterpret_cast<char*>(buf.data()), n)) fail("cannot read '", path, "'");
   return buf;
+}
+
+std::string readTextFile(const std::string& path, const std::string& what) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) fail("cannot open ", what, " '", path, "'");
+  std::ostringstream s;
+  s << f.rdbuf();
+  return s.str();
 }
 
 }  // namespace hvr

@@ -26,5 +26,7 @@ template <typename... Args>
 // Writes `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename.
 void writeFileAtomic(const std::string& path, const void* data, size_t size);
 std::vector<uint8_t> readFileBytes(const std::string& path, size_t maxBytes = size_t(8) << 30);
+// A text file read whole; fails "cannot open <what> '<path>'".
+std::string readTextFile(const std::string& path, const std::string& what);
 
 }  // namespace hvr

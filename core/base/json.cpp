@@ -1,8 +1,5 @@
 #include "core/base/json.h"
 
-#include <fstream>
-#include <sstream>
-
 #include "core/base/error.h"
 
 namespace hvr {
@@ -23,11 +20,7 @@ nlohmann::json parseJsonObject(const std::string& text, const std::string& what,
 }
 
 nlohmann::json readJsonFile(const std::string& path, const std::string& what) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) fail("cannot open ", what, " '", path, "'");
-  std::ostringstream s;
-  s << f.rdbuf();
-  return parseJson(s.str(), path);
+  return parseJson(readTextFile(path, what), path);
 }
 
 }  // namespace hvr

@@ -75,111 +75,45 @@ int64_t Tensor::numel() const {
   return n;
 }
 
-std::vector<float> Tensor::toFloat() const {
-  const int64_t n = numel();
-  std::vector<float> out(static_cast<size_t>(n));
-  const uint8_t* p = data.data();
+namespace {
+
+template <class T>
+T loadAt(const uint8_t* p, int64_t i) {
+  T x;
+  std::memcpy(&x, p + sizeof(T) * size_t(i), sizeof(T));
+  return x;
+}
+
+// Every element of t converted to Out (C++'s conversion from the stored type; the 16-bit floats
+// through float).
+template <class Out>
+std::vector<Out> convertElements(const Tensor& t) {
+  const int64_t n = t.numel();
+  std::vector<Out> out(static_cast<size_t>(n));
+  const uint8_t* p = t.data.data();
   for (int64_t i = 0; i < n; ++i) {
-    float v = 0;
-    switch (dtype) {
-      case DType::F32: std::memcpy(&v, p + 4 * i, 4); break;
-      case DType::F64: {
-        double d;
-        std::memcpy(&d, p + 8 * i, 8);
-        v = float(d);
-        break;
-      }
-      case DType::F16: {
-        uint16_t h;
-        std::memcpy(&h, p + 2 * i, 2);
-        v = halfToFloat(h);
-        break;
-      }
-      case DType::BF16: {
-        uint16_t h;
-        std::memcpy(&h, p + 2 * i, 2);
-        v = bf16ToFloat(h);
-        break;
-      }
-      case DType::I64: {
-        int64_t x;
-        std::memcpy(&x, p + 8 * i, 8);
-        v = float(x);
-        break;
-      }
-      case DType::I32: {
-        int32_t x;
-        std::memcpy(&x, p + 4 * i, 4);
-        v = float(x);
-        break;
-      }
-      case DType::I16: {
-        int16_t x;
-        std::memcpy(&x, p + 2 * i, 2);
-        v = float(x);
-        break;
-      }
-      case DType::I8: v = float(int8_t(p[i])); break;
-      case DType::U8: v = float(p[i]); break;
-      case DType::BOOL: v = p[i] ? 1.f : 0.f; break;
+    Out v = 0;
+    switch (t.dtype) {
+      case DType::F32: v = Out(loadAt<float>(p, i)); break;
+      case DType::F64: v = Out(loadAt<double>(p, i)); break;
+      case DType::F16: v = Out(halfToFloat(loadAt<uint16_t>(p, i))); break;
+      case DType::BF16: v = Out(bf16ToFloat(loadAt<uint16_t>(p, i))); break;
+      case DType::I64: v = Out(loadAt<int64_t>(p, i)); break;
+      case DType::I32: v = Out(loadAt<int32_t>(p, i)); break;
+      case DType::I16: v = Out(loadAt<int16_t>(p, i)); break;
+      case DType::I8: v = Out(int8_t(p[i])); break;
+      case DType::U8: v = Out(p[i]); break;
+      case DType::BOOL: v = p[i] ? Out(1) : Out(0); break;
     }
     out[size_t(i)] = v;
   }
   return out;
 }
 
-std::vector<int64_t> Tensor::toInt64() const {
-  const int64_t n = numel();
-  std::vector<int64_t> out(static_cast<size_t>(n));
-  const uint8_t* p = data.data();
-  for (int64_t i = 0; i < n; ++i) {
-    int64_t v = 0;
-    switch (dtype) {
-      case DType::I64: std::memcpy(&v, p + 8 * i, 8); break;
-      case DType::I32: {
-        int32_t x;
-        std::memcpy(&x, p + 4 * i, 4);
-        v = x;
-        break;
-      }
-      case DType::I16: {
-        int16_t x;
-        std::memcpy(&x, p + 2 * i, 2);
-        v = x;
-        break;
-      }
-      case DType::I8: v = int8_t(p[i]); break;
-      case DType::U8: v = p[i]; break;
-      case DType::BOOL: v = p[i] ? 1 : 0; break;
-      case DType::F32: {
-        float x;
-        std::memcpy(&x, p + 4 * i, 4);
-        v = int64_t(x);
-        break;
-      }
-      case DType::F64: {
-        double x;
-        std::memcpy(&x, p + 8 * i, 8);
-        v = int64_t(x);
-        break;
-      }
-      case DType::F16: {
-        uint16_t h;
-        std::memcpy(&h, p + 2 * i, 2);
-        v = int64_t(halfToFloat(h));
-        break;
-      }
-      case DType::BF16: {
-        uint16_t h;
-        std::memcpy(&h, p + 2 * i, 2);
-        v = int64_t(bf16ToFloat(h));
-        break;
-      }
-    }
-    out[size_t(i)] = v;
-  }
-  return out;
-}
+}  // namespace
+
+std::vector<float> Tensor::toFloat() const { return convertElements<float>(*this); }
+std::vector<int64_t> Tensor::toInt64() const { return convertElements<int64_t>(*this); }
 
 template <typename T>
 static Tensor makeTensor(DType d, const std::vector<int64_t>& shape, const T* v) {

@@ -1,9 +1,7 @@
 #include "core/geometry/camera.h"
 
 #include <cmath>
-#include <fstream>
 #include <nlohmann/json.hpp>
-#include <sstream>
 
 #include "core/base/error.h"
 #include "core/base/json.h"
@@ -97,11 +95,7 @@ Camera Camera::fromJson(const std::string& text, const std::string& what) {
 }
 
 Camera Camera::load(const std::string& path) {
-  std::ifstream f(path);
-  if (!f) fail("cannot open camera file '", path, "'");
-  std::stringstream ss;
-  ss << f.rdbuf();
-  return fromJson(ss.str(), path);
+  return fromJson(readTextFile(path, "camera file"), path);
 }
 
 std::string Camera::toJson() const {

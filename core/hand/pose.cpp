@@ -1,9 +1,7 @@
 #include "core/hand/pose.h"
 
 #include <cmath>
-#include <fstream>
 #include <nlohmann/json.hpp>
-#include <sstream>
 
 #include "core/base/error.h"
 #include "core/base/json.h"
@@ -30,16 +28,19 @@ std::vector<float> readFloats(const nlohmann::json& jin, const char* field, cons
     fail(what, ": field '", field, "' holds ", j->size(), " rows: a batch of ", j->size(),
          " poses; hvr takes one pose per request");
   std::vector<float> out;
-  auto number = [&](const nlohmann::json& v, const std::string& at) {
-    if (!v.is_number())
-      fail(what, ": field '", field, "'", at, " is ", v.dump().substr(0, 40),
-           ", expected a number");
+  // element [i] (k < 0) or [i][k]
+  auto number = [&](const nlohmann::json& v, size_t i, int k) {
+    if (!v.is_number()) {
+      const std::string shown = v.dump().substr(0, 40);
+      if (k < 0) fail(what, ": field '", field, "'[", i, "] is ", shown, ", expected a number");
+      fail(what, ": field '", field, "'[", i, "][", k, "] is ", shown, ", expected a number");
+    }
     out.push_back(v.get<float>());
   };
   for (size_t i = 0; i < j->size(); ++i) {
     const nlohmann::json& e = (*j)[i];
     if (!rows) {
-      number(e, "[" + std::to_string(i) + "]");
+      number(e, i, -1);
       continue;
     }
     if (!e.is_array() || e.size() != 3 || j->size() != rowsOf3)
@@ -47,8 +48,7 @@ std::vector<float> readFloats(const nlohmann::json& jin, const char* field, cons
            e.is_array() ? " of " + std::to_string(e.size()) : std::string(), ", expected ",
            3 * rowsOf3, " numbers or ", rowsOf3,
            " rows of 3 (a batch of more than one pose is not taken: one pose per request)");
-    for (size_t k = 0; k < 3; ++k)
-      number(e[k], "[" + std::to_string(i) + "][" + std::to_string(k) + "]");
+    for (int k = 0; k < 3; ++k) number(e[k], i, k);
   }
   return out;
 }
@@ -183,11 +183,7 @@ void HandPose::checkForAvatar(const std::string& what) const {
 }
 
 HandPose HandPose::load(const std::string& path) {
-  std::ifstream f(path);
-  if (!f) fail("cannot open pose file '", path, "'");
-  std::stringstream ss;
-  ss << f.rdbuf();
-  return fromJson(ss.str(), path);
+  return fromJson(readTextFile(path, "pose file"), path);
 }
 
 const char* translOriginName(TranslOrigin o) {

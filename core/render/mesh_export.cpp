@@ -120,15 +120,8 @@ ExtractedMesh extractLevelSet(const FieldFn& field, const Eigen::Vector3f& lo0,
     m.F.row(f++) << int(q[0]), int(q[1]), int(q[2]);
     m.F.row(f++) << int(q[0]), int(q[2]), int(q[3]);
   }
-  // Counter-clockwise from outside: the enclosed volume is positive (the divergence theorem).
-  double vol = 0;
-  for (Eigen::Index i = 0; i < m.F.rows(); ++i) {
-    const Eigen::Vector3d a = m.V.row(m.F(i, 0)).cast<double>(),
-                          b = m.V.row(m.F(i, 1)).cast<double>(),
-                          c = m.V.row(m.F(i, 2)).cast<double>();
-    vol += a.dot(b.cross(c)) / 6.0;
-  }
-  if (vol < 0) m.F.col(1).swap(m.F.col(2));
+  // Counter-clockwise from outside: the enclosed volume is positive.
+  if (enclosedVolume(m) < 0) m.F.col(1).swap(m.F.col(2));
   m.extractMs = msSince(t0);
   return m;
 }
@@ -329,6 +322,17 @@ void writeMesh(const ExtractedMesh& m, const std::string& path) {
                             : f == MeshFormat::Ply ? encodePly(m)
                                                    : encodeObj(m);
   writeFileAtomic(path, bytes.data(), bytes.size());
+}
+
+double enclosedVolume(const ExtractedMesh& m) {
+  double vol = 0;  // the divergence theorem: a signed tetrahedron from the origin per triangle
+  for (Eigen::Index i = 0; i < m.F.rows(); ++i) {
+    const Eigen::Vector3d a = m.V.row(m.F(i, 0)).cast<double>(),
+                          b = m.V.row(m.F(i, 1)).cast<double>(),
+                          c = m.V.row(m.F(i, 2)).cast<double>();
+    vol += a.dot(b.cross(c)) / 6.0;
+  }
+  return vol;
 }
 
 bool isClosedManifold(const ExtractedMesh& m) {

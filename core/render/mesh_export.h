@@ -66,6 +66,9 @@ void writeMesh(const ExtractedMesh& m, const std::string& path);
 // Closed and consistently oriented: every edge is shared by exactly two triangles, once in each
 // direction.
 bool isClosedManifold(const ExtractedMesh& m);
+// The signed volume the triangles enclose (positive when they turn counter-clockwise seen from
+// outside); meaningful for a closed mesh.
+double enclosedVolume(const ExtractedMesh& m);
 // Distances (same units as the mesh) from each mesh vertex to the nearest point of a triangle mesh.
 std::vector<float> distancesToMesh(const ExtractedMesh& m, const MatX3f& V, const MatX3i& F);
 

@@ -2,7 +2,7 @@
 // request, 1 each tile's rays and sample intervals (proxy shell, bone boxes), 2-5 the tile march
 // (PairOF in batched chunks, transmittance, SELF shading of the samples that matter, image-space
 // interpolation), 6 the film (edits, layers, EXR attributes); then the camera/framing helpers and
-// the left-hand mirroring. Why one file of ~1,600 lines: the stages share internal types
+// the left-hand mirroring. Why one file of ~1,700 lines: the stages share internal types
 // (FrameSetup, FrameBuffers, RayState, TileMarch, ThreadScratch) that are not API, and splitting
 // would move them into a header that every stage includes; the "Stage N" comments mark the
 // sections.
