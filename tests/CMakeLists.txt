@@ -83,36 +83,38 @@ if(HVR_CLANGXX)
                        TIMEOUT 1200 RUN_SERIAL TRUE)
 endif()
 
+# A Python script test: /usr/bin/python3 tests/SCRIPT ARGS..., with its label, time limit, the fixtures
+# it needs and (TOOLS) the Python tools package on PYTHONPATH.
+function(hvr_script_test name script)
+  cmake_parse_arguments(T "TOOLS" "LABEL;TIMEOUT" "FIXTURES;ARGS" ${ARGN})
+  add_test(NAME ${name} COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/${script} ${T_ARGS})
+  set_tests_properties(${name} PROPERTIES LABELS ${T_LABEL} TIMEOUT ${T_TIMEOUT})
+  if(T_FIXTURES)
+    set_tests_properties(${name} PROPERTIES FIXTURES_REQUIRED "${T_FIXTURES}")
+  endif()
+  if(T_TOOLS)
+    set_tests_properties(${name} PROPERTIES ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/tools")
+  endif()
+endfunction()
+
 # Service tests (in process, loopback) on the fixture avatar.
 add_executable(hvr_tests_service server/test_service.cpp server/test_admission.cpp client/test_batch_job.cpp)
 target_link_libraries(hvr_tests_service PRIVATE hvr_server_lib hvr_client_lib GTest::gtest_main Imath::Imath)
 target_compile_definitions(hvr_tests_service PRIVATE HVR_SOURCE_DIR="${PROJECT_SOURCE_DIR}" HVR_BINARY_DIR="${PROJECT_BINARY_DIR}")
 gtest_discover_tests(hvr_tests_service WORKING_DIRECTORY ${PROJECT_BINARY_DIR} DISCOVERY_TIMEOUT 60 PROPERTIES FIXTURES_REQUIRED avatar LABELS integration)
-add_test(NAME service.python_client
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_client.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/avatar/avatar.safetensors)
-add_test(NAME service.batch_two_servers_three_shards
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_batch.py ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors
-          ${HVR_FIXTURES}/import/MANO_RIGHT.pkl)
-add_test(NAME service.reliability_short
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_reliability.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/avatar/avatar.safetensors)
-set_tests_properties(service.reliability_short PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+hvr_script_test(service.python_client service/test_python_client.py LABEL integration TIMEOUT 600 FIXTURES avatar
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
+hvr_script_test(service.batch_two_servers_three_shards service/test_batch.py LABEL slow TIMEOUT 600 FIXTURES avatar import
+                ARGS ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors ${HVR_FIXTURES}/import/MANO_RIGHT.pkl)
+hvr_script_test(service.reliability_short service/test_reliability.py LABEL slow TIMEOUT 600 FIXTURES avatar
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
 add_test(NAME viewer.browser COMMAND bash ${PROJECT_SOURCE_DIR}/tests/viewer/run.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR})
 set_tests_properties(viewer.browser PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 300)
-add_test(NAME service.python_package
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_python_package.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/avatar/avatar.safetensors)
-set_tests_properties(service.python_package PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 300)
-add_test(NAME service.http_side_port
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/service/test_http.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/avatar/avatar.safetensors)
-set_tests_properties(service.http_side_port PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 300)
-set_tests_properties(service.python_client PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
-set_tests_properties(service.batch_two_servers_three_shards PROPERTIES FIXTURES_REQUIRED "avatar;import" TIMEOUT 600)
+hvr_script_test(service.python_package service/test_python_package.py LABEL integration TIMEOUT 300 FIXTURES avatar
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
+hvr_script_test(service.http_side_port service/test_http.py LABEL integration TIMEOUT 300 FIXTURES avatar
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
 
-# Deployment: kustomize overlays validated against the Kubernetes schemas, and a local simulation of
-# the Indexed batch Job against servers on loopback.
 # The CLI's shipped defaults (default avatar and hand) against naming them.
 add_test(NAME cli.defaults COMMAND bash ${PROJECT_SOURCE_DIR}/tests/cli/defaults.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
 # Flags never silently ignored (render conflicts, batch job fields, hvr info on other files).
@@ -126,37 +128,31 @@ add_test(NAME arch.link_layering COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/
 add_test(NAME style.clang_format COMMAND bash ${PROJECT_SOURCE_DIR}/tests/arch/format.sh ${PROJECT_SOURCE_DIR})
 # Every JSON example in README.md and docs/ parses.
 add_test(NAME docs.json_examples COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/cli/docs_json.py ${PROJECT_SOURCE_DIR})
+# Deployment: kustomize overlays validated against the Kubernetes schemas, and a local simulation of
+# the Indexed batch Job against servers on loopback.
 add_test(NAME deploy.manifests COMMAND bash ${PROJECT_SOURCE_DIR}/tests/deploy/run_checks.sh ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}/npm)
 set_tests_properties(deploy.manifests PROPERTIES TIMEOUT 600)
-add_test(NAME deploy.simulate_indexed_job
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/deploy/simulate_job.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/avatar/avatar.safetensors)
-set_tests_properties(deploy.simulate_indexed_job PROPERTIES FIXTURES_REQUIRED avatar TIMEOUT 600)
+hvr_script_test(deploy.simulate_indexed_job deploy/simulate_job.py LABEL slow TIMEOUT 600 FIXTURES avatar
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/avatar/avatar.safetensors)
 
-# Training: skinning-weight optimisation smoke run (python3-torch).
-add_test(NAME train.skinning_smoke
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_skinning.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
-set_tests_properties(train.skinning_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 600)
+# Training (python3-torch; the Python tools are one package, tools/hvrtools, found on PYTHONPATH):
+# skinning-weight optimisation smoke run.
+hvr_script_test(train.skinning_smoke train/test_skinning.py LABEL slow TIMEOUT 600 FIXTURES hd_hand TOOLS
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
 # Avatar creation smoke run: synthetic video, PairOF on one pose, hvr prepare, SELF fit, export, render.
-add_test(NAME train.fit_smoke
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_fit_smoke.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
-          ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
-set_tests_properties(train.fit_smoke PROPERTIES FIXTURES_REQUIRED hd_hand TIMEOUT 1800)
+hvr_script_test(train.fit_smoke train/test_fit_smoke.py LABEL slow TIMEOUT 1800 FIXTURES hd_hand TOOLS
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR} ${HVR_FIXTURES}/webxr_right_hd.hand.safetensors)
 # docs/real-data.md step by step on stand-ins built at test time: import mano, masks, fit, evaluate, both hands in a batch.
-add_test(NAME train.real_data_walkthrough
-  COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/tests/train/test_real_data.py ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
-set_tests_properties(train.real_data_walkthrough PROPERTIES TIMEOUT 1200)
+hvr_script_test(train.real_data_walkthrough train/test_real_data.py LABEL slow TIMEOUT 1200 TOOLS
+                ARGS ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR})
 
 # Labels of the tests added above (the discovered gtest suites carry theirs).
-set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.import service.python_client service.python_package
-                     service.http_side_port cli.defaults cli.flags docs.json_examples deploy.manifests PROPERTIES LABELS integration)
-set_tests_properties(Gemm.paths_capped_at_avx2 service.reliability_short service.batch_two_servers_three_shards viewer.browser
-                     deploy.simulate_indexed_job train.skinning_smoke train.fit_smoke train.real_data_walkthrough PROPERTIES LABELS slow)
+set_tests_properties(fixture.hd_hand fixture.avatar fixture.mano_layer fixture.import cli.defaults cli.flags docs.json_examples
+                     deploy.manifests PROPERTIES LABELS integration)
+set_tests_properties(Gemm.paths_capped_at_avx2 viewer.browser PROPERTIES LABELS slow)
 set_tests_properties(arch.layering arch.link_layering style.clang_format PROPERTIES LABELS unit)
-# The Python tools are one package (tools/hvrtools); the scripts that import it find it on PYTHONPATH.
-set_tests_properties(fixture.avatar fixture.mano_layer fixture.import train.skinning_smoke train.fit_smoke train.real_data_walkthrough
-                     PROPERTIES ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/tools")
+# The Python tools are one package (tools/hvrtools); the fixture scripts that import it find it on PYTHONPATH.
+set_tests_properties(fixture.avatar fixture.mano_layer fixture.import PROPERTIES ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/tools")
 if(TEST fuzz.smoke)
   set_tests_properties(fuzz.smoke PROPERTIES LABELS slow)
 endif()

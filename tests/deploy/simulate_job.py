@@ -9,13 +9,12 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 
 import yaml
 
 repo, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(repo, "tests", "service"))
-from common import Checks, start_server, stop  # noqa: E402
+from common import service_test, start_server, stop  # noqa: E402
 
 docs = [d for d in yaml.safe_load_all(subprocess.run(["kubectl", "kustomize", os.path.join(repo, "deploy/k8s/overlays/small")],
                                                      check=True, capture_output=True, text=True).stdout) if d]
@@ -24,12 +23,8 @@ n = job["spec"]["completions"]
 c = job["spec"]["template"]["spec"]["containers"][0]
 env = {e["name"]: e["value"] for e in c.get("env", []) if "value" in e}
 cmd = [os.path.join(bin_dir, "client", "hvr") if a == "/usr/local/bin/hvr" else a for a in c["command"]]
-work = tempfile.mkdtemp(prefix="hvr-k8s-")
-avatars = os.path.join(work, "avatars")
-os.makedirs(avatars)
-shutil.copy(avatar, os.path.join(avatars, "default.avatar.safetensors"))
+work, avatars, check = service_test("hvr-k8s-", avatar, name="default")
 servers = [start_server(bin_dir, avatars, ["--quiet"]) for _ in range(2)]
-check = Checks()
 
 
 try:

@@ -5,6 +5,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 
@@ -26,6 +27,16 @@ def avatar_folder(work, avatar, name):
     return avatars
 
 
+def service_test(prefix, avatar=None, name="synth", src=None):
+    """The start every service script shares: a temporary work folder (PREFIX...), with SRC the gRPC
+    stubs generated into it (importable after this call), with AVATAR WORK/avatars serving it as NAME, and
+    the script's Checks. Returns (work, avatars or None, check)."""
+    work = tempfile.mkdtemp(prefix=prefix)
+    if src is not None:
+        generate_stubs(src, work)
+    return work, (avatar_folder(work, avatar, name) if avatar else None), Checks()
+
+
 def proc_status(pid, key):
     """A /proc/PID/status field as an integer (VmRSS in kB, Threads), 0 when the process is gone."""
     try:
@@ -38,20 +49,29 @@ def proc_status(pid, key):
     return 0
 
 
-def start_server(bin_dir, avatars, extra=()):
-    log = open(os.path.join(avatars, f"server-{time.time_ns()}.log"), "w+")
-    p = subprocess.Popen([os.path.join(bin_dir, "server", "hvr-server"), "--listen", "127.0.0.1:0", "--avatars", avatars, *extra],
-                         stderr=log, stdout=log)
-    for _ in range(300):
+def wait_for_log(p, log, pattern, tries=300):
+    """The first match of PATTERN in process P's LOG, waiting up to TRIES x 50 ms for the line; None
+    when it does not come; an error when P exits first."""
+    for _ in range(tries):
         log.seek(0)
-        m = re.search(r"\(port (\d+)", log.read())
+        m = re.search(pattern, log.read())
         if m:
-            return p, f"127.0.0.1:{m.group(1)}", log
+            return m
         if p.poll() is not None:
             log.seek(0)
             raise RuntimeError("hvr-server exited: " + log.read())
         time.sleep(0.05)
-    raise RuntimeError("hvr-server did not start")
+    return None
+
+
+def start_server(bin_dir, avatars, extra=()):
+    log = open(os.path.join(avatars, f"server-{time.time_ns()}.log"), "w+")
+    p = subprocess.Popen([os.path.join(bin_dir, "server", "hvr-server"), "--listen", "127.0.0.1:0", "--avatars", avatars, *extra],
+                         stderr=log, stdout=log)
+    m = wait_for_log(p, log, r"\(port (\d+)")
+    if m is None:
+        raise RuntimeError("hvr-server did not start")
+    return p, f"127.0.0.1:{m.group(1)}", log
 
 
 def stop(p):

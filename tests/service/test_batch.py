@@ -9,20 +9,15 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import Checks, start_server, stop  # noqa: E402
+from common import service_test, start_server, stop  # noqa: E402
 
 bin_dir, avatar = sys.argv[1], sys.argv[2]
 hvr = os.path.join(bin_dir, "client", "hvr")
-work = tempfile.mkdtemp(prefix="hvr-batch-")
-avatars = os.path.join(work, "avatars")
-os.makedirs(avatars)
-shutil.copy(avatar, os.path.join(avatars, "synth.avatar.safetensors"))
+work, avatars, check = service_test("hvr-batch-", avatar)
 servers = [start_server(bin_dir, avatars, ["--quiet"]) for _ in range(2)]
-check = Checks()
 
 
 def manifest_lines(out):

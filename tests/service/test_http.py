@@ -12,7 +12,6 @@ import re
 import shutil
 import signal
 import sys
-import tempfile
 import time
 import json
 import urllib.error
@@ -22,15 +21,11 @@ from google.protobuf import json_format
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import Checks, avatar_folder, generate_stubs, start_server, stop  # noqa: E402
+from common import service_test, start_server, stop, wait_for_log  # noqa: E402
 
-work = tempfile.mkdtemp(prefix="hvr-http-")
-generate_stubs(src, work)
+work, avatars, check = service_test("hvr-http-", avatar, src=src)
 import grpc  # noqa: E402
 from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
-
-avatars = avatar_folder(work, avatar, "synth")
-check = Checks()
 
 
 def get(port, path):
@@ -58,12 +53,7 @@ def metric(text, name):
 
 p, addr, log = start_server(bin_dir, avatars, ["--http", "127.0.0.1:0", "--drain-delay", "2"])
 try:
-    for _ in range(100):
-        log.seek(0)
-        m = re.search(r"http port (\d+)", log.read())
-        if m:
-            break
-        time.sleep(0.05)
+    m = wait_for_log(p, log, r"http port (\d+)", tries=100)
     check(m is not None, "the server prints its HTTP port")
     port = int(m.group(1))
     check(get(port, "/healthz") == (200, "ok\n"), "/healthz answers 200")

@@ -7,22 +7,18 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import Checks, avatar_folder, generate_stubs, start_server, stop  # noqa: E402
+from common import service_test, start_server, stop  # noqa: E402
 
-work = tempfile.mkdtemp(prefix="hvr-py-")
-generate_stubs(src, work)
+work, avatars, check = service_test("hvr-py-", avatar, src=src)
 import grpc  # noqa: E402
 import health_pb2  # noqa: E402
 import health_pb2_grpc  # noqa: E402
 from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
 
-avatars = avatar_folder(work, avatar, "synth")
 proc, addr, log = start_server(bin_dir, avatars)
-check = Checks()
 
 
 try:

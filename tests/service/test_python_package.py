@@ -10,14 +10,12 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import Checks, avatar_folder, start_server, stop  # noqa: E402
+from common import service_test, start_server, stop  # noqa: E402
 
-work = tempfile.mkdtemp(prefix="hvr-pkg-")
-check = Checks()
+work, avatars, check = service_test("hvr-pkg-", avatar)
 site = os.path.join(work, "site")
 r = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-build-isolation", "--no-deps", "--no-index", "--target", site,
                     os.path.join(src, "clients", "python")], capture_output=True, text=True)
@@ -27,7 +25,6 @@ import numpy as np  # noqa: E402
 from hvr_client import Client, HvrError, read_exr  # noqa: E402
 from hvr_client.exr import layers as to_layers  # noqa: E402
 
-avatars = avatar_folder(work, avatar, "synth")
 proc, addr, log = start_server(bin_dir, avatars)
 pose = {"hand_pose": [0.05 * (i % 5) for i in range(45)], "global_orient": [0.1, 1.5, 0.1]}
 try:

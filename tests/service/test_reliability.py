@@ -9,27 +9,21 @@
 
 Usage: test_reliability.py SRC BIN AVATAR"""
 import os
-import re
 import shutil
 import signal
 import sys
-import tempfile
 import threading
 import time
 
 src, bin_dir, avatar = sys.argv[1:4]
 sys.path.insert(0, os.path.join(src, "tests", "service"))
-from common import Checks, avatar_folder, generate_stubs, proc_status, start_server, stop  # noqa: E402
+from common import proc_status, service_test, start_server, stop, wait_for_log  # noqa: E402
 
-work = tempfile.mkdtemp(prefix="hvr-rel-")
-generate_stubs(src, work)
+work, avatars, check = service_test("hvr-rel-", avatar, src=src)
 import grpc  # noqa: E402
 import health_pb2  # noqa: E402
 import health_pb2_grpc  # noqa: E402
 from hvr.v1 import hvr_pb2, hvr_pb2_grpc  # noqa: E402
-
-avatars = avatar_folder(work, avatar, "synth")
-check = Checks()
 
 
 def request(size=16, sampling=hvr_pb2.SAMPLING_FAST):
@@ -143,12 +137,7 @@ finally:
 # --- drain order ---------------------------------------------------------------------------------
 proc, addr, log = start_server(bin_dir, avatars, ["--drain-delay", "2", "--grace", "30", "--quiet", "--health-listen", "127.0.0.1:0"])
 try:
-    for _ in range(100):
-        log.seek(0)
-        m = re.search(r"health port (\d+)", log.read())
-        if m:
-            break
-        time.sleep(0.05)
+    m = wait_for_log(proc, log, r"health port (\d+)", tries=100)
     health_addr = f"127.0.0.1:{m.group(1)}"
     check(health(health_addr) == health_pb2.HealthCheckResponse.SERVING, "plaintext health-only port SERVING")
     ch = grpc.insecure_channel(addr)

@@ -1,7 +1,7 @@
 // The batched PairOF on the dispatched GEMMs against the scalar oracle, and mesh-bounded fast
 // sampling against reference sampling on the committed (trained) default avatar; the ISA cap
 // HVR_ISA_MAX is exercised by a second ctest run of this binary (tests/CMakeLists.txt). The kernels
-// alone: tests/kernels/test_kernels.cpp. Why one file of ~820 lines: the tests share the
+// alone: tests/kernels/test_kernels.cpp. Why one file of ~1,150 lines: the tests share the
 // trained-avatar fixture and the render-and-compare helpers at the top.
 #include <gtest/gtest.h>
 #include <tbb/task_arena.h>
@@ -322,7 +322,7 @@ TEST(Gemm, BatchedPairOFOnDispatchedGemmsMatchesScalarOracle) {
     // factor 2 of the model's over the points (measured 1.09-1.36; 0.86-0.87 on every 7th point)
     // and no point beyond 8 of its model rms + 1e-5 (measured 2.7-5.1; a 16-draw estimate of a
     // roughly Gaussian spread). What the errors cost in images: the fast-vs-reference gate below.
-    bf16model::Net model{a.pairof, backend == kern::GemmBackend::Hvr};
+    bf16model::Net model{a.pairof, backend == kern::GemmBackend::Hvr, {}};
     constexpr int kDraws = 16;
     double se = 0, sm = 0, emulMean = 0, emulMax = 0, worst = 0;
     int n = 0, beyond = 0;
@@ -446,8 +446,12 @@ TEST(FastSampling, CalibratedBoneMarginCostsLittleOnHeldOutPoses) {
         psnr(on.alpha, ref.alpha), (long long)off.stats.pairEvals, (long long)on.stats.pairEvals);
     // A loss counts while the frame is below 55 dB against reference (above, its rms error is
     // under 0.002: the 16k-step PairOF on the AVX2 path lost 1.68 dB alpha at 64.6 dB).
-    if (psnr(on.rgb, ref.rgb) < 55.0) EXPECT_LE(lossRgb, 1.5) << "pose " << k;
-    if (psnr(on.alpha, ref.alpha) < 55.0) EXPECT_LE(lossAlpha, 1.5) << "pose " << k;
+    if (psnr(on.rgb, ref.rgb) < 55.0) {
+      EXPECT_LE(lossRgb, 1.5) << "pose " << k;
+    }
+    if (psnr(on.alpha, ref.alpha) < 55.0) {
+      EXPECT_LE(lossAlpha, 1.5) << "pose " << k;
+    }
     EXPECT_GE(psnr(on.alpha, ref.alpha), 40.0);
     EXPECT_GE(psnr(on.rgb, ref.rgb), 40.0);
     with += on.stats.pairEvals;

@@ -28,17 +28,6 @@ float segmentDistance(const Eigen::Vector3f& p, const Eigen::Vector3f& a,
   return (p - (a + t * ab)).norm();
 }
 
-double enclosedVolume(const ExtractedMesh& m) {
-  double v = 0;
-  for (Eigen::Index i = 0; i < m.F.rows(); ++i) {
-    const Eigen::Vector3d a = m.V.row(m.F(i, 0)).cast<double>(),
-                          b = m.V.row(m.F(i, 1)).cast<double>(),
-                          c = m.V.row(m.F(i, 2)).cast<double>();
-    v += a.dot(b.cross(c)) / 6.0;
-  }
-  return v;
-}
-
 }  // namespace
 
 // A sphere and a capsule: every vertex within a tenth of a voxel of the true surface (linear
