@@ -139,7 +139,9 @@ std::mutex gBf16Mutex;
 // Round to nearest even with AVX512-BF16 (the same result as the integer rounding below for normal
 // numbers; denormals become zero).
 #pragma GCC diagnostic push
+#ifndef __clang__  // a GCC-only warning (clang, used for the fuzz builds, does not know it)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 __attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void toBf16Avx512(const float* src,
                                                                                   uint16_t* dst,
                                                                                   int64_t n) {

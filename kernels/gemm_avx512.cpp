@@ -46,7 +46,9 @@ namespace {
 constexpr int kMR = 6;
 
 #pragma GCC diagnostic push
+#ifndef __clang__  // a GCC-only warning (clang, used for the fuzz builds, does not know it)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 #pragma GCC diagnostic ignored "-Wuninitialized"
 
 // Up to 32 f32 values from x (rem of them; the rest 0), rectified when asked, as bf16 (round to
@@ -510,7 +512,9 @@ HVR_AVX512F void softplus100Deg2Avx512(float* x, int64_t n) {
 }
 
 #pragma GCC diagnostic push
+#ifndef __clang__  // a GCC-only warning (clang, used for the fuzz builds, does not know it)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 HVR_AVX512BF16 void maxPairsBf16Avx512(const uint16_t* h, const int32_t* rows, int64_t M, int64_t C,
                                        uint16_t* P) {
   for (int64_t m = 0; m < M; ++m) {

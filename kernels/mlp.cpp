@@ -73,7 +73,9 @@ inline __m256 softplus100x8(__m256 x) {
 #define HVR_SOFTPLUS_AVX512 1
 using simd::softplus100x16;
 #pragma GCC diagnostic push
+#ifndef __clang__  // a GCC-only warning (clang, used for the fuzz builds, does not know it)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 __attribute__((target("avx512f"))) void softplus100Avx512(float* x, int64_t n) {
   int64_t i = 0;
   for (; i + 32 <= n; i += 32) {  // two independent vectors per step: the polynomial chains overlap

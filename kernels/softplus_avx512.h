@@ -68,7 +68,9 @@ alignas(64) inline constexpr float kSoftplusTab[7][32] = {
 // (GCC 12 warns about the intrinsics' own _mm512_undefined_* placeholders at -O3: a known false
 // positive.)
 #pragma GCC diagnostic push
+#ifndef __clang__  // a GCC-only warning (clang, used for the fuzz builds, does not know it)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 // log1p(exp(-|100 x|)) from a table of degree-Deg polynomials over 32 intervals of |100 x| (tab:
 // Deg + 1 coefficient rows, constant term first), evaluated by Horner's rule; then softplus(100 x)
 // / 100 = max(x, 0) + that / 100, and x itself above 0.2 (softplus's threshold 20 / beta).
