@@ -3,9 +3,11 @@
 #include <openssl/evp.h>
 
 #include <bit>
+#include <cmath>
 #include <cstring>
 #include <limits>
 #include <nlohmann/json.hpp>
+#include <type_traits>
 
 #include "core/base/error.h"
 
@@ -84,20 +86,35 @@ T loadAt(const uint8_t* p, int64_t i) {
   return x;
 }
 
+// A floating-point value as an integer: only finite values in range (the conversion is undefined
+// otherwise, and a hostile file may hold anything where indices are expected).
+template <class Out, class F>
+Out toIntegral(F x) {
+  if (!(std::isfinite(x) && std::abs(double(x)) < 9.2e18))
+    fail("a floating-point tensor holds ", double(x), " where an integer is expected");
+  return Out(x);
+}
+
 // Every element of t converted to Out (C++'s conversion from the stored type; the 16-bit floats
-// through float).
+// through float; to an integer type, floating values must be finite and in range).
 template <class Out>
 std::vector<Out> convertElements(const Tensor& t) {
+  auto fromFloat = [](auto x) {
+    if constexpr (std::is_integral_v<Out>)
+      return toIntegral<Out>(x);
+    else
+      return Out(x);
+  };
   const int64_t n = t.numel();
   std::vector<Out> out(static_cast<size_t>(n));
   const uint8_t* p = t.data.data();
   for (int64_t i = 0; i < n; ++i) {
     Out v = 0;
     switch (t.dtype) {
-      case DType::F32: v = Out(loadAt<float>(p, i)); break;
-      case DType::F64: v = Out(loadAt<double>(p, i)); break;
-      case DType::F16: v = Out(halfToFloat(loadAt<uint16_t>(p, i))); break;
-      case DType::BF16: v = Out(bf16ToFloat(loadAt<uint16_t>(p, i))); break;
+      case DType::F32: v = fromFloat(loadAt<float>(p, i)); break;
+      case DType::F64: v = fromFloat(loadAt<double>(p, i)); break;
+      case DType::F16: v = fromFloat(halfToFloat(loadAt<uint16_t>(p, i))); break;
+      case DType::BF16: v = fromFloat(bf16ToFloat(loadAt<uint16_t>(p, i))); break;
       case DType::I64: v = Out(loadAt<int64_t>(p, i)); break;
       case DType::I32: v = Out(loadAt<int32_t>(p, i)); break;
       case DType::I16: v = Out(loadAt<int16_t>(p, i)); break;

@@ -71,6 +71,20 @@ TEST(Safetensors, DtypeConversion) {
   EXPECT_FLOAT_EQ(v[2], 5.9604645e-8f);
   EXPECT_EQ(v[3], 65504.f);
   EXPECT_EQ(bf16ToFloat(0x3fc0), 1.5f);
+  EXPECT_EQ(t.toInt64(), (std::vector<int64_t>{1, -2, 0, 65504}));  // toward zero, as C++ converts
+  const float bad[3] = {3.f, std::nanf(""), 1e30f};
+  for (int k = 0; k < 3; ++k) {
+    const Tensor f = Tensor::fromFloat({1}, bad + k);
+    if (k == 0) {
+      EXPECT_EQ(f.toInt64(), std::vector<int64_t>{3});
+      continue;
+    }
+    // where an index is expected a hostile file may hold anything: an error, not undefined
+    // behaviour
+    EXPECT_THROW(f.toInt64(), Error) << bad[k];
+  }
+  const int64_t big = int64_t(1) << 40;
+  EXPECT_EQ(Tensor::fromInt64({1}, &big).toFloat(), std::vector<float>{1099511627776.f});
 }
 
 TEST(Safetensors, RejectsTruncatedAndInconsistentFiles) {
