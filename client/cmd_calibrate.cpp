@@ -75,10 +75,7 @@ int runCalibrateArgs(const CalibrateArgs& c) {
       "  image-space pixel tolerance %g%s\n  bone margin %g mm%s\n  --precision auto: %s\n  %s\n",
       100.f * m.inside, 100.f * m.opaqueFraction, m.interpStride, m.pixelTolerance,
       m.pixelTolerance > 0 ? "" : " (off)", 100.f * m.boneMargin, m.boneMargin > 0 ? "" : " (off)",
-      m.fastBf16 < 0   ? "bf16 where the CPU has it (not measured here: no native bf16)"
-      : m.fastBf16 > 0 ? "bf16 where the CPU has it (holds the 40 dB gate)"
-                       : "f32 (bf16 fails the 40 dB gate on this avatar)",
-      m.how.c_str());
+      autoPrecisionText(m.fastBf16), m.how.c_str());
   return 0;
 }
 

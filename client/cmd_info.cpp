@@ -11,6 +11,7 @@
 #include "core/formats/zip_reader.h"
 #include "core/hand/hand_model.h"
 #include "core/image/image_io.h"
+#include "core/render/neural_render.h"
 
 namespace hvr::client {
 namespace {
@@ -130,9 +131,7 @@ int runInfo(const std::string& path) {
           a.cfg.shell.interpStride, a.cfg.shell.interpStride > 1 ? "" : " (off)",
           a.cfg.shell.pixelTolerance, a.cfg.shell.pixelTolerance > 0 ? "" : " (off)",
           100 * a.cfg.shell.boneMargin, a.cfg.shell.boneMargin > 0 ? "" : " (off)",
-          a.cfg.shell.fastBf16 < 0   ? "bf16 where the CPU has it (bf16 not measured)"
-          : a.cfg.shell.fastBf16 > 0 ? "bf16 where the CPU has it (measured to hold the gate)"
-                                     : "f32 (bf16 measured to fail the gate)");
+          autoPrecisionText(a.cfg.shell.fastBf16));
     } else {
       std::printf(
           "  fast sampling: no shell margins (run hvr calibrate); falls back to bone-box "

@@ -346,6 +346,13 @@ kern::GemmConfig resolveGemm(const Avatar& a, Sampling sampling, PrecisionReques
   return c;
 }
 
+const char* autoPrecisionText(int fastBf16) {
+  return fastBf16 < 0
+             ? "bf16 where the CPU has it (bf16 not measured: calibrated without native bf16)"
+         : fastBf16 > 0 ? "bf16 where the CPU has it (measured to hold the 40 dB gate)"
+                        : "f32 (bf16 measured to fail the 40 dB gate on this avatar)";
+}
+
 bool referenceRayBox(const Vec3f& bmin, const Vec3f& bmax, float pad, const Vec3f& o, Vec3f* d,
                      float* near, float* far) {
   const Vec3f lo = bmin - Vec3f::Constant(pad), hi = bmax + Vec3f::Constant(pad);

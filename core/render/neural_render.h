@@ -21,6 +21,9 @@ enum class PrecisionRequest { F32, BF16, Auto };
 bool parsePrecision(const std::string& s, PrecisionRequest* out);
 // What actually runs for (avatar, sampling, request) on this machine.
 kern::GemmConfig resolveGemm(const Avatar& a, Sampling sampling, PrecisionRequest req);
+// What `--precision auto` runs for an avatar whose calibration found fastBf16 (ShellMargins), in
+// words (hvr info, hvr calibrate).
+const char* autoPrecisionText(int fastBf16);
 
 struct NeuralCamera {
   Mat3f K = Mat3f::Identity();  // intrinsics of the image (u = column, v = row)
