@@ -24,8 +24,14 @@ case "$mode" in
     # The test avatar comes from the normal build's fixture (made by ctest there).
     [ -f build/fixtures/avatar/avatar.safetensors ] || (cd build && ctest -R "fixture\.(hd_hand|avatar)" >/dev/null)
     mkdir -p build-tsan/fixtures && cp -r build/fixtures/avatar build-tsan/fixtures/
-    export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:suppressions=$here/tests/sanitizers/tsan.supp"
-    build-tsan/tests/hvr_tests_service
+    # TBB serial (HVR_TEST_SERIAL: TSan cannot see inside the uninstrumented libtbb, so TBB workers
+    # would show as races in the renderer's scratch buffers) and every deadline x20 for TSan's
+    # ~60x slower renders (HVR_TEST_TIME_SCALE); about 15 minutes on 2 cores.
+    # ignore_noninstrumented_modules: accesses that the uninstrumented libraries (gRPC, protobuf,
+    # libstdc++) make through intercepted calls such as memcpy are not checked (their other side is
+    # invisible to TSan anyway; checking and suppressing them made a 5 MB frame's read take > 20 min).
+    export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:ignore_noninstrumented_modules=1:suppressions=$here/tests/sanitizers/tsan.supp"
+    HVR_TEST_SERIAL=1 HVR_TEST_TIME_SCALE=20 build-tsan/tests/hvr_tests_service
     ;;
   *) echo "usage: tools/sanitize.sh asan|tsan" >&2; exit 2 ;;
 esac

@@ -6,6 +6,7 @@
 #include <nlohmann/json.hpp>
 
 #include <grpcpp/grpcpp.h>
+#include <tbb/global_control.h>
 #include "kernels/gemm.h"
 
 #include <filesystem>
@@ -26,6 +27,32 @@ using namespace hvr;
 namespace pb = hvr::v1;
 
 namespace {
+
+// HVR_TEST_SERIAL=1 (tools/sanitize.sh tsan): TBB runs every parallel loop on the calling thread.
+// TSan cannot see libtbb's own synchronisation (libtbb is not instrumented), so with TBB workers it
+// reports the renderer's per-thread scratch buffers as races; serial, what it checks is the
+// server's own concurrency (gRPC handler threads, admission queue, watchdog, RenderLive's reader,
+// the stores).
+const std::unique_ptr<tbb::global_control> kSerialTbb =
+    std::getenv("HVR_TEST_SERIAL")
+        ? std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, 1)
+        : nullptr;
+
+// HVR_TEST_TIME_SCALE=N (tools/sanitize.sh tsan): every client deadline and the idle timeout below
+// are N times longer, for builds whose renders are that much slower (TSan: ~60x). A deadline a
+// render must miss (0.15 s for a 96x96 reference frame) still is missed: that render slows down as
+// much.
+double timeScale() {
+  static const double s = [] {
+    const char* e = std::getenv("HVR_TEST_TIME_SCALE");
+    return e ? std::max(1.0, std::atof(e)) : 1.0;
+  }();
+  return s;
+}
+std::chrono::system_clock::time_point deadlineAfter(double seconds) {
+  return std::chrono::system_clock::now() +
+         std::chrono::milliseconds(int64_t(seconds * timeScale() * 1000));
+}
 
 std::string fixtureAvatar() {
   return std::string(HVR_BINARY_DIR) + "/fixtures/avatar/avatar.safetensors";
@@ -49,6 +76,8 @@ struct Server {
                                std::filesystem::copy_options::overwrite_existing);
     opt.avatarsDir = dir;
     opt.quiet = true;
+    opt.queueTimeoutS *= timeScale();  // the server's own waits, scaled as the client deadlines are
+    opt.defaultDeadlineS *= timeScale();
     auto reg = std::make_shared<server::AvatarRegistry>();
     auto rep = reg->reload(dir);
     EXPECT_EQ(rep.loaded.size(), 1u);
@@ -117,8 +146,7 @@ Got drain(R& rd) {
 
 Got render(Server& s, const pb::RenderRequest& q, double deadlineS = 60) {
   grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() +
-                   std::chrono::milliseconds(int64_t(deadlineS * 1000)));
+  ctx.set_deadline(deadlineAfter(deadlineS));
   auto rd = s.stub->Render(&ctx, q);
   return drain(rd);
 }
@@ -240,7 +268,7 @@ TEST(Service, ExportMeshMatchesInProcess) {
   q.set_chunk_bytes(4096);
   auto exportMesh = [&](const pb::ExportMeshRequest& r, pb::MeshHeader* h) {
     grpc::ClientContext ctx;
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    ctx.set_deadline(deadlineAfter(60));
     auto rd = s.stub->ExportMesh(&ctx, r);
     pb::MeshChunk c;
     std::string bytes;
@@ -826,8 +854,8 @@ pb::LiveRequest livePose(uint64_t id, int size = 16) {
 TEST(Service, IdleLiveStreamsHoldNoSlotAndTimeOut) {
   server::ServerOptions o;
   o.maxConcurrent = 1;
-  o.maxQueued = 0;    // a held slot would show as RESOURCE_EXHAUSTED at once
-  o.streamIdleS = 6;  // long enough for the renders below even under sanitizers
+  o.maxQueued = 0;                  // a held slot would show as RESOURCE_EXHAUSTED at once
+  o.streamIdleS = 6 * timeScale();  // long enough for the renders below even under ASan
   Server s(o);
   grpc::ClientContext silentCtx, quietCtx;
   auto silent = s.stub->RenderLive(&silentCtx);
@@ -1025,7 +1053,7 @@ TEST(Service, LogAndErrorsEscapeClientStrings) {
     }
     q.set_avatar(std::string(10 << 20, 'n'));
     grpc::ClientContext ctx;
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+    ctx.set_deadline(deadlineAfter(30));
     auto rd = stub->Render(&ctx, q);
     Got g = drain(rd);
     const std::string err = testing::internal::GetCapturedStderr();
@@ -1121,7 +1149,7 @@ TEST(Service, TlsAndMutualTls) {
     {
       auto plain = s.connect(grpc::InsecureChannelCredentials());
       grpc::ClientContext ctx;
-      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+      ctx.set_deadline(deadlineAfter(5));
       pb::ListAvatarsResponse r;
       EXPECT_EQ(plain->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE)
           << "plaintext to a TLS server";
@@ -1129,7 +1157,7 @@ TEST(Service, TlsAndMutualTls) {
     if (mutual) {
       auto noCert = s.connect(grpc::SslCredentials(clientTls));
       grpc::ClientContext ctx;
-      ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+      ctx.set_deadline(deadlineAfter(5));
       pb::ListAvatarsResponse r;
       EXPECT_EQ(noCert->ListAvatars(&ctx, {}, &r).error_code(), grpc::StatusCode::UNAVAILABLE)
           << "mTLS without a client certificate";
@@ -1160,7 +1188,7 @@ TEST(Service, TlsCertificatesRotateWithoutRestart) {
   auto listWith = [](Server& s, std::shared_ptr<grpc::ChannelCredentials> c) {
     auto stub = s.connect(c, "localhost");
     grpc::ClientContext ctx;
-    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(5));
+    ctx.set_deadline(deadlineAfter(5));
     pb::ListAvatarsResponse r;
     return stub->ListAvatars(&ctx, {}, &r).error_code();
   };
@@ -1199,7 +1227,7 @@ TEST(Service, TokensAuthenticateAndScopeAppearances) {
   Server s({}, grpc::InsecureServerCredentials(), grpc::InsecureChannelCredentials(), tokens);
   auto as = [](grpc::ClientContext* c, const std::string& tok) {
     c->AddMetadata("authorization", "Bearer " + tok);
-    c->set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(60));
+    c->set_deadline(deadlineAfter(60));
   };
   {
     expectCode(render(s, request(16)).status, grpc::StatusCode::UNAUTHENTICATED, "needs a token");
