@@ -340,7 +340,7 @@ BatchJob parseBatchJob(const std::string& textIn, const std::string& where,
         if (cameras[c]) {
           const Camera& cm = *cameras[c];
           it.camera = true;
-          it.K << cm.fx, 0, cm.cx, 0, cm.fy, cm.cy, 0, 0, 1;
+          it.K = cm.K();
           it.R = cm.R;
           it.t = cm.t;
           it.width = cm.width;

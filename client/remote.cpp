@@ -101,9 +101,7 @@ void fillPose(const HandPose& p, pb::Pose* out) {
 }
 
 void fillCamera(const Camera& c, pb::Camera* out) {
-  Mat3f K;
-  K << c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1;
-  api::writeCamera(K, c.width, c.height, out, &c.R, &c.t);
+  api::writeCamera(c.K(), c.width, c.height, out, &c.R, &c.t);
 }
 
 pb::Encoding encodingOf(const std::string& s) {

@@ -22,12 +22,9 @@ flock -n 9 || { echo "tools/fuzz.sh: another run holds $build; waiting (HVR_FUZZ
 CC=clang CXX=clang++ cmake -S . -B "$build" -DCMAKE_BUILD_TYPE=RelWithDebInfo -DHVR_FUZZ=ON -DHVR_BUILD_TESTS=OFF \
   -DHVR_SANITIZE=address,undefined >/dev/null
 shift || true
+[ $# -gt 0 ] || set -- pickle zip safetensors npy json gltf image interhand batch request
 targets=() budgets=()
 for a in "$@"; do targets+=("${a%%=*}"); if [[ $a == *=* ]]; then budgets+=("${a#*=}"); else budgets+=("$secs"); fi; done
-if [ ${#targets[@]} -eq 0 ]; then
-  targets=(pickle zip safetensors npy json gltf image interhand batch request)
-  for t in "${targets[@]}"; do budgets+=("$secs"); done
-fi
 clock="${HVR_FUZZ_CLOCK:-wall}"
 case "$clock" in wall|cpu) ;; *) echo "tools/fuzz.sh: HVR_FUZZ_CLOCK must be wall or cpu, not '$clock'"; exit 2;; esac
 cmake --build "$build" -j "$(nproc)" --target $(printf 'fuzz_%s ' "${targets[@]}")
@@ -82,8 +79,8 @@ gl = {"asset": {"version": "2.0"}, "buffers": [{"byteLength": len(pos), "uri": "
 open(os.path.join(seeds, "gltf", "triangle.gltf"), "w").write(json.dumps(gl))
 PY
 export LSAN_OPTIONS="suppressions=$here/tests/sanitizers/lsan.supp${LSAN_OPTIONS:+:$LSAN_OPTIONS}"
-# One fuzzer per core at a time (each is single-threaded): rounds of $(nproc) targets, every round
-# waited for and checked before the next.
+# One fuzzer per core at a time (each is single-threaded), from a queue: the next target starts as
+# soon as one ends; every target's result is checked, and the script fails once the queue is done.
 ticks=$(getconf CLK_TCK)
 cpu_seconds() { awk -v t="$ticks" '{ print int(($14 + $15) / t) }' "/proc/$1/stat" 2>/dev/null || echo 0; }
 # Fuzz one target for its budget; with the cpu clock a watcher interrupts it once its CPU time reaches the

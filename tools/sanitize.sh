@@ -26,7 +26,7 @@ case "$mode" in
     mkdir -p build-tsan/fixtures && cp -r build/fixtures/avatar build-tsan/fixtures/
     # TBB serial (HVR_TEST_SERIAL: TSan cannot see inside the uninstrumented libtbb, so TBB workers
     # would show as races in the renderer's scratch buffers) and every deadline x20 for TSan's
-    # ~60x slower renders (HVR_TEST_TIME_SCALE); about 15 minutes on 2 cores.
+    # ~60x slower renders (HVR_TEST_TIME_SCALE); about 45 minutes on 2 cores.
     # ignore_noninstrumented_modules: accesses that the uninstrumented libraries (gRPC, protobuf,
     # libstdc++) make through intercepted calls such as memcpy are not checked (their other side is
     # invisible to TSan anyway; checking and suppressing them made a 5 MB frame's read take > 20 min).

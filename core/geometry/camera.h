@@ -20,6 +20,12 @@ struct Camera {
   Vec3f t = Vec3f::Zero();
 
   void validate() const;
+  // The intrinsic matrix [fx 0 cx; 0 fy cy; 0 0 1].
+  Mat3f K() const {
+    Mat3f k;
+    k << fx, 0, cx, 0, fy, cy, 0, 0, 1;
+    return k;
+  }
   // Ray through integer pixel (u, v) (no +0.5, as the reference): direction with camera z = 1.
   void ray(float u, float v, Vec3f* origin, Vec3f* dir) const;
   Eigen::Vector2f project(const Vec3f& world) const;
